@@ -1,0 +1,136 @@
+"""One run's complete configuration, and its stable identity.
+
+A :class:`JobConfig` is everything a worker needs to train one agent: the env,
+the observation noise, the frame stack, the architecture and every PPO
+hyperparameter, already resolved from the env's preset and the spec's
+overrides. Its :meth:`JobConfig.key` is a hash of the canonical JSON form, so
+the same run planned twice (from one spec or two) is one job.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+NOISE_TYPES = ("none", "ramp", "uniform", "gaussian")
+NOISE_MODES = ("append", "corrupt")
+ARCHS = ("mlp", "frame_attention", "feature_attention", "selective_attention", "hard_gated_attention")
+ATTENTION_IN = ("actor", "both")
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message says which and what is allowed."""
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Observation noise of one run (DESIGN.md, settled readings 1 and 2).
+
+    :param type: ``none``, ``ramp``, ``uniform`` or ``gaussian``
+    :param dims: number of noisy dimensions k (0 when ``type`` is ``none``)
+    :param mode: ``append`` inserts k noisy features; ``corrupt`` adds noise onto k real ones
+    """
+
+    type: str = "none"
+    dims: int = 0
+    mode: str = "append"
+
+    def __post_init__(self) -> None:
+        if self.type not in NOISE_TYPES:
+            raise ConfigError(f"unknown noise type {self.type!r}; allowed: {', '.join(NOISE_TYPES)}")
+        if self.mode not in NOISE_MODES:
+            raise ConfigError(f"unknown noise mode {self.mode!r}; allowed: {', '.join(NOISE_MODES)}")
+        if self.type == "none":
+            if self.dims != 0:
+                raise ConfigError(f"noise dims must be 0 when noise type is 'none' (got {self.dims})")
+        elif self.dims < 1:
+            raise ConfigError(f"noise dims must be >= 1 for noise type {self.type!r} (got {self.dims})")
+
+    @property
+    def label(self) -> str:
+        """Short human label, e.g. ``clean`` or ``uniform-20``."""
+        if self.type == "none":
+            return "clean"
+        suffix = "" if self.mode == "append" else "-corrupt"
+        return f"{self.type}-{self.dims}{suffix}"
+
+
+@dataclass(frozen=True)
+class JobConfig:
+    """A fully resolved run. ``phase`` is a label only and is not part of the key.
+
+    :param env_id: gymnasium id, e.g. ``LunarLanderContinuous-v3``
+    :param arch: one of :data:`ARCHS`
+    :param frame_stack: number of stacked frames F (>= 1)
+    :param noise: the observation noise
+    :param seed: seeds the agent, the envs and the noise
+    :param timesteps: the training budget in environment steps
+    :param n_envs: parallel training envs (preset)
+    :param normalize: wrap the envs in VecNormalize (preset)
+    :param ppo: keyword arguments for SB3's ``PPO`` (preset plus overrides), JSON-able;
+        ``policy_kwargs.activation_fn`` is a name such as ``"relu"``
+    :param arch_kwargs: hyperparameters of the attention extractor (d_model, heads, ...)
+    :param attention_in: ``actor`` (critic reads the flat observation) or ``both``
+    :param eval_points: number of evaluations over the run (DESIGN.md item 8)
+    :param eval_episodes: deterministic episodes per evaluation
+    """
+
+    env_id: str
+    arch: str = "mlp"
+    frame_stack: int = 1
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    seed: int = 0
+    timesteps: int = 100_000
+    n_envs: int = 1
+    normalize: bool = False
+    ppo: dict[str, Any] = field(default_factory=dict)
+    arch_kwargs: dict[str, Any] = field(default_factory=dict)
+    attention_in: str = "actor"
+    eval_points: int = 10
+    eval_episodes: int = 5
+    phase: str = field(default="default", compare=False)
+
+    def __post_init__(self) -> None:
+        if self.arch not in ARCHS:
+            raise ConfigError(f"unknown arch {self.arch!r}; allowed: {', '.join(ARCHS)}")
+        if self.attention_in not in ATTENTION_IN:
+            raise ConfigError(f"unknown attention_in {self.attention_in!r}; allowed: {', '.join(ATTENTION_IN)}")
+        for name in ("frame_stack", "timesteps", "n_envs", "eval_points", "eval_episodes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1 (got {value!r})")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed must be an integer >= 0 (got {self.seed!r})")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form; :meth:`from_dict` inverts it."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> JobConfig:
+        data = dict(data)
+        data["noise"] = NoiseConfig(**data.get("noise", {}))
+        return cls(**data)
+
+    def canonical_json(self) -> str:
+        """The identity of the run: every field but ``phase``, keys sorted."""
+        data = self.to_dict()
+        del data["phase"]
+        return json.dumps(data, sort_keys=True, separators=(",", ":"))
+
+    @property
+    def key(self) -> str:
+        """Stable unique key: the first 16 hex digits of the canonical JSON's SHA-256."""
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()[:16]
+
+    @property
+    def condition(self) -> str:
+        """What a report groups seeds by: env, arch, stack and noise."""
+        return f"{self.env_id}|{self.arch}|F{self.frame_stack}|{self.noise.label}"
+
+    @property
+    def eval_interval(self) -> int:
+        """Steps between evaluations (the last one lands exactly on the budget)."""
+        return max(1, -(-self.timesteps // self.eval_points))
