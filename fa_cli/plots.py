@@ -1,0 +1,357 @@
+"""Figures of a report, drawn from numbers :mod:`fa_cli.report` has already computed.
+
+Nothing here reads the database or computes a statistic: every function takes
+curves or points with their confidence bounds and writes one figure as PNG and
+SVG. Figures are built on :class:`matplotlib.figure.Figure` with the Agg canvas
+directly, never through ``pyplot``, so no global figure registry fills up and
+nothing needs closing; a report is safe to build from a worker or a test.
+
+Colours follow the paper: on clean observations (Figs 2-3) PPO is red and Frame
+Attention blue; under noise (Fig 4) PPO is orange and Frame Attention purple,
+with the number of noisy dimensions shown by the line style.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PatchCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch, Rectangle
+from matplotlib.ticker import MaxNLocator
+
+# Paper Figs 2-3 (clean observations).
+CLEAN_COLOURS = {"mlp": "tab:red", "frame_attention": "tab:blue"}
+# Paper Fig 4 (noise), reused by every figure that compares architectures.
+ARCH_COLOURS = {
+    "mlp": "tab:orange",
+    "frame_attention": "tab:purple",
+    "feature_attention": "tab:green",
+    "selective_attention": "tab:brown",
+    "hard_gated_attention": "tab:cyan",
+}
+ARCH_LABELS = {
+    "mlp": "PPO (MLP)",
+    "frame_attention": "Frame Attention",
+    "feature_attention": "Feature-Attention",
+    "selective_attention": "Selective-Attention",
+    "hard_gated_attention": "Hard-Gated Attention",
+}
+# Fig 4: dotted and dashed lines for 10, 20, 40, 100 noisy dimensions.
+WIDTH_STYLES: dict[int, str | tuple[int, tuple[int, ...]]] = {10: ":", 20: "-.", 40: "--", 100: "-"}
+_EXTRA_STYLES: list[tuple[int, tuple[int, ...]]] = [
+    (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2)), (0, (1, 3)), (0, (3, 1, 3, 3)),
+]
+_FALLBACK_COLOURS = ["tab:olive", "tab:pink", "tab:gray", "black"]
+ENV_TITLES = {"AntBulletEnv-v0": "AntBullet", "LunarLanderContinuous-v3": "LunarLanderContinuous"}
+
+PNG_DPI = 120
+
+
+@dataclass(frozen=True)
+class CurveSeries:
+    """One aggregated learning curve: the mean over seeds and its 95% band.
+
+    :param label: legend text
+    :param arch: architecture (chooses the colour)
+    :param timesteps: x values
+    :param mean: mean over seeds at each timestep
+    :param low: lower bound of the 95% interval (equal to ``mean`` for one seed)
+    :param high: upper bound of the 95% interval
+    :param dims: noisy dimensions (chooses the line style in the noise grid)
+    :param partial: built from unfinished runs (drawn thinner, marked in the legend)
+    """
+
+    label: str
+    arch: str
+    timesteps: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    dims: int = 0
+    partial: bool = False
+
+
+@dataclass(frozen=True)
+class PointSeries:
+    """Final returns of one architecture at several x positions (stacks or noise conditions).
+
+    :param arch: architecture (chooses the colour)
+    :param x: frame stacks (numbers) or condition labels (strings), one per point
+    :param mean: mean final return per point
+    :param low: lower 95% bound per point (NaN when there is a single seed)
+    :param high: upper 95% bound per point
+    :param partial: per point, whether it comes from unfinished runs (drawn hollow)
+    """
+
+    arch: str
+    x: Sequence[float | str]
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    partial: Sequence[bool]
+
+
+def safe_name(text: str) -> str:
+    """A file-name-safe form of ``text`` (env ids keep their dashes and dots)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text)
+
+
+def arch_colour(arch: str, palette: dict[str, str] = ARCH_COLOURS) -> str:
+    """The colour of ``arch`` in ``palette``, or a stable fallback for an arch it lacks."""
+    if arch in palette:
+        return palette[arch]
+    return _FALLBACK_COLOURS[sum(map(ord, arch)) % len(_FALLBACK_COLOURS)]
+
+
+def width_style(dims: int) -> str | tuple[int, tuple[int, ...]]:
+    """The line style for ``dims`` noisy dimensions (Fig 4's styles, then extra dash patterns)."""
+    return WIDTH_STYLES.get(dims, _EXTRA_STYLES[dims % len(_EXTRA_STYLES)])
+
+
+def env_title(env_id: str) -> str:
+    return ENV_TITLES.get(env_id, env_id)
+
+
+def save(fig: Figure, out_dir: Path, name: str) -> list[Path]:
+    """Write ``fig`` as ``<name>.png`` and ``<name>.svg`` in ``out_dir``.
+
+    :returns: the two paths, PNG first
+    """
+    FigureCanvasAgg(fig)
+    png, svg = out_dir / f"{name}.png", out_dir / f"{name}.svg"
+    fig.savefig(png, dpi=PNG_DPI)
+    # The layout just computed for the PNG holds for the SVG too (it is in figure
+    # fractions); freezing it skips a second constrained-layout pass, the costliest step.
+    fig.set_layout_engine("none")
+    # No date in the SVG, so re-running a report on the same data gives the same file.
+    fig.savefig(svg, metadata={"Date": None})
+    return [png, svg]
+
+
+def _draw_curve(ax, series: CurveSeries, colour: str, linestyle="-", band_alpha: float = 0.2) -> None:
+    # Curves of unfinished seeds are thinner and fainter, so they do not read as results.
+    width, alpha = (1.1, 0.6) if series.partial else (1.8, 1.0)
+    ax.plot(series.timesteps, series.mean, color=colour, linestyle=linestyle, linewidth=width, alpha=alpha,
+            label=series.label)
+    if np.any(series.high > series.low):
+        ax.fill_between(series.timesteps, series.low, series.high, color=colour, alpha=band_alpha, linewidth=0)
+
+
+def plot_clean(env_id: str, series: Sequence[CurveSeries], *, ylabel: str, out_dir: Path, name: str) -> list[Path]:
+    """Paper Figs 2-3: PPO against Frame Attention on clean observations in one env.
+
+    :param env_id: the env (title)
+    :param series: one curve per architecture
+    :param ylabel: what the y axis measures (eval or training return, smoothing)
+    :param out_dir: where to write
+    :param name: file name without extension
+    """
+    fig = Figure(figsize=(6.4, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    for s in series:
+        _draw_curve(ax, s, arch_colour(s.arch, CLEAN_COLOURS))
+    ax.set_title(f"{env_title(env_id)}: clean observations")
+    ax.set_xlabel("timesteps")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    return save(fig, out_dir, name)
+
+
+def plot_noise_grid(
+    panels: dict[tuple[str, str], Sequence[CurveSeries]],
+    noise_types: Sequence[str],
+    envs: Sequence[str],
+    *,
+    stacks: dict[str, int],
+    ylabel: str,
+    out_dir: Path,
+    name: str = "noise_grid",
+) -> list[Path]:
+    """Paper Fig 4: rows are noise types, columns envs; colour is the arch, line style the width.
+
+    :param panels: ``(noise_type, env_id)`` -> the curves of that panel (may be missing)
+    :param noise_types: row order
+    :param envs: column order
+    :param stacks: the frame stack shown per env (titles)
+    :param ylabel: what the y axis measures
+    :param out_dir: where to write
+    :param name: file name without extension
+    """
+    rows, cols = len(noise_types), len(envs)
+    fig = Figure(figsize=(5.2 * cols, 3.0 * rows + 0.9), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False, sharex="col", sharey="col")
+    archs: dict[str, None] = {}
+    widths: set[int] = set()
+    any_partial = False
+    for i, noise in enumerate(noise_types):
+        for j, env in enumerate(envs):
+            ax = axes[i][j]
+            for s in panels.get((noise, env), ()):
+                _draw_curve(ax, s, arch_colour(s.arch), width_style(s.dims), band_alpha=0.12)
+                archs[s.arch] = None
+                widths.add(s.dims)
+                any_partial |= s.partial
+            if not panels.get((noise, env)):
+                ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, color="gray")
+            ax.set_title(f"{env_title(env)}, {noise} noise (F={stacks.get(env, '?')})", fontsize="medium")
+            ax.grid(alpha=0.3)
+            if i == rows - 1:
+                ax.set_xlabel("timesteps")
+            if j == 0:
+                ax.set_ylabel(ylabel)
+    # One legend for the whole grid: colours name the archs, line styles the widths.
+    handles = [Patch(color=arch_colour(a), label=ARCH_LABELS.get(a, a)) for a in archs]
+    handles += [Line2D([], [], color="black", linestyle=width_style(w), label=f"{w} noisy dims")
+                for w in sorted(widths)]
+    if any_partial:
+        handles.append(Line2D([], [], color="gray", linewidth=1.1, alpha=0.6, label="thin: unfinished seeds (partial)"))
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4 * cols), fontsize="small")
+    return save(fig, out_dir, name)
+
+
+def _draw_points(ax, series: PointSeries, positions: np.ndarray, *, connect: bool) -> None:
+    colour = arch_colour(series.arch)
+    low = np.where(np.isnan(series.low), series.mean, series.low)
+    high = np.where(np.isnan(series.high), series.mean, series.high)
+    yerr = np.vstack([series.mean - low, high - series.mean])
+    ax.errorbar(positions, series.mean, yerr=yerr, fmt="none", ecolor=colour, capsize=4, linewidth=1.4)
+    if connect and len(positions) > 1:
+        ax.plot(positions, series.mean, color=colour, linewidth=1.0, alpha=0.6)
+    partial = np.asarray(series.partial, dtype=bool)
+    label = ARCH_LABELS.get(series.arch, series.arch)
+    if (~partial).any():
+        ax.plot(positions[~partial], series.mean[~partial], "o", color=colour, label=label)
+    if partial.any():
+        ax.plot(positions[partial], series.mean[partial], "o", mfc="white", color=colour, label=f"{label} (partial)")
+
+
+def plot_stack_sweep(
+    panels: dict[str, Sequence[PointSeries]], *, out_dir: Path, name: str = "stack_sweep"
+) -> list[Path]:
+    """Final eval return against frame stack on clean observations, one panel per env.
+
+    :param panels: env -> one point series per arch (x are frame stacks)
+    :param out_dir: where to write
+    :param name: file name without extension
+    """
+    envs = list(panels)
+    fig = Figure(figsize=(5.0 * len(envs), 3.8), layout="constrained")
+    axes = fig.subplots(1, len(envs), squeeze=False)[0]
+    for ax, env in zip(axes, envs):
+        stacks: set[int] = set()
+        for s in panels[env]:
+            x = np.asarray(s.x, dtype=float)
+            stacks.update(int(v) for v in x)
+            _draw_points(ax, s, x, connect=True)
+        ax.set_xticks(sorted(stacks))
+        ax.set_title(f"{env_title(env)}: clean observations")
+        ax.set_xlabel("frame stack F")
+        ax.set_ylabel("final eval return (mean, 95% CI)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    return save(fig, out_dir, name)
+
+
+def plot_ablation(
+    panels: dict[str, tuple[Sequence[str], Sequence[PointSeries]]],
+    *,
+    stacks: dict[str, int],
+    out_dir: Path,
+    name: str = "ablation",
+) -> list[Path]:
+    """Final eval return per architecture and noise condition, one panel per env.
+
+    :param panels: env -> (the noise labels on the x axis, in order; one point series per arch
+        whose ``x`` are some of those labels)
+    :param stacks: the frame stack shown per env (titles)
+    :param out_dir: where to write
+    :param name: file name without extension
+    """
+    envs = list(panels)
+    widest = max(len(labels) for labels, _ in panels.values())
+    fig = Figure(figsize=(max(6.5, 0.9 * widest + 2.5), 3.6 * len(envs)), layout="constrained")
+    axes = fig.subplots(len(envs), 1, squeeze=False)[:, 0]
+    for ax, env in zip(axes, envs):
+        labels, series = panels[env]
+        where = {label: i for i, label in enumerate(labels)}
+        # Archs side by side within a condition, so their intervals do not hide each other.
+        offsets = np.linspace(-0.3, 0.3, len(series)) if len(series) > 1 else np.zeros(1)
+        for off, s in zip(offsets, series):
+            _draw_points(ax, s, np.array([where[x] for x in s.x], dtype=float) + off, connect=False)
+        ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right")
+        ax.set_xlim(-0.6, len(labels) - 0.4)
+        ax.set_title(f"{env_title(env)}: final return by noise condition (F={stacks.get(env, '?')})")
+        ax.set_ylabel("final eval return\n(mean, 95% CI)")
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize="small", ncols=min(len(series), 3))
+    return save(fig, out_dir, name)
+
+
+def plot_attention(
+    *,
+    title: str,
+    matrix: np.ndarray,
+    matrix_step: int,
+    noisy_positions: Sequence[int],
+    timesteps: np.ndarray,
+    shares: np.ndarray,
+    out_dir: Path,
+    name: str,
+) -> list[Path]:
+    """Where one job's attention goes: its mean attention matrix and the share on noisy features.
+
+    :param title: figure title (job id and condition)
+    :param matrix: d x d mean attention (rows are query tokens, columns key tokens)
+    :param matrix_step: timestep of the eval the matrix comes from
+    :param noisy_positions: token indices of the noisy features (marked red on both axes)
+    :param timesteps: eval timesteps with a measured share
+    :param shares: share of attention mass on noisy tokens at each of those evals
+    :param out_dir: where to write
+    :param name: file name without extension
+    """
+    d = matrix.shape[0]
+    noisy = sorted(p for p in set(noisy_positions) if 0 <= p < d)
+    uniform = len(noisy) / d
+    fig = Figure(figsize=(11.5, 4.8), layout="constrained")
+    ax_m, ax_s = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
+
+    image = ax_m.imshow(matrix, cmap="viridis", interpolation="nearest", aspect="equal")
+    fig.colorbar(image, ax=ax_m, label="attention weight", shrink=0.85)
+    # Thin red strips just outside the top and left edges mark noisy keys and queries;
+    # the tick labels move out of their way.
+    top, left = ax_m.get_xaxis_transform(), ax_m.get_yaxis_transform()
+    for transform, strips in ((top, [Rectangle((p - 0.5, 1.004), 1.0, 0.018) for p in noisy]),
+                              (left, [Rectangle((-0.022, p - 0.5), 0.018, 1.0) for p in noisy])):
+        # One collection per axis: a hundred noisy features are one artist, not a hundred.
+        ax_m.add_collection(PatchCollection(strips, transform=transform, facecolor="red", linewidth=0,
+                                            clip_on=False), autolim=False)
+    ax_m.tick_params(axis="y", pad=9)
+    ax_m.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax_m.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax_m.set_xlabel("key token (feature index)")
+    ax_m.set_ylabel("query token (feature index)")
+    ax_m.set_title(f"mean attention at step {matrix_step:,}", pad=10)
+    if noisy:
+        ax_m.legend(handles=[Patch(color="red", label=f"noisy feature ({len(noisy)} of {d})")],
+                    loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize="small")
+
+    if len(timesteps):
+        ax_s.plot(timesteps, shares, "o-", color="tab:purple", label="measured share")
+    ax_s.axhline(uniform, color="gray", linestyle="--", label=f"uniform share k/d = {len(noisy)}/{d} = {uniform:.2f}")
+    ax_s.set_ylim(0.0, 1.0)
+    ax_s.set_xlabel("timesteps")
+    ax_s.set_ylabel("attention mass on noisy features")
+    ax_s.set_title("share of attention on noisy features")
+    ax_s.grid(alpha=0.3)
+    ax_s.legend(fontsize="small")
+    fig.suptitle(title)
+    return save(fig, out_dir, name)

@@ -1,0 +1,316 @@
+"""Tests of the report: statistics against hand-computed cases, figures and tables on a real
+temporary SQLite database filled with hand-made jobs and metrics (as the worker writes them)."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rich.console import Console
+from sqlalchemy import insert
+
+from fa_cli.config import JobConfig, NoiseConfig
+from fa_cli.presets import ANT, LUNAR
+from fa_cli.report import (
+    ANT_HIGH_RETURN,
+    ReportError,
+    align_curves,
+    build_report,
+    curve_auc,
+    iqm,
+    load_runs,
+    mean_and_std,
+    moving_average,
+    print_summary,
+    probability_of_improvement,
+    reward_without_locomotion,
+)
+from fa_cli.store import Job, Metric, open_store
+
+BUDGET = 10_000
+EVAL_POINTS = 5
+STEPS = [2000, 4000, 6000, 8000, 10_000]
+SHAPE = np.array([0.2, 0.4, 0.6, 0.8, 1.0])  # each seed's curve is final * SHAPE: AUC = 0.6 * final
+
+
+# --- statistics by hand -------------------------------------------------------------------
+
+
+def test_iqm_of_known_values() -> None:
+    # 8 values: the 25% trimmed mean keeps 3, 4, 5, 6.
+    assert iqm([1, 2, 3, 4, 5, 6, 7, 8]) == pytest.approx(4.5)
+    assert iqm([8, 1, 100, 4, 5, 3, 6, -50]) == pytest.approx(4.5)
+    # Fewer than 4 seeds: nothing is trimmed.
+    assert iqm([1, 2, 9]) == pytest.approx(4.0)
+
+
+def test_auc_of_known_curves() -> None:
+    assert curve_auc(np.array([0, 50, 100]), np.array([0.0, 10.0, 10.0])) == pytest.approx(7.5)
+    assert curve_auc(np.array(STEPS), 100 * SHAPE) == pytest.approx(60.0)
+    assert curve_auc(np.array([500]), np.array([3.0])) == pytest.approx(3.0)
+
+
+def test_mean_and_sample_std() -> None:
+    assert mean_and_std([1, 2, 3]) == pytest.approx((2.0, 1.0))
+    mean, std = mean_and_std([5])
+    assert mean == 5 and math.isnan(std)
+
+
+def test_probability_of_improvement() -> None:
+    p, low, high = probability_of_improvement([10, 11, 12], [1, 2, 3])
+    assert (p, low, high) == (1.0, 1.0, 1.0)
+    p, low, high = probability_of_improvement([1, 2, 3], [1, 2, 3])
+    assert p == pytest.approx(0.5)
+    assert low < 0.5 < high
+    # One tie among 9 pairs, no wins: 0.5 / 9.
+    p, _, _ = probability_of_improvement([180, 190, 200], [200, 210, 220])
+    assert p == pytest.approx(1 / 18)
+
+
+def test_reward_without_locomotion_flag() -> None:
+    assert reward_without_locomotion(ANT, ANT_HIGH_RETURN + 400, 0.3)
+    assert not reward_without_locomotion(ANT, ANT_HIGH_RETURN + 400, 12.0)
+    assert not reward_without_locomotion(ANT, ANT_HIGH_RETURN - 100, 0.1)
+    assert not reward_without_locomotion(LUNAR, 2000.0, 0.0)
+    assert not reward_without_locomotion(ANT, 2000.0, None)
+
+
+def test_curve_helpers() -> None:
+    assert moving_average(np.array([0.0, 2.0, 4.0, 6.0]), 2) == pytest.approx([0.0, 1.0, 3.0, 5.0])
+    assert moving_average(np.array([[0.0, 3.0, 6.0]]), 3) == pytest.approx(np.array([[0.0, 1.5, 3.0]]))
+    # A seed that stopped early truncates the common range.
+    grid, matrix = align_curves([(np.array([1.0, 2, 3]), np.array([1.0, 2, 3])), (np.array([1.0, 2]), np.array([5.0, 6]))])
+    assert grid == pytest.approx([1, 2]) and matrix == pytest.approx(np.array([[1, 2], [5, 6]]))
+
+
+# --- a hand-made database -----------------------------------------------------------------
+
+
+def _add_job(conn, cfg: JobConfig, status: str, finals_steps: int = len(STEPS), *, final: float = 0.0,
+             behaviour: dict | None = None, noisy: list[int] | None = None, attention_d: int = 0,
+             error: str | None = None, train: bool = True) -> int:
+    """Insert one job with ``finals_steps`` eval rows on the curve ``final * SHAPE``."""
+    job_id = conn.execute(
+        insert(Job).values(
+            key=cfg.key, phase=cfg.phase, env_id=cfg.env_id, arch=cfg.arch, condition=cfg.condition,
+            seed=cfg.seed, config=cfg.to_dict(), status=status, timesteps=cfg.timesteps,
+            steps_done=STEPS[finals_steps - 1] if finals_steps else 0, noisy_positions=noisy, error=error,
+        )
+    ).inserted_primary_key[0]
+    rows = []
+    for i in range(finals_steps):
+        data = {"returns": [final * SHAPE[i]] * 3, "lengths": [100] * 3, "behaviour": behaviour or {}}
+        if attention_d:
+            matrix = np.full((attention_d, attention_d), 1.0 / attention_d)
+            data["attention"] = {"noise_share": 0.5 - 0.1 * i, "matrix": matrix.tolist()}
+        rows.append({"job_id": job_id, "kind": "eval", "timestep": STEPS[i], "value": final * SHAPE[i],
+                     "data": data, "attempt": 1})
+    if train and finals_steps:
+        for t in range(250, STEPS[finals_steps - 1] + 1, 250):
+            rows.append({"job_id": job_id, "kind": "train", "timestep": t, "value": final * t / BUDGET,
+                         "data": {"length": 250}, "attempt": 1})
+    if rows:
+        conn.execute(insert(Metric), rows)
+    return job_id
+
+
+def _cfg(env: str, arch: str, seed: int, stack: int = 4, noise: NoiseConfig | None = None) -> JobConfig:
+    return JobConfig(env_id=env, arch=arch, frame_stack=stack, noise=noise or NoiseConfig(), seed=seed,
+                     timesteps=BUDGET, eval_points=EVAL_POINTS, phase="test")
+
+
+LANDED = {"landed": 0.8, "fuel": 30.0}
+
+
+def _fill(conn) -> dict[str, int]:
+    ids: dict[str, int] = {}
+    ramp10 = NoiseConfig("ramp", 10)
+    uni20 = NoiseConfig("uniform", 20)
+    gauss10 = NoiseConfig("gaussian", 10)
+    for seed, (m, f) in enumerate([(200, 180), (210, 190), (220, 200)]):
+        _add_job(conn, _cfg(LUNAR, "mlp", seed), "done", final=m, behaviour=LANDED)
+        _add_job(conn, _cfg(LUNAR, "frame_attention", seed), "done", final=f, behaviour=LANDED, attention_d=8)
+        for stack in (1, 2):
+            _add_job(conn, _cfg(LUNAR, "mlp", seed, stack), "done", final=100 * stack + seed)
+        # Clearly separated: Frame Attention beats PPO on every pair.
+        _add_job(conn, _cfg(LUNAR, "mlp", seed, noise=ramp10), "done", final=50 + 10 * seed, behaviour=LANDED)
+        ids[f"ramp_fa_{seed}"] = _add_job(conn, _cfg(LUNAR, "frame_attention", seed, noise=ramp10), "done",
+                                          final=150 + 10 * seed, noisy=[0, 2, 5, 7, 9, 11, 12, 13, 15, 17],
+                                          attention_d=18, behaviour=LANDED)
+        # Identical groups.
+        _add_job(conn, _cfg(LUNAR, "mlp", seed, noise=uni20), "done", final=100 + 10 * seed)
+        _add_job(conn, _cfg(LUNAR, "frame_attention", seed, noise=uni20), "done", final=100 + 10 * seed,
+                 noisy=list(range(20)), attention_d=28)
+        # Ant, clean: PPO scores but stands still, Frame Attention walks.
+        _add_job(conn, _cfg(ANT, "mlp", seed), "done", final=900 + 50 * seed,
+                 behaviour={"forward_distance": 0.2, "forward_speed": 0.01})
+        _add_job(conn, _cfg(ANT, "frame_attention", seed), "done", final=800 + 50 * seed,
+                 behaviour={"forward_distance": 10.0, "forward_speed": 0.6})
+    # Ant under gaussian noise: unfinished and failed jobs.
+    _add_job(conn, _cfg(ANT, "mlp", 0, noise=gauss10), "done", final=400, behaviour={"forward_distance": 3.0})
+    _add_job(conn, _cfg(ANT, "mlp", 1, noise=gauss10), "running", 2, final=300, behaviour={"forward_distance": 1.0})
+    _add_job(conn, _cfg(ANT, "mlp", 2, noise=gauss10), "queued", 0)
+    ids["failed"] = _add_job(conn, _cfg(ANT, "frame_attention", 0, noise=gauss10), "failed", 3, final=500,
+                             error="Traceback ...\nRuntimeError: NaN in policy logits")
+    for seed in (1, 2):
+        _add_job(conn, _cfg(ANT, "frame_attention", seed, noise=gauss10), "done", final=450,
+                 behaviour={"forward_distance": 5.0}, noisy=list(range(10)), attention_d=38)
+    # Only unfinished seeds: the condition is reported as partial.
+    _add_job(conn, _cfg(ANT, "mlp", 0, noise=NoiseConfig("ramp", 20)), "running", 2, final=100)
+    _add_job(conn, _cfg(ANT, "mlp", 1, noise=NoiseConfig("ramp", 20)), "running", 3, final=200)
+    return ids
+
+
+@pytest.fixture(scope="module")
+def filled_db(tmp_path_factory) -> tuple[str, dict[str, int]]:
+    path = tmp_path_factory.mktemp("db") / "runs.sqlite"
+    store = open_store(str(path))
+    with store.write() as conn:
+        ids = _fill(conn)
+    store.dispose()
+    return str(path), ids
+
+
+@pytest.fixture(scope="module")
+def report(filled_db, tmp_path_factory):
+    db, _ = filled_db
+    store = open_store(db, create=False)
+    result = build_report(store, tmp_path_factory.mktemp("out") / "report")
+    store.dispose()
+    return result
+
+
+def _row(result, condition: str) -> dict:
+    rows = json.loads((result.out_dir / "summary.json").read_text())["conditions"]
+    matches = [r for r in rows if r["condition"] == condition]
+    assert len(matches) == 1, condition
+    return matches[0]
+
+
+# --- the report on it ---------------------------------------------------------------------
+
+
+def test_every_figure_is_written(report, filled_db) -> None:
+    _, ids = filled_db
+    expected = {f"clean_{LUNAR}", f"clean_{ANT}", "noise_grid", "stack_sweep", "ablation",
+                f"attention_{ids['ramp_fa_0']}"}
+    assert set(report.figures) == expected
+    assert report.skipped == {}
+    for name in expected:
+        png, svg = report.out_dir / f"{name}.png", report.out_dir / f"{name}.svg"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+        assert "<svg" in svg.read_text()[:2000] and svg.stat().st_size > 5000
+    index = report.index.read_text()
+    for name in expected:
+        assert f"({name}.png)" in index and f"({name}.svg)" in index
+    for table in ("summary.md", "summary.csv", "summary.json"):
+        assert (report.out_dir / table).stat().st_size > 0 and f"({table})" in index
+
+
+def test_statistics_in_the_tables_match_hand_computation(report) -> None:
+    lunar = _row(report, f"{LUNAR}|mlp|F4|clean")
+    assert lunar["done"] == 3 and lunar["planned"] == 3 and not lunar["partial"]
+    assert lunar["final_mean"] == pytest.approx(210.0) and lunar["final_std"] == pytest.approx(10.0)
+    assert lunar["iqm"] == pytest.approx(210.0)
+    assert lunar["auc"] == pytest.approx(0.6 * 210.0)
+    assert lunar["landed"] == pytest.approx(0.8) and lunar["fuel"] == pytest.approx(30.0)
+    assert lunar["p_beats_mlp"] is None  # the baseline itself
+    assert _row(report, f"{LUNAR}|frame_attention|F4|clean")["p_beats_mlp"] == pytest.approx(1 / 18)
+    assert _row(report, f"{LUNAR}|frame_attention|F4|ramp-10")["p_beats_mlp"] == pytest.approx(1.0)
+    assert _row(report, f"{LUNAR}|frame_attention|F4|uniform-20")["p_beats_mlp"] == pytest.approx(0.5)
+    assert _row(report, f"{ANT}|mlp|F4|clean")["reward_without_locomotion"] is True
+    assert _row(report, f"{ANT}|frame_attention|F4|clean")["reward_without_locomotion"] is False
+    assert "reward without locomotion" in (report.out_dir / "summary.md").read_text()
+    csv_text = (report.out_dir / "summary.csv").read_text().splitlines()
+    assert len(csv_text) == 1 + len(report.conditions)
+
+
+def test_unfinished_and_failed_jobs_are_counted(report, filled_db) -> None:
+    _, ids = filled_db
+    mlp = _row(report, f"{ANT}|mlp|F4|gaussian-10")
+    assert (mlp["done"], mlp["running"], mlp["queued"], mlp["planned"]) == (1, 1, 1, 3)
+    assert mlp["n_used"] == 1 and mlp["final_mean"] == pytest.approx(400.0)  # the finished seed only
+    fa = _row(report, f"{ANT}|frame_attention|F4|gaussian-10")
+    assert (fa["done"], fa["failed"], fa["n_used"]) == (2, 1, 2)
+    assert fa["final_mean"] == pytest.approx(450.0)
+    partial = _row(report, f"{ANT}|mlp|F4|ramp-20")
+    assert partial["partial"] is True and partial["done"] == 0 and partial["running"] == 2
+    # Latest evals: seed 0 at step 4000 (100 * 0.4), seed 1 at 6000 (200 * 0.6).
+    assert partial["final_mean"] == pytest.approx((40.0 + 120.0) / 2)
+    md = (report.out_dir / "summary.md").read_text()
+    assert "1/3 (1 running, 1 queued)" in md and "2/3 (1 failed)" in md and "partial" in md
+    assert f"| {ids['failed']} |" in md and "NaN in policy logits" in md
+    assert report.status_counts == {"done": 33, "failed": 1, "queued": 1, "running": 3}
+
+
+def test_print_summary_is_a_rich_table(report) -> None:
+    console = Console(file=io.StringIO(), width=260)
+    table = print_summary(report, console)
+    assert table.row_count == len(report.conditions)
+    text = console.file.getvalue()
+    assert "reward without locomotion" in text and "1/3 (1 running, 1 queued)" in text
+
+
+def test_train_metric_smoothing_and_chosen_attention_job(filled_db, tmp_path) -> None:
+    db, ids = filled_db
+    chosen = ids["ramp_fa_1"]
+    result = build_report(db, tmp_path / "train", metric="train", smoothing=3, attention_job=chosen,
+                          seeds_required=4)
+    assert f"clean_{LUNAR}" in result.figures and "noise_grid" in result.figures
+    assert f"attention_{chosen}" in result.figures and result.attention_job == chosen
+    assert (tmp_path / "train" / f"clean_{LUNAR}.png").stat().st_size > 5000
+    assert "training episode returns" in result.index.read_text()
+    assert _row(result, f"{LUNAR}|mlp|F4|clean")["planned"] == 4
+
+
+def test_training_episodes_are_binned_by_the_database(tmp_path: Path) -> None:
+    store = open_store(str(tmp_path / "bins.sqlite"))
+    with store.write() as conn:
+        job_id = _add_job(conn, _cfg(LUNAR, "mlp", 0), "running", 1, train=False)
+        # 50 bins of 200 steps: 100 and 150 share bin 0; the episode ending at the budget joins the last bin.
+        episodes = [(100, 1.0), (150, 3.0), (4100, 5.0), (9900, 7.0), (10_000, 9.0)]
+        conn.execute(insert(Metric), [{"job_id": job_id, "kind": "train", "timestep": t, "value": v,
+                                       "data": {"length": 1}, "attempt": 1} for t, v in episodes])
+    (run,) = load_runs(store, "train")
+    store.dispose()
+    assert run.train_t == pytest.approx([100, 4100, 9900])
+    assert run.train_y == pytest.approx([2.0, 5.0, 8.0])
+    assert run.eval_t == pytest.approx([2000])
+
+
+def test_bad_attention_job_is_a_clear_error(filled_db, tmp_path) -> None:
+    db, _ = filled_db
+    with pytest.raises(ReportError, match="no job 99999"):
+        build_report(db, tmp_path / "x", attention_job=99999)
+    store = open_store(db, create=False)
+    with store.read() as conn:
+        mlp_job = conn.execute(Job.__table__.select().where(Job.arch == "mlp").limit(1)).first().id
+    store.dispose()
+    with pytest.raises(ReportError, match="no attention data"):
+        build_report(db, tmp_path / "x", attention_job=mlp_job)
+    assert not (tmp_path / "x").exists()
+
+
+def test_empty_database_is_a_clear_error(tmp_path: Path) -> None:
+    db = str(tmp_path / "empty.sqlite")
+    open_store(db).dispose()
+    with pytest.raises(ReportError, match=r"no jobs in .*fa plan"):
+        build_report(db, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_jobs_without_metrics_is_a_clear_error(tmp_path: Path) -> None:
+    db = str(tmp_path / "queued.sqlite")
+    store = open_store(db)
+    with store.write() as conn:
+        _add_job(conn, _cfg(LUNAR, "mlp", 0), "queued", 0)
+    with pytest.raises(ReportError, match=r"no metrics .*1 queued.*fa work"):
+        build_report(store, tmp_path / "out")
+    with pytest.raises(ReportError, match="no metrics"):
+        build_report(store, tmp_path / "out", metric="train")
+    store.dispose()
+    assert not (tmp_path / "out").exists()
