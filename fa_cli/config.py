@@ -131,6 +131,14 @@ class JobConfig:
         return f"{self.env_id}|{self.arch}|F{self.frame_stack}|{self.noise.label}"
 
     @property
-    def eval_interval(self) -> int:
-        """Steps between evaluations (the last one lands exactly on the budget)."""
-        return max(1, -(-self.timesteps // self.eval_points))
+    def rollout_steps(self) -> int:
+        """Steps in one PPO rollout (n_steps x n_envs): learning happens in whole rollouts."""
+        return int(self.ppo.get("n_steps", 2048)) * self.n_envs
+
+    def eval_steps(self) -> list[int]:
+        """Timesteps at which the run evaluates and checkpoints: ``eval_points`` roughly even
+        points on whole-rollout boundaries, the last exactly at the budget."""
+        rollout = self.rollout_steps
+        points = {-(-(self.timesteps * i // self.eval_points) // rollout) * rollout for i in range(1, self.eval_points + 1)}
+        points.add(self.timesteps)
+        return sorted(p for p in points if 0 < p <= self.timesteps)

@@ -28,8 +28,12 @@ the same worlds:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import os
+import sys
+from collections.abc import Iterator
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -76,13 +80,34 @@ _REST_SPEED = 0.05
 _REST_SPIN = 0.05
 
 
+@contextlib.contextmanager
+def _quiet_c_output() -> Iterator[None]:
+    """Silence what C code writes to fds 1 and 2 (pybullet's "argv[0]=" and build time),
+    which would otherwise break through ``fa work``'s live display."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        for fd, copy in zip((1, 2), saved):
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
 def _register_bullet() -> None:
     """Register the pybullet envs (AntBulletEnv-v0) with gymnasium, on first need.
 
     Imported lazily: the import loads pybullet's C module and prints its build
     time, which commands that never touch an env should not pay for.
     """
-    import pybullet_envs_gymnasium  # noqa: F401  (registers on import)
+    with _quiet_c_output():
+        import pybullet_envs_gymnasium  # noqa: F401  (registers on import)
 
 
 def _ensure_registered(env_id: str) -> None:
@@ -377,7 +402,10 @@ def make_env(
     """
     _ensure_registered(env_id)
     # render_mode is passed even when None: SB3's make_vec_env would default it to rgb_array.
-    env = gym.make(env_id, render_mode=render_mode)
+    with _quiet_c_output():
+        env = gym.make(env_id, render_mode=render_mode)
+        if type(env.unwrapped).__module__.startswith("pybullet_envs"):
+            env.reset()  # pybullet connects (and prints) on the first reset; the caller reseeds later
     if noise.type != "none":
         env = NoiseObservation(env, noise, seed, noise_seed=noise_seed)
     env = BehaviourRecorder(env)

@@ -1,0 +1,232 @@
+"""The ``fa`` command line: parse, call the library, print.
+
+Library errors become one line on stderr here, with exit status 2 for usage
+errors (bad spec, bad URL, unknown job) and 1 for failures; ``--debug`` shows
+the traceback instead.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, NoReturn
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(
+    name="fa",
+    help="Plan, train and report Frame Attention PPO experiments under observation noise.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+STATE = {"debug": False}
+
+DbOption = Annotated[
+    str | None, typer.Option("--db", help="Database URL or SQLite path (default: $FA_DB, else runs.sqlite).")
+]
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def guarded(func: Any) -> Any:
+    """Turn the library's errors into one clear line (or a traceback with --debug)."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from fa_cli.config import ConfigError
+        from fa_cli.queue import QueueError
+        from fa_cli.spec import SpecError
+        from fa_cli.store import StoreError
+
+        usage_errors: tuple[type[BaseException], ...] = (SpecError, ConfigError, StoreError, QueueError)
+        failures: tuple[type[BaseException], ...] = ()
+        try:
+            from fa_cli.report import ReportError
+
+            failures += (ReportError,)
+        except ImportError:
+            pass
+        try:
+            from fa_cli.render import RenderError
+
+            failures += (RenderError,)
+        except ImportError:
+            pass
+        try:
+            return func(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except usage_errors + failures as exc:
+            if STATE["debug"]:
+                raise
+            fail(str(exc), 2 if isinstance(exc, usage_errors) else 1)
+
+    return wrapper
+
+
+@app.callback()
+def main_options(
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks instead of one-line errors.")] = False,
+) -> None:
+    STATE["debug"] = debug
+
+
+@app.command()
+@guarded
+def plan(
+    spec: Annotated[Path, typer.Argument(help="Curriculum spec (TOML), e.g. jobs/smoke.toml.")],
+    db: DbOption = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Count and estimate only; write nothing.")] = False,
+    only: Annotated[list[str] | None, typer.Option("--only", help="Keep jobs with KEY=VALUE (repeatable).")] = None,
+    timesteps: Annotated[int | None, typer.Option(min=1, help="Override every phase's budget.")] = None,
+    seeds: Annotated[int | None, typer.Option(min=1, help="Use seeds 0..N-1 in every phase.")] = None,
+) -> None:
+    """Expand a curriculum spec into the job table (idempotent)."""
+    from fa_cli.queue import add_jobs
+    from fa_cli.spec import expand_spec
+    from fa_cli.store import open_store, resolve_url
+
+    planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds)
+    if dry_run:
+        from fa_cli.queue import PlanResult
+
+        result = PlanResult()
+        seen = set()
+        for job in planned:
+            if job.config.key not in seen:
+                seen.add(job.config.key)
+                result.added[job.config.phase] += 1
+                result.cpu_hours[job.config.phase] += job.cpu_hours
+        target = "dry run, nothing written"
+    else:
+        store = open_store(db)
+        result = add_jobs(store, planned)
+        target = resolve_url(db)
+    table = Table(title=f"fa plan {spec} ({target})")
+    table.add_column("phase")
+    table.add_column("added" if not dry_run else "jobs", justify="right")
+    table.add_column("already planned", justify="right")
+    table.add_column("CPU-hours", justify="right")
+    phases = list(dict.fromkeys(job.config.phase for job in planned))
+    for phase in phases:
+        table.add_row(phase, str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.1f}")
+    table.add_row(
+        "[bold]total", str(sum(result.added.values())), str(sum(result.existing.values())),
+        f"{sum(result.cpu_hours.values()):.1f}",
+    )
+    console.print(table)
+
+
+@app.command()
+@guarded
+def work(
+    db: DbOption = None,
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, help="Worker processes (one core each).")] = 2,
+    max_jobs: Annotated[int | None, typer.Option(min=1, help="Stop after claiming this many jobs in total.")] = None,
+    exit_when_empty: Annotated[bool, typer.Option("--exit-when-empty", help="Exit when no job is claimable.")] = False,
+    lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a dead worker's job is resumed after it.")] = 120.0,
+    heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = 10.0,
+) -> None:
+    """Train queued jobs with N worker processes; Ctrl-C checkpoints and releases them."""
+    from fa_cli.store import open_store
+    from fa_cli.worker import WorkOptions, run_workers
+
+    if heartbeat_seconds >= lease_seconds:
+        fail(f"--heartbeat-seconds ({heartbeat_seconds}) must be shorter than --lease-seconds ({lease_seconds})")
+    store = open_store(db)  # fail fast, here, on a bad URL or schema
+    url = store.engine.url.render_as_string(hide_password=False)
+    store.dispose()
+    options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds)
+    raise typer.Exit(run_workers(options, workers, console))
+
+
+@app.command()
+@guarded
+def status(
+    db: DbOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Counts by status and phase, and each running job with its progress."""
+    from fa_cli.status import collect_status, print_status
+    from fa_cli.store import open_store
+
+    snapshot = collect_status(open_store(db, create=False))
+    if as_json:
+        print(json.dumps(snapshot, indent=2))
+    else:
+        print_status(snapshot, console)
+
+
+@app.command()
+@guarded
+def retry(
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to queue again.")] = None,
+    failed: Annotated[bool, typer.Option("--failed", help="Queue every failed job again.")] = False,
+    db: DbOption = None,
+) -> None:
+    """Queue failed or cancelled jobs again, with fresh attempts (they resume from their checkpoints)."""
+    from fa_cli.queue import retry as retry_jobs
+    from fa_cli.store import open_store
+
+    count = retry_jobs(open_store(db, create=False), jobs or [], failed=failed)
+    console.print(f"queued {count} job(s) again")
+
+
+@app.command()
+@guarded
+def cancel(
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to cancel.")] = None,
+    where: Annotated[list[str] | None, typer.Option("--where", help="Cancel jobs with KEY=VALUE (repeatable).")] = None,
+    db: DbOption = None,
+) -> None:
+    """Cancel jobs: queued ones now, running ones at their next heartbeat (after a checkpoint)."""
+    from fa_cli.queue import cancel as cancel_jobs
+    from fa_cli.store import open_store
+
+    now, asked = cancel_jobs(open_store(db, create=False), jobs or [], where=where or [])
+    console.print(f"cancelled {now} queued job(s); asked {asked} running job(s) to stop")
+
+
+class Metric(str, Enum):
+    eval = "eval"
+    train = "train"
+
+
+@app.command()
+@guarded
+def report(
+    db: DbOption = None,
+    out: Annotated[Path, typer.Option("--out", help="Output folder for figures and tables.")] = Path("reports"),
+    metric: Annotated[Metric, typer.Option(help="Learning curves of eval returns or of training episodes.")] = Metric.eval,
+    smooth: Annotated[int, typer.Option("--smooth", min=0, help="Moving average over K curve points.")] = 0,
+    attention: Annotated[int | None, typer.Option("--attention", help="Job whose attention to plot.")] = None,
+) -> None:
+    """Learning curves, the paper's figures, robust statistics, behaviour and attention."""
+    from fa_cli.report import build_report, print_summary
+
+    result = build_report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention)
+    print_summary(result, console)
+    console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s")
+
+
+def main() -> None:
+    """Console entry point."""
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,418 @@
+"""The job queue: plan, claim, lease, heartbeat, checkpoint, release, retry, cancel.
+
+Every state change is one short transaction. A claim is atomic on both
+databases through one statement::
+
+    UPDATE jobs SET status='running', attempts=attempts+1, lease_owner=..., ...
+    WHERE id = (SELECT id FROM jobs WHERE claimable ORDER BY priority DESC, id
+                LIMIT 1 FOR UPDATE SKIP LOCKED)          -- FOR UPDATE ... on PostgreSQL only
+    RETURNING ...
+
+On SQLite the transaction begins IMMEDIATE, so claimers queue on the write
+lock; on PostgreSQL, SKIP LOCKED lets concurrent claimers pass each other.
+Every write a worker makes for a job is conditional on still holding its lease
+(``lease_owner = me AND status = 'running'``): a worker whose lease expired
+and was taken over can never overwrite the new owner's progress.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import and_, case, delete, func, insert, or_, select, update
+
+from fa_cli.config import JobConfig
+from fa_cli.spec import PlannedJob, job_fields
+from fa_cli.store import Checkpoint, Job, Metric, Store, db_epoch
+
+DEFAULT_LEASE_SECONDS = 120.0
+KEEP_CHECKPOINTS = 2  # the latest, plus one to fall back on if the latest is unreadable
+
+
+class QueueError(RuntimeError):
+    """A queue operation cannot be done; the message says why and what to do."""
+
+
+@dataclass
+class PlanResult:
+    """What :func:`add_jobs` did, per phase."""
+
+    added: Counter[str] = field(default_factory=Counter)
+    existing: Counter[str] = field(default_factory=Counter)
+    cpu_hours: Counter[str] = field(default_factory=Counter)
+
+
+@dataclass(frozen=True)
+class ClaimedJob:
+    """A job this worker now holds the lease on."""
+
+    id: int
+    config: JobConfig
+    attempt: int
+    owner: str
+    checkpoint_step: int | None
+    noisy_positions: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class Lease:
+    """Result of a heartbeat: whether the lease is still ours and whether to stop."""
+
+    held: bool
+    cancel_requested: bool = False
+
+
+def add_jobs(store: Store, planned: Sequence[PlannedJob], *, dry_run: bool = False) -> PlanResult:
+    """Insert planned jobs that are not in the database yet (by key). Idempotent.
+
+    :param dry_run: count only, write nothing
+    """
+    from fa_cli.envs import noisy_positions, validate_env
+
+    result = PlanResult()
+    by_key = {job.config.key: job for job in planned}  # a config planned twice is one job
+    with store.read() as conn:
+        existing = set()
+        keys = list(by_key)
+        for start in range(0, len(keys), 500):
+            chunk = keys[start : start + 500]
+            existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
+    rows = []
+    seen: set[str] = set()
+    for job in planned:
+        config = job.config
+        if config.key in seen:
+            continue
+        seen.add(config.key)
+        result.cpu_hours[config.phase] += job.cpu_hours
+        if config.key in existing:
+            result.existing[config.phase] += 1
+            continue
+        result.added[config.phase] += 1
+        d = validate_env(config.env_id, config.noise)
+        rows.append(
+            {
+                "key": config.key,
+                "phase": config.phase,
+                "env_id": config.env_id,
+                "arch": config.arch,
+                "condition": config.condition,
+                "seed": config.seed,
+                "config": config.to_dict(),
+                "status": "queued",
+                "priority": job.priority,
+                "timesteps": config.timesteps,
+                "max_attempts": job.max_attempts,
+                "noisy_positions": noisy_positions(d, config.noise, config.seed),
+            }
+        )
+    if rows and not dry_run:
+        with store.write() as conn:
+            # Re-check inside the write lock: another planner may have inserted meanwhile.
+            taken = set(conn.execute(select(Job.key).where(Job.key.in_([r["key"] for r in rows]))).scalars())
+            fresh = [r for r in rows if r["key"] not in taken]
+            for start in range(0, len(fresh), 1000):
+                conn.execute(insert(Job), fresh[start : start + 1000])
+    return result
+
+
+def _claimable(now: Any) -> Any:
+    return or_(Job.status == "queued", and_(Job.status == "running", Job.lease_expires_at < now))
+
+
+def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECONDS) -> ClaimedJob | None:
+    """Atomically take the next job (highest priority, then lowest id), or None if none is claimable.
+
+    A running job whose lease has expired is claimable again (its worker died);
+    one that has used up its attempts is failed instead.
+    """
+    now = db_epoch()
+    with store.write() as conn:
+        # A dead worker's job with no attempts left is failed, not retried forever.
+        conn.execute(
+            update(Job)
+            .where(Job.status == "running", Job.lease_expires_at < now, Job.attempts >= Job.max_attempts)
+            .values(
+                status="failed",
+                finished_at=now,
+                lease_owner=None,
+                error=func.coalesce(Job.error, "") + "worker lost (lease expired) on the last attempt",
+            )
+        )
+        next_id = (
+            select(Job.id)
+            .where(_claimable(now))
+            .order_by(Job.priority.desc(), Job.id)
+            .limit(1)
+            .with_for_update(skip_locked=True)
+            .scalar_subquery()
+        )
+        row = conn.execute(
+            update(Job)
+            .where(Job.id == next_id)
+            .values(
+                status="running",
+                attempts=Job.attempts + 1,
+                lease_owner=owner,
+                lease_expires_at=now + lease_seconds,
+                heartbeat_at=now,
+                started_at=func.coalesce(Job.started_at, now),
+            )
+            .returning(Job.id, Job.config, Job.attempts, Job.checkpoint_step, Job.noisy_positions)
+        ).first()
+    if row is None:
+        return None
+    return ClaimedJob(
+        id=row.id,
+        config=JobConfig.from_dict(row.config),
+        attempt=row.attempts,
+        owner=owner,
+        checkpoint_step=row.checkpoint_step,
+        noisy_positions=tuple(row.noisy_positions or ()),
+    )
+
+
+def _owned(job_id: int, owner: str) -> Any:
+    return and_(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+
+
+def heartbeat(
+    store: Store,
+    job: ClaimedJob,
+    *,
+    steps_done: int,
+    steps_per_second: float | None = None,
+    lease_seconds: float = DEFAULT_LEASE_SECONDS,
+) -> Lease:
+    """Renew the lease and report live progress (not durable progress: that is the checkpoint)."""
+    now = db_epoch()
+    with store.write() as conn:
+        row = conn.execute(
+            update(Job)
+            .where(_owned(job.id, job.owner))
+            .values(
+                heartbeat_at=now,
+                lease_expires_at=now + lease_seconds,
+                steps_done=steps_done,
+                steps_per_second=steps_per_second,
+            )
+            .returning(Job.cancel_requested)
+        ).first()
+    if row is None:
+        return Lease(held=False)
+    return Lease(held=True, cancel_requested=bool(row.cancel_requested))
+
+
+def record_progress(
+    store: Store,
+    job: ClaimedJob,
+    *,
+    step: int,
+    metrics: Iterable[dict[str, Any]],
+    checkpoint: bytes,
+    last_eval_return: float | None = None,
+    final: bool = False,
+    lease_seconds: float = DEFAULT_LEASE_SECONDS,
+) -> Lease:
+    """Write metrics, a checkpoint and the job's durable progress in ONE transaction.
+
+    So progress and checkpoint can never disagree: either all of it lands or none.
+    With ``final`` the job is marked ``done`` in the same transaction.
+    Older checkpoints beyond :data:`KEEP_CHECKPOINTS` are pruned (the final one is kept).
+    """
+    now = db_epoch()
+    rows = [{**m, "job_id": job.id, "attempt": job.attempt} for m in metrics]
+    with store.write() as conn:
+        values: dict[str, Any] = {
+            "steps_done": step,
+            "checkpoint_step": step,
+            "heartbeat_at": now,
+            "lease_expires_at": now + lease_seconds,
+        }
+        if last_eval_return is not None:
+            values["last_eval_return"] = last_eval_return
+        if final:
+            values.update(status="done", finished_at=now, lease_owner=None, lease_expires_at=None, error=None)
+        held = conn.execute(
+            update(Job).where(_owned(job.id, job.owner)).values(**values).returning(Job.cancel_requested)
+        ).first()
+        if held is None:
+            conn.rollback()
+            return Lease(held=False)
+        if rows:
+            conn.execute(insert(Metric), rows)
+        conn.execute(delete(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.timestep == step))
+        conn.execute(
+            insert(Checkpoint).values(
+                job_id=job.id,
+                timestep=step,
+                attempt=job.attempt,
+                final=final,
+                size=len(checkpoint),
+                sha256=hashlib.sha256(checkpoint).hexdigest(),
+                blob=checkpoint,
+            )
+        )
+        keep = (
+            select(Checkpoint.id)
+            .where(Checkpoint.job_id == job.id)
+            .order_by(Checkpoint.timestep.desc())
+            .limit(KEEP_CHECKPOINTS)
+        )
+        conn.execute(
+            delete(Checkpoint).where(
+                Checkpoint.job_id == job.id, Checkpoint.final.is_(False), Checkpoint.id.not_in(keep.scalar_subquery())
+            )
+        )
+    return Lease(held=True, cancel_requested=bool(held.cancel_requested))
+
+
+def prepare_resume(store: Store, job: ClaimedJob, step: int) -> None:
+    """Discard what a dead attempt wrote past the checkpoint we resume from (``step``; 0 = scratch)."""
+    with store.write() as conn:
+        owned = conn.execute(select(Job.id).where(_owned(job.id, job.owner))).first()
+        if owned is None:
+            return
+        conn.execute(delete(Metric).where(Metric.job_id == job.id, Metric.timestep > step))
+        conn.execute(delete(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.timestep > step))
+        conn.execute(
+            update(Job)
+            .where(Job.id == job.id)
+            .values(steps_done=step, checkpoint_step=step if step > 0 else None)
+        )
+
+
+def drop_checkpoint(store: Store, job: ClaimedJob, step: int) -> None:
+    """Remove an unreadable checkpoint so that nothing tries it again."""
+    with store.write() as conn:
+        conn.execute(delete(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.timestep == step))
+
+
+def checkpoint_steps(store: Store, job_id: int) -> list[int]:
+    """Steps of the job's stored checkpoints, newest first."""
+    with store.read() as conn:
+        return list(
+            conn.execute(
+                select(Checkpoint.timestep).where(Checkpoint.job_id == job_id).order_by(Checkpoint.timestep.desc())
+            ).scalars()
+        )
+
+
+def load_checkpoint(store: Store, job_id: int, step: int) -> tuple[bytes, str]:
+    """The checkpoint blob at ``step`` and its recorded SHA-256."""
+    with store.read() as conn:
+        row = conn.execute(
+            select(Checkpoint.blob, Checkpoint.sha256).where(Checkpoint.job_id == job_id, Checkpoint.timestep == step)
+        ).first()
+    if row is None:
+        raise QueueError(f"job {job_id} has no checkpoint at step {step}")
+    return bytes(row.blob), row.sha256
+
+
+def release(store: Store, job: ClaimedJob, *, cancelled: bool = False) -> None:
+    """Give a job back after a clean stop (signal): ``queued`` again, and the attempt is not counted.
+
+    With ``cancelled`` (the user asked) the job ends ``cancelled`` instead.
+    """
+    now = db_epoch()
+    with store.write() as conn:
+        if cancelled:
+            values: dict[str, Any] = {"status": "cancelled", "finished_at": now}
+        else:
+            values = {"status": "queued", "attempts": Job.attempts - 1}
+        conn.execute(
+            update(Job)
+            .where(_owned(job.id, job.owner))
+            .values(lease_owner=None, lease_expires_at=None, steps_per_second=None, **values)
+        )
+
+
+def fail(store: Store, job: ClaimedJob, error: str) -> str:
+    """Record a failed attempt: ``queued`` again while attempts remain, else ``failed``. Returns the new status."""
+    now = db_epoch()
+    with store.write() as conn:
+        row = conn.execute(
+            update(Job)
+            .where(_owned(job.id, job.owner))
+            .values(
+                status=case((Job.attempts >= Job.max_attempts, "failed"), else_="queued"),
+                error=error,
+                lease_owner=None,
+                lease_expires_at=None,
+                steps_per_second=None,
+                finished_at=now,
+            )
+            .returning(Job.status)
+        ).first()
+    return row.status if row else "lost"
+
+
+def _select_ids(conn: Any, ids: Sequence[int]) -> list[int]:
+    found = set(conn.execute(select(Job.id).where(Job.id.in_(list(ids)))).scalars())
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise QueueError(f"no job with id {', '.join(map(str, missing))}; `fa status` lists the jobs (nothing changed)")
+    return list(ids)
+
+
+def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False) -> int:
+    """Queue failed or cancelled jobs again with fresh attempts. Returns how many were queued."""
+    if not ids and not failed:
+        raise QueueError("name job ids or pass --failed")
+    with store.write() as conn:
+        target = Job.status.in_(("failed", "cancelled"))
+        if ids:
+            target = and_(target, Job.id.in_(_select_ids(conn, ids)))
+        else:
+            target = Job.status == "failed"
+        result = conn.execute(
+            update(Job)
+            .where(target)
+            .values(status="queued", attempts=0, error=None, cancel_requested=False, finished_at=None)
+        )
+        return result.rowcount
+
+
+def cancel(store: Store, ids: Sequence[int] = (), *, where: Sequence[str] = ()) -> tuple[int, int]:
+    """Cancel jobs: queued ones at once, running ones at their next heartbeat or checkpoint.
+
+    :param where: ``KEY=VALUE`` filters on job fields (phase, env, arch, frame_stack, noise, seed, ...)
+    :returns: (cancelled now, running asked to stop)
+    """
+    from fa_cli.spec import SpecError, _parse_filters
+
+    if not ids and not where:
+        raise QueueError("name job ids or pass --where KEY=VALUE")
+    try:
+        filters = _parse_filters([w for w in where])
+    except SpecError as exc:
+        raise QueueError(str(exc).replace("--only", "--where")) from None
+    now = db_epoch()
+    with store.write() as conn:
+        if ids:
+            chosen = _select_ids(conn, ids)
+        else:
+            chosen = []
+            for job_id, config in conn.execute(select(Job.id, Job.config).where(Job.status.in_(("queued", "running")))):
+                fields = job_fields(JobConfig.from_dict(config))
+                if all(fields[k] in v for k, v in filters.items()):
+                    chosen.append(job_id)
+        now_cancelled = conn.execute(
+            update(Job)
+            .where(Job.id.in_(chosen), Job.status == "queued")
+            .values(status="cancelled", finished_at=now)
+        ).rowcount
+        asked = conn.execute(
+            update(Job).where(Job.id.in_(chosen), Job.status == "running").values(cancel_requested=True)
+        ).rowcount
+    return now_cancelled, asked
+
+
+def queue_counts(store: Store) -> dict[str, int]:
+    """Number of jobs per status."""
+    with store.read() as conn:
+        return dict(conn.execute(select(Job.status, func.count()).group_by(Job.status)).all())

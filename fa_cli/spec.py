@@ -1,0 +1,301 @@
+"""Curriculum specs: read a TOML file, validate it, expand its phases into jobs.
+
+A spec is a list of named phases; each phase is a grid over env, arch,
+frame_stack, noise (type x dims, one mode) and seeds. Everything else comes from
+the env's preset (:mod:`fa_cli.presets`) unless the phase (or ``[defaults]``)
+overrides it. See ``jobs/smoke.toml`` for a commented example.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fa_cli.config import ARCHS, ConfigError, JobConfig, NoiseConfig
+from fa_cli.presets import DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
+
+# Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
+PHASE_KEYS = {
+    "name": "phase name (required in a phase)",
+    "env": "gymnasium id or list of ids",
+    "arch": f"architecture or list of: {', '.join(ARCHS)}",
+    "frame_stack": "int or list of ints >= 1",
+    "noise": "'none', or a table {type = [...], dims = [...], mode = 'append'|'corrupt'}",
+    "seeds": "list of seeds (or an int n meaning 0..n-1)",
+    "timesteps": "training budget in steps (rounded up to whole rollouts)",
+    "n_envs": "parallel training envs",
+    "normalize": "VecNormalize on or off",
+    "ppo": "table of SB3 PPO keyword overrides",
+    "arch_kwargs": "table of attention hyperparameters",
+    "attention_in": "'actor' or 'both'",
+    "eval_points": "evaluations per run",
+    "eval_episodes": "episodes per evaluation",
+    "priority": "higher runs first",
+    "max_attempts": "claims before a job is failed",
+}
+NOISE_KEYS = {"type", "dims", "mode"}
+FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "dims", "seed")
+
+
+class SpecError(ValueError):
+    """A spec is invalid; the message names the file, phase and key."""
+
+
+@dataclass(frozen=True)
+class PlannedJob:
+    """A job to insert: its config plus queue settings that are not part of its identity."""
+
+    config: JobConfig
+    priority: int = 0
+    max_attempts: int = 3
+
+    @property
+    def cpu_hours(self) -> float:
+        rate = TRAIN_STEPS_PER_SECOND.get(self.config.env_id, DEFAULT_STEPS_PER_SECOND)
+        return self.config.timesteps / rate / 3600.0
+
+
+def load_spec(path: Path) -> dict[str, Any]:
+    """Parse a spec file with tomllib. :raises SpecError: missing file or bad TOML."""
+    if not path.is_file():
+        raise SpecError(f"{path}: no such spec file (see jobs/ for examples)")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path}: TOML does not parse: {exc}") from None
+
+
+def expand_spec(
+    path: Path,
+    *,
+    only: list[str] | None = None,
+    timesteps: int | None = None,
+    seeds: int | None = None,
+) -> list[PlannedJob]:
+    """Read, validate and expand a spec into planned jobs, in spec order.
+
+    :param only: ``KEY=VALUE`` filters (keys: see :data:`FILTER_KEYS`); a job must match all
+    :param timesteps: override every phase's budget
+    :param seeds: override every phase's seeds with ``0..seeds-1``
+    :raises SpecError: one line naming the file, phase and key
+    """
+    data = load_spec(path)
+    unknown_top = set(data) - {"defaults", "phase"}
+    if unknown_top:
+        raise SpecError(f"{path}: unknown top-level key {sorted(unknown_top)[0]!r}; allowed: defaults, phase")
+    defaults = data.get("defaults", {})
+    phases = data.get("phase", [])
+    if not isinstance(defaults, dict) or not isinstance(phases, list) or not phases:
+        raise SpecError(f"{path}: a spec needs at least one [[phase]] table (and [defaults] must be a table)")
+    filters = _parse_filters(only or [])
+    planned: list[PlannedJob] = []
+    names: set[str] = set()
+    for index, phase in enumerate(phases):
+        where = f"{path}: phase {phase.get('name', index + 1)!r}" if isinstance(phase, dict) else f"{path}: phase {index + 1}"
+        if not isinstance(phase, dict):
+            raise SpecError(f"{where}: must be a table")
+        merged = _merge(defaults, phase)
+        if timesteps is not None:
+            merged["timesteps"] = timesteps
+        if seeds is not None:
+            merged["seeds"] = seeds
+        try:
+            jobs = _expand_phase(merged)
+        except (ConfigError, SpecError) as exc:
+            raise SpecError(f"{where}: {exc}") from None
+        if merged["name"] in names:
+            raise SpecError(f"{where}: phase name used twice; give each phase its own name")
+        names.add(merged["name"])
+        planned.extend(job for job in jobs if _matches(job.config, filters))
+    return planned
+
+
+def _merge(defaults: dict[str, Any], phase: dict[str, Any]) -> dict[str, Any]:
+    merged = copy.deepcopy(defaults)
+    for key, value in phase.items():
+        if key in ("ppo", "arch_kwargs") and isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _as_list(value: Any, key: str, kind: type | tuple[type, ...]) -> list[Any]:
+    values = value if isinstance(value, list) else [value]
+    if not values:
+        raise SpecError(f"key {key!r} is an empty list; give at least one value")
+    for item in values:
+        if not isinstance(item, kind) or (kind is int and isinstance(item, bool)):
+            raise SpecError(f"key {key!r} has {item!r}; expected {PHASE_KEYS[key]}")
+    return values
+
+
+def _positive_int(merged: dict[str, Any], key: str, default: int) -> int:
+    value = merged.get(key, default)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise SpecError(f"key {key!r} must be an integer >= 1 (got {value!r})")
+    return value
+
+
+def _noise_grid(value: Any) -> list[NoiseConfig]:
+    if value in (None, "none"):
+        return [NoiseConfig()]
+    if not isinstance(value, dict):
+        raise SpecError(f"key 'noise' has {value!r}; expected {PHASE_KEYS['noise']}")
+    unknown = set(value) - NOISE_KEYS
+    if unknown:
+        raise SpecError(f"unknown key 'noise.{sorted(unknown)[0]}'; allowed: {', '.join(sorted(NOISE_KEYS))}")
+    types = value.get("type", "none")
+    types = types if isinstance(types, list) else [types]
+    dims = value.get("dims", [])
+    dims = dims if isinstance(dims, list) else [dims]
+    mode = value.get("mode", "append")
+    if not types:
+        raise SpecError("key 'noise.type' is an empty list; give at least one noise type")
+    grid = []
+    for noise_type in types:
+        if noise_type == "none":
+            grid.append(NoiseConfig())
+            continue
+        if not dims:
+            raise SpecError(f"noise type {noise_type!r} needs 'noise.dims' (a list of ints >= 1)")
+        for k in dims:
+            if not isinstance(k, int) or isinstance(k, bool):
+                raise SpecError(f"key 'noise.dims' has {k!r}; expected integers >= 1")
+            grid.append(NoiseConfig(type=noise_type, dims=k, mode=mode))
+    return grid
+
+
+def _seeds(value: Any) -> list[int]:
+    if isinstance(value, int) and not isinstance(value, bool):
+        if value < 1:
+            raise SpecError(f"key 'seeds' must be >= 1 when given as a count (got {value})")
+        return list(range(value))
+    seeds = _as_list(value, "seeds", int)
+    if any(s < 0 for s in seeds):
+        raise SpecError(f"key 'seeds' has a negative seed ({min(seeds)}); seeds are integers >= 0")
+    return seeds
+
+
+def _arch_kwargs_for(arch: str, given: dict[str, Any], phase_archs: list[str]) -> dict[str, Any]:
+    from fa_cli.nets import ARCH_DEFAULTS  # torch import; only needed once we expand
+
+    allowed_somewhere = set().union(*(ARCH_DEFAULTS[a] for a in phase_archs))
+    unknown = set(given) - allowed_somewhere
+    if unknown:
+        allowed = ", ".join(sorted(allowed_somewhere)) or "none for these archs"
+        raise SpecError(f"unknown key 'arch_kwargs.{sorted(unknown)[0]}'; allowed: {allowed}")
+    own = ARCH_DEFAULTS[arch]
+    return {**own, **{k: v for k, v in given.items() if k in own}}
+
+
+def _rollout_size(ppo: dict[str, Any], n_envs: int) -> int:
+    return int(ppo.get("n_steps", 2048)) * n_envs
+
+
+def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
+    from fa_cli.envs import validate_env
+
+    unknown = set(merged) - set(PHASE_KEYS)
+    if unknown:
+        raise SpecError(f"unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(PHASE_KEYS)}")
+    if not isinstance(merged.get("name"), str) or not merged["name"]:
+        raise SpecError("every phase needs a 'name' (a non-empty string)")
+    for key in ("env", "arch"):
+        if key not in merged:
+            raise SpecError(f"missing key {key!r} ({PHASE_KEYS[key]})")
+    envs = _as_list(merged["env"], "env", str)
+    archs = _as_list(merged["arch"], "arch", str)
+    for arch in archs:
+        if arch not in ARCHS:
+            raise SpecError(f"key 'arch' has unknown arch {arch!r}; allowed: {', '.join(ARCHS)}")
+    stacks = _as_list(merged.get("frame_stack", 1), "frame_stack", int)
+    for stack in stacks:
+        if stack < 1:
+            raise SpecError(f"key 'frame_stack' has {stack}; a frame stack is an integer >= 1")
+    noises = _noise_grid(merged.get("noise"))
+    seeds = _seeds(merged.get("seeds", [0]))
+    for key in ("ppo", "arch_kwargs"):
+        if not isinstance(merged.get(key, {}), dict):
+            raise SpecError(f"key {key!r} must be a table ({PHASE_KEYS[key]})")
+    priority = merged.get("priority", 0)
+    if not isinstance(priority, int) or isinstance(priority, bool):
+        raise SpecError(f"key 'priority' must be an integer (got {priority!r})")
+    max_attempts = _positive_int(merged, "max_attempts", 3)
+    jobs = []
+    for env_id in envs:
+        for noise in noises:
+            validate_env(env_id, noise)
+        preset = preset_for(env_id)
+        n_envs = _positive_int(merged, "n_envs", preset["n_envs"])
+        normalize = merged.get("normalize", preset["normalize"])
+        if not isinstance(normalize, bool):
+            raise SpecError(f"key 'normalize' must be true or false (got {normalize!r})")
+        ppo = _deep_merge(preset["ppo"], merged.get("ppo", {}))
+        budget = _positive_int(merged, "timesteps", preset["timesteps"])
+        rollout = _rollout_size(ppo, n_envs)
+        budget = -(-budget // rollout) * rollout  # whole rollouts, as SB3's learn() would run
+        for arch, stack, noise, seed in itertools.product(archs, stacks, noises, seeds):
+            config = JobConfig(
+                env_id=env_id,
+                arch=arch,
+                frame_stack=stack,
+                noise=noise,
+                seed=seed,
+                timesteps=budget,
+                n_envs=n_envs,
+                normalize=normalize,
+                ppo=ppo,
+                arch_kwargs=_arch_kwargs_for(arch, merged.get("arch_kwargs", {}), archs),
+                attention_in=merged.get("attention_in", "actor"),
+                eval_points=_positive_int(merged, "eval_points", 10),
+                eval_episodes=_positive_int(merged, "eval_episodes", 5),
+                phase=merged["name"],
+            )
+            jobs.append(PlannedJob(config, priority=priority, max_attempts=max_attempts))
+    return jobs
+
+
+def _parse_filters(only: list[str]) -> dict[str, set[str]]:
+    filters: dict[str, set[str]] = {}
+    for item in only:
+        key, sep, value = item.partition("=")
+        if not sep or not value:
+            raise SpecError(f"--only {item!r}: expected KEY=VALUE, e.g. --only arch=mlp")
+        if key not in FILTER_KEYS:
+            raise SpecError(f"--only {item!r}: unknown key {key!r}; allowed: {', '.join(FILTER_KEYS)}")
+        filters.setdefault(key, set()).add(value)
+    return filters
+
+
+def job_fields(config: JobConfig) -> dict[str, str]:
+    """The values ``--only`` / ``--where`` filters compare against, as strings."""
+    return {
+        "phase": config.phase,
+        "env": config.env_id,
+        "arch": config.arch,
+        "frame_stack": str(config.frame_stack),
+        "noise": config.noise.label,
+        "noise_type": config.noise.type,
+        "dims": str(config.noise.dims),
+        "seed": str(config.seed),
+    }
+
+
+def _matches(config: JobConfig, filters: dict[str, set[str]]) -> bool:
+    fields = job_fields(config)
+    return all(fields[key] in values for key, values in filters.items())

@@ -1,0 +1,102 @@
+"""What ``fa status`` shows: counts by status and phase, and every running job's progress."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+from sqlalchemy import func, select
+
+from fa_cli.store import JOB_STATES, Job, Store, db_epoch
+
+
+def collect_status(store: Store) -> dict[str, Any]:
+    """A JSON-able snapshot of the queue, timed by the database's clock."""
+    with store.read() as conn:
+        now = conn.execute(select(db_epoch())).scalar_one()
+        counts = conn.execute(select(Job.phase, Job.status, func.count()).group_by(Job.phase, Job.status)).all()
+        running = conn.execute(
+            select(
+                Job.id, Job.phase, Job.condition, Job.seed, Job.steps_done, Job.timesteps, Job.attempts,
+                Job.max_attempts, Job.lease_owner, Job.heartbeat_at, Job.lease_expires_at,
+                Job.steps_per_second, Job.last_eval_return, Job.cancel_requested,
+            )
+            .where(Job.status == "running")
+            .order_by(Job.id)
+        ).all()
+        failed = conn.execute(
+            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == "failed").order_by(Job.id)
+        ).all()
+    phases: dict[str, dict[str, int]] = {}
+    for phase, state, count in counts:
+        phases.setdefault(phase, {s: 0 for s in JOB_STATES})[state] = count
+    totals = {s: sum(p[s] for p in phases.values()) for s in JOB_STATES}
+    return {
+        "totals": totals,
+        "phases": phases,
+        "running": [
+            {
+                "id": r.id,
+                "phase": r.phase,
+                "condition": r.condition,
+                "seed": r.seed,
+                "steps": r.steps_done,
+                "budget": r.timesteps,
+                "attempts": r.attempts,
+                "max_attempts": r.max_attempts,
+                "lease_owner": r.lease_owner,
+                "heartbeat_age_s": round(now - r.heartbeat_at, 1) if r.heartbeat_at else None,
+                "lease_expired": bool(r.lease_expires_at is not None and r.lease_expires_at < now),
+                "steps_per_second": r.steps_per_second,
+                "last_eval_return": r.last_eval_return,
+                "cancel_requested": bool(r.cancel_requested),
+            }
+            for r in running
+        ],
+        "failed": [
+            {"id": r.id, "condition": r.condition, "seed": r.seed, "attempts": r.attempts,
+             "error": (r.error or "").splitlines()[0] if r.error else ""}
+            for r in failed
+        ],
+    }
+
+
+def print_status(snapshot: dict[str, Any], console: Console) -> None:
+    """Render a snapshot as rich tables."""
+    if not snapshot["phases"]:
+        console.print("no jobs yet: `fa plan SPEC` adds some")
+        return
+    table = Table(title="jobs by phase")
+    table.add_column("phase")
+    for state in JOB_STATES:
+        table.add_column(state, justify="right")
+    for phase, states in snapshot["phases"].items():
+        table.add_row(phase, *(str(states[s]) for s in JOB_STATES))
+    table.add_row("[bold]total", *(str(snapshot["totals"][s]) for s in JOB_STATES))
+    console.print(table)
+    if snapshot["running"]:
+        running = Table(title="running")
+        for column in ("job", "run", "seed", "progress", "steps/s", "last eval", "attempt", "lease holder", "heartbeat"):
+            running.add_column(column)
+        for r in snapshot["running"]:
+            beat = f"{r['heartbeat_age_s']:.0f}s ago" if r["heartbeat_age_s"] is not None else "-"
+            if r["lease_expired"]:
+                beat += " (lease expired: worker lost)"
+            if r["cancel_requested"]:
+                beat += " (cancelling)"
+            running.add_row(
+                str(r["id"]), r["condition"], str(r["seed"]),
+                f"{r['steps']:,}/{r['budget']:,} ({100 * r['steps'] / r['budget']:.0f}%)",
+                f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
+                f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
+                f"{r['attempts']}/{r['max_attempts']}", r["lease_owner"] or "-", beat,
+            )
+        console.print(running)
+    if snapshot["failed"]:
+        failed = Table(title="failed (fa retry --failed queues them again)")
+        for column in ("job", "run", "seed", "attempts", "error"):
+            failed.add_column(column)
+        for r in snapshot["failed"]:
+            failed.add_row(str(r["id"]), r["condition"], str(r["seed"]), str(r["attempts"]), r["error"])
+        console.print(failed)

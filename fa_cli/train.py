@@ -1,0 +1,353 @@
+"""One job, start to finish: build, learn in chunks, evaluate, checkpoint, resume.
+
+The run learns in chunks that end on the job's eval steps (whole rollouts, see
+:meth:`JobConfig.eval_steps`). After each chunk it evaluates deterministically
+and writes the eval row, the training episodes since the last checkpoint and a
+new checkpoint in one transaction (:func:`fa_cli.queue.record_progress`). A
+callback inside SB3's rollout loop renews the lease, records training episodes
+and stops promptly on a signal, a cancel or a lost lease.
+
+A checkpoint is a zip: ``model.zip`` (SB3's own save: weights and optimizer),
+``vecnormalize.pkl`` (the normalization statistics, when used), ``rng.pkl``
+(Python, NumPy and torch RNG states) and ``state.json`` (step, job, attempt).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import pickle
+import random
+import time
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
+
+from fa_cli import queue
+from fa_cli.config import JobConfig
+from fa_cli.envs import build_vec_env, env_seed, find_vecnormalize
+from fa_cli.nets import actor_attention, policy_for
+from fa_cli.store import Store
+
+HEARTBEAT_SECONDS = 10.0
+MAX_EVAL_ENVS = 5
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be read; the message names the job and step."""
+
+
+@dataclass
+class Progress:
+    """What the live display shows for one running job."""
+
+    job_id: int
+    steps: int
+    budget: int
+    steps_per_second: float | None
+    last_eval_return: float | None
+
+
+ProgressHook = Callable[[Progress], None]
+
+
+# --- checkpoints ------------------------------------------------------------------------
+
+
+def pack_checkpoint(model: PPO, venv: VecEnv, *, step: int, job_id: int, attempt: int) -> bytes:
+    """Serialize everything a resume needs into one zip blob."""
+    buffer = io.BytesIO()
+    model_bytes = io.BytesIO()
+    saved_steps = model.num_timesteps
+    model.num_timesteps = step  # a stop mid-rollout resumes from the last whole rollout
+    try:
+        model.save(model_bytes)
+    finally:
+        model.num_timesteps = saved_steps
+    rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
+        archive.writestr("model.zip", model_bytes.getvalue())
+        normalizer = find_vecnormalize(venv)
+        if normalizer is not None:
+            archive.writestr("vecnormalize.pkl", pickle.dumps(normalizer))
+        archive.writestr("rng.pkl", pickle.dumps(rng))
+        archive.writestr("state.json", json.dumps({"step": step, "job_id": job_id, "attempt": attempt}))
+    return buffer.getvalue()
+
+
+@dataclass
+class LoadedCheckpoint:
+    model_zip: bytes
+    vecnormalize: Any | None
+    rng: dict[str, Any]
+    step: int
+
+
+def unpack_checkpoint(blob: bytes, sha256: str, *, job_id: int, step: int) -> LoadedCheckpoint:
+    """Check and open a checkpoint blob. :raises CheckpointError: corrupt or truncated."""
+    if hashlib.sha256(blob).hexdigest() != sha256:
+        raise CheckpointError(f"checkpoint of job {job_id} at step {step} is corrupt (checksum mismatch)")
+    try:
+        with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+            names = set(archive.namelist())
+            state = json.loads(archive.read("state.json"))
+            return LoadedCheckpoint(
+                model_zip=archive.read("model.zip"),
+                vecnormalize=pickle.loads(archive.read("vecnormalize.pkl")) if "vecnormalize.pkl" in names else None,
+                rng=pickle.loads(archive.read("rng.pkl")),
+                step=int(state["step"]),
+            )
+    except (zipfile.BadZipFile, KeyError, ValueError, EOFError, pickle.UnpicklingError) as exc:
+        raise CheckpointError(f"checkpoint of job {job_id} at step {step} is unreadable: {exc}") from None
+
+
+def restore_normalization(venv: VecEnv, saved: Any | None) -> None:
+    """Put saved VecNormalize statistics into the matching wrapper of ``venv``."""
+    normalizer = find_vecnormalize(venv)
+    if normalizer is not None and saved is not None:
+        normalizer.obs_rms = saved.obs_rms
+        normalizer.ret_rms = saved.ret_rms
+
+
+def load_model(checkpoint: LoadedCheckpoint, venv: VecEnv) -> PPO:
+    """The checkpoint's PPO bound to ``venv`` (normalization restored)."""
+    restore_normalization(venv, checkpoint.vecnormalize)
+    return PPO.load(io.BytesIO(checkpoint.model_zip), env=venv, device="cpu")
+
+
+# --- the training loop --------------------------------------------------------------------
+
+
+class JobCallback(BaseCallback):
+    """Inside SB3's rollout loop: training episodes, heartbeats and prompt stops.
+
+    :param should_stop: returns True when the worker was asked to stop (signal)
+    """
+
+    def __init__(
+        self,
+        store: Store,
+        job: queue.ClaimedJob,
+        should_stop: Callable[[], bool],
+        lease_seconds: float,
+        heartbeat_seconds: float,
+        on_progress: ProgressHook | None,
+    ):
+        super().__init__()
+        self.store, self.job = store, job
+        self.should_stop = should_stop
+        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
+        self.on_progress = on_progress
+        self.episodes: list[dict[str, Any]] = []
+        self.stop_reason: str | None = None
+        self.boundary = 0  # num_timesteps at the start of the current rollout
+        self.last_eval_return: float | None = None
+        self._beat_at = time.monotonic()
+        self._rate_mark = (time.monotonic(), 0)
+        self.steps_per_second: float | None = None
+
+    def _on_rollout_start(self) -> None:
+        self.boundary = self.num_timesteps
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            episode = info.get("episode")
+            if episode is not None:
+                self.episodes.append(
+                    {"kind": "train", "timestep": self.num_timesteps, "value": float(episode["r"]), "data": {"length": int(episode["l"])}}
+                )
+        if self.should_stop():
+            self.stop_reason = "signal"
+            return False
+        now = time.monotonic()
+        if now - self._beat_at >= self.heartbeat_seconds:
+            self._beat_at = now
+            return self.beat()
+        return True
+
+    def beat(self) -> bool:
+        """Renew the lease; returns False (stop) when it was lost or the job was cancelled."""
+        now = time.monotonic()
+        mark_time, mark_steps = self._rate_mark
+        if now > mark_time and self.num_timesteps > mark_steps:
+            self.steps_per_second = (self.num_timesteps - mark_steps) / (now - mark_time)
+        self._rate_mark = (now, self.num_timesteps)
+        lease = queue.heartbeat(
+            self.store,
+            self.job,
+            steps_done=self.num_timesteps,
+            steps_per_second=self.steps_per_second,
+            lease_seconds=self.lease_seconds,
+        )
+        self.report()
+        if not lease.held:
+            self.stop_reason = "lost"
+        elif lease.cancel_requested:
+            self.stop_reason = "cancel"
+        return self.stop_reason is None
+
+    def report(self) -> None:
+        if self.on_progress is not None:
+            self.on_progress(
+                Progress(self.job.id, self.num_timesteps, self.job.config.timesteps, self.steps_per_second, self.last_eval_return)
+            )
+
+    def take_episodes(self, up_to: int) -> list[dict[str, Any]]:
+        """Training episodes that ended at or before ``up_to``; later ones are dropped
+        (a stop mid-rollout resumes from the rollout's start, which replays them)."""
+        kept = [e for e in self.episodes if e["timestep"] <= up_to]
+        self.episodes = []
+        return kept
+
+
+def evaluate(model: PPO, train_env: VecEnv, eval_env: VecEnv, config: JobConfig, noisy: list[int]) -> dict[str, Any]:
+    """Deterministic evaluation on the eval env with the training statistics frozen.
+
+    Returns the eval metric row: mean return in ``value``; per-episode returns,
+    lengths, mean behaviour and, for attention archs, the mean attention matrix
+    and the share of attention that lands on noisy feature tokens in ``data``.
+    """
+    sync_envs_normalization(train_env, eval_env)
+    behaviours: list[dict[str, float]] = []
+    attention_sum: torch.Tensor | None = None
+    attention_count = 0
+
+    def collect(local: dict[str, Any], _globals: dict[str, Any]) -> None:
+        nonlocal attention_sum, attention_count
+        info, done = local["info"], local["done"]
+        if done and "episode" in info:
+            behaviours.append(info.get("behaviour", {}))
+        if local["i"] == 0:  # once per vectorized step: the batch's attention
+            weights = actor_attention(model.policy)
+            if weights is not None:
+                batch_mean = weights.mean(dim=1).sum(dim=0)  # heads averaged, batch summed
+                attention_sum = batch_mean if attention_sum is None else attention_sum + batch_mean
+                attention_count += weights.shape[0]
+
+    returns, lengths = evaluate_policy(
+        model, eval_env, n_eval_episodes=config.eval_episodes, deterministic=True, return_episode_rewards=True, callback=collect
+    )
+    data: dict[str, Any] = {"returns": [float(r) for r in returns], "lengths": [int(n) for n in lengths]}
+    keys = sorted({k for b in behaviours for k in b})
+    data["behaviour"] = {k: float(np.mean([b[k] for b in behaviours if k in b])) for k in keys}
+    if attention_sum is not None and attention_count:
+        matrix = (attention_sum / attention_count).cpu().numpy()
+        entry: dict[str, Any] = {"matrix": np.round(matrix, 5).tolist()}
+        if noisy and matrix.shape[0] == matrix.shape[1] and max(noisy) < matrix.shape[1]:
+            entry["noise_share"] = float(matrix[:, noisy].sum(axis=1).mean())
+            entry["uniform_share"] = len(noisy) / matrix.shape[1]
+        data["attention"] = entry
+    return {"kind": "eval", "value": float(np.mean(returns)), "data": data}
+
+
+def _resume_point(store: Store, job: queue.ClaimedJob) -> LoadedCheckpoint | None:
+    """The newest readable checkpoint at or before the job's durable progress; drops unreadable ones."""
+    for step in queue.checkpoint_steps(store, job.id):
+        if job.checkpoint_step is None or step > job.checkpoint_step:
+            continue
+        blob, sha = queue.load_checkpoint(store, job.id, step)
+        try:
+            return unpack_checkpoint(blob, sha, job_id=job.id, step=step)
+        except CheckpointError:
+            queue.drop_checkpoint(store, job, step)  # fall back to the previous one
+    return None
+
+
+def build_model(config: JobConfig, venv: VecEnv) -> PPO:
+    """A fresh PPO for the job: preset hyperparameters, the arch's policy, seeded."""
+    ppo_kwargs = dict(config.ppo)
+    policy, policy_kwargs = policy_for(
+        config.arch, ppo_kwargs.pop("policy_kwargs", {}), config.arch_kwargs, config.attention_in, config.frame_stack
+    )
+    return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
+
+
+def run_job(
+    store: Store,
+    job: queue.ClaimedJob,
+    *,
+    should_stop: Callable[[], bool] = lambda: False,
+    lease_seconds: float = queue.DEFAULT_LEASE_SECONDS,
+    heartbeat_seconds: float = HEARTBEAT_SECONDS,
+    on_progress: ProgressHook | None = None,
+) -> str:
+    """Train one claimed job until its budget, a stop or a lost lease.
+
+    :returns: ``done``, ``released`` (stopped by a signal, back in the queue),
+        ``cancelled`` or ``lost`` (another worker holds the lease now)
+    :raises Exception: whatever training raised; the worker records it as a failed attempt
+    """
+    config = job.config
+    noisy = list(job.noisy_positions)
+    train_env = build_vec_env(config, training=True)
+    eval_env = build_vec_env(config, training=False, n_envs=min(config.eval_episodes, MAX_EVAL_ENVS))
+    try:
+        checkpoint = _resume_point(store, job)
+        start = checkpoint.step if checkpoint else 0
+        queue.prepare_resume(store, job, start)
+        if checkpoint is None:
+            model = build_model(config, train_env)
+            # PPO(seed=...) reseeds the env with the bare job seed; restore the stack's own seeds.
+            train_env.seed(env_seed(config.seed, 0, "train"))
+        else:
+            model = load_model(checkpoint, train_env)
+            # Fresh episodes after a resume (the simulator state itself cannot be checkpointed);
+            # after load, which reseeds the env with the job's seed.
+            train_env.seed(env_seed(config.seed, 0, "train") + 7919 * start)
+            random.setstate(checkpoint.rng["python"])
+            np.random.set_state(checkpoint.rng["numpy"])
+            torch.set_rng_state(checkpoint.rng["torch"])
+        callback = JobCallback(store, job, should_stop, lease_seconds, heartbeat_seconds, on_progress)
+        callback.boundary = model.num_timesteps
+        for target in (s for s in config.eval_steps() if s > model.num_timesteps):
+            model.learn(target - model.num_timesteps, reset_num_timesteps=False, callback=callback, progress_bar=False)
+            if callback.stop_reason is not None:
+                return _stop(store, job, model, train_env, callback)
+            row = evaluate(model, train_env, eval_env, config, noisy)
+            row["timestep"] = target
+            callback.last_eval_return = row["value"]
+            blob = pack_checkpoint(model, train_env, step=target, job_id=job.id, attempt=job.attempt)
+            lease = queue.record_progress(
+                store,
+                job,
+                step=target,
+                metrics=[*callback.take_episodes(target), row],
+                checkpoint=blob,
+                last_eval_return=row["value"],
+                final=target == config.timesteps,
+                lease_seconds=lease_seconds,
+            )
+            callback.report()
+            if not lease.held:
+                return "lost"
+            if lease.cancel_requested and target < config.timesteps:
+                queue.release(store, job, cancelled=True)
+                return "cancelled"
+        return "done"
+    finally:
+        train_env.close()
+        eval_env.close()
+
+
+def _stop(store: Store, job: queue.ClaimedJob, model: PPO, venv: VecEnv, callback: JobCallback) -> str:
+    """Checkpoint at the last whole rollout and hand the job back (signal or cancel)."""
+    if callback.stop_reason == "lost":
+        return "lost"
+    step = callback.boundary
+    blob = pack_checkpoint(model, venv, step=step, job_id=job.id, attempt=job.attempt)
+    lease = queue.record_progress(store, job, step=step, metrics=callback.take_episodes(step), checkpoint=blob)
+    if not lease.held:
+        return "lost"
+    cancelled = callback.stop_reason == "cancel"
+    queue.release(store, job, cancelled=cancelled)
+    return "cancelled" if cancelled else "released"
+

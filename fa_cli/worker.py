@@ -1,0 +1,247 @@
+"""Worker processes, signals and the live display of ``fa work``.
+
+``fa work --workers N`` starts N processes (spawned, so each has its own clean
+torch with one thread). Each loops: claim a job, train it, record the outcome.
+The parent only coordinates: it shows progress and forwards signals.
+
+Signals: Ctrl-C reaches the whole process group, so the children ignore
+SIGINT and the parent turns the first SIGINT or SIGTERM into one SIGTERM per
+child; a child's running job then checkpoints at its last whole rollout and
+goes back to ``queued``, and everything exits 0. A second signal kills the
+children at once; their leases expire and another worker resumes the jobs from
+their last checkpoints.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue as stdlib_queue
+import signal
+import socket
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+IDLE_POLL_SECONDS = 5.0
+
+
+@dataclass(frozen=True)
+class WorkOptions:
+    """Options shared by every worker process of one ``fa work``."""
+
+    db_url: str
+    max_jobs: int | None = None
+    exit_when_empty: bool = False
+    lease_seconds: float = 120.0
+    heartbeat_seconds: float = 10.0
+
+
+def worker_owner() -> str:
+    """Lease holder name: host and pid, so ``fa status`` says where a job runs."""
+    return f"{socket.gethostname()}/{os.getpid()}"
+
+
+def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> None:
+    """Body of one worker process."""
+    import torch
+
+    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
+    stopping = {"count": 0}
+
+    def on_term(signum: int, _frame: Any) -> None:
+        stopping["count"] += 1
+        if stopping["count"] > 1:
+            os._exit(1)  # second signal: at once; the lease expires and the job is resumed elsewhere
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    from fa_cli import queue
+    from fa_cli.store import open_store
+    from fa_cli.train import Progress, run_job
+
+    store = open_store(options.db_url)
+    owner = worker_owner()
+
+    def send(kind: str, **fields: Any) -> None:
+        events.put({"kind": kind, "worker": index, **fields})
+
+    def progress(p: Progress) -> None:
+        send("progress", job=p.job_id, steps=p.steps, budget=p.budget, rate=p.steps_per_second, last_eval=p.last_eval_return)
+
+    while not stopping["count"]:
+        with claims.get_lock():
+            if options.max_jobs is not None and claims.value >= options.max_jobs:
+                break
+            claims.value += 1
+        job = queue.claim(store, owner, lease_seconds=options.lease_seconds)
+        if job is None:
+            with claims.get_lock():
+                claims.value -= 1
+            if options.exit_when_empty:
+                break
+            send("idle")
+            deadline = time.monotonic() + IDLE_POLL_SECONDS
+            while time.monotonic() < deadline and not stopping["count"]:
+                time.sleep(0.2)
+            continue
+        config = job.config
+        label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
+        send("claimed", job=job.id, label=label, attempt=job.attempt, budget=config.timesteps, resume=job.checkpoint_step)
+        try:
+            outcome = run_job(
+                store,
+                job,
+                should_stop=lambda: stopping["count"] > 0,
+                lease_seconds=options.lease_seconds,
+                heartbeat_seconds=options.heartbeat_seconds,
+                on_progress=progress,
+            )
+            send("finished", job=job.id, outcome=outcome)
+        except Exception as exc:  # a failed job must not take the worker down
+            error = f"{type(exc).__name__}: {exc}"
+            detail = traceback.format_exc(limit=-3)
+            status = queue.fail(store, job, f"{error}\n{detail}")
+            send("finished", job=job.id, outcome=f"error ({status})", error=error)
+    store.dispose()
+    send("exit")
+
+
+def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
+    """Start ``workers`` processes, show their progress, and wait for them.
+
+    :returns: the exit status for ``fa work`` (0 unless a worker process crashed)
+    """
+    context = mp.get_context("spawn")
+    events = context.Queue()
+    claims = context.Value("i", 0)
+    processes = [
+        context.Process(target=_worker_main, args=(i, options, events, claims), name=f"fa-worker-{i}", daemon=False)
+        for i in range(workers)
+    ]
+    signals_seen = {"count": 0}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        signals_seen["count"] += 1
+        if signals_seen["count"] == 1:
+            console.print("[yellow]stopping: checkpointing running jobs (signal again to exit at once)[/]")
+            for process in processes:
+                if process.pid and process.is_alive():
+                    os.kill(process.pid, signal.SIGTERM)
+        else:
+            for process in processes:
+                if process.is_alive():
+                    process.kill()
+            os._exit(130)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    for process in processes:
+        process.start()
+    display = LiveDisplay(workers, console)
+    try:
+        with display.live():
+            while any(p.is_alive() for p in processes):
+                display.drain(events, timeout=0.5)
+            display.drain(events, timeout=0)
+    finally:
+        for process in processes:
+            process.join()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    crashed = [p for p in processes if p.exitcode not in (0, None)]
+    if crashed and not signals_seen["count"]:
+        console.print(f"[red]{len(crashed)} worker process(es) exited with an error[/]")
+        return 1
+    return 0
+
+
+class LiveDisplay:
+    """Per-worker state rendered as a rich table when stdout is a terminal, as lines otherwise."""
+
+    def __init__(self, workers: int, console: Console):
+        self.console = console
+        self.rows: dict[int, dict[str, Any]] = {i: {"state": "starting"} for i in range(workers)}
+        self.interactive = console.is_terminal
+        self._live: Live | None = None
+
+    def live(self) -> Any:
+        if self.interactive:
+            self._live = Live(self.table(), console=self.console, refresh_per_second=2)
+            return self._live
+        from contextlib import nullcontext
+
+        return nullcontext()
+
+    def drain(self, events: Any, timeout: float) -> None:
+        try:
+            event = events.get(timeout=timeout) if timeout else events.get_nowait()
+            while True:
+                self.apply(event)
+                event = events.get_nowait()
+        except stdlib_queue.Empty:
+            pass
+        if self._live is not None:
+            self._live.update(self.table())
+
+    def apply(self, event: dict[str, Any]) -> None:
+        row = self.rows[event["worker"]]
+        kind = event["kind"]
+        if kind == "claimed":
+            row.update(state="running", job=event["job"], label=event["label"], steps=event["resume"] or 0,
+                       budget=event["budget"], rate=None, last_eval=None, started=time.monotonic())
+            resumed = f", resuming from step {event['resume']}" if event["resume"] else ""
+            self.say(f"worker {event['worker']}: job {event['job']} ({event['label']}) attempt {event['attempt']}{resumed}")
+        elif kind == "progress":
+            row.update(steps=event["steps"], rate=event["rate"], last_eval=event["last_eval"])
+        elif kind == "finished":
+            row.update(state="between jobs")
+            extra = f": {event['error']}" if event.get("error") else ""
+            self.say(f"worker {event['worker']}: job {event['job']} {event['outcome']}{extra}")
+        elif kind == "idle":
+            row.update(state="waiting for jobs")
+        elif kind == "exit":
+            row.update(state="exited")
+
+    def say(self, line: str) -> None:
+        if self._live is not None:
+            self._live.console.print(line)
+        else:
+            self.console.print(line, highlight=False)
+            sys.stdout.flush()
+
+    def table(self) -> Table:
+        table = Table(title="fa work", expand=False)
+        for column in ("worker", "job", "run", "steps", "steps/s", "ETA", "last eval"):
+            table.add_column(column, justify="right" if column not in ("run",) else "left")
+        for index, row in self.rows.items():
+            if row.get("state") != "running":
+                table.add_row(str(index), "-", row.get("state", ""), "", "", "", "")
+                continue
+            rate = row.get("rate")
+            remaining = row["budget"] - row["steps"]
+            eta = _duration(remaining / rate) if rate else "?"
+            last = row.get("last_eval")
+            table.add_row(
+                str(index),
+                str(row["job"]),
+                row["label"],
+                f"{row['steps']:,}/{row['budget']:,}",
+                f"{rate:,.0f}" if rate else "?",
+                eta,
+                f"{last:.1f}" if last is not None else "-",
+            )
+        return table
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(seconds)
+    hours, rest = divmod(seconds, 3600)
+    minutes, secs = divmod(rest, 60)
+    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"

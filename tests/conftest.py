@@ -1,0 +1,82 @@
+"""Shared fixtures: real temporary SQLite files, a real PostgreSQL database, the real CLI."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+FA = [sys.executable, "-m", "fa_cli.cli"]
+
+
+@pytest.fixture
+def sqlite_url(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'runs.sqlite'}"
+
+
+def _pg_admin_url() -> str | None:
+    return os.environ.get("FA_TEST_PG_URL")
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    """A fresh, empty PostgreSQL database for one test, dropped afterwards.
+
+    Runs when FA_TEST_PG_URL names a server's admin database (``.ci/run`` sets it).
+    """
+    admin = _pg_admin_url()
+    if not admin:
+        pytest.skip("PostgreSQL tests need FA_TEST_PG_URL, e.g. postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+    from sqlalchemy import create_engine, text
+
+    name = f"fa_test_{uuid.uuid4().hex[:10]}"
+    engine = create_engine(admin, isolation_level="AUTOCOMMIT")
+    with engine.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    base, _, _ = admin.rpartition("/")
+    yield f"{base}/{name}"
+    with engine.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    engine.dispose()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest) -> str:
+    """The same test on SQLite and on PostgreSQL."""
+    return request.getfixturevalue("sqlite_url" if request.param == "sqlite" else "pg_url")
+
+
+def run_fa(*args: str, cwd: Path | None = None, timeout: float = 600, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    """Run the real ``fa`` in a subprocess (workers are real processes)."""
+    full_env = {**os.environ, "COLUMNS": "200", **(env or {})}
+    return subprocess.run([*FA, *args], cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout, env=full_env)
+
+
+TINY_SPEC = """
+[defaults]
+seeds = [0]
+eval_points = 2
+eval_episodes = 2
+n_envs = 2
+ppo = {{ n_steps = 128, batch_size = 64 }}
+
+[[phase]]
+name = "tiny"
+env = "{env}"
+arch = {arch}
+frame_stack = {stack}
+noise = {noise}
+timesteps = {timesteps}
+"""
+
+
+def write_spec(path: Path, *, env: str = "LunarLanderContinuous-v3", arch: str = '"mlp"', stack: int = 1,
+               noise: str = '"none"', timesteps: int = 512) -> Path:
+    path.write_text(TINY_SPEC.format(env=env, arch=arch, stack=stack, noise=noise, timesteps=timesteps))
+    return path

@@ -1,0 +1,159 @@
+"""The queue on SQLite and PostgreSQL: exactly-once claims, leases, attempts, retry and cancel."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+from sqlalchemy import func, select, update
+
+from fa_cli import queue
+from fa_cli.config import JobConfig
+from fa_cli.spec import PlannedJob
+from fa_cli.store import Checkpoint, Job, open_store
+
+from conftest import run_fa
+
+
+def plan_jobs(url: str, n: int, *, max_attempts: int = 3) -> list[int]:
+    store = open_store(url)
+    planned = [
+        PlannedJob(JobConfig(env_id="LunarLanderContinuous-v3", seed=i, timesteps=1024, phase="q"), max_attempts=max_attempts)
+        for i in range(n)
+    ]
+    queue.add_jobs(store, planned)
+    with store.read() as conn:
+        return list(conn.execute(select(Job.id).order_by(Job.id)).scalars())
+
+
+def drain(url: str, out: str) -> None:
+    """A cheap test payload: claim until empty; 'train' by recording progress and a tiny checkpoint."""
+    store = open_store(url)
+    owner = f"drain-{out}"
+    ran = []
+    while (job := queue.claim(store, owner)) is not None:
+        ran.append(job.id)
+        queue.heartbeat(store, job, steps_done=512)
+        lease = queue.record_progress(
+            store, job, step=job.config.timesteps, checkpoint=b"ckpt",
+            metrics=[{"kind": "eval", "timestep": job.config.timesteps, "value": 1.0, "data": {}}], final=True,
+        )
+        assert lease.held
+    Path(out).write_text("\n".join(map(str, ran)))
+
+
+def test_eight_workers_drain_100_jobs_exactly_once(db_url: str, tmp_path: Path) -> None:
+    ids = plan_jobs(db_url, 100)
+    context = mp.get_context("spawn")
+    outs = [str(tmp_path / f"worker{i}.txt") for i in range(8)]
+    processes = [context.Process(target=drain, args=(db_url, out)) for out in outs]
+    started = time.perf_counter()
+    for p in processes:
+        p.start()
+    for p in processes:
+        p.join(timeout=300)
+    elapsed = time.perf_counter() - started
+    assert all(p.exitcode == 0 for p in processes), "a worker failed (e.g. 'database is locked')"
+    ran = [int(x) for out in outs for x in Path(out).read_text().split()]
+    assert sorted(ran) == ids  # every job exactly once
+    store = open_store(db_url)
+    with store.read() as conn:
+        assert conn.execute(select(func.count()).where(Job.status == "done")).scalar() == 100
+        assert conn.execute(select(func.max(Job.attempts))).scalar() == 1
+        assert conn.execute(select(func.count()).select_from(Checkpoint)).scalar() == 100
+    print(f"8 workers drained 100 jobs in {elapsed:.2f}s ({100 / elapsed:.0f} jobs/s incl. process start)")
+
+
+def test_stale_lease_is_reclaimed_and_the_old_owner_is_locked_out(db_url: str) -> None:
+    plan_jobs(db_url, 1)
+    store = open_store(db_url)
+    first = queue.claim(store, "dead-worker", lease_seconds=0.5)
+    assert first is not None and queue.claim(store, "other", lease_seconds=60) is None  # held
+    time.sleep(1.0)
+    second = queue.claim(store, "new-worker", lease_seconds=60)
+    assert second is not None and second.id == first.id and second.attempt == 2
+    assert not queue.heartbeat(store, first, steps_done=10).held
+    assert not queue.record_progress(store, first, step=1024, metrics=[], checkpoint=b"x", final=True).held
+    with store.read() as conn:
+        job = conn.execute(select(Job)).one()
+    assert job.status == "running" and job.lease_owner == "new-worker" and job.steps_done == 0
+
+
+def test_failing_job_ends_failed_after_max_attempts_and_others_go_on(db_url: str) -> None:
+    bad, good = plan_jobs(db_url, 2)
+    store = open_store(db_url)
+    for attempt in (1, 2, 3):
+        job = queue.claim(store, "w")
+        assert job is not None and job.id == bad and job.attempt == attempt
+        status = queue.fail(store, job, f"RuntimeError: boom {attempt}")
+        assert status == ("failed" if attempt == 3 else "queued")
+    job = queue.claim(store, "w")
+    assert job is not None and job.id == good
+    with store.read() as conn:
+        failed = conn.execute(select(Job).where(Job.id == bad)).one()
+    assert failed.status == "failed" and failed.error == "RuntimeError: boom 3" and failed.attempts == 3
+
+
+def test_expired_lease_on_last_attempt_fails_the_job(db_url: str) -> None:
+    (job_id,) = plan_jobs(db_url, 1, max_attempts=1)
+    store = open_store(db_url)
+    assert queue.claim(store, "dies", lease_seconds=0.3) is not None
+    time.sleep(0.8)
+    assert queue.claim(store, "next") is None
+    with store.read() as conn:
+        job = conn.execute(select(Job)).one()
+    assert job.status == "failed" and "lease expired" in job.error
+
+
+def test_priority_then_id_order(db_url: str) -> None:
+    ids = plan_jobs(db_url, 3)
+    store = open_store(db_url)
+    with store.write() as conn:
+        conn.execute(update(Job).where(Job.id == ids[2]).values(priority=5))
+    assert [queue.claim(store, "w").id for _ in range(3)] == [ids[2], ids[0], ids[1]]
+
+
+def test_progress_and_checkpoint_are_one_transaction_and_pruned(db_url: str) -> None:
+    plan_jobs(db_url, 1)
+    store = open_store(db_url)
+    job = queue.claim(store, "w")
+    for step in (256, 512, 768):
+        queue.record_progress(store, job, step=step, metrics=[{"kind": "eval", "timestep": step, "value": 0.0, "data": {}}],
+                              checkpoint=f"c{step}".encode())
+    assert queue.checkpoint_steps(store, job.id) == [768, 512]  # the latest and one to fall back on
+    queue.prepare_resume(store, job, 512)  # a resume from 512 discards what came after
+    with store.read() as conn:
+        row = conn.execute(select(Job)).one()
+        from fa_cli.store import Metric
+
+        steps = conn.execute(select(Metric.timestep).order_by(Metric.timestep)).scalars().all()
+    assert row.checkpoint_step == 512 and steps == [256, 512] and queue.checkpoint_steps(store, job.id) == [512]
+
+
+def test_cli_retry_cancel_and_their_errors(db_url: str) -> None:
+    ids = plan_jobs(db_url, 3)
+    store = open_store(db_url)
+    job = queue.claim(store, "w")
+    queue.fail(store, job, "x")
+    with store.write() as conn:
+        conn.execute(update(Job).where(Job.id == ids[0]).values(status="failed"))
+    missing = run_fa("retry", "999", "--db", db_url)
+    assert missing.returncode == 2 and "no job with id 999" in missing.stderr and "Traceback" not in missing.stderr
+    assert run_fa("cancel", "998", "--db", db_url).returncode == 2
+    assert run_fa("cancel", "--where", "colour=red", "--db", db_url).returncode == 2
+    with store.read() as conn:
+        assert conn.execute(select(Job.status).where(Job.id == ids[0])).scalar() == "failed"  # nothing changed
+    retried = run_fa("retry", "--failed", "--db", db_url)
+    assert retried.returncode == 0 and "queued 1" in retried.stdout
+    running = queue.claim(store, "w")
+    cancelled = run_fa("cancel", "--where", "env=LunarLanderContinuous-v3", "--db", db_url)
+    assert cancelled.returncode == 0 and "cancelled 2 queued" in cancelled.stdout and "asked 1 running" in cancelled.stdout
+    assert queue.heartbeat(store, running, steps_done=1).cancel_requested
+    status = run_fa("status", "--db", db_url, "--json")
+    assert status.returncode == 0 and '"cancelled": 2' in status.stdout and running.owner in status.stdout
+
+
+def test_missing_driver_names_the_pip_command() -> None:
+    result = run_fa("status", "--db", "mysql+mysqldb://root@127.0.0.1/test")
+    assert result.returncode == 2 and "pip install" in result.stderr and "Traceback" not in result.stderr

@@ -1,0 +1,154 @@
+"""Spec expansion and validation, idempotent planning, and the CLI's one-line errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from fa_cli.cli import app
+from fa_cli.config import JobConfig, NoiseConfig
+from fa_cli.queue import add_jobs, queue_counts
+from fa_cli.spec import SpecError, expand_spec
+from fa_cli.store import open_store
+
+REPO = Path(__file__).resolve().parent.parent
+runner = CliRunner()
+
+
+def spec(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "spec.toml"
+    path.write_text(text)
+    return path
+
+
+GRID = """
+[defaults]
+seeds = [0, 1]
+[[phase]]
+name = "grid"
+env = "LunarLanderContinuous-v3"
+arch = ["mlp", "frame_attention"]
+frame_stack = [1, 4]
+noise = { type = ["uniform", "gaussian"], dims = [10, 20] }
+timesteps = 20000
+ppo = { n_steps = 512, ent_coef = 0.0 }
+"""
+
+
+def test_grid_expands_with_preset_and_overrides(tmp_path: Path) -> None:
+    jobs = expand_spec(spec(tmp_path, GRID))
+    assert len(jobs) == 2 * 2 * 4 * 2
+    config = jobs[0].config
+    assert config.n_envs == 16 and config.ppo["gamma"] == 0.999  # from the preset
+    assert config.ppo["n_steps"] == 512 and config.ppo["ent_coef"] == 0.0  # overridden
+    assert config.ppo["policy_kwargs"]["net_arch"] == {"pi": [64, 64], "vf": [64, 64]}
+    assert config.timesteps % config.rollout_steps == 0 and config.timesteps >= 20000
+    assert len({job.config.key for job in jobs}) == len(jobs)
+    assert {job.config.noise for job in jobs} == {NoiseConfig(t, k) for t in ("uniform", "gaussian") for k in (10, 20)}
+    fa = [j.config for j in jobs if j.config.arch == "frame_attention"][0]
+    assert fa.arch_kwargs["d_model"] > 0  # documented defaults recorded in the config
+
+
+def test_key_is_stable_and_ignores_phase() -> None:
+    a = JobConfig(env_id="LunarLanderContinuous-v3", seed=1, phase="one")
+    b = JobConfig.from_dict({**a.to_dict(), "phase": "two"})
+    assert a.key == b.key and len(a.key) == 16
+    assert JobConfig(env_id="LunarLanderContinuous-v3", seed=2).key != a.key
+
+
+def test_only_filters_and_overrides(tmp_path: Path) -> None:
+    path = spec(tmp_path, GRID)
+    jobs = expand_spec(path, only=["arch=mlp", "noise=uniform-10"], seeds=3, timesteps=100)
+    assert {j.config.seed for j in jobs} == {0, 1, 2}
+    assert {(j.config.arch, j.config.noise.label) for j in jobs} == {("mlp", "uniform-10")}
+    assert all(j.config.timesteps == j.config.rollout_steps for j in jobs)  # rounded up to one rollout
+
+
+def test_planning_twice_adds_nothing(tmp_path: Path, sqlite_url: str) -> None:
+    store = open_store(sqlite_url)
+    jobs = expand_spec(spec(tmp_path, GRID))
+    first = add_jobs(store, jobs)
+    second = add_jobs(store, jobs)
+    assert sum(first.added.values()) == len(jobs) and sum(first.existing.values()) == 0
+    assert sum(second.added.values()) == 0 and sum(second.existing.values()) == len(jobs)
+    assert queue_counts(store) == {"queued": len(jobs)}
+
+
+@pytest.mark.parametrize(
+    ("body", "expected"),
+    [
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nfrobnicate=1\n', "unknown key 'frobnicate'"),
+        ('[[phase]]\nname="p"\nenv="NoSuchEnv-v0"\narch="mlp"\n', "NoSuchEnv-v0"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="transformer"\n', "unknown arch 'transformer'"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nnoise={type="pink",dims=[3]}\n', "pink"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nnoise={type="ramp",dims=[0]}\n', "dims"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nnoise={type="ramp",dims=[9],mode="corrupt"}\n', "k <= d"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nframe_stack=0\n', "frame_stack"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\ntimesteps=-5\n', "timesteps"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch=[]\n', "empty list"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nseeds=[-1]\n', "negative seed"),
+        ('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="frame_attention"\narch_kwargs={depth=3}\n', "arch_kwargs.depth"),
+        ("[[phase]\nname=", "does not parse"),
+        ("", "at least one [[phase]]"),
+    ],
+)
+def test_bad_specs_are_one_line_errors(tmp_path: Path, body: str, expected: str) -> None:
+    path = spec(tmp_path, body)
+    with pytest.raises(SpecError) as info:
+        expand_spec(path)
+    message = str(info.value)
+    assert expected in message and str(path) in message and "\n" not in message
+
+
+def test_cli_plan_errors_exit_2_without_traceback_and_change_nothing(tmp_path: Path, sqlite_url: str) -> None:
+    good = spec(tmp_path, GRID)
+    assert runner.invoke(app, ["plan", str(good), "--db", sqlite_url]).exit_code == 0
+    store = open_store(sqlite_url)
+    before = queue_counts(store)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nframe_stack=0\n')
+    for args in (["plan", str(bad), "--db", sqlite_url], ["plan", str(tmp_path / "missing.toml"), "--db", sqlite_url],
+                 ["plan", str(good), "--db", sqlite_url, "--only", "colour=red"]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, result.output
+        assert "Traceback" not in result.output and result.output.count("\n") <= 2
+        assert "error:" in result.output
+    assert queue_counts(store) == before
+
+
+def test_cli_plan_reports_added_and_existing_with_cpu_hours(tmp_path: Path, sqlite_url: str) -> None:
+    path = spec(tmp_path, GRID)
+    first = runner.invoke(app, ["plan", str(path), "--db", sqlite_url])
+    again = runner.invoke(app, ["plan", str(path), "--db", sqlite_url])
+    assert first.exit_code == 0 and again.exit_code == 0
+    assert "32" in first.output and "CPU-hours" in first.output
+    row = [line for line in again.output.splitlines() if "grid" in line][0]
+    assert row.split("│")[2].strip() == "0" and row.split("│")[3].strip() == "32"
+    dry = runner.invoke(app, ["plan", str(path), "--dry-run"])
+    assert dry.exit_code == 0 and "dry run" in dry.output
+
+
+def test_unreachable_database_is_one_line(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["status", "--db", "postgresql+psycopg://nobody@127.0.0.1:1/none"])
+    assert result.exit_code == 2 and "cannot open database" in result.output and "Traceback" not in result.output
+    result = runner.invoke(app, ["status", "--db", str(tmp_path / "nothing.sqlite")])
+    assert result.exit_code == 2 and "no database" in result.output
+
+
+def test_unknown_schema_version_is_refused(sqlite_url: str) -> None:
+    from sqlalchemy import update
+
+    from fa_cli.store import SchemaVersion, StoreError
+
+    store = open_store(sqlite_url)
+    with store.write() as conn:
+        conn.execute(update(SchemaVersion).values(version=99))
+    with pytest.raises(StoreError, match="schema version"):
+        open_store(sqlite_url)
+
+
+def test_shipped_specs_expand() -> None:
+    for path in sorted((REPO / "jobs").glob("*.toml")):
+        assert expand_spec(path), path

@@ -1,0 +1,125 @@
+"""Real PPO jobs through `fa work`: kill -9 and resume, SIGINT release, cancel, failures, corrupt checkpoints."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+from sqlalchemy import select, update
+
+from fa_cli.store import Checkpoint, Job, Metric, open_store
+
+from conftest import FA, REPO, run_fa, write_spec
+
+FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
+
+
+def start_worker(db: str, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [*FA, "work", "--db", db, "--workers", "1", *FAST_LEASE, *extra],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )
+
+
+def job_row(db: str, job_id: int = 1):
+    with open_store(db).read() as conn:
+        return conn.execute(select(Job).where(Job.id == job_id)).one()
+
+
+def wait_for(predicate, timeout: float = 240, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def eval_steps(db: str, job_id: int = 1) -> list[int]:
+    with open_store(db).read() as conn:
+        return list(conn.execute(
+            select(Metric.timestep).where(Metric.job_id == job_id, Metric.kind == "eval").order_by(Metric.id)
+        ).scalars())
+
+
+def plan(tmp_path: Path, db: str, **spec) -> None:
+    path = write_spec(tmp_path / "spec.toml", **spec)
+    path.write_text(path.read_text().replace("eval_points = 2", "eval_points = 4"))
+    result = run_fa("plan", str(path), "--db", db)
+    assert result.returncode == 0, result.stderr
+
+
+def test_sigkill_after_first_checkpoint_then_resume_ends_at_exact_budget(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    plan(tmp_path, db, timesteps=8192)  # rollouts of 256 steps, evals at 2048, 4096, 6144, 8192
+    started = time.perf_counter()
+    worker = start_worker(db)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 2048, what="the first checkpoint")
+    os.killpg(worker.pid, signal.SIGKILL)
+    worker.wait()
+    killed = job_row(db)
+    assert killed.status == "running" and killed.steps_done < 8192
+    time.sleep(3.5)  # the dead worker's lease expires
+    resumed = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty", *FAST_LEASE)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "resuming from step" in resumed.stdout
+    done = job_row(db)
+    assert done.status == "done" and done.steps_done == done.timesteps == 8192 and done.attempts == 2
+    assert eval_steps(db) == [2048, 4096, 6144, 8192]  # strictly increasing, none missing, none twice
+    with open_store(db).read() as conn:
+        train_steps = list(conn.execute(select(Metric.timestep).where(Metric.kind == "train").order_by(Metric.id)).scalars())
+        checkpoints = conn.execute(select(Checkpoint.timestep, Checkpoint.final)).all()
+    assert train_steps == sorted(train_steps) and max(train_steps) <= 8192
+    assert (8192, True) in [tuple(c) for c in checkpoints]
+    print(f"kill-and-resume test took {time.perf_counter() - started:.1f}s")
+
+
+def test_sigint_checkpoints_and_releases_then_corrupt_checkpoint_falls_back(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    plan(tmp_path, db, timesteps=8192)
+    worker = start_worker(db)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 4096, what="the second checkpoint")
+    os.kill(worker.pid, signal.SIGINT)
+    out, _ = worker.communicate(timeout=120)
+    assert worker.returncode == 0, out
+    released = job_row(db)
+    assert released.status == "queued" and released.lease_owner is None and released.attempts == 0
+    assert released.checkpoint_step >= 4096
+    store = open_store(db)
+    with store.write() as conn:  # truncate the newest checkpoint: the resume must fall back
+        newest = conn.execute(select(Checkpoint.id, Checkpoint.blob).order_by(Checkpoint.timestep.desc())).first()
+        conn.execute(update(Checkpoint).where(Checkpoint.id == newest.id).values(blob=newest.blob[:100]))
+    finished = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty", *FAST_LEASE)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    done = job_row(db)
+    assert done.status == "done" and done.steps_done == 8192
+    assert eval_steps(db) == [2048, 4096, 6144, 8192]
+
+
+def test_cancel_stops_a_running_job_at_a_checkpoint(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    plan(tmp_path, db, timesteps=32768)
+    worker = start_worker(db, "--exit-when-empty")
+    wait_for(lambda: job_row(db).status == "running" and job_row(db).steps_done > 0, what="the job to run")
+    assert run_fa("cancel", "1", "--db", db).returncode == 0
+    out, _ = worker.communicate(timeout=120)
+    assert worker.returncode == 0, out
+    cancelled = job_row(db)
+    assert cancelled.status == "cancelled" and cancelled.steps_done < 32768
+    assert cancelled.checkpoint_step is not None
+
+
+def test_always_failing_job_is_failed_after_max_attempts(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    spec = write_spec(tmp_path / "spec.toml")
+    spec.write_text(spec.read_text().replace("batch_size = 64", "batch_size = 1"))  # SB3 refuses batch_size 1
+    assert run_fa("plan", str(spec), "--db", db).returncode == 0
+    result = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty")
+    assert result.returncode == 0, result.stdout + result.stderr
+    failed = job_row(db)
+    assert failed.status == "failed" and failed.attempts == 3 and "batch_size" in failed.error
+    status = run_fa("status", "--db", db)
+    assert "failed" in status.stdout and "fa retry --failed" in status.stdout
