@@ -44,33 +44,14 @@ def guarded(func: Any) -> Any:
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from fa_cli.config import ConfigError
-        from fa_cli.queue import QueueError
-        from fa_cli.spec import SpecError
-        from fa_cli.store import StoreError
+        from fa_cli.config import FaError
 
-        usage_errors: tuple[type[BaseException], ...] = (SpecError, ConfigError, StoreError, QueueError)
-        failures: tuple[type[BaseException], ...] = ()
-        try:
-            from fa_cli.report import ReportError
-
-            failures += (ReportError,)
-        except ImportError:
-            pass
-        try:
-            from fa_cli.render import RenderError
-
-            failures += (RenderError,)
-        except ImportError:
-            pass
         try:
             return func(*args, **kwargs)
-        except typer.Exit:
-            raise
-        except usage_errors + failures as exc:
+        except FaError as exc:
             if STATE["debug"]:
                 raise
-            fail(str(exc), 2 if isinstance(exc, usage_errors) else 1)
+            fail(str(exc), 2)
 
     return wrapper
 
@@ -218,6 +199,33 @@ def report(
     result = build_report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention)
     print_summary(result, console)
     console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s")
+
+
+@app.command("render-policy")
+@guarded
+def render_policy(
+    job: Annotated[int, typer.Argument(help="Job id (see fa status).")],
+    db: DbOption = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Video file (.mp4); default job<ID>.mp4.")] = None,
+    episodes: Annotated[int, typer.Option(min=1, help="Deterministic episodes to record.")] = 1,
+    checkpoint: Annotated[int | None, typer.Option(help="Render the checkpoint at this step (default: the newest).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the first episode's world.")] = None,
+    side_by_side: Annotated[int | None, typer.Option("--side-by-side", help="Another job of the same env, shown on the right.")] = None,
+    max_steps: Annotated[int | None, typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
+) -> None:
+    """Record a job's policy acting in its own env stack (noise, stacking, frozen normalization) to an H.264 MP4."""
+    import torch
+
+    from fa_cli.render import render_policy as render
+    from fa_cli.store import open_store
+
+    torch.set_num_threads(1)
+    store = open_store(db, create=False)
+    result = render(
+        store, job, out or Path(f"job{job}.mp4"), episodes=episodes, checkpoint=checkpoint, seed=seed,
+        side_by_side=side_by_side, max_steps=max_steps, console=err_console,
+    )
+    console.print(result.summary(), highlight=False)
 
 
 def main() -> None:

@@ -20,7 +20,11 @@ ARCHS = ("mlp", "frame_attention", "feature_attention", "selective_attention", "
 ATTENTION_IN = ("actor", "both")
 
 
-class ConfigError(ValueError):
+class FaError(Exception):
+    """Base of every error fa reports as one line: bad input or an unusable resource."""
+
+
+class ConfigError(FaError, ValueError):
     """A configuration value is invalid; the message says which and what is allowed."""
 
 

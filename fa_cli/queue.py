@@ -25,7 +25,7 @@ from typing import Any
 
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
-from fa_cli.config import JobConfig
+from fa_cli.config import FaError, JobConfig
 from fa_cli.spec import PlannedJob, job_fields
 from fa_cli.store import Checkpoint, Job, Metric, Store, db_epoch
 
@@ -33,7 +33,7 @@ DEFAULT_LEASE_SECONDS = 120.0
 KEEP_CHECKPOINTS = 2  # the latest, plus one to fall back on if the latest is unreadable
 
 
-class QueueError(RuntimeError):
+class QueueError(FaError, RuntimeError):
     """A queue operation cannot be done; the message says why and what to do."""
 
 

@@ -44,7 +44,7 @@ from sqlalchemy import select
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from fa_cli import queue
-from fa_cli.config import JobConfig
+from fa_cli.config import FaError, JobConfig
 from fa_cli.store import Job, Store
 
 DEFAULT_FPS = 30
@@ -52,7 +52,7 @@ DEFAULT_FPS = 30
 VIDEO_QUALITY = 6
 
 
-class RenderError(RuntimeError):
+class RenderError(FaError, RuntimeError):
     """A video cannot be made; the message says why and what to do. Nothing was written."""
 
 

@@ -61,6 +61,7 @@ from rliable import metrics as rly
 from sqlalchemy import BigInteger, case, cast, func, select
 
 from fa_cli import plots
+from fa_cli.config import FaError
 from fa_cli.plots import ARCH_LABELS, CurveSeries, PointSeries
 from fa_cli.store import Job, Metric, Store, open_store
 
@@ -87,7 +88,7 @@ BEHAVIOUR_KEYS = ("forward_distance", "forward_speed", "landed", "fuel")
 METRICS = ("eval", "train")
 
 
-class ReportError(RuntimeError):
+class ReportError(FaError, RuntimeError):
     """The report cannot be built; the message says why and what to do."""
 
 

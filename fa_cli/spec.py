@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fa_cli.config import ARCHS, ConfigError, JobConfig, NoiseConfig
+from fa_cli.config import ARCHS, ConfigError, FaError, JobConfig, NoiseConfig
 from fa_cli.presets import DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
@@ -41,7 +41,7 @@ NOISE_KEYS = {"type", "dims", "mode"}
 FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "dims", "seed")
 
 
-class SpecError(ValueError):
+class SpecError(FaError, ValueError):
     """A spec is invalid; the message names the file, phase and key."""
 
 

@@ -41,12 +41,14 @@ from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.sql.expression import FunctionElement
 
+from fa_cli.config import FaError
+
 SCHEMA_VERSION = 1
 DEFAULT_DB = "runs.sqlite"
 JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 
 
-class StoreError(RuntimeError):
+class StoreError(FaError, RuntimeError):
     """The database cannot be used; the message says why and what to do."""
 
 

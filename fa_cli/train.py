@@ -33,7 +33,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
 from fa_cli import queue
-from fa_cli.config import JobConfig
+from fa_cli.config import FaError, JobConfig
 from fa_cli.envs import build_vec_env, env_seed, find_vecnormalize
 from fa_cli.nets import actor_attention, policy_for
 from fa_cli.store import Store
@@ -42,7 +42,7 @@ HEARTBEAT_SECONDS = 10.0
 MAX_EVAL_ENVS = 5
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(FaError, RuntimeError):
     """A checkpoint cannot be read; the message names the job and step."""
 
 

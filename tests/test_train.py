@@ -120,3 +120,16 @@ def test_bad_checksum_is_a_clear_error(trained: str) -> None:
 def test_status_json_counts(trained: str) -> None:
     result = run_fa("status", "--db", trained, "--json")
     assert result.returncode == 0 and '"done": 10' in result.stdout
+
+
+def test_report_and_render_through_the_cli(trained: str, tmp_path: Path) -> None:
+    report = run_fa("report", "--db", trained, "--out", str(tmp_path / "report"))
+    assert report.returncode == 0, report.stderr
+    assert (tmp_path / "report" / "index.md").is_file() and (tmp_path / "report" / "summary.csv").is_file()
+    video = tmp_path / "job1.mp4"
+    render = run_fa("render-policy", "1", "--db", trained, "--out", str(video), "--max-steps", "20")
+    assert render.returncode == 0, render.stderr
+    assert video.stat().st_size > 0 and str(video) in render.stdout
+    missing = run_fa("render-policy", "99", "--db", trained, "--out", str(tmp_path / "x.mp4"))
+    assert missing.returncode == 2 and "no job with id 99" in missing.stderr and "Traceback" not in missing.stderr
+    assert not (tmp_path / "x.mp4").exists()
