@@ -1,0 +1,627 @@
+"""Frame Attention, the other attention variants, and the actor-only policy.
+
+Every extractor here is an SB3 ``BaseFeaturesExtractor`` that reads the flat
+observation SB3's ``VecFrameStack`` produces: ``F * d`` values, oldest frame
+first, newest last (DESIGN.md, settled reading 3). Each one keeps the attention
+weights of its last forward, detached, on ``last_attention`` (batch x heads x
+tokens x tokens) so evaluation can report what the agent looked at.
+
+- :class:`FrameAttentionExtractor` is section III of the paper (settled
+  reading 4): tokens are the d feature histories.
+- :class:`FeatureAttentionExtractor`, :class:`SelectiveAttentionExtractor` and
+  :class:`HardGatedAttentionExtractor` are the project's readings of the
+  variants of section III.D (settled reading 6): tokens are the d features of
+  the newest frame.
+- :class:`ActorOnlyAttentionPolicy` puts the extractor in the actor only; the
+  critic reads the flat stacked observation through the preset's MLP (settled
+  reading 5).
+
+:func:`policy_for` turns a job's arch, ``policy_kwargs`` and ``arch_kwargs``
+into what SB3's ``PPO`` takes.
+
+All attention follows the paper's equations, which have no bias on the Q, K, V
+and output projections (only the F -> d_model projection has one); the
+variants use the same attention block.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, MlpExtractor
+from stable_baselines3.common.utils import get_device
+from torch import nn
+from torch.nn import functional as F
+
+from fa_cli.config import ARCHS, ATTENTION_IN, ConfigError
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _stack_shape(observation_space: gym.Space, frame_stack: int) -> tuple[int, int]:
+    """``(F, d)`` of a flat frame-stacked observation space.
+
+    :param observation_space: a 1-D ``Box`` of ``F * d`` values
+    :param frame_stack: F
+    :raises ConfigError: when the space is not 1-D or not divisible into F frames
+    """
+    shape = getattr(observation_space, "shape", None)
+    if not isinstance(observation_space, gym.spaces.Box) or shape is None or len(shape) != 1:
+        raise ConfigError(f"attention extractors need a flat 1-D Box observation space (got {observation_space})")
+    if not isinstance(frame_stack, int) or isinstance(frame_stack, bool) or frame_stack < 1:
+        raise ConfigError(f"frame_stack must be an integer >= 1 (got {frame_stack!r})")
+    obs_dim = int(shape[0])
+    if obs_dim % frame_stack:
+        raise ConfigError(
+            f"observation of {obs_dim} features cannot be split into {frame_stack} frames; "
+            "pass the frame_stack the VecFrameStack wrapper uses"
+        )
+    return frame_stack, obs_dim // frame_stack
+
+
+def _check_sizes(d_model: int, heads: int, **others: int) -> None:
+    """Positive integer sizes, and ``d_model`` divisible by ``heads``."""
+    for name, value in {"d_model": d_model, "heads": heads, **others}.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"{name} must be an integer >= 1 (got {value!r})")
+    if d_model % heads:
+        raise ConfigError(f"d_model ({d_model}) must be divisible by heads ({heads})")
+
+
+def shallow_mlp(in_dim: int, out_dim: int, features_dim: int) -> nn.Sequential:
+    """The paper's g: one hidden layer of size ``out_dim``, then the latent of size ``features_dim``.
+
+    Both layers are followed by a ReLU: the latent is a feature vector that the
+    preset's policy and value MLPs (``net_arch``) read, as SB3's own extractors
+    end in an activation.
+    """
+    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, features_dim), nn.ReLU())
+
+
+# Logits more than this far below their row's maximum are raised to it before the
+# softmax. exp(-30) ~ 1e-13 is below float32 resolution next to the row's largest
+# weight (exp(0) = 1), so no weight float32 can tell apart changes, but exp() and
+# softmax's backward stay out of denormal floats, which x86 CPUs process many times
+# slower: on logits spread over ~100 (sharp attention, or unnormalised inputs such as
+# uniform noise in +-10) the plain softmax measured 5x slower here than on N(0, 1) ones.
+_LOGIT_FLOOR = 30.0
+
+
+def _softmax(scores: th.Tensor, dim: int) -> th.Tensor:
+    """``softmax(scores, dim)`` with logits floored at (row max - :data:`_LOGIT_FLOOR`).
+
+    The floor is applied in place without autograd: backward treats it as the
+    identity, which for a floored logit passes softmax's own gradient there,
+    ``y_j (g_j - <g, y>)`` with ``y_j < 1e-13``, i.e. nothing float32 can see,
+    and costs no extra backward pass. (The op producing ``scores`` must not have
+    saved its output for backward; matmul saves only its inputs.)
+    """
+    with th.no_grad():
+        scores.clamp_(min=scores.amax(dim=dim, keepdim=True) - _LOGIT_FLOOR)
+    return th.softmax(scores, dim=dim)
+
+
+def _scaled_dot_product(q: th.Tensor, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """``softmax(Q K^T / sqrt(d_k)) V`` per head, and the weights.
+
+    The weights are computed explicitly rather than by
+    ``F.scaled_dot_product_attention``: they are needed anyway (``last_attention``)
+    and for sequences of a few dozen tokens the explicit form measured faster on CPU.
+
+    :param q: (B, heads, T, d_k); ``k``, ``v`` likewise
+    :return: U (B, heads, T, d_k) and A (B, heads, T, T)
+    """
+    weights = _softmax(th.matmul(q * q.shape[-1] ** -0.5, k.transpose(-2, -1)), dim=-1)
+    return th.matmul(weights, v), weights
+
+
+# --------------------------------------------------------------------------- Frame Attention
+
+
+class FrameAttentionExtractor(BaseFeaturesExtractor):
+    """Frame Attention (paper, section III): self-attention across feature histories.
+
+    With ``x`` the stacked observation (F frames of d features)::
+
+        H  = x.view(B, F, d).transpose(1, 2)              (B, d, F)  row i: feature i's history
+        H~ = H + P                                        P in R^{d x F}, learned
+        Z  = H~ W + 1 b^T                                 W in R^{F x d_model}, shared by all d tokens
+        Q_h, K_h, V_h = Z W_h^Q, Z W_h^K, Z W_h^V         d_k = d_model / heads, no bias
+        A_h = softmax(Q_h K_h^T / sqrt(d_k))              (d x d): attention across features
+        Z^  = [A_1 V_1 | ... | A_H V_H] W^O               no bias
+        y   = vec(ReLU(Z^))                               d * d_model, token by token
+        phi = g(y)                                        g = :func:`shallow_mlp`
+
+    The parameters are exactly these: ``position`` (P), ``embed`` (W, b), one
+    fused ``qkv`` Linear (W^Q, W^K, W^V) and ``out_proj`` (W^O). The forward
+    evaluates the same function in a cheaper order. Nothing nonlinear stands
+    between H~ and the scores, or between H~ and Z^, so the products of weight
+    matrices are formed once per batch instead of once per token:
+
+    - ``Q_h K_h^T = H~ G_h H~^T + 1 (r_h H~^T) + (terms constant along each row)``
+      with ``G_h = (W W_h^Q)(W W_h^K)^T`` (F x F) and ``r_h = b^T W_h^Q (W W_h^K)^T``.
+      Softmax is invariant to a constant added to a row, so those terms are dropped:
+      the scores cost d*d*F per head instead of d*d*d_k plus d*d_model*3*d_model.
+    - ``A_h V_h W_h^O = (A_h H~)(W W_h^V W_h^O) + 1 (b^T W_h^V W_h^O)`` because the
+      rows of ``A_h`` sum to 1: the value path costs d*d*F per head plus
+      d*(heads*F)*d_model instead of d*d*d_k per head plus d*d_model*d_model.
+
+    The result, its gradients and the attention weights are those of the plain
+    evaluation up to float rounding (tests/test_nets.py computes the plain
+    equations independently and compares).
+
+    :param observation_space: the stacked observation space, ``F * d`` features
+    :param frame_stack: F, the VecFrameStack size
+    :param d_model: token width
+    :param heads: attention heads H (``d_model % heads == 0``)
+    :param out_dim: hidden size of g
+    :param features_dim: m, the latent size fed to PPO's policy and value MLPs
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.Space,
+        frame_stack: int,
+        d_model: int = 64,
+        heads: int = 4,
+        out_dim: int = 64,
+        features_dim: int = 64,
+    ) -> None:
+        frames, d = _stack_shape(observation_space, frame_stack)
+        _check_sizes(d_model, heads, out_dim=out_dim, features_dim=features_dim)
+        super().__init__(observation_space, features_dim)
+        self.frames, self.d, self.d_model, self.heads = frames, d, d_model, heads
+        self.d_k = d_model // heads
+        # Learned positional encoding; small like ViT's so it starts as a gentle offset.
+        self.position = nn.Parameter(th.randn(d, frames) * 0.02)
+        self.embed = nn.Linear(frames, d_model)
+        self.qkv = nn.Linear(d_model, 3 * d_model, bias=False)
+        self.out_proj = nn.Linear(d_model, d_model, bias=False)
+        self.mlp = shallow_mlp(d * d_model, out_dim, features_dim)
+        self.last_attention: th.Tensor | None = None
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        batch = observations.shape[0]
+        frames, d, heads, d_k = self.frames, self.d, self.heads, self.d_k
+        h_tilde = observations.view(batch, frames, d).transpose(1, 2) + self.position  # (B, d, F)
+
+        # Products of the weights, per batch (see the class docstring).
+        embed_w, embed_b = self.embed.weight, self.embed.bias  # W^T (d_model, F), b
+        proj = (self.qkv.weight @ embed_w).view(3, heads, d_k, frames)  # rows of (W W^{Q,K,V})^T per head
+        bias = (self.qkv.weight @ embed_b).view(3, heads, d_k)  # b^T W^{Q,K,V} per head
+        q_proj, k_proj, v_proj = proj.unbind(0)  # (heads, d_k, F)
+        scale = d_k**-0.5
+        g = q_proj.transpose(1, 2) @ k_proj * scale  # G_h (heads, F, F)
+        r = (bias[0].unsqueeze(1) @ k_proj).view(heads * frames) * scale  # r_h, concatenated
+        # Column block h of g_cat is G_h, so row i of q_eff holds [h~_i G_h + r_h]_h.
+        g_cat = g.transpose(0, 1).reshape(frames, heads * frames)
+        q_eff = th.addmm(r, h_tilde.reshape(batch * d, frames), g_cat)  # (B*d, heads*F)
+
+        # Scores laid out (B, key j, query i * head): softmax then runs over dim 1,
+        # whose inner stride is d*heads contiguous values; measured faster than a
+        # softmax over a last dimension of d.
+        scores_t = th.bmm(h_tilde, q_eff.view(batch, d * heads, frames).transpose(1, 2))
+        attention_t = _softmax(scores_t, dim=1)
+        # A_h H~ for all heads at once, computed transposed (H~^T A^T) so that the gradient
+        # reaching the softmax is contiguous (its backward would copy a transposed one);
+        # the permute then copies only B*d*heads*F values. Row i of (B*d, heads*F) is [A_h H~]_i.
+        attended_t = th.bmm(h_tilde.transpose(1, 2), attention_t)  # (B, F, d*heads)
+        attended = attended_t.view(batch, frames, d, heads).permute(0, 2, 3, 1).reshape(batch * d, heads * frames)
+        out_heads = self.out_proj.weight.view(self.d_model, heads, d_k).transpose(0, 1)  # W_h^O^T (heads, d_model, d_k)
+        value_out = (out_heads @ v_proj).transpose(1, 2).reshape(heads * frames, self.d_model)  # stacked W W_h^V W_h^O
+        value_bias = self.out_proj.weight @ bias[2].reshape(self.d_model)  # b^T W^V W^O
+        z_hat = th.addmm(value_bias, attended, value_out)  # (B*d, d_model)
+
+        self.last_attention = attention_t.detach().view(batch, d, d, heads).permute(0, 3, 2, 1)  # (B, H, i, j)
+        return self.mlp(F.relu(z_hat).view(batch, d * self.d_model))
+
+
+# --------------------------------------------------------------------------- variants (section III.D)
+
+
+class _NewestFrameAttention(BaseFeaturesExtractor):
+    """Self-attention across the d scalar features of the newest frame (shared by the variants).
+
+    The paper: "Self-attention applied within each observation, learning
+    correlations among raw features." An observation o_t has d features, so
+    the tokens are the d features of the newest frame of the stack, not the
+    F * d values of the whole stacked vector. That keeps the token index equal
+    to the feature index (so attention maps and noisy positions line up as they
+    do for Frame Attention), and the attention d x d instead of (F*d)^2. Both
+    LunarLander's and Ant's observations include velocities, so the newest frame
+    is a Markov state on its own; the older frames are what Frame Attention adds.
+
+    Each scalar gets its own learned embedding, ``token_i = x_i * w_i + b_i``
+    (w_i, b_i in R^{d_model}); then the attention block of the paper (fused QKV,
+    heads, softmax(QK^T/sqrt(d_k)), W^O, no bias).
+
+    :param observation_space: the stacked observation space, ``F * d`` features
+    :param frame_stack: F, the VecFrameStack size (to find the newest frame)
+    :param d_model: token width
+    :param heads: attention heads (``d_model % heads == 0``)
+    :param features_dim: the latent size the subclass produces
+    """
+
+    def __init__(self, observation_space: gym.Space, frame_stack: int, d_model: int, heads: int, features_dim: int) -> None:
+        frames, d = _stack_shape(observation_space, frame_stack)
+        _check_sizes(d_model, heads, features_dim=features_dim)
+        super().__init__(observation_space, features_dim)
+        self.frames, self.d, self.d_model, self.heads = frames, d, d_model, heads
+        self.d_k = d_model // heads
+        self.newest = (frames - 1) * d  # offset of the newest frame in the stacked vector
+        self.token_weight = nn.Parameter(th.randn(d, d_model))  # w_i, like nn.Embedding's N(0, 1)
+        self.token_bias = nn.Parameter(th.randn(d, d_model))  # b_i: also tells tokens apart when x_i = 0
+        self.qkv = nn.Linear(d_model, 3 * d_model, bias=False)
+        self.out_proj = nn.Linear(d_model, d_model, bias=False)
+        self.last_attention: th.Tensor | None = None
+
+    def newest_frame(self, observations: th.Tensor) -> th.Tensor:
+        """The last d values of each stacked observation (a view, no copy)."""
+        return observations[:, self.newest :]
+
+    def attend(self, x: th.Tensor) -> th.Tensor:
+        """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights.
+
+        Embedding and QKV projection are both linear in x_i, so they are folded
+        into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``) and
+        the tokens' Q, K, V come from one multiply-add, laid out so that each
+        head's Q, K and V are strided views that batched matmul reads without a copy.
+
+        :param x: (B, d) newest-frame features
+        """
+        batch, d, heads, d_k = x.shape[0], self.d, self.heads, self.d_k
+        # (d, 3*d_model) -> (heads, 3, d, d_k): per head, its Q, K and V rows side by side.
+        weight = (self.token_weight @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
+        bias = (self.token_bias @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
+        qkv = th.addcmul(bias, x.view(batch, 1, 1, d, 1), weight)  # (B, heads, 3, d, d_k)
+        q, k, v = qkv.unbind(2)
+        u, weights = _scaled_dot_product(q, k, v)
+        self.last_attention = weights.detach()
+        return self.out_proj(u.transpose(1, 2).reshape(batch, d, self.d_model))
+
+
+class FeatureAttentionExtractor(_NewestFrameAttention):
+    """Feature-Attention: self-attention across the newest frame's features.
+
+    ``token_i = x_i w_i + b_i``; ``Z^ = MHSA(tokens)``; ``phi = g(vec(ReLU(Z^)))``
+    with g the paper's shallow MLP. Tokens: see :class:`_NewestFrameAttention`.
+
+    :param observation_space: the stacked observation space, ``F * d`` features
+    :param frame_stack: F
+    :param d_model: token width
+    :param heads: attention heads
+    :param out_dim: hidden size of g
+    :param features_dim: latent size m
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.Space,
+        frame_stack: int,
+        d_model: int = 64,
+        heads: int = 4,
+        out_dim: int = 64,
+        features_dim: int = 64,
+    ) -> None:
+        super().__init__(observation_space, frame_stack, d_model, heads, features_dim)
+        _check_sizes(d_model, heads, out_dim=out_dim)
+        self.mlp = shallow_mlp(self.d * d_model, out_dim, features_dim)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        z_hat = self.attend(self.newest_frame(observations))
+        return self.mlp(F.relu(z_hat).flatten(1))
+
+
+class SelectiveAttentionExtractor(_NewestFrameAttention):
+    """Selective-Attention: Feature-Attention squeezed through a narrow linear bottleneck.
+
+    ``phi = g(B vec(ReLU(Z^)) + c)`` with ``B in R^{bottleneck x d*d_model}``: a
+    linear map without activation, so the attended features reach g only
+    through a rank-``bottleneck`` projection and the network must choose which
+    few directions to keep.
+
+    :param observation_space: the stacked observation space, ``F * d`` features
+    :param frame_stack: F
+    :param d_model: token width
+    :param heads: attention heads
+    :param out_dim: hidden size of g
+    :param features_dim: latent size m
+    :param bottleneck: width of the bottleneck
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.Space,
+        frame_stack: int,
+        d_model: int = 64,
+        heads: int = 4,
+        out_dim: int = 64,
+        features_dim: int = 64,
+        bottleneck: int = 8,
+    ) -> None:
+        super().__init__(observation_space, frame_stack, d_model, heads, features_dim)
+        _check_sizes(d_model, heads, out_dim=out_dim, bottleneck=bottleneck)
+        self.bottleneck = nn.Linear(self.d * d_model, bottleneck)
+        self.mlp = shallow_mlp(bottleneck, out_dim, features_dim)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        z_hat = self.attend(self.newest_frame(observations))
+        return self.mlp(self.bottleneck(F.relu(z_hat).flatten(1)))
+
+
+class HardGatedAttentionExtractor(_NewestFrameAttention):
+    """Hard-Gated Attention: a 0/1 gate per feature replaces it by its attended value.
+
+    With ``z^_i`` feature i's attended token (row i of Z^, before any ReLU)::
+
+        a_i  = z^_i . u_i + c_i                    attended value, a per-feature linear read-out
+        l_i  = z^_i . v_i + e_i                    gate logit, read out the same way
+        g_i  = 1[sigmoid(l_i) > 0.5]               hard gate in {0, 1}
+        x'_i = g_i a_i + (1 - g_i) x_i             the attended value overwrites the feature
+        phi  = g(x')                               g = the paper's shallow MLP on d values
+
+    The gate depends on the input (through its token), so a feature can be
+    replaced where it is unreliable and kept elsewhere. Gradient: straight-through,
+    ``g_i`` is used as ``hard + s - s.detach()`` with ``s = sigmoid(l_i)``, so the
+    forward value is exactly 0 or 1 and the backward pass is sigmoid's. The read-
+    out biases start at 0, so about half the gates start open and both the
+    read-out and the gate receive gradient from the start. The last gates are kept
+    on ``last_gates`` (B x d), detached.
+
+    :param observation_space: the stacked observation space, ``F * d`` features
+    :param frame_stack: F
+    :param d_model: token width
+    :param heads: attention heads
+    :param out_dim: hidden size of g
+    :param features_dim: latent size m
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.Space,
+        frame_stack: int,
+        d_model: int = 64,
+        heads: int = 4,
+        out_dim: int = 64,
+        features_dim: int = 64,
+    ) -> None:
+        super().__init__(observation_space, frame_stack, d_model, heads, features_dim)
+        _check_sizes(d_model, heads, out_dim=out_dim)
+        # Per feature i: [u_i, v_i] (d_model x 2) and [c_i, e_i], scaled like a Linear's default init.
+        self.readout_weight = nn.Parameter(th.randn(self.d, d_model, 2) * d_model**-0.5)
+        self.readout_bias = nn.Parameter(th.zeros(self.d, 2))
+        self.mlp = shallow_mlp(self.d, out_dim, features_dim)
+        self.last_gates: th.Tensor | None = None
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        x = self.newest_frame(observations)
+        z_hat = self.attend(x)  # (B, d, d_model)
+        readout = th.einsum("bim,imk->bik", z_hat, self.readout_weight) + self.readout_bias
+        attended, logit = readout.unbind(-1)
+        soft = th.sigmoid(logit)
+        hard = (soft > 0.5).to(soft.dtype)
+        gate = hard + soft - soft.detach()  # value: hard; gradient: sigmoid's
+        self.last_gates = hard.detach()
+        return self.mlp(gate * attended + (1.0 - gate) * x)
+
+
+EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
+    "frame_attention": FrameAttentionExtractor,
+    "feature_attention": FeatureAttentionExtractor,
+    "selective_attention": SelectiveAttentionExtractor,
+    "hard_gated_attention": HardGatedAttentionExtractor,
+}
+
+# --------------------------------------------------------------------------- actor-only policy
+
+
+class SplitMlpExtractor(MlpExtractor):
+    """SB3's MlpExtractor with separate input sizes for the policy and the value network.
+
+    :param pi_feature_dim: the actor's features (the attention latent)
+    :param vf_feature_dim: the critic's features (the flat observation)
+    :param net_arch: as for :class:`MlpExtractor` (a list, or ``dict(pi=..., vf=...)``)
+    :param activation_fn: activation class
+    :param device: torch device
+    """
+
+    def __init__(
+        self,
+        pi_feature_dim: int,
+        vf_feature_dim: int,
+        net_arch: list[int] | dict[str, list[int]],
+        activation_fn: type[nn.Module],
+        device: th.device | str = "auto",
+    ) -> None:
+        pi_dims = net_arch.get("pi", []) if isinstance(net_arch, dict) else list(net_arch)
+        vf_dims = net_arch.get("vf", []) if isinstance(net_arch, dict) else list(net_arch)
+        # The parent builds the policy net (and an empty value net); the value net is
+        # then built from the critic's own input size, in the same creation order as SB3.
+        super().__init__(pi_feature_dim, dict(pi=pi_dims, vf=[]), activation_fn, device)
+        layers: list[nn.Module] = []
+        last = vf_feature_dim
+        for size in vf_dims:
+            layers += [nn.Linear(last, size), activation_fn()]
+            last = size
+        self.value_net = nn.Sequential(*layers).to(get_device(device))
+        self.latent_dim_vf = last
+
+
+class ActorOnlyAttentionPolicy(ActorCriticPolicy):
+    """ActorCriticPolicy whose critic reads the flat stacked observation (settled reading 5).
+
+    The actor's extractor is ``features_extractor_class``; the critic's
+    (``vf_features_extractor``) is a :class:`FlattenExtractor`, and its MLP is the
+    preset's ``net_arch["vf"]`` on the flat observation, exactly as in
+    ``MlpPolicy``. The extractors are never shared. Takes every argument of
+    :class:`ActorCriticPolicy`; saves and loads with ``PPO.save``/``PPO.load``.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        if kwargs.get("share_features_extractor", False):
+            raise ConfigError("ActorOnlyAttentionPolicy never shares its extractor; drop share_features_extractor")
+        kwargs["share_features_extractor"] = False
+        super().__init__(*args, **kwargs)
+
+    def make_features_extractor(self) -> BaseFeaturesExtractor:
+        """The actor's extractor on the first call, the critic's FlattenExtractor on the second.
+
+        ``ActorCriticPolicy.__init__`` (with share_features_extractor=False) calls
+        this once for ``features_extractor`` (aliased as ``pi_features_extractor``)
+        and then once for ``vf_features_extractor``; the actor's being in place
+        marks the second call. ``_build_mlp_extractor`` checks the outcome.
+        """
+        if "pi_features_extractor" in self._modules:
+            return FlattenExtractor(self.observation_space)
+        return super().make_features_extractor()
+
+    def _build_mlp_extractor(self) -> None:
+        if not isinstance(self.vf_features_extractor, FlattenExtractor):
+            raise RuntimeError(
+                "ActorOnlyAttentionPolicy: the critic's extractor is not a FlattenExtractor; "
+                "stable-baselines3 changed how ActorCriticPolicy builds extractors"
+            )
+        self.mlp_extractor = SplitMlpExtractor(
+            self.pi_features_extractor.features_dim,
+            self.vf_features_extractor.features_dim,
+            net_arch=self.net_arch,
+            activation_fn=self.activation_fn,
+            device=self.device,
+        )
+
+
+# --------------------------------------------------------------------------- from a job's config to SB3
+
+ARCH_DEFAULTS: dict[str, dict[str, int]] = {
+    # Vanilla PPO: SB3's MlpPolicy with the preset's net_arch; nothing to set.
+    "mlp": {},
+    # d_model: token width; heads: attention heads (d_k = d_model / heads);
+    # out_dim: hidden size of the shallow MLP g; features_dim: the latent m fed to
+    # the preset's policy/value MLPs. The paper gives no values: these keep every
+    # extractor's latent at the width of the preset's first hidden layer.
+    "frame_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64},
+    "feature_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64},
+    # bottleneck: width of the linear bottleneck before g.
+    "selective_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64, "bottleneck": 8},
+    "hard_gated_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64},
+}
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "elu": nn.ELU,
+    "leaky_relu": nn.LeakyReLU,
+}
+
+# policy_for sets these for attention archs; a spec that sets them too would be silently overridden.
+_OWNED_POLICY_KWARGS = ("features_extractor_class", "features_extractor_kwargs", "share_features_extractor")
+
+
+def validate_arch_kwargs(arch: str, arch_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Check an arch's hyperparameters; return them merged over :data:`ARCH_DEFAULTS`.
+
+    :param arch: one of :data:`fa_cli.config.ARCHS`
+    :param arch_kwargs: overrides of the arch's defaults
+    :raises ConfigError: unknown arch or key, a size that is not a positive
+        integer, or ``d_model`` not divisible by ``heads``
+    """
+    if arch not in ARCH_DEFAULTS:
+        raise ConfigError(f"unknown arch {arch!r}; allowed: {', '.join(ARCHS)}")
+    allowed = ARCH_DEFAULTS[arch]
+    for key in arch_kwargs:
+        if key not in allowed:
+            names = ", ".join(allowed) or "none (it has no attention hyperparameters)"
+            raise ConfigError(f"unknown arch_kwargs key {key!r} for arch {arch!r}; allowed: {names}")
+    merged = {**allowed, **arch_kwargs}
+    if merged:
+        _check_sizes(**merged)
+    return merged
+
+
+def resolve_activation(value: str | type[nn.Module]) -> type[nn.Module]:
+    """The torch activation class for a name such as ``"relu"`` (a class passes through).
+
+    :raises ConfigError: for an unknown name
+    """
+    if isinstance(value, type) and issubclass(value, nn.Module):
+        return value
+    if isinstance(value, str) and value.lower() in ACTIVATIONS:
+        return ACTIVATIONS[value.lower()]
+    raise ConfigError(f"unknown activation_fn {value!r}; allowed: {', '.join(ACTIVATIONS)}")
+
+
+def policy_for(
+    arch: str,
+    policy_kwargs: dict[str, Any],
+    arch_kwargs: dict[str, Any],
+    attention_in: str,
+    frame_stack: int,
+) -> tuple[type[ActorCriticPolicy] | str, dict[str, Any]]:
+    """The policy and ``policy_kwargs`` for SB3's ``PPO`` for one job.
+
+    ``mlp`` gives ``"MlpPolicy"``. An attention arch gives its extractor with
+    ``arch_kwargs`` merged over :data:`ARCH_DEFAULTS` and:
+    ``attention_in="actor"`` -> :class:`ActorOnlyAttentionPolicy` (the critic reads
+    the flat observation); ``"both"`` -> ``ActorCriticPolicy`` with an attention
+    extractor of its own for the critic (``share_features_extractor=False``).
+    ``net_arch`` and every other key of ``policy_kwargs`` pass through;
+    ``activation_fn`` given by name becomes the torch class.
+
+    :param arch: one of :data:`fa_cli.config.ARCHS`
+    :param policy_kwargs: the preset's (JSON-able) policy_kwargs; not modified
+    :param arch_kwargs: overrides of the arch's hyperparameters
+    :param attention_in: ``actor`` or ``both`` (ignored for ``mlp``)
+    :param frame_stack: F, the VecFrameStack size
+    :raises ConfigError: unknown arch, arch_kwargs key, activation or attention_in
+    """
+    merged = validate_arch_kwargs(arch, arch_kwargs)
+    kwargs = copy.deepcopy(policy_kwargs)
+    if "activation_fn" in kwargs:
+        kwargs["activation_fn"] = resolve_activation(kwargs["activation_fn"])
+    if arch == "mlp":
+        return "MlpPolicy", kwargs
+    if attention_in not in ATTENTION_IN:
+        raise ConfigError(f"unknown attention_in {attention_in!r}; allowed: {', '.join(ATTENTION_IN)}")
+    for key in _OWNED_POLICY_KWARGS:
+        if key in kwargs:
+            raise ConfigError(f"policy_kwargs.{key} is set by arch {arch!r}; remove it from the spec")
+    kwargs["features_extractor_class"] = EXTRACTORS[arch]
+    kwargs["features_extractor_kwargs"] = {"frame_stack": frame_stack, **merged}
+    if attention_in == "actor":
+        return ActorOnlyAttentionPolicy, kwargs
+    kwargs["share_features_extractor"] = False
+    return ActorCriticPolicy, kwargs
+
+
+def actor_attention(policy: Any) -> th.Tensor | None:
+    """The actor extractor's last attention weights (B x heads x T x T), or None.
+
+    :param policy: an SB3 policy, or a model with a ``.policy`` (e.g. ``PPO``)
+    """
+    policy = getattr(policy, "policy", policy)
+    extractor = getattr(policy, "pi_features_extractor", None)
+    if extractor is None:
+        extractor = getattr(policy, "features_extractor", None)
+    return getattr(extractor, "last_attention", None)
+
+
+__all__ = [
+    "ACTIVATIONS",
+    "ARCH_DEFAULTS",
+    "EXTRACTORS",
+    "ActorOnlyAttentionPolicy",
+    "FeatureAttentionExtractor",
+    "FrameAttentionExtractor",
+    "HardGatedAttentionExtractor",
+    "SelectiveAttentionExtractor",
+    "SplitMlpExtractor",
+    "actor_attention",
+    "policy_for",
+    "resolve_activation",
+    "shallow_mlp",
+    "validate_arch_kwargs",
+]
