@@ -9,9 +9,10 @@ the same run planned twice (from one spec or two) is one job.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 NOISE_TYPES = ("none", "ramp", "uniform", "gaussian")
@@ -108,9 +109,16 @@ class JobConfig:
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed must be an integer >= 0 (got {self.seed!r})")
 
+    def _shallow_dict(self) -> dict[str, Any]:
+        # What dataclasses.asdict gives, without its copies (it walks and copies every
+        # nested value, ~0.1 ms a config: the bulk of planning 10,000 jobs).
+        data = {f.name: getattr(self, f.name) for f in fields(self)}
+        data["noise"] = asdict(self.noise)
+        return data
+
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able form; :meth:`from_dict` inverts it."""
-        return asdict(self)
+        """JSON-able form (a copy: changing it leaves the config alone); :meth:`from_dict` inverts it."""
+        return copy.deepcopy(self._shallow_dict())
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> JobConfig:
@@ -120,7 +128,7 @@ class JobConfig:
 
     def canonical_json(self) -> str:
         """The identity of the run: every field but ``phase``, keys sorted."""
-        data = self.to_dict()
+        data = self._shallow_dict()  # json.dumps only reads it: no copy needed
         del data["phase"]
         return json.dumps(data, sort_keys=True, separators=(",", ":"))
 

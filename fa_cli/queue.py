@@ -25,7 +25,7 @@ from typing import Any
 
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
-from fa_cli.config import FaError, JobConfig
+from fa_cli.config import FaError, JobConfig, NoiseConfig
 from fa_cli.spec import PlannedJob, job_fields
 from fa_cli.store import Checkpoint, Job, Metric, Store, db_epoch
 
@@ -74,7 +74,10 @@ def add_jobs(store: Store, planned: Sequence[PlannedJob], *, dry_run: bool = Fal
     from fa_cli.envs import noisy_positions, validate_env
 
     result = PlanResult()
-    by_key = {job.config.key: job for job in planned}  # a config planned twice is one job
+    # A key hashes the whole config (dataclasses.asdict + JSON, ~0.1 ms): once per job, not per use.
+    by_key: dict[str, PlannedJob] = {}
+    for job in planned:
+        by_key.setdefault(job.config.key, job)  # a config planned twice is one job (the first)
     with store.read() as conn:
         existing = set()
         keys = list(by_key)
@@ -82,21 +85,20 @@ def add_jobs(store: Store, planned: Sequence[PlannedJob], *, dry_run: bool = Fal
             chunk = keys[start : start + 500]
             existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
     rows = []
-    seen: set[str] = set()
-    for job in planned:
+    positions: dict[tuple[str, NoiseConfig, int], list[int]] = {}  # many jobs share env, noise and seed
+    for key, job in by_key.items():
         config = job.config
-        if config.key in seen:
-            continue
-        seen.add(config.key)
         result.cpu_hours[config.phase] += job.cpu_hours
-        if config.key in existing:
+        if key in existing:
             result.existing[config.phase] += 1
             continue
         result.added[config.phase] += 1
-        d = validate_env(config.env_id, config.noise)
+        where = (config.env_id, config.noise, config.seed)
+        if where not in positions:
+            positions[where] = noisy_positions(validate_env(config.env_id, config.noise), config.noise, config.seed)
         rows.append(
             {
-                "key": config.key,
+                "key": key,
                 "phase": config.phase,
                 "env_id": config.env_id,
                 "arch": config.arch,
@@ -107,7 +109,7 @@ def add_jobs(store: Store, planned: Sequence[PlannedJob], *, dry_run: bool = Fal
                 "priority": job.priority,
                 "timesteps": config.timesteps,
                 "max_attempts": job.max_attempts,
-                "noisy_positions": noisy_positions(d, config.noise, config.seed),
+                "noisy_positions": list(positions[where]),
             }
         )
     if rows and not dry_run:
