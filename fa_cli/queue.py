@@ -30,7 +30,7 @@ from fa_cli.spec import PlannedJob, job_fields
 from fa_cli.store import Checkpoint, Job, Metric, Store, db_epoch
 
 DEFAULT_LEASE_SECONDS = 120.0
-KEEP_CHECKPOINTS = 2  # the latest, plus one to fall back on if the latest is unreadable
+KEEP_CHECKPOINTS = 2  # while running: the latest, plus one to fall back on if the latest is unreadable
 
 
 class QueueError(FaError, RuntimeError):
@@ -224,7 +224,7 @@ def record_progress(
 
     So progress and checkpoint can never disagree: either all of it lands or none.
     With ``final`` the job is marked ``done`` in the same transaction.
-    Older checkpoints beyond :data:`KEEP_CHECKPOINTS` are pruned (the final one is kept).
+    Older checkpoints beyond :data:`KEEP_CHECKPOINTS` are pruned; a finished job keeps only its final one.
     """
     now = db_epoch()
     rows = [{**m, "job_id": job.id, "attempt": job.attempt} for m in metrics]
@@ -259,17 +259,14 @@ def record_progress(
                 blob=checkpoint,
             )
         )
+        # A running job keeps its latest checkpoints to fall back on; a done one needs only its final.
         keep = (
             select(Checkpoint.id)
             .where(Checkpoint.job_id == job.id)
             .order_by(Checkpoint.timestep.desc())
-            .limit(KEEP_CHECKPOINTS)
+            .limit(1 if final else KEEP_CHECKPOINTS)
         )
-        conn.execute(
-            delete(Checkpoint).where(
-                Checkpoint.job_id == job.id, Checkpoint.final.is_(False), Checkpoint.id.not_in(keep.scalar_subquery())
-            )
-        )
+        conn.execute(delete(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.id.not_in(keep.scalar_subquery())))
     return Lease(held=True, cancel_requested=bool(held.cancel_requested))
 
 

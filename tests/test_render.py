@@ -69,13 +69,22 @@ timesteps = 256
 eval_points = 1
 
 [[phase]]
+name = "partial"
+env = "LunarLanderContinuous-v3"
+arch = "mlp"
+seeds = [6]
+timesteps = 1024
+eval_points = 4
+priority = -1
+
+[[phase]]
 name = "never-run"
 env = "LunarLanderContinuous-v3"
 arch = "mlp"
 seeds = [5]
 timesteps = 256
 eval_points = 1
-priority = -1
+priority = -2
 """
 
 
@@ -233,8 +242,19 @@ def test_frame_attention_policy(store: Store, trained: Trained, tmp_path: Path) 
 
 
 def test_chosen_checkpoint(store: Store, trained: Trained, tmp_path: Path) -> None:
-    result = render_policy(store, trained.lunar, tmp_path / "early.mp4", checkpoint=256, max_steps=20, progress=False)
+    # A done job keeps only its final checkpoint; a job stopped part-way keeps its latest two.
+    # Train the "partial" job in-process and stop it in its third rollout (after 512 steps).
+    from fa_cli import queue
+    from fa_cli.train import run_job
+
+    job = queue.claim(store, "test")
+    assert job is not None and job.config.phase == "partial"
+    calls = iter(range(10**6))
+    assert run_job(store, job, should_stop=lambda: next(calls) >= 300) == "released"
+    assert queue.checkpoint_steps(store, job.id) == [512, 256]
+    result = render_policy(store, job.id, tmp_path / "early.mp4", checkpoint=256, max_steps=20, progress=False)
     assert result.checkpoint_step == 256
+    assert queue.checkpoint_steps(store, trained.lunar) == [512]
 
 
 def test_unfinished_job_renders_with_a_notice(store: Store, trained: Trained, tmp_path: Path) -> None:
@@ -260,7 +280,7 @@ def test_errors_write_nothing(store: Store, trained: Trained, tmp_path: Path) ->
     cases = [
         (dict(job_id=999), "no job with id 999"),
         (dict(job_id=trained.untrained), f"job {trained.untrained} has no checkpoint yet: run fa work first"),
-        (dict(job_id=trained.lunar, checkpoint=300), "no checkpoint at step 300; saved steps: 512, 256"),
+        (dict(job_id=trained.lunar, checkpoint=300), "no checkpoint at step 300; saved steps: 512$"),
         (dict(job_id=trained.lunar, side_by_side=trained.ant), "side by side needs two jobs of the same env"),
         (dict(job_id=trained.lunar, side_by_side=998), "no job with id 998"),
     ]
@@ -278,7 +298,7 @@ def test_unreadable_checkpoint(store: Store, trained: Trained, tmp_path: Path) -
     with store.write() as conn:
         conn.execute(update(Checkpoint).where(*where).values(sha256="0" * 64))
     try:
-        with pytest.raises(RenderError, match="corrupt .*try --checkpoint 256"):
+        with pytest.raises(RenderError, match="corrupt"):
             render_policy(store, trained.lunar_other, tmp_path / "x.mp4", progress=False)
     finally:
         with store.write() as conn:
