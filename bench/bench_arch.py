@@ -18,8 +18,8 @@ and time per step relative to ``mlp``, from CPU time.
 
 ``--quick`` shortens PPO's rollout (n_steps 256 instead of 1024) but keeps the
 batch size and epochs, so the update work per environment step is unchanged.
-``--adam-fused`` is an experiment (torch's fused CPU Adam for every arch), not
-what jobs do.
+Jobs (and so this bench) use torch's fused Adam for every arch (``policy_for``);
+``--adam-unfused`` is the experiment of SB3's default per-tensor Adam instead.
 """
 
 from __future__ import annotations
@@ -100,19 +100,19 @@ def job_config(
     )
 
 
-def build(config: JobConfig, adam_fused: bool = False) -> PPO:
+def build(config: JobConfig, adam_unfused: bool = False) -> PPO:
     """PPO for the job, built the way a worker builds it (policy_for + the preset).
 
-    :param adam_fused: an experiment, not what jobs do: torch's fused CPU Adam (same
-        algorithm, SB3's eps=1e-5 kept) instead of the default per-tensor loop, whose
-        cost grows with the number of parameter tensors an extractor adds
+    :param adam_unfused: an experiment, not what jobs do: SB3's default Adam (a loop of
+        ops per parameter tensor, whose cost grows with the tensors an extractor adds)
+        instead of the fused one ``policy_for`` asks for; same algorithm, eps=1e-5
     """
     ppo_kwargs = dict(config.ppo)
     policy, policy_kwargs = policy_for(
         config.arch, ppo_kwargs.pop("policy_kwargs", {}), config.arch_kwargs, config.attention_in, config.frame_stack
     )
-    if adam_fused:
-        policy_kwargs["optimizer_kwargs"] = {"eps": 1e-5, "fused": True}
+    if adam_unfused:
+        policy_kwargs["optimizer_kwargs"] = {"eps": 1e-5}
     venv = build_vec_env(config, render_mode=None)
     return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
 
@@ -124,12 +124,12 @@ def run(
     n_steps: int | None,
     attention_in: str,
     seed: int,
-    adam_fused: bool,
+    adam_unfused: bool,
     arch_kwargs: dict[str, Any],
 ) -> list[ArchRuns]:
     """Interleave the archs: round r trains every arch's model by ``steps`` more steps."""
     runs = [
-        ArchRuns(arch, build(job_config(arch, attention_in, n_steps, seed, arch_kwargs), adam_fused)) for arch in archs
+        ArchRuns(arch, build(job_config(arch, attention_in, n_steps, seed, arch_kwargs), adam_unfused)) for arch in archs
     ]
     for r in range(rounds):
         for entry in runs:
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--arch-kwargs", type=json.loads, default={}, help='JSON overrides for the attention archs, e.g. \'{"d_model": 32}\''
     )
-    parser.add_argument("--adam-fused", action="store_true", help="experiment: Adam(fused=True) for every arch")
+    parser.add_argument("--adam-unfused", action="store_true", help="experiment: SB3's default (unfused) Adam for every arch")
     parser.add_argument("--out", type=Path, help="also write the table as JSON")
     args = parser.parse_args(argv)
 
@@ -207,14 +207,14 @@ def main(argv: list[str] | None = None) -> int:
     n_steps = 256 if args.quick else None  # 16 envs x 256 = one 4096-step rollout
 
     started = time.perf_counter()
-    runs = run(args.archs, rounds, steps, n_steps, args.attention_in, args.seed, args.adam_fused, args.arch_kwargs)
+    runs = run(args.archs, rounds, steps, n_steps, args.attention_in, args.seed, args.adam_unfused, args.arch_kwargs)
     rows = summarize(runs)
     table = markdown(rows)
     print(
         f"LunarLanderContinuous-v3, uniform noise on 20 appended features, frame stack 4, Zoo preset"
         f"{' (n_steps 256)' if args.quick else ''}, attention_in={args.attention_in}, "
         f"{rounds} rounds x {steps} steps, torch {th.__version__} on 1 thread"
-        f"{', Adam fused=True' if args.adam_fused else ''}"
+        f"{', Adam unfused (experiment)' if args.adam_unfused else ''}"
         f"{f', arch_kwargs {json.dumps(args.arch_kwargs)}' if args.arch_kwargs else ''}\n"
     )
     print(table)
@@ -229,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                     "rounds": rounds,
                     "steps_per_round": steps,
                     "quick": args.quick,
-                    "adam_fused": args.adam_fused,
+                    "adam_fused": not args.adam_unfused,
                     "arch_kwargs": args.arch_kwargs,
                     "torch": th.__version__,
                     "machine": platform.processor() or platform.machine(),

@@ -91,18 +91,41 @@ def shallow_mlp(in_dim: int, out_dim: int, features_dim: int) -> nn.Sequential:
 _LOGIT_FLOOR = 30.0
 
 
-def _softmax(scores: th.Tensor, dim: int) -> th.Tensor:
-    """``softmax(scores, dim)`` with logits floored at (row max - :data:`_LOGIT_FLOOR`).
+class _FlooredSoftmax(th.autograd.Function):
+    """``softmax(scores, dim)`` with logits floored at (row max - :data:`_LOGIT_FLOOR`), in one autograd node.
 
-    The floor is applied in place without autograd: backward treats it as the
-    identity, which for a floored logit passes softmax's own gradient there,
-    ``y_j (g_j - <g, y>)`` with ``y_j < 1e-13``, i.e. nothing float32 can see,
-    and costs no extra backward pass. (The op producing ``scores`` must not have
-    saved its output for backward; matmul saves only its inputs.)
+    The forward overwrites ``scores`` with the weights (``exp(max(s - max_j s, -floor))``,
+    then divided by the row sum): one row maximum instead of the two that a floor
+    followed by ``th.softmax`` takes, and no new buffer. The caller passes a tensor
+    that nothing else saved for backward (matmul saves only its inputs).
+
+    Backward is softmax's own, ``y (g - <g, y>)``: the floor is treated as the
+    identity, which for a floored logit passes ``y_j (g_j - <g, y>)`` with
+    ``y_j < 1e-13``, i.e. nothing float32 can see.
     """
-    with th.no_grad():
-        scores.clamp_(min=scores.amax(dim=dim, keepdim=True) - _LOGIT_FLOOR)
-    return th.softmax(scores, dim=dim)
+
+    @staticmethod
+    def forward(ctx: Any, scores: th.Tensor, dim: int) -> th.Tensor:
+        peak = scores.amax(dim=dim, keepdim=True)
+        weights = scores.sub_(peak).clamp_(min=-_LOGIT_FLOOR).exp_()
+        weights.div_(weights.sum(dim=dim, keepdim=True))
+        ctx.mark_dirty(scores)
+        ctx.save_for_backward(weights)
+        ctx.dim = dim
+        return weights
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor, None]:
+        (weights,) = ctx.saved_tensors
+        return th._softmax_backward_data(grad, weights, ctx.dim, weights.dtype), None
+
+
+def _softmax(scores: th.Tensor, dim: int) -> th.Tensor:
+    """``softmax(scores, dim)`` with logits floored at (row max - :data:`_LOGIT_FLOOR`); see :class:`_FlooredSoftmax`.
+
+    ``scores`` is overwritten (it must be a fresh result that autograd did not save).
+    """
+    return _FlooredSoftmax.apply(scores, dim)
 
 
 def _scaled_dot_product(q: th.Tensor, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -187,19 +210,20 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
     def forward(self, observations: th.Tensor) -> th.Tensor:
         batch = observations.shape[0]
         frames, d, heads, d_k = self.frames, self.d, self.heads, self.d_k
-        h_tilde = observations.view(batch, frames, d).transpose(1, 2) + self.position  # (B, d, F)
+        # P first: the sum takes P's contiguous layout, so H~.reshape(B*d, F) below is a view, not a copy.
+        h_tilde = self.position + observations.view(batch, frames, d).transpose(1, 2)  # (B, d, F)
 
-        # Products of the weights, per batch (see the class docstring).
-        embed_w, embed_b = self.embed.weight, self.embed.bias  # W^T (d_model, F), b
-        proj = (self.qkv.weight @ embed_w).view(3, heads, d_k, frames)  # rows of (W W^{Q,K,V})^T per head
-        bias = (self.qkv.weight @ embed_b).view(3, heads, d_k)  # b^T W^{Q,K,V} per head
-        q_proj, k_proj, v_proj = proj.unbind(0)  # (heads, d_k, F)
+        # Products of the weights, per batch (see the class docstring). W^T and b side by side,
+        # [W^T | b] (d_model, F+1), go through the fused QKV weight in one product: per head,
+        # columns 0..F-1 are the rows of (W W_h^{Q,K,V})^T and column F is b^T W_h^{Q,K,V}.
+        embed = th.cat((self.embed.weight, self.embed.bias.unsqueeze(1)), dim=1)
+        q_proj, k_proj, v_proj = (self.qkv.weight @ embed).view(3, heads, d_k, frames + 1).unbind(0)
+        # (heads, F+1, F): rows 0..F-1 are G_h, row F is r_h (both before the 1/sqrt(d_k) scale).
+        g = q_proj.transpose(1, 2) @ k_proj[..., :frames]
+        # Column block h of g_cat is [G_h; r_h], so row i of q_eff holds [h~_i G_h + r_h]_h, scaled.
+        g_cat = g.transpose(0, 1).reshape(frames + 1, heads * frames)
         scale = d_k**-0.5
-        g = q_proj.transpose(1, 2) @ k_proj * scale  # G_h (heads, F, F)
-        r = (bias[0].unsqueeze(1) @ k_proj).view(heads * frames) * scale  # r_h, concatenated
-        # Column block h of g_cat is G_h, so row i of q_eff holds [h~_i G_h + r_h]_h.
-        g_cat = g.transpose(0, 1).reshape(frames, heads * frames)
-        q_eff = th.addmm(r, h_tilde.reshape(batch * d, frames), g_cat)  # (B*d, heads*F)
+        q_eff = th.addmm(g_cat[frames], h_tilde.reshape(batch * d, frames), g_cat[:frames], beta=scale, alpha=scale)
 
         # Scores laid out (B, key j, query i * head): softmax then runs over dim 1,
         # whose inner stride is d*heads contiguous values; measured faster than a
@@ -211,13 +235,15 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
         # the permute then copies only B*d*heads*F values. Row i of (B*d, heads*F) is [A_h H~]_i.
         attended_t = th.bmm(h_tilde.transpose(1, 2), attention_t)  # (B, F, d*heads)
         attended = attended_t.view(batch, frames, d, heads).permute(0, 2, 3, 1).reshape(batch * d, heads * frames)
+        # (heads, F+1, d_model): rows 0..F-1 are W W_h^V W_h^O, row F is b^T W_h^V W_h^O.
         out_heads = self.out_proj.weight.view(self.d_model, heads, d_k).transpose(0, 1)  # W_h^O^T (heads, d_model, d_k)
-        value_out = (out_heads @ v_proj).transpose(1, 2).reshape(heads * frames, self.d_model)  # stacked W W_h^V W_h^O
-        value_bias = self.out_proj.weight @ bias[2].reshape(self.d_model)  # b^T W^V W^O
-        z_hat = th.addmm(value_bias, attended, value_out)  # (B*d, d_model)
+        value = (out_heads @ v_proj).transpose(1, 2)
+        value_out = value[:, :frames].reshape(heads * frames, self.d_model)  # stacked W W_h^V W_h^O
+        z_hat = th.addmm(value[:, frames].sum(0), attended, value_out)  # (B*d, d_model)
 
         self.last_attention = attention_t.detach().view(batch, d, d, heads).permute(0, 3, 2, 1)  # (B, H, i, j)
-        return self.mlp(F.relu(z_hat).view(batch, d * self.d_model))
+        # ReLU in place: addmm saved only its inputs.
+        return self.mlp(F.relu(z_hat, inplace=True).view(batch, d * self.d_model))
 
 
 # --------------------------------------------------------------------------- variants (section III.D)
@@ -554,6 +580,23 @@ def resolve_activation(value: str | type[nn.Module]) -> type[nn.Module]:
     raise ConfigError(f"unknown activation_fn {value!r}; allowed: {', '.join(ACTIVATIONS)}")
 
 
+def _use_fused_adam(kwargs: dict[str, Any]) -> None:
+    """Ask for torch's fused Adam in ``kwargs["optimizer_kwargs"]`` (in place), unless told otherwise.
+
+    The same algorithm as SB3's default Adam (the same per-element update, SB3's
+    ``eps=1e-5`` kept), in one kernel over all parameter tensors instead of a
+    loop of several ops per tensor: measured ~10% off a PPO minibatch here for
+    ``mlp`` and for the attention archs alike, so comparisons stay fair. SB3
+    sets ``eps=1e-5`` only when no optimizer_kwargs are given, so that default
+    is written out here; optimizer_kwargs from the spec are kept as they are
+    (``fused`` added unless set), and a spec's own ``optimizer_class`` is left alone.
+    """
+    if "optimizer_class" in kwargs:
+        return
+    optimizer_kwargs = kwargs.setdefault("optimizer_kwargs", {"eps": 1e-5})
+    optimizer_kwargs.setdefault("fused", True)
+
+
 def policy_for(
     arch: str,
     policy_kwargs: dict[str, Any],
@@ -569,7 +612,8 @@ def policy_for(
     the flat observation); ``"both"`` -> ``ActorCriticPolicy`` with an attention
     extractor of its own for the critic (``share_features_extractor=False``).
     ``net_arch`` and every other key of ``policy_kwargs`` pass through;
-    ``activation_fn`` given by name becomes the torch class.
+    ``activation_fn`` given by name becomes the torch class. Every arch, ``mlp``
+    included, gets torch's fused Adam (see :func:`_use_fused_adam`).
 
     :param arch: one of :data:`fa_cli.config.ARCHS`
     :param policy_kwargs: the preset's (JSON-able) policy_kwargs; not modified
@@ -582,6 +626,7 @@ def policy_for(
     kwargs = copy.deepcopy(policy_kwargs)
     if "activation_fn" in kwargs:
         kwargs["activation_fn"] = resolve_activation(kwargs["activation_fn"])
+    _use_fused_adam(kwargs)
     if arch == "mlp":
         return "MlpPolicy", kwargs
     if attention_in not in ATTENTION_IN:

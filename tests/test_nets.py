@@ -321,8 +321,26 @@ def test_actor_attention_is_none_for_mlp() -> None:
 def test_policy_for_mlp_resolves_the_activation_and_keeps_net_arch() -> None:
     policy, kwargs = policy_for("mlp", PRESET_POLICY_KWARGS, {}, "actor", 4)
     assert policy == "MlpPolicy"
-    assert kwargs == {"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": nn.Tanh}
+    assert kwargs == {
+        "net_arch": {"pi": [64, 64], "vf": [64, 64]},
+        "activation_fn": nn.Tanh,
+        "optimizer_kwargs": {"eps": 1e-5, "fused": True},
+    }
     assert PRESET_POLICY_KWARGS["activation_fn"] == "tanh"  # the caller's dict is untouched
+
+
+@pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
+def test_every_arch_gets_fused_adam_with_sb3s_eps(arch: str) -> None:
+    optimizer = tiny_ppo(arch).policy.optimizer
+    assert type(optimizer) is th.optim.Adam
+    assert optimizer.defaults["fused"] is True and optimizer.defaults["eps"] == 1e-5
+    # A spec's own optimizer settings are kept; only fused is added.
+    _, kwargs = policy_for(arch, {"optimizer_kwargs": {"eps": 1e-8}}, {}, "actor", 4)
+    assert kwargs["optimizer_kwargs"] == {"eps": 1e-8, "fused": True}
+    _, kwargs = policy_for(arch, {"optimizer_kwargs": {"fused": False}}, {}, "actor", 4)
+    assert kwargs["optimizer_kwargs"] == {"fused": False}
+    _, kwargs = policy_for(arch, {"optimizer_class": th.optim.SGD}, {}, "actor", 4)
+    assert "optimizer_kwargs" not in kwargs
 
 
 @pytest.mark.parametrize("name, cls", [("relu", nn.ReLU), ("tanh", nn.Tanh), ("elu", nn.ELU), ("leaky_relu", nn.LeakyReLU)])
