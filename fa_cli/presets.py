@@ -67,10 +67,18 @@ DEFAULT_PRESET: dict[str, Any] = {
     "ppo": {},
 }
 
-# Single-core training throughput, steps/s, measured on this project's 2-core
-# machine with vanilla PPO (DESIGN.md and BENCHMARKS.md); used for CPU-hour estimates.
-TRAIN_STEPS_PER_SECOND: dict[str, float] = {ANT: 400.0, LUNAR: 1500.0}
+# Single-core training throughput of vanilla PPO (mlp) with the preset, steps/s, and
+# each attention arch's time per step relative to mlp; both measured on this project's
+# 2-core machine (BENCHMARKS.md, sections 2 and 6). Used only for CPU-hour estimates.
+TRAIN_STEPS_PER_SECOND: dict[str, float] = {ANT: 930.0, LUNAR: 6000.0}
 DEFAULT_STEPS_PER_SECOND = 1000.0
+ARCH_COST: dict[str, float] = {
+    "mlp": 1.0,
+    "frame_attention": 2.2,
+    "feature_attention": 2.7,
+    "selective_attention": 2.5,
+    "hard_gated_attention": 2.7,
+}
 
 
 def preset_for(env_id: str) -> dict[str, Any]:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli.config import ARCHS, ConfigError, FaError, JobConfig, NoiseConfig
-from fa_cli.presets import DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
+from fa_cli.presets import ARCH_COST, DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
 PHASE_KEYS = {
@@ -55,8 +55,10 @@ class PlannedJob:
 
     @property
     def cpu_hours(self) -> float:
+        """Estimated single-core hours (measured rates; attention costs measured on LunarLander,
+        an upper bound for Ant, whose simulator dominates its step time)."""
         rate = TRAIN_STEPS_PER_SECOND.get(self.config.env_id, DEFAULT_STEPS_PER_SECOND)
-        return self.config.timesteps / rate / 3600.0
+        return self.config.timesteps * ARCH_COST[self.config.arch] / rate / 3600.0
 
 
 def load_spec(path: Path) -> dict[str, Any]:
