@@ -9,12 +9,14 @@ further by the same number of steps. Reported per arch, as medians over the
 rounds: steps per wall-clock second, steps per CPU second of this process
 (what a job costs; robust to other processes competing for the cores), the
 split of wall time into rollout (env + policy forward) and update (PPO epochs),
-and time per step relative to ``mlp``, from CPU time.
+and time per step relative to ``mlp``, from CPU time (the ratio of the medians).
+Each round starts with a different arch (the order rotating). The target:
+``frame_attention`` at most 1.3x the time per step of ``mlp``.
 
-    python bench/bench_arch.py                 # 3 rounds x 5 archs x 16384 steps
-    python bench/bench_arch.py --quick         # 2 rounds x 5 archs x 4096 steps
-    python bench/bench_arch.py --out bench.json
-    python bench/bench_arch.py --archs mlp frame_attention --arch-kwargs '{"d_model": 32}'
+    .venv/bin/python bench/bench_arch.py                 # 3 rounds x 5 archs x 16384 steps
+    .venv/bin/python bench/bench_arch.py --quick         # 2 rounds x 5 archs x 4096 steps
+    .venv/bin/python bench/bench_arch.py --json bench/results/arch.json   # (--out is an alias)
+    .venv/bin/python bench/bench_arch.py --archs mlp frame_attention --arch-kwargs '{"d_model": 32}'
 
 ``--quick`` shortens PPO's rollout (n_steps 256 instead of 1024) but keeps the
 batch size and epochs, so the update work per environment step is unchanged.
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -74,6 +77,7 @@ class ArchRuns:
     steps_per_cpu_s: list[float] = field(default_factory=list)
     rollout_s: list[float] = field(default_factory=list)
     update_s: list[float] = field(default_factory=list)
+    load_1m: list[float] = field(default_factory=list)  # the 1-minute load average after each round
 
 
 def job_config(
@@ -127,12 +131,13 @@ def run(
     adam_unfused: bool,
     arch_kwargs: dict[str, Any],
 ) -> list[ArchRuns]:
-    """Interleave the archs: round r trains every arch's model by ``steps`` more steps."""
+    """Interleave the archs: round r trains every arch's model by ``steps`` more steps,
+    starting with a different arch each round (so none always goes first)."""
     runs = [
         ArchRuns(arch, build(job_config(arch, attention_in, n_steps, seed, arch_kwargs), adam_unfused)) for arch in archs
     ]
     for r in range(rounds):
-        for entry in runs:
+        for entry in runs[r % len(runs):] + runs[: r % len(runs)]:
             timer = RolloutTimer()
             before = entry.model.num_timesteps
             started, cpu_started = time.perf_counter(), time.process_time()
@@ -143,8 +148,10 @@ def run(
             entry.steps_per_cpu_s.append(done / cpu)
             entry.rollout_s.append(timer.seconds)
             entry.update_s.append(elapsed - timer.seconds)
+            entry.load_1m.append(round(os.getloadavg()[0], 2))
             print(
-                f"round {r + 1}/{rounds} {entry.arch:22s} {done / elapsed:8.0f} steps/s {done / cpu:8.0f} steps/cpu-s",
+                f"round {r + 1}/{rounds} {entry.arch:22s} {done / elapsed:8.0f} steps/s {done / cpu:8.0f} steps/cpu-s"
+                f" (load {entry.load_1m[-1]:.2f})",
                 file=sys.stderr,
                 flush=True,
             )
@@ -161,6 +168,7 @@ def summarize(runs: list[ArchRuns]) -> list[dict[str, Any]]:
             "rounds_steps_per_s": [round(v, 1) for v in e.steps_per_s],
             "median_rollout_s": statistics.median(e.rollout_s),
             "median_update_s": statistics.median(e.update_s),
+            "load_1m": e.load_1m,
         }
         for e in runs
     ]
@@ -170,7 +178,20 @@ def summarize(runs: list[ArchRuns]) -> list[dict[str, Any]]:
     return rows
 
 
-def markdown(rows: list[dict[str, Any]]) -> str:
+def frame_attention_kwargs(arch_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Frame Attention's d_model and heads as run: the extractor's defaults under the overrides."""
+    import inspect
+
+    from fa_cli.nets import FrameAttentionExtractor
+
+    params = inspect.signature(FrameAttentionExtractor.__init__).parameters
+    return {k: arch_kwargs.get(k, params[k].default) for k in ("d_model", "heads") if k in params}
+
+
+TARGET = 1.3  # frame_attention's time per step, at most this multiple of mlp's
+
+
+def table(rows: list[dict[str, Any]]) -> str:
     """The rows as a Markdown table; rollout and update seconds are per round (medians)."""
     lines = [
         "| arch | steps/s | steps/cpu-s | rollout s | update s | time/step vs mlp | rounds (steps/s) |",
@@ -186,6 +207,47 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def target_met(result: dict[str, Any]) -> tuple[float | None, bool | None]:
+    """frame_attention's time per step vs mlp's, and whether it is within the target (None: not measured)."""
+    ratio = next((row["time_per_step_vs_mlp"] for row in result["rows"] if row["arch"] == "frame_attention"), None)
+    return ratio, (None if ratio is None else ratio <= TARGET)
+
+
+def frame_attention_sizes(result: dict[str, Any]) -> str:
+    """Frame Attention's d_model and heads in this run, e.g. 'd_model 64, heads 4' ('' if not recorded)."""
+    sizes = result.get("frame_attention_kwargs") or {}
+    return ", ".join(f"{k} {sizes[k]}" for k in ("d_model", "heads") if k in sizes)
+
+
+def settings(result: dict[str, Any]) -> str:
+    """One line: what was trained, and how long."""
+    kwargs = result.get("arch_kwargs") or {}
+    return (
+        f"{result['env_id']}, uniform noise on 20 appended features, frame stack {result['frame_stack']}, Zoo preset"
+        f"{' (n_steps 256)' if result.get('quick') else ''}, attention_in={result['attention_in']}, "
+        f"{result['rounds']} rounds x {result['steps_per_round']} steps per arch, torch {result['torch']} on 1 thread, "
+        f"{'fused' if result.get('adam_fused', True) else 'unfused (experiment)'} Adam"
+        f"{f', arch_kwargs {json.dumps(kwargs)}' if kwargs else ', default arch_kwargs'}"
+        f"{f' (Frame Attention: {sizes})' if (sizes := frame_attention_sizes(result)) else ''}."
+    )
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The table, the settings it was measured with, and the target's verdict."""
+    ratio, met = target_met(result)
+    if met is None:
+        verdict = "not measured (needs both `mlp` and `frame_attention` in the run)."
+    else:
+        verdict = f"measured **{ratio:.2f}x**: {'**met**' if met else '**missed**'}."
+    return "\n".join([
+        table(result["rows"]),
+        "",
+        settings(result),
+        "",
+        f"Target: `frame_attention` at most {TARGET}x the time per step of `mlp` (CPU time per step); {verdict}",
+    ])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="2 rounds of 4096 steps (n_steps 256)")
@@ -198,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         "--arch-kwargs", type=json.loads, default={}, help='JSON overrides for the attention archs, e.g. \'{"d_model": 32}\''
     )
     parser.add_argument("--adam-unfused", action="store_true", help="experiment: SB3's default (unfused) Adam for every arch")
-    parser.add_argument("--out", type=Path, help="also write the table as JSON")
+    parser.add_argument("--json", "--out", dest="json", type=Path, help="also write the result as JSON (--out: the old name)")
     args = parser.parse_args(argv)
 
     th.set_num_threads(1)  # as a worker runs: one core per job
@@ -206,40 +268,31 @@ def main(argv: list[str] | None = None) -> int:
     steps = args.steps or (4096 if args.quick else 16384)
     n_steps = 256 if args.quick else None  # 16 envs x 256 = one 4096-step rollout
 
-    started = time.perf_counter()
+    started, load_start = time.perf_counter(), os.getloadavg()[0]
     runs = run(args.archs, rounds, steps, n_steps, args.attention_in, args.seed, args.adam_unfused, args.arch_kwargs)
-    rows = summarize(runs)
-    table = markdown(rows)
-    print(
-        f"LunarLanderContinuous-v3, uniform noise on 20 appended features, frame stack 4, Zoo preset"
-        f"{' (n_steps 256)' if args.quick else ''}, attention_in={args.attention_in}, "
-        f"{rounds} rounds x {steps} steps, torch {th.__version__} on 1 thread"
-        f"{', Adam unfused (experiment)' if args.adam_unfused else ''}"
-        f"{f', arch_kwargs {json.dumps(args.arch_kwargs)}' if args.arch_kwargs else ''}\n"
-    )
-    print(table)
-    if args.out:
-        args.out.write_text(
-            json.dumps(
-                {
-                    "env_id": LUNAR,
-                    "noise": "uniform-20",
-                    "frame_stack": 4,
-                    "attention_in": args.attention_in,
-                    "rounds": rounds,
-                    "steps_per_round": steps,
-                    "quick": args.quick,
-                    "adam_fused": not args.adam_unfused,
-                    "arch_kwargs": args.arch_kwargs,
-                    "torch": th.__version__,
-                    "machine": platform.processor() or platform.machine(),
-                    "wall_s": time.perf_counter() - started,
-                    "rows": rows,
-                },
-                indent=2,
-            )
-            + "\n"
-        )
+    result = {
+        "env_id": LUNAR,
+        "noise": "uniform-20",
+        "frame_stack": 4,
+        "attention_in": args.attention_in,
+        "rounds": rounds,
+        "steps_per_round": steps,
+        "quick": args.quick,
+        "adam_fused": not args.adam_unfused,
+        "arch_kwargs": args.arch_kwargs,
+        "frame_attention_kwargs": frame_attention_kwargs(args.arch_kwargs),
+        "torch": th.__version__,
+        "machine": platform.processor() or platform.machine(),
+        "target": TARGET,
+        "rows": summarize(runs),
+        "seconds": round(time.perf_counter() - started, 1),
+        "load_1m_start_end": [round(load_start, 2), round(os.getloadavg()[0], 2)],
+    }
+    ratio, met = target_met(result)
+    result["frame_attention_vs_mlp"], result["target_met"] = ratio, met
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    print(markdown(result))
     return 0
 
 

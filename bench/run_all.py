@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 from common import PYTHON, REPO, log  # noqa: E402
 
-BENCHES = ("floor", "overhead", "workers", "queue", "checkpoint", "fixes")
+BENCHES = ("floor", "overhead", "workers", "queue", "checkpoint", "arch", "fixes")
 
 
 def run_bench(name: str, quick: bool, out_dir: Path, extra: list[str] | None = None) -> dict[str, Any] | None:
@@ -70,6 +70,7 @@ def verdict(ok: bool) -> str:
 
 
 def write_markdown(out_dir: Path) -> str:
+    import bench_arch
     import bench_checkpoint
     import bench_fixes
     import bench_floor
@@ -148,6 +149,7 @@ def write_markdown(out_dir: Path) -> str:
         ("workers", "3. Workers: 2 against 1 on this 2-core machine", bench_workers),
         ("queue", "4. Queue: planning, claims, status and report", bench_queue),
         ("checkpoint", "5. Checkpoint cost", bench_checkpoint),
+        ("arch", "6. Architectures: Frame Attention and the variants against mlp", bench_arch),
         ("fixes", "Before and after the performance fix", bench_fixes),
     ]
     notes = notes_for(r)
@@ -162,8 +164,6 @@ def write_markdown(out_dir: Path) -> str:
         if notes.get(name):
             lines += ["", *notes[name]]
     lines += ["", "## Elsewhere", "",
-              "- Training throughput of the five archs side by side (Frame Attention and the variants against `mlp`): "
-              "`bench/bench_arch.py`, results in `bench/results_arch.json`; not re-run by `run_all.py`.",
               "- `fa report` alone, with its own options: `bench/bench_report.py` (its database builder is reused by "
               "section 4).", ""]
     return "\n".join(lines)
@@ -229,6 +229,34 @@ def notes_for(r: dict[str, Any]) -> dict[str, list[str]]:
             "checkpoints: checkpointing is not worth optimizing. PostgreSQL's record_progress is slower than SQLite's: the "
             "blob goes over a socket as bytea, and the commit waits for the WAL flush."
         ]
+    if r["arch"]:
+        a = r["arch"]
+        ratio, met = a.get("frame_attention_vs_mlp"), a.get("target_met")
+        sizes = a.get("frame_attention_kwargs") or {}
+        at = f"d_model {sizes.get('d_model', '?')}, heads {sizes.get('heads', '?')}"
+        rows = {row["arch"]: row for row in a["rows"]}
+        split = ""
+        if "mlp" in rows and "frame_attention" in rows:
+            mlp, fa = rows["mlp"], rows["frame_attention"]
+            extra_update = fa["median_update_s"] - mlp["median_update_s"]
+            extra_rollout = fa["median_rollout_s"] - mlp["median_rollout_s"]
+            split = (f" Of the extra wall time per round, {extra_update:.1f} s is in the update (PPO's epochs over "
+                     f"minibatches of 64) and {extra_rollout:.1f} s in the rollout.")
+        if ratio is not None:
+            notes["arch"] = [
+                f"Reading: the target is {'met' if met else '**not met**'}: Frame Attention takes {ratio:.2f}x the CPU "
+                f"time per step of `mlp` at {at}{' (the defaults)' if not a.get('arch_kwargs') else ''}, against 1.3x "
+                f"wanted.{split} What "
+                "bounds it, from profiling one minibatch (forward, backward and fused Adam, batch 64, one thread): "
+                "`mlp` 1.33 ms against Frame Attention 4.39 ms. The 1792->64 first layer of g alone costs about half "
+                "of `mlp`'s whole minibatch; the softmax over ~200k attention scores and the many small batched matmuls "
+                "(inner size 4) are memory-bound, not arithmetic-bound, so on one CPU thread they cost far more than "
+                "their FLOPs suggest. torch.compile (inductor) was tried and was 2.5x slower here, so it is not used. "
+                "Shrinking the model does not reach the target either: with d_model 16 and heads 2 a quick run of this "
+                "bench gave 1.86x. For reference, a naive `nn.MultiheadAttention` version of Frame Attention measured "
+                "3.22x in the same bench; the current extractor (fused weight products, a floored softmax as one "
+                "autograd Function, fused Adam) is what brought it down to about the figure above.",
+            ]
     if r["fixes"]:
         without_fix = ""
         train = r["fixes"]["measures"].get("train")
@@ -284,12 +312,12 @@ def main() -> int:
             run_bench(name, args.quick, args.out, extra)
         meta["load_average_end"] = [round(x, 2) for x in common.load_average()]
         meta["finished"] = time.strftime("%Y-%m-%d %H:%M %Z")
-        meta["seconds"] = round(time.perf_counter() - started)
+        meta["seconds"] = seconds = round(time.perf_counter() - started)
         if args.only and previous:  # a partial re-run: keep the full run's description, note this one
             rerun["finished"] = meta["finished"]
             meta = {**previous, "reruns": [*previous.get("reruns", []), rerun]}
         (args.out / "machine.json").write_text(json.dumps(meta, indent=2) + "\n")
-        log(f"all done in {meta['seconds']} s")
+        log(f"all done in {seconds} s")
     args.markdown.write_text(write_markdown(args.out))
     log(f"wrote {args.markdown}")
     return 0
