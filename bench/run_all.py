@@ -139,6 +139,10 @@ def write_markdown(out_dir: Path) -> str:
                        f"{verdict(q['plan']['sqlite']['median'] < 2)} |")
         targets.append(f"| `fa report` on 200 finished jobs | < 10 s | {q['views']['fa report']['median']:.2f} s | "
                        f"{verdict(q['views']['fa report']['median'] < 10)} |")
+    if r.get("arch"):
+        a = r["arch"]
+        targets.append(f"| Frame Attention time per PPO step vs mlp (LunarLander, 20 noisy dims, F=4) | <= 1.3x | "
+                       f"{a['frame_attention_vs_mlp']:.2f}x (section 6) | {verdict(a['target_met'])} |")
     if targets:
         lines += ["| target | wanted | measured | |", "|---|---|---|---|", *targets]
     else:
