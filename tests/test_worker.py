@@ -123,3 +123,21 @@ def test_always_failing_job_is_failed_after_max_attempts(tmp_path: Path, sqlite_
     assert failed.status == "failed" and failed.attempts == 3 and "batch_size" in failed.error
     status = run_fa("status", "--db", db)
     assert "failed" in status.stdout and "fa retry --failed" in status.stdout
+
+
+def test_every_command_on_postgresql(tmp_path: Path, pg_url: str) -> None:
+    plan(tmp_path, pg_url, timesteps=1024, arch='["mlp", "frame_attention"]', stack=2)
+    again = run_fa("plan", str(tmp_path / "spec.toml"), "--db", pg_url)
+    row = [line for line in again.stdout.splitlines() if "tiny" in line][0].split("│")
+    assert (row[2].strip(), row[3].strip()) == ("0", "2")  # planning twice adds nothing
+    worked = run_fa("work", "--db", pg_url, "--workers", "2", "--exit-when-empty")
+    assert worked.returncode == 0, worked.stdout + worked.stderr
+    assert eval_steps(pg_url, 1) == [256, 512, 768, 1024] and eval_steps(pg_url, 2) == [256, 512, 768, 1024]
+    status = run_fa("status", "--db", pg_url, "--json")
+    assert status.returncode == 0 and '"done": 2' in status.stdout
+    report = run_fa("report", "--db", pg_url, "--out", str(tmp_path / "report"))
+    assert report.returncode == 0, report.stderr
+    video = run_fa("render-policy", "2", "--db", pg_url, "--out", str(tmp_path / "fa.mp4"), "--max-steps", "10")
+    assert video.returncode == 0 and (tmp_path / "fa.mp4").stat().st_size > 0
+    assert run_fa("cancel", "--where", "arch=mlp", "--db", pg_url).returncode == 0
+    assert run_fa("retry", "--failed", "--db", pg_url).returncode == 0
