@@ -118,6 +118,9 @@ def work(
     exit_when_empty: Annotated[bool, typer.Option("--exit-when-empty", help="Exit when no job is claimable.")] = False,
     lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a dead worker's job is resumed after it.")] = 120.0,
     heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = 10.0,
+    checkpoint_minutes: Annotated[
+        float | None, typer.Option(min=0.0, help="Also checkpoint after this long without one (default: at eval points only).")
+    ] = None,
 ) -> None:
     """Train queued jobs with N worker processes; Ctrl-C checkpoints and releases them."""
     from fa_cli.store import open_store
@@ -128,7 +131,8 @@ def work(
     store = open_store(db)  # fail fast, here, on a bad URL or schema
     url = store.engine.url.render_as_string(hide_password=False)
     store.dispose()
-    options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds)
+    checkpoint_seconds = None if checkpoint_minutes is None else checkpoint_minutes * 60.0
+    options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds, checkpoint_seconds)
     raise typer.Exit(run_workers(options, workers, console))
 
 

@@ -278,9 +278,14 @@ def run_job(
     should_stop: Callable[[], bool] = lambda: False,
     lease_seconds: float = queue.DEFAULT_LEASE_SECONDS,
     heartbeat_seconds: float = HEARTBEAT_SECONDS,
+    checkpoint_seconds: float | None = None,
     on_progress: ProgressHook | None = None,
 ) -> str:
     """Train one claimed job until its budget, a stop or a lost lease.
+
+    It checkpoints at every eval point and, with ``checkpoint_seconds``, also at the
+    first rollout boundary after that much time without one (so a kill loses at most
+    about that much work, however far apart the eval points are).
 
     :returns: ``done``, ``released`` (stopped by a signal, back in the queue),
         ``cancelled`` or ``lost`` (another worker holds the lease now)
@@ -308,24 +313,37 @@ def run_job(
             torch.set_rng_state(checkpoint.rng["torch"])
         callback = JobCallback(store, job, should_stop, lease_seconds, heartbeat_seconds, on_progress)
         callback.boundary = model.num_timesteps
-        for target in (s for s in config.eval_steps() if s > model.num_timesteps):
+        eval_steps = config.eval_steps()
+        if checkpoint_seconds is None:  # learn straight from one eval point to the next
+            targets = [s for s in eval_steps if s > start]
+        else:  # stop at every rollout boundary to see whether a checkpoint is due
+            targets = list(range(start + config.rollout_steps, config.timesteps + 1, config.rollout_steps))
+        last_checkpoint = time.monotonic()
+        for target in targets:
             model.learn(target - model.num_timesteps, reset_num_timesteps=False, callback=callback, progress_bar=False)
             if callback.stop_reason is not None:
                 return _stop(store, job, model, train_env, callback)
-            row = evaluate(model, train_env, eval_env, config, noisy)
-            row["timestep"] = target
-            callback.last_eval_return = row["value"]
+            is_eval = target in eval_steps
+            if not is_eval and time.monotonic() - last_checkpoint < (checkpoint_seconds or 0.0):
+                continue
+            metrics = callback.take_episodes(target)
+            if is_eval:
+                row = evaluate(model, train_env, eval_env, config, noisy)
+                row["timestep"] = target
+                callback.last_eval_return = row["value"]
+                metrics.append(row)
             blob = pack_checkpoint(model, train_env, step=target, job_id=job.id, attempt=job.attempt)
             lease = queue.record_progress(
                 store,
                 job,
                 step=target,
-                metrics=[*callback.take_episodes(target), row],
+                metrics=metrics,
                 checkpoint=blob,
-                last_eval_return=row["value"],
+                last_eval_return=callback.last_eval_return if is_eval else None,
                 final=target == config.timesteps,
                 lease_seconds=lease_seconds,
             )
+            last_checkpoint = time.monotonic()
             callback.report()
             if not lease.held:
                 return "lost"

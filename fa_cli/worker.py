@@ -41,6 +41,7 @@ class WorkOptions:
     exit_when_empty: bool = False
     lease_seconds: float = 120.0
     heartbeat_seconds: float = 10.0
+    checkpoint_seconds: float | None = None
 
 
 def worker_owner() -> str:
@@ -102,6 +103,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
                 should_stop=lambda: stopping["count"] > 0,
                 lease_seconds=options.lease_seconds,
                 heartbeat_seconds=options.heartbeat_seconds,
+                checkpoint_seconds=options.checkpoint_seconds,
                 on_progress=progress,
             )
             send("finished", job=job.id, outcome=outcome)

@@ -141,3 +141,21 @@ def test_every_command_on_postgresql(tmp_path: Path, pg_url: str) -> None:
     assert video.returncode == 0 and (tmp_path / "fa.mp4").stat().st_size > 0
     assert run_fa("cancel", "--where", "arch=mlp", "--db", pg_url).returncode == 0
     assert run_fa("retry", "--failed", "--db", pg_url).returncode == 0
+
+
+def test_checkpoint_minutes_bounds_the_loss_between_far_apart_eval_points(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    path = write_spec(tmp_path / "spec.toml", timesteps=8192)
+    path.write_text(path.read_text().replace("eval_points = 2", "eval_points = 1"))  # one eval, at the end
+    assert run_fa("plan", str(path), "--db", db).returncode == 0
+    worker = start_worker(db, "--checkpoint-minutes", "0")  # a checkpoint at every rollout boundary
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 1024, what="a time-based checkpoint")
+    os.killpg(worker.pid, signal.SIGKILL)
+    worker.wait()
+    assert eval_steps(db) == []  # checkpoints without evaluations
+    time.sleep(3.5)
+    resumed = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty", *FAST_LEASE)
+    assert resumed.returncode == 0 and "resuming from step" in resumed.stdout
+    done = job_row(db)
+    assert done.status == "done" and done.steps_done == 8192 and done.attempts == 2
+    assert eval_steps(db) == [8192]
