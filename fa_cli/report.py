@@ -601,7 +601,13 @@ def build_report(
     conditions = summarize(runs, seeds_required)
     attention = _choose_attention(store, runs, attention_job)
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:  # find an unwritable --out now, as one line, not half-way through the figures
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".fa-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ReportError(f"cannot write the report to {out_dir}: {exc.strerror or exc}; pass another --out") from None
     figures: dict[str, list[Path]] = {}
     skipped: dict[str, str] = {}
     ylabel = _ylabel(metric, smoothing)

@@ -257,7 +257,8 @@ def open_store(db: str | None = None, *, create: bool = True) -> Store:
         raise StoreError(f"cannot open database {store.url}: {reason}") from None
     except SQLAlchemyError as exc:
         engine.dispose()
-        raise StoreError(f"cannot use database {store.url}: {exc.__class__.__name__}: {exc}") from None
+        reason = str(getattr(exc, "orig", None) or exc).strip().splitlines()[0]
+        raise StoreError(f"cannot use database {store.url}: {reason}") from None
     return store
 
 

@@ -152,3 +152,19 @@ def test_unknown_schema_version_is_refused(sqlite_url: str) -> None:
 def test_shipped_specs_expand() -> None:
     for path in sorted((REPO / "jobs").glob("*.toml")):
         assert expand_spec(path), path
+
+
+def test_a_file_that_is_not_a_database_is_one_line(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.sqlite"
+    junk.write_text("not a database, just text " * 100)
+    result = runner.invoke(app, ["status", "--db", str(junk)])
+    assert result.exit_code == 2 and "file is not a database" in result.output
+    assert result.output.strip().count("\n") <= 1 and junk.read_text().startswith("not a database")
+
+
+def test_unwritable_report_folder_is_one_line(tmp_path: Path) -> None:
+    db = REPO / "runs.sqlite.example"
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    result = runner.invoke(app, ["report", "--db", f"sqlite:///{db}", "--out", str(blocker / "report")])
+    assert result.exit_code == 2 and "cannot write the report" in result.output and "Traceback" not in result.output
