@@ -79,6 +79,8 @@ def plan(
     from fa_cli.store import open_store, resolve_url
 
     planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds)
+    if not planned:
+        fail(f"{spec}: no job matches --only {' '.join(only or [])}; nothing was planned")
     if dry_run:
         from fa_cli.queue import PlanResult
 

@@ -110,7 +110,8 @@ def test_cli_plan_errors_exit_2_without_traceback_and_change_nothing(tmp_path: P
     bad = tmp_path / "bad.toml"
     bad.write_text('[[phase]]\nname="p"\nenv="LunarLanderContinuous-v3"\narch="mlp"\nframe_stack=0\n')
     for args in (["plan", str(bad), "--db", sqlite_url], ["plan", str(tmp_path / "missing.toml"), "--db", sqlite_url],
-                 ["plan", str(good), "--db", sqlite_url, "--only", "colour=red"]):
+                 ["plan", str(good), "--db", sqlite_url, "--only", "colour=red"],
+                 ["plan", str(good), "--db", sqlite_url, "--only", "arch=hard_gated_attention"]):
         result = runner.invoke(app, args)
         assert result.exit_code == 2, result.output
         assert "Traceback" not in result.output and result.output.count("\n") <= 2
