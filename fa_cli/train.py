@@ -39,6 +39,7 @@ from fa_cli.nets import actor_attention, policy_for
 from fa_cli.store import Store
 
 HEARTBEAT_SECONDS = 10.0
+DISPLAY_SECONDS = 2.0
 MAX_EVAL_ENVS = 5
 
 
@@ -151,12 +152,14 @@ class JobCallback(BaseCallback):
         self.stop_reason: str | None = None
         self.boundary = 0  # num_timesteps at the start of the current rollout
         self.last_eval_return: float | None = None
-        self._beat_at = time.monotonic()
-        self._rate_mark = (time.monotonic(), 0)
+        self._beat_at = self._shown_at = time.monotonic()
+        self._rate_mark: tuple[float, int] | None = None  # (time, steps) at the last heartbeat
         self.steps_per_second: float | None = None
 
     def _on_rollout_start(self) -> None:
         self.boundary = self.num_timesteps
+        if self._rate_mark is None:  # steps/s counts from the first step this process trains
+            self._rate_mark = (time.monotonic(), self.num_timesteps)
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
@@ -170,16 +173,20 @@ class JobCallback(BaseCallback):
             return False
         now = time.monotonic()
         if now - self._beat_at >= self.heartbeat_seconds:
-            self._beat_at = now
+            self._beat_at = self._shown_at = now
             return self.beat()
+        if now - self._shown_at >= DISPLAY_SECONDS:  # the live display moves between heartbeats
+            self._shown_at = now
+            self.report()
         return True
 
     def beat(self) -> bool:
         """Renew the lease; returns False (stop) when it was lost or the job was cancelled."""
         now = time.monotonic()
-        mark_time, mark_steps = self._rate_mark
-        if now > mark_time and self.num_timesteps > mark_steps:
-            self.steps_per_second = (self.num_timesteps - mark_steps) / (now - mark_time)
+        if self._rate_mark is not None:  # steps/s over the last heartbeat interval, updates included
+            mark_time, mark_steps = self._rate_mark
+            if now > mark_time and self.num_timesteps > mark_steps:
+                self.steps_per_second = (self.num_timesteps - mark_steps) / (now - mark_time)
         self._rate_mark = (now, self.num_timesteps)
         lease = queue.heartbeat(
             self.store,
