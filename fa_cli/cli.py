@@ -1,8 +1,9 @@
 """The ``fa`` command line: parse, call the library, print.
 
-Library errors become one line on stderr here, with exit status 2 for usage
-errors (bad spec, bad URL, unknown job) and 1 for failures; ``--debug`` shows
-the traceback instead.
+Library errors (:class:`~fa_cli.config.FaError`: a bad spec, URL, job,
+checkpoint or output path) become one line on stderr here with exit status 2;
+``--debug`` shows the traceback instead. ``fa work`` exits 1 when a worker
+process crashed.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 app = typer.Typer(
@@ -34,7 +36,7 @@ DbOption = Annotated[
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -76,29 +78,25 @@ def plan(
     """Expand a curriculum spec into the job table (idempotent)."""
     from fa_cli.queue import add_jobs
     from fa_cli.spec import expand_spec
-    from fa_cli.store import open_store, resolve_url
+    from fa_cli.store import StoreError, open_store
 
     planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds)
     if not planned:
         fail(f"{spec}: no job matches --only {' '.join(only or [])}; nothing was planned")
-    if dry_run:
-        from fa_cli.queue import PlanResult
-
-        result = PlanResult()
-        seen = set()
-        for job in planned:
-            if job.config.key not in seen:
-                seen.add(job.config.key)
-                result.added[job.config.phase] += 1
-                result.cpu_hours[job.config.phase] += job.cpu_hours
-        target = "dry run, nothing written"
+    if dry_run:  # compare with the database if there is one; write nothing
+        try:
+            store = open_store(db, create=False)
+            target = f"dry run against {store.url}, nothing written"
+        except StoreError:
+            store, target = None, "dry run, nothing written"
+        result = add_jobs(store, planned, dry_run=True)
     else:
         store = open_store(db)
         result = add_jobs(store, planned)
-        target = resolve_url(db)
+        target = store.url
     table = Table(title=f"fa plan {spec} ({target})")
     table.add_column("phase")
-    table.add_column("added" if not dry_run else "jobs", justify="right")
+    table.add_column("would add" if dry_run else "added", justify="right")
     table.add_column("already planned", justify="right")
     table.add_column("CPU-hours", justify="right")
     phases = list(dict.fromkeys(job.config.phase for job in planned))

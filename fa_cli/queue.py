@@ -66,9 +66,10 @@ class Lease:
     cancel_requested: bool = False
 
 
-def add_jobs(store: Store, planned: Sequence[PlannedJob], *, dry_run: bool = False) -> PlanResult:
+def add_jobs(store: Store | None, planned: Sequence[PlannedJob], *, dry_run: bool = False) -> PlanResult:
     """Insert planned jobs that are not in the database yet (by key). Idempotent.
 
+    :param store: the database; None (with ``dry_run``) counts against an empty one
     :param dry_run: count only, write nothing
     """
     from fa_cli.envs import noisy_positions, validate_env
@@ -78,12 +79,13 @@ def add_jobs(store: Store, planned: Sequence[PlannedJob], *, dry_run: bool = Fal
     by_key: dict[str, PlannedJob] = {}
     for job in planned:
         by_key.setdefault(job.config.key, job)  # a config planned twice is one job (the first)
-    with store.read() as conn:
-        existing = set()
-        keys = list(by_key)
-        for start in range(0, len(keys), 500):
-            chunk = keys[start : start + 500]
-            existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
+    existing: set[str] = set()
+    if store is not None:
+        with store.read() as conn:
+            keys = list(by_key)
+            for start in range(0, len(keys), 500):
+                chunk = keys[start : start + 500]
+                existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
     rows = []
     positions: dict[tuple[str, NoiseConfig, int], list[int]] = {}  # many jobs share env, noise and seed
     for key, job in by_key.items():
@@ -113,6 +115,7 @@ def add_jobs(store: Store, planned: Sequence[PlannedJob], *, dry_run: bool = Fal
             }
         )
     if rows and not dry_run:
+        assert store is not None, "only a dry run may go without a database"
         with store.write() as conn:
             # Re-check inside the write lock: another planner may have inserted meanwhile.
             taken = set(conn.execute(select(Job.key).where(Job.key.in_([r["key"] for r in rows]))).scalars())
