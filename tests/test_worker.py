@@ -159,3 +159,23 @@ def test_checkpoint_minutes_bounds_the_loss_between_far_apart_eval_points(tmp_pa
     done = job_row(db)
     assert done.status == "done" and done.steps_done == 8192 and done.attempts == 2
     assert eval_steps(db) == [8192]
+
+
+def test_second_signal_exits_at_once_and_lease_expiry_covers_the_rest(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    plan(tmp_path, db, timesteps=32768)
+    worker = start_worker(db)
+    wait_for(lambda: job_row(db).status == "running" and job_row(db).steps_done > 0, what="the job to run")
+    os.kill(worker.pid, signal.SIGINT)
+    time.sleep(0.3)  # two signals sent at once merge into one; a person presses Ctrl-C twice
+    os.kill(worker.pid, signal.SIGINT)
+    started = time.monotonic()
+    worker.wait(timeout=30)
+    assert worker.returncode == 130 and time.monotonic() - started < 10
+    # Released if its worker got there first, else still "running" until its lease expires.
+    assert job_row(db).status in ("queued", "running")
+    time.sleep(3.5)
+    resumed = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty", *FAST_LEASE)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    done = job_row(db)
+    assert done.status == "done" and done.steps_done == 32768
