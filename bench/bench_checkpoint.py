@@ -176,11 +176,7 @@ def markdown(r: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":
-    import argparse
-
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--json", type=Path)
+    parser = common.bench_parser()
     parser.add_argument("--rates", type=Path, help="JSON {env_id: training steps/s, '_source': text}")
     args = parser.parse_args()
     rates, source = None, None
@@ -188,11 +184,4 @@ if __name__ == "__main__":
         loaded = json.loads(args.rates.read_text())
         source = loaded.pop("_source", str(args.rates))
         rates = {k: float(v) for k, v in loaded.items()}
-    started, load_start = time.perf_counter(), common.load_average()[0]
-    result = run(args.quick, rates, source)
-    result["seconds"] = round(time.perf_counter() - started, 1)
-    result["load_1m_start_end"] = [round(load_start, 2), round(common.load_average()[0], 2)]
-    result["quick"] = args.quick
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-    print(markdown(result))
+    common.run_and_report(args, lambda: run(args.quick, rates, source), markdown)

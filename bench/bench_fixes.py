@@ -180,22 +180,11 @@ def markdown(r: dict[str, Any]) -> str:
 if __name__ == "__main__":
     import argparse
 
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--json", type=Path)
+    parser = common.bench_parser()
     parser.add_argument("--fix", help="the fix commit (default: found by its message)")
     parser.add_argument("--measure", choices=("plan", "env", "train"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.measure:
         print(json.dumps(measure(args.measure, args.quick)))
     else:
-        import time
-
-        started, load_start = time.perf_counter(), common.load_average()[0]
-        result = run(args.quick, args.fix)
-        result["seconds"] = round(time.perf_counter() - started, 1)
-        result["load_1m_start_end"] = [round(load_start, 2), round(common.load_average()[0], 2)]
-        result["quick"] = args.quick
-        if args.json:
-            args.json.write_text(json.dumps(result, indent=2) + "\n")
-        print(markdown(result))
+        common.run_and_report(args, lambda: run(args.quick, args.fix), markdown)

@@ -174,19 +174,29 @@ def log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def main_for(run: Callable[[bool], dict[str, Any]], markdown: Callable[[dict[str, Any]], str]) -> None:
-    """Command line of one benchmark: ``[--quick] [--json FILE]``; prints its Markdown."""
+def bench_parser() -> "argparse.ArgumentParser":
+    """The options every benchmark takes: ``[--quick] [--json FILE]``; add your own."""
     import argparse
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--json", type=Path, help="write the result here")
-    args = parser.parse_args()
+    return parser
+
+
+def run_and_report(args: Any, run: Callable[[], dict[str, Any]], markdown: Callable[[dict[str, Any]], str]) -> None:
+    """Run one benchmark, stamp its duration and load, write its JSON (``--json``) and print its Markdown."""
     started, load_start = time.perf_counter(), load_average()[0]
-    result = run(args.quick)
+    result = run()
     result["seconds"] = round(time.perf_counter() - started, 1)
     result["load_1m_start_end"] = [round(load_start, 2), round(load_average()[0], 2)]
     result["quick"] = args.quick
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     print(markdown(result))
+
+
+def main_for(run: Callable[[bool], dict[str, Any]], markdown: Callable[[dict[str, Any]], str]) -> None:
+    """Command line of a benchmark with no options of its own."""
+    args = bench_parser().parse_args()
+    run_and_report(args, lambda: run(args.quick), markdown)
