@@ -62,6 +62,13 @@ def collect_status(store: Store) -> dict[str, Any]:
     }
 
 
+def short_condition(condition: str) -> str:
+    """``AntBulletEnv-v0|mlp|F4|clean`` -> ``Ant mlp F4 clean``: keeps the tables narrow."""
+    env, _, rest = condition.partition("|")
+    name = env.split("-")[0].replace("BulletEnv", "").replace("Continuous", "")
+    return " ".join([name, *rest.split("|")])
+
+
 def print_status(snapshot: dict[str, Any], console: Console) -> None:
     """Render a snapshot as rich tables."""
     if not snapshot["phases"]:
@@ -86,7 +93,7 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
             if r["cancel_requested"]:
                 beat += " (cancelling)"
             running.add_row(
-                str(r["id"]), r["condition"], str(r["seed"]),
+                str(r["id"]), short_condition(r["condition"]), str(r["seed"]),
                 f"{r['steps']:,}/{r['budget']:,} ({100 * r['steps'] / r['budget']:.0f}%)",
                 f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
                 f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
@@ -98,5 +105,5 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
         for column in ("job", "run", "seed", "attempts", "error"):
             failed.add_column(column)
         for r in snapshot["failed"]:
-            failed.add_row(str(r["id"]), r["condition"], str(r["seed"]), str(r["attempts"]), r["error"])
+            failed.add_row(str(r["id"]), short_condition(r["condition"]), str(r["seed"]), str(r["attempts"]), r["error"])
         console.print(failed)
