@@ -17,7 +17,6 @@ and was taken over can never overwrite the new owner's progress.
 
 from __future__ import annotations
 
-import hashlib
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -25,12 +24,12 @@ from typing import Any
 
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
+from fa_cli import checkpoints
 from fa_cli.config import FaError, JobConfig, NoiseConfig
 from fa_cli.spec import PlannedJob, job_fields
 from fa_cli.store import Checkpoint, Job, Metric, Store, db_epoch
 
 DEFAULT_LEASE_SECONDS = 120.0
-KEEP_CHECKPOINTS = 2  # while running: the latest, plus one to fall back on if the latest is unreadable
 
 
 class QueueError(FaError, RuntimeError):
@@ -227,7 +226,7 @@ def record_progress(
 
     So progress and checkpoint can never disagree: either all of it lands or none.
     With ``final`` the job is marked ``done`` in the same transaction.
-    Older checkpoints beyond :data:`KEEP_CHECKPOINTS` are pruned; a finished job keeps only its final one.
+    Older checkpoints are pruned (:func:`fa_cli.checkpoints.insert_checkpoint`).
     """
     now = db_epoch()
     rows = [{**m, "job_id": job.id, "attempt": job.attempt} for m in metrics]
@@ -250,26 +249,7 @@ def record_progress(
             return Lease(held=False)
         if rows:
             conn.execute(insert(Metric), rows)
-        conn.execute(delete(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.timestep == step))
-        conn.execute(
-            insert(Checkpoint).values(
-                job_id=job.id,
-                timestep=step,
-                attempt=job.attempt,
-                final=final,
-                size=len(checkpoint),
-                sha256=hashlib.sha256(checkpoint).hexdigest(),
-                blob=checkpoint,
-            )
-        )
-        # A running job keeps its latest checkpoints to fall back on; a done one needs only its final.
-        keep = (
-            select(Checkpoint.id)
-            .where(Checkpoint.job_id == job.id)
-            .order_by(Checkpoint.timestep.desc())
-            .limit(1 if final else KEEP_CHECKPOINTS)
-        )
-        conn.execute(delete(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.id.not_in(keep.scalar_subquery())))
+        checkpoints.insert_checkpoint(conn, job_id=job.id, step=step, attempt=job.attempt, final=final, blob=checkpoint)
     return Lease(held=True, cancel_requested=bool(held.cancel_requested))
 
 
@@ -286,33 +266,6 @@ def prepare_resume(store: Store, job: ClaimedJob, step: int) -> None:
             .where(Job.id == job.id)
             .values(steps_done=step, checkpoint_step=step if step > 0 else None)
         )
-
-
-def drop_checkpoint(store: Store, job: ClaimedJob, step: int) -> None:
-    """Remove an unreadable checkpoint so that nothing tries it again."""
-    with store.write() as conn:
-        conn.execute(delete(Checkpoint).where(Checkpoint.job_id == job.id, Checkpoint.timestep == step))
-
-
-def checkpoint_steps(store: Store, job_id: int) -> list[int]:
-    """Steps of the job's stored checkpoints, newest first."""
-    with store.read() as conn:
-        return list(
-            conn.execute(
-                select(Checkpoint.timestep).where(Checkpoint.job_id == job_id).order_by(Checkpoint.timestep.desc())
-            ).scalars()
-        )
-
-
-def load_checkpoint(store: Store, job_id: int, step: int) -> tuple[bytes, str]:
-    """The checkpoint blob at ``step`` and its recorded SHA-256."""
-    with store.read() as conn:
-        row = conn.execute(
-            select(Checkpoint.blob, Checkpoint.sha256).where(Checkpoint.job_id == job_id, Checkpoint.timestep == step)
-        ).first()
-    if row is None:
-        raise QueueError(f"job {job_id} has no checkpoint at step {step}")
-    return bytes(row.blob), row.sha256
 
 
 def release(store: Store, job: ClaimedJob, *, cancelled: bool = False) -> None:

@@ -43,7 +43,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from sqlalchemy import select
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from fa_cli import queue
+from fa_cli import checkpoints
 from fa_cli.config import FaError, JobConfig
 from fa_cli.store import Job, Store
 
@@ -242,7 +242,7 @@ def _find_job(store: Store, job_id: int) -> _JobInfo:
 
 def _choose_step(store: Store, job: _JobInfo, checkpoint: int | None) -> int:
     """The newest stored checkpoint step, or ``checkpoint`` if it was saved."""
-    saved = queue.checkpoint_steps(store, job.id)
+    saved = checkpoints.checkpoint_steps(store, job.id)
     if not saved:
         raise RenderError(f"job {job.id} has no checkpoint yet: run fa work first")
     if checkpoint is None:
@@ -366,18 +366,18 @@ class _Side:
 def _load_side(store: Store, job: _JobInfo, config: JobConfig, step: int) -> _Side:
     """Build the job's eval env stack with rgb_array rendering and load its policy into it."""
     from fa_cli.envs import build_vec_env
-    from fa_cli.train import CheckpointError, load_model, unpack_checkpoint
 
     try:
-        blob, sha = queue.load_checkpoint(store, job.id, step)
-    except queue.QueueError:  # pruned by a running worker since we listed it
+        blob, sha = checkpoints.load_checkpoint(store, job.id, step)
+        loaded = checkpoints.unpack_checkpoint(blob, sha, job_id=job.id, step=step)
+    except checkpoints.CheckpointMissing:  # pruned by a running worker since we listed it
         raise RenderError(
             f"job {job.id}'s checkpoint at step {step} was just replaced by a newer one; run render-policy again"
         ) from None
-    try:
-        loaded = unpack_checkpoint(blob, sha, job_id=job.id, step=step)
-    except CheckpointError as exc:
-        others = [s for s in queue.checkpoint_steps(store, job.id) if s != step]
+    except checkpoints.LegacyCheckpointError as exc:
+        raise RenderError(str(exc)) from None
+    except checkpoints.CheckpointError as exc:
+        others = [s for s in checkpoints.checkpoint_steps(store, job.id) if s != step]
         hint = f"; try --checkpoint {others[0]}" if others else ""
         raise RenderError(f"{exc}{hint}") from None
 
@@ -389,8 +389,8 @@ def _load_side(store: Store, job: _JobInfo, config: JobConfig, step: int) -> _Si
         camera = _Camera(dummy.envs[0])
         dummy.envs[0] = camera
         try:
-            model = load_model(loaded, venv)  # restores the VecNormalize statistics, frozen
-        except Exception as exc:  # a pickled class that no longer imports, spaces that differ...
+            model = checkpoints.load_model(loaded, venv, config)  # restores the VecNormalize statistics, frozen
+        except Exception as exc:  # weights that do not fit the arch the config builds, spaces that differ...
             msg = " ".join(str(exc).split())
             raise RenderError(
                 f"cannot load the policy of job {job.id} at step {step}: {type(exc).__name__}: {msg}"

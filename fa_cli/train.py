@@ -7,20 +7,13 @@ new checkpoint in one transaction (:func:`fa_cli.queue.record_progress`). A
 callback inside SB3's rollout loop renews the lease, records training episodes
 and stops promptly on a signal, a cancel or a lost lease.
 
-A checkpoint is a zip: ``model.zip`` (SB3's own save: weights and optimizer),
-``vecnormalize.pkl`` (the normalization statistics, when used), ``rng.pkl``
-(Python, NumPy and torch RNG states) and ``state.json`` (step, job, attempt).
+What a checkpoint holds, how it is stored and which one a job resumes from is
+:mod:`fa_cli.checkpoints`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
-import pickle
-import random
 import time
-import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -33,18 +26,15 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
 from fa_cli import queue
-from fa_cli.config import FaError, JobConfig
-from fa_cli.envs import build_vec_env, env_seed, find_vecnormalize
-from fa_cli.nets import actor_attention, policy_for
+from fa_cli.checkpoints import CheckpointError, build_model, load_model, pack_checkpoint, resume_point, restore_rng
+from fa_cli.config import JobConfig
+from fa_cli.envs import build_vec_env, env_seed
+from fa_cli.nets import actor_attention
 from fa_cli.store import Store
 
 HEARTBEAT_SECONDS = 10.0
 DISPLAY_SECONDS = 2.0
 MAX_EVAL_ENVS = 5
-
-
-class CheckpointError(FaError, RuntimeError):
-    """A checkpoint cannot be read; the message names the job and step."""
 
 
 @dataclass
@@ -59,70 +49,6 @@ class Progress:
 
 
 ProgressHook = Callable[[Progress], None]
-
-
-# --- checkpoints ------------------------------------------------------------------------
-
-
-def pack_checkpoint(model: PPO, venv: VecEnv, *, step: int, job_id: int, attempt: int) -> bytes:
-    """Serialize everything a resume needs into one zip blob."""
-    buffer = io.BytesIO()
-    model_bytes = io.BytesIO()
-    saved_steps = model.num_timesteps
-    model.num_timesteps = step  # a stop mid-rollout resumes from the last whole rollout
-    try:
-        model.save(model_bytes)
-    finally:
-        model.num_timesteps = saved_steps
-    rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
-        archive.writestr("model.zip", model_bytes.getvalue())
-        normalizer = find_vecnormalize(venv)
-        if normalizer is not None:
-            archive.writestr("vecnormalize.pkl", pickle.dumps(normalizer))
-        archive.writestr("rng.pkl", pickle.dumps(rng))
-        archive.writestr("state.json", json.dumps({"step": step, "job_id": job_id, "attempt": attempt}))
-    return buffer.getvalue()
-
-
-@dataclass
-class LoadedCheckpoint:
-    model_zip: bytes
-    vecnormalize: Any | None
-    rng: dict[str, Any]
-    step: int
-
-
-def unpack_checkpoint(blob: bytes, sha256: str, *, job_id: int, step: int) -> LoadedCheckpoint:
-    """Check and open a checkpoint blob. :raises CheckpointError: corrupt or truncated."""
-    if hashlib.sha256(blob).hexdigest() != sha256:
-        raise CheckpointError(f"checkpoint of job {job_id} at step {step} is corrupt (checksum mismatch)")
-    try:
-        with zipfile.ZipFile(io.BytesIO(blob)) as archive:
-            names = set(archive.namelist())
-            state = json.loads(archive.read("state.json"))
-            return LoadedCheckpoint(
-                model_zip=archive.read("model.zip"),
-                vecnormalize=pickle.loads(archive.read("vecnormalize.pkl")) if "vecnormalize.pkl" in names else None,
-                rng=pickle.loads(archive.read("rng.pkl")),
-                step=int(state["step"]),
-            )
-    except (zipfile.BadZipFile, KeyError, ValueError, EOFError, pickle.UnpicklingError) as exc:
-        raise CheckpointError(f"checkpoint of job {job_id} at step {step} is unreadable: {exc}") from None
-
-
-def restore_normalization(venv: VecEnv, saved: Any | None) -> None:
-    """Put saved VecNormalize statistics into the matching wrapper of ``venv``."""
-    normalizer = find_vecnormalize(venv)
-    if normalizer is not None and saved is not None:
-        normalizer.obs_rms = saved.obs_rms
-        normalizer.ret_rms = saved.ret_rms
-
-
-def load_model(checkpoint: LoadedCheckpoint, venv: VecEnv) -> PPO:
-    """The checkpoint's PPO bound to ``venv`` (normalization restored)."""
-    restore_normalization(venv, checkpoint.vecnormalize)
-    return PPO.load(io.BytesIO(checkpoint.model_zip), env=venv, device="cpu")
 
 
 # --- the training loop --------------------------------------------------------------------
@@ -256,28 +182,6 @@ def evaluate(model: PPO, train_env: VecEnv, eval_env: VecEnv, config: JobConfig,
     return {"kind": "eval", "value": float(np.mean(returns)), "data": data}
 
 
-def _resume_point(store: Store, job: queue.ClaimedJob) -> LoadedCheckpoint | None:
-    """The newest readable checkpoint at or before the job's durable progress; drops unreadable ones."""
-    for step in queue.checkpoint_steps(store, job.id):
-        if job.checkpoint_step is None or step > job.checkpoint_step:
-            continue
-        blob, sha = queue.load_checkpoint(store, job.id, step)
-        try:
-            return unpack_checkpoint(blob, sha, job_id=job.id, step=step)
-        except CheckpointError:
-            queue.drop_checkpoint(store, job, step)  # fall back to the previous one
-    return None
-
-
-def build_model(config: JobConfig, venv: VecEnv) -> PPO:
-    """A fresh PPO for the job: preset hyperparameters, the arch's policy, seeded."""
-    ppo_kwargs = dict(config.ppo)
-    policy, policy_kwargs = policy_for(
-        config.arch, ppo_kwargs.pop("policy_kwargs", {}), config.arch_kwargs, config.attention_in, config.frame_stack
-    )
-    return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
-
-
 def run_job(
     store: Store,
     job: queue.ClaimedJob,
@@ -287,6 +191,7 @@ def run_job(
     heartbeat_seconds: float = HEARTBEAT_SECONDS,
     checkpoint_seconds: float | None = None,
     on_progress: ProgressHook | None = None,
+    on_notice: Callable[[str], None] | None = None,
 ) -> str:
     """Train one claimed job until its budget, a stop or a lost lease.
 
@@ -294,30 +199,33 @@ def run_job(
     first rollout boundary after that much time without one (so a kill loses at most
     about that much work, however far apart the eval points are).
 
+    :param on_notice: gets one line when the resume skipped an unreadable checkpoint,
+        naming the checkpoint used instead
     :returns: ``done``, ``released`` (stopped by a signal, back in the queue),
         ``cancelled`` or ``lost`` (another worker holds the lease now)
-    :raises Exception: whatever training raised; the worker records it as a failed attempt
+    :raises Exception: whatever training raised (a checkpoint in the old pickle format
+        included); the worker records it as a failed attempt
     """
     config = job.config
     noisy = list(job.noisy_positions)
     train_env = build_vec_env(config, training=True)
     eval_env = build_vec_env(config, training=False, n_envs=min(config.eval_episodes, MAX_EVAL_ENVS))
     try:
-        checkpoint = _resume_point(store, job)
-        start = checkpoint.step if checkpoint else 0
+        resume = resume_point(store, job.id, job.checkpoint_step)
+        if resume.notice() is not None and on_notice is not None:
+            on_notice(resume.notice())
+        checkpoint, start = resume.checkpoint, resume.step
         queue.prepare_resume(store, job, start)
         if checkpoint is None:
             model = build_model(config, train_env)
             # PPO(seed=...) reseeds the env with the bare job seed; restore the stack's own seeds.
             train_env.seed(env_seed(config.seed, 0, "train"))
         else:
-            model = load_model(checkpoint, train_env)
+            model = load_model(checkpoint, train_env, config)
             # Fresh episodes after a resume (the simulator state itself cannot be checkpointed);
-            # after load, which reseeds the env with the job's seed.
+            # after the build, which reseeds the env with the job's seed.
             train_env.seed(env_seed(config.seed, 0, "train") + 7919 * start)
-            random.setstate(checkpoint.rng["python"])
-            np.random.set_state(checkpoint.rng["numpy"])
-            torch.set_rng_state(checkpoint.rng["torch"])
+            restore_rng(checkpoint)
         callback = JobCallback(store, job, should_stop, lease_seconds, heartbeat_seconds, on_progress)
         callback.boundary = model.num_timesteps
         eval_steps = config.eval_steps()

@@ -105,6 +105,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
                 heartbeat_seconds=options.heartbeat_seconds,
                 checkpoint_seconds=options.checkpoint_seconds,
                 on_progress=progress,
+                on_notice=lambda message: send("notice", job=job.id, message=message),
             )
             send("finished", job=job.id, outcome=outcome)
         except Exception as exc:  # a failed job must not take the worker down
@@ -206,6 +207,8 @@ class LiveDisplay:
             row.update(state="between jobs")
             extra = f": {event['error']}" if event.get("error") else ""
             self.say(f"worker {event['worker']}: job {event['job']} {event['outcome']}{extra}")
+        elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used
+            self.say(f"worker {event['worker']}: job {event['job']}: {event['message']}")
         elif kind == "idle":
             row.update(state="waiting for jobs")
         elif kind == "exit":

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from fa_cli import queue
+from fa_cli import checkpoints, queue
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, find_vecnormalize
 from fa_cli.store import Job, Metric, open_store
-from fa_cli.train import load_model, unpack_checkpoint
+from fa_cli.checkpoints import CheckpointError, load_model, unpack_checkpoint
 
 from conftest import run_fa
 
@@ -89,25 +89,23 @@ def test_final_checkpoint_restores_model_and_normalization(trained: str) -> None
     (job_id, config) = rows(trained, select(Job.id, Job.config).where(Job.env_id == "AntBulletEnv-v0", Job.arch == "frame_attention"))[0]
     config = JobConfig.from_dict(config)
     assert config.normalize  # the Ant preset normalizes observations
-    step = queue.checkpoint_steps(store, job_id)[0]
-    blob, sha = queue.load_checkpoint(store, job_id, step)
+    step = checkpoints.checkpoint_steps(store, job_id)[0]
+    blob, sha = checkpoints.load_checkpoint(store, job_id, step)
     checkpoint = unpack_checkpoint(blob, sha, job_id=job_id, step=step)
     assert checkpoint.step == 512 and checkpoint.vecnormalize.obs_rms.count > 512
     venv = build_vec_env(config, training=False)
-    model = load_model(checkpoint, venv)
+    model = load_model(checkpoint, venv, config)
     np.testing.assert_array_equal(find_vecnormalize(venv).obs_rms.mean, checkpoint.vecnormalize.obs_rms.mean)
     obs = venv.reset()
-    again = load_model(unpack_checkpoint(blob, sha, job_id=job_id, step=step), build_vec_env(config, training=False))
+    again = load_model(unpack_checkpoint(blob, sha, job_id=job_id, step=step), build_vec_env(config, training=False), config)
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])
     assert model.num_timesteps == 512
 
 
 def test_bad_checksum_is_a_clear_error(trained: str) -> None:
-    from fa_cli.train import CheckpointError
-
     store = open_store(trained)
-    step = queue.checkpoint_steps(store, 1)[0]
-    blob, sha = queue.load_checkpoint(store, 1, step)
+    step = checkpoints.checkpoint_steps(store, 1)[0]
+    blob, sha = checkpoints.load_checkpoint(store, 1, step)
     with pytest.raises(CheckpointError, match="corrupt"):
         unpack_checkpoint(blob[:-10], sha, job_id=1, step=step)
     with pytest.raises(CheckpointError, match="unreadable"):

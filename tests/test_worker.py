@@ -90,10 +90,14 @@ def test_sigint_checkpoints_and_releases_then_corrupt_checkpoint_falls_back(tmp_
     assert released.checkpoint_step >= 4096
     store = open_store(db)
     with store.write() as conn:  # truncate the newest checkpoint: the resume must fall back
-        newest = conn.execute(select(Checkpoint.id, Checkpoint.blob).order_by(Checkpoint.timestep.desc())).first()
+        newest, older = conn.execute(select(Checkpoint.id, Checkpoint.blob, Checkpoint.timestep)
+                                     .order_by(Checkpoint.timestep.desc())).all()
         conn.execute(update(Checkpoint).where(Checkpoint.id == newest.id).values(blob=newest.blob[:100]))
     finished = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty", *FAST_LEASE)
     assert finished.returncode == 0, finished.stdout + finished.stderr
+    # The log names the checkpoint skipped and the one actually used.
+    assert (f"job 1: checkpoint of job 1 at step {newest.timestep} is corrupt (checksum mismatch) (dropped); "
+            f"resuming from the checkpoint at step {older.timestep}") in " ".join(finished.stdout.split())
     done = job_row(db)
     assert done.status == "done" and done.steps_done == 8192
     assert eval_steps(db) == [2048, 4096, 6144, 8192]

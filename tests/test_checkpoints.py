@@ -1,0 +1,364 @@
+"""Checkpoints: an exact restore, nothing read that could run code, legacy conversion, fallback on bad blobs."""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import io
+import json
+import os
+import pickle
+import pickletools
+import random
+import shutil
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from sqlalchemy import create_engine, select, text
+
+from fa_cli import checkpoints, queue
+from fa_cli.checkpoints import (
+    CheckpointError,
+    LegacyCheckpointError,
+    build_model,
+    convert_legacy,
+    convert_legacy_checkpoints,
+    load_model,
+    pack_checkpoint,
+    restore_rng,
+    unpack_checkpoint,
+)
+from fa_cli.config import JobConfig
+from fa_cli.envs import build_vec_env, env_seed, find_vecnormalize
+from fa_cli.spec import PlannedJob
+from fa_cli.store import Checkpoint, Job, Metric, open_store
+
+from conftest import REPO
+
+torch.set_num_threads(1)
+
+
+def small(**overrides) -> JobConfig:
+    """Rollouts of 2 envs x 64 steps; VecNormalize on, so its statistics are in the checkpoint."""
+    fields = dict(env_id="LunarLanderContinuous-v3", n_envs=2, normalize=True, timesteps=512, eval_points=4,
+                  eval_episodes=1, seed=3, ppo={"n_steps": 64, "batch_size": 64, "n_epochs": 2})
+    return JobConfig(**{**fields, **overrides})
+
+
+def trained(config: JobConfig, steps: int):
+    venv = build_vec_env(config, training=True)
+    model = build_model(config, venv)
+    venv.seed(env_seed(config.seed, 0, "train"))
+    model.learn(steps)
+    return model, venv
+
+
+def sha(blob: bytes) -> str:
+    return hashlib.sha256(blob).hexdigest()
+
+
+def pack_legacy(model, venv, *, step: int, job_id: int, attempt: int) -> bytes:
+    """A checkpoint exactly as fa wrote them before format 2 (SB3's save plus two pickles)."""
+    buffer, model_bytes = io.BytesIO(), io.BytesIO()
+    saved_steps = model.num_timesteps
+    model.num_timesteps = step
+    try:
+        model.save(model_bytes)
+    finally:
+        model.num_timesteps = saved_steps
+    rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
+        archive.writestr("model.zip", model_bytes.getvalue())
+        normalizer = find_vecnormalize(venv)
+        if normalizer is not None:
+            archive.writestr("vecnormalize.pkl", pickle.dumps(normalizer))
+        archive.writestr("rng.pkl", pickle.dumps(rng))
+        archive.writestr("state.json", json.dumps({"step": step, "job_id": job_id, "attempt": attempt}))
+    return buffer.getvalue()
+
+
+def replace_member(blob: bytes, name: str, data: bytes) -> bytes:
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(blob)) as old, zipfile.ZipFile(out, "w") as new:
+        for member in old.namelist():
+            new.writestr(member, data if member == name else old.read(member))
+    return out.getvalue()
+
+
+class Payload:
+    """What a hostile database would hold: unpickling it runs a shell command."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def assert_same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], torch.Tensor):
+            assert torch.equal(a[key], b[key]), key
+        elif isinstance(a[key], dict):
+            assert_same_state(a[key], b[key])
+        else:
+            assert a[key] == b[key], key
+
+
+def assert_same_rng(a: dict, b: dict) -> None:
+    assert a["python"] == b["python"]
+    assert a["numpy"][0] == b["numpy"][0] and a["numpy"][2:] == b["numpy"][2:]
+    np.testing.assert_array_equal(a["numpy"][1], b["numpy"][1])
+    assert torch.equal(a["torch"], b["torch"])
+
+
+def current_rng() -> dict:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+# --- format 2: exact, and no pickle -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("arch, stack", [("mlp", 1), ("frame_attention", 2)])
+def test_a_restored_model_trains_exactly_like_the_one_it_was_saved_from(arch: str, stack: int) -> None:
+    config = small(arch=arch, frame_stack=stack)
+    model, venv = trained(config, 128)
+    saved_rng = current_rng()
+    blob = pack_checkpoint(model, venv, step=128, job_id=7, attempt=2)
+
+    loaded = unpack_checkpoint(blob, sha(blob), job_id=7, step=128)
+    venv2 = build_vec_env(config, training=True)
+    model2 = load_model(loaded, venv2, config)
+    restore_rng(loaded)
+    assert_same_rng(current_rng(), saved_rng)  # the resumed run's RNG state is the saved one
+    # PPO's counters survive: steps, updates (n_epochs per rollout) and the rest of what SB3's load restores
+    assert loaded.state["ppo"]["_n_updates"] == model._n_updates == 2
+    for name in checkpoints.PPO_COUNTERS:
+        assert getattr(model2, name) == getattr(model, name), name
+    assert loaded.state["step"] == 128 and loaded.state["job_id"] == 7 and loaded.state["attempt"] == 2
+    assert_same_state(model2.get_parameters(), model.get_parameters())  # weights and Adam's moments
+    for stat in ("obs_rms", "ret_rms"):
+        a, b = getattr(find_vecnormalize(venv2), stat), getattr(find_vecnormalize(venv), stat)
+        np.testing.assert_array_equal(a.mean, b.mean) and np.testing.assert_array_equal(a.var, b.var)
+        assert a.count == b.count
+
+    # Both go on from the same env seeds and RNG states: the updates must agree bit for bit.
+    venv2.seed(999)
+    model2.learn(128, reset_num_timesteps=False)
+    restore_rng(loaded)
+    model._last_obs = None  # what a resume does: fresh episodes
+    venv.seed(999)
+    model.learn(128, reset_num_timesteps=False)
+    assert model2.num_timesteps == model.num_timesteps == 256 and model2._n_updates == model._n_updates == 4
+    assert_same_state(model2.get_parameters(), model.get_parameters())
+    np.testing.assert_array_equal(find_vecnormalize(venv2).obs_rms.mean, find_vecnormalize(venv).obs_rms.mean)
+
+
+def test_a_checkpoint_holds_tensors_and_json_only() -> None:
+    model, venv = trained(small(), 128)
+    blob = pack_checkpoint(model, venv, step=128, job_id=1, attempt=1)
+    with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+        assert sorted(archive.namelist()) == ["policy.pt", "rng.pt", "state.json", "vecnormalize.pt"]
+        state = json.loads(archive.read("state.json"))
+        assert state["format"] == checkpoints.FORMAT and state["ppo"]["num_timesteps"] == 128
+        for name in ("policy.pt", "rng.pt", "vecnormalize.pt"):
+            data = archive.read(name)
+            torch.load(io.BytesIO(data), weights_only=True)
+            with zipfile.ZipFile(io.BytesIO(data)) as tensors:  # torch's own format: the pickle names torch only
+                (pkl,) = [n for n in tensors.namelist() if n.endswith("data.pkl")]
+                opcodes = list(pickletools.genops(tensors.read(pkl)))
+            assert not {op.name for op, _, _ in opcodes} & {"STACK_GLOBAL", "INST", "OBJ", "EXT1", "EXT2", "EXT4"}
+            named = {arg.split()[0] for op, arg, _ in opcodes if op.name == "GLOBAL"}
+            assert named <= {"torch._utils", "torch", "collections"}, (name, named)
+    # Without VecNormalize there is no statistics file.
+    model, venv = trained(small(normalize=False), 128)
+    blob = pack_checkpoint(model, venv, step=128, job_id=1, attempt=1)
+    loaded = unpack_checkpoint(blob, sha(blob), job_id=1, step=128)
+    assert loaded.vecnormalize is None and "vecnormalize.pt" not in zipfile.ZipFile(io.BytesIO(blob)).namelist()
+
+
+def test_unreadable_checkpoints_are_clear_errors() -> None:
+    model, venv = trained(small(normalize=False), 128)
+    blob = pack_checkpoint(model, venv, step=128, job_id=1, attempt=1)
+    with pytest.raises(CheckpointError, match="at step 256 holds the state of step 128"):
+        unpack_checkpoint(blob, sha(blob), job_id=1, step=256)
+    truncated = replace_member(blob, "policy.pt", zipfile.ZipFile(io.BytesIO(blob)).read("policy.pt")[:5000])
+    with pytest.raises(CheckpointError, match="unreadable"):
+        unpack_checkpoint(truncated, sha(truncated), job_id=1, step=128)
+    future = replace_member(blob, "state.json", json.dumps({"format": 99, "step": 128}).encode())
+    with pytest.raises(CheckpointError, match="format 99; this fa reads format 2"):
+        unpack_checkpoint(future, sha(future), job_id=1, step=128)
+
+
+# --- format 1: converted without running code, refused when read ---------------------------------
+
+
+def test_a_legacy_checkpoint_converts_to_what_format_2_would_have_saved() -> None:
+    model, venv = trained(small(arch="frame_attention", frame_stack=2), 128)
+    legacy = pack_legacy(model, venv, step=128, job_id=4, attempt=1)
+    direct = pack_checkpoint(model, venv, step=128, job_id=4, attempt=1)
+    converted = convert_legacy(legacy)
+    assert len(converted) <= len(legacy)
+    a = unpack_checkpoint(converted, sha(converted), job_id=4, step=128)
+    b = unpack_checkpoint(direct, sha(direct), job_id=4, step=128)
+    assert_same_state(a.parameters, b.parameters)
+    assert_same_rng(a.rng, b.rng)
+    for stat in ("obs_rms", "ret_rms"):
+        x, y = getattr(a.vecnormalize, stat), getattr(b.vecnormalize, stat)
+        np.testing.assert_array_equal(x.mean, y.mean) and np.testing.assert_array_equal(x.var, y.var)
+        assert x.count == y.count
+    assert a.state["ppo"] == b.state["ppo"] and a.state["attempt"] == 1 and a.state["converted_from"] == 1
+    with pytest.raises(LegacyCheckpointError, match="old format that holds pickles.*fa upgrade"):
+        unpack_checkpoint(legacy, sha(legacy), job_id=4, step=128)
+    with pytest.raises(CheckpointError, match="not in the old format"):
+        convert_legacy(direct)
+
+
+@pytest.fixture(scope="module")
+def legacy_blob() -> bytes:
+    model, venv = trained(small(), 128)
+    return pack_legacy(model, venv, step=128, job_id=1, attempt=1)
+
+
+def hostile_variants(blob: bytes, marker: Path) -> dict[str, bytes]:
+    payload = pickle.dumps(Payload(marker))
+    rng = pickle.loads(zipfile.ZipFile(io.BytesIO(blob)).read("rng.pkl"))
+    nested = pickle.dumps({**rng, "numpy": Payload(marker)})
+    torch_payload = io.BytesIO()
+    torch.save({"policy": Payload(marker)}, torch_payload)
+    model_zip = zipfile.ZipFile(io.BytesIO(blob)).read("model.zip")
+    return {
+        "rng.pkl": replace_member(blob, "rng.pkl", payload),
+        "vecnormalize.pkl": replace_member(blob, "vecnormalize.pkl", payload),
+        "nested in rng.pkl": replace_member(blob, "rng.pkl", nested),
+        "policy.pth": replace_member(blob, "model.zip", replace_member(model_zip, "policy.pth", torch_payload.getvalue())),
+    }
+
+
+def test_a_hostile_pickle_is_refused_by_convert_legacy_and_never_runs(legacy_blob: bytes, tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    for where, blob in hostile_variants(legacy_blob, marker).items():
+        with pytest.raises(CheckpointError) as info:
+            convert_legacy(blob)
+        message = str(info.value)
+        assert "\n" not in message and "job 1 at step 128" in message, where
+        if where.endswith(".pkl"):
+            assert "names posix.system" in message and "refused" in message, message
+        assert not marker.exists(), where
+    # SB3's data section carries cloudpickled entries: they are skipped, never decoded.
+    model_zip = zipfile.ZipFile(io.BytesIO(legacy_blob)).read("model.zip")
+    data = json.loads(zipfile.ZipFile(io.BytesIO(model_zip)).read("data"))
+    data["policy_class"] = {":type:": "<class 'type'>", ":serialized:": base64.b64encode(pickle.dumps(Payload(marker))).decode()}
+    hostile_data = replace_member(legacy_blob, "model.zip", replace_member(model_zip, "data", json.dumps(data).encode()))
+    converted = convert_legacy(hostile_data)
+    assert unpack_checkpoint(converted, sha(converted), job_id=1, step=128).step == 128
+    assert not marker.exists()
+
+
+def test_a_legacy_checkpoint_is_refused_at_resume_and_render(legacy_blob: bytes, tmp_path: Path, sqlite_url: str) -> None:
+    from fa_cli.render import RenderError, render_policy
+
+    marker = tmp_path / "pwned"
+    store = open_store(sqlite_url)
+    queue.add_jobs(store, [PlannedJob(small())])
+    job = queue.claim(store, "test")
+    hostile = hostile_variants(legacy_blob, marker)["rng.pkl"]
+    assert queue.record_progress(store, job, step=128, metrics=[], checkpoint=hostile).held
+    with pytest.raises(LegacyCheckpointError, match="`fa upgrade`") as info:
+        checkpoints.resume_point(store, job.id, 128)
+    assert "\n" not in str(info.value)
+    assert checkpoints.checkpoint_steps(store, job.id) == [128]  # refused, not dropped: the upgrade converts it
+    with pytest.raises(RenderError, match="old format that holds pickles.*`fa upgrade`"):
+        render_policy(store, job.id, tmp_path / "v.mp4", progress=False)
+    assert not marker.exists() and not (tmp_path / "v.mp4").exists()
+
+
+def test_conversion_in_the_database_on_both_databases(legacy_blob: bytes, db_url: str) -> None:
+    store = open_store(db_url)
+    queue.add_jobs(store, [PlannedJob(small()), PlannedJob(small(seed=4))])
+    first, second = queue.claim(store, "test"), queue.claim(store, "test")
+    model, venv = trained(small(normalize=False), 128)
+    fresh = pack_checkpoint(model, venv, step=128, job_id=second.id, attempt=1)
+    queue.record_progress(store, first, step=128, metrics=[], checkpoint=legacy_blob)
+    queue.record_progress(store, second, step=128, metrics=[], checkpoint=fresh)
+    with store.write() as conn:
+        result = convert_legacy_checkpoints(conn, batch=1)
+    assert result.converted == 1 and not result.failed and result.bytes_after <= result.bytes_before
+    with store.read() as conn:
+        rows = {r.job_id: r for r in conn.execute(select(Checkpoint.job_id, Checkpoint.size, Checkpoint.sha256))}
+    blob, digest = checkpoints.load_checkpoint(store, first.id, 128)
+    assert rows[first.id].size == len(blob) and digest == sha(blob)
+    assert unpack_checkpoint(blob, digest, job_id=first.id, step=128).step == 128
+    assert checkpoints.load_checkpoint(store, second.id, 128)[0] == fresh  # format 2 is left alone
+    store.dispose()
+
+
+def test_the_shipped_example_converts_and_renders(tmp_path: Path) -> None:
+    from fa_cli.render import render_policy
+
+    copy = tmp_path / "example.sqlite"
+    shutil.copy(REPO / "runs.sqlite.example", copy)
+    engine = create_engine(f"sqlite:///{copy}")
+    with engine.begin() as conn:
+        before = conn.execute(text("SELECT count(*), sum(length(blob)) FROM checkpoints")).one()
+        result = convert_legacy_checkpoints(conn)
+    engine.dispose()
+    assert result.converted == before[0] == 12 and not result.failed
+    assert result.bytes_after <= result.bytes_before == before[1]
+    store = open_store(str(copy))
+    for job_id in (1, 10):  # an mlp job and a Frame Attention one
+        out = tmp_path / f"job{job_id}.mp4"
+        rendered = render_policy(store, job_id, out, max_steps=10, progress=False)
+        assert rendered.frames > 0 and out.stat().st_size > 0
+    store.dispose()
+
+
+# --- a bad blob is corrupt: the resume falls back and says which checkpoint it used --------------
+
+
+def test_a_blob_stored_as_text_is_corrupt_and_the_resume_falls_back(sqlite_url: str) -> None:
+    from fa_cli.train import run_job
+
+    config = small(normalize=False)  # evals and checkpoints at 128, 256, 384, 512
+    store = open_store(sqlite_url)
+    queue.add_jobs(store, [PlannedJob(config)])
+    job = queue.claim(store, "test")
+    model, venv = trained(config, 128)
+    queue.record_progress(store, job, step=128, metrics=[], checkpoint=pack_checkpoint(model, venv, step=128, job_id=job.id, attempt=1))
+    model.learn(128, reset_num_timesteps=False)
+    queue.record_progress(store, job, step=256, metrics=[], checkpoint=pack_checkpoint(model, venv, step=256, job_id=job.id, attempt=1))
+    queue.release(store, job)
+    with store.write() as conn:  # a manual update turned the newest blob into TEXT
+        conn.execute(text("UPDATE checkpoints SET blob = CAST(blob AS TEXT) WHERE timestep = 256"))
+    with pytest.raises(CheckpointError, match="at step 256 is corrupt \\(stored as text, not as a blob\\)"):
+        checkpoints.load_checkpoint(store, job.id, 256)
+
+    again = queue.claim(store, "test")
+    assert again.checkpoint_step == 256
+    notices: list[str] = []
+    assert run_job(store, again, on_notice=notices.append) == "done"
+    assert len(notices) == 1 and "step 256 is corrupt (stored as text" in notices[0]
+    assert notices[0].endswith("resuming from the checkpoint at step 128")
+    with store.read() as conn:
+        done = conn.execute(select(Job.status, Job.steps_done)).one()
+        evals = list(conn.execute(select(Metric.timestep).where(Metric.kind == "eval").order_by(Metric.timestep)).scalars())
+    assert tuple(done) == ("done", 512) and evals == [256, 384, 512]
+    store.dispose()
+
+
+def test_a_resume_with_every_checkpoint_unreadable_starts_over(sqlite_url: str) -> None:
+    store = open_store(sqlite_url)
+    queue.add_jobs(store, [PlannedJob(small())])
+    job = queue.claim(store, "test")
+    queue.record_progress(store, job, step=128, metrics=[], checkpoint=b"not a zip")
+    point = checkpoints.resume_point(store, job.id, 128)
+    assert point.checkpoint is None and point.step == 0
+    notice = point.notice()
+    assert notice.startswith(f"checkpoint of job {job.id} at step 128 is unreadable: BadZipFile")
+    assert notice.endswith("(dropped); no readable checkpoint left: starting from scratch") and "\n" not in notice
+    assert checkpoints.checkpoint_steps(store, job.id) == []
+    store.dispose()
