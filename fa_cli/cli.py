@@ -2,8 +2,9 @@
 
 Library errors (:class:`~fa_cli.config.FaError`: a bad spec, URL, job,
 checkpoint or output path) become one line on stderr here with exit status 2;
-``--debug`` shows the traceback instead. ``fa work`` exits 1 when a worker
-process crashed.
+``--debug`` shows the traceback instead. So do Typer's own usage errors (a bad
+value, an unknown option or command: one line, exit 2) and, with exit status 1,
+an exception fa did not foresee. ``fa work`` exits 1 when a worker process crashed.
 """
 
 from __future__ import annotations
@@ -19,7 +20,29 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+
+class OneLineUsageErrors(typer.core.TyperGroup):
+    """Typer's own usage errors (a bad value, an unknown option or command) as one line, like fa's."""
+
+    def make_context(self, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return super().make_context(*args, **kwargs)
+        except typer._click.exceptions.NoArgsIsHelpError:
+            raise
+        except typer._click.exceptions.UsageError as exc:
+            usage_error(exc)
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except typer._click.exceptions.NoArgsIsHelpError:
+            raise
+        except typer._click.exceptions.UsageError as exc:
+            usage_error(exc)
+
+
 app = typer.Typer(
+    cls=OneLineUsageErrors,
     name="fa",
     help="Plan, train and report Frame Attention PPO experiments under observation noise.",
     no_args_is_help=True,
@@ -40,6 +63,31 @@ def fail(message: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
+def usage_error(exc: Any) -> NoReturn:
+    """One line for a click UsageError, with where to find the command's options; exit 2."""
+    command = exc.ctx.command_path if exc.ctx is not None else "fa"
+    message = " ".join(exc.format_message().split()).rstrip(".")
+    fail(f"{message}; see `{command} --help`", 2)
+
+
+def _ids_in_range(value: Any) -> Any:
+    """Job ids beyond the id column (32-bit on PostgreSQL, the same limit on SQLite) name no job."""
+    from fa_cli.config import MAX_DB_INT
+
+    for job in value if isinstance(value, list) else [value]:
+        if job is not None and not 1 <= job <= MAX_DB_INT:
+            fail(f"no job with id {job}; `fa status` lists the jobs (nothing changed)")
+    return value
+
+
+def _step_in_range(value: int | None) -> int | None:
+    from fa_cli.config import MAX_DB_INT
+
+    if value is not None and not 0 <= value <= MAX_DB_INT:
+        fail(f"no checkpoint at step {value}; `fa status` shows each job's steps (nothing changed)")
+    return value
+
+
 def guarded(func: Any) -> Any:
     """Turn the library's errors into one clear line (or a traceback with --debug)."""
     import functools
@@ -54,6 +102,13 @@ def guarded(func: Any) -> Any:
             if STATE["debug"]:
                 raise
             fail(str(exc), 2)
+        except (typer.Exit, typer.Abort, typer._click.exceptions.ClickException):
+            raise
+        except Exception as exc:  # a failure fa did not foresee: still one line, exit 1
+            if STATE["debug"]:
+                raise
+            msg = " ".join(str(exc).split()) or "no message"
+            fail(f"{type(exc).__name__}: {msg} (unexpected; `fa --debug ...` shows the traceback)", 1)
 
     return wrapper
 
@@ -156,7 +211,7 @@ def status(
 @app.command()
 @guarded
 def retry(
-    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to queue again.")] = None,
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to queue again.", callback=_ids_in_range)] = None,
     failed: Annotated[bool, typer.Option("--failed", help="Queue every failed job again.")] = False,
     db: DbOption = None,
 ) -> None:
@@ -171,7 +226,7 @@ def retry(
 @app.command()
 @guarded
 def cancel(
-    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to cancel.")] = None,
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to cancel.", callback=_ids_in_range)] = None,
     where: Annotated[list[str] | None, typer.Option("--where", help="Cancel jobs with KEY=VALUE (repeatable).")] = None,
     db: DbOption = None,
 ) -> None:
@@ -195,7 +250,9 @@ def report(
     out: Annotated[Path, typer.Option("--out", help="Output folder for figures and tables.")] = Path("reports"),
     metric: Annotated[Metric, typer.Option(help="Learning curves of eval returns or of training episodes.")] = Metric.eval,
     smooth: Annotated[int, typer.Option("--smooth", min=0, help="Moving average over K curve points.")] = 0,
-    attention: Annotated[int | None, typer.Option("--attention", help="Job whose attention to plot.")] = None,
+    attention: Annotated[
+        int | None, typer.Option("--attention", help="Job whose attention to plot.", callback=_ids_in_range)
+    ] = None,
 ) -> None:
     """Learning curves, the paper's figures, robust statistics, behaviour and attention."""
     from fa_cli.report import build_report, print_summary
@@ -208,13 +265,18 @@ def report(
 @app.command("render-policy")
 @guarded
 def render_policy(
-    job: Annotated[int, typer.Argument(help="Job id (see fa status).")],
+    job: Annotated[int, typer.Argument(help="Job id (see fa status).", callback=_ids_in_range)],
     db: DbOption = None,
     out: Annotated[Path | None, typer.Option("--out", help="Video file (.mp4); default job<ID>.mp4.")] = None,
     episodes: Annotated[int, typer.Option(min=1, help="Deterministic episodes to record.")] = 1,
-    checkpoint: Annotated[int | None, typer.Option(help="Render the checkpoint at this step (default: the newest).")] = None,
+    checkpoint: Annotated[
+        int | None, typer.Option(help="Render the checkpoint at this step (default: the newest).", callback=_step_in_range)
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the first episode's world.")] = None,
-    side_by_side: Annotated[int | None, typer.Option("--side-by-side", help="Another job of the same env, shown on the right.")] = None,
+    side_by_side: Annotated[
+        int | None,
+        typer.Option("--side-by-side", help="Another job of the same env, shown on the right.", callback=_ids_in_range),
+    ] = None,
     max_steps: Annotated[int | None, typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
 ) -> None:
     """Record a job's policy acting in its own env stack (noise, stacking, frozen normalization) to an H.264 MP4."""

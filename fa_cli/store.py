@@ -226,7 +226,7 @@ def _make_engine(url: str) -> Engine:
     except ModuleNotFoundError as exc:
         hint = "pip install 'fa-cli[postgres]'  (psycopg 3)" if "psycopg" in str(exc) else f"pip install {exc.name}"
         raise StoreError(f"the driver for {url!r} is not installed: {hint}") from None
-    except ArgumentError as exc:
+    except (ArgumentError, ValueError) as exc:  # ValueError: e.g. a port that is not a number
         raise StoreError(f"cannot parse database URL {url!r}: {exc}") from None
 
 
