@@ -20,6 +20,52 @@ NOISE_MODES = ("append", "corrupt")
 ARCHS = ("mlp", "frame_attention", "feature_attention", "selective_attention", "hard_gated_attention")
 ATTENTION_IN = ("actor", "both")
 
+# --- Limits ------------------------------------------------------------------------------
+# Every size a spec (or a command) can ask for is bounded here, once, far above anything a
+# real run needs (the paper's largest value is in brackets), so that a typo such as a few
+# extra zeros gets one line at plan time instead of a hang, a MemoryError, an overflow in
+# the database, or a job that fails every attempt. fa_cli.spec checks them; the messages
+# name the limit.
+
+# PostgreSQL's INTEGER, the type of fa's id, seed, budget, priority and attempt columns
+# (SQLite's is 64-bit): every value stored in one must fit, the same on both databases.
+MAX_DB_INT = 2**31 - 1
+# A seed seeds numpy and SB3 (which need < 2**32) and is stored in an INTEGER column.  [2]
+MAX_SEED = MAX_DB_INT
+# Seeds in one phase.  [3]
+MAX_SEEDS = 10_000
+# Jobs one spec may expand to (before --only).  [282]
+MAX_PLANNED_JOBS = 100_000
+# One job's training budget in steps; rounded up to whole rollouts it still fits MAX_DB_INT.  [4,000,000]
+MAX_TIMESTEPS = 1_000_000_000
+# Parallel training envs of one job: env i of a stack is seeded seed*1000 + i and eval envs
+# from seed*1000 + 500, so training and evaluation worlds stay apart up to 500 (fa_cli.envs).  [16]
+MAX_N_ENVS = 500
+# Frames stacked into one observation.  [6]
+MAX_FRAME_STACK = 64
+# Noisy features added to (or corrupting) one frame.  [100]
+MAX_NOISE_DIMS = 4_096
+# Values in one stacked observation, frame_stack x (env features + appended noise).  [4 x 128]
+MAX_OBS_WIDTH = 16_384
+# Steps in one PPO rollout, ppo.n_steps x n_envs (and so the largest useful batch_size).  [16,384]
+MAX_ROLLOUT_STEPS = 1_048_576
+# Observation values the rollout buffer holds, rollout steps x observation width (4 GiB as float32).  [8.4M]
+MAX_ROLLOUT_VALUES = 2**30
+# Weights of one job's policy (actor and critic, extractors included), estimated at plan time.  [~0.4M]
+MAX_PARAMETERS = 100_000_000
+# Attention scores of one minibatch, max(batch_size, n_envs) x heads x tokens^2, where the
+# tokens are a frame's features (env + noise); 4 GiB as float32.  [64 x 4 x 128^2 = 4.2M]
+MAX_ATTENTION_VALUES = 2**30
+# PPO epochs over each rollout.  [20]
+MAX_EPOCHS = 10_000
+# Evaluations per run, and deterministic episodes per evaluation.  [20, 5]
+MAX_EVAL_POINTS = 10_000
+MAX_EVAL_EPISODES = 10_000
+# Claims before a job is failed.  [3]
+MAX_ATTEMPTS = 1_000
+# Integers inside the ppo and arch_kwargs tables, which are stored as JSON: exact in a double.
+MAX_JSON_INT = 2**53
+
 
 class FaError(Exception):
     """Base of every error fa reports as one line: bad input or an unusable resource."""

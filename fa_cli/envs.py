@@ -146,6 +146,23 @@ def _observation_dim(env_id: str) -> int:
     return int(space.shape[0])
 
 
+# Action spaces of the two paper envs, for the same reason.
+_KNOWN_ACTION_DIMS = {ANT: 8, LUNAR: 2}
+
+
+@functools.lru_cache(maxsize=None)
+def action_space(env_id: str) -> gym.Space:
+    """The env's action space (plan-time checks build the policy on it); call after :func:`validate_env`."""
+    if env_id in _KNOWN_ACTION_DIMS:
+        return spaces.Box(-1.0, 1.0, (_KNOWN_ACTION_DIMS[env_id],), np.float32)
+    _ensure_registered(env_id)
+    env = gym.make(env_id, render_mode=None)
+    try:
+        return env.action_space
+    finally:
+        env.close()
+
+
 def validate_env(env_id: str, noise: NoiseConfig) -> int:
     """Check that ``env_id`` can carry ``noise`` and return its observation size d.
 

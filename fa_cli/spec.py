@@ -9,12 +9,15 @@ overrides it. See ``jobs/smoke.toml`` for a commented example.
 from __future__ import annotations
 
 import copy
+import functools
 import itertools
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fa_cli import config as limits
 from fa_cli.config import ARCHS, ConfigError, FaError, JobConfig, NoiseConfig
 from fa_cli.presets import ARCH_COST, DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
 
@@ -23,7 +26,7 @@ PHASE_KEYS = {
     "name": "phase name (required in a phase)",
     "env": "gymnasium id or list of ids",
     "arch": f"architecture or list of: {', '.join(ARCHS)}",
-    "frame_stack": "int or list of ints >= 1",
+    "frame_stack": f"int or list of ints, 1 to {limits.MAX_FRAME_STACK}",
     "noise": "'none', or a table {type = [...], dims = [...], mode = 'append'|'corrupt'}",
     "seeds": "list of seeds (or an int n meaning 0..n-1)",
     "timesteps": "training budget in steps (rounded up to whole rollouts)",
@@ -66,9 +69,23 @@ def load_spec(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise SpecError(f"{path}: no such spec file (see jobs/ for examples)")
     try:
-        return tomllib.loads(path.read_text())
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SpecError(f"{path}: cannot read the spec: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise SpecError(
+            f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line}); TOML must be UTF-8: "
+            "re-save the file as UTF-8"
+        ) from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{path}: TOML does not parse: {exc}") from None
+    except RecursionError:
+        raise SpecError(f"{path}: TOML nested too deeply to parse; flatten the arrays or tables") from None
 
 
 def expand_spec(
@@ -146,11 +163,45 @@ def _as_list(value: Any, key: str, kind: type | tuple[type, ...]) -> list[Any]:
     return values
 
 
-def _positive_int(merged: dict[str, Any], key: str, default: int) -> int:
+def _positive_int(merged: dict[str, Any], key: str, default: int, limit: str) -> int:
+    """An integer >= 1 and at most ``limits.<limit>``."""
     value = merged.get(key, default)
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise SpecError(f"key {key!r} must be an integer >= 1 (got {value!r})")
+    _within(key, value, limit)
     return value
+
+
+def _within(key: str, value: int, limit: str, what: str = "") -> None:
+    """Refuse ``value`` above the limit ``limits.<limit>``, naming it."""
+    bound = getattr(limits, limit)
+    if value > bound:
+        raise SpecError(
+            f"key {key!r} asks for {value:,}{what}; fa's limit is {bound:,} ({limit} in fa_cli/config.py, "
+            "far above what a real run needs)"
+        )
+
+
+def _check_values(key: str, value: Any, json_ints: bool = False) -> None:
+    """Everything stored fits both databases: no NUL in a string, finite floats, and in the
+    ppo and arch_kwargs tables (stored as JSON, ``json_ints``) integers exact in JSON."""
+    if isinstance(value, str):
+        if "\x00" in value:
+            raise SpecError(f"key {key!r} contains a NUL character (\\u0000); remove it")
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise SpecError(f"key {key!r} is {value}; give a finite number")
+    elif isinstance(value, int) and not isinstance(value, bool) and json_ints:
+        if abs(value) > limits.MAX_JSON_INT:
+            raise SpecError(f"key {key!r} is {value:,}, beyond what fa stores exactly (|x| <= 2^53)")
+    elif isinstance(value, dict):
+        for name, item in value.items():
+            _check_values(f"{key}.{name}", item, json_ints)
+            if "\x00" in name:
+                raise SpecError(f"key {key!r} has a key with a NUL character (\\u0000); remove it")
+    elif isinstance(value, list):
+        for item in value:
+            _check_values(key, item, json_ints)
 
 
 def _noise_grid(value: Any) -> list[NoiseConfig]:
@@ -178,6 +229,7 @@ def _noise_grid(value: Any) -> list[NoiseConfig]:
         for k in dims:
             if not isinstance(k, int) or isinstance(k, bool):
                 raise SpecError(f"key 'noise.dims' has {k!r}; expected integers >= 1")
+            _within("noise.dims", k, "MAX_NOISE_DIMS", " noisy dims")
             grid.append(NoiseConfig(type=noise_type, dims=k, mode=mode))
     return grid
 
@@ -186,10 +238,13 @@ def _seeds(value: Any) -> list[int]:
     if isinstance(value, int) and not isinstance(value, bool):
         if value < 1:
             raise SpecError(f"key 'seeds' must be >= 1 when given as a count (got {value})")
+        _within("seeds", value, "MAX_SEEDS", " seeds")
         return list(range(value))
     seeds = _as_list(value, "seeds", int)
     if any(s < 0 for s in seeds):
         raise SpecError(f"key 'seeds' has a negative seed ({min(seeds)}); seeds are integers >= 0")
+    _within("seeds", len(seeds), "MAX_SEEDS", " seeds")
+    _within("seeds", max(seeds), "MAX_SEED", " as a seed")
     return seeds
 
 
@@ -206,17 +261,57 @@ def _arch_kwargs_for(arch: str, given: dict[str, Any], phase_archs: list[str]) -
 
 
 def _rollout_size(ppo: dict[str, Any], n_envs: int) -> int:
-    return int(ppo.get("n_steps", 2048)) * n_envs
+    return ppo.get("n_steps", 2048) * n_envs  # an int >= 1: preflight.check_ppo ran
+
+
+@functools.cache
+def _column_limits() -> tuple[dict[str, int], set[str]]:
+    """Lengths of the job table's string columns and the names of its integer ones (fa_cli.store)."""
+    from sqlalchemy import Integer, String
+
+    from fa_cli.store import Job
+
+    lengths = {c.name: c.type.length for c in Job.__table__.columns if isinstance(c.type, String) and c.type.length}
+    integers = {c.name for c in Job.__table__.columns if isinstance(c.type, Integer)}
+    return lengths, integers
+
+
+def _check_columns(job: PlannedJob) -> None:
+    """The values a job row copies out of its config fit their columns on PostgreSQL too."""
+    config = job.config
+    lengths, integers = _column_limits()
+    values = {
+        "phase": config.phase, "env_id": config.env_id, "arch": config.arch, "condition": config.condition,
+        "seed": config.seed, "priority": job.priority, "timesteps": config.timesteps,
+        "max_attempts": job.max_attempts, "frame_stack": config.frame_stack, "noise_type": config.noise.type,
+        "noise_dims": config.noise.dims, "noise_mode": config.noise.mode,
+    }
+    for column, value in values.items():
+        if isinstance(value, str) and column in lengths and len(value) > lengths[column]:
+            key = {"phase": "name", "env_id": "env"}.get(column, column)
+            raise SpecError(
+                f"key {key!r} is {len(value)} characters long; the database column holds at most "
+                f"{lengths[column]} (fa_cli/store.py): shorten it"
+            )
+        if isinstance(value, int) and column in integers and not -limits.MAX_DB_INT <= value <= limits.MAX_DB_INT:
+            raise SpecError(
+                f"key {column!r} is {value:,}; the database stores it as a 32-bit integer: "
+                f"at most {limits.MAX_DB_INT:,} in magnitude (MAX_DB_INT in fa_cli/config.py)"
+            )
 
 
 def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
     from fa_cli.envs import validate_env
+
+    from fa_cli.preflight import check_build, check_ppo
 
     unknown = set(merged) - set(PHASE_KEYS)
     if unknown:
         raise SpecError(f"unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(PHASE_KEYS)}")
     if not isinstance(merged.get("name"), str) or not merged["name"]:
         raise SpecError("every phase needs a 'name' (a non-empty string)")
+    for key, value in merged.items():
+        _check_values(key, value, json_ints=key in ("ppo", "arch_kwargs"))
     for key in ("env", "arch"):
         if key not in merged:
             raise SpecError(f"missing key {key!r} ({PHASE_KEYS[key]})")
@@ -229,28 +324,37 @@ def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
     for stack in stacks:
         if stack < 1:
             raise SpecError(f"key 'frame_stack' has {stack}; a frame stack is an integer >= 1")
+        _within("frame_stack", stack, "MAX_FRAME_STACK", " frames")
     noises = _noise_grid(merged.get("noise"))
     seeds = _seeds(merged.get("seeds", [0]))
+    count = len(envs) * len(archs) * len(stacks) * len(noises) * len(seeds)
+    _within("seeds", count, "MAX_PLANNED_JOBS", f" jobs ({len(envs)} envs x {len(archs)} archs x {len(stacks)} "
+            f"frame stacks x {len(noises)} noises x {len(seeds)} seeds)")
     for key in ("ppo", "arch_kwargs"):
         if not isinstance(merged.get(key, {}), dict):
             raise SpecError(f"key {key!r} must be a table ({PHASE_KEYS[key]})")
     priority = merged.get("priority", 0)
     if not isinstance(priority, int) or isinstance(priority, bool):
         raise SpecError(f"key 'priority' must be an integer (got {priority!r})")
-    max_attempts = _positive_int(merged, "max_attempts", 3)
+    max_attempts = _positive_int(merged, "max_attempts", 3, "MAX_ATTEMPTS")
+    eval_points = _positive_int(merged, "eval_points", 10, "MAX_EVAL_POINTS")
+    eval_episodes = _positive_int(merged, "eval_episodes", 5, "MAX_EVAL_EPISODES")
     jobs = []
     for env_id in envs:
-        for noise in noises:
-            validate_env(env_id, noise)
+        widths = {noise: validate_env(env_id, noise) + (noise.dims if noise.mode == "append" else 0) for noise in noises}
         preset = preset_for(env_id)
-        n_envs = _positive_int(merged, "n_envs", preset["n_envs"])
+        n_envs = _positive_int(merged, "n_envs", preset["n_envs"], "MAX_N_ENVS")
         normalize = merged.get("normalize", preset["normalize"])
         if not isinstance(normalize, bool):
             raise SpecError(f"key 'normalize' must be true or false (got {normalize!r})")
         ppo = _deep_merge(preset["ppo"], merged.get("ppo", {}))
-        budget = _positive_int(merged, "timesteps", preset["timesteps"])
+        check_ppo(ppo, n_envs)
+        budget = _positive_int(merged, "timesteps", preset["timesteps"], "MAX_TIMESTEPS")
         rollout = _rollout_size(ppo, n_envs)
         budget = -(-budget // rollout) * rollout  # whole rollouts, as SB3's learn() would run
+        for stack, noise in itertools.product(stacks, noises):
+            _within("frame_stack", stack * widths[noise], "MAX_OBS_WIDTH",
+                    f" observation values ({stack} frames x {widths[noise]} features of {env_id} with {noise.label} noise)")
         for arch, stack, noise, seed in itertools.product(archs, stacks, noises, seeds):
             config = JobConfig(
                 env_id=env_id,
@@ -264,11 +368,14 @@ def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
                 ppo=ppo,
                 arch_kwargs=_arch_kwargs_for(arch, merged.get("arch_kwargs", {}), archs),
                 attention_in=merged.get("attention_in", "actor"),
-                eval_points=_positive_int(merged, "eval_points", 10),
-                eval_episodes=_positive_int(merged, "eval_episodes", 5),
+                eval_points=eval_points,
+                eval_episodes=eval_episodes,
                 phase=merged["name"],
             )
-            jobs.append(PlannedJob(config, priority=priority, max_attempts=max_attempts))
+            job = PlannedJob(config, priority=priority, max_attempts=max_attempts)
+            _check_columns(job)
+            check_build(config, stack * widths[noise])
+            jobs.append(job)
     return jobs
 
 
