@@ -63,6 +63,8 @@ MAX_EVAL_POINTS = 10_000
 MAX_EVAL_EPISODES = 10_000
 # Claims before a job is failed.  [3]
 MAX_ATTEMPTS = 1_000
+# Worker processes of one `fa work` (one core each).  [2]
+MAX_WORKERS = 1_024
 # Integers inside the ppo and arch_kwargs tables, which are stored as JSON: exact in a double.
 MAX_JSON_INT = 2**53
 
