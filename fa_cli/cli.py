@@ -20,8 +20,6 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from fa_cli.config import MAX_DB_INT, MAX_WORKERS
-
 
 class OneLineUsageErrors(typer.core.TyperGroup):
     """Typer's own usage errors (a bad value, an unknown option or command) as one line, like fa's."""
@@ -74,6 +72,8 @@ def usage_error(exc: Any) -> NoReturn:
 
 def _ids_in_range(value: Any) -> Any:
     """Job ids beyond the id column (32-bit on PostgreSQL, the same limit on SQLite) name no job."""
+    from fa_cli.config import MAX_DB_INT
+
     for job in value if isinstance(value, list) else [value]:
         if job is not None and not 1 <= job <= MAX_DB_INT:
             fail(f"no job with id {job}; `fa status` lists the jobs (nothing changed)")
@@ -81,6 +81,8 @@ def _ids_in_range(value: Any) -> Any:
 
 
 def _step_in_range(value: int | None) -> int | None:
+    from fa_cli.config import MAX_DB_INT
+
     if value is not None and not 0 <= value <= MAX_DB_INT:
         fail(f"no checkpoint at step {value}; `fa status` shows each job's steps (nothing changed)")
     return value
@@ -166,9 +168,7 @@ def plan(
 @guarded
 def work(
     db: DbOption = None,
-    workers: Annotated[
-        int, typer.Option("--workers", "-w", min=1, max=MAX_WORKERS, help="Worker processes (one core each).")
-    ] = 2,
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, help="Worker processes (one core each).")] = 2,
     max_jobs: Annotated[int | None, typer.Option(min=1, help="Stop after claiming this many jobs in total.")] = None,
     exit_when_empty: Annotated[bool, typer.Option("--exit-when-empty", help="Exit when no job is claimable.")] = False,
     lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a dead worker's job is resumed after it.")] = 120.0,
@@ -219,7 +219,7 @@ def retry(
     from fa_cli.queue import retry as retry_jobs
     from fa_cli.store import open_store
 
-    count = retry_jobs(open_store(db, create=False), jobs or [], failed=failed)
+    count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed)
     console.print(f"queued {count} job(s) again")
 
 
@@ -234,8 +234,41 @@ def cancel(
     from fa_cli.queue import cancel as cancel_jobs
     from fa_cli.store import open_store
 
-    now, asked = cancel_jobs(open_store(db, create=False), jobs or [], where=where or [])
+    now, asked = cancel_jobs(open_store(db, create=False, upgrade=True), jobs or [], where=where or [])
     console.print(f"cancelled {now} queued job(s); asked {asked} running job(s) to stop")
+
+
+@app.command()
+@guarded
+def upgrade(db: DbOption = None) -> None:
+    """Upgrade the database's schema to this fa's (after a backup copy on SQLite); writing commands do it too."""
+    from fa_cli.store import SCHEMA_REVISION, open_store, schema_revision
+
+    store = open_store(db, create=False, upgrade=True)
+    console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})")
+
+
+@app.command()
+@guarded
+def prune(
+    keep_seeds: Annotated[
+        list[int] | None, typer.Option("--keep-seed", help="Seeds whose final checkpoint stays (repeatable; default 0).")
+    ] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Say what would go; change nothing.")] = False,
+    db: DbOption = None,
+) -> None:
+    """Drop the final checkpoints of done jobs except the seeds kept for videos, and compact the file."""
+    from fa_cli.queue import prune_checkpoints
+    from fa_cli.store import open_store
+
+    store = open_store(db, create=False, upgrade=not dry_run)
+    result = prune_checkpoints(store, keep_seeds=keep_seeds if keep_seeds else [0], dry_run=dry_run)
+    verb = "would drop" if dry_run else "dropped"
+    console.print(
+        f"{verb} {result.dropped} final checkpoint(s) of done jobs ({result.dropped_bytes / 1e6:.1f} MB); "
+        f"kept {result.kept} (seeds {', '.join(map(str, result.keep_seeds))})"
+        + (f"; file {result.size_before / 1e6:.1f} MB -> {result.size_after / 1e6:.1f} MB" if result.size_after else "")
+    )
 
 
 class Metric(str, Enum):
@@ -249,16 +282,21 @@ def report(
     db: DbOption = None,
     out: Annotated[Path, typer.Option("--out", help="Output folder for figures and tables.")] = Path("reports"),
     metric: Annotated[Metric, typer.Option(help="Learning curves of eval returns or of training episodes.")] = Metric.eval,
-    smooth: Annotated[int, typer.Option("--smooth", min=0, max=MAX_DB_INT, help="Moving average over K curve points.")] = 0,
+    smooth: Annotated[int, typer.Option("--smooth", min=0, help="Moving average over K curve points.")] = 0,
     attention: Annotated[
         int | None, typer.Option("--attention", help="Job whose attention to plot.", callback=_ids_in_range)
     ] = None,
+    claims: Annotated[
+        Path | None, typer.Option("--claims", help="Evaluate a claims file (TOML), e.g. claims/lunarlander.toml, into claims.md.")
+    ] = None,
 ) -> None:
-    """Learning curves, the paper's figures, robust statistics, behaviour and attention."""
-    from fa_cli.report import build_report, print_summary
+    """Learning curves, the paper's figures, robust statistics, behaviour, attention and claims."""
+    from fa_cli.report import build_report, print_claims, print_summary
 
-    result = build_report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention)
+    result = build_report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
     print_summary(result, console)
+    if result.claims:
+        print_claims(result, console)
     console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s")
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
+from typing import Any
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -117,6 +118,9 @@ def width_style(dims: int) -> str | tuple[int, tuple[int, ...]]:
 
 def env_title(env_id: str) -> str:
     return ENV_TITLES.get(env_id, env_id)
+
+
+ATTENTION_GROUP_COLOURS = {"real_to_noisy": "tab:purple", "noisy_to_noisy": "tab:red", "all_to_noisy": "tab:gray"}
 
 
 def save(fig: Figure, out_dir: Path, name: str) -> list[Path]:
@@ -302,27 +306,27 @@ def plot_attention(
     matrix: np.ndarray,
     matrix_step: int,
     noisy_positions: Sequence[int],
-    timesteps: np.ndarray,
-    shares: np.ndarray,
+    points: Sequence[Any],
     out_dir: Path,
     name: str,
 ) -> list[Path]:
-    """Where one job's attention goes: its mean attention matrix and the share on noisy features.
+    """Where one job's attention goes: its mean attention matrix, the mass on noisy keys by
+    who is asking, and how peaked attention rows are.
 
     :param title: figure title (job id and condition)
     :param matrix: d x d mean attention (rows are query tokens, columns key tokens)
     :param matrix_step: timestep of the eval the matrix comes from
     :param noisy_positions: token indices of the noisy features (marked red on both axes)
-    :param timesteps: eval timesteps with a measured share
-    :param shares: share of attention mass on noisy tokens at each of those evals
+    :param points: per eval point, an object with ``timestep``, ``all_to_noisy``,
+        ``real_to_noisy``, ``noisy_to_noisy`` and ``entropy`` (None where not measured)
     :param out_dir: where to write
     :param name: file name without extension
     """
     d = matrix.shape[0]
     noisy = sorted(p for p in set(noisy_positions) if 0 <= p < d)
     uniform = len(noisy) / d
-    fig = Figure(figsize=(11.5, 4.8), layout="constrained")
-    ax_m, ax_s = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
+    fig = Figure(figsize=(16, 4.8), layout="constrained")
+    ax_m, ax_s, ax_h = fig.subplots(1, 3, width_ratios=[1.1, 1.0, 0.8])
 
     image = ax_m.imshow(matrix, cmap="viridis", interpolation="nearest", aspect="equal")
     fig.colorbar(image, ax=ax_m, label="attention weight", shrink=0.85)
@@ -344,14 +348,30 @@ def plot_attention(
         ax_m.legend(handles=[Patch(color="red", label=f"noisy feature ({len(noisy)} of {d})")],
                     loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize="small")
 
-    if len(timesteps):
-        ax_s.plot(timesteps, shares, "o-", color="tab:purple", label="measured share")
+    for attr, style, label in (("real_to_noisy", "o-", "real-feature queries"), ("noisy_to_noisy", "s-", "noisy queries"),
+                               ("all_to_noisy", ":", "all queries")):
+        series = [(p.timestep, getattr(p, attr)) for p in points if getattr(p, attr) is not None]
+        if series:
+            ax_s.plot(*zip(*series), style, label=label, color=ATTENTION_GROUP_COLOURS[attr])
     ax_s.axhline(uniform, color="gray", linestyle="--", label=f"uniform share k/d = {len(noisy)}/{d} = {uniform:.2f}")
     ax_s.set_ylim(0.0, 1.0)
     ax_s.set_xlabel("timesteps")
-    ax_s.set_ylabel("attention mass on noisy features")
-    ax_s.set_title("share of attention on noisy features")
+    ax_s.set_ylabel("attention mass on noisy keys")
+    ax_s.set_title("attention on noisy features, by who is asking")
     ax_s.grid(alpha=0.3)
     ax_s.legend(fontsize="small")
+
+    entropy = [(p.timestep, p.entropy) for p in points if p.entropy is not None]
+    if entropy:
+        ax_h.plot(*zip(*entropy), "o-", color="tab:green", label="mean row entropy")
+    else:
+        ax_h.text(0.5, 0.5, "not recorded for this job", transform=ax_h.transAxes, ha="center", color="gray")
+    ax_h.axhline(float(np.log(d)), color="gray", linestyle="--", label=f"uniform rows: ln {d} = {np.log(d):.2f}")
+    ax_h.set_ylim(bottom=0.0)
+    ax_h.set_xlabel("timesteps")
+    ax_h.set_ylabel("entropy (nats)")
+    ax_h.set_title("how peaked attention rows are")
+    ax_h.grid(alpha=0.3)
+    ax_h.legend(fontsize="small")
     fig.suptitle(title)
     return save(fig, out_dir, name)

@@ -27,7 +27,7 @@ from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 from fa_cli import checkpoints
 from fa_cli.config import FaError, JobConfig, NoiseConfig
 from fa_cli.spec import PlannedJob, job_fields
-from fa_cli.store import Checkpoint, Job, Metric, Store, db_epoch
+from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
 
 DEFAULT_LEASE_SECONDS = 120.0
 
@@ -105,6 +105,10 @@ def add_jobs(store: Store | None, planned: Sequence[PlannedJob], *, dry_run: boo
                 "arch": config.arch,
                 "condition": config.condition,
                 "seed": config.seed,
+                "frame_stack": config.frame_stack,
+                "noise_type": config.noise.type,
+                "noise_dims": config.noise.dims,
+                "noise_mode": config.noise.mode,
                 "config": config.to_dict(),
                 "status": "queued",
                 "priority": job.priority,
@@ -371,3 +375,92 @@ def queue_counts(store: Store) -> dict[str, int]:
     """Number of jobs per status."""
     with store.read() as conn:
         return dict(conn.execute(select(Job.status, func.count()).group_by(Job.status)).all())
+
+
+# --- attempts: who ran a job, on what, and how it ended -----------------------------------
+
+
+def start_attempt(store: Store, job: ClaimedJob, provenance: dict[str, Any]) -> int:
+    """Record that this worker now runs ``job`` (its provenance included); returns the record's id.
+
+    An earlier attempt still open here was a worker that died (its lease expired): it ends ``lost``.
+    """
+    with store.write() as conn:
+        conn.execute(
+            update(Attempt)
+            .where(Attempt.job_id == job.id, Attempt.ended_at.is_(None))
+            .values(ended_at=db_epoch(), outcome="lost")
+        )
+        return conn.execute(
+            insert(Attempt)
+            .values(
+                job_id=job.id,
+                attempt=job.attempt,
+                owner=job.owner,
+                start_step=job.checkpoint_step or 0,
+                provenance=provenance,
+            )
+            .returning(Attempt.id)
+        ).scalar_one()
+
+
+def end_attempt(store: Store, attempt_id: int, *, outcome: str, log: str | None = None) -> None:
+    """Close an attempt record: how it ended, the job's durable step then, and its log."""
+    with store.write() as conn:
+        job_id = select(Attempt.job_id).where(Attempt.id == attempt_id).scalar_subquery()
+        step = select(Job.steps_done).where(Job.id == job_id).scalar_subquery()
+        conn.execute(
+            update(Attempt).where(Attempt.id == attempt_id).values(ended_at=db_epoch(), outcome=outcome, end_step=step, log=log)
+        )
+
+
+@dataclass(frozen=True)
+class PruneResult:
+    """What :func:`prune_checkpoints` dropped (or would drop) and kept."""
+
+    dropped: int
+    dropped_bytes: int
+    kept: int
+    keep_seeds: tuple[int, ...]
+    size_before: int | None = None
+    size_after: int | None = None
+
+
+def prune_checkpoints(store: Store, *, keep_seeds: Sequence[int] = (0,), dry_run: bool = False) -> PruneResult:
+    """Drop the checkpoints of ``done`` jobs whose seed is not kept; unfinished jobs keep theirs.
+
+    A done job's checkpoint only serves ``fa render-policy``: keeping one seed per
+    condition is enough for videos and shrinks a database to what git can carry.
+    On SQLite the file is then compacted (VACUUM), so the space is really returned.
+    """
+    keep = tuple(sorted(set(keep_seeds)))
+    doomed = (
+        select(Checkpoint.id, Checkpoint.size)
+        .join(Job, Job.id == Checkpoint.job_id)
+        .where(Job.status == "done", Job.seed.not_in(keep))
+    )
+    with store.read() as conn:
+        rows = conn.execute(doomed).all()
+        kept = conn.execute(
+            select(func.count()).select_from(Checkpoint).join(Job, Job.id == Checkpoint.job_id)
+            .where(Job.status == "done", Job.seed.in_(keep))
+        ).scalar_one()
+    result = PruneResult(len(rows), sum(r.size for r in rows), kept, keep)
+    if dry_run or not rows:
+        return result
+    size_before = _sqlite_size(store)
+    with store.write() as conn:
+        conn.execute(delete(Checkpoint).where(Checkpoint.id.in_([r.id for r in rows])))
+    if store.is_sqlite:
+        with store.outside_transaction() as conn:
+            conn.exec_driver_sql("VACUUM")
+    return PruneResult(result.dropped, result.dropped_bytes, kept, keep, size_before, _sqlite_size(store))
+
+
+def _sqlite_size(store: Store) -> int | None:
+    from pathlib import Path
+
+    database = store.engine.url.database
+    if not store.is_sqlite or not database or not Path(database).exists():
+        return None
+    return sum(Path(database + suffix).stat().st_size for suffix in ("", "-wal") if Path(database + suffix).exists())

@@ -58,12 +58,12 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 from rliable import metrics as rly
-from sqlalchemy import BigInteger, case, cast, func, select
+from sqlalchemy import func, select
 
-from fa_cli import plots
+from fa_cli import claims, plots, provenance, records
 from fa_cli.config import FaError
 from fa_cli.plots import ARCH_LABELS, CurveSeries, PointSeries
-from fa_cli.store import Job, Metric, Store, open_store
+from fa_cli.store import Attempt, Job, Metric, Store, open_store
 
 # --- settings a reader of a report needs to know --------------------------------------
 
@@ -95,6 +95,18 @@ class ReportError(FaError, RuntimeError):
 # --- what the report reads --------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class AttentionPoint:
+    """One eval point's attention summary (:func:`fa_cli.records.attention_summary`)."""
+
+    timestep: int
+    all_to_noisy: float | None  # every query together (the mix of the two groups below)
+    real_to_noisy: float | None
+    noisy_to_noisy: float | None
+    entropy: float | None
+    uniform_share: float | None
+
+
 @dataclass
 class Run:
     """One job as the report sees it: its identity and its measured points, sorted by timestep."""
@@ -117,8 +129,8 @@ class Run:
     eval_t: np.ndarray = field(default_factory=lambda: np.empty(0))
     eval_y: np.ndarray = field(default_factory=lambda: np.empty(0))
     final_behaviour: dict[str, float] = field(default_factory=dict)
-    share_t: np.ndarray = field(default_factory=lambda: np.empty(0))
-    share_y: np.ndarray = field(default_factory=lambda: np.empty(0))
+    attention: list[AttentionPoint] = field(default_factory=list)
+    versions: set[tuple] = field(default_factory=set)  # provenance.result_versions of its attempts
     # Training episodes binned: bin centres and mean return per non-empty bin.
     train_t: np.ndarray = field(default_factory=lambda: np.empty(0))
     train_y: np.ndarray = field(default_factory=lambda: np.empty(0))
@@ -145,10 +157,7 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             select(
                 Job.id, Job.env_id, Job.arch, Job.condition, Job.seed, Job.status, Job.timesteps,
                 Job.steps_done, Job.noisy_positions, Job.error,
-                Job.config["frame_stack"].as_integer(),
-                Job.config[("noise", "type")].as_string(),
-                Job.config[("noise", "dims")].as_integer(),
-                Job.config[("noise", "mode")].as_string(),
+                Job.frame_stack, Job.noise_type, Job.noise_dims, Job.noise_mode,
             ).order_by(Job.id)
         ).all()
         if not job_rows:
@@ -158,22 +167,21 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
                 Metric.job_id, Metric.timestep, Metric.value,
                 Metric.data["behaviour"],
                 Metric.data[("attention", "noise_share")].as_float(),
+                Metric.data[("attention", "real_to_noisy")].as_float(),
+                Metric.data[("attention", "noisy_to_noisy")].as_float(),
+                Metric.data[("attention", "entropy")].as_float(),
+                Metric.data[("attention", "uniform_share")].as_float(),
             )
-            .where(Metric.kind == "eval")
+            .where(Metric.kind == records.EVAL)
             .order_by(Metric.job_id, Metric.timestep)
         ).all()
         train_rows: list[Any] = []
         if metric == "train":
-            # Training episodes are binned by the database: (job, bin, mean return) per
-            # non-empty bin, ~50 rows a run instead of thousands of episodes.
-            index = (cast(Metric.timestep, BigInteger) * TRAIN_BINS) // Job.timesteps
-            index = case((index >= TRAIN_BINS, TRAIN_BINS - 1), else_=index).label("bin")
+            # One row per stretch of training, its episodes as columns (fa_cli.records).
             train_rows = conn.execute(
-                select(Metric.job_id, index, func.avg(Metric.value))
-                .join(Job, Job.id == Metric.job_id)
-                .where(Metric.kind == "train")
-                .group_by(Metric.job_id, index)
-                .order_by(Metric.job_id, index)
+                select(Metric.job_id, Metric.data)
+                .where(Metric.kind == records.EPISODES)
+                .order_by(Metric.job_id, Metric.timestep)
             ).all()
         wanted = eval_rows if metric == "eval" else train_rows
         if not wanted:
@@ -212,19 +220,29 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
         run.eval_y = np.array([row[2] for row in rows], dtype=float)
         behaviour = rows[-1][3] or {}
         run.final_behaviour = {k: float(v) for k, v in behaviour.items() if isinstance(v, (int, float))}
-        shares = [(row[1], row[4]) for row in rows if row[4] is not None]
-        if shares:
-            run.share_t, run.share_y = (np.array(c, dtype=float) for c in zip(*shares))
+        run.attention = [AttentionPoint(int(row[1]), *row[4:9]) for row in rows if any(v is not None for v in row[4:9])]
 
-    if train_rows:
-        data = np.array([tuple(row) for row in train_rows], dtype=float)
-        ids, starts = np.unique(data[:, 0], return_index=True)
-        for job_id, part in zip(ids, np.split(data, starts[1:])):
-            run = runs.get(int(job_id))
-            if run is not None:
-                # A bin's x is its centre: bin b covers [b, b + 1) * budget / TRAIN_BINS.
-                run.train_t = (part[:, 1] + 0.5) * run.budget / TRAIN_BINS
-                run.train_y = part[:, 2]
+    with store.read() as conn:
+        for job_id, recorded in conn.execute(select(Attempt.job_id, Attempt.provenance)):
+            if job_id in runs and recorded:
+                runs[job_id].versions.add(provenance.result_versions(recorded))
+
+    episodes: dict[int, list[tuple[int, float, int]]] = defaultdict(list)
+    for job_id, data in train_rows:
+        episodes[job_id].extend(records.expand_episodes(data))
+    for job_id, triples in episodes.items():
+        run = runs.get(job_id)
+        if run is None or not triples:
+            continue
+        # Training episodes as the mean return per bin: TRAIN_BINS equal bins of the budget,
+        # a bin's x at its centre (bin b covers [b, b + 1) * budget / TRAIN_BINS).
+        steps = np.array([t for t, _, _ in triples], dtype=np.int64)
+        returns = np.array([r for _, r, _ in triples], dtype=float)
+        bins = np.minimum(steps * TRAIN_BINS // run.budget, TRAIN_BINS - 1)
+        sums, counts = np.bincount(bins, returns, TRAIN_BINS), np.bincount(bins, minlength=TRAIN_BINS)
+        filled = counts > 0
+        run.train_t = (np.flatnonzero(filled) + 0.5) * run.budget / TRAIN_BINS
+        run.train_y = sums[filled] / counts[filled]
     return list(runs.values())
 
 
@@ -406,6 +424,17 @@ class ConditionSummary:
     p_high: float = math.nan
     behaviour: dict[str, float] = field(default_factory=dict)
     reward_without_locomotion: bool = False
+    # Attention at the final eval, mean over seeds with a 95% bootstrap CI (attention archs only).
+    real_to_noisy: float = math.nan
+    real_to_noisy_low: float = math.nan
+    real_to_noisy_high: float = math.nan
+    noisy_to_noisy: float = math.nan
+    noisy_to_noisy_low: float = math.nan
+    noisy_to_noisy_high: float = math.nan
+    uniform_share: float = math.nan
+    attention_entropy: float = math.nan
+    # Software that trained the seeds used: distinct (python, torch, SB3, ...) version sets.
+    version_sets: int = 0
     runs: list[Run] = field(default_factory=list, repr=False)
     used: list[Run] = field(default_factory=list, repr=False)
 
@@ -437,6 +466,13 @@ class ConditionSummary:
         for key in sorted(set(self.behaviour) - set(BEHAVIOUR_KEYS)):
             out[key] = self.behaviour[key]
         out["reward_without_locomotion"] = self.reward_without_locomotion
+        out.update(
+            attn_real_to_noisy=self.real_to_noisy, attn_real_to_noisy_ci_low=self.real_to_noisy_low,
+            attn_real_to_noisy_ci_high=self.real_to_noisy_high, attn_noisy_to_noisy=self.noisy_to_noisy,
+            attn_noisy_to_noisy_ci_low=self.noisy_to_noisy_low, attn_noisy_to_noisy_ci_high=self.noisy_to_noisy_high,
+            attn_uniform_share=self.uniform_share, attn_entropy=self.attention_entropy,
+            mixed_versions=self.version_sets > 1,
+        )
         out["job_ids"] = " ".join(map(str, self.job_ids))
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
 
@@ -504,6 +540,32 @@ def _fill_statistics(s: ConditionSummary) -> None:
     s.reward_without_locomotion = reward_without_locomotion(
         s.env_id, s.final_mean, s.behaviour.get("forward_distance")
     )
+    finals_attention = [r.attention[-1] for r in s.used if r.attention]
+    for name in ("real_to_noisy", "noisy_to_noisy"):
+        values = np.array([getattr(a, name) for a in finals_attention if getattr(a, name) is not None], dtype=float)
+        if len(values):
+            low, high = bootstrap_interval((values,), _mean_stat)
+            setattr(s, name, float(values.mean()))
+            setattr(s, f"{name}_low", float(low))
+            setattr(s, f"{name}_high", float(high))
+    entropies = [a.entropy for a in finals_attention if a.entropy is not None]
+    if entropies:
+        s.attention_entropy = float(np.mean(entropies))
+    shares = [a.uniform_share for a in finals_attention if a.uniform_share is not None]
+    if shares:
+        s.uniform_share = float(np.mean(shares))
+    s.version_sets = len(set().union(*(r.versions for r in s.used)))
+
+
+def load_provenance(store: Store) -> list[dict[str, Any]]:
+    """What trained the jobs: one entry per distinct software and machine, with its attempt count."""
+    groups: Counter[str] = Counter()
+    with store.read() as conn:
+        for (recorded,) in conn.execute(select(Attempt.provenance)):
+            if recorded:
+                entry = {k: recorded.get(k) for k in ("fa", "git_commit", "git_dirty", "python", "packages", "host", "cpu")}
+                groups[json.dumps(entry, sort_keys=True)] += 1
+    return [{**json.loads(key), "attempts": n} for key, n in sorted(groups.items(), key=lambda kv: -kv[1])]
 
 
 def _fill_improvement(summaries: list[ConditionSummary]) -> None:
@@ -537,6 +599,7 @@ class ReportResult:
     :param failed_jobs: id, condition, seed and first error line of each failed job
     :param attention_job: the job the attention figure shows, if any
     :param seconds: time taken
+    :param provenance: the distinct software and machines that trained the jobs (:func:`load_provenance`)
     """
 
     db: str
@@ -551,6 +614,8 @@ class ReportResult:
     failed_jobs: list[dict[str, Any]]
     attention_job: int | None
     seconds: float
+    provenance: list[dict[str, Any]] = field(default_factory=list)
+    claims: list[claims.ClaimResult] = field(default_factory=list)
 
 
 @dataclass
@@ -568,6 +633,7 @@ def build_report(
     smoothing: int = 0,
     attention_job: int | None = None,
     seeds_required: int | None = None,
+    claims_file: Path | str | None = None,
 ) -> ReportResult:
     """Read the database and write figures, tables and ``index.md`` into ``out_dir``.
 
@@ -583,6 +649,7 @@ def build_report(
     :param attention_job: job for the attention figure; None picks the finished noisy
         frame_attention job with the most eval points
     :param seeds_required: seeds a condition should have (the "planned" count); None: as planned
+    :param claims_file: a claims file (:mod:`fa_cli.claims`) to evaluate into ``claims.md``
     :raises ReportError: no jobs, no metrics yet, bad arguments or an unusable attention job
     :raises StoreError: the database cannot be opened
     """
@@ -597,9 +664,11 @@ def build_report(
         store = open_store(store, create=False)
     out_dir = Path(out_dir)
 
+    claim_list = claims.load_claims(Path(claims_file)) if claims_file is not None else None
     runs = load_runs(store, metric)
     conditions = summarize(runs, seeds_required)
     attention = _choose_attention(store, runs, attention_job)
+    claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
 
     try:  # find an unwritable --out now, as one line, not half-way through the figures
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -625,7 +694,7 @@ def build_report(
         figures[name] = plots.plot_attention(
             title=f"job {run.job_id}: {run.condition}, seed {run.seed} ({run.status})",
             matrix=attention.matrix, matrix_step=attention.step, noisy_positions=run.noisy_positions,
-            timesteps=run.share_t, shares=run.share_y, out_dir=out_dir, name=name,
+            points=run.attention, out_dir=out_dir, name=name,
         )
 
     status_counts = dict(sorted(Counter(r.status for r in runs).items()))
@@ -638,8 +707,11 @@ def build_report(
         db=store.url, out_dir=out_dir, metric=metric, conditions=conditions, figures=figures,
         skipped=skipped, tables=[], index=out_dir / "index.md", status_counts=status_counts,
         failed_jobs=failed_jobs, attention_job=attention.run.job_id if attention else None, seconds=0.0,
+        provenance=load_provenance(store), claims=claim_results,
     )
     result.tables = _write_tables(result, smoothing)
+    if claim_list is not None:
+        result.tables += claims.write(claim_results, Path(claims_file), out_dir)
     _write_index(result, smoothing)
     result.seconds = time.perf_counter() - started
     return result
@@ -832,10 +904,10 @@ def _choose_attention(store: Store, runs: list[Run], job_id: int | None) -> _Att
             raise ReportError(f"no job {job_id} in {store.url}: see `fa status` for job ids")
     else:
         candidates = [r for r in runs if r.arch == "frame_attention" and r.status == "done"
-                      and r.noise_type != "none" and len(r.share_t)]
+                      and r.noise_type != "none" and r.attention]
         if not candidates:
             return None
-        chosen = max(candidates, key=lambda r: (len(r.share_t), -r.job_id))
+        chosen = max(candidates, key=lambda r: (len(r.attention), -r.job_id))
     with store.read() as conn:
         rows = conn.execute(
             select(Metric.timestep, Metric.data[("attention", "matrix")])
@@ -894,7 +966,23 @@ def _flags_text(c: ConditionSummary) -> str:
         flags.append("no evals yet")
     if c.reward_without_locomotion:
         flags.append("reward without locomotion")
+    if c.version_sets > 1:
+        flags.append(f"mixed versions ({c.version_sets} sets)")
     return "; ".join(flags)
+
+
+def _attention_text(c: ConditionSummary) -> str:
+    parts = []
+    if not math.isnan(c.real_to_noisy):
+        parts.append(f"{c.real_to_noisy:.2f} {_fmt_ci(c.real_to_noisy_low, c.real_to_noisy_high, 2)}")
+    if not math.isnan(c.noisy_to_noisy):
+        parts.append(f"{c.noisy_to_noisy:.2f} {_fmt_ci(c.noisy_to_noisy_low, c.noisy_to_noisy_high, 2)}")
+    text = " / ".join(parts)
+    if text and not math.isnan(c.uniform_share):
+        text += f" ({c.uniform_share:.2f})"
+    if not math.isnan(c.attention_entropy):
+        text += ("; " if text else "") + f"H {c.attention_entropy:.2f}"
+    return text
 
 
 def _p_text(c: ConditionSummary) -> str:
@@ -931,6 +1019,7 @@ def _write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "figures": {name: [p.name for p in paths] for name, paths in result.figures.items()},
         "skipped_figures": result.skipped,
         "attention_job": result.attention_job,
+        "provenance": result.provenance,
     }
     json_path.write_text(json.dumps(payload, indent=2) + "\n")
 
@@ -946,17 +1035,22 @@ def _write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "in the same env, stack, noise and budget. Seeds = finished / planned; statistics use finished "
         "seeds only, or, marked partial, the latest eval of unfinished ones when none has finished. "
         f"Reward without locomotion = Ant mean return > {ANT_HIGH_RETURN:g} with mean forward distance "
-        f"< {ANT_STILL_DISTANCE:g} m.",
+        f"< {ANT_STILL_DISTANCE:g} m. Attention (attention archs with noise, final eval, mean over seeds "
+        "[95% CI]): the attention mass a real-feature query puts on noisy keys, and a noisy query puts on "
+        "noisy keys, against k/d, the share a uniform row would give; H = mean entropy of an attention row "
+        "in nats. Mixed versions = the seeds used ran on different Python/torch/SB3/gymnasium/pybullet/numpy "
+        "versions (see index.md).",
         "",
-        "| Condition | Budget | Seeds | Final (mean ± std) | IQM [95% CI] | AUC | P(>mlp) [95% CI] | Behaviour | Flags |",
-        "|---|---:|---|---:|---|---:|---|---|---|",
+        "| Condition | Budget | Seeds | Final (mean ± std) | IQM [95% CI] | AUC | P(>mlp) [95% CI] | Behaviour "
+        "| Attention real→noisy / noisy→noisy (k/d) | Flags |",
+        "|---|---:|---|---:|---|---:|---|---|---|---|",
     ]
     for c in result.conditions:
         final = f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a"
         iqm_text = f"{_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)}" if c.has_data else "n/a"
         lines.append(
             f"| `{_md_cell(c.condition)}` | {c.budget:,} | {_seeds_text(c)} | {final} | {iqm_text} | {_fmt(c.auc_mean)} "
-            f"| {_p_text(c)} | {_behaviour_text(c)} | {_flags_text(c)} |"
+            f"| {_p_text(c)} | {_behaviour_text(c)} | {_attention_text(c)} | {_flags_text(c)} |"
         )
     if result.failed_jobs:
         lines += ["", "## Failed jobs", "", "| Job | Condition | Seed | Last error line |", "|---:|---|---:|---|"]
@@ -986,8 +1080,9 @@ _FIGURE_NOTES = {
                   "orange PPO-MLP, purple Frame Attention, line style = number of noisy dims (paper Fig 4)",
     "stack_sweep": "final eval return against frame stack on clean observations, mean with 95% bootstrap CI",
     "ablation": "final eval return per architecture and noise condition, mean with 95% bootstrap CI",
-    "attention": "the job's mean attention matrix at its last eval (noisy features marked red on both axes) "
-                 "and the share of attention on noisy features over training against the uniform share k/d",
+    "attention": "the job's mean attention matrix at its last eval (noisy features marked red on both axes), "
+                 "the attention mass real-feature queries and noisy queries put on noisy keys over training "
+                 "against the uniform share k/d, and the entropy of attention rows against its maximum ln d",
 }
 
 
@@ -1023,6 +1118,21 @@ def _write_index(result: ReportResult, smoothing: int) -> None:
         "- [summary.csv](summary.csv): the same, one row per condition and budget, for spreadsheets.",
         "- [summary.json](summary.json): the same plus settings, failed jobs' errors and the figure list.",
     ]
+    if result.claims:
+        counts = Counter(r.verdict for r in result.claims)
+        lines.append(f"- [claims.md](claims.md): the paper's claims evaluated on this database ("
+                     + ", ".join(f"{counts[v]} {v}" for v in claims.VERDICTS) + "); claims.json for programs.")
+    if result.provenance:
+        lines += ["", "## What trained these jobs", "",
+                  "| Attempts | fa (commit) | Python | torch | SB3 | gymnasium | pybullet | numpy | Host | CPU |",
+                  "|---:|---|---|---|---|---|---|---|---|---|"]
+        for entry in result.provenance:
+            packages = entry.get("packages") or {}
+            commit = (entry.get("git_commit") or "")[:10] + ("+changes" if entry.get("git_dirty") else "")
+            cells = [str(entry["attempts"]), f"{entry.get('fa')} ({commit or 'no checkout'})", entry.get("python")]
+            cells += [packages.get(k) for k in ("torch", "stable-baselines3", "gymnasium", "pybullet", "numpy")]
+            cells += [entry.get("host"), entry.get("cpu")]
+            lines.append("| " + " | ".join(_md_cell(str(c or "?")) for c in cells) + " |")
     result.index.write_text("\n".join(lines) + "\n")
 
 
@@ -1063,3 +1173,23 @@ def print_summary(result: ReportResult, console: Console | None = None) -> Table
         console.print(Text("not drawn: " + "; ".join(f"{k} ({v})" for k, v in result.skipped.items())))
     return table
 
+
+
+def print_claims(result: ReportResult, console: Console) -> None:
+    """The claims and their verdicts, one line each."""
+    colours = {"supported": "green", "contradicted": "red", "inconclusive": "yellow"}
+    table = Table(title="claims (rule: claims.md)")
+    for name in ("claim", "effect [95% CI]", "P(a>b) [95% CI]", "verdict"):
+        table.add_column(name)
+    unplanned = [r for r in result.claims if r.why.startswith("not planned")]
+    for r in result.claims:
+        if r in unplanned:
+            continue
+        digits = 3 if r.claim.test == "attention_below_uniform" else 1
+        effect = f"{_fmt(r.effect, digits)} {_fmt_ci(r.low, r.high, digits)}"
+        p = "" if math.isnan(r.p_better) else f"{r.p_better:.2f} {_fmt_ci(r.p_low, r.p_high, 2)}"
+        verdict = Text(r.verdict + (f" ({r.why})" if r.verdict == "inconclusive" else ""), style=colours[r.verdict])
+        table.add_row(Text(r.claim.id), Text(effect), Text(p), verdict)
+    console.print(table)
+    if unplanned:
+        console.print(Text(f"{len(unplanned)} claim(s) compare conditions this database does not plan (see claims.md)"))

@@ -4,6 +4,11 @@ One database holds everything a run produces (jobs, metrics, checkpoints), so a
 worker on any machine that reaches it can resume any job. Times that matter for
 leases come from the database's clock (:func:`db_epoch`), never a worker's.
 
+The schema is versioned with Alembic (scripts in ``fa_cli/migrations``): a
+writing command upgrades an older database in place after a backup copy, a
+reading command names the command that upgrades it, and a database newer than
+this fa is refused. The database is never changed by a reading command.
+
 SQLite (the default, ``runs.sqlite``) runs in WAL mode with a busy timeout;
 write transactions begin with ``BEGIN IMMEDIATE`` so that two writers queue on
 the busy handler instead of failing with "database is locked" when a read
@@ -12,6 +17,7 @@ lock would have to be upgraded. PostgreSQL works through psycopg 3.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -43,7 +49,11 @@ from sqlalchemy.sql.expression import FunctionElement
 
 from fa_cli.config import FaError
 
-SCHEMA_VERSION = 1
+# The Alembic revision this fa writes; tests check it is the scripts' head.
+SCHEMA_REVISION = "0002"
+# Revisions this fa can upgrade from. "0001" is also what a database with the
+# pre-Alembic ``schema_version`` table (version 1) is.
+KNOWN_REVISIONS = ("0001", "0002")
 DEFAULT_DB = "runs.sqlite"
 JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 
@@ -79,12 +89,6 @@ class Base(DeclarativeBase):
     pass
 
 
-class SchemaVersion(Base):
-    __tablename__ = "schema_version"
-    version: Mapped[int] = mapped_column(Integer, primary_key=True)
-    applied_at: Mapped[float] = mapped_column(Float, server_default=db_epoch())
-
-
 class Job(Base):
     """One training run. ``config`` is the :class:`~fa_cli.config.JobConfig` as JSON."""
 
@@ -115,14 +119,46 @@ class Job(Base):
     noisy_positions: Mapped[list[int] | None] = mapped_column(JSON)
     steps_per_second: Mapped[float | None] = mapped_column(Float)
     last_eval_return: Mapped[float | None] = mapped_column(Float)
+    # Copies of config fields that filters and reports select on, so SQL can do it (revision 0002).
+    frame_stack: Mapped[int] = mapped_column(Integer)
+    noise_type: Mapped[str] = mapped_column(String(16))
+    noise_dims: Mapped[int] = mapped_column(Integer)
+    noise_mode: Mapped[str] = mapped_column(String(16))
 
     __table_args__ = (Index("ix_jobs_claim", "status", "priority", "id"),)
 
 
+class Attempt(Base):
+    """One worker's go at a job, from claim to its end: where it ran, on what software,
+    how far it got and how it ended. A released attempt (signal) is recorded too,
+    although it does not count against ``max_attempts``.
+
+    ``provenance`` holds fa's version and git commit, the versions of Python and the
+    libraries that decide a result, the host and its CPU (:mod:`fa_cli.provenance`);
+    ``log`` the worker's lines about this attempt and, when it failed, the traceback.
+    """
+
+    __tablename__ = "attempts"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    attempt: Mapped[int] = mapped_column(Integer)
+    owner: Mapped[str] = mapped_column(String(256))
+    started_at: Mapped[float] = mapped_column(Float, server_default=db_epoch())
+    ended_at: Mapped[float | None] = mapped_column(Float)
+    start_step: Mapped[int] = mapped_column(Integer, default=0)
+    end_step: Mapped[int | None] = mapped_column(Integer)
+    outcome: Mapped[str | None] = mapped_column(String(32))
+    provenance: Mapped[dict[str, Any]] = mapped_column(JSON)
+    log: Mapped[str | None] = mapped_column(Text)
+
+    __table_args__ = (Index("ix_attempts_job", "job_id", "attempt"),)
+
+
 class Metric(Base):
-    """A measured point. ``kind`` is ``eval`` (one row per evaluation: mean return in
-    ``value``, episodes and behaviour in ``data``) or ``train`` (one row per training
-    episode: return in ``value``, length in ``data``)."""
+    """Measured points; ``kind`` says which (the row formats are in :mod:`fa_cli.records`):
+    ``eval`` (one row per evaluation: mean return in ``value``; episodes, behaviour and
+    attention in ``data``), ``episodes`` (the training episodes of one stretch of training,
+    as columns in ``data``) and ``ppo`` (PPO's diagnostics of every update in that stretch)."""
 
     __tablename__ = "metrics"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -164,11 +200,12 @@ def resolve_url(db: str | None) -> str:
     return f"sqlite:///{Path(value).expanduser()}"
 
 
-def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+def _sqlite_pragmas(dbapi_connection: Any, _record: Any, *, writable: bool = True) -> None:
     # Let SQLAlchemy's "begin" event emit BEGIN itself (pysqlite's implicit one is DEFERRED).
     dbapi_connection.isolation_level = None
     cursor = dbapi_connection.cursor()
-    cursor.execute("PRAGMA journal_mode=WAL")
+    if writable:  # switching the journal mode writes the file: only commands that write may
+        cursor.execute("PRAGMA journal_mode=WAL")
     cursor.execute("PRAGMA busy_timeout=60000")
     cursor.execute("PRAGMA synchronous=NORMAL")
     cursor.execute("PRAGMA foreign_keys=ON")
@@ -176,7 +213,10 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
 
 
 def _sqlite_begin(conn: Connection) -> None:
-    mode = "IMMEDIATE" if conn.get_execution_options().get("fa_write") else "DEFERRED"
+    options = conn.get_execution_options()
+    if options.get("isolation_level") == "AUTOCOMMIT":
+        return  # VACUUM and VACUUM INTO must run outside a transaction
+    mode = "IMMEDIATE" if options.get("fa_write") else "DEFERRED"
     conn.exec_driver_sql(f"BEGIN {mode}")
 
 
@@ -209,15 +249,21 @@ class Store:
             with conn.begin():
                 yield conn
 
+    @contextmanager
+    def outside_transaction(self) -> Iterator[Connection]:
+        """A connection in autocommit mode, for statements that refuse a transaction (VACUUM)."""
+        with self.engine.connect() as conn:
+            yield conn.execution_options(isolation_level="AUTOCOMMIT")
+
     def dispose(self) -> None:
         self.engine.dispose()
 
 
-def _make_engine(url: str) -> Engine:
+def _make_engine(url: str, *, writable: bool = True) -> Engine:
     try:
         if url.startswith("sqlite"):
             engine = create_engine(url, connect_args={"timeout": 60})
-            event.listen(engine, "connect", _sqlite_pragmas)
+            event.listen(engine, "connect", functools.partial(_sqlite_pragmas, writable=writable))
             event.listen(engine, "begin", _sqlite_begin)
             return engine
         return create_engine(url, pool_pre_ping=True)
@@ -230,13 +276,15 @@ def _make_engine(url: str) -> Engine:
         raise StoreError(f"cannot parse database URL {url!r}: {exc}") from None
 
 
-def open_store(db: str | None = None, *, create: bool = True) -> Store:
-    """Open (and on first use create) the database; check its schema version.
+def open_store(db: str | None = None, *, create: bool = True, upgrade: bool | None = None) -> Store:
+    """Open (and on first use create) the database; check its schema revision.
 
     :param db: a URL or a SQLite path; ``None`` uses ``$FA_DB`` or ``runs.sqlite``
     :param create: create the tables in an empty database; if False, an empty
-        or missing database is an error (for read-only commands)
-    :raises StoreError: unreachable, unknown schema version, or no database where one is required
+        or missing database is an error
+    :param upgrade: upgrade an older schema in place (writing commands); default: ``create``.
+        Without it an older schema is an error that names ``fa upgrade``.
+    :raises StoreError: unreachable, unknown schema revision, or no database where one is required
     """
     url = resolve_url(db)
     if url.startswith("sqlite:///") and not create:
@@ -247,10 +295,11 @@ def open_store(db: str | None = None, *, create: bool = True) -> Store:
         parent = Path(url.removeprefix("sqlite:///")).parent
         if not parent.exists():
             raise StoreError(f"cannot create database {url!r}: folder {parent} does not exist")
-    engine = _make_engine(url)
+    upgrade = create if upgrade is None else upgrade
+    engine = _make_engine(url, writable=create or upgrade)
     store = Store(engine)
     try:
-        _check_schema(store, create=create)
+        _check_schema(store, create=create, upgrade=upgrade)
     except OperationalError as exc:
         engine.dispose()
         reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
@@ -259,28 +308,56 @@ def open_store(db: str | None = None, *, create: bool = True) -> Store:
         engine.dispose()
         reason = str(getattr(exc, "orig", None) or exc).strip().splitlines()[0]
         raise StoreError(f"cannot use database {store.url}: {reason}") from None
+    except StoreError:
+        engine.dispose()
+        raise
     return store
 
 
-def _check_schema(store: Store, *, create: bool) -> None:
+def schema_revision(store: Store) -> str | None:
+    """The database's schema revision; ``0001`` for a pre-Alembic version-1 database,
+    ``None`` for an empty one. :raises StoreError: not an fa database, or an unknown old version."""
     tables = set(inspect(store.engine).get_table_names())
-    if "schema_version" not in tables:
-        foreign = tables - {t for t in Base.metadata.tables}
-        if tables and (foreign or tables & set(Base.metadata.tables)):
+    with store.read() as conn:
+        if "alembic_version" in tables:
+            return conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
+        if "schema_version" in tables:
+            versions = [v for (v,) in conn.exec_driver_sql("SELECT version FROM schema_version")]
+            if versions == [1]:
+                return "0001"
             raise StoreError(
-                f"database {store.url} holds tables {sorted(tables)} but no fa schema_version: "
-                "it is not an fa database; pass another --db"
+                f"database {store.url} has schema version {versions or 'none'}, which this fa does not know; "
+                "use the fa release that wrote it (nothing was changed)"
             )
+    if tables:
+        raise StoreError(
+            f"database {store.url} holds tables {sorted(tables)} but no fa schema revision: "
+            "it is not an fa database; pass another --db"
+        )
+    return None
+
+
+def _check_schema(store: Store, *, create: bool, upgrade: bool) -> None:
+    revision = schema_revision(store)
+    if revision == SCHEMA_REVISION:
+        return
+    if revision is None:
         if not create:
             raise StoreError(f"database {store.url} is empty: run `fa plan SPEC` first")
-        with store.write() as conn:
-            Base.metadata.create_all(conn)
-            conn.execute(SchemaVersion.__table__.insert().values(version=SCHEMA_VERSION))
+        from fa_cli.migrations import create_schema
+
+        create_schema(store)
         return
-    with store.read() as conn:
-        versions = conn.execute(select(SchemaVersion.version)).scalars().all()
-    if versions != [SCHEMA_VERSION]:
+    if revision not in KNOWN_REVISIONS:
         raise StoreError(
-            f"database {store.url} has schema version {versions or 'none'}, this fa understands "
-            f"{SCHEMA_VERSION}; use a matching fa release (nothing was changed)"
+            f"database {store.url} has schema revision {revision}, newer than this fa understands "
+            f"({SCHEMA_REVISION}); upgrade fa (pip install -U fa-cli) to use it (nothing was changed)"
         )
+    if not upgrade:
+        raise StoreError(
+            f"database {store.url} has the older schema revision {revision} (this fa writes {SCHEMA_REVISION}); "
+            f"upgrade it with `fa upgrade --db {store.url}` (a backup copy is made first)"
+        )
+    from fa_cli.migrations import upgrade_schema
+
+    upgrade_schema(store, revision)

@@ -25,8 +25,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
-from fa_cli import queue
-from fa_cli.checkpoints import CheckpointError, build_model, load_model, pack_checkpoint, resume_point, restore_rng
+from fa_cli import queue, records
+from fa_cli.checkpoints import build_model, load_model, pack_checkpoint, resume_point, restore_rng
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, env_seed
 from fa_cli.nets import actor_attention
@@ -74,7 +74,10 @@ class JobCallback(BaseCallback):
         self.should_stop = should_stop
         self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
         self.on_progress = on_progress
-        self.episodes: list[dict[str, Any]] = []
+        self.episodes: list[tuple[int, float, int]] = []  # (step at its end, return, length)
+        self.updates: list[tuple[int, dict[str, float]]] = []  # (step, PPO's diagnostics of that update)
+        self._last_update: float | None = None
+        self._started: tuple[float, int] | None = None
         self.stop_reason: str | None = None
         self.boundary = 0  # num_timesteps at the start of the current rollout
         self.last_eval_return: float | None = None
@@ -83,17 +86,47 @@ class JobCallback(BaseCallback):
         self.steps_per_second: float | None = None
 
     def _on_rollout_start(self) -> None:
+        self.take_diagnostics()  # the update that just ran trained on the rollout that ended here
         self.boundary = self.num_timesteps
         if self._rate_mark is None:  # steps/s counts from the first step this process trains
             self._rate_mark = (time.monotonic(), self.num_timesteps)
+            self._started = (time.monotonic(), self.num_timesteps)
+
+    def _on_training_end(self) -> None:
+        self.take_diagnostics()  # learn() ends right after an update
+
+    def take_diagnostics(self) -> None:
+        """Keep what PPO's last ``train()`` recorded in SB3's logger (the ``train/*`` keys),
+        with the ``rollout/*`` and ``time/*`` values SB3 would log beside them.
+
+        ``learn(log_interval=None)`` never dumps the logger, so the values of the last
+        update are still there; ``train/n_updates`` tells a new update from one taken already.
+        """
+        values = self.model.logger.name_to_value
+        n_updates = values.get("train/n_updates")
+        if n_updates is None or n_updates == self._last_update:
+            return
+        self._last_update = n_updates
+        # SB3 records numpy scalars (np.float32 for approx_kl) as well as Python numbers.
+        record = {k: float(v) for k, v in values.items() if k.startswith("train/") and np.ndim(v) == 0 and np.isreal(v)}
+        buffer = self.model.ep_info_buffer
+        if buffer:
+            record["rollout/ep_rew_mean"] = float(np.mean([e["r"] for e in buffer]))
+            record["rollout/ep_len_mean"] = float(np.mean([e["l"] for e in buffer]))
+        if self._started is not None:
+            start_time, start_steps = self._started
+            elapsed = time.monotonic() - start_time
+            record["time/time_elapsed"] = elapsed
+            if elapsed > 0:
+                record["time/fps"] = (self.num_timesteps - start_steps) / elapsed
+        record["time/total_timesteps"] = float(self.num_timesteps)
+        self.updates.append((self.num_timesteps, record))
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
             episode = info.get("episode")
             if episode is not None:
-                self.episodes.append(
-                    {"kind": "train", "timestep": self.num_timesteps, "value": float(episode["r"]), "data": {"length": int(episode["l"])}}
-                )
+                self.episodes.append((self.num_timesteps, float(episode["r"]), int(episode["l"])))
         if self.should_stop():
             self.stop_reason = "signal"
             return False
@@ -134,37 +167,84 @@ class JobCallback(BaseCallback):
                 Progress(self.job.id, self.num_timesteps, self.job.config.timesteps, self.steps_per_second, self.last_eval_return)
             )
 
-    def take_episodes(self, up_to: int) -> list[dict[str, Any]]:
-        """Training episodes that ended at or before ``up_to``; later ones are dropped
-        (a stop mid-rollout resumes from the rollout's start, which replays them)."""
-        kept = [e for e in self.episodes if e["timestep"] <= up_to]
-        self.episodes = []
-        return kept
+    def take_records(self, up_to: int) -> list[dict[str, Any]]:
+        """The ``episodes`` and ``ppo`` rows of everything since the last call that happened
+        at or before ``up_to``; later ones are dropped (a stop mid-rollout resumes from the
+        rollout's start, which replays them)."""
+        episodes = [e for e in self.episodes if e[0] <= up_to]
+        updates = [u for u in self.updates if u[0] <= up_to]
+        self.episodes, self.updates = [], []
+        rows = (records.episodes_row(episodes, up_to), records.ppo_row(updates, up_to))
+        return [r for r in rows if r is not None]
 
 
-def evaluate(model: PPO, train_env: VecEnv, eval_env: VecEnv, config: JobConfig, noisy: list[int]) -> dict[str, Any]:
+class AttentionMeter:
+    """Sums an attention arch's weights over the eval steps: the mass real-feature and
+    noisy queries put on noisy keys, and the entropy of attention rows, per head.
+
+    :param noisy: the noisy tokens' positions (empty on clean observations)
+    """
+
+    def __init__(self, noisy: list[int]):
+        self.noisy = noisy
+        self.samples = 0
+        self.matrix: torch.Tensor | None = None  # head-averaged, summed over samples
+        self.entropy: torch.Tensor | None = None  # per head, summed over samples (mean over rows)
+        self.mass: torch.Tensor | None = None  # per head x [real queries, noisy queries], summed over samples
+
+    def add(self, weights: torch.Tensor) -> None:
+        """:param weights: one forward's attention, (batch, heads, d, d), rows summing to 1"""
+        weights = weights.detach().double()
+        tokens = weights.shape[-1]
+        plogp = torch.where(weights > 0, weights * weights.clamp_min(1e-300).log(), torch.zeros_like(weights))
+        entropy = -plogp.sum(-1).mean(-1).sum(0)
+        matrix = weights.mean(1).sum(0)
+        self.matrix = matrix if self.matrix is None else self.matrix + matrix
+        self.entropy = entropy if self.entropy is None else self.entropy + entropy
+        if self.noisy and max(self.noisy) < tokens:
+            is_noisy = torch.zeros(tokens, dtype=torch.bool)
+            is_noisy[self.noisy] = True
+            on_noisy = weights[..., is_noisy].sum(-1)  # (batch, heads, queries)
+            real = on_noisy[..., ~is_noisy].mean(-1).sum(0) if (~is_noisy).any() else torch.zeros(weights.shape[1])
+            mass = torch.stack([real, on_noisy[..., is_noisy].mean(-1).sum(0)], dim=-1)
+            self.mass = mass if self.mass is None else self.mass + mass
+        self.samples += weights.shape[0]
+
+    def summary(self, *, keep_matrix: bool) -> dict[str, Any] | None:
+        if not self.samples or self.matrix is None or self.entropy is None:
+            return None
+        n = self.samples
+        return records.attention_summary(
+            (self.mass / n).tolist() if self.mass is not None else None,
+            (self.entropy / n).tolist(),
+            tokens=self.matrix.shape[0],
+            noisy=self.noisy,
+            matrix=(self.matrix / n).tolist() if keep_matrix else None,
+        )
+
+
+def evaluate(
+    model: PPO, train_env: VecEnv, eval_env: VecEnv, config: JobConfig, noisy: list[int], *, keep_matrix: bool = True
+) -> dict[str, Any]:
     """Deterministic evaluation on the eval env with the training statistics frozen.
 
-    Returns the eval metric row: mean return in ``value``; per-episode returns,
-    lengths, mean behaviour and, for attention archs, the mean attention matrix
-    and the share of attention that lands on noisy feature tokens in ``data``.
+    Returns the eval metric row (:mod:`fa_cli.records`): mean return in ``value``;
+    per-episode returns, lengths, mean behaviour and, for attention archs, the
+    attention summary (shares on noisy keys by query group, row entropy, per head)
+    in ``data``; the mean attention matrix only with ``keep_matrix``.
     """
     sync_envs_normalization(train_env, eval_env)
     behaviours: list[dict[str, float]] = []
-    attention_sum: torch.Tensor | None = None
-    attention_count = 0
+    meter = AttentionMeter(noisy)
 
     def collect(local: dict[str, Any], _globals: dict[str, Any]) -> None:
-        nonlocal attention_sum, attention_count
         info, done = local["info"], local["done"]
         if done and "episode" in info:
             behaviours.append(info.get("behaviour", {}))
         if local["i"] == 0:  # once per vectorized step: the batch's attention
             weights = actor_attention(model.policy)
             if weights is not None:
-                batch_mean = weights.mean(dim=1).sum(dim=0)  # heads averaged, batch summed
-                attention_sum = batch_mean if attention_sum is None else attention_sum + batch_mean
-                attention_count += weights.shape[0]
+                meter.add(weights)
 
     returns, lengths = evaluate_policy(
         model, eval_env, n_eval_episodes=config.eval_episodes, deterministic=True, return_episode_rewards=True, callback=collect
@@ -172,14 +252,10 @@ def evaluate(model: PPO, train_env: VecEnv, eval_env: VecEnv, config: JobConfig,
     data: dict[str, Any] = {"returns": [float(r) for r in returns], "lengths": [int(n) for n in lengths]}
     keys = sorted({k for b in behaviours for k in b})
     data["behaviour"] = {k: float(np.mean([b[k] for b in behaviours if k in b])) for k in keys}
-    if attention_sum is not None and attention_count:
-        matrix = (attention_sum / attention_count).cpu().numpy()
-        entry: dict[str, Any] = {"matrix": np.round(matrix, 5).tolist()}
-        if noisy and matrix.shape[0] == matrix.shape[1] and max(noisy) < matrix.shape[1]:
-            entry["noise_share"] = float(matrix[:, noisy].sum(axis=1).mean())
-            entry["uniform_share"] = len(noisy) / matrix.shape[1]
-        data["attention"] = entry
-    return {"kind": "eval", "value": float(np.mean(returns)), "data": data}
+    attention = meter.summary(keep_matrix=keep_matrix)
+    if attention is not None:
+        data["attention"] = attention
+    return {"kind": records.EVAL, "value": float(np.mean(returns)), "data": data}
 
 
 def run_job(
@@ -235,15 +311,18 @@ def run_job(
             targets = list(range(start + config.rollout_steps, config.timesteps + 1, config.rollout_steps))
         last_checkpoint = time.monotonic()
         for target in targets:
-            model.learn(target - model.num_timesteps, reset_num_timesteps=False, callback=callback, progress_bar=False)
+            model.learn(
+                target - model.num_timesteps, reset_num_timesteps=False, callback=callback, log_interval=None, progress_bar=False
+            )
             if callback.stop_reason is not None:
                 return _stop(store, job, model, train_env, callback)
             is_eval = target in eval_steps
             if not is_eval and time.monotonic() - last_checkpoint < (checkpoint_seconds or 0.0):
                 continue
-            metrics = callback.take_episodes(target)
+            metrics = callback.take_records(target)
             if is_eval:
-                row = evaluate(model, train_env, eval_env, config, noisy)
+                # The full matrix only at the end: it is d x d per eval, the summary a few numbers.
+                row = evaluate(model, train_env, eval_env, config, noisy, keep_matrix=target == config.timesteps)
                 row["timestep"] = target
                 callback.last_eval_return = row["value"]
                 metrics.append(row)
@@ -277,7 +356,7 @@ def _stop(store: Store, job: queue.ClaimedJob, model: PPO, venv: VecEnv, callbac
         return "lost"
     step = callback.boundary
     blob = pack_checkpoint(model, venv, step=step, job_id=job.id, attempt=job.attempt)
-    lease = queue.record_progress(store, job, step=step, metrics=callback.take_episodes(step), checkpoint=blob)
+    lease = queue.record_progress(store, job, step=step, metrics=callback.take_records(step), checkpoint=blob)
     if not lease.held:
         return "lost"
     cancelled = callback.stop_reason == "cancel"

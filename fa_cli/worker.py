@@ -64,7 +64,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    from fa_cli import queue
+    from fa_cli import provenance, queue
     from fa_cli.store import open_store
     from fa_cli.train import Progress, run_job
 
@@ -96,6 +96,9 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         config = job.config
         label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
         send("claimed", job=job.id, label=label, attempt=job.attempt, budget=config.timesteps, resume=job.checkpoint_step)
+        attempt_id = queue.start_attempt(store, job, provenance.collect())
+        log = [f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: attempt {job.attempt} of job {job.id} ({label})"
+               + (f", resuming from step {job.checkpoint_step}" if job.checkpoint_step else "")]
         try:
             outcome = run_job(
                 store,
@@ -113,6 +116,10 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
             detail = traceback.format_exc(limit=-3)
             status = queue.fail(store, job, f"{error}\n{detail}")
             send("finished", job=job.id, outcome=f"error ({status})", error=error)
+            outcome = "failed"
+            log.append(traceback.format_exc())
+        log.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
+        queue.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log))
     store.dispose()
     send("exit")
 

@@ -34,12 +34,16 @@ def test_every_noise_width_and_stack_size_builds_and_steps(env_id: str) -> None:
 def test_paper_spec_covers_the_whole_curriculum() -> None:
     jobs = [j.config for j in expand_spec(REPO / "jobs" / "paper.toml")]
     keys = {j.key for j in jobs}
-    assert len(keys) == 240
+    assert len(keys) == 240 + 6 + 12  # plus ramp as additive noise: 8 of 8 Lunar features, 10 and 20 of Ant's 28
+    additive = {(j.env_id, j.arch, j.noise.dims) for j in jobs if j.noise.mode == "corrupt"}
+    assert additive == {(e, a, k) for a in ("mlp", "frame_attention")
+                        for e, k in (("LunarLanderContinuous-v3", 8), ("AntBulletEnv-v0", 10), ("AntBulletEnv-v0", 20))}
+    assert all(j.noise.type == "ramp" and j.noise.label.endswith("-corrupt") for j in jobs if j.noise.mode == "corrupt")
     for env_id in ENVS:
         mine = [j for j in jobs if j.env_id == env_id]
         assert {j.seed for j in mine} == {0, 1, 2}
         assert {j.frame_stack for j in mine if j.noise.type == "none" and j.arch == "mlp"} == set(range(1, 7))
-        noisy = {(j.arch, j.noise.type, j.noise.dims) for j in mine if j.noise.type != "none"}
+        noisy = {(j.arch, j.noise.type, j.noise.dims) for j in mine if j.noise.type != "none" and j.noise.mode == "append"}
         for arch in ("mlp", "frame_attention"):
             assert {(t, k) for a, t, k in noisy if a == arch} == {(t, k) for t in ("ramp", "uniform", "gaussian") for k in (10, 20, 40, 100)}
         assert {a for a, _, k in noisy if k == 20} == {"mlp", "frame_attention", "feature_attention", "selective_attention", "hard_gated_attention"}

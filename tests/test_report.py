@@ -13,6 +13,7 @@ import pytest
 from rich.console import Console
 from sqlalchemy import insert
 
+from fa_cli import records
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.presets import ANT, LUNAR
 from fa_cli.report import (
@@ -99,6 +100,7 @@ def _add_job(conn, cfg: JobConfig, status: str, finals_steps: int = len(STEPS), 
             key=cfg.key, phase=cfg.phase, env_id=cfg.env_id, arch=cfg.arch, condition=cfg.condition,
             seed=cfg.seed, config=cfg.to_dict(), status=status, timesteps=cfg.timesteps,
             steps_done=STEPS[finals_steps - 1] if finals_steps else 0, noisy_positions=noisy, error=error,
+            frame_stack=cfg.frame_stack, noise_type=cfg.noise.type, noise_dims=cfg.noise.dims, noise_mode=cfg.noise.mode,
         )
     ).inserted_primary_key[0]
     rows = []
@@ -106,13 +108,15 @@ def _add_job(conn, cfg: JobConfig, status: str, finals_steps: int = len(STEPS), 
         data = {"returns": [final * SHAPE[i]] * 3, "lengths": [100] * 3, "behaviour": behaviour or {}}
         if attention_d:
             matrix = np.full((attention_d, attention_d), 1.0 / attention_d)
-            data["attention"] = {"noise_share": 0.5 - 0.1 * i, "matrix": matrix.tolist()}
+            data["attention"] = {"noise_share": 0.5 - 0.1 * i, "real_to_noisy": 0.3 - 0.05 * i + 0.01 * cfg.seed,
+                                 "noisy_to_noisy": 0.9, "entropy": 1.5, "uniform_share": len(noisy or []) / attention_d,
+                                 "matrix": matrix.tolist()}
         rows.append({"job_id": job_id, "kind": "eval", "timestep": STEPS[i], "value": final * SHAPE[i],
                      "data": data, "attempt": 1})
     if train and finals_steps:
-        for t in range(250, STEPS[finals_steps - 1] + 1, 250):
-            rows.append({"job_id": job_id, "kind": "train", "timestep": t, "value": final * t / BUDGET,
-                         "data": {"length": 250}, "attempt": 1})
+        end = STEPS[finals_steps - 1]
+        episodes = [(t, final * t / BUDGET, 250) for t in range(250, end + 1, 250)]
+        rows.append({**records.episodes_row(episodes, end), "job_id": job_id, "attempt": 1})
     if rows:
         conn.execute(insert(Metric), rows)
     return job_id
@@ -267,14 +271,15 @@ def test_train_metric_smoothing_and_chosen_attention_job(filled_db, tmp_path) ->
     assert _row(result, f"{LUNAR}|mlp|F4|clean")["planned"] == 4
 
 
-def test_training_episodes_are_binned_by_the_database(tmp_path: Path) -> None:
+def test_training_episodes_are_binned_per_run(tmp_path: Path) -> None:
     store = open_store(str(tmp_path / "bins.sqlite"))
     with store.write() as conn:
         job_id = _add_job(conn, _cfg(LUNAR, "mlp", 0), "running", 1, train=False)
         # 50 bins of 200 steps: 100 and 150 share bin 0; the episode ending at the budget joins the last bin.
-        episodes = [(100, 1.0), (150, 3.0), (4100, 5.0), (9900, 7.0), (10_000, 9.0)]
-        conn.execute(insert(Metric), [{"job_id": job_id, "kind": "train", "timestep": t, "value": v,
-                                       "data": {"length": 1}, "attempt": 1} for t, v in episodes])
+        # Two stretches of training, as the worker writes them (one row per stretch).
+        first, second = [(100, 1.0, 1), (150, 3.0, 1), (4100, 5.0, 1)], [(9900, 7.0, 1), (10_000, 9.0, 1)]
+        conn.execute(insert(Metric), [{**records.episodes_row(part, end), "job_id": job_id, "attempt": 1}
+                                      for part, end in ((first, 5000), (second, 10_000))])
     (run,) = load_runs(store, "train")
     store.dispose()
     assert run.train_t == pytest.approx([100, 4100, 9900])
@@ -314,3 +319,32 @@ def test_jobs_without_metrics_is_a_clear_error(tmp_path: Path) -> None:
         build_report(store, tmp_path / "out", metric="train")
     store.dispose()
     assert not (tmp_path / "out").exists()
+
+
+def test_attention_split_and_software_versions_per_condition(tmp_path: Path) -> None:
+    from fa_cli.store import Attempt
+
+    store = open_store(str(tmp_path / "attn.sqlite"))
+    noise = NoiseConfig("uniform", 20)
+    versions = {"python": "3.11.7", "packages": {"torch": "2.13.0", "stable-baselines3": "2.7.0"}}
+    with store.write() as conn:
+        for seed in range(3):
+            job_id = _add_job(conn, _cfg(LUNAR, "frame_attention", seed, noise=noise), "done", final=100,
+                              noisy=list(range(20)), attention_d=28)
+            torch_version = "2.13.0" if seed < 2 else "2.12.0"  # the third seed ran on another torch
+            conn.execute(insert(Attempt).values(
+                job_id=job_id, attempt=1, owner="h/1", start_step=0,
+                provenance={**versions, "packages": {**versions["packages"], "torch": torch_version}}))
+    (condition,) = build_report(store, tmp_path / "r").conditions
+    last = len(STEPS) - 1
+    expected = [0.3 - 0.05 * last + 0.01 * seed for seed in range(3)]
+    assert condition.real_to_noisy == pytest.approx(np.mean(expected))
+    assert condition.real_to_noisy_low <= condition.real_to_noisy <= condition.real_to_noisy_high
+    assert condition.noisy_to_noisy == pytest.approx(0.9) and condition.uniform_share == pytest.approx(20 / 28)
+    assert condition.attention_entropy == pytest.approx(1.5)
+    assert condition.version_sets == 2
+    table = (tmp_path / "r" / "summary.md").read_text()
+    assert "mixed versions (2 sets)" in table and f"{np.mean(expected):.2f}" in table
+    index = (tmp_path / "r" / "index.md").read_text()
+    assert "## What trained these jobs" in index and "2.12.0" in index
+    store.dispose()

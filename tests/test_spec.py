@@ -138,18 +138,6 @@ def test_unreachable_database_is_one_line(tmp_path: Path) -> None:
     assert result.exit_code == 2 and "no database" in result.output
 
 
-def test_unknown_schema_version_is_refused(sqlite_url: str) -> None:
-    from sqlalchemy import update
-
-    from fa_cli.store import SchemaVersion, StoreError
-
-    store = open_store(sqlite_url)
-    with store.write() as conn:
-        conn.execute(update(SchemaVersion).values(version=99))
-    with pytest.raises(StoreError, match="schema version"):
-        open_store(sqlite_url)
-
-
 def test_shipped_specs_expand() -> None:
     for path in sorted((REPO / "jobs").glob("*.toml")):
         assert expand_spec(path), path

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from sqlalchemy import select
 
-from fa_cli import checkpoints, queue
+from fa_cli import checkpoints, records
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, find_vecnormalize
 from fa_cli.store import Job, Metric, open_store
@@ -75,13 +76,58 @@ def test_eval_points_carry_behaviour_and_noise_positions(trained: str) -> None:
                 assert "attention" not in e.data
             else:
                 attention = e.data["attention"]
-                matrix = np.array(attention["matrix"])
-                assert matrix.shape[0] == matrix.shape[1]
-                np.testing.assert_allclose(matrix.sum(axis=1), 1.0, atol=1e-3)
-                if matrix.shape[0] == (8 if env_id.startswith("Lunar") else 28) + 10:
-                    assert 0.0 <= attention["noise_share"] <= 1.0
-        train = rows(trained, select(Metric.timestep).where(Metric.job_id == job_id, Metric.kind == "train"))
-        assert all(0 < t.timestep <= 512 for t in train)
+                tokens = (8 if env_id.startswith("Lunar") else 28) + 10
+                assert 0.0 < attention["entropy"] <= attention["max_entropy"] + 1e-9
+                heads = len(attention["entropy_by_head"])
+                if attention["tokens"] == tokens:  # attention over the feature tokens, noisy ones among them
+                    assert attention["uniform_share"] == pytest.approx(10 / tokens)
+                    for key in ("real_to_noisy", "noisy_to_noisy"):
+                        assert 0.0 <= attention[key] <= 1.0 and len(attention[f"{key}_by_head"]) == heads
+                # the d x d matrix only at the last eval point
+                assert ("matrix" in attention) == (e.timestep == 512)
+                if "matrix" in attention:
+                    matrix = np.array(attention["matrix"])
+                    assert matrix.shape == (attention["tokens"],) * 2
+                    np.testing.assert_allclose(matrix.sum(axis=1), 1.0, atol=1e-3)
+        stretches = rows(trained, select(Metric.timestep, Metric.data).where(Metric.job_id == job_id, Metric.kind == "episodes"))
+        assert all(0 < t <= s.timestep <= 512 for s in stretches for t in s.data["t"])
+        # PPO's diagnostics: one entry per update (2 rollouts of 256 steps), SB3's own key names
+        updates = [u for r in rows(trained, select(Metric.data).where(Metric.job_id == job_id, Metric.kind == "ppo"))
+                   for u in records.expand_ppo(r.data)]
+        assert [t for t, _ in updates] == [256, 512]
+        for _, values in updates:
+            for key in ("train/approx_kl", "train/clip_fraction", "train/entropy_loss", "train/explained_variance",
+                        "train/policy_gradient_loss", "train/value_loss", "train/learning_rate", "train/std",
+                        "time/fps", "time/total_timesteps"):
+                assert key in values and np.isfinite(values[key]), key
+        assert [v["train/n_updates"] for _, v in updates] == [u * ppo_epochs(trained, job_id) for u in (1, 2)]
+
+
+def ppo_epochs(url: str, job_id: int) -> int:
+    (config,) = rows(url, select(Job.config).where(Job.id == job_id))[0]
+    return int(config["ppo"].get("n_epochs", 10))
+
+
+def test_attention_meter_matches_a_direct_computation() -> None:
+    from fa_cli.train import AttentionMeter
+
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(2, 5, 3, 6, 6))  # two eval steps of (batch 5, heads 3, d 6, d 6)
+    weights = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    noisy, real = [1, 4], [0, 2, 3, 5]
+    meter = AttentionMeter(noisy)
+    for w in weights:
+        meter.add(torch.tensor(w, dtype=torch.float32))
+    summary = meter.summary(keep_matrix=True)
+    all_w = weights.reshape(10, 3, 6, 6)
+    on_noisy = all_w[..., noisy].sum(-1)  # (samples, heads, queries)
+    np.testing.assert_allclose(summary["real_to_noisy_by_head"], on_noisy[..., real].mean(axis=(0, 2)), rtol=1e-5)
+    np.testing.assert_allclose(summary["noisy_to_noisy_by_head"], on_noisy[..., noisy].mean(axis=(0, 2)), rtol=1e-5)
+    entropy = -(all_w * np.log(all_w)).sum(-1).mean(axis=(0, 2))
+    np.testing.assert_allclose(summary["entropy_by_head"], entropy, rtol=1e-5)
+    assert summary["uniform_share"] == pytest.approx(2 / 6) and summary["max_entropy"] == pytest.approx(np.log(6))
+    np.testing.assert_allclose(summary["matrix"], all_w.mean(axis=(0, 1)), atol=1e-5)
+    assert "matrix" not in meter.summary(keep_matrix=False)
 
 
 def test_final_checkpoint_restores_model_and_normalization(trained: str) -> None:

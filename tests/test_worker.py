@@ -10,7 +10,7 @@ from pathlib import Path
 
 from sqlalchemy import select, update
 
-from fa_cli.store import Checkpoint, Job, Metric, open_store
+from fa_cli.store import Attempt, Checkpoint, Job, Metric, open_store
 
 from conftest import FA, REPO, run_fa, write_spec
 
@@ -70,10 +70,22 @@ def test_sigkill_after_first_checkpoint_then_resume_ends_at_exact_budget(tmp_pat
     assert done.status == "done" and done.steps_done == done.timesteps == 8192 and done.attempts == 2
     assert eval_steps(db) == [2048, 4096, 6144, 8192]  # strictly increasing, none missing, none twice
     with open_store(db).read() as conn:
-        train_steps = list(conn.execute(select(Metric.timestep).where(Metric.kind == "train").order_by(Metric.id)).scalars())
+        stretches = conn.execute(select(Metric.timestep, Metric.data).where(Metric.kind == "episodes").order_by(Metric.id)).all()
+        updates = conn.execute(select(Metric.data).where(Metric.kind == "ppo").order_by(Metric.id)).scalars().all()
         checkpoints = conn.execute(select(Checkpoint.timestep, Checkpoint.final)).all()
-    assert train_steps == sorted(train_steps) and max(train_steps) <= 8192
+    # Training episodes and PPO updates: in order, none past the budget, none written twice by the two attempts.
+    train_steps = [t for _, data in stretches for t in data["t"]]
+    assert train_steps == sorted(train_steps) and 0 < max(train_steps) <= 8192
+    assert all(end >= max(data["t"]) for end, data in stretches)
+    update_steps = [t for data in updates for t in data["t"]]
+    assert update_steps == list(range(256, 8192 + 1, 256))  # one per rollout, the resumed ones replayed once
     assert (8192, True) in [tuple(c) for c in checkpoints]
+    with open_store(db).read() as conn:
+        attempts = conn.execute(select(Attempt.__table__).order_by(Attempt.id)).all()
+    # The killed attempt is closed as lost by the one that took over; both say what ran them.
+    assert [(a.attempt, a.outcome) for a in attempts] == [(1, "lost"), (2, "done")]
+    assert attempts[1].start_step >= 2048 and attempts[1].end_step == 8192 and "resuming from step" in attempts[1].log
+    assert all(a.provenance["packages"]["torch"] and a.provenance["host"] for a in attempts)
     print(f"kill-and-resume test took {time.perf_counter() - started:.1f}s")
 
 

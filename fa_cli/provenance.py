@@ -1,0 +1,82 @@
+"""What produced a result: software versions, the code's commit, the machine.
+
+Recorded with every attempt (``attempts.provenance``) so that a published table
+can say what made each number, and flag a condition whose seeds ran on
+different software. Reads package metadata only: no library is imported.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import platform
+import socket
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+# The packages whose versions can change a result (the distribution names).
+PACKAGES = ("fa-cli", "torch", "stable-baselines3", "gymnasium", "pybullet", "pybullet_envs_gymnasium", "numpy")
+# Versions that must agree across the seeds of one condition for it to be comparable.
+RESULT_PACKAGES = ("torch", "stable-baselines3", "gymnasium", "pybullet", "numpy")
+
+
+def _version(package: str) -> str | None:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git(args: list[str], where: Path) -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(where), *args], capture_output=True, text=True, timeout=5, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip()
+
+
+def _git_commit() -> tuple[str | None, bool | None]:
+    """fa's commit and whether tracked files differ from it, when fa runs from a checkout."""
+    checkout = Path(__file__).resolve().parent.parent
+    if not (checkout / ".git").exists():
+        return None, None
+    commit = _git(["rev-parse", "HEAD"], checkout)
+    if commit is None:
+        return None, None
+    changes = _git(["status", "--porcelain", "--untracked-files=no"], checkout)
+    return commit, bool(changes) if changes is not None else None
+
+
+@functools.cache
+def collect() -> dict[str, Any]:
+    """This process's provenance (computed once: it does not change while it runs)."""
+    commit, dirty = _git_commit()
+    return {
+        "fa": _version("fa-cli"),
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "python": platform.python_version(),
+        "packages": {name: _version(name) for name in PACKAGES if name != "fa-cli"},
+        "host": socket.gethostname(),
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+    }
+
+
+def result_versions(provenance: dict[str, Any]) -> tuple[tuple[str, str | None], ...]:
+    """The versions that must agree across a condition's seeds (Python included)."""
+    packages = provenance.get("packages", {})
+    return (("python", provenance.get("python")),) + tuple((p, packages.get(p)) for p in RESULT_PACKAGES)
