@@ -10,23 +10,30 @@ rounds: steps per wall-clock second, steps per CPU second of this process
 (what a job costs; robust to other processes competing for the cores), the
 split of wall time into rollout (env + policy forward) and update (PPO epochs),
 and time per step relative to ``mlp``, from CPU time (the ratio of the medians).
-Each round starts with a different arch (the order rotating). The target:
-``frame_attention`` at most 1.3x the time per step of ``mlp``.
+Each round starts with a different arch (the order rotating). The targets:
+``frame_attention`` at most 1.8x the time per step of ``mlp``, each variant at most
+2.0x (issue 15; an earlier target was 1.3x).
 
     .venv/bin/python bench/bench_arch.py                 # 3 rounds x 5 archs x 16384 steps
     .venv/bin/python bench/bench_arch.py --quick         # 2 rounds x 5 archs x 4096 steps
     .venv/bin/python bench/bench_arch.py --json bench/results/arch.json   # (--out is an alias)
     .venv/bin/python bench/bench_arch.py --archs mlp frame_attention --arch-kwargs '{"d_model": 32}'
+    .venv/bin/python bench/bench_arch.py --env AntBulletEnv-v0 --rounds 2 --steps 8192   # Ant's preset instead
+    .venv/bin/python bench/bench_arch.py --baseline /tmp/nets_before.py   # + each attention arch built from that nets.py
 
 ``--quick`` shortens PPO's rollout (n_steps 256 instead of 1024) but keeps the
 batch size and epochs, so the update work per environment step is unchanged.
 Jobs (and so this bench) use torch's fused Adam for every arch (``policy_for``);
 ``--adam-unfused`` is the experiment of SB3's default per-tensor Adam instead.
+``--baseline FILE`` adds, for each attention arch, a model whose extractor class
+comes from another copy of ``fa_cli/nets.py`` (e.g. the previous commit's), trained
+in the same rounds: a before/after ratio measured side by side.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -46,7 +53,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a ch
 from fa_cli.config import ARCHS, JobConfig, NoiseConfig  # noqa: E402
 from fa_cli.envs import build_vec_env  # noqa: E402
 from fa_cli.nets import policy_for  # noqa: E402
-from fa_cli.presets import LUNAR, preset_for  # noqa: E402
+from fa_cli.presets import ANT, LUNAR, preset_for  # noqa: E402
 
 
 class RolloutTimer(BaseCallback):
@@ -73,6 +80,7 @@ class ArchRuns:
 
     arch: str
     model: PPO
+    label: str = ""  # the row's name: the arch, or "<arch> (baseline)"
     steps_per_s: list[float] = field(default_factory=list)
     steps_per_cpu_s: list[float] = field(default_factory=list)
     rollout_s: list[float] = field(default_factory=list)
@@ -81,15 +89,20 @@ class ArchRuns:
 
 
 def job_config(
-    arch: str, attention_in: str, n_steps: int | None, seed: int, arch_kwargs: dict[str, Any] | None = None
+    arch: str,
+    attention_in: str,
+    n_steps: int | None,
+    seed: int,
+    arch_kwargs: dict[str, Any] | None = None,
+    env_id: str = LUNAR,
 ) -> JobConfig:
-    """The benchmark's job: LunarLander preset, uniform noise on 20 appended features, F = 4."""
-    preset = preset_for(LUNAR)
+    """The benchmark's job: the env's preset (LunarLander by default), uniform noise on 20 appended features, F = 4."""
+    preset = preset_for(env_id)
     ppo = preset["ppo"]
     if n_steps is not None:
         ppo["n_steps"] = n_steps
     return JobConfig(
-        env_id=LUNAR,
+        env_id=env_id,
         arch=arch,
         frame_stack=4,
         noise=NoiseConfig(type="uniform", dims=20),
@@ -121,6 +134,27 @@ def build(config: JobConfig, adam_unfused: bool = False) -> PPO:
     return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
 
 
+def _load_nets(path: Path) -> Any:
+    """Another copy of fa_cli/nets.py, loaded as its own module."""
+    spec = importlib.util.spec_from_file_location("nets_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    return module
+
+
+def build_with(nets_module: Any, config: JobConfig, adam_unfused: bool = False) -> PPO:
+    """``build``, with the job's extractor class taken from ``nets_module`` (same class name)."""
+    import fa_cli.nets as nets
+
+    cls = nets.EXTRACTORS[config.arch]
+    nets.EXTRACTORS[config.arch] = getattr(nets_module, cls.__name__)
+    try:
+        return build(config, adam_unfused)
+    finally:
+        nets.EXTRACTORS[config.arch] = cls
+
+
 def run(
     archs: list[str],
     rounds: int,
@@ -130,12 +164,18 @@ def run(
     seed: int,
     adam_unfused: bool,
     arch_kwargs: dict[str, Any],
+    env_id: str = LUNAR,
+    baseline: Path | None = None,
 ) -> list[ArchRuns]:
     """Interleave the archs: round r trains every arch's model by ``steps`` more steps,
     starting with a different arch each round (so none always goes first)."""
-    runs = [
-        ArchRuns(arch, build(job_config(arch, attention_in, n_steps, seed, arch_kwargs), adam_unfused)) for arch in archs
-    ]
+    runs = []
+    old = _load_nets(baseline) if baseline else None
+    for arch in archs:
+        config = job_config(arch, attention_in, n_steps, seed, arch_kwargs, env_id)
+        runs.append(ArchRuns(arch, build(config, adam_unfused), arch))
+        if old is not None and arch != "mlp":
+            runs.append(ArchRuns(arch, build_with(old, config, adam_unfused), f"{arch} (baseline)"))
     for r in range(rounds):
         for entry in runs[r % len(runs):] + runs[: r % len(runs)]:
             timer = RolloutTimer()
@@ -150,7 +190,7 @@ def run(
             entry.update_s.append(elapsed - timer.seconds)
             entry.load_1m.append(round(os.getloadavg()[0], 2))
             print(
-                f"round {r + 1}/{rounds} {entry.arch:22s} {done / elapsed:8.0f} steps/s {done / cpu:8.0f} steps/cpu-s"
+                f"round {r + 1}/{rounds} {entry.label:33s} {done / elapsed:8.0f} steps/s {done / cpu:8.0f} steps/cpu-s"
                 f" (load {entry.load_1m[-1]:.2f})",
                 file=sys.stderr,
                 flush=True,
@@ -162,7 +202,7 @@ def summarize(runs: list[ArchRuns]) -> list[dict[str, Any]]:
     """Median per arch, and CPU time per step as a multiple of mlp's (when mlp ran)."""
     rows = [
         {
-            "arch": e.arch,
+            "arch": e.label or e.arch,
             "median_steps_per_s": statistics.median(e.steps_per_s),
             "median_steps_per_cpu_s": statistics.median(e.steps_per_cpu_s),
             "rounds_steps_per_s": [round(v, 1) for v in e.steps_per_s],
@@ -188,7 +228,9 @@ def frame_attention_kwargs(arch_kwargs: dict[str, Any]) -> dict[str, Any]:
     return {k: arch_kwargs.get(k, params[k].default) for k in ("d_model", "heads") if k in params}
 
 
-TARGET = 1.3  # frame_attention's time per step, at most this multiple of mlp's
+TARGET = 1.8  # frame_attention's time per step, at most this multiple of mlp's (issue 15)
+VARIANT_TARGET = 2.0  # each variant's (feature, selective, hard-gated attention)
+VARIANTS = ("feature_attention", "selective_attention", "hard_gated_attention")
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -210,7 +252,14 @@ def table(rows: list[dict[str, Any]]) -> str:
 def target_met(result: dict[str, Any]) -> tuple[float | None, bool | None]:
     """frame_attention's time per step vs mlp's, and whether it is within the target (None: not measured)."""
     ratio = next((row["time_per_step_vs_mlp"] for row in result["rows"] if row["arch"] == "frame_attention"), None)
-    return ratio, (None if ratio is None else ratio <= TARGET)
+    return ratio, (None if ratio is None else ratio <= result.get("target", TARGET))
+
+
+def variants_met(result: dict[str, Any]) -> tuple[float | None, bool | None]:
+    """The slowest variant's time per step vs mlp's, and whether every variant is within its target."""
+    ratios = [row["time_per_step_vs_mlp"] for row in result["rows"] if row["arch"] in VARIANTS and row["time_per_step_vs_mlp"]]
+    worst = max(ratios) if ratios else None
+    return worst, (None if worst is None else worst <= VARIANT_TARGET)
 
 
 def frame_attention_sizes(result: dict[str, Any]) -> str:
@@ -239,12 +288,17 @@ def markdown(result: dict[str, Any]) -> str:
         verdict = "not measured (needs both `mlp` and `frame_attention` in the run)."
     else:
         verdict = f"measured **{ratio:.2f}x**: {'**met**' if met else '**missed**'}."
+    worst, variants_ok = variants_met(result)
+    if variants_ok is not None:
+        verdict += (f" Variants at most {VARIANT_TARGET}x: slowest measured **{worst:.2f}x**: "
+                    f"{'**met**' if variants_ok else '**missed**'}.")
     return "\n".join([
         table(result["rows"]),
         "",
         settings(result),
         "",
-        f"Target: `frame_attention` at most {TARGET}x the time per step of `mlp` (CPU time per step); {verdict}",
+        f"Target: `frame_attention` at most {result.get('target', TARGET)}x the time per step of `mlp` (CPU time per "
+        f"step); {verdict}",
     ])
 
 
@@ -254,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, help="rounds (default 3, quick 2)")
     parser.add_argument("--steps", type=int, help="steps per arch per round (default 16384, quick 4096)")
     parser.add_argument("--archs", nargs="+", choices=ARCHS, default=list(ARCHS), help="archs to compare")
+    parser.add_argument("--env", choices=(LUNAR, ANT), default=LUNAR, help="the env and its preset (default LunarLander)")
+    parser.add_argument("--baseline", type=Path, help="another fa_cli/nets.py: its attention extractors train alongside")
     parser.add_argument("--attention-in", choices=("actor", "both"), default="actor")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -269,9 +325,13 @@ def main(argv: list[str] | None = None) -> int:
     n_steps = 256 if args.quick else None  # 16 envs x 256 = one 4096-step rollout
 
     started, load_start = time.perf_counter(), os.getloadavg()[0]
-    runs = run(args.archs, rounds, steps, n_steps, args.attention_in, args.seed, args.adam_unfused, args.arch_kwargs)
+    runs = run(
+        args.archs, rounds, steps, n_steps, args.attention_in, args.seed, args.adam_unfused, args.arch_kwargs,
+        args.env, args.baseline,
+    )
     result = {
-        "env_id": LUNAR,
+        "env_id": args.env,
+        "baseline": str(args.baseline) if args.baseline else None,
         "noise": "uniform-20",
         "frame_stack": 4,
         "attention_in": args.attention_in,

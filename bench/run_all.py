@@ -141,8 +141,12 @@ def write_markdown(out_dir: Path) -> str:
                        f"{verdict(q['views']['fa report']['median'] < 10)} |")
     if r.get("arch"):
         a = r["arch"]
-        targets.append(f"| Frame Attention time per PPO step vs mlp (LunarLander, 20 noisy dims, F=4) | <= 1.3x | "
+        targets.append(f"| Frame Attention time per PPO step vs mlp (LunarLander, 20 noisy dims, F=4) | <= {a.get('target', 1.3)}x | "
                        f"{a['frame_attention_vs_mlp']:.2f}x (section 6) | {verdict(a['target_met'])} |")
+        worst, variants_ok = bench_arch.variants_met(a)
+        if variants_ok is not None:
+            targets.append(f"| each variant's time per PPO step vs mlp (same setting) | <= {bench_arch.VARIANT_TARGET}x | "
+                           f"{worst:.2f}x, the slowest (section 6) | {verdict(variants_ok)} |")
     if targets:
         lines += ["| target | wanted | measured | |", "|---|---|---|---|", *targets]
     else:

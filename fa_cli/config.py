@@ -49,12 +49,12 @@ MAX_NOISE_DIMS = 4_096
 MAX_OBS_WIDTH = 16_384
 # Steps in one PPO rollout, ppo.n_steps x n_envs (and so the largest useful batch_size).  [16,384]
 MAX_ROLLOUT_STEPS = 1_048_576
-# Observation values the rollout buffer holds, rollout steps x observation width (4 GiB as float32).  [8.4M]
+# Observation values the rollout buffer holds, rollout steps x observation width (4 GiB as float32).  [16,384 x 432 = 7.1M]
 MAX_ROLLOUT_VALUES = 2**30
-# Weights of one job's policy (actor and critic, extractors included), estimated at plan time.  [~0.4M]
+# Weights of one job's policy (actor and critic, extractors included), estimated at plan time.  [0.83M]
 MAX_PARAMETERS = 100_000_000
 # Attention scores of one minibatch, max(batch_size, n_envs) x heads x tokens^2, where the
-# tokens are a frame's features (env + noise); 4 GiB as float32.  [64 x 4 x 128^2 = 4.2M]
+# tokens are a frame's features (env + noise); 4 GiB as float32.  [128 x 4 x 128^2 = 8.4M]
 MAX_ATTENTION_VALUES = 2**30
 # PPO epochs over each rollout.  [20]
 MAX_EPOCHS = 10_000
@@ -63,6 +63,8 @@ MAX_EVAL_POINTS = 10_000
 MAX_EVAL_EPISODES = 10_000
 # Claims before a job is failed.  [3]
 MAX_ATTEMPTS = 1_000
+# Worker processes of one `fa work` (one core each).  [2]
+MAX_WORKERS = 1_024
 # Integers inside the ppo and arch_kwargs tables, which are stored as JSON: exact in a double.
 MAX_JSON_INT = 2**53
 

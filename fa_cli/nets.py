@@ -36,6 +36,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from stable_baselines3.common.utils import get_device
 from torch import nn
 from torch.nn import functional as F
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from fa_cli.config import ARCHS, ATTENTION_IN, ConfigError
 
@@ -144,6 +145,205 @@ def _scaled_dot_product(q: th.Tensor, k: th.Tensor, v: th.Tensor) -> tuple[th.Te
 
 # --------------------------------------------------------------------------- Frame Attention
 
+_TINY_DOUBLE = 2.2250738585072014e-308  # the smallest normal double; half of it is subnormal
+
+
+class _FlushDenormals:
+    """``with _FlushDenormals():`` runs torch's CPU ops with subnormal floats flushed to zero, then restores the mode.
+
+    Softmax weights of logits far below their row's maximum are subnormal floats
+    (exp(-88) and below), which x86 CPUs process many times slower (measured here:
+    softmax and its backward 5-8x slower on logits spread over 30 or more, as
+    noisy inputs give). Flushing them to zero changes no value above 1.2e-38, i.e.
+    nothing float32 can tell apart next to the row's largest weight (exp(0) = 1).
+    The mode is the calling thread's (MXCSR on x86), which is where torch runs its
+    CPU ops with one thread; the previous mode is read from Python float arithmetic
+    (the same register) and put back on exit, so nothing outside the block changes.
+    """
+
+    __slots__ = ("was_on",)
+
+    def __enter__(self) -> None:
+        self.was_on = _TINY_DOUBLE * 0.5 == 0.0
+        if not self.was_on:
+            th.set_flush_denormal(True)
+
+    def __exit__(self, *exc: object) -> None:
+        if not self.was_on:
+            th.set_flush_denormal(False)
+
+
+# Optimizer steps taken in this process (any optimizer): fused Adam changes weights in place
+# without bumping their versions, so the folds kept for no-grad forwards also key on this.
+_optimizer_steps = [0]
+
+
+def _count_optimizer_step(optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+    _optimizer_steps[0] += 1
+
+
+register_optimizer_step_post_hook(_count_optimizer_step)
+
+
+def _inference_fold(module: nn.Module, weights: tuple[th.Tensor, ...], fold: Any) -> Any:
+    """``fold()`` of the module's weights, reused by forwards without autograd while the weights stay as they were.
+
+    The folds are formed again when a weight is not the tensor, or not at the version,
+    it was formed from (``load_state_dict``, ``.to()``, in-place ops), after any
+    optimizer step in the process (fused Adam does not bump versions), and after every
+    forward with autograd on (the extractors drop them there). Weights edited through
+    ``.data`` bypass these checks: set ``_inference_fold = None`` after such an edit.
+    """
+    key = (_optimizer_steps[0], *((w.data_ptr(), w._version, w.dtype) for w in weights))
+    cached = module._inference_fold
+    if cached is None or cached[0] != key:
+        cached = module._inference_fold = (key, fold())
+    return cached[1]
+
+
+def _frame_attention_fold(
+    embed_weight: th.Tensor, embed_bias: th.Tensor, qkv_weight: th.Tensor, out_weight: th.Tensor, frames: int, heads: int
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """Products of Frame Attention's weights, formed once per batch (see :class:`FrameAttentionExtractor`).
+
+    :return: ``embed`` = [W^T | b] (d_model, F+1); ``proj`` = W^{QKV} [W^T | b] (3 d_model, F+1),
+        whose rows are, per Q/K/V and head, the rows of (W W_h^{Q,K,V})^T and, in column F,
+        b^T W_h^{Q,K,V}; ``g_cat`` (F+1, heads*F), column block h = [G_h; r_h] (before the
+        1/sqrt(d_k) scale); ``value_out`` (heads*F, d_model), stacked W W_h^V W_h^O; and
+        ``value_bias`` (d_model), sum over heads of b^T W_h^V W_h^O
+    """
+    d_model = embed_weight.shape[0]
+    d_k = d_model // heads
+    embed = th.cat((embed_weight, embed_bias.unsqueeze(1)), dim=1)
+    proj = qkv_weight @ embed
+    q_proj, k_proj, v_proj = proj.view(3, heads, d_k, frames + 1).unbind(0)
+    g_cat = th.bmm(q_proj.transpose(1, 2), k_proj[..., :frames]).transpose(0, 1).reshape(frames + 1, heads * frames)
+    # W_h^O is columns h*d_k.. of out_proj.weight: (heads, d_k, d_model) as a view of its transpose.
+    value = th.bmm(v_proj.transpose(1, 2), out_weight.t().view(heads, d_k, d_model))  # (heads, F+1, d_model)
+    return embed, proj, g_cat, value[:, :frames].reshape(heads * frames, d_model), value[:, frames].sum(0)
+
+
+def _frame_attention_core(
+    h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """From H~ and the folded weights to ReLU(Z^), with what the backward reuses.
+
+    Batched products over the attention weights are laid out with the F (= 4) side as
+    rows, (B, F, d*heads): measured 2-3x faster here than with F as columns.
+
+    :param h_tilde: H + P, (B, d, F) contiguous
+    :return: ``y`` = ReLU(Z^) (B*d, d_model); ``queries`` (B, F, d*heads), column i*heads + h is
+        (h~_i G_h + r_h)/sqrt(d_k); ``attention`` (B, key j, query i * heads + head);
+        ``attended`` (B*d, heads*F), row i = [A_h H~]_i
+    """
+    batch, d, frames = h_tilde.shape
+    q_eff = th.addmm(g_cat[frames], h_tilde.view(batch * d, frames), g_cat[:frames], beta=scale, alpha=scale)
+    queries = q_eff.view(batch, d, heads, frames).permute(0, 3, 1, 2).reshape(batch, frames, d * heads)
+    # Scores laid out (B, key j, query i * head): the softmax runs over dim 1, whose inner
+    # stride is d*heads contiguous values (measured faster than over a last dimension of d).
+    scores = th.bmm(h_tilde, queries)
+    with _FlushDenormals():
+        attention = th.softmax(scores, dim=1)
+    del scores
+    attended_t = th.bmm(h_tilde.transpose(1, 2), attention)  # (B, F, d*heads): [A_h H~]^T for all heads
+    attended = attended_t.view(batch, frames, d, heads).permute(0, 2, 3, 1).reshape(batch * d, heads * frames)
+    y = th.addmm(value_bias, attended, value_out).relu_()
+    return y, queries, attention, attended
+
+
+class _FrameAttentionFunction(th.autograd.Function):
+    """Frame Attention from the observations to ReLU(Z^), as one autograd node with a hand-written backward.
+
+    The backward reuses the folded weights and what the forward made anyway (H~, the
+    effective queries, the attention weights, A_h H~, the output) and saves nothing
+    else; it keeps every product over the attention weights in the rows-of-F layout
+    (see :func:`_frame_attention_core`), accumulates the three paths into H~ (values,
+    keys, queries) in place and in the observations' own layout (B, F, d), and takes
+    the folds' gradients by hand. tests/test_nets.py checks the gradients against
+    autograd through the plain equations.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        observations: th.Tensor,
+        position: th.Tensor,
+        embed_weight: th.Tensor,
+        embed_bias: th.Tensor,
+        qkv_weight: th.Tensor,
+        out_weight: th.Tensor,
+        frames: int,
+        heads: int,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        batch, d = observations.shape[0], position.shape[0]
+        scale = (embed_weight.shape[0] // heads) ** -0.5
+        # P first: the sum takes P's contiguous layout, so H~ is (B, d, F) contiguous.
+        h_tilde = (position + observations.view(batch, frames, d).transpose(1, 2)).contiguous()
+        embed, proj, g_cat, value_out, value_bias = _frame_attention_fold(
+            embed_weight, embed_bias, qkv_weight, out_weight, frames, heads
+        )
+        y, queries, attention, attended = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, heads, scale)
+        ctx.save_for_backward(h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight)
+        ctx.sizes = (frames, heads, scale)
+        ctx.mark_non_differentiable(attention)
+        ctx.set_materialize_grads(False)  # no zero gradient for the weights output (B*d*d*heads values)
+        return y.view(batch, -1), attention
+
+    @staticmethod
+    def backward(ctx: Any, grad_y: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
+        h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight = ctx.saved_tensors
+        frames, heads, scale = ctx.sizes
+        batch, d, _f = h_tilde.shape
+        d_model = embed.shape[0]
+        d_k = d_model // heads
+        # Z^ = attended value_out + value_bias, then ReLU.
+        grad_z = th.ops.aten.threshold_backward(grad_y.reshape(batch * d, d_model), y, 0)
+        grad_value_out = attended.t() @ grad_z
+        grad_value_bias = grad_z.sum(0)
+        grad_attended = grad_z @ value_out.t()  # (B*d, heads*F)
+        grad_attended_t = grad_attended.view(batch, d, heads, frames).permute(0, 3, 1, 2).reshape(batch, frames, d * heads)
+        # attended_t = H~^T A: into A, and into H~ (kept as (B, F, d), as are all H~ gradients here).
+        grad_attention = th.bmm(h_tilde, grad_attended_t)  # (B, d, d*heads)
+        grad_h_t = th.bmm(grad_attended_t, attention.transpose(1, 2))  # (B, F, d)
+        with _FlushDenormals():
+            grad_scores = th._softmax_backward_data(grad_attention, attention, 1, attention.dtype)
+        del grad_attention
+        # scores = H~ queries (per sample): into H~ (the keys) and into the queries.
+        grad_h_t.baddbmm_(queries, grad_scores.transpose(1, 2))
+        grad_queries = th.bmm(h_tilde.transpose(1, 2), grad_scores)  # (B, F, d*heads)
+        del grad_scores
+        grad_q = grad_queries.view(batch, frames, d, heads).permute(0, 2, 3, 1).reshape(batch * d, heads * frames)
+        # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
+        grad_h_t.baddbmm_(
+            g_cat[:frames].expand(batch, frames, heads * frames), grad_q.view(batch, d, -1).transpose(1, 2), alpha=scale
+        )
+        grad_g_cat = th.empty_like(g_cat)
+        th.mm(h_tilde.view(batch * d, frames).t(), grad_q, out=grad_g_cat[:frames])
+        th.sum(grad_q, 0, out=grad_g_cat[frames])
+        grad_g = grad_g_cat.mul_(scale).view(frames + 1, heads, frames).transpose(0, 1)  # (heads, F+1, F)
+        # The folds: g_h = Pq_h^T Pk_h[:, :F]; value_h = Pv_h^T W_h^O^T; proj = W^{QKV} embed.
+        q_proj, k_proj, v_proj = proj.view(3, heads, d_k, frames + 1).unbind(0)
+        grad_proj = th.empty_like(proj)
+        grad_q_proj, grad_k_proj, grad_v_proj = grad_proj.view(3, heads, d_k, frames + 1).unbind(0)
+        th.bmm(k_proj[..., :frames], grad_g.transpose(1, 2), out=grad_q_proj)
+        grad_k_proj[..., :frames] = th.bmm(q_proj, grad_g)
+        grad_k_proj[..., frames] = 0.0
+        grad_value = th.cat((grad_value_out.view(heads, frames, d_model), grad_value_bias.expand(heads, 1, d_model)), dim=1)
+        th.bmm(out_weight.t().view(heads, d_k, d_model), grad_value.transpose(1, 2), out=grad_v_proj)
+        grad_out_weight = th.bmm(v_proj, grad_value).view(d_model, d_model).t()  # rows of W^O^T are (head, d_k)
+        grad_embed = qkv_weight.t() @ grad_proj
+        grad_obs = grad_h_t.reshape(batch, frames * d) if ctx.needs_input_grad[0] else None
+        return (
+            grad_obs,
+            grad_h_t.sum(0).t(),
+            grad_embed[:, :frames],
+            grad_embed[:, frames],
+            grad_proj @ embed.t(),
+            grad_out_weight,
+            None,
+            None,
+        )
+
 
 class FrameAttentionExtractor(BaseFeaturesExtractor):
     """Frame Attention (paper, section III): self-attention across feature histories.
@@ -173,9 +373,14 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
       rows of ``A_h`` sum to 1: the value path costs d*d*F per head plus
       d*(heads*F)*d_model instead of d*d*d_k per head plus d*d_model*d_model.
 
-    The result, its gradients and the attention weights are those of the plain
-    evaluation up to float rounding (tests/test_nets.py computes the plain
-    equations independently and compares).
+    With autograd on, the whole of it up to ReLU(Z^) is one autograd node with a
+    hand-written backward (:class:`_FrameAttentionFunction`); without autograd
+    (rollouts, ``predict``, evaluation) the folded weights are kept between calls
+    while the weights do not change (:func:`_inference_fold`). The softmax runs with
+    subnormal floats flushed (:class:`_FlushDenormals`). The result, its gradients
+    and the attention weights are those of the plain evaluation up to float rounding
+    (tests/test_nets.py computes the plain equations independently and compares).
+    ``last_attention`` holds the weights of the last forward, with autograd or without.
 
     :param observation_space: the stacked observation space, ``F * d`` features
     :param frame_stack: F, the VecFrameStack size
@@ -206,44 +411,34 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
         self.out_proj = nn.Linear(d_model, d_model, bias=False)
         self.mlp = shallow_mlp(d * d_model, out_dim, features_dim)
         self.last_attention: th.Tensor | None = None
+        self._inference_fold: tuple[Any, Any] | None = None  # see _inference_fold
+
+    def _weights(self) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        return self.position, self.embed.weight, self.embed.bias, self.qkv.weight, self.out_proj.weight
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
+        batch, d, heads = observations.shape[0], self.d, self.heads
+        if th.is_grad_enabled():
+            # Training: one autograd node (see _FrameAttentionFunction). An optimizer may change
+            # the weights in place after this without a trace (fused Adam does not bump
+            # tensors' versions), so the folded weights of inference are dropped here.
+            self._inference_fold = None
+            y, attention = _FrameAttentionFunction.apply(observations, *self._weights(), self.frames, heads)
+        else:
+            y, attention = self._infer(observations)
+        self.last_attention = attention.view(batch, d, d, heads).permute(0, 3, 2, 1)  # (B, H, i, j)
+        return self.mlp(y)
+
+    def _infer(self, observations: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The forward without autograd (rollouts, predict, evaluation), reusing the folded weights (:func:`_inference_fold`)."""
+        weights = self._weights()
+        g_cat, value_out, value_bias = _inference_fold(
+            self, weights, lambda: _frame_attention_fold(*weights[1:], self.frames, self.heads)[2:]
+        )
         batch = observations.shape[0]
-        frames, d, heads, d_k = self.frames, self.d, self.heads, self.d_k
-        # P first: the sum takes P's contiguous layout, so H~.reshape(B*d, F) below is a view, not a copy.
-        h_tilde = self.position + observations.view(batch, frames, d).transpose(1, 2)  # (B, d, F)
-
-        # Products of the weights, per batch (see the class docstring). W^T and b side by side,
-        # [W^T | b] (d_model, F+1), go through the fused QKV weight in one product: per head,
-        # columns 0..F-1 are the rows of (W W_h^{Q,K,V})^T and column F is b^T W_h^{Q,K,V}.
-        embed = th.cat((self.embed.weight, self.embed.bias.unsqueeze(1)), dim=1)
-        q_proj, k_proj, v_proj = (self.qkv.weight @ embed).view(3, heads, d_k, frames + 1).unbind(0)
-        # (heads, F+1, F): rows 0..F-1 are G_h, row F is r_h (both before the 1/sqrt(d_k) scale).
-        g = q_proj.transpose(1, 2) @ k_proj[..., :frames]
-        # Column block h of g_cat is [G_h; r_h], so row i of q_eff holds [h~_i G_h + r_h]_h, scaled.
-        g_cat = g.transpose(0, 1).reshape(frames + 1, heads * frames)
-        scale = d_k**-0.5
-        q_eff = th.addmm(g_cat[frames], h_tilde.reshape(batch * d, frames), g_cat[:frames], beta=scale, alpha=scale)
-
-        # Scores laid out (B, key j, query i * head): softmax then runs over dim 1,
-        # whose inner stride is d*heads contiguous values; measured faster than a
-        # softmax over a last dimension of d.
-        scores_t = th.bmm(h_tilde, q_eff.view(batch, d * heads, frames).transpose(1, 2))
-        attention_t = _softmax(scores_t, dim=1)
-        # A_h H~ for all heads at once, computed transposed (H~^T A^T) so that the gradient
-        # reaching the softmax is contiguous (its backward would copy a transposed one);
-        # the permute then copies only B*d*heads*F values. Row i of (B*d, heads*F) is [A_h H~]_i.
-        attended_t = th.bmm(h_tilde.transpose(1, 2), attention_t)  # (B, F, d*heads)
-        attended = attended_t.view(batch, frames, d, heads).permute(0, 2, 3, 1).reshape(batch * d, heads * frames)
-        # (heads, F+1, d_model): rows 0..F-1 are W W_h^V W_h^O, row F is b^T W_h^V W_h^O.
-        out_heads = self.out_proj.weight.view(self.d_model, heads, d_k).transpose(0, 1)  # W_h^O^T (heads, d_model, d_k)
-        value = (out_heads @ v_proj).transpose(1, 2)
-        value_out = value[:, :frames].reshape(heads * frames, self.d_model)  # stacked W W_h^V W_h^O
-        z_hat = th.addmm(value[:, frames].sum(0), attended, value_out)  # (B*d, d_model)
-
-        self.last_attention = attention_t.detach().view(batch, d, d, heads).permute(0, 3, 2, 1)  # (B, H, i, j)
-        # ReLU in place: addmm saved only its inputs.
-        return self.mlp(F.relu(z_hat, inplace=True).view(batch, d * self.d_model))
+        h_tilde = (self.position + observations.view(batch, self.frames, self.d).transpose(1, 2)).contiguous()
+        y, _, attention, _ = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
+        return y.view(batch, -1), attention
 
 
 # --------------------------------------------------------------------------- variants (section III.D)
@@ -284,30 +479,41 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         self.qkv = nn.Linear(d_model, 3 * d_model, bias=False)
         self.out_proj = nn.Linear(d_model, d_model, bias=False)
         self.last_attention: th.Tensor | None = None
+        self._inference_fold: tuple[Any, Any] | None = None  # see _inference_fold
 
     def newest_frame(self, observations: th.Tensor) -> th.Tensor:
         """The last d values of each stacked observation (a view, no copy)."""
         return observations[:, self.newest :]
 
+    def _fold(self) -> tuple[th.Tensor, th.Tensor]:
+        """Per-feature Q, K, V weights and biases, ``W^QKV w_i`` and ``W^QKV b_i``, as (heads, 3, d, d_k) views."""
+        d, heads, d_k = self.d, self.heads, self.d_k
+        weight = (self.token_weight @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
+        bias = (self.token_bias @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
+        return weight, bias
+
     def attend(self, x: th.Tensor) -> th.Tensor:
         """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights.
 
         Embedding and QKV projection are both linear in x_i, so they are folded
-        into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``) and
-        the tokens' Q, K, V come from one multiply-add, laid out so that each
-        head's Q, K and V are strided views that batched matmul reads without a copy.
+        into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``; without
+        autograd, once per change of the weights: :func:`_inference_fold`) and the
+        tokens' Q, K, V come from one multiply-add, laid out so that each head's Q, K
+        and V are strided views that batched matmul reads without a copy.
 
         :param x: (B, d) newest-frame features
         """
-        batch, d, heads, d_k = x.shape[0], self.d, self.heads, self.d_k
-        # (d, 3*d_model) -> (heads, 3, d, d_k): per head, its Q, K and V rows side by side.
-        weight = (self.token_weight @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
-        bias = (self.token_bias @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
-        qkv = th.addcmul(bias, x.view(batch, 1, 1, d, 1), weight)  # (B, heads, 3, d, d_k)
+        batch = x.shape[0]
+        if th.is_grad_enabled():
+            self._inference_fold = None  # training's optimizer steps follow; see _inference_fold
+            weight, bias = self._fold()
+        else:
+            weight, bias = _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), self._fold)
+        qkv = th.addcmul(bias, x.view(batch, 1, 1, self.d, 1), weight)  # (B, heads, 3, d, d_k)
         q, k, v = qkv.unbind(2)
         u, weights = _scaled_dot_product(q, k, v)
         self.last_attention = weights.detach()
-        return self.out_proj(u.transpose(1, 2).reshape(batch, d, self.d_model))
+        return self.out_proj(u.transpose(1, 2).reshape(batch, self.d, self.d_model))
 
 
 class FeatureAttentionExtractor(_NewestFrameAttention):

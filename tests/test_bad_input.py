@@ -143,6 +143,8 @@ def test_job_ids_beyond_any_column_are_no_such_job(db_url: str, tmp_path: Path, 
     [
         (["retry", "abc"], "fa retry --help"),
         (["work", "--workers", "0"], "--workers"),
+        (["work", "--workers", "1000000"], "1024"),  # a million processes
+        (["report", "--smooth", str(10**20)], "--smooth"),  # OverflowError in the moving average
         (["report", "--metric", "foo"], "--metric"),
         (["frobnicate"], "frobnicate"),
         (["--bogus"], "--bogus"),

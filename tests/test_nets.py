@@ -146,13 +146,129 @@ def test_large_logits_stay_exact_in_float32() -> None:
     assert (A < 1e-13).any()  # some logits lie beyond the floor
     assert th.allclose(out.double(), ref, atol=1e-4, rtol=1e-4)
     assert th.allclose(weights.double(), A, atol=1e-6)
-    # The floor (in place, outside autograd) leaves backward intact, for every extractor.
+    # The softmax shortcuts (the variants' floor, Frame Attention's flush of subnormals) leave backward finite.
     for cls in ATTENTION_CLASSES:
         net = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
         for p in net.parameters():
             p.data.normal_(0, 2.0)
         net(x).sum().backward()
         assert all(th.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5() -> None:
+    th.manual_seed(8)
+    m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    for p in m.parameters():
+        p.data.normal_(0, 0.3)
+    x = stacked(16, seed=8, scale=3.0).requires_grad_(True)
+    weights = th.randn(16, SMALL["features_dim"])
+    (m(x) * weights).sum().backward()
+    ours = {name: p.grad.clone() for name, p in m.named_parameters()}
+    ours_x = x.grad.clone()
+    m.zero_grad()
+    x.grad = None
+    (paper_frame_attention(m, x)[0] * weights).sum().backward()
+    for name, p in m.named_parameters():
+        assert th.allclose(ours[name], p.grad, atol=1e-5, rtol=1e-5), (name, (ours[name] - p.grad).abs().max())
+    assert th.allclose(ours_x, x.grad, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("cls", ATTENTION_CLASSES)
+def test_forward_without_autograd_is_the_same_function(cls: type) -> None:
+    th.manual_seed(9)
+    m = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    x = stacked(16, seed=9, scale=5.0)
+    out = m(x)
+    weights = m.last_attention.clone()
+    with th.no_grad():
+        assert th.allclose(m(x), out, atol=1e-6)
+        assert th.allclose(m.last_attention, weights, atol=1e-7)
+    with th.inference_mode():
+        assert th.allclose(m(x), out, atol=1e-6)
+    # The weights of the last no-grad forward: (B, heads, d, d), each head's rows summing to 1.
+    with th.no_grad():
+        m(x[:3])
+    assert m.last_attention.shape == (3, SMALL["heads"], D, D) and not m.last_attention.requires_grad
+    assert th.allclose(m.last_attention.sum(-1), th.ones(3, SMALL["heads"], D), atol=1e-6)
+
+
+@pytest.mark.parametrize("cls", ATTENTION_CLASSES)
+def test_forward_without_autograd_follows_the_weights(cls: type) -> None:
+    """The folded weights kept for no-grad forwards are formed again after training steps and loads."""
+    th.manual_seed(10)
+    m = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    x = stacked(8, seed=10)
+    optimizer = th.optim.Adam(m.parameters(), lr=0.05, fused=True)  # fused Adam does not bump tensors' versions
+
+    def fresh() -> th.Tensor:  # the same weights in a new module: nothing kept
+        other = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+        other.load_state_dict(m.state_dict())
+        with th.no_grad():
+            return other(x)
+
+    for _ in range(3):
+        with th.no_grad():
+            m(x)
+        optimizer.zero_grad()
+        m(x).pow(2).sum().backward()
+        optimizer.step()
+        with th.no_grad():
+            assert th.equal(m(x), fresh())
+    # A no-grad forward between backward and step (folds of the old weights) does not outlive the step.
+    optimizer.zero_grad()
+    m(x).pow(2).sum().backward()
+    with th.no_grad():
+        m(x)
+    optimizer.step()
+    with th.no_grad():
+        assert th.equal(m(x), fresh())
+    state = {k: v + 0.1 for k, v in m.state_dict().items()}
+    m.load_state_dict(state)
+    with th.no_grad():
+        assert th.equal(m(x), fresh())
+    with th.no_grad():
+        for p in m.parameters():
+            p.mul_(0.5)  # an in-place op bumps the version
+        assert th.equal(m(x), fresh())
+
+
+def test_subnormal_flush_is_local_to_the_extractors() -> None:
+    tiny = 2.2250738585072014e-308  # a variable, so the product is computed at run time
+    m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    m(stacked(4)).sum().backward()
+    with th.no_grad():
+        m(stacked(4))
+    assert tiny * 0.5 != 0.0  # flushing is off again
+    if th.set_flush_denormal(True):  # on where supported: the extractors leave it on
+        try:
+            m(stacked(4)).sum().backward()
+            assert tiny * 0.5 == 0.0
+        finally:
+            th.set_flush_denormal(False)
+
+
+REFERENCE_STATE = {  # parameter names and shapes of the reference layout (checkpoints of long runs load)
+    FrameAttentionExtractor: {
+        "position": (D, FRAMES), "embed.weight": (8, FRAMES), "embed.bias": (8,), "qkv.weight": (24, 8),
+        "out_proj.weight": (8, 8), "mlp.0.weight": (6, D * 8), "mlp.0.bias": (6,), "mlp.2.weight": (4, 6),
+        "mlp.2.bias": (4,),
+    },
+    FeatureAttentionExtractor: {
+        "token_weight": (D, 8), "token_bias": (D, 8), "qkv.weight": (24, 8), "out_proj.weight": (8, 8),
+        "mlp.0.weight": (6, D * 8), "mlp.0.bias": (6,), "mlp.2.weight": (4, 6), "mlp.2.bias": (4,),
+    },
+}
+
+
+@pytest.mark.parametrize("cls", list(REFERENCE_STATE))
+def test_state_dict_layout_is_the_reference_one(cls: type) -> None:
+    m = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    assert {k: tuple(v.shape) for k, v in m.state_dict().items()} == REFERENCE_STATE[cls]
+    with th.no_grad():
+        m(stacked(2))  # what a forward keeps (folded weights, last attention) is not state
+    reference = {k: th.randn(shape) for k, shape in REFERENCE_STATE[cls].items()}
+    m.load_state_dict(reference, strict=True)
+    assert all(th.equal(m.state_dict()[k], v) for k, v in reference.items())
 
 
 # --------------------------------------------------------------------------- variants
