@@ -20,6 +20,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from fa_cli.config import MAX_DB_INT, MAX_WORKERS
+
 
 class OneLineUsageErrors(typer.core.TyperGroup):
     """Typer's own usage errors (a bad value, an unknown option or command) as one line, like fa's."""
@@ -72,8 +74,6 @@ def usage_error(exc: Any) -> NoReturn:
 
 def _ids_in_range(value: Any) -> Any:
     """Job ids beyond the id column (32-bit on PostgreSQL, the same limit on SQLite) name no job."""
-    from fa_cli.config import MAX_DB_INT
-
     for job in value if isinstance(value, list) else [value]:
         if job is not None and not 1 <= job <= MAX_DB_INT:
             fail(f"no job with id {job}; `fa status` lists the jobs (nothing changed)")
@@ -81,8 +81,6 @@ def _ids_in_range(value: Any) -> Any:
 
 
 def _step_in_range(value: int | None) -> int | None:
-    from fa_cli.config import MAX_DB_INT
-
     if value is not None and not 0 <= value <= MAX_DB_INT:
         fail(f"no checkpoint at step {value}; `fa status` shows each job's steps (nothing changed)")
     return value
@@ -168,7 +166,9 @@ def plan(
 @guarded
 def work(
     db: DbOption = None,
-    workers: Annotated[int, typer.Option("--workers", "-w", min=1, help="Worker processes (one core each).")] = 2,
+    workers: Annotated[
+        int, typer.Option("--workers", "-w", min=1, max=MAX_WORKERS, help="Worker processes (one core each).")
+    ] = 2,
     max_jobs: Annotated[int | None, typer.Option(min=1, help="Stop after claiming this many jobs in total.")] = None,
     exit_when_empty: Annotated[bool, typer.Option("--exit-when-empty", help="Exit when no job is claimable.")] = False,
     lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a dead worker's job is resumed after it.")] = 120.0,
@@ -282,7 +282,7 @@ def report(
     db: DbOption = None,
     out: Annotated[Path, typer.Option("--out", help="Output folder for figures and tables.")] = Path("reports"),
     metric: Annotated[Metric, typer.Option(help="Learning curves of eval returns or of training episodes.")] = Metric.eval,
-    smooth: Annotated[int, typer.Option("--smooth", min=0, help="Moving average over K curve points.")] = 0,
+    smooth: Annotated[int, typer.Option("--smooth", min=0, max=MAX_DB_INT, help="Moving average over K curve points.")] = 0,
     attention: Annotated[
         int | None, typer.Option("--attention", help="Job whose attention to plot.", callback=_ids_in_range)
     ] = None,
