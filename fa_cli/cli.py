@@ -208,6 +208,52 @@ def status(
         print_status(snapshot, console)
 
 
+@app.command("tensorboard")
+@guarded
+def tensorboard_command(
+    db: DbOption = None,
+    out: Annotated[Path, typer.Option("--out", help="Folder for `tensorboard --logdir`.")] = Path("tensorboard"),
+    follow: Annotated[bool, typer.Option("--follow", help="Keep appending as workers write (Ctrl-C stops).")] = False,
+    only: Annotated[list[str] | None, typer.Option("--only", help="Export jobs with KEY=VALUE (repeatable).")] = None,
+    interval: Annotated[float, typer.Option(min=0.1, help="Seconds between --follow passes.")] = 5.0,
+) -> None:
+    """Write TensorBoard event files from the database: one run per job (incremental; only reads the database)."""
+    from fa_cli.store import open_store
+    from fa_cli.tensorboard_export import export, follow as follow_export
+
+    store = open_store(db, create=False)
+    if not follow:
+        result = export(store, out, only=only or [])
+        rebuilt = f"; {len(result.rebuilt)} written again after a resume rewrote their rows" if result.rebuilt else ""
+        console.print(
+            f"{result.points:,} new point(s) in {len(result.runs)} of {result.jobs} job run(s){rebuilt} -> {out}"
+            f"\nview with: tensorboard --logdir {out}", highlight=False,
+        )
+        return
+
+    def on_pass(result: Any) -> None:
+        if result.points or result.rebuilt:
+            rebuilt = f" ({len(result.rebuilt)} written again)" if result.rebuilt else ""
+            console.print(f"{time.strftime('%H:%M:%S')} {result.points:,} new point(s) in {len(result.runs)} run(s){rebuilt}",
+                          highlight=False)
+            sys.stdout.flush()
+
+    import signal
+    import time
+
+    def on_term(_signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops like Ctrl-C: writers closed, exit 0
+
+    signal.signal(signal.SIGTERM, on_term)
+    console.print(f"following {store.url} into {out} every {interval:g}s (Ctrl-C stops); "
+                  f"view with: tensorboard --logdir {out}", highlight=False)
+    sys.stdout.flush()
+    try:
+        follow_export(store, out, only=only or [], interval=interval, on_pass=on_pass)
+    except KeyboardInterrupt:
+        console.print("stopped")
+
+
 @app.command()
 @guarded
 def retry(
