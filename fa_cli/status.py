@@ -32,8 +32,11 @@ def collect_status(store: Store) -> dict[str, Any]:
     for phase, state, count in counts:
         phases.setdefault(phase, {s: 0 for s in JOB_STATES})[state] = count
     totals = {s: sum(p[s] for p in phases.values()) for s in JOB_STATES}
+    from fa_cli.progress import queue_progress
+
     return {
         "totals": totals,
+        "progress": queue_progress(store).to_dict(),
         "phases": phases,
         "running": [
             {
@@ -74,6 +77,9 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
     if not snapshot["phases"]:
         console.print("no jobs yet: `fa plan SPEC` adds some")
         return
+    from fa_cli.progress import QueueProgress, progress_renderable
+
+    console.print(progress_renderable(QueueProgress.from_dict(snapshot["progress"])))
     table = Table(title="jobs by phase")
     table.add_column("phase")
     for state in JOB_STATES:

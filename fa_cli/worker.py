@@ -14,6 +14,7 @@ their last checkpoints.
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
 import queue as stdlib_queue
@@ -30,6 +31,7 @@ from rich.live import Live
 from rich.table import Table
 
 IDLE_POLL_SECONDS = 5.0
+PROGRESS_SECONDS = 2.0  # how often the live display reads the whole queue's progress
 
 
 @dataclass(frozen=True)
@@ -154,7 +156,7 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     for process in processes:
         process.start()
-    display = LiveDisplay(workers, console)
+    display = LiveDisplay(workers, console, db_url=options.db_url)
     try:
         with display.live():
             while any(p.is_alive() for p in processes):
@@ -175,15 +177,50 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
 class LiveDisplay:
     """Per-worker state rendered as a rich table when stdout is a terminal, as lines otherwise."""
 
-    def __init__(self, workers: int, console: Console):
+    def __init__(self, workers: int, console: Console, db_url: str | None = None):
         self.console = console
         self.rows: dict[int, dict[str, Any]] = {i: {"state": "starting"} for i in range(workers)}
         self.interactive = console.is_terminal
         self._live: Live | None = None
+        self.db_url = db_url  # where the whole queue's progress is read (fa_cli.progress)
+        self._store: Any = None
+        self._progress: Any = None
+        self._progress_at = -math.inf
+
+    def queue_progress(self, *, refresh: bool = False) -> Any:
+        """The whole queue's progress (fa_cli.progress), read at most every PROGRESS_SECONDS;
+        running jobs' steps from the workers' events, fresher than their heartbeats."""
+        if self.db_url is None:
+            return None
+        now = time.monotonic()
+        if refresh or now - self._progress_at >= PROGRESS_SECONDS:
+            self._progress_at = now
+            from fa_cli.progress import queue_progress
+            from fa_cli.store import open_store
+
+            try:
+                if self._store is None:
+                    self._store = open_store(self.db_url, create=False)
+                alive = sum(1 for r in self.rows.values() if r.get("state") != "exited")
+                live = {r["job"]: r["steps"] for r in self.rows.values() if r.get("state") == "running"}
+                self._progress = queue_progress(self._store, workers=alive, live_steps=live)
+            except Exception:  # the display must never stop the work; keep the last one
+                pass
+        return self._progress
+
+    def renderable(self) -> Any:
+        progress = self.queue_progress()
+        if progress is None:
+            return self.table()
+        from rich.console import Group
+
+        from fa_cli.progress import progress_renderable
+
+        return Group(self.table(), progress_renderable(progress))
 
     def live(self) -> Any:
         if self.interactive:
-            self._live = Live(self.table(), console=self.console, refresh_per_second=2)
+            self._live = Live(self.renderable(), console=self.console, refresh_per_second=2)
             return self._live
         from contextlib import nullcontext
 
@@ -198,7 +235,7 @@ class LiveDisplay:
         except stdlib_queue.Empty:
             pass
         if self._live is not None:
-            self._live.update(self.table())
+            self._live.update(self.renderable())
 
     def apply(self, event: dict[str, Any]) -> None:
         row = self.rows[event["worker"]]
@@ -214,6 +251,12 @@ class LiveDisplay:
             row.update(state="between jobs")
             extra = f": {event['error']}" if event.get("error") else ""
             self.say(f"worker {event['worker']}: job {event['job']} {event['outcome']}{extra}")
+            progress = self.queue_progress(refresh=True) if self._live is None else None
+            if progress is not None:  # a log, not a terminal: the queue's progress after each job
+                from fa_cli.progress import progress_line
+
+                self.console.print(progress_line(progress), highlight=False, soft_wrap=True)
+                sys.stdout.flush()
         elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used
             self.say(f"worker {event['worker']}: job {event['job']}: {event['message']}")
         elif kind == "idle":

@@ -1,0 +1,206 @@
+"""How far the whole queue is: jobs and steps of the total, and an ETA from measured rates.
+
+``fa status`` and ``fa work``'s live display show it. The ETA is the work left
+(each queued or running job's remaining steps at its env and arch's rate),
+spread over the live workers, but never shorter than the longest single job
+left (one job runs on one worker). A rate, in steps per second of one worker,
+comes from the first of:
+
+1. finished attempts of jobs with that env and arch: their steps over their
+   time from claim to end (so evaluation, checkpoints and start-up count);
+2. the steps/s the running jobs of that env and arch report at their heartbeats;
+3. the plan-time estimate (:data:`fa_cli.presets.TRAIN_STEPS_PER_SECOND` over
+   :data:`fa_cli.presets.ARCH_COST`), scaled by how fast this queue's measured
+   groups ran against their own plan-time estimates (the median ratio; so a
+   slower or busier machine slows the guess too), and marked as an estimate.
+
+Live workers are the distinct lease holders of running jobs whose lease has not
+expired (``fa status``), or the worker processes of this ``fa work``.
+"""
+
+from __future__ import annotations
+
+import statistics
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from rich.console import Group
+from rich.progress_bar import ProgressBar
+from rich.table import Table
+from rich.text import Text
+from sqlalchemy import func, select
+
+from fa_cli.store import Attempt, Job, Store, db_epoch
+
+MEASURED, RUNNING, ESTIMATED = "finished attempts", "running jobs", "plan-time estimate"
+
+
+@dataclass
+class QueueProgress:
+    """The queue as a whole. ``total`` counts every job but the cancelled ones.
+
+    :param steps_done: steps trained of ``steps_total``, the budgets of those jobs
+    :param workers: the workers the ETA spreads the work over
+    :param work_seconds: the work left, in seconds of one worker
+    :param eta_seconds: when the queue should be empty, or None (nothing left or no worker)
+    :param rates: ``env|arch`` -> steps/s of one worker, for the groups with work left
+    :param rate_sources: ``env|arch`` -> where its rate came from
+    """
+
+    total: int = 0
+    done: int = 0
+    running: int = 0
+    queued: int = 0
+    failed: int = 0
+    cancelled: int = 0
+    steps_done: int = 0
+    steps_total: int = 0
+    workers: int = 0
+    work_seconds: float = 0.0
+    eta_seconds: float | None = None
+    estimated: bool = False
+    rates: dict[str, float] = field(default_factory=dict)
+    rate_sources: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def fraction(self) -> float:
+        return self.steps_done / self.steps_total if self.steps_total else 0.0
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> QueueProgress:
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["fraction"] = round(self.fraction, 6)
+        data["work_seconds"] = round(self.work_seconds, 1)
+        data["eta_seconds"] = None if self.eta_seconds is None else round(self.eta_seconds, 1)
+        data["rates"] = {k: round(v, 2) for k, v in self.rates.items()}
+        return data
+
+
+def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict[int, int] | None = None) -> QueueProgress:
+    """Read the queue's progress from the database.
+
+    :param workers: the workers to spread the work over; None counts live lease holders
+    :param live_steps: job id -> steps, fresher than the heartbeats' (the live display's)
+    """
+    with store.read() as conn:
+        now = conn.execute(select(db_epoch())).scalar_one()
+        jobs = conn.execute(
+            select(Job.id, Job.env_id, Job.arch, Job.status, Job.timesteps, Job.steps_done, Job.steps_per_second,
+                   Job.lease_owner, Job.lease_expires_at)
+        ).all()
+        measured = conn.execute(
+            select(Job.env_id, Job.arch, func.sum(Attempt.end_step - Attempt.start_step),
+                   func.sum(Attempt.ended_at - Attempt.started_at))
+            .join(Job, Job.id == Attempt.job_id)
+            .where(Attempt.ended_at.is_not(None), Attempt.end_step > Attempt.start_step, Attempt.ended_at > Attempt.started_at)
+            .group_by(Job.env_id, Job.arch)
+        ).all()
+    attempt_rates = {f"{env}|{arch}": float(steps) / float(seconds) for env, arch, steps, seconds in measured if seconds}
+    if workers is None:
+        workers = len({j.lease_owner for j in jobs if j.status == "running" and j.lease_owner
+                       and j.lease_expires_at is not None and j.lease_expires_at >= now})
+    return summarize(jobs, attempt_rates, workers, live_steps or {})
+
+
+def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, live_steps: dict[int, int]) -> QueueProgress:
+    """The progress of ``jobs`` (rows with id, env_id, arch, status, timesteps, steps_done,
+    steps_per_second) given the measured rates per ``env|arch``."""
+    from fa_cli.presets import ARCH_COST, DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND
+
+    p = QueueProgress(workers=workers)
+    running_rates: dict[str, list[float]] = {}
+    for j in jobs:
+        if j.status == "running" and j.steps_per_second:
+            running_rates.setdefault(f"{j.env_id}|{j.arch}", []).append(float(j.steps_per_second))
+    def planned_rate(env: str, arch: str) -> float:
+        return TRAIN_STEPS_PER_SECOND.get(env, DEFAULT_STEPS_PER_SECOND) / ARCH_COST.get(arch, 1.0)
+
+    known = {**{g: sum(r) / len(r) for g, r in running_rates.items()}, **attempt_rates}
+    ratios = [rate / planned_rate(*g.split("|", 1)) for g, rate in known.items()]
+    speed = statistics.median(ratios) if ratios else 1.0  # this machine against the plan-time rates
+    longest = 0.0
+    for j in jobs:
+        if j.status == "cancelled":
+            p.cancelled += 1
+            continue
+        p.total += 1
+        setattr(p, j.status, getattr(p, j.status) + 1)
+        budget = int(j.timesteps)
+        steps = budget if j.status == "done" else min(budget, max(int(j.steps_done or 0), live_steps.get(j.id, 0)))
+        p.steps_total += budget
+        p.steps_done += steps
+        if j.status not in ("queued", "running"):
+            continue  # failed jobs wait for `fa retry`; they are not in the ETA
+        group = f"{j.env_id}|{j.arch}"
+        if group not in p.rates:
+            if group in attempt_rates:
+                p.rates[group], p.rate_sources[group] = attempt_rates[group], MEASURED
+            elif group in running_rates:
+                rates = running_rates[group]
+                p.rates[group], p.rate_sources[group] = sum(rates) / len(rates), RUNNING
+            else:
+                p.rates[group], p.rate_sources[group] = planned_rate(j.env_id, j.arch) * speed, ESTIMATED
+                p.estimated = True
+        seconds = (budget - steps) / p.rates[group]
+        p.work_seconds += seconds
+        longest = max(longest, seconds)
+    if p.work_seconds > 0 and workers > 0:
+        p.eta_seconds = max(p.work_seconds / workers, longest)
+    return p
+
+
+def duration(seconds: float) -> str:
+    """``3h12m``, ``4m05s``; days past 48 hours (``3d04h``)."""
+    seconds = int(round(seconds))
+    days, rest = divmod(seconds, 86400)
+    hours, rest = divmod(rest, 3600)
+    minutes, secs = divmod(rest, 60)
+    if days and seconds >= 48 * 3600:
+        return f"{days}d{hours:02d}h"
+    hours += 24 * days
+    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
+
+
+def _steps(n: int) -> str:
+    for unit, size in (("M", 1_000_000), ("k", 1_000)):
+        if n >= size:
+            return f"{n / size:.1f}{unit}"
+    return str(n)
+
+
+def eta_text(p: QueueProgress) -> str:
+    if p.queued + p.running == 0:
+        return "queue empty" if not p.failed else f"nothing queued ({p.failed} failed: fa retry --failed)"
+    guess = ", some rates estimated" if p.estimated else ""
+    if p.eta_seconds is None:
+        return f"ETA: no live worker ({duration(p.work_seconds)} of one worker's time left{guess})"
+    workers = f"{p.workers} worker{'s' if p.workers != 1 else ''}"
+    return f"ETA {duration(p.eta_seconds)} ({workers}{guess})"
+
+
+def progress_line(p: QueueProgress) -> str:
+    """One line for logs: ``queue: 12/120 done, 2 running, 105 queued, 1 failed; steps 1.2M/48.0M (2.5%); ETA ...``."""
+    cancelled = f", {p.cancelled} cancelled not counted" if p.cancelled else ""
+    return (
+        f"queue: {p.done}/{p.total} done, {p.running} running, {p.queued} queued, {p.failed} failed{cancelled}; "
+        f"steps {_steps(p.steps_done)}/{_steps(p.steps_total)} ({100 * p.fraction:.1f}%); {eta_text(p)}"
+    )
+
+
+def progress_renderable(p: QueueProgress, width: int = 40) -> Group:
+    """A rich progress bar of the steps, with the job counts and the ETA beside it."""
+    grid = Table.grid(padding=(0, 1))
+    grid.add_row(
+        Text("queue", style="bold"),
+        ProgressBar(total=max(p.steps_total, 1), completed=p.steps_done, width=width),
+        Text(f"{100 * p.fraction:5.1f}% of {_steps(p.steps_total)} steps"),
+    )
+    counts = Text(f"jobs: {p.done} done, {p.running} running, {p.queued} queued, ")
+    counts.append(f"{p.failed} failed", style="red" if p.failed else "")
+    counts.append(f" of {p.total}" + (f" ({p.cancelled} cancelled)" if p.cancelled else "") + "; ")
+    counts.append(eta_text(p), style="cyan")
+    return Group(grid, counts)

@@ -1,0 +1,94 @@
+"""The whole queue's progress where a person watches: `fa status` (and --json), `fa work`'s
+live display and log lines, and the ETA from measured rates."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from rich.console import Console
+from sqlalchemy import select
+
+from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, summarize
+from fa_cli.store import Attempt, open_store
+from fa_cli.worker import LiveDisplay
+
+from conftest import run_fa
+from test_tensorboard import LUNAR, plan
+
+
+# --- the queue's progress ---------------------------------------------------------------------
+
+
+def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    plan(tmp_path, db, seeds="[0, 1, 2]")  # three 512-step jobs
+    assert run_fa("cancel", "--where", "seed=2", "--db", db).returncode == 0
+    worked = run_fa("work", "--db", db, "--workers", "1", "--max-jobs", "1")
+    assert worked.returncode == 0, worked.stdout + worked.stderr
+    # Not a terminal: after each job, one line on the whole queue.
+    assert "queue: 1/2 done, 0 running, 1 queued, 0 failed, 1 cancelled not counted; steps 512/1.0k (50.0%)" in worked.stdout
+
+    status = run_fa("status", "--db", db, "--json")
+    assert status.returncode == 0, status.stderr
+    progress = json.loads(status.stdout)["progress"]
+    rate = progress["rates"][f"{LUNAR}|mlp"]
+    assert progress["rate_sources"] == {f"{LUNAR}|mlp": MEASURED} and rate > 0
+    assert {k: progress[k] for k in ("total", "done", "running", "queued", "failed", "cancelled", "steps_done",
+                                     "steps_total", "workers", "eta_seconds", "fraction")} == {
+        "total": 2, "done": 1, "running": 0, "queued": 1, "failed": 0, "cancelled": 1, "steps_done": 512,
+        "steps_total": 1024, "workers": 0, "eta_seconds": None, "fraction": 0.5}
+    assert abs(progress["work_seconds"] - 512 / rate) < 0.2
+    # The rate is the finished attempt's steps over its time, claim to end.
+    with open_store(db, create=False).read() as conn:
+        attempt = conn.execute(select(Attempt)).one()
+    assert abs(rate - 512 / (attempt.ended_at - attempt.started_at)) < 0.01
+    shown = run_fa("status", "--db", db)
+    assert "jobs: 1 done, 0 running, 1 queued, 0 failed of 2 (1 cancelled)" in shown.stdout
+    assert "50.0% of 1.0k steps" in shown.stdout and "ETA: no live worker" in shown.stdout
+
+    # fa work's live display: the same numbers, running jobs' steps from the workers' events.
+    console = Console(width=160, record=True, force_terminal=False)
+    display = LiveDisplay(2, console, db_url=db)
+    display.apply({"kind": "claimed", "worker": 0, "job": 2, "label": "Lunar mlp s1", "attempt": 1, "resume": None,
+                   "budget": 512})
+    display.apply({"kind": "progress", "worker": 0, "job": 2, "steps": 256, "rate": 1000.0, "last_eval": None})
+    console.print(display.renderable())
+    text = console.export_text()
+    assert "75.0% of 1.0k steps" in text and "(2 workers)" in text
+    live = display.queue_progress(refresh=True)
+    assert live.steps_done == 768 and live.workers == 2
+    assert abs(live.eta_seconds - 256 / rate) < 0.2  # one job left: no faster with two workers
+
+
+def test_eta_spreads_work_over_workers_and_falls_back_to_running_rates_then_estimates() -> None:
+    def job(i, env, arch, status, budget, steps=0, rate=None):
+        return SimpleNamespace(id=i, env_id=env, arch=arch, status=status, timesteps=budget, steps_done=steps,
+                               steps_per_second=rate)
+
+    jobs = [
+        job(1, LUNAR, "mlp", "done", 1000, 1000),
+        job(2, LUNAR, "mlp", "queued", 1000),
+        job(3, LUNAR, "mlp", "queued", 1000),
+        job(4, LUNAR, "frame_attention", "running", 1000, 500, rate=50.0),
+        job(5, "AntBulletEnv-v0", "mlp", "queued", 930),
+        job(6, LUNAR, "mlp", "failed", 1000, 100),
+        job(7, LUNAR, "mlp", "cancelled", 1000),
+    ]
+    p = summarize(jobs, {f"{LUNAR}|mlp": 100.0}, workers=2, live_steps={4: 600})
+    assert (p.total, p.done, p.running, p.queued, p.failed, p.cancelled) == (6, 1, 1, 3, 1, 1)
+    assert (p.steps_done, p.steps_total) == (1000 + 600 + 100, 5930)
+    assert p.rate_sources == {f"{LUNAR}|mlp": MEASURED, f"{LUNAR}|frame_attention": RUNNING, "AntBulletEnv-v0|mlp": ESTIMATED}
+    # Ant has no measurement: its plan-time rate (930 steps/s), slowed as much as the measured groups
+    # ran slower than their own plan-time rates (6000 and 6000 / 2.2 steps/s): the median ratio.
+    ant_rate = 930 * float(np.median([100 / 6000, 50 / (6000 / 2.2)]))
+    assert p.rates["AntBulletEnv-v0|mlp"] == pytest.approx(ant_rate) and p.estimated
+    # 2 x 10 s of mlp + 400 / 50 = 8 s of attention + the Ant job, over 2 workers
+    assert p.work_seconds == pytest.approx(20 + 8 + 930 / ant_rate)
+    assert p.eta_seconds == pytest.approx(max((20 + 8 + 930 / ant_rate) / 2, 930 / ant_rate))
+    # Never shorter than the longest job left.
+    assert summarize(jobs[:3], {f"{LUNAR}|mlp": 100.0}, workers=8, live_steps={}).eta_seconds == 10
+    assert summarize(jobs, {}, workers=0, live_steps={}).eta_seconds is None
