@@ -375,3 +375,51 @@ def plot_attention(
     ax_h.legend(fontsize="small")
     fig.suptitle(title)
     return save(fig, out_dir, name)
+
+
+def plot_diagnostics(
+    env_id: str,
+    panels: dict[str, Sequence[CurveSeries]],
+    *,
+    titles: dict[str, str],
+    out_dir: Path,
+    name: str,
+) -> list[Path]:
+    """PPO's diagnostics in one env: a panel per logger key (approx KL, clip fraction, entropy
+    loss, explained variance), one line per condition with its 95% band over seeds.
+
+    Colours are the architectures' where each (arch, noise dims) pair is one condition,
+    else one colour per condition; line style = number of noisy dims as in Fig 4.
+
+    :param panels: logger key -> one curve per condition (the same conditions in every panel)
+    :param titles: logger key -> panel title
+    """
+    labels = list(dict.fromkeys(s.label for series in panels.values() for s in series))
+    pairs = {(s.arch, s.dims) for series in panels.values() for s in series}
+    by_arch = len(pairs) == len(labels)
+    cycle = [f"C{i}" for i in range(10)] if len(labels) <= 10 else [tuple(c) for c in _tab20()]
+    colour = {label: cycle[i % len(cycle)] for i, label in enumerate(labels)}
+    fig = Figure(figsize=(11, 7.5 + 0.22 * max(0, len(labels) - 4)), layout="constrained")
+    axes = fig.subplots(2, 2, sharex=True).ravel()
+    for ax, key in zip(axes, panels):
+        for s in panels[key]:
+            _draw_curve(ax, s, arch_colour(s.arch) if by_arch else colour[s.label],
+                        linestyle=width_style(s.dims) if s.dims else "-", band_alpha=0.15)
+        ax.set_title(f"{titles.get(key, key)}  ({key})", fontsize="medium")
+        ax.grid(alpha=0.3)
+        if not panels[key]:
+            ax.text(0.5, 0.5, "not recorded", transform=ax.transAxes, ha="center", color="gray")
+    for ax in axes[2:]:
+        ax.set_xlabel("timesteps")
+    handles = [Line2D([], [], color=(arch_colour(s.arch) if by_arch else colour[s.label]),
+                      linestyle=width_style(s.dims) if s.dims else "-", label=s.label)
+               for s in {s.label: s for series in panels.values() for s in series}.values()]
+    fig.legend(handles=handles, loc="outside lower center", ncols=2 if len(handles) > 1 else 1, fontsize="small")
+    fig.suptitle(f"{env_title(env_id)}: PPO diagnostics (mean over seeds, 95% bootstrap band)")
+    return save(fig, out_dir, name)
+
+
+def _tab20() -> list[tuple[float, ...]]:
+    from matplotlib import colormaps
+
+    return list(colormaps["tab20"].colors)

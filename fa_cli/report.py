@@ -686,6 +686,9 @@ def build_report(
     _noise_grid(conditions, curve, ylabel, out_dir, figures, skipped)
     _stack_sweep(conditions, out_dir, figures, skipped)
     _ablation(conditions, out_dir, figures, skipped)
+    from fa_cli.diagnostics import diagnostics_figures  # PPO's KL, clip fraction, entropy, explained variance
+
+    diagnostics_figures(store, conditions, out_dir, figures, skipped)
     if attention is None:
         skipped["attention"] = "no finished frame_attention job with noise has attention data"
     else:
@@ -1074,6 +1077,8 @@ def _settings() -> dict[str, Any]:
 
 
 _FIGURE_NOTES = {
+    "diagnostics": "PPO's approximate KL, clip fraction, entropy loss and explained variance at every update, "
+                   "one line per condition, mean over seeds with a 95% bootstrap band (fa_cli/diagnostics.py)",
     "clean": "learning curves on clean observations, PPO-MLP (red) against Frame Attention (blue), "
              "mean over seeds with a 95% bootstrap band (paper Figs 2-3)",
     "noise_grid": "learning curves under observation noise: rows ramp / uniform / gaussian, columns env, "
@@ -1087,7 +1092,7 @@ _FIGURE_NOTES = {
 
 
 def _figure_note(name: str) -> str:
-    return _FIGURE_NOTES.get(name.split("_")[0] if name.startswith(("clean_", "attention_")) else name, "")
+    return _FIGURE_NOTES.get(name.split("_")[0] if name.startswith(("clean_", "attention_", "diagnostics_")) else name, "")
 
 
 def _write_index(result: ReportResult, smoothing: int) -> None:

@@ -1,0 +1,123 @@
+"""PPO's own diagnostics in ``fa report``: one figure per env, ``diagnostics_<env>``.
+
+Four panels (approximate KL, clip fraction, entropy loss, explained variance)
+against steps, one line per condition: the mean over the condition's seeds at
+each PPO update, with a 95% bootstrap band, the same seeds and the same
+bootstrap as the learning curves (:mod:`fa_cli.report`). The values are the
+``ppo`` metrics rows the worker stores (:mod:`fa_cli.records`).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+
+from fa_cli import plots, records
+from fa_cli.plots import ARCH_LABELS, CurveSeries
+from fa_cli.store import Metric, Store
+
+# SB3 logger key -> panel title
+DIAGNOSTIC_KEYS = {
+    "train/approx_kl": "approximate KL",
+    "train/clip_fraction": "clip fraction",
+    "train/entropy_loss": "entropy loss",
+    "train/explained_variance": "explained variance",
+}
+MAX_POINTS = 200  # a curve with more updates is averaged over consecutive updates down to this many
+
+
+def load_diagnostics(
+    store: Store, job_ids: Iterable[int], keys: Sequence[str] = tuple(DIAGNOSTIC_KEYS)
+) -> dict[int, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Per job, per key: (steps, values) of every PPO update, in step order (updates without the key left out)."""
+    ids = sorted(set(job_ids))
+    out: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    if not ids:
+        return out
+    pairs: dict[int, dict[str, list[tuple[int, float]]]] = defaultdict(lambda: defaultdict(list))
+    with store.read() as conn:
+        for start in range(0, len(ids), 500):
+            rows = conn.execute(
+                select(Metric.job_id, Metric.data)
+                .where(Metric.kind == records.PPO, Metric.job_id.in_(ids[start:start + 500]))
+                .order_by(Metric.job_id, Metric.timestep, Metric.id)
+            )
+            for job_id, data in rows:
+                for t, values in records.expand_ppo(data):
+                    for key in keys:
+                        if key in values:
+                            pairs[job_id][key].append((int(t), float(values[key])))
+    for job_id, by_key in pairs.items():
+        out[job_id] = {
+            key: (np.array([t for t, _ in p], dtype=float), np.array([v for _, v in p], dtype=float))
+            for key, p in by_key.items() if p
+        }
+    return out
+
+
+def _thin(grid: np.ndarray, matrix: np.ndarray, limit: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Average consecutive updates so a curve has at most ``limit`` points."""
+    n = len(grid)
+    if n <= limit:
+        return grid, matrix
+    edges = np.linspace(0, n, limit + 1).astype(int)
+    return (np.array([grid[a:b].mean() for a, b in zip(edges[:-1], edges[1:])]),
+            np.stack([matrix[:, a:b].mean(axis=1) for a, b in zip(edges[:-1], edges[1:])], axis=1))
+
+
+def condition_curve(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, ...] | None:
+    """Seeds' curves of one key -> (steps, mean, low, high), as :class:`fa_cli.report._CurveMaker` does."""
+    from fa_cli.report import _mean_stat, align_curves, bootstrap_interval
+
+    aligned = align_curves(curves)
+    if aligned is None:
+        return None
+    grid, matrix = _thin(*aligned)
+    mean = matrix.mean(axis=0)
+    low, high = bootstrap_interval((matrix,), _mean_stat, axis=0)
+    # One seed has no interval: no band rather than a made-up one.
+    return grid, mean, np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
+
+
+def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, figures: dict, skipped: dict) -> None:
+    """Draw ``diagnostics_<env>`` for every env with PPO diagnostics (the report's hook).
+
+    :param conditions: :class:`fa_cli.report.ConditionSummary` objects; per condition the
+        group with the most finished seeds (then the biggest budget), its ``used`` seeds
+    """
+    chosen: dict[str, Any] = {}
+    for c in conditions:
+        if not c.used:
+            continue
+        best = chosen.get(c.condition)
+        if best is None or (c.done, c.budget) > (best.done, best.budget):
+            chosen[c.condition] = c
+    data = load_diagnostics(store, (r.job_id for c in chosen.values() for r in c.used))
+    if not data:  # none stored (a database from before fa kept them, or nothing trained yet): no figure, no note
+        return
+    drawn = False
+    for env in sorted({c.env_id for c in chosen.values()}):
+        panels: dict[str, list[CurveSeries]] = {key: [] for key in DIAGNOSTIC_KEYS}
+        for c in sorted((c for c in chosen.values() if c.env_id == env),
+                        key=lambda c: (c.arch != "mlp", c.arch, c.frame_stack, c.noise_type != "none", c.noise_dims, c.noise_label)):
+            for key in DIAGNOSTIC_KEYS:
+                curves = [data[r.job_id][key] for r in c.used if key in data.get(r.job_id, {})]
+                made = condition_curve(curves)
+                if made is None:
+                    continue
+                grid, mean, low, high = made
+                label = (f"{ARCH_LABELS.get(c.arch, c.arch)}, F={c.frame_stack}, {c.noise_label} "
+                         f"(n={len(curves)}{', partial' if c.partial else ''})")
+                panels[key].append(CurveSeries(label=label, arch=c.arch, timesteps=grid, mean=mean, low=low, high=high,
+                                               dims=c.noise_dims, partial=c.partial))
+        if any(panels.values()):
+            name = f"diagnostics_{plots.safe_name(env)}"
+            figures[name] = plots.plot_diagnostics(env, panels, titles=DIAGNOSTIC_KEYS, out_dir=out_dir, name=name)
+            drawn = True
+    if not drawn:
+        skipped["diagnostics_<env>"] = "no condition's seeds share PPO diagnostics at common steps"
