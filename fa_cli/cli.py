@@ -127,8 +127,12 @@ def plan(
     only: Annotated[list[str] | None, typer.Option("--only", help="Keep jobs with KEY=VALUE (repeatable).")] = None,
     timesteps: Annotated[int | None, typer.Option(min=1, help="Override every phase's budget.")] = None,
     seeds: Annotated[int | None, typer.Option(min=1, help="Use seeds 0..N-1 in every phase.")] = None,
+    rates_from: Annotated[
+        str | None, typer.Option("--rates-from", help="Estimate CPU-hours from this database's finished attempts.")
+    ] = None,
 ) -> None:
     """Expand a curriculum spec into the job table (idempotent)."""
+    from fa_cli.progress import measured_rates
     from fa_cli.queue import add_jobs
     from fa_cli.spec import expand_spec
     from fa_cli.store import StoreError, open_store
@@ -142,11 +146,14 @@ def plan(
             target = f"dry run against {store.url}, nothing written"
         except StoreError:
             store, target = None, "dry run, nothing written"
-        result = add_jobs(store, planned, dry_run=True)
     else:
         store = open_store(db)
-        result = add_jobs(store, planned)
         target = store.url
+    # Measured rates beat the plan-time estimate: this database's own finished attempts, or --rates-from's.
+    rates = measured_rates(open_store(rates_from, create=False)) if rates_from else {}
+    if store is not None:
+        rates = {**rates, **measured_rates(store)}
+    result = add_jobs(store, planned, dry_run=dry_run, rates=rates)
     table = Table(title=f"fa plan {spec} ({target})")
     table.add_column("phase")
     table.add_column("would add" if dry_run else "added", justify="right")
@@ -159,6 +166,9 @@ def plan(
         "[bold]total", str(sum(result.added.values())), str(sum(result.existing.values())),
         f"{sum(result.cpu_hours.values()):.1f}",
     )
+    if result.measured:
+        table.caption = (f"CPU-hours of {', '.join(sorted(g.replace('|', ' ') for g in result.measured))} from measured "
+                         "rates (finished attempts); the rest from plan-time estimates (fa_cli/presets.py)")
     console.print(table)
 
 

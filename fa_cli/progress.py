@@ -92,6 +92,17 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
             select(Job.id, Job.env_id, Job.arch, Job.status, Job.timesteps, Job.steps_done, Job.steps_per_second,
                    Job.lease_owner, Job.lease_expires_at)
         ).all()
+    attempt_rates = measured_rates(store)
+    if workers is None:
+        workers = len({j.lease_owner for j in jobs if j.status == "running" and j.lease_owner
+                       and j.lease_expires_at is not None and j.lease_expires_at >= now})
+    return summarize(jobs, attempt_rates, workers, live_steps or {})
+
+
+def measured_rates(store: Store) -> dict[str, float]:
+    """``env|arch`` -> steps/s of one worker over the finished attempts of that group's jobs
+    (their steps over their time from claim to end: evaluation, checkpoints and start-up count)."""
+    with store.read() as conn:
         measured = conn.execute(
             select(Job.env_id, Job.arch, func.sum(Attempt.end_step - Attempt.start_step),
                    func.sum(Attempt.ended_at - Attempt.started_at))
@@ -99,11 +110,7 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
             .where(Attempt.ended_at.is_not(None), Attempt.end_step > Attempt.start_step, Attempt.ended_at > Attempt.started_at)
             .group_by(Job.env_id, Job.arch)
         ).all()
-    attempt_rates = {f"{env}|{arch}": float(steps) / float(seconds) for env, arch, steps, seconds in measured if seconds}
-    if workers is None:
-        workers = len({j.lease_owner for j in jobs if j.status == "running" and j.lease_owner
-                       and j.lease_expires_at is not None and j.lease_expires_at >= now})
-    return summarize(jobs, attempt_rates, workers, live_steps or {})
+    return {f"{env}|{arch}": float(steps) / float(seconds) for env, arch, steps, seconds in measured if seconds}
 
 
 def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, live_steps: dict[int, int]) -> QueueProgress:

@@ -43,6 +43,7 @@ class PlanResult:
     added: Counter[str] = field(default_factory=Counter)
     existing: Counter[str] = field(default_factory=Counter)
     cpu_hours: Counter[str] = field(default_factory=Counter)
+    measured: set[str] = field(default_factory=set)  # env|arch groups estimated from measured rates
 
 
 @dataclass(frozen=True)
@@ -65,11 +66,15 @@ class Lease:
     cancel_requested: bool = False
 
 
-def add_jobs(store: Store | None, planned: Sequence[PlannedJob], *, dry_run: bool = False) -> PlanResult:
+def add_jobs(
+    store: Store | None, planned: Sequence[PlannedJob], *, dry_run: bool = False, rates: dict[str, float] | None = None
+) -> PlanResult:
     """Insert planned jobs that are not in the database yet (by key). Idempotent.
 
     :param store: the database; None (with ``dry_run``) counts against an empty one
     :param dry_run: count only, write nothing
+    :param rates: ``env|arch`` -> measured steps/s of one worker (:func:`fa_cli.progress.measured_rates`);
+        the CPU-hours of those groups come from them instead of the plan-time estimate
     """
     from fa_cli.envs import noisy_positions, validate_env
 
@@ -89,7 +94,12 @@ def add_jobs(store: Store | None, planned: Sequence[PlannedJob], *, dry_run: boo
     positions: dict[tuple[str, NoiseConfig, int], list[int]] = {}  # many jobs share env, noise and seed
     for key, job in by_key.items():
         config = job.config
-        result.cpu_hours[config.phase] += job.cpu_hours
+        group = f"{config.env_id}|{config.arch}"
+        if rates and group in rates:
+            result.cpu_hours[config.phase] += config.timesteps / rates[group] / 3600.0
+            result.measured.add(group)
+        else:
+            result.cpu_hours[config.phase] += job.cpu_hours
         if key in existing:
             result.existing[config.phase] += 1
             continue

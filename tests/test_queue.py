@@ -11,7 +11,7 @@ from sqlalchemy import func, select, update
 from fa_cli import checkpoints, queue
 from fa_cli.config import JobConfig
 from fa_cli.spec import PlannedJob
-from fa_cli.store import Checkpoint, Job, open_store
+from fa_cli.store import Attempt, Checkpoint, Job, open_store
 
 from conftest import run_fa
 
@@ -157,3 +157,24 @@ def test_cli_retry_cancel_and_their_errors(db_url: str) -> None:
 def test_missing_driver_names_the_pip_command() -> None:
     result = run_fa("status", "--db", "mysql+mysqldb://root@127.0.0.1/test")
     assert result.returncode == 2 and "pip install" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str) -> None:
+    from fa_cli.progress import measured_rates
+
+    store = open_store(db_url)
+    plan_jobs(db_url, 2)
+    job = queue.claim(store, "w")
+    attempt = queue.start_attempt(store, job, {"host": "h"})
+    queue.record_progress(store, job, step=1024, checkpoint=b"c", metrics=[], final=True)
+    queue.end_attempt(store, attempt, outcome="done")
+    with store.write() as conn:  # the attempt took 4 s: 256 steps/s
+        conn.execute(update(Attempt).values(started_at=Attempt.ended_at - 4.0))
+    rates = measured_rates(store)
+    assert rates == {"LunarLanderContinuous-v3|mlp": 256.0}
+    mlp = PlannedJob(JobConfig(env_id="LunarLanderContinuous-v3", seed=7, timesteps=921_600, phase="p"))
+    fa = PlannedJob(JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", seed=7, timesteps=921_600, phase="p"))
+    result = queue.add_jobs(store, [mlp, fa], dry_run=True, rates=rates)
+    assert result.measured == {"LunarLanderContinuous-v3|mlp"}
+    # mlp from the measured rate (921,600 / 256 / 3600 = 1 hour), frame_attention from the plan-time estimate
+    assert result.cpu_hours["p"] == 1.0 + fa.cpu_hours
