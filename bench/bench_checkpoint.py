@@ -5,8 +5,8 @@ For each env (AntBulletEnv-v0, LunarLanderContinuous-v3) and arch
 (uniform noise on 20 appended features, frame stack 4), built as a worker
 builds it (``build_vec_env`` + ``build_model``), with Adam's state allocated (as
 after the first update, so the checkpoint holds the optimizer's moments). One
-checkpoint is ``train.pack_checkpoint`` (SB3's save of weights and optimizer,
-VecNormalize statistics, RNG states) plus ``queue.record_progress`` (the blob,
+checkpoint is ``checkpoints.pack_checkpoint`` (weights and optimizer state as
+tensors, VecNormalize statistics, RNG states) plus ``queue.record_progress`` (the blob,
 an eval row with a d x d attention matrix for attention archs, and the training
 episodes since the last checkpoint, in one transaction; older checkpoints
 pruned), repeated at successive steps of one claimed job, on SQLite and on
@@ -84,7 +84,7 @@ class Subject:
 
     def checkpoint(self, db: str) -> dict[str, Any]:
         from fa_cli import queue
-        from fa_cli.train import pack_checkpoint
+        from fa_cli.checkpoints import pack_checkpoint
 
         self.step += 100_000
         job = self.jobs[db]

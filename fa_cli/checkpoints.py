@@ -57,7 +57,7 @@ if TYPE_CHECKING:
 
 FORMAT = 2
 KEEP_CHECKPOINTS = 2  # while running: the latest, plus one to fall back on if the latest is unreadable
-UPGRADE_HINT = "`fa upgrade` converts the checkpoints of a database"
+UPGRADE_HINT = "`fa upgrade` converts such checkpoints (and names any it cannot)"
 # PPO's attributes that a resume carries over (SB3's load restores them from its data section).
 PPO_COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_num_timesteps_at_start", "_total_timesteps",
                 "_current_progress_remaining")
@@ -376,9 +376,13 @@ def _legacy_globals() -> dict[tuple[str, str], Any]:
         ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
         ("torch.storage", "_load_from_bytes"): _storage_from_bytes,
     }
-    for core in ("numpy.core.multiarray", "numpy._core.multiarray"):  # NumPy 1 and 2 spell it differently
-        allowed[core, "_reconstruct"] = np._core.multiarray._reconstruct
-        allowed[core, "scalar"] = np._core.multiarray.scalar
+    try:
+        from numpy._core import multiarray  # NumPy 2
+    except ImportError:  # NumPy 1
+        from numpy.core import multiarray
+    for core in ("numpy.core.multiarray", "numpy._core.multiarray"):  # pickles from either spell it their way
+        allowed[core, "_reconstruct"] = multiarray._reconstruct
+        allowed[core, "scalar"] = multiarray.scalar
     for module, name in (
         ("stable_baselines3.common.vec_env.vec_normalize", "VecNormalize"),
         ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
@@ -506,7 +510,7 @@ class Conversion:
     failed: list[str] = field(default_factory=list)  # one line per blob left as it was
 
 
-def convert_legacy_checkpoints(conn: Connection, *, batch: int = 16, log: Callable[[str], None] | None = None) -> Conversion:
+def convert_legacy_checkpoints(conn: Connection, *, batch: int = 16) -> Conversion:
     """Convert every format-1 blob in ``checkpoints`` in place (blob, size, sha256).
 
     Reads ``batch`` rows at a time, so memory holds a few blobs, not the table.
@@ -536,9 +540,8 @@ def convert_legacy_checkpoints(conn: Connection, *, batch: int = 16, log: Callab
             try:
                 new = convert_legacy(blob)
             except CheckpointError as exc:
-                done.failed.append(f"{_where(row.job_id, row.timestep)}: {exc}")
-                if log is not None:
-                    log(f"not converted: {exc}")
+                where = _where(row.job_id, row.timestep)
+                done.failed.append(str(exc) if str(exc).startswith(where) else f"{where}: {exc}")
                 continue
             conn.execute(
                 update(table)

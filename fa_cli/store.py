@@ -50,10 +50,10 @@ from sqlalchemy.sql.expression import FunctionElement
 from fa_cli.config import FaError
 
 # The Alembic revision this fa writes; tests check it is the scripts' head.
-SCHEMA_REVISION = "0002"
+SCHEMA_REVISION = "0003"
 # Revisions this fa can upgrade from. "0001" is also what a database with the
 # pre-Alembic ``schema_version`` table (version 1) is.
-KNOWN_REVISIONS = ("0001", "0002")
+KNOWN_REVISIONS = ("0001", "0002", "0003")
 DEFAULT_DB = "runs.sqlite"
 JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 

@@ -101,6 +101,12 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         attempt_id = queue.start_attempt(store, job, provenance.collect())
         log = [f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: attempt {job.attempt} of job {job.id} ({label})"
                + (f", resuming from step {job.checkpoint_step}" if job.checkpoint_step else "")]
+
+        def notice(message: str, job_id: int = job.id, lines: list[str] = log) -> None:
+            """A line about this attempt (e.g. the checkpoint a resume used instead): the log and the display."""
+            lines.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {message}")
+            send("notice", job=job_id, message=message)
+
         try:
             outcome = run_job(
                 store,
@@ -110,7 +116,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
                 heartbeat_seconds=options.heartbeat_seconds,
                 checkpoint_seconds=options.checkpoint_seconds,
                 on_progress=progress,
-                on_notice=lambda message: send("notice", job=job.id, message=message),
+                on_notice=notice,
             )
             send("finished", job=job.id, outcome=outcome)
         except Exception as exc:  # a failed job must not take the worker down

@@ -297,24 +297,91 @@ def test_conversion_in_the_database_on_both_databases(legacy_blob: bytes, db_url
     store.dispose()
 
 
-def test_the_shipped_example_converts_and_renders(tmp_path: Path) -> None:
-    from fa_cli.render import render_policy
-
-    copy = tmp_path / "example.sqlite"
+def legacy_database(tmp_path: Path, blobs: dict[int, bytes]) -> Path:
+    """The shipped example as it was at revision 0002, its checkpoints of ``blobs``' jobs in the old format."""
+    copy = tmp_path / "old.sqlite"
     shutil.copy(REPO / "runs.sqlite.example", copy)
     engine = create_engine(f"sqlite:///{copy}")
     with engine.begin() as conn:
-        before = conn.execute(text("SELECT count(*), sum(length(blob)) FROM checkpoints")).one()
-        result = convert_legacy_checkpoints(conn)
+        conn.execute(text("UPDATE alembic_version SET version_num = '0002'"))
+        for job_id, blob in blobs.items():
+            conn.execute(text("UPDATE checkpoints SET blob = :b, sha256 = :s, size = :n WHERE job_id = :j"),
+                         {"b": blob, "s": sha(blob), "n": len(blob), "j": job_id})
     engine.dispose()
-    assert result.converted == before[0] == 12 and not result.failed
-    assert result.bytes_after <= result.bytes_before == before[1]
-    store = open_store(str(copy))
-    for job_id in (1, 10):  # an mlp job and a Frame Attention one
-        out = tmp_path / f"job{job_id}.mp4"
-        rendered = render_policy(store, job_id, out, max_steps=10, progress=False)
-        assert rendered.frames > 0 and out.stat().st_size > 0
+    return copy
+
+
+def legacy_checkpoint_of(job_id: int) -> bytes:
+    """An old-format checkpoint of an example job, as fa wrote them at its final step."""
+    with open_store(str(REPO / "runs.sqlite.example"), create=False, upgrade=False).read() as conn:
+        config, step = conn.execute(select(Job.config, Job.timesteps).where(Job.id == job_id)).one()
+    config = JobConfig.from_dict(config)
+    venv = build_vec_env(config, training=True)
+    try:
+        return pack_legacy(build_model(config, venv), venv, step=step, job_id=job_id, attempt=1)
+    finally:
+        venv.close()
+
+
+def test_the_shipped_example_holds_checkpoints_without_pickle() -> None:
+    store = open_store(str(REPO / "runs.sqlite.example"), create=False, upgrade=False)
+    with store.read() as conn:
+        rows = conn.execute(select(Checkpoint.job_id, Checkpoint.timestep, Checkpoint.size)).all()
+    assert len(rows) == 12
+    for job_id, step, size in rows:
+        blob, digest = checkpoints.load_checkpoint(store, job_id, step)
+        assert size == len(blob) and unpack_checkpoint(blob, digest, job_id=job_id, step=step).step == step
     store.dispose()
+
+
+def test_fa_upgrade_converts_old_checkpoints_and_render_policy_works(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fa_cli.cli import app
+
+    legacy = {job_id: legacy_checkpoint_of(job_id) for job_id in (1, 10)}  # an mlp job and a Frame Attention one
+    old = legacy_database(tmp_path, legacy)
+    runner = CliRunner()
+    refused = runner.invoke(app, ["render-policy", "1", "--db", str(old), "--out", str(tmp_path / "x.mp4")])
+    assert refused.exit_code == 2 and "fa upgrade" in refused.output  # a reading command changes nothing
+    upgraded = runner.invoke(app, ["upgrade", "--db", str(old)])
+    assert upgraded.exit_code == 0, upgraded.output
+    assert "converted 2 checkpoint(s) to the format without pickle" in upgraded.output
+    store = open_store(str(old), create=False, upgrade=False)
+    for job_id, blob in legacy.items():
+        new, digest = checkpoints.load_checkpoint(store, job_id, 262144)
+        assert not checkpoints.is_legacy(new) and len(new) <= len(blob)
+        with store.read() as conn:
+            assert conn.execute(select(Checkpoint.size).where(Checkpoint.job_id == job_id)).scalar_one() == len(new)
+        unpack_checkpoint(new, digest, job_id=job_id, step=262144)
+    store.dispose()
+    for job_id in legacy:
+        out = tmp_path / f"job{job_id}.mp4"
+        rendered = runner.invoke(app, ["render-policy", str(job_id), "--db", str(old), "--out", str(out), "--max-steps", "10"])
+        assert rendered.exit_code == 0, rendered.output
+        assert out.stat().st_size > 0
+
+
+def test_fa_upgrade_leaves_a_hostile_checkpoint_unconverted_and_never_runs_it(legacy_blob: bytes, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fa_cli.cli import app
+
+    marker = tmp_path / "pwned"
+    hostile = replace_member(
+        hostile_variants(legacy_blob, marker)["vecnormalize.pkl"], "state.json",
+        json.dumps({"step": 262144, "job_id": 2, "attempt": 1}).encode(),
+    )
+    old = legacy_database(tmp_path, {2: hostile})
+    runner = CliRunner()
+    upgraded = runner.invoke(app, ["upgrade", "--db", str(old)])
+    assert upgraded.exit_code == 0, upgraded.output
+    assert ("left unconverted, and refused when read: checkpoint of job 2 at step 262144: vecnormalize.pkl names "
+            "posix.system") in " ".join(upgraded.output.split())
+    rendered = runner.invoke(app, ["render-policy", "2", "--db", str(old), "--out", str(tmp_path / "v.mp4")])
+    assert rendered.exit_code == 2 and "old format that holds pickles" in rendered.output
+    assert "Traceback" not in rendered.output and len(rendered.output.strip().splitlines()) == 1
+    assert not marker.exists() and not (tmp_path / "v.mp4").exists()
 
 
 # --- a bad blob is corrupt: the resume falls back and says which checkpoint it used --------------

@@ -110,6 +110,9 @@ def test_sigint_checkpoints_and_releases_then_corrupt_checkpoint_falls_back(tmp_
     # The log names the checkpoint skipped and the one actually used.
     assert (f"job 1: checkpoint of job 1 at step {newest.timestep} is corrupt (checksum mismatch) (dropped); "
             f"resuming from the checkpoint at step {older.timestep}") in " ".join(finished.stdout.split())
+    with open_store(db).read() as conn:  # and so does the attempt's own log
+        last_log = conn.execute(select(Attempt.log).order_by(Attempt.id.desc())).scalars().first()
+    assert f"(dropped); resuming from the checkpoint at step {older.timestep}" in last_log
     done = job_row(db)
     assert done.status == "done" and done.steps_done == 8192
     assert eval_steps(db) == [2048, 4096, 6144, 8192]
