@@ -7,7 +7,8 @@ file format apart from the algorithm). Format 2 holds:
 
 ``state.json``
     ``format``, ``step``, ``job_id``, ``attempt``; PPO's counters (``num_timesteps``,
-    ``_n_updates``, ``_episode_num``, ...); the scalar parts of the RNG states.
+    ``_n_updates``, ``_episode_num``, ...); SB3's window of recent episodes
+    (``ep_info_buffer``, as columns); the scalar parts of the RNG states.
 ``policy.pt``
     ``{"policy": state_dict, "policy.optimizer": state_dict}`` (what SB3's
     ``get_parameters`` gives), read with ``torch.load(weights_only=True)``.
@@ -19,9 +20,10 @@ file format apart from the algorithm). Format 2 holds:
 
 The model is not stored: it is rebuilt from the job's config
 (:func:`build_model`) and the state loaded into it, so a checkpoint names no
-class. What is left out is what a resume never reads: SB3's logging buffers
-(``ep_info_buffer``), the last observation (a resume starts fresh episodes) and
-the hyperparameters (the job's config has them).
+class. What is left out is what a resume never reads: the last observation (a
+resume starts fresh episodes) and the hyperparameters (the job's config has
+them). A converted old checkpoint lacks the episode window too (SB3 kept it
+cloudpickled).
 
 Format 1 (fa until this module): ``model.zip`` (SB3's ``model.save``, whose data
 section holds cloudpickled objects), ``vecnormalize.pkl`` and ``rng.pkl``. It is
@@ -193,7 +195,18 @@ def pack_checkpoint(model: PPO, venv: VecEnv, *, step: int, job_id: int, attempt
     if normalizer is not None:
         normalization = {"obs_rms": _rms_tensors(normalizer.obs_rms), "ret_rms": _rms_tensors(normalizer.ret_rms)}
     state = {"format": FORMAT, "step": step, "job_id": job_id, "attempt": attempt, "ppo": _plain(counters), "rng": scalars}
+    episodes = _episode_columns(model.ep_info_buffer)
+    if episodes is not None:
+        state["ep_info_buffer"] = episodes
     return _write(state, model.get_parameters(), rng_tensors, normalization)
+
+
+def _episode_columns(buffer: Any) -> dict[str, list[float]] | None:
+    """SB3's window of recent episodes (Monitor's ``r``, ``l``, ``t``) as columns, for the
+    ``rollout/ep_rew_mean`` and ``ep_len_mean`` it reports after a resume."""
+    if not buffer:
+        return None
+    return {key: [float(e[key]) for e in buffer] for key in ("r", "l", "t")}
 
 
 def _plain(counters: dict[str, Any]) -> dict[str, Any]:
@@ -301,6 +314,14 @@ def load_model(checkpoint: LoadedCheckpoint, venv: VecEnv, config: JobConfig) ->
         if name in PPO_COUNTERS:
             setattr(model, name, value)
     model.num_timesteps = checkpoint.step
+    episodes = checkpoint.state.get("ep_info_buffer")
+    if isinstance(episodes, dict):  # learn(reset_num_timesteps=False) keeps a buffer that is there
+        from collections import deque
+
+        r, lengths, t = (list(episodes.get(k, [])) for k in ("r", "l", "t"))
+        window = [{"r": float(a), "l": int(b), "t": float(c)} for a, b, c in zip(r, lengths, t, strict=False)]
+        model.ep_info_buffer = deque(window, maxlen=model._stats_window_size)
+        model.ep_success_buffer = deque(maxlen=model._stats_window_size)
     return model
 
 

@@ -127,6 +127,7 @@ def current_rng() -> dict:
 def test_a_restored_model_trains_exactly_like_the_one_it_was_saved_from(arch: str, stack: int) -> None:
     config = small(arch=arch, frame_stack=stack)
     model, venv = trained(config, 128)
+    model.ep_info_buffer.extend([{"r": -120.25, "l": 87, "t": 1.5}, {"r": 3.5, "l": 64, "t": 2.25}])
     saved_rng = current_rng()
     blob = pack_checkpoint(model, venv, step=128, job_id=7, attempt=2)
 
@@ -140,6 +141,7 @@ def test_a_restored_model_trains_exactly_like_the_one_it_was_saved_from(arch: st
     for name in checkpoints.PPO_COUNTERS:
         assert getattr(model2, name) == getattr(model, name), name
     assert loaded.state["step"] == 128 and loaded.state["job_id"] == 7 and loaded.state["attempt"] == 2
+    assert list(model2.ep_info_buffer) == list(model.ep_info_buffer)  # SB3's rollout/ep_rew_mean window
     assert_same_state(model2.get_parameters(), model.get_parameters())  # weights and Adam's moments
     for stat in ("obs_rms", "ret_rms"):
         a, b = getattr(find_vecnormalize(venv2), stat), getattr(find_vecnormalize(venv), stat)
