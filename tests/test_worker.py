@@ -134,12 +134,23 @@ def test_cancel_stops_a_running_job_at_a_checkpoint(tmp_path: Path, sqlite_url: 
 def test_always_failing_job_is_failed_after_max_attempts(tmp_path: Path, sqlite_url: str) -> None:
     db = sqlite_url
     spec = write_spec(tmp_path / "spec.toml")
-    spec.write_text(spec.read_text().replace("batch_size = 64", "batch_size = 1"))  # SB3 refuses batch_size 1
     assert run_fa("plan", str(spec), "--db", db).returncode == 0
+    # fa plan refuses what SB3 would refuse, so break the stored config the way a hand edit (or an
+    # older fa) could: SB3 refuses batch_size 1 when PPO is built, on every attempt.
+    store = open_store(db)
+    with store.write() as conn:
+        config = conn.execute(select(Job.config)).scalar_one()
+        config["ppo"]["batch_size"] = 1
+        conn.execute(update(Job).values(config=config))
     result = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty")
     assert result.returncode == 0, result.stdout + result.stderr
     failed = job_row(db)
     assert failed.status == "failed" and failed.attempts == 3 and "batch_size" in failed.error
+    with store.read() as conn:
+        attempts = conn.execute(select(Attempt.attempt, Attempt.outcome, Attempt.log).order_by(Attempt.id)).all()
+    # every attempt is recorded, with the traceback in its log
+    assert [(a.attempt, a.outcome) for a in attempts] == [(1, "failed"), (2, "failed"), (3, "failed")]
+    assert all("Traceback" in a.log and "batch_size" in a.log for a in attempts)
     status = run_fa("status", "--db", db)
     assert "failed" in status.stdout and "fa retry --failed" in status.stdout
 
