@@ -388,6 +388,97 @@ def render_policy(
     console.print(result.summary(), highlight=False)
 
 
+@app.command()
+@guarded
+def logs(
+    job: Annotated[int, typer.Argument(help="Job id (see fa status).", callback=_ids_in_range)],
+    attempt: Annotated[int | None, typer.Option("--attempt", min=1, max=MAX_DB_INT, help="Only this attempt.")] = None,
+    db: DbOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Every attempt at a job: outcome, host (Slurm job, node, log file), the worker's log and any traceback."""
+    from fa_cli.logs import collect_logs, print_logs
+    from fa_cli.store import open_store
+
+    report = collect_logs(open_store(db, create=False), job, attempt=attempt)
+    if as_json:
+        print(json.dumps(report, indent=2))
+    else:
+        print_logs(report, console)
+
+
+launch_app = typer.Typer(
+    cls=OneLineUsageErrors, help="Run the queue's workers on a cluster's scheduler (Slurm).", no_args_is_help=True,
+)
+app.add_typer(launch_app, name="launch")
+
+
+@launch_app.command("slurm")
+@guarded
+def launch_slurm_command(
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=100_000, help="Array tasks, one worker each.")],
+    db: DbOption = None,
+    cpus_per_worker: Annotated[int, typer.Option(min=1, max=1024, help="CPUs per task (fa trains on one thread).")] = 1,
+    partition: Annotated[str | None, typer.Option(help="Slurm partition (default: the cluster's default).")] = None,
+    time_limit: Annotated[str | None, typer.Option("--time", help="Time limit per task, HH:MM:SS or D-HH:MM:SS.")] = None,
+    mem: Annotated[str | None, typer.Option(help="Memory per task, e.g. 4G.")] = None,
+    account: Annotated[str | None, typer.Option(help="Slurm account to charge.")] = None,
+    qos: Annotated[str | None, typer.Option(help="Slurm QOS.")] = None,
+    max_parallel: Annotated[int | None, typer.Option(min=1, help="Run at most K tasks at once (--array=...%K).")] = None,
+    nodelist: Annotated[str | None, typer.Option(help="Only these nodes (one node allows a SQLite database).")] = None,
+    requeue: Annotated[bool, typer.Option("--requeue/--no-requeue", help="Requeue a task at its time limit or on preemption while jobs remain.")] = True,
+    signal_seconds: Annotated[int, typer.Option(min=10, max=86_400, help="Seconds before the time limit that Slurm sends SIGUSR2.")] = 180,
+    lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a killed task's job is resumed after it.")] = 120.0,
+    heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = 10.0,
+    checkpoint_minutes: Annotated[
+        float | None, typer.Option(min=0.0, help="Also checkpoint after this long without one (bounds a kill's loss).")
+    ] = None,
+    directory: Annotated[Path, typer.Option("--dir", help="Where the sbatch script and the Slurm logs go.")] = Path("slurm"),
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the sbatch script; submit nothing.")] = False,
+) -> None:
+    """Submit a Slurm job array whose tasks drain the queue (PostgreSQL; SQLite on one node only)."""
+    from fa_cli.launch import SlurmOptions, launch_slurm
+
+    options = SlurmOptions(
+        workers=workers, cpus_per_worker=cpus_per_worker, partition=partition, time=time_limit, mem=mem,
+        account=account, qos=qos, max_parallel=max_parallel, nodelist=nodelist, requeue=requeue,
+        signal_seconds=signal_seconds, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
+        checkpoint_minutes=checkpoint_minutes,
+    )
+    result = launch_slurm(db, options, directory=directory, dry_run=dry_run)
+    spare = f"; {workers - result.open_jobs} task(s) will find nothing to claim" if workers > result.open_jobs else ""
+    if dry_run:
+        print(result.text, end="")
+        console.print(f"# dry run: would write {result.script} and run `sbatch --parsable {result.script}` "
+                      f"({result.open_jobs} open job(s){spare}); nothing submitted", highlight=False)
+        return
+    console.print(
+        f"submitted Slurm array job {result.job_id}: {workers} task(s) ({result.name}) for {result.open_jobs} open job(s){spare}\n"
+        f"script {result.script}\nlogs   {result.script.parent / 'logs'}/fa-{result.job_id}_<task>.out\n"
+        f"`fa status` shows each job's task and node, `fa logs JOB` its attempts, `fa launch cancel` ends the tasks",
+        highlight=False,
+    )
+
+
+@launch_app.command("cancel")
+@guarded
+def launch_cancel_command(
+    db: DbOption = None,
+    job: Annotated[str | None, typer.Option("--job", help="Only this Slurm array job (default: every launch on this database).")] = None,
+    now: Annotated[bool, typer.Option("--now", help="Let Slurm end them outright (scancel) instead of a checkpoint first.")] = False,
+) -> None:
+    """End this database's Slurm tasks: pending ones removed, running ones checkpoint and release their jobs."""
+    from fa_cli.launch import cancel_launch
+
+    result = cancel_launch(db, job=job, now=now)
+    if not result.array_jobs:
+        console.print("no Slurm task of this database's launches is queued or running", highlight=False)
+        return
+    how = "ended by scancel" if now else "asked to checkpoint, release their jobs and exit (SIGTERM)"
+    console.print(f"Slurm job(s) {', '.join(result.array_jobs)}: removed {result.pending} pending task(s); "
+                  f"{result.running} running task(s) {how}", highlight=False)
+
+
 def main() -> None:
     """Console entry point."""
     try:

@@ -16,6 +16,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from fa_cli.launch import slurm_environment
+
 # The packages whose versions can change a result (the distribution names).
 PACKAGES = ("fa-cli", "torch", "stable-baselines3", "gymnasium", "pybullet", "pybullet_envs_gymnasium", "numpy")
 # Versions that must agree across the seeds of one condition for it to be comparable.
@@ -73,6 +75,7 @@ def collect() -> dict[str, Any]:
         "cpu": _cpu_model(),
         "cpu_count": os.cpu_count(),
         "platform": platform.platform(),
+        "slurm": slurm_environment(),  # job, array task, node and log file under Slurm; None elsewhere
     }
 
 

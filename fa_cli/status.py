@@ -49,6 +49,7 @@ def collect_status(store: Store) -> dict[str, Any]:
                 "attempts": r.attempts,
                 "max_attempts": r.max_attempts,
                 "lease_owner": r.lease_owner,
+                "slurm": _slurm_holder(r.lease_owner),
                 "heartbeat_age_s": round(now - r.heartbeat_at, 1) if r.heartbeat_at else None,
                 "lease_expired": bool(r.lease_expires_at is not None and r.lease_expires_at < now),
                 "steps_per_second": r.steps_per_second,
@@ -63,6 +64,16 @@ def collect_status(store: Store) -> dict[str, Any]:
             for r in failed
         ],
     }
+
+
+def _slurm_holder(owner: str | None) -> dict[str, Any] | None:
+    """The Slurm job, array task and node of a lease holder started by ``fa launch slurm``; None otherwise."""
+    from fa_cli.launch import parse_owner
+
+    parsed = parse_owner(owner)
+    if parsed is None or parsed["slurm_job"] is None:
+        return None
+    return {"job": parsed["slurm_job"], "array_task": parsed["array_task"], "node": parsed["host"]}
 
 
 def short_condition(condition: str) -> str:
@@ -90,7 +101,9 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
     console.print(table)
     if snapshot["running"]:
         running = Table(title="running")
-        for column in ("job", "run", "seed", "progress", "steps/s", "last eval", "attempt", "lease holder", "heartbeat"):
+        slurm = any(r.get("slurm") for r in snapshot["running"])
+        for column in ("job", "run", "seed", "progress", "steps/s", "last eval", "attempt", "lease holder", "heartbeat",
+                       *(("slurm job_task @ node",) if slurm else ())):
             running.add_column(column)
         for r in snapshot["running"]:
             beat = f"{r['heartbeat_age_s']:.0f}s ago" if r["heartbeat_age_s"] is not None else "-"
@@ -104,6 +117,7 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
                 f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
                 f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
                 f"{r['attempts']}/{r['max_attempts']}", r["lease_owner"] or "-", beat,
+                *((_slurm_cell(r.get("slurm")),) if slurm else ()),
             )
         console.print(running)
     if snapshot["failed"]:
@@ -113,3 +127,10 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
         for r in snapshot["failed"]:
             failed.add_row(str(r["id"]), short_condition(r["condition"]), str(r["seed"]), str(r["attempts"]), r["error"])
         console.print(failed)
+
+
+def _slurm_cell(slurm: dict[str, Any] | None) -> str:
+    if not slurm:
+        return "-"
+    task = f"{slurm['job']}_{slurm['array_task']}" if slurm["array_task"] is not None else slurm["job"]
+    return f"{task} @ {slurm['node']}"

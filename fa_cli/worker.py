@@ -31,6 +31,9 @@ from rich.live import Live
 from rich.table import Table
 
 IDLE_POLL_SECONDS = 5.0
+# SIGUSR2: Slurm's warning before a time limit (`fa launch slurm` asks for it; submitit's convention).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)
+received_signals: list[int] = []  # in a worker process: the stop signals it got, in order (fa_cli.launch reads it)
 PROGRESS_SECONDS = 2.0  # how often the live display reads the whole queue's progress
 
 
@@ -47,8 +50,11 @@ class WorkOptions:
 
 
 def worker_owner() -> str:
-    """Lease holder name: host and pid, so ``fa status`` says where a job runs."""
-    return f"{socket.gethostname()}/{os.getpid()}"
+    """Lease holder name: host and pid, so ``fa status`` says where a job runs; under Slurm
+    also its job and array task (``node42/1234 slurm=5001_7``, :func:`fa_cli.launch.parse_owner`)."""
+    from fa_cli.launch import slurm_owner_suffix
+
+    return f"{socket.gethostname()}/{os.getpid()}{slurm_owner_suffix()}"
 
 
 def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> None:
@@ -59,11 +65,13 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
     stopping = {"count": 0}
 
     def on_term(signum: int, _frame: Any) -> None:
+        received_signals.append(signum)
         stopping["count"] += 1
         if stopping["count"] > 1:
             os._exit(1)  # second signal: at once; the lease expires and the job is resumed elsewhere
 
-    signal.signal(signal.SIGTERM, on_term)
+    for stop_signal in STOP_SIGNALS:
+        signal.signal(stop_signal, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     from fa_cli import provenance, queue
@@ -159,7 +167,7 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
                     process.kill()
             os._exit(130)
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, *STOP_SIGNALS)}
     for process in processes:
         process.start()
     display = LiveDisplay(workers, console, db_url=options.db_url)

@@ -1,0 +1,271 @@
+"""`fa launch slurm`, `fa launch cancel` and `fa logs` against a real Slurm (tests/slurm_cluster.py).
+
+The cluster is one node (this machine, 2 CPUs) with slurmctld and slurmd started
+here as root; tests that need it are skipped, with the reason, only where it
+cannot be installed or started. Workers are real PPO runs on the local PostgreSQL.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select, update
+
+from fa_cli.launch import (
+    LaunchError,
+    SlurmOptions,
+    check_reachable,
+    parse_owner,
+    parse_slurm_time,
+    render_script,
+)
+from fa_cli.store import Attempt, Job, Metric, open_store
+
+from conftest import run_fa, write_spec
+from slurm_cluster import LocalSlurm, SlurmUnavailable
+
+
+# --- without Slurm ---------------------------------------------------------------------
+
+
+def test_slurm_time_formats() -> None:
+    assert parse_slurm_time("30") == 1800
+    assert parse_slurm_time("30:15") == 1815
+    assert parse_slurm_time("04:00:00") == 4 * 3600
+    assert parse_slurm_time("1-12") == 36 * 3600
+    assert parse_slurm_time("2-00:30:00") == 48 * 3600 + 1800
+    with pytest.raises(LaunchError, match="not a Slurm time"):
+        parse_slurm_time("4h")
+
+
+def test_owner_string_round_trip(monkeypatch: pytest.MonkeyPatch) -> None:
+    from fa_cli.worker import worker_owner
+
+    for name in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID"):
+        monkeypatch.delenv(name, raising=False)
+    assert parse_owner(worker_owner())["slurm_job"] is None
+    monkeypatch.setenv("SLURM_JOB_ID", "5008")
+    monkeypatch.setenv("SLURM_ARRAY_JOB_ID", "5001")
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "7")
+    owner = parse_owner(worker_owner())
+    assert (owner["slurm_job"], owner["array_task"], owner["pid"]) == ("5001", "7", os.getpid())
+
+
+def test_script_asks_for_the_signal_requeue_and_appending_logs(tmp_path: Path) -> None:
+    options = SlurmOptions(workers=64, partition="cpu", time="04:00:00", mem="4G", account="lab", qos="normal",
+                           max_parallel=32)
+    text = render_script(options, "postgresql+psycopg://fa@db.cluster/fa", directory=tmp_path, python="/venv/bin/python",
+                         name="fa-x", secret_url=False)
+    for line in ("#SBATCH --array=0-63%32", "#SBATCH --signal=B:USR2@180", "#SBATCH --requeue", "#SBATCH --open-mode=append",
+                 "#SBATCH --partition=cpu", "#SBATCH --time=04:00:00", "#SBATCH --mem=4G", "#SBATCH --account=lab",
+                 "#SBATCH --qos=normal", f"#SBATCH --output={tmp_path}/logs/fa-%A_%a.out"):
+        assert line in text.splitlines()
+    assert text.splitlines()[-1].startswith("exec /venv/bin/python -m fa_cli.launch task") and "--requeue" in text
+    secret = render_script(options, "postgresql+psycopg://fa:hunter2@db/fa", directory=tmp_path, python="p", name="n",
+                           secret_url=True)
+    assert "hunter2" not in secret and "FA_DB:?" in secret
+
+
+def test_databases_the_nodes_cannot_share_are_refused() -> None:
+    with pytest.raises(LaunchError, match="SQLite cannot be shared by tasks on more than one node"):
+        check_reachable("sqlite:////scratch/runs.sqlite", 2)
+    with pytest.raises(LaunchError, match="cannot reach it"):
+        check_reachable("postgresql+psycopg://postgres@127.0.0.1:5432/fa", 2)
+    check_reachable("sqlite:////scratch/runs.sqlite", 1)
+    check_reachable("postgresql+psycopg://fa@db.cluster:5432/fa", 8)
+
+
+# --- against the real Slurm -------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def slurm() -> Iterator[LocalSlurm]:
+    cluster = LocalSlurm()
+    try:
+        cluster.start()
+    except SlurmUnavailable as exc:
+        pytest.skip(f"no Slurm here: {exc}")
+    try:
+        yield cluster
+    finally:
+        cluster.stop()
+
+
+def fa(slurm: LocalSlurm, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return run_fa(*args, cwd=cwd, env={"SLURM_CONF": str(slurm.conf)})
+
+
+def squeue(slurm: LocalSlurm, array: str) -> list[tuple[str, str]]:
+    out = subprocess.run(["squeue", "-h", "--array", "-j", array, "-o", "%i|%T"], capture_output=True, text=True,
+                         env=slurm.env).stdout
+    return [tuple(line.split("|")) for line in out.split()]
+
+
+def wait_for(predicate, timeout: float = 300, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.25)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def plan(tmp_path: Path, db: str, slurm: LocalSlurm, *, eval_points: int = 2, seeds: int = 1, **spec) -> None:
+    path = write_spec(tmp_path / "spec.toml", **spec)
+    path.write_text(path.read_text().replace("eval_points = 2", f"eval_points = {eval_points}")
+                    .replace("seeds = [0]", f"seeds = {list(range(seeds))}"))
+    result = fa(slurm, "plan", str(path), "--db", db)
+    assert result.returncode == 0, result.stderr
+
+
+def launch(slurm: LocalSlurm, tmp_path: Path, db: str, *args: str) -> str:
+    result = fa(slurm, "launch", "slurm", "--db", db, "--dir", str(tmp_path / "slurm"), *args)
+    assert result.returncode == 0, result.stdout + result.stderr
+    first = result.stdout.split()
+    return first[first.index("job") + 1].rstrip(":")
+
+
+def jobs(db: str) -> list:
+    with open_store(db, create=False).read() as conn:
+        return conn.execute(select(Job).order_by(Job.id)).all()
+
+
+def attempts(db: str, job_id: int | None = None) -> list:
+    query = select(Attempt.__table__).order_by(Attempt.id)
+    if job_id is not None:
+        query = query.where(Attempt.job_id == job_id)
+    with open_store(db, create=False).read() as conn:
+        return conn.execute(query).all()
+
+
+def test_launch_drains_the_queue_each_job_exactly_once(tmp_path: Path, pg_url: str, slurm: LocalSlurm) -> None:
+    plan(tmp_path, pg_url, slurm, arch='["mlp", "frame_attention"]', stack=2, seeds=2)
+    assert len(jobs(pg_url)) == 4
+    submitted = time.time()
+    array = launch(slurm, tmp_path, pg_url, "--workers", "2", "--time", "00:20:00")
+    wait_for(lambda: not squeue(slurm, array), what="the array's tasks to finish")
+    done = jobs(pg_url)
+    assert [(j.status, j.steps_done, j.attempts) for j in done] == [("done", 512, 1)] * 4
+    records = attempts(pg_url)
+    assert sorted(r.job_id for r in records) == [1, 2, 3, 4]  # one attempt per job: none ran twice
+    assert all(r.outcome == "done" for r in records)
+    tasks = {parse_owner(r.owner)["array_task"] for r in records}
+    assert {parse_owner(r.owner)["slurm_job"] for r in records} == {array} and tasks <= {"0", "1"}
+    for r in records:
+        info = r.provenance["slurm"]
+        assert info["array_job_id"] == array and info["node"] == slurm.host
+        assert Path(info["log"]).exists() and f"job {r.job_id} done" in Path(info["log"]).read_text()
+    with open_store(pg_url, create=False).read() as conn:  # every eval point once per job
+        evals = conn.execute(select(Metric.job_id, Metric.timestep).where(Metric.kind == "eval")).all()
+    assert sorted(evals) == sorted((j, t) for j in range(1, 5) for t in (256, 512))
+    first_claim = min(j.started_at for j in done)  # the claim's time, by the database's (this machine's) clock
+    print(f"launch-to-first-claim latency on the local Slurm: {first_claim - submitted:.1f}s "
+          f"(load {Path('/proc/loadavg').read_text().split()[:3]})")
+
+
+def test_time_limit_signal_releases_with_a_checkpoint_and_another_task_finishes(
+    tmp_path: Path, pg_url: str, slurm: LocalSlurm
+) -> None:
+    # Two jobs, rollouts of 256 steps, eval points (checkpoints) every 2048 steps.
+    plan(tmp_path, pg_url, slurm, eval_points=4, arch='["mlp", "frame_attention"]', timesteps=8192)
+    array = launch(slurm, tmp_path, pg_url, "--workers", "2")
+    wait_for(lambda: (jobs(pg_url)[0].checkpoint_step or 0) >= 2048, what="job 1's first checkpoint")
+    holder = parse_owner(jobs(pg_url)[0].lease_owner)
+    status = json.loads(fa(slurm, "status", "--db", pg_url, "--json").stdout)
+    shown = {r["id"]: r["slurm"] for r in status["running"]}
+    assert shown[1] == {"job": array, "array_task": holder["array_task"], "node": slurm.host}
+    table = fa(slurm, "status", "--db", pg_url)
+    assert f"{array}_{holder['array_task']} @ {slurm.host}" in " ".join(table.stdout.split())
+    task = f"{array}_{holder['array_task']}"
+    # What Slurm does --signal seconds before the time limit: SIGUSR2 to the batch step.
+    signalled = subprocess.run(["scancel", "--batch", "--signal=USR2", task], capture_output=True, text=True, env=slurm.env)
+    assert signalled.returncode == 0, signalled.stderr
+    wait_for(lambda: any(a.outcome == "released" for a in attempts(pg_url, 1)), what="job 1 to be released")
+    released = [a for a in attempts(pg_url, 1) if a.outcome == "released"][0]
+    assert released.end_step >= 2048 and released.end_step % 256 == 0  # a checkpoint at a whole rollout
+    # The signalled task requeued itself (Slurm holds a requeued job back ~2 minutes) ...
+    wait_for(lambda: dict(squeue(slurm, array)).get(task) == "PENDING", timeout=60, what="the task to be requeued")
+    # ... and the other task, after its own job, takes job 1 over from the checkpoint and ends it at its budget.
+    wait_for(lambda: jobs(pg_url)[0].status == "done", what="job 1 to finish")
+    finished = attempts(pg_url, 1)
+    assert [a.outcome for a in finished] == ["released", "done"]
+    assert finished[1].start_step == released.end_step and finished[1].end_step == 8192
+    assert parse_owner(finished[1].owner)["array_task"] != holder["array_task"]
+    job = jobs(pg_url)[0]
+    assert job.steps_done == job.timesteps == 8192 and job.attempts == 1  # the released attempt is not counted
+    with open_store(pg_url, create=False).read() as conn:
+        steps = conn.execute(select(Metric.timestep).where(Metric.job_id == 1, Metric.kind == "eval")
+                             .order_by(Metric.id)).scalars().all()
+    assert steps == [2048, 4096, 6144, 8192]
+    log = Path(released.provenance["slurm"]["log"]).read_text()
+    assert "stopped by SIGUSR2" in log and "requeued Slurm job" in log
+    # The requeued task would find nothing to do; fa launch cancel removes it while it waits.
+    cancelled = fa(slurm, "launch", "cancel", "--db", pg_url)
+    assert cancelled.returncode == 0 and "removed 1 pending task(s)" in cancelled.stdout, cancelled.stdout + cancelled.stderr
+    wait_for(lambda: not squeue(slurm, array), timeout=60, what="the array to leave the queue")
+
+
+def test_launch_cancel_checkpoints_and_releases_then_a_new_launch_finishes(
+    tmp_path: Path, pg_url: str, slurm: LocalSlurm
+) -> None:
+    plan(tmp_path, pg_url, slurm, eval_points=8, timesteps=65536)  # checkpoints every 8192 steps
+    array = launch(slurm, tmp_path, pg_url, "--workers", "2")  # one task idles: it exits, nothing to claim
+    wait_for(lambda: (jobs(pg_url)[0].checkpoint_step or 0) >= 8192, what="the first checkpoint")
+    cancelled = fa(slurm, "launch", "cancel", "--db", pg_url)
+    assert cancelled.returncode == 0 and "1 running task(s) asked to checkpoint" in cancelled.stdout, cancelled.stdout
+    wait_for(lambda: not squeue(slurm, array), timeout=120, what="the cancelled task to exit")
+    job = jobs(pg_url)[0]
+    assert job.status == "queued" and job.lease_owner is None and job.checkpoint_step >= 8192 and job.steps_done < 65536
+    (record,) = attempts(pg_url, 1)
+    assert record.outcome == "released" and "stopped by SIGTERM" in Path(record.provenance["slurm"]["log"]).read_text()
+    again = launch(slurm, tmp_path, pg_url, "--workers", "1")
+    wait_for(lambda: not squeue(slurm, again), what="the second launch to finish")
+    job = jobs(pg_url)[0]
+    assert job.status == "done" and job.steps_done == 65536
+    assert [(a.outcome, a.start_step) for a in attempts(pg_url, 1)] == [("released", 0), ("done", record.end_step)]
+
+
+def test_logs_show_a_failed_jobs_traceback_and_slurm_log(tmp_path: Path, pg_url: str, slurm: LocalSlurm) -> None:
+    plan(tmp_path, pg_url, slurm)
+    # fa plan refuses what SB3 would refuse, so break the stored config as a hand edit could:
+    # SB3 refuses batch_size 1 when PPO is built, on every attempt.
+    with open_store(pg_url, create=False).write() as conn:
+        config = conn.execute(select(Job.config)).scalar_one()
+        config["ppo"]["batch_size"] = 1
+        conn.execute(update(Job).values(config=config))
+    array = launch(slurm, tmp_path, pg_url, "--workers", "1")
+    wait_for(lambda: not squeue(slurm, array), what="the task to finish")
+    assert jobs(pg_url)[0].status == "failed"
+    shown = fa(slurm, "logs", "1", "--db", pg_url)
+    assert shown.returncode == 0, shown.stderr
+    text = shown.stdout
+    assert text.count("── attempt") == 3 and "failed" in text and "Traceback (most recent call last)" in text
+    assert "batch_size" in text and f"Slurm job {array}_0" in text
+    assert f"Slurm log: {tmp_path / 'slurm' / 'logs'}/fa-{array}_0.out" in text
+    one = json.loads(fa(slurm, "logs", "1", "--attempt", "2", "--db", pg_url, "--json").stdout)
+    assert [a["attempt"] for a in one["attempts"]] == [2] and one["attempts"][0]["slurm"]["array_task_id"] == "0"
+    missing = fa(slurm, "logs", "9", "--db", pg_url)
+    assert missing.returncode == 2 and "no job with id 9" in missing.stderr
+
+
+def test_sqlite_across_nodes_is_refused_one_node_runs(tmp_path: Path, sqlite_url: str, slurm: LocalSlurm) -> None:
+    plan(tmp_path, sqlite_url, slurm)
+    # The `wide` partition has two nodes (the second is never up): tasks could land on both.
+    for where in (["--partition", "wide"], ["--nodelist", f"{slurm.host},fa-ghost"]):
+        refused = fa(slurm, "launch", "slurm", "--workers", "2", "--db", sqlite_url, "--dir", str(tmp_path / "s"), *where)
+        assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
+        assert "SQLite cannot be shared by tasks on more than one node" in refused.stderr and "PostgreSQL" in refused.stderr
+    assert not (tmp_path / "s").exists()  # nothing written, nothing submitted
+    local_pg = fa(slurm, "launch", "slurm", "--workers", "2", "--partition", "wide", "--dry-run",
+                  "--db", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+    assert local_pg.returncode == 2 and "cannot reach it" in local_pg.stderr
+    # One node (the debug partition): SQLite is fine.
+    array = launch(slurm, tmp_path, sqlite_url, "--workers", "2", "--partition", "debug")
+    wait_for(lambda: not squeue(slurm, array), what="the SQLite launch to finish")
+    assert [(j.status, j.steps_done) for j in jobs(sqlite_url)] == [("done", 512)]
