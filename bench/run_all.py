@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 from common import PYTHON, REPO, log  # noqa: E402
 
-BENCHES = ("floor", "overhead", "workers", "queue", "checkpoint", "arch", "fixes")
+BENCHES = ("floor", "overhead", "workers", "queue", "checkpoint", "arch", "minibatch", "fixes")
 
 
 def run_bench(name: str, quick: bool, out_dir: Path, extra: list[str] | None = None) -> dict[str, Any] | None:
@@ -74,6 +74,7 @@ def write_markdown(out_dir: Path) -> str:
     import bench_checkpoint
     import bench_fixes
     import bench_floor
+    import bench_minibatch
     import bench_overhead
     import bench_queue
     import bench_workers
@@ -158,6 +159,7 @@ def write_markdown(out_dir: Path) -> str:
         ("queue", "4. Queue: planning, claims, status and report", bench_queue),
         ("checkpoint", "5. Checkpoint cost", bench_checkpoint),
         ("arch", "6. Architectures: Frame Attention and the variants against mlp", bench_arch),
+        ("minibatch", "6b. One PPO minibatch: forward, backward, optimizer, against the floor", bench_minibatch),
         ("fixes", "Before and after the performance fix", bench_fixes),
     ]
     notes = notes_for(r)
@@ -171,6 +173,11 @@ def write_markdown(out_dir: Path) -> str:
         lines += ["", how(name)]
         if notes.get(name):
             lines += ["", *notes[name]]
+        ant = load(out_dir, "arch_ant") if name == "arch" else None
+        if ant:  # written by bench_arch.py --env AntBulletEnv-v0 --json bench/results/arch_ant.json (not run by run_all)
+            lines += ["", "### 6a. The same on AntBulletEnv-v0", "", bench_arch.markdown(ant), "",
+                      f"Reproduce: `.venv/bin/python bench/bench_arch.py --env AntBulletEnv-v0 --rounds {ant['rounds']} "
+                      f"--steps {ant['steps_per_round']} --json bench/results/arch_ant.json`; took {ant['seconds']:.0f} s."]
     lines += ["", "## Elsewhere", "",
               "- `fa report` alone, with its own options: `bench/bench_report.py` (its database builder is reused by "
               "section 4).", ""]
@@ -250,21 +257,30 @@ def notes_for(r: dict[str, Any]) -> dict[str, list[str]]:
             extra_rollout = fa["median_rollout_s"] - mlp["median_rollout_s"]
             split = (f" Of the extra wall time per round, {extra_update:.1f} s is in the update (PPO's epochs over "
                      f"minibatches of 64) and {extra_rollout:.1f} s in the rollout.")
+        base_ratio = rows.get("frame_attention (baseline)", {}).get("time_per_step_vs_mlp")
+        before = (f" The same extractor as it was before issue 15 (the `(baseline)` rows, trained in the same rounds) took "
+                  f"{base_ratio:.2f}x." if base_ratio else "")
         if ratio is not None:
             notes["arch"] = [
                 f"Reading: the target is {'met' if met else '**not met**'}: Frame Attention takes {ratio:.2f}x the CPU "
-                f"time per step of `mlp` at {at}{' (the defaults)' if not a.get('arch_kwargs') else ''}, against 1.3x "
-                f"wanted.{split} What "
-                "bounds it, from profiling one minibatch (forward, backward and fused Adam, batch 64, one thread): "
-                "`mlp` 1.33 ms against Frame Attention 4.39 ms. The 1792->64 first layer of g alone costs about half "
-                "of `mlp`'s whole minibatch; the softmax over ~200k attention scores and the many small batched matmuls "
-                "(inner size 4) are memory-bound, not arithmetic-bound, so on one CPU thread they cost far more than "
-                "their FLOPs suggest. torch.compile (inductor) was tried and was 2.5x slower here, so it is not used. "
-                "Shrinking the model does not reach the target either: with d_model 16 and heads 2 a quick run of this "
-                "bench gave 1.86x. For reference, a naive `nn.MultiheadAttention` version of Frame Attention measured "
-                "3.22x in the same bench; the current extractor (fused weight products, a floored softmax as one "
-                "autograd Function, fused Adam) is what brought it down to about the figure above.",
+                f"time per step of `mlp` at {at}{' (the defaults)' if not a.get('arch_kwargs') else ''}, against "
+                f"{a.get('target', 1.3)}x wanted.{before}{split} Section 6b splits one minibatch into forward, backward "
+                "and optimizer against the arithmetic floor. What bounds it: the extractor's arithmetic is small (the "
+                "1792->64 first layer of g is most of it), but on one CPU thread its tensors of B*d*d*heads attention "
+                "weights and B*d*d_model tokens, and g's 115k weights with their gradients and Adam moments, do not fit "
+                "the core's cache between the phases of a minibatch, and every op costs its launch: the extractor runs "
+                "at several times its floor. torch.compile (inductor, torch 2.13) was tried again: 75 s to compile the "
+                "extractor, and forward+backward 1.3x slower than eager, so it is not used. Shrinking the model is not "
+                "the answer (the paper gives no sizes; the defaults stay).",
             ]
+    if r.get("minibatch"):
+        notes["minibatch"] = [  # issue 15's measurements (figures quoted from those runs)
+            "Reading (issue 15): per minibatch of 64, Frame Attention's extractor costs several times its arithmetic floor. The floor column counts the folded evaluation's multiply-adds (the 1792->64 first layer of g is 7.3 M of the 8.3 M; forward, and twice that backward) at the measured product rate, plus six elementwise passes over the 200,704 attention weights (softmax forward and backward): about 0.7 ms, against 3.4-4.7 ms that Frame Attention adds to `mlp`'s minibatch in these runs. What was measured, side by side (this bench and bench_arch.py with `--baseline`, at the loads noted):",
+            "",
+            "- **a custom autograd Function with a hand-written backward** (kept: `_FrameAttentionFunction`): it saves only the tensors the forward made anyway, carries the folded projections into the backward, lays every batched product over the weights out with the F side as rows (2-3x faster per product in isolation), accumulates the gradients into H~ in place in the observations' layout, and no longer materialises a zero gradient for the weights output (146 µs a step in a profile). Per minibatch it measured the same as autograd through the old forward: 5.01 vs 5.03 ms (load ~3) and 7.02 vs 6.90 ms (load ~5, the table above). In context the products and the softmax are bound by moving their 800 kB tensors through a cache that g's weights, gradients and Adam moments (2 MB) also need, not by launching ops;\n- **the softmax and the value product in one pass** (not kept): the backward can avoid the scores' gradient altogether (dS = A (H~ dT - c) has rank F, so dS^T H~ = dT . M - c T with M the attention-weighted second moments of H~, formed in the forward's product, and the gradient into H~ is one product of A with a 24-row matrix): 12% slower per minibatch (6.59 vs 5.90 ms, load ~5), its 24-row operand being about as large as what it replaced;\n- **persistent scratch buffers** for the backward's weight-sized temporaries (not kept): no change (4.33 vs 4.30 ms);\n- **the rollout path** (kept): without autograd the folded weights are reused between calls while the weights do not change, and the softmax is torch's own with subnormals flushed (one op instead of the floored six): the rollout call (16 observations) 5-10% faster (1.48 vs 1.65 ms above; 1.08 vs 1.14 ms at load ~3);\n- **the variants**: scores formed transposed, with the flushed softmax as its own autograd node, measured 8% slower per minibatch (7.79 vs 7.20 ms) and was not kept; they keep their forward, with the inference reuse of their folds; they measure as before;\n- **torch.compile** (inductor, torch 2.13) of the extractor: 75 s to compile, forward+backward 1.3x slower than eager (3.3 vs 4.3 ms): still slower, not used.",
+            "",
+            "Noticed and left alone: each Frame Attention minibatch takes about 37 minor page faults (mlp's: none), from glibc returning freed large blocks to the system; with `MALLOC_MMAP_THRESHOLD_` and `MALLOC_TRIM_THRESHOLD_` raised it took about 1. That would be a process-wide allocator setting for the worker (fa_cli/worker.py or train.py, not the extractor's to make), and its effect on time was not measured side by side here.",
+        ]
     if r["fixes"]:
         without_fix = ""
         train = r["fixes"]["measures"].get("train")

@@ -70,14 +70,18 @@ DEFAULT_PRESET: dict[str, Any] = {
 # Single-core training throughput of vanilla PPO (mlp) with the preset, steps/s, and
 # each attention arch's time per step relative to mlp; both measured on this project's
 # 2-core machine (BENCHMARKS.md, sections 2 and 6). Used only for CPU-hour estimates.
+# The arch costs (issue 15): the LunarLander ratios measured at low load (2026-12-14
+# 19:30, load 1.1-2.9: 2.30, 2.83, 2.69, 2.84), times the change of each arch's time per
+# step from issue 15's extractors, measured side by side per phase (BENCHMARKS.md,
+# section 6b: minibatch and rollout call, weighted by that run's update/rollout split).
 TRAIN_STEPS_PER_SECOND: dict[str, float] = {ANT: 930.0, LUNAR: 6000.0}
 DEFAULT_STEPS_PER_SECOND = 1000.0
 ARCH_COST: dict[str, float] = {
     "mlp": 1.0,
-    "frame_attention": 2.2,
-    "feature_attention": 2.7,
-    "selective_attention": 2.5,
-    "hard_gated_attention": 2.7,
+    "frame_attention": 2.26,
+    "feature_attention": 2.82,
+    "selective_attention": 2.73,
+    "hard_gated_attention": 2.84,
 }
 
 
