@@ -79,7 +79,7 @@ class ConfigError(FaError, ValueError):
 
 @dataclass(frozen=True)
 class NoiseConfig:
-    """Observation noise of one run (DESIGN.md, settled readings 1 and 2).
+    """Observation noise of one run (README, readings 1 and 2).
 
     :param type: ``none``, ``ramp``, ``uniform`` or ``gaussian``
     :param dims: number of noisy dimensions k (0 when ``type`` is ``none``)
@@ -126,7 +126,7 @@ class JobConfig:
         ``policy_kwargs.activation_fn`` is a name such as ``"relu"``
     :param arch_kwargs: hyperparameters of the attention extractor (d_model, heads, ...)
     :param attention_in: ``actor`` (critic reads the flat observation) or ``both``
-    :param eval_points: number of evaluations over the run (DESIGN.md item 8)
+    :param eval_points: number of evaluations over the run (README, reading 8)
     :param eval_episodes: deterministic episodes per evaluation
     """
 

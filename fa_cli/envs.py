@@ -1,16 +1,16 @@
 """Env factory, observation-noise wrapper and behaviour probes.
 
-One job's env stack, outermost last (DESIGN.md, "The way data flows")::
+One job's env stack, outermost last (README, Environments)::
 
     gym.make(env_id, render_mode=None) -> NoiseObservation -> BehaviourRecorder -> Monitor
         -> DummyVecEnv(n) -> VecNormalize (if the preset says so) -> VecFrameStack(F) (if F > 1)
 
 Noise belongs to the world (the robot's sensors), so it sits inside every
 agent-side transform: VecNormalize normalises noisy features like real ones and
-VecFrameStack stacks them. The noise wrapper follows settled readings 1 and 2:
+VecFrameStack stacks them. The noise wrapper follows readings 1 and 2 (README):
 ``append`` inserts k noisy features at k positions drawn once from the job seed
 (the agent sees d + k features), ``corrupt`` adds the noise onto k of the d real
-features. Behaviour (settled reading 9) is read from the simulator, never from
+features. Behaviour (reading 9) is read from the simulator, never from
 the reward, and lands in ``info["behaviour"]`` at the step that ends an episode.
 
 Seeding, all of it derived from the job seed so a resumed or repeated job sees
@@ -65,10 +65,10 @@ _SEED_STRIDE = 1000
 _EVAL_SEED_OFFSET = 500
 
 # Observation sizes of the two paper envs, so validation need not build a
-# pybullet world (DESIGN.md: obs 28 for Ant, 8 for LunarLander).
+# pybullet world (obs 28 for Ant, 8 for LunarLander).
 _KNOWN_OBS_DIMS = {ANT: 28, LUNAR: 8}
 
-# Ramp noise: 0.001 per episode step, growing for 1000 steps (settled reading 2).
+# Ramp noise: 0.001 per episode step, growing for 1000 steps (reading 2).
 RAMP_SLOPE = 0.001
 RAMP_STEPS = 1000
 UNIFORM_BOUND = 10.0
@@ -418,7 +418,7 @@ def make_env(
     :param noise_seed: seeds the noise values (default: ``seed``)
     :param render_mode: keep ``None`` for training and evaluation: LunarLander with
         ``rgb_array`` simulates exhaust particles and gets about 5x slower
-        (DESIGN.md, "A trap worth knowing"); only render-policy asks for ``rgb_array``
+        (README, Environments: exhaust particles); only render-policy asks for ``rgb_array``
     :param monitor: wrap in SB3's Monitor (episode return and length in ``info["episode"]``)
     """
     _ensure_registered(env_id)

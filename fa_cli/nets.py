@@ -2,7 +2,7 @@
 
 Every extractor here is an SB3 ``BaseFeaturesExtractor`` that reads the flat
 observation SB3's ``VecFrameStack`` produces: ``F * d`` values, oldest frame
-first, newest last (DESIGN.md, settled reading 3). Each one keeps the attention
+first, newest last (README, reading 3). Each one keeps the attention
 weights of its last forward, detached, on ``last_attention`` (batch x heads x
 tokens x tokens) so evaluation can report what the agent looked at.
 
@@ -10,7 +10,7 @@ tokens x tokens) so evaluation can report what the agent looked at.
   reading 4): tokens are the d feature histories.
 - :class:`FeatureAttentionExtractor`, :class:`SelectiveAttentionExtractor` and
   :class:`HardGatedAttentionExtractor` are the project's readings of the
-  variants of section III.D (settled reading 6): tokens are the d features of
+  variants of section III.D (reading 6): tokens are the d features of
   the newest frame.
 - :class:`ActorOnlyAttentionPolicy` puts the extractor in the actor only; the
   critic reads the flat stacked observation through the preset's MLP (settled
@@ -684,7 +684,7 @@ class SplitMlpExtractor(MlpExtractor):
 
 
 class ActorOnlyAttentionPolicy(ActorCriticPolicy):
-    """ActorCriticPolicy whose critic reads the flat stacked observation (settled reading 5).
+    """ActorCriticPolicy whose critic reads the flat stacked observation (README, reading 5).
 
     The actor's extractor is ``features_extractor_class``; the critic's
     (``vf_features_extractor``) is a :class:`FlattenExtractor`, and its MLP is the

@@ -831,7 +831,7 @@ def _noise_grid(conditions, curve: _CurveMaker, ylabel: str, out_dir: Path, figu
     for env in envs:
         mine = [c for c in noisy if c.env_id == env]
         stacks[env] = _preferred_stack(c.frame_stack for c in mine)
-        # The settled reading is `append`; a `corrupt` run is drawn only where no append run exists.
+        # Reading 1 (README) is `append`; a `corrupt` run is drawn only where no append run exists.
         modes = {c.noise_mode for c in mine if c.frame_stack == stacks[env]}
         mode = "append" if "append" in modes else sorted(modes)[0]
         mine = [c for c in mine if c.frame_stack == stacks[env] and c.noise_mode == mode]
