@@ -55,13 +55,9 @@ def timed() -> Iterator[dict[str, float]]:
 
 
 def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    from fa_cli.provenance import cpu_model as model  # the one reader of /proc/cpuinfo
+
+    return model()
 
 
 def memory_gib() -> float:
