@@ -21,9 +21,10 @@ once. The contract with Slurm:
   The job's lease then expires and any task resumes it from its last checkpoint.
 - ``--open-mode=append``: a requeued task appends to its log instead of truncating it.
 
-A task exits when nothing is claimable and no running job looks abandoned (its
-heartbeat is older than :data:`STALE_HEARTBEAT_SECONDS`); while one does, it
-waits for that job's lease to expire and takes it over.
+A task exits when nothing is claimable and no running job looks abandoned (no
+heartbeat for :data:`STALE_HEARTBEATS` heartbeat intervals); while one does, it waits for that job's lease to
+expire and takes it over. So the tail of a curriculum does not hold N idle
+allocations, and a task killed outright still has its job resumed by a live one.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from fa_cli.config import FaError
 
 SIGNAL_NAME = "USR2"  # submitit's convention for "the time limit is near"
 DEFAULT_SIGNAL_SECONDS = 180  # one Ant rollout and a checkpoint take well under a minute
-STALE_HEARTBEAT_SECONDS = 60.0
+STALE_HEARTBEATS = 3  # heartbeats missed before a running job's holder looks dead (an eval pause: a harmless wait)
 IDLE_POLL_SECONDS = 5.0
 MAX_ARRAY_TASKS = 100_000  # far above a curriculum's jobs; Slurm's MaxArraySize is usually lower
 
@@ -457,7 +458,7 @@ def _say(line: str) -> None:
     print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}", flush=True)
 
 
-def _waiting_reason(url: str) -> str | None:
+def _waiting_reason(url: str, heartbeat_seconds: float) -> str | None:
     """Why a task with nothing to claim should stay: a queued job, or a running one whose holder looks dead."""
     from sqlalchemy import func, select
 
@@ -470,7 +471,8 @@ def _waiting_reason(url: str) -> str | None:
             queued = conn.execute(select(func.count()).where(Job.status == "queued")).scalar_one()
             stale = conn.execute(
                 select(func.min(Job.lease_expires_at)).where(
-                    Job.status == "running", Job.heartbeat_at < now - STALE_HEARTBEAT_SECONDS
+                    Job.status == "running",
+                    Job.heartbeat_at < now - STALE_HEARTBEATS * heartbeat_seconds,
                 )
             ).scalar_one()
     finally:
@@ -517,7 +519,7 @@ def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkp
         worker._worker_main(0, options, events, claims)  # returns when nothing is claimable, or after a signal
         if worker.received_signals:
             break
-        reason = _waiting_reason(url)
+        reason = _waiting_reason(url, heartbeat_seconds)
         if reason is None:
             _say("nothing left to claim: exiting")
             return 0
@@ -529,7 +531,7 @@ def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkp
             break
     names = ", ".join(signal.Signals(s).name for s in worker.received_signals)
     _say(f"stopped by {names}")
-    if requeue and signal.SIGUSR2 in worker.received_signals and _waiting_reason(url) is not None:
+    if requeue and signal.SIGUSR2 in worker.received_signals and _waiting_reason(url, heartbeat_seconds) is not None:
         signal.signal(signal.SIGTERM, lambda *_: os._exit(0))  # requeueing ends this process: that is expected
         _requeue_self()
     return 0

@@ -269,3 +269,31 @@ def test_sqlite_across_nodes_is_refused_one_node_runs(tmp_path: Path, sqlite_url
     array = launch(slurm, tmp_path, sqlite_url, "--workers", "2", "--partition", "debug")
     wait_for(lambda: not squeue(slurm, array), what="the SQLite launch to finish")
     assert [(j.status, j.steps_done) for j in jobs(sqlite_url)] == [("done", 512)]
+
+
+def test_second_signal_exits_at_once_and_a_live_task_resumes_after_the_lease(
+    tmp_path: Path, pg_url: str, slurm: LocalSlurm
+) -> None:
+    plan(tmp_path, pg_url, slurm, eval_points=4, arch='["mlp", "frame_attention"]', timesteps=8192)
+    array = launch(slurm, tmp_path, pg_url, "--workers", "2", "--no-requeue", "--lease-seconds", "6",
+                   "--heartbeat-seconds", "1")
+    wait_for(lambda: (jobs(pg_url)[0].checkpoint_step or 0) >= 2048, what="job 1's first checkpoint")
+    task = f"{array}_{parse_owner(jobs(pg_url)[0].lease_owner)['array_task']}"
+    # The warning, then the time limit's SIGTERM before the checkpoint is written: out at once.
+    for sig in ("USR2", "TERM"):
+        subprocess.run(["scancel", "--batch", f"--signal={sig}", task], check=True, env=slurm.env)
+        time.sleep(0.2)
+    wait_for(lambda: task not in dict(squeue(slurm, array)), timeout=30, what="the signalled task to exit")
+    # The other task, after its own job, waits for job 1's lease to expire and resumes it from its checkpoint.
+    wait_for(lambda: jobs(pg_url)[0].status == "done", what="job 1 to be finished by the other task")
+    job = jobs(pg_url)[0]
+    assert job.steps_done == 8192
+    records = attempts(pg_url, 1)
+    assert records[-1].outcome == "done" and records[-1].start_step >= 2048 and records[-1].end_step == 8192
+    assert records[0].outcome in ("lost", "released")  # released only if it got there before the second signal
+    assert parse_owner(records[-1].owner)["array_task"] != task.split("_")[1]
+    with open_store(pg_url, create=False).read() as conn:
+        steps = conn.execute(select(Metric.timestep).where(Metric.job_id == 1, Metric.kind == "eval")
+                             .order_by(Metric.id)).scalars().all()
+    assert steps == [2048, 4096, 6144, 8192]
+    wait_for(lambda: not squeue(slurm, array), timeout=60, what="the array to finish")
