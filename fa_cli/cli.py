@@ -99,12 +99,17 @@ def guarded(func: Any) -> Any:
         except FaError as exc:
             if STATE["debug"]:
                 raise
-            fail(str(exc), 2)
+            fail(str(exc), getattr(exc, "exit_code", 2))  # 1 where the database, not the input, is at fault
         except (typer.Exit, typer.Abort, typer._click.exceptions.ClickException):
             raise
         except Exception as exc:  # a failure fa did not foresee: still one line, exit 1
             if STATE["debug"]:
                 raise
+            from fa_cli.faults import infrastructure_fault
+
+            fault = infrastructure_fault(exc)
+            if fault is not None:  # the disk or the database server, not the input; the transaction rolled back
+                fail(f"database error: {fault}; nothing was changed: fix the database (space, mount, server), then run it again", 1)
             msg = " ".join(str(exc).split()) or "no message"
             fail(f"{type(exc).__name__}: {msg} (unexpected; `fa --debug ...` shows the traceback)", 1)
 
@@ -135,7 +140,7 @@ def plan(
     from fa_cli.progress import measured_rates
     from fa_cli.queue import add_jobs
     from fa_cli.spec import expand_spec
-    from fa_cli.store import StoreError, open_store
+    from fa_cli.store import NoDatabase, open_store
 
     planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds)
     if not planned:
@@ -144,8 +149,8 @@ def plan(
         try:
             store = open_store(db, create=False)
             target = f"dry run against {store.url}, nothing written"
-        except StoreError:
-            store, target = None, "dry run, nothing written"
+        except NoDatabase as exc:  # no database yet: count against none; an unreachable one is an error
+            store, target = None, f"dry run, nothing written; {str(exc).split(':')[0]}"
     else:
         store = open_store(db)
         target = store.url
@@ -186,6 +191,12 @@ def work(
     checkpoint_minutes: Annotated[
         float | None, typer.Option(min=0.0, help="Also checkpoint after this long without one (default: at eval points only).")
     ] = None,
+    no_wait: Annotated[
+        bool, typer.Option("--no-wait", help="With --exit-when-empty, exit even while other workers' leases may still expire.")
+    ] = False,
+    fault_patience: Annotated[
+        float, typer.Option(min=0.0, help="Seconds to keep retrying a full, read-only or unreachable database before stopping.")
+    ] = 600.0,
 ) -> None:
     """Train queued jobs with N worker processes; Ctrl-C checkpoints and releases them."""
     from fa_cli.store import open_store
@@ -193,11 +204,14 @@ def work(
 
     if heartbeat_seconds >= lease_seconds:
         fail(f"--heartbeat-seconds ({heartbeat_seconds}) must be shorter than --lease-seconds ({lease_seconds})")
+    from fa_cli.faults import file_identity
+
     store = open_store(db)  # fail fast, here, on a bad URL or schema
     url = store.engine.url.render_as_string(hide_password=False)
     store.dispose()
     checkpoint_seconds = None if checkpoint_minutes is None else checkpoint_minutes * 60.0
-    options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds, checkpoint_seconds)
+    options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds, checkpoint_seconds,
+                          fault_patience=fault_patience, db_identity=file_identity(url), wait_for_leases=not no_wait)
     raise typer.Exit(run_workers(options, workers, console))
 
 
@@ -302,6 +316,25 @@ def upgrade(db: DbOption = None) -> None:
 
     store = open_store(db, create=False, upgrade=True)
     console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})")
+
+
+@app.command()
+@guarded
+def backup(
+    dest: Annotated[Path, typer.Argument(help="The copy to write (a new file), e.g. /backups/runs-2026-01-31.sqlite.")],
+    db: DbOption = None,
+) -> None:
+    """A consistent copy of a SQLite database, live or not, its WAL included (VACUUM INTO); `cp` is not safe while it is in use."""
+    from fa_cli.backup import backup_sqlite, check_target
+    from fa_cli.store import open_store
+
+    url = check_target(db, dest)  # PostgreSQL: the pg_dump line; an existing DEST is never overwritten
+    store = open_store(url, create=False)  # only reads: works on a read-only database too
+    result = backup_sqlite(store, dest)
+    console.print(
+        f"backed up {store.url} to {result.dest} ({result.size / 1e6:.1f} MB, {result.jobs} jobs, "
+        f"schema revision {result.revision}); use it with --db {result.dest}", highlight=False, soft_wrap=True,
+    )
 
 
 @app.command()

@@ -381,6 +381,27 @@ def cancel(store: Store, ids: Sequence[int] = (), *, where: Sequence[str] = ()) 
     return now_cancelled, asked
 
 
+@dataclass(frozen=True)
+class HeldJob:
+    """A running job under a lease: who holds it and in how many seconds (database clock) it lapses."""
+
+    id: int
+    owner: str | None
+    expires_in: float
+
+
+def held_jobs(store: Store) -> list[HeldJob]:
+    """The running jobs whose leases have not expired yet (a job whose lease has expired is claimable)."""
+    now = db_epoch()
+    with store.read() as conn:
+        rows = conn.execute(
+            select(Job.id, Job.lease_owner, (Job.lease_expires_at - now).label("left"))
+            .where(Job.status == "running", Job.lease_expires_at >= now)
+            .order_by(Job.id)
+        ).all()
+    return [HeldJob(r.id, r.lease_owner, float(r.left)) for r in rows]
+
+
 def queue_counts(store: Store) -> dict[str, int]:
     """Number of jobs per status."""
     with store.read() as conn:

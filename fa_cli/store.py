@@ -17,8 +17,10 @@ lock would have to be upgraded. PostgreSQL works through psycopg 3.
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
+import sqlite3
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -39,6 +41,7 @@ from sqlalchemy import (
     UniqueConstraint,
     create_engine,
     event,
+    make_url,
     inspect,
     select,
 )
@@ -60,6 +63,16 @@ JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 
 class StoreError(FaError, RuntimeError):
     """The database cannot be used; the message says why and what to do."""
+
+
+class NoDatabase(StoreError):
+    """There is no database yet where one was named (no file, or an empty one)."""
+
+
+class DatabaseUnavailable(StoreError):
+    """The database is there but cannot be used now: unreachable, read-only, full. Exit status 1."""
+
+    exit_code = 1
 
 
 # --- the database's clock -------------------------------------------------------------
@@ -259,10 +272,108 @@ class Store:
         self.engine.dispose()
 
 
+def read_only_reason(path: Path) -> str | None:
+    """Why a SQLite file (or, when it does not exist, its folder) cannot be written; None if it can.
+
+    It never opens the file: closing any descriptor of a file drops every POSIX lock this process
+    holds on it, SQLite's included (another connection could then delete a WAL still in use).
+    The immutable flag (``chattr +i``, which stops even root) is read by ``lsattr``, in its own process.
+    """
+    folder = path.parent
+    try:
+        if os.statvfs(path if path.exists() else folder).f_flag & os.ST_RDONLY:
+            return "it is on a read-only mount"
+    except OSError:
+        pass
+    if not path.exists():
+        return None if os.access(folder, os.W_OK) else f"folder {folder} is not writable"
+    if not os.access(path, os.W_OK):
+        return "this user may not write it"
+    import shutil
+    import subprocess
+
+    if shutil.which("lsattr"):
+        try:
+            listed = subprocess.run(["lsattr", "-d", "--", str(path)], capture_output=True, text=True, timeout=10)
+            flags = listed.stdout.split(maxsplit=1)[0] if listed.stdout.strip() else ""
+            if "i" in flags:
+                return "the file is immutable (chattr +i)"
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return None
+
+
+def _sqlite_reader(path: Path) -> Any:
+    """Connections that only read (``mode=ro``): they can neither create nor alter the file.
+
+    A WAL database needs its ``-shm`` file to be read; on a read-only mount where that file cannot
+    be created the database is opened ``immutable=1`` instead (nothing can change it there), unless a
+    WAL file holds data that only the ``-shm`` index could find.
+    """
+    uri = path.absolute().as_uri()
+
+    def connect() -> sqlite3.Connection:
+        try:
+            conn = sqlite3.connect(f"{uri}?mode=ro", uri=True, timeout=60, check_same_thread=False)
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()  # opening is lazy: read now
+            return conn
+        except sqlite3.OperationalError:
+            if read_only_reason(path) != "it is on a read-only mount":
+                raise
+        wal = Path(f"{path}-wal")
+        if wal.exists() and wal.stat().st_size > 0:
+            raise StoreError(
+                f"database {path} is on a read-only mount with a WAL file ({wal.name}) but no -shm index: "
+                "copy the folder somewhere writable and read it there, or run `fa backup` where it was written"
+            )
+        return sqlite3.connect(f"{uri}?mode=ro&immutable=1", uri=True, timeout=60, check_same_thread=False)
+
+    return connect
+
+
+def _check_writable(store: Store) -> None:
+    """A writing command on a SQLite file: fail now, in one line, if the file takes no write.
+
+    ``PRAGMA user_version`` rewritten to its own value inside a transaction that is rolled back
+    needs the write lock and a writable file, and changes nothing.
+    """
+    raw = store.engine.raw_connection()
+    try:
+        cursor = raw.cursor()
+        version = int(cursor.execute("PRAGMA user_version").fetchone()[0])
+        cursor.execute("BEGIN IMMEDIATE")
+        try:
+            cursor.execute(f"PRAGMA user_version = {version}")
+        finally:
+            cursor.execute("ROLLBACK")
+    except sqlite3.OperationalError as exc:
+        if "readonly" not in str(exc) and "read-only" not in str(exc):
+            raise
+        reason = read_only_reason(Path(store.engine.url.database or "")) or str(exc)
+        raise read_only_error(store.url, reason) from None
+    finally:
+        raw.close()
+
+
+def read_only_error(url: str, reason: str) -> DatabaseUnavailable:
+    database = make_url(url).database
+    if database and not Path(database).exists():
+        return DatabaseUnavailable(f"cannot create database {url}: {reason}; pass --db a path in a writable folder")
+    return DatabaseUnavailable(
+        f"database {url} is read-only ({reason}) and this command writes to it (nothing was changed); "
+        "reading commands (status, report, tensorboard, render-policy) work on it as it is; "
+        "to write, make it writable or `fa backup` it to a writable place and use the copy"
+    )
+
+
 def _make_engine(url: str, *, writable: bool = True) -> Engine:
     try:
         if url.startswith("sqlite"):
-            engine = create_engine(url, connect_args={"timeout": 60})
+            database = make_url(url).database
+            args: dict[str, Any] = {}
+            if not writable and database and database != ":memory:" and not database.startswith("file:"):
+                args["creator"] = _sqlite_reader(Path(database))
+            engine = create_engine(url, connect_args={"timeout": 60}, **args)
             event.listen(engine, "connect", functools.partial(_sqlite_pragmas, writable=writable))
             event.listen(engine, "begin", _sqlite_begin)
             return engine
@@ -290,20 +401,27 @@ def open_store(db: str | None = None, *, create: bool = True, upgrade: bool | No
     if url.startswith("sqlite:///") and not create:
         path = Path(url.removeprefix("sqlite:///"))
         if not path.exists():
-            raise StoreError(f"no database at {path}: run `fa plan SPEC` first, or pass --db / set FA_DB")
+            raise NoDatabase(f"no database at {path}: run `fa plan SPEC` first, or pass --db / set FA_DB")
     if url.startswith("sqlite:///"):
         parent = Path(url.removeprefix("sqlite:///")).parent
         if not parent.exists():
             raise StoreError(f"cannot create database {url!r}: folder {parent} does not exist")
     upgrade = create if upgrade is None else upgrade
-    engine = _make_engine(url, writable=create or upgrade)
+    writable = create or upgrade
+    engine = _make_engine(url, writable=writable)
     store = Store(engine)
     try:
         _check_schema(store, create=create, upgrade=upgrade)
+        if writable and store.is_sqlite and engine.url.database not in (None, "", ":memory:"):
+            _check_writable(store)
     except OperationalError as exc:
         engine.dispose()
         reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
-        raise StoreError(f"cannot open database {store.url}: {reason}") from None
+        if writable and store.is_sqlite and engine.url.database:
+            why = read_only_reason(Path(engine.url.database))
+            if why is not None:
+                raise read_only_error(store.url, why) from None
+        raise DatabaseUnavailable(f"cannot open database {store.url}: {reason}") from None
     except SQLAlchemyError as exc:
         engine.dispose()
         reason = str(getattr(exc, "orig", None) or exc).strip().splitlines()[0]
@@ -343,7 +461,7 @@ def _check_schema(store: Store, *, create: bool, upgrade: bool) -> None:
         return
     if revision is None:
         if not create:
-            raise StoreError(f"database {store.url} is empty: run `fa plan SPEC` first")
+            raise NoDatabase(f"database {store.url} is empty: run `fa plan SPEC` first")
         from fa_cli.migrations import create_schema
 
         create_schema(store)

@@ -268,6 +268,7 @@ def run_job(
     checkpoint_seconds: float | None = None,
     on_progress: ProgressHook | None = None,
     on_notice: Callable[[str], None] | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
 ) -> str:
     """Train one claimed job until its budget, a stop or a lost lease.
 
@@ -277,6 +278,7 @@ def run_job(
 
     :param on_notice: gets one line when the resume skipped an unreadable checkpoint,
         naming the checkpoint used instead
+    :param on_checkpoint: gets the step of each checkpoint the database took
     :returns: ``done``, ``released`` (stopped by a signal, back in the queue),
         ``cancelled`` or ``lost`` (another worker holds the lease now)
     :raises Exception: whatever training raised (a checkpoint in the old pickle format
@@ -338,6 +340,8 @@ def run_job(
                 lease_seconds=lease_seconds,
             )
             last_checkpoint = time.monotonic()
+            if lease.held and on_checkpoint is not None:
+                on_checkpoint(target)
             callback.report()
             if not lease.held:
                 return "lost"

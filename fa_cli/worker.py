@@ -14,6 +14,7 @@ their last checkpoints.
 
 from __future__ import annotations
 
+import itertools
 import math
 import multiprocessing as mp
 import os
@@ -24,6 +25,7 @@ import sys
 import time
 import traceback
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -47,6 +49,11 @@ class WorkOptions:
     lease_seconds: float = 120.0
     heartbeat_seconds: float = 10.0
     checkpoint_seconds: float | None = None
+    # Infrastructure faults (fa_cli.faults): how long to retry an unusable database before stopping,
+    # and the SQLite file's (device, inode) when fa work opened it, to notice it deleted or replaced.
+    fault_patience: float = 600.0
+    db_identity: tuple[int, int] | None = None
+    wait_for_leases: bool = True  # --exit-when-empty waits for jobs whose leases may still expire
 
 
 def worker_owner() -> str:
@@ -74,30 +81,94 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         signal.signal(stop_signal, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    from fa_cli import provenance, queue
+    from fa_cli import faults, provenance, queue
     from fa_cli.store import open_store
     from fa_cli.train import Progress, run_job
-
-    store = open_store(options.db_url)
-    owner = worker_owner()
 
     def send(kind: str, **fields: Any) -> None:
         events.put({"kind": kind, "worker": index, **fields})
 
+    try:
+        store = open_store(options.db_url)
+    except Exception as exc:  # e.g. the database went away between fa work's check and this process
+        send("fatal", message=f"cannot open the database: {faults.first_line(exc)}")
+        send("exit")
+        sys.exit(1)
+    owner = worker_owner()
+    guard = faults.FaultGuard(options.fault_patience, lambda m: send("fault", message=m), lambda: stopping["count"] > 0)
+    checked = {"at": -math.inf}
+
+    def check_database(force: bool = False) -> None:
+        """Stop if the SQLite file is no longer the one fa work opened (deleted or replaced)."""
+        now = time.monotonic()
+        if force or now - checked["at"] >= 1.0:
+            checked["at"] = now
+            faults.check_identity(options.db_url, options.db_identity)
+
     def progress(p: Progress) -> None:
+        check_database()
         send("progress", job=p.job_id, steps=p.steps, budget=p.budget, rate=p.steps_per_second, last_eval=p.last_eval_return)
 
+    try:
+        _work_loop(index, options, store, owner, guard, check_database, progress, send, stopping, claims,
+                   faults=faults, provenance=provenance, queue=queue, run_job=run_job)
+    except faults.StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
+        send("fatal", message=str(exc))
+        store.dispose()
+        send("exit")
+        sys.exit(1)
+    store.dispose()
+    send("exit")
+
+
+def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: Any, check_database: Any,
+               progress: Any, send: Any, stopping: dict[str, int], claims: Any, *, faults: Any, provenance: Any,
+               queue: Any, run_job: Any) -> None:
+    """Claim, train and record jobs until stopped, out of jobs or out of ``max_jobs``.
+
+    Infrastructure faults are retried (:class:`fa_cli.faults.FaultGuard`): a job they interrupt goes
+    back to the queue without counting the attempt. :raises fa_cli.faults.WorkerStop: the database
+    stayed unusable; :raises fa_cli.faults.DatabaseReplaced: its file was deleted or replaced.
+    """
+    said_waiting: set[tuple[int, str]] = set()
     while not stopping["count"]:
         with claims.get_lock():
             if options.max_jobs is not None and claims.value >= options.max_jobs:
                 break
             claims.value += 1
-        job = queue.claim(store, owner, lease_seconds=options.lease_seconds)
+        try:
+            check_database(force=True)
+            job = queue.claim(store, owner, lease_seconds=options.lease_seconds)
+        except Exception as exc:
+            with claims.get_lock():
+                claims.value -= 1
+            reason = faults.infrastructure_fault(exc)
+            if reason is None:
+                raise
+            if guard.exhausted():
+                raise faults.WorkerStop(
+                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({reason}); stopping "
+                    "(no job of this worker is left running): fix the database, then run fa work again"
+                ) from None
+            guard.wait(guard.note(reason, doing="claiming a job"))
+            continue
         if job is None:
             with claims.get_lock():
                 claims.value -= 1
             if options.exit_when_empty:
-                break
+                held = guard.retry(lambda: queue.held_jobs(store), doing="looking for leased jobs")
+                held = [h for h in held if not _sibling(h.owner)]
+                for h in held:
+                    if (h.id, h.owner) not in said_waiting:
+                        said_waiting.add((h.id, h.owner))
+                        send("waiting", message=_waiting_line(h, wait=options.wait_for_leases))
+                if not held or not options.wait_for_leases:
+                    break
+                pause = max(0.5, min(IDLE_POLL_SECONDS, min(h.expires_in for h in held) + 0.5))
+                deadline = time.monotonic() + pause
+                while time.monotonic() < deadline and not stopping["count"]:
+                    time.sleep(0.2)
+                continue
             send("idle")
             deadline = time.monotonic() + IDLE_POLL_SECONDS
             while time.monotonic() < deadline and not stopping["count"]:
@@ -106,7 +177,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         config = job.config
         label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
         send("claimed", job=job.id, label=label, attempt=job.attempt, budget=config.timesteps, resume=job.checkpoint_step)
-        attempt_id = queue.start_attempt(store, job, provenance.collect())
+        attempt_id: int | None = None
         log = [f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: attempt {job.attempt} of job {job.id} ({label})"
                + (f", resuming from step {job.checkpoint_step}" if job.checkpoint_step else "")]
 
@@ -115,7 +186,9 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
             lines.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {message}")
             send("notice", job=job_id, message=message)
 
+        backoff = 0.0
         try:
+            attempt_id = queue.start_attempt(store, job, provenance.collect())
             outcome = run_job(
                 store,
                 job,
@@ -125,19 +198,85 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
                 checkpoint_seconds=options.checkpoint_seconds,
                 on_progress=progress,
                 on_notice=notice,
+                on_checkpoint=lambda _step: guard.ok(),
             )
+            check_database(force=True)  # "done" only if it went into the database fa work opened
             send("finished", job=job.id, outcome=outcome)
         except Exception as exc:  # a failed job must not take the worker down
-            error = f"{type(exc).__name__}: {exc}"
-            detail = traceback.format_exc(limit=-3)
-            status = queue.fail(store, job, f"{error}\n{detail}")
-            send("finished", job=job.id, outcome=f"error ({status})", error=error)
-            outcome = "failed"
+            kind, error = faults.describe(exc)
+            if kind == "replaced":
+                raise faults.replaced(exc) from None
             log.append(traceback.format_exc())
+            if kind == "infra":  # not the job's fault: back in the queue, the attempt not counted
+                backoff = guard.note(error, doing=f"running job {job.id}")
+                try:
+                    guard.retry(lambda: queue.release(store, job), doing=f"giving job {job.id} back to the queue")
+                except faults.WorkerStop as stop:
+                    raise faults.WorkerStop(
+                        f"database {store.url}: {stop}; job {job.id} stays `running` until its lease expires "
+                        f"({options.lease_seconds:.0f}s after its last heartbeat), then a worker resumes it from its "
+                        "last checkpoint: fix the database, then run fa work again"
+                    ) from None
+                outcome = "released"
+                send("finished", job=job.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
+            else:
+                detail = traceback.format_exc(limit=-3)
+                status = guard.retry(lambda: queue.fail(store, job, f"{error}\n{detail}"), doing=f"recording job {job.id}'s failure")
+                send("finished", job=job.id, outcome=f"error ({status})", error=error)
+                outcome = "failed"
         log.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
-        queue.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log))
-    store.dispose()
-    send("exit")
+        if attempt_id is not None:
+            guard.retry(lambda: queue.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log)),
+                        doing=f"closing job {job.id}'s attempt record")
+        if backoff:
+            if guard.exhausted():
+                raise faults.WorkerStop(
+                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({error}); stopping: job {job.id} "
+                    "is back in the queue (its attempt not counted): fix the database, then run fa work again"
+                )
+            guard.wait(backoff)
+        elif outcome == "done":
+            guard.ok()
+
+
+def _sibling(owner: str | None) -> bool:
+    """Whether a lease holder is another worker process of this same fa work (same host and parent)."""
+    host, _, rest = (owner or "").partition("/")
+    pid = "".join(itertools.takewhile(str.isdigit, rest))
+    if host != socket.gethostname() or not pid:
+        return False
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(fields[1]) == os.getppid()
+    except (OSError, IndexError, ValueError):
+        return False
+
+
+def _alive_here(owner: str | None) -> bool | None:
+    """Whether a lease holder on this host still runs (None: another host, cannot tell)."""
+    host, _, rest = (owner or "").partition("/")
+    pid = "".join(itertools.takewhile(str.isdigit, rest))
+    if host != socket.gethostname() or not pid:
+        return None
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def _waiting_line(held: Any, *, wait: bool = True) -> str:
+    """What ``--exit-when-empty`` waits for: a job under another worker's lease, and when it can be claimed."""
+    at = time.strftime("%H:%M:%S", time.localtime(time.time() + max(held.expires_in, 0)))
+    alive = _alive_here(held.owner)
+    who = f"{held.owner}, a worker that is gone" if alive is False else f"{held.owner}"
+    when = (f"claimable in {max(held.expires_in, 0):.0f}s (at {at}) if its lease is not renewed"
+            if alive is not False else f"claimable in {max(held.expires_in, 0):.0f}s (at {at}), when its lease expires")
+    if not wait:
+        return f"not waiting (--no-wait): job {held.id} is held by {who}; {when}"
+    return f"waiting: job {held.id} is held by {who}; {when} (--no-wait exits instead)"
 
 
 def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
@@ -182,6 +321,10 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     crashed = [p for p in processes if p.exitcode not in (0, None)]
+    if display.fatal:  # a worker stopped on a fault (fa_cli.faults): its one line, on stderr
+        for message in dict.fromkeys(display.fatal):
+            print(f"error: {message}", file=sys.stderr, flush=True)
+        return 1
     if crashed and not signals_seen["count"]:
         console.print(f"[red]{len(crashed)} worker process(es) exited with an error[/]")
         return 1
@@ -200,6 +343,7 @@ class LiveDisplay:
         self._store: Any = None
         self._progress: Any = None
         self._progress_at = -math.inf
+        self.fatal: list[str] = []  # the lines of workers that stopped on a database fault
 
     def queue_progress(self, *, refresh: bool = False) -> Any:
         """The whole queue's progress (fa_cli.progress), read at most every PROGRESS_SECONDS;
@@ -273,6 +417,10 @@ class LiveDisplay:
                 sys.stdout.flush()
         elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used
             self.say(f"worker {event['worker']}: job {event['job']}: {event['message']}")
+        elif kind in ("fault", "waiting"):  # a database fault being retried; a lease --exit-when-empty waits for
+            self.say(f"worker {event['worker']}: {event['message']}")
+        elif kind == "fatal":
+            self.fatal.append(event["message"])
         elif kind == "idle":
             row.update(state="waiting for jobs")
         elif kind == "exit":

@@ -133,7 +133,8 @@ def test_cli_plan_reports_added_and_existing_with_cpu_hours(tmp_path: Path, sqli
 
 def test_unreachable_database_is_one_line(tmp_path: Path) -> None:
     result = runner.invoke(app, ["status", "--db", "postgresql+psycopg://nobody@127.0.0.1:1/none"])
-    assert result.exit_code == 2 and "cannot open database" in result.output and "Traceback" not in result.output
+    # a failure (exit 1), not a usage error: the database, not the command line, is at fault
+    assert result.exit_code == 1 and "cannot open database" in result.output and "Traceback" not in result.output
     result = runner.invoke(app, ["status", "--db", str(tmp_path / "nothing.sqlite")])
     assert result.exit_code == 2 and "no database" in result.output
 

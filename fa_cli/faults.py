@@ -1,0 +1,196 @@
+"""Infrastructure faults: a database that is full, read-only, unreachable or replaced.
+
+Such a fault is not the job's fault, so it never costs the job an attempt. A
+worker that meets one gives the job back to the queue (its attempt not
+counted), backs off (1, 2, 4 ... 30 s) and tries again; if the database stays
+unusable for ``patience`` seconds it stops with one line. It never leaves a
+job ``running`` behind it while the database accepts a write; when the
+database accepts none (a PostgreSQL server that is down), the one line says so
+and the job's lease expiring hands it to the next worker.
+
+A SQLite file that is deleted or replaced under a running worker (``rm
+runs.sqlite*``) is noticed by its device and inode: the worker stops with an
+error instead of writing on into a file nobody can open any more.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import sqlite3
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+from fa_cli.store import StoreError
+
+T = TypeVar("T")
+
+# OS errors that say the disk or the mount, not the job, is at fault.
+INFRA_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO}
+BACKOFF_SECONDS = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)
+DEFAULT_PATIENCE_SECONDS = 600.0
+
+
+class DatabaseReplaced(StoreError):
+    """The SQLite file a worker opened was deleted or replaced while it ran."""
+
+    exit_code = 1
+
+
+class WorkerStop(StoreError):
+    """A worker gives up: the database stayed unusable; the message says what became of its job."""
+
+    exit_code = 1
+
+
+def _chain(exc: BaseException) -> list[BaseException]:
+    seen: list[BaseException] = []
+    while exc is not None and exc not in seen:
+        seen.append(exc)
+        exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
+    return seen
+
+
+def first_line(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None)
+    text = str(orig if orig is not None else exc).strip()
+    return (text.splitlines() or [type(exc).__name__])[0]
+
+
+def infrastructure_fault(exc: BaseException) -> str | None:
+    """The fault in one line when ``exc`` comes from the database or the disk, not the job; else None."""
+    from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, OperationalError
+
+    for e in _chain(exc):
+        if isinstance(e, DatabaseReplaced):
+            return None  # not one to retry: the worker stops
+        if isinstance(e, (OperationalError, InterfaceError, DisconnectionError)):
+            return first_line(e)
+        if isinstance(e, DBAPIError) and e.connection_invalidated:
+            return first_line(e)
+        if isinstance(e, sqlite3.OperationalError):
+            return first_line(e)
+        if type(e).__name__ in ("OperationalError", "InterfaceError") and type(e).__module__.startswith("psycopg"):
+            return first_line(e)
+        if isinstance(e, OSError) and e.errno in INFRA_ERRNOS:
+            return f"{os.strerror(e.errno)}" + (f" ({e.filename})" if e.filename else "")
+    return None
+
+
+def replaced(exc: BaseException) -> DatabaseReplaced | None:
+    for e in _chain(exc):
+        if isinstance(e, DatabaseReplaced):
+            return e
+    return None
+
+
+# --- the SQLite file's identity --------------------------------------------------------------
+
+
+def sqlite_path(url: str) -> Path | None:
+    """The file of a ``sqlite:///`` URL (None for PostgreSQL or an in-memory database)."""
+    if not url.startswith("sqlite:///"):
+        return None
+    path = url.removeprefix("sqlite:///").split("?", 1)[0]
+    if not path or path == ":memory:":
+        return None
+    return Path(path)
+
+
+def file_identity(url: str) -> tuple[int, int] | None:
+    """(device, inode) of a SQLite database file; None when not SQLite or absent."""
+    path = sqlite_path(url)
+    if path is None:
+        return None
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return (st.st_dev, st.st_ino)
+
+
+def check_identity(url: str, identity: tuple[int, int] | None) -> None:
+    """:raises DatabaseReplaced: the file at ``url`` is gone or is not the one whose identity we took."""
+    if identity is None:
+        return
+    path = sqlite_path(url)
+    now = file_identity(url)
+    if now == identity:
+        return
+    what = "was deleted" if now is None else "was replaced by another file"
+    raise DatabaseReplaced(
+        f"database {path} {what} while this worker ran; what it trained since went to the old file and is lost: "
+        "stopping (restore the database from a backup, or plan again, then run fa work)"
+    )
+
+
+# --- backing off -------------------------------------------------------------------------------
+
+
+class FaultGuard:
+    """Retries database work through infrastructure faults, within ``patience`` seconds.
+
+    :param say: gets one line per fault and retry (the worker's display and the attempt log)
+    :param stopping: True once the worker was asked to stop (the waits end early)
+    """
+
+    def __init__(self, patience: float, say: Callable[[str], None], stopping: Callable[[], bool]):
+        self.patience = patience
+        self.say = say
+        self.stopping = stopping
+        self.since: float | None = None  # the first fault since the database last worked
+        self.failures = 0
+
+    def ok(self) -> None:
+        """The database took a real write (a checkpoint, a finished job): the fault is over."""
+        self.since, self.failures = None, 0
+
+    def exhausted(self) -> bool:
+        return self.since is not None and time.monotonic() - self.since >= self.patience
+
+    def elapsed(self) -> float:
+        return 0.0 if self.since is None else time.monotonic() - self.since
+
+    def note(self, reason: str, *, doing: str) -> float:
+        """Count one fault (the clock starts at the first); says a line; returns how long to back off."""
+        if self.since is None:
+            self.since = time.monotonic()
+        self.failures += 1
+        delay = BACKOFF_SECONDS[min(self.failures, len(BACKOFF_SECONDS)) - 1]
+        delay = max(0.1, min(delay, self.patience - self.elapsed()))
+        self.say(f"database fault while {doing} ({reason}); retrying in {delay:.0f}s")
+        return delay
+
+    def wait(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and not self.stopping():
+            time.sleep(min(0.2, max(deadline - time.monotonic(), 0)))
+
+    def retry(self, op: Callable[[], T], *, doing: str) -> T:
+        """Run ``op`` until it gets past infrastructure faults.
+
+        :raises WorkerStop: still failing after ``patience`` seconds of faults (or once asked to stop)
+        """
+        while True:
+            try:
+                return op()
+            except Exception as exc:
+                reason = infrastructure_fault(exc)
+                if reason is None:
+                    raise
+                if self.exhausted() or self.stopping():
+                    raise WorkerStop(f"the database stayed unusable for {self.elapsed():.0f}s ({reason}) while {doing}") from None
+                self.wait(self.note(reason, doing=doing))
+
+
+def describe(exc: BaseException) -> Any:
+    """(kind, one line) of an exception a job's attempt ended with: infra, replaced or the job's own."""
+    gone = replaced(exc)
+    if gone is not None:
+        return "replaced", str(gone)
+    reason = infrastructure_fault(exc)
+    if reason is not None:
+        return "infra", reason
+    return "job", f"{type(exc).__name__}: {exc}"

@@ -1,0 +1,455 @@
+"""Infrastructure faults, for real (issue 13): a full disk (a tiny tmpfs), a PostgreSQL server that
+is stopped, a database deleted under a worker, read-only files and mounts, a lease left by a kill,
+concurrent schema creation and ``fa backup``. No mock of the database anywhere.
+
+Mounting (tmpfs, a read-only bind mount) and ``chattr +i`` need root; those tests skip without it.
+Every worker started here runs in its own session and is killed by its process group at the end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import sqlite3
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select
+
+from fa_cli.store import Attempt, Job, open_store
+
+from conftest import FA, REPO, run_fa, write_spec
+
+FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
+ROOT = os.geteuid() == 0
+
+
+# --- helpers ------------------------------------------------------------------------------------
+
+
+class Worker:
+    """A real `fa work` in its own session, its output in a file we can poll."""
+
+    def __init__(self, db: str, *extra: str, log: Path):
+        self.log = log
+        self.err = log.with_suffix(".err")
+        with open(log, "w") as out, open(self.err, "w") as err:
+            self.proc = subprocess.Popen(
+                [*FA, "work", "--db", db, "--workers", "1", *extra],
+                cwd=REPO, stdout=out, stderr=err, text=True, start_new_session=True,
+                env={**os.environ, "COLUMNS": "200"},
+            )
+
+    def output(self) -> str:
+        return self.log.read_text()
+
+    def stderr(self) -> str:
+        return self.err.read_text()
+
+    def wait(self, timeout: float = 300) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        with contextlib.suppress(Exception):
+            self.proc.wait(timeout=30)
+
+
+@pytest.fixture
+def workers() -> Iterator[list[Worker]]:
+    started: list[Worker] = []
+    yield started
+    for worker in started:  # never leave a worker (or its spawned children) behind
+        worker.kill()
+
+
+def wait_for(predicate, timeout: float = 240, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if predicate():
+                return
+        except Exception:  # the database may be mid-fault; try again
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def job_row(db: str, job_id: int = 1):
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            return conn.execute(select(Job).where(Job.id == job_id)).one()
+    finally:
+        store.dispose()
+
+
+def attempt_outcomes(db: str, job_id: int = 1) -> list[str | None]:
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            return list(conn.execute(select(Attempt.outcome).where(Attempt.job_id == job_id).order_by(Attempt.id)).scalars())
+    finally:
+        store.dispose()
+
+
+def plan(tmp_path: Path, db: str, timesteps: int = 2048) -> None:
+    path = write_spec(tmp_path / "spec.toml", timesteps=timesteps)
+    path.write_text(path.read_text().replace("eval_points = 2", "eval_points = 4"))
+    result = run_fa("plan", str(path), "--db", db)
+    assert result.returncode == 0, result.stderr
+
+
+def one_error_line(stderr: str) -> str:
+    assert "Traceback" not in stderr, stderr
+    lines = [line for line in stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1, stderr
+    return lines[0]
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 24 MB tmpfs: a disk that fills up for real."""
+    if not ROOT:
+        pytest.skip("mounting a tmpfs needs root")
+    where = tmp_path / "disk"
+    where.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24m", "tmpfs", str(where)]).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield where
+    finally:
+        for _ in range(50):
+            if subprocess.run(["umount", str(where)], capture_output=True).returncode == 0:
+                break
+            time.sleep(0.2)
+
+
+def fill(disk: Path) -> Path:
+    """Fill the disk to the last byte (unbuffered writes, smaller and smaller)."""
+    filler = disk / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    try:
+        for size in (1 << 20, 1 << 16, 4096, 512, 1):
+            with contextlib.suppress(OSError):
+                while True:
+                    os.write(fd, b"\0" * size)
+    finally:
+        os.close(fd)
+    return filler
+
+
+# --- disk full ----------------------------------------------------------------------------------
+
+
+def test_disk_full_costs_no_attempt_and_the_job_finishes_once_space_is_back(tmp_path: Path, tiny_disk: Path, workers) -> None:
+    db = f"sqlite:///{tiny_disk / 'runs.sqlite'}"
+    plan(tmp_path, db)
+    worker = Worker(db, *FAST_LEASE, "--exit-when-empty", "--fault-patience", "300", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 512, what="the first checkpoint")
+    fill(tiny_disk)
+    wait_for(lambda: "database fault" in worker.output(), timeout=180, what="the worker to meet the full disk")
+    time.sleep(3)  # a few retries on the full disk
+    row = job_row(db)
+    assert row.status in ("queued", "running") and row.attempts <= 1 and row.error is None, (row.status, row.attempts)
+    (tiny_disk / "filler").unlink()
+    assert worker.wait() == 0, worker.output() + worker.stderr()
+    row = job_row(db)
+    assert (row.status, row.attempts, row.steps_done, row.error) == ("done", 1, 2048, None), worker.output()
+    assert "released" in attempt_outcomes(db), attempt_outcomes(db)  # the attempt the full disk cut short
+    assert "or disk is full" in worker.output()
+    assert "Traceback" not in worker.stderr()
+
+
+def test_disk_that_stays_full_stops_the_worker_with_one_line_and_the_job_queued(tmp_path: Path, tiny_disk: Path, workers) -> None:
+    db = f"sqlite:///{tiny_disk / 'runs.sqlite'}"
+    plan(tmp_path, db)
+    worker = Worker(db, *FAST_LEASE, "--exit-when-empty", "--fault-patience", "6", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 512, what="the first checkpoint")
+    fill(tiny_disk)
+    assert worker.wait() == 1, worker.output() + worker.stderr()
+    line = one_error_line(worker.stderr())
+    assert "stayed unusable" in line and "or disk is full" in line, line
+    row = job_row(db)
+    assert row.status == "queued" and row.attempts == 0 and row.error is None, (row.status, row.attempts, row.error)
+
+
+# --- PostgreSQL stopped under a worker ------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class PrivateServer:
+    """A PostgreSQL server of our own (so stopping it disturbs nobody), run as the postgres user."""
+
+    def __init__(self) -> None:
+        self.bin = Path(subprocess.run(["pg_config", "--bindir"], capture_output=True, text=True).stdout.strip() or "/usr/lib/postgresql/15/bin")
+        self.dir = Path(tempfile.mkdtemp(prefix="fa_pg_"))
+        self.port = _free_port()
+        shutil.chown(self.dir, "postgres", "postgres")
+        self._as_postgres(str(self.bin / "initdb"), "-D", str(self.dir / "data"), "--auth=trust", "-U", "postgres")
+
+    def _as_postgres(self, *cmd: str) -> None:
+        subprocess.run(["runuser", "-u", "postgres", "--", *cmd], check=True, capture_output=True, timeout=120)
+
+    def start(self) -> None:
+        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w",
+                          "-o", f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1", "start")
+
+    def stop(self) -> None:
+        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-m", "fast", "-w", "stop")
+
+    @property
+    def url(self) -> str:
+        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
+
+    def remove(self) -> None:
+        with contextlib.suppress(Exception):
+            self.stop()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+@pytest.fixture
+def private_pg() -> Iterator[PrivateServer]:
+    if not ROOT or shutil.which("runuser") is None:
+        pytest.skip("a private PostgreSQL server needs root (to run it as the postgres user)")
+    try:
+        server = PrivateServer()
+        server.start()
+    except (subprocess.CalledProcessError, FileNotFoundError, KeyError, LookupError) as exc:
+        pytest.skip(f"cannot start a private PostgreSQL server: {exc}")
+    try:
+        yield server
+    finally:
+        server.remove()
+
+
+def test_postgresql_stopped_mid_run_costs_no_attempt_and_the_worker_resumes(tmp_path: Path, private_pg, workers) -> None:
+    db = private_pg.url
+    plan(tmp_path, db)
+    worker = Worker(db, *FAST_LEASE, "--exit-when-empty", "--fault-patience", "300", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 512, what="the first checkpoint")
+    private_pg.stop()
+    wait_for(lambda: "database fault" in worker.output(), timeout=120, what="the worker to meet the stopped server")
+    time.sleep(4)  # the lease (3 s) runs out while the server is down
+    assert worker.proc.poll() is None, worker.output() + worker.stderr()
+    private_pg.start()
+    assert worker.wait() == 0, worker.output() + worker.stderr()
+    row = job_row(db)
+    assert (row.status, row.attempts, row.steps_done, row.error) == ("done", 1, 2048, None), worker.output()
+    assert "Traceback" not in worker.stderr()
+
+
+def test_postgresql_that_stays_down_stops_the_worker_with_one_line(tmp_path: Path, private_pg, workers) -> None:
+    db = private_pg.url
+    plan(tmp_path, db)
+    worker = Worker(db, *FAST_LEASE, "--fault-patience", "5", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: job_row(db).status == "running", what="the claim")
+    private_pg.stop()
+    assert worker.wait(timeout=120) == 1, worker.output() + worker.stderr()
+    line = one_error_line(worker.stderr())
+    assert "stayed unusable" in line and "job 1" in line, line  # and what became of the job
+
+
+# --- the database deleted under a worker ----------------------------------------------------------
+
+
+def test_database_deleted_mid_run_stops_the_worker_with_an_error(tmp_path: Path, workers) -> None:
+    path = tmp_path / "runs.sqlite"
+    db = f"sqlite:///{path}"
+    plan(tmp_path, db, timesteps=8192)
+    worker = Worker(db, *FAST_LEASE, "--exit-when-empty", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 512, what="the first checkpoint")
+    for file in tmp_path.glob("runs.sqlite*"):
+        file.unlink()
+    assert worker.wait(timeout=120) == 1, worker.output() + worker.stderr()
+    line = one_error_line(worker.stderr())
+    assert "was deleted" in line, line
+    assert " done" not in worker.output(), worker.output()
+    assert not path.exists()  # and nothing created a fresh, empty one in its place
+
+
+# --- a lease left behind by a kill -----------------------------------------------------------------
+
+
+def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path: Path, workers) -> None:
+    db = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    plan(tmp_path, db)
+    lease = ["--lease-seconds", "40", "--heartbeat-seconds", "0.5"]
+    first = Worker(db, *lease, log=tmp_path / "first.log")
+    workers.append(first)
+    wait_for(lambda: job_row(db).status == "running" and job_row(db).steps_done > 0, what="the job to run")
+    first.kill()
+    quick = run_fa("work", "--db", db, "--workers", "1", *lease, "--exit-when-empty", "--no-wait", timeout=120)
+    assert quick.returncode == 0, quick.stderr
+    assert "job 1 is held by" in quick.stdout and "a worker that is gone" in quick.stdout, quick.stdout
+    assert "claimable in" in quick.stdout
+    assert job_row(db).status == "running"  # --no-wait took nothing
+    patient = run_fa("work", "--db", db, "--workers", "1", *lease, "--exit-when-empty", timeout=300)
+    assert patient.returncode == 0, patient.stderr
+    assert "waiting: job 1 is held by" in patient.stdout, patient.stdout
+    row = job_row(db)
+    assert (row.status, row.attempts, row.steps_done) == ("done", 2, 2048), patient.stdout
+
+
+# --- read-only databases, a 0-byte file, --dry-run --------------------------------------------------
+
+
+def digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def planned_db(tmp_path: Path, folder: Path) -> Path:
+    folder.mkdir(exist_ok=True)
+    path = folder / "runs.sqlite"
+    plan(tmp_path, f"sqlite:///{path}")
+    assert not Path(f"{path}-wal").exists()  # a clean close leaves no WAL behind
+    return path
+
+
+def check_reads_work_and_writes_say_read_only(tmp_path: Path, path: Path) -> None:
+    db = f"sqlite:///{path}"
+    before = digest(path)
+    status = run_fa("status", "--db", db)
+    assert status.returncode == 0 and "queued" in status.stdout, status.stderr
+    board = run_fa("tensorboard", "--db", db, "--out", str(tmp_path / "tb"))
+    assert board.returncode == 0, board.stderr
+    for args in (["plan", str(tmp_path / "spec.toml")], ["cancel", "1"], ["retry", "1"], ["work", "--exit-when-empty"]):
+        result = run_fa(*args, "--db", db)
+        assert result.returncode == 1, (args, result.stdout, result.stderr)
+        assert "is read-only" in one_error_line(result.stderr), (args, result.stderr)
+    assert digest(path) == before  # nothing stored changed
+
+
+def test_immutable_database_reads_and_refuses_writes_in_one_line(tmp_path: Path) -> None:
+    if not ROOT:
+        pytest.skip("chattr +i needs root")
+    path = planned_db(tmp_path, tmp_path / "db")
+    subprocess.run(["chattr", "+i", str(path)], check=True)
+    try:
+        check_reads_work_and_writes_say_read_only(tmp_path, path)
+    finally:
+        subprocess.run(["chattr", "-i", str(path)], check=True)
+
+
+def test_database_on_a_read_only_mount_reads_and_refuses_writes_in_one_line(tmp_path: Path) -> None:
+    if not ROOT:
+        pytest.skip("a read-only bind mount needs root")
+    planned_db(tmp_path, tmp_path / "db")
+    mount = tmp_path / "ro"
+    mount.mkdir()
+    subprocess.run(["mount", "--bind", str(tmp_path / "db"), str(mount)], check=True)
+    try:
+        subprocess.run(["mount", "-o", "remount,bind,ro", str(mount)], check=True)
+        check_reads_work_and_writes_say_read_only(tmp_path, mount / "runs.sqlite")
+        fresh = run_fa("plan", str(tmp_path / "spec.toml"), "--db", str(mount / "new.sqlite"))
+        assert fresh.returncode == 1 and "cannot create database" in one_error_line(fresh.stderr), fresh.stderr
+    finally:
+        for _ in range(50):
+            if subprocess.run(["umount", str(mount)], capture_output=True).returncode == 0:
+                break
+            time.sleep(0.2)
+
+
+def test_reading_commands_leave_a_zero_byte_file_alone(tmp_path: Path) -> None:
+    path = tmp_path / "empty.sqlite"
+    path.touch()
+    for args in (["status"], ["tensorboard", "--out", str(tmp_path / "tb")], ["report", "--out", str(tmp_path / "rep")]):
+        result = run_fa(*args, "--db", str(path))
+        assert result.returncode != 0 and "is empty" in one_error_line(result.stderr), (args, result.stderr)
+        assert path.stat().st_size == 0, args
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("empty")) == ["empty.sqlite"]
+
+
+def test_dry_run_against_an_unreachable_database_fails_instead_of_counting_against_none(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path / "spec.toml")
+    gone = run_fa("plan", str(spec), "--dry-run", "--db", f"postgresql+psycopg://postgres@127.0.0.1:{_free_port()}/nothing")
+    assert gone.returncode == 1 and "cannot open database" in one_error_line(gone.stderr), gone.stdout + gone.stderr
+    missing = tmp_path / "not-yet.sqlite"
+    fresh = run_fa("plan", str(spec), "--dry-run", "--db", str(missing))
+    assert fresh.returncode == 0 and "no database at" in " ".join(fresh.stdout.split()), fresh.stdout + fresh.stderr
+    assert not missing.exists()
+
+
+# --- concurrent schema creation ------------------------------------------------------------------
+
+
+def test_four_concurrent_plans_on_a_fresh_database_all_succeed(tmp_path: Path, db_url: str) -> None:
+    spec = write_spec(tmp_path / "spec.toml")
+    spec.write_text(spec.read_text().replace("seeds = [0]", "seeds = [0, 1, 2]"))
+    env = {**os.environ, "COLUMNS": "200"}
+    procs = [
+        subprocess.Popen([*FA, "plan", str(spec), "--db", db_url], cwd=REPO, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env)
+        for _ in range(4)
+    ]
+    try:
+        results = [(p.wait(timeout=300), *p.communicate()) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert all(rc == 0 for rc, _, _ in results), results
+    store = open_store(db_url, create=False)
+    try:
+        with store.read() as conn:
+            assert conn.exec_driver_sql("SELECT count(*) FROM jobs").scalar() == 3
+            assert conn.exec_driver_sql("SELECT count(*) FROM alembic_version").scalar() == 1
+    finally:
+        store.dispose()
+
+
+# --- fa backup -------------------------------------------------------------------------------------
+
+
+def test_backup_copies_a_live_database_with_its_wal_where_cp_loses_it(tmp_path: Path) -> None:
+    path = planned_db(tmp_path, tmp_path / "db")
+    live = sqlite3.connect(path, isolation_level=None)  # a writer that keeps its changes in the WAL
+    live.execute("PRAGMA journal_mode=WAL")
+    live.execute("PRAGMA wal_autocheckpoint=0")
+    live.execute("UPDATE jobs SET priority = 7")
+    try:
+        assert Path(f"{path}-wal").stat().st_size > 0
+        # The unsafe way, the main file only (in another process: closing a file this process has open
+        # in SQLite would drop the live connection's locks).
+        subprocess.run(["cp", str(path), str(tmp_path / "cp.sqlite")], check=True)
+        copied = sqlite3.connect(tmp_path / "cp.sqlite")
+        assert copied.execute("SELECT max(priority) FROM jobs").fetchone()[0] == 0  # what cp loses
+        copied.close()
+        dest = tmp_path / "backup.sqlite"
+        result = run_fa("backup", str(dest), "--db", str(path))
+        assert result.returncode == 0, result.stderr
+        copy = sqlite3.connect(dest)
+        assert copy.execute("SELECT min(priority), count(*) FROM jobs").fetchone() == (7, 1)
+        copy.close()
+        status = run_fa("status", "--db", str(dest))
+        assert status.returncode == 0, status.stderr
+        again = run_fa("backup", str(dest), "--db", str(path))  # never over an existing file
+        assert again.returncode == 2 and "exists" in one_error_line(again.stderr), again.stderr
+    finally:
+        live.close()
+
+
+def test_backup_of_postgresql_is_one_line_of_pg_dump_advice(tmp_path: Path, pg_url: str) -> None:
+    result = run_fa("backup", str(tmp_path / "x.dump"), "--db", pg_url)
+    assert result.returncode == 2 and "pg_dump --format=custom" in one_error_line(result.stderr), result.stderr
+    assert not (tmp_path / "x.dump").exists()
