@@ -172,8 +172,9 @@ def test_launch_drains_the_queue_each_job_exactly_once(tmp_path: Path, pg_url: s
 def test_time_limit_signal_releases_with_a_checkpoint_and_another_task_finishes(
     tmp_path: Path, pg_url: str, slurm: LocalSlurm
 ) -> None:
-    # Two jobs, rollouts of 256 steps, eval points (checkpoints) every 2048 steps.
-    plan(tmp_path, pg_url, slurm, eval_points=4, arch='["mlp", "frame_attention"]', timesteps=8192)
+    # Two jobs of the same speed (seeds 0 and 1), rollouts of 256 steps, eval points (checkpoints) every 2048
+    # steps: the other task is still busy when job 1 is released, so it is there to take it over.
+    plan(tmp_path, pg_url, slurm, eval_points=4, seeds=2, timesteps=8192)
     array = launch(slurm, tmp_path, pg_url, "--workers", "2")
     wait_for(lambda: (jobs(pg_url)[0].checkpoint_step or 0) >= 2048, what="job 1's first checkpoint")
     holder = parse_owner(jobs(pg_url)[0].lease_owner)
@@ -274,7 +275,7 @@ def test_sqlite_across_nodes_is_refused_one_node_runs(tmp_path: Path, sqlite_url
 def test_second_signal_exits_at_once_and_a_live_task_resumes_after_the_lease(
     tmp_path: Path, pg_url: str, slurm: LocalSlurm
 ) -> None:
-    plan(tmp_path, pg_url, slurm, eval_points=4, arch='["mlp", "frame_attention"]', timesteps=8192)
+    plan(tmp_path, pg_url, slurm, eval_points=4, seeds=2, timesteps=8192)  # two jobs of the same speed
     array = launch(slurm, tmp_path, pg_url, "--workers", "2", "--no-requeue", "--lease-seconds", "6",
                    "--heartbeat-seconds", "1")
     wait_for(lambda: (jobs(pg_url)[0].checkpoint_step or 0) >= 2048, what="job 1's first checkpoint")
