@@ -29,6 +29,11 @@ T = TypeVar("T")
 
 # OS errors that say the disk or the mount, not the job, is at fault.
 INFRA_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO}
+# PostgreSQL's SQLSTATEs of the same kind: connection exceptions (08), insufficient resources such as
+# a full disk (53), operator intervention such as a shutdown (57), system errors (58), and a server or
+# database made read-only (25006, e.g. default_transaction_read_only or a hot standby).
+INFRA_SQLSTATE_CLASSES = ("08", "53", "57", "58")
+INFRA_SQLSTATES = {"25006"}
 BACKOFF_SECONDS = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)
 DEFAULT_PATIENCE_SECONDS = 600.0
 
@@ -66,6 +71,9 @@ def infrastructure_fault(exc: BaseException) -> str | None:
     for e in _chain(exc):
         if isinstance(e, DatabaseReplaced):
             return None  # not one to retry: the worker stops
+        state = getattr(getattr(e, "orig", None), "sqlstate", None) or getattr(e, "sqlstate", None)
+        if isinstance(state, str) and (state.startswith(INFRA_SQLSTATE_CLASSES) or state in INFRA_SQLSTATES):
+            return first_line(e)
         if isinstance(e, (OperationalError, InterfaceError, DisconnectionError)):
             return first_line(e)
         if isinstance(e, DBAPIError) and e.connection_invalidated:

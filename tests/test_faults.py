@@ -213,6 +213,12 @@ class PrivateServer:
     def stop(self) -> None:
         self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-m", "fast", "-w", "stop")
 
+    def sql(self, *statements: str) -> None:
+        """Each statement in its own transaction, all in one session."""
+        args = [a for st in statements for a in ("-c", st)]
+        subprocess.run(["psql", "-X", "-q", "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres", "-d", "postgres", *args],
+                       check=True, capture_output=True, timeout=60)
+
     @property
     def url(self) -> str:
         return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
@@ -249,6 +255,25 @@ def test_postgresql_stopped_mid_run_costs_no_attempt_and_the_worker_resumes(tmp_
     time.sleep(4)  # the lease (3 s) runs out while the server is down
     assert worker.proc.poll() is None, worker.output() + worker.stderr()
     private_pg.start()
+    assert worker.wait() == 0, worker.output() + worker.stderr()
+    row = job_row(db)
+    assert (row.status, row.attempts, row.steps_done, row.error) == ("done", 1, 2048, None), worker.output()
+    assert "Traceback" not in worker.stderr()
+
+
+def test_postgresql_made_read_only_mid_run_costs_no_attempt(tmp_path: Path, private_pg, workers) -> None:
+    db = private_pg.url
+    plan(tmp_path, db)
+    worker = Worker(db, *FAST_LEASE, "--exit-when-empty", "--fault-patience", "300", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 512, what="the first checkpoint")
+    private_pg.sql("ALTER SYSTEM SET default_transaction_read_only = on", "SELECT pg_reload_conf()")
+    wait_for(lambda: "read-only transaction" in worker.output(), timeout=120, what="the worker to meet the read-only server")
+    time.sleep(2)
+    row = job_row(db)
+    assert row.status in ("queued", "running") and row.attempts <= 1 and row.error is None, (row.status, row.attempts)
+    private_pg.sql("SET default_transaction_read_only = off", "ALTER SYSTEM RESET default_transaction_read_only",
+                   "SELECT pg_reload_conf()")
     assert worker.wait() == 0, worker.output() + worker.stderr()
     row = job_row(db)
     assert (row.status, row.attempts, row.steps_done, row.error) == ("done", 1, 2048, None), worker.output()
