@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from fa_cli.config import MAX_DB_INT, MAX_WORKERS
+from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, MAX_DB_INT, MAX_WORKERS
 
 
 class OneLineUsageErrors(typer.core.TyperGroup):
@@ -186,8 +186,8 @@ def work(
     ] = 2,
     max_jobs: Annotated[int | None, typer.Option(min=1, help="Stop after claiming this many jobs in total.")] = None,
     exit_when_empty: Annotated[bool, typer.Option("--exit-when-empty", help="Exit when no job is claimable.")] = False,
-    lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a dead worker's job is resumed after it.")] = 120.0,
-    heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = 10.0,
+    lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a dead worker's job is resumed after it.")] = DEFAULT_LEASE_SECONDS,
+    heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = DEFAULT_HEARTBEAT_SECONDS,
     checkpoint_minutes: Annotated[
         float | None, typer.Option(min=0.0, help="Also checkpoint after this long without one (default: at eval points only).")
     ] = None,
@@ -461,8 +461,8 @@ def launch_slurm_command(
     nodelist: Annotated[str | None, typer.Option(help="Only these nodes (one node allows a SQLite database).")] = None,
     requeue: Annotated[bool, typer.Option("--requeue/--no-requeue", help="Requeue a task at its time limit or on preemption while jobs remain.")] = True,
     signal_seconds: Annotated[int, typer.Option(min=10, max=86_400, help="Seconds before the time limit that Slurm sends SIGUSR2.")] = 180,
-    lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a killed task's job is resumed after it.")] = 120.0,
-    heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = 10.0,
+    lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a killed task's job is resumed after it.")] = DEFAULT_LEASE_SECONDS,
+    heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = DEFAULT_HEARTBEAT_SECONDS,
     checkpoint_minutes: Annotated[
         float | None, typer.Option(min=0.0, help="Also checkpoint after this long without one (bounds a kill's loss).")
     ] = None,

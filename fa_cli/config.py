@@ -20,6 +20,19 @@ NOISE_MODES = ("append", "corrupt")
 ARCHS = ("mlp", "frame_attention", "feature_attention", "selective_attention", "hard_gated_attention")
 ATTENTION_IN = ("actor", "both")
 
+# --- Defaults ----------------------------------------------------------------------------
+# Each written once here; the commands, the spec reader, the worker and the store read them.
+
+# A lease's length: a worker that dies leaves its job claimable again after this.
+DEFAULT_LEASE_SECONDS = 120.0
+# How often a running job renews its lease (and reports its progress); shorter than the lease.
+DEFAULT_HEARTBEAT_SECONDS = 10.0
+# Attempts a job gets before it is failed (a clean stop by a signal does not count).
+DEFAULT_MAX_ATTEMPTS = 3
+# Deterministic evaluations over a run, and episodes per evaluation (reading 8).
+DEFAULT_EVAL_POINTS = 10
+DEFAULT_EVAL_EPISODES = 5
+
 # --- Limits ------------------------------------------------------------------------------
 # Every size a spec (or a command) can ask for is bounded here, once, far above anything a
 # real run needs (the paper's largest value is in brackets), so that a typo such as a few
@@ -141,8 +154,8 @@ class JobConfig:
     ppo: dict[str, Any] = field(default_factory=dict)
     arch_kwargs: dict[str, Any] = field(default_factory=dict)
     attention_in: str = "actor"
-    eval_points: int = 10
-    eval_episodes: int = 5
+    eval_points: int = DEFAULT_EVAL_POINTS
+    eval_episodes: int = DEFAULT_EVAL_EPISODES
     phase: str = field(default="default", compare=False)
 
     def __post_init__(self) -> None:

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fa_cli.config import FaError
+from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, FaError
 
 SIGNAL_NAME = "USR2"  # submitit's convention for "the time limit is near"
 DEFAULT_SIGNAL_SECONDS = 180  # one Ant rollout and a checkpoint take well under a minute
@@ -74,8 +74,8 @@ class SlurmOptions:
     nodelist: str | None = None
     requeue: bool = True
     signal_seconds: int = DEFAULT_SIGNAL_SECONDS
-    lease_seconds: float = 120.0
-    heartbeat_seconds: float = 10.0
+    lease_seconds: float = DEFAULT_LEASE_SECONDS
+    heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS
     checkpoint_minutes: float | None = None
     extra: tuple[str, ...] = field(default_factory=tuple)  # further "#SBATCH" options, verbatim
 
@@ -542,8 +542,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     task = sub.add_parser("task", help="run one fa worker against $FA_DB (what fa's sbatch scripts exec)")
     task.add_argument("--db", default=None)
-    task.add_argument("--lease-seconds", type=float, default=120.0)
-    task.add_argument("--heartbeat-seconds", type=float, default=10.0)
+    task.add_argument("--lease-seconds", type=float, default=DEFAULT_LEASE_SECONDS)
+    task.add_argument("--heartbeat-seconds", type=float, default=DEFAULT_HEARTBEAT_SECONDS)
     task.add_argument("--checkpoint-minutes", type=float, default=None)
     task.add_argument("--requeue", action="store_true")
     args = parser.parse_args(argv)

@@ -25,11 +25,10 @@ from typing import Any
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
 from fa_cli import checkpoints
-from fa_cli.config import FaError, JobConfig, NoiseConfig
+from fa_cli.config import DEFAULT_LEASE_SECONDS, FaError, JobConfig, NoiseConfig
 from fa_cli.spec import PlannedJob, job_fields
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
 
-DEFAULT_LEASE_SECONDS = 120.0
 
 
 class QueueError(FaError, RuntimeError):

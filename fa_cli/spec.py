@@ -18,7 +18,16 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli import config as limits
-from fa_cli.config import ARCHS, ConfigError, FaError, JobConfig, NoiseConfig
+from fa_cli.config import (
+    ARCHS,
+    DEFAULT_EVAL_EPISODES,
+    DEFAULT_EVAL_POINTS,
+    DEFAULT_MAX_ATTEMPTS,
+    ConfigError,
+    FaError,
+    JobConfig,
+    NoiseConfig,
+)
 from fa_cli.presets import ARCH_COST, DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
@@ -54,7 +63,7 @@ class PlannedJob:
 
     config: JobConfig
     priority: int = 0
-    max_attempts: int = 3
+    max_attempts: int = DEFAULT_MAX_ATTEMPTS
 
     @property
     def cpu_hours(self) -> float:
@@ -336,9 +345,9 @@ def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
     priority = merged.get("priority", 0)
     if not isinstance(priority, int) or isinstance(priority, bool):
         raise SpecError(f"key 'priority' must be an integer (got {priority!r})")
-    max_attempts = _positive_int(merged, "max_attempts", 3, "MAX_ATTEMPTS")
-    eval_points = _positive_int(merged, "eval_points", 10, "MAX_EVAL_POINTS")
-    eval_episodes = _positive_int(merged, "eval_episodes", 5, "MAX_EVAL_EPISODES")
+    max_attempts = _positive_int(merged, "max_attempts", DEFAULT_MAX_ATTEMPTS, "MAX_ATTEMPTS")
+    eval_points = _positive_int(merged, "eval_points", DEFAULT_EVAL_POINTS, "MAX_EVAL_POINTS")
+    eval_episodes = _positive_int(merged, "eval_episodes", DEFAULT_EVAL_EPISODES, "MAX_EVAL_EPISODES")
     jobs = []
     for env_id in envs:
         widths = {noise: validate_env(env_id, noise) + (noise.dims if noise.mode == "append" else 0) for noise in noises}

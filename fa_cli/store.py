@@ -50,7 +50,7 @@ from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.sql.expression import FunctionElement
 
-from fa_cli.config import FaError
+from fa_cli.config import DEFAULT_MAX_ATTEMPTS, FaError
 
 # The Alembic revision this fa writes; tests check it is the scripts' head.
 SCHEMA_REVISION = "0003"
@@ -120,7 +120,7 @@ class Job(Base):
     steps_done: Mapped[int] = mapped_column(Integer, default=0)
     checkpoint_step: Mapped[int | None] = mapped_column(Integer)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
-    max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+    max_attempts: Mapped[int] = mapped_column(Integer, default=DEFAULT_MAX_ATTEMPTS)
     lease_owner: Mapped[str | None] = mapped_column(String(128))
     lease_expires_at: Mapped[float | None] = mapped_column(Float)
     heartbeat_at: Mapped[float | None] = mapped_column(Float)

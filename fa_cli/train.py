@@ -27,12 +27,11 @@ from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
 from fa_cli import queue, records
 from fa_cli.checkpoints import build_model, load_model, pack_checkpoint, resume_point, restore_rng
-from fa_cli.config import JobConfig
+from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, JobConfig
 from fa_cli.envs import build_vec_env, env_seed
 from fa_cli.nets import actor_attention
 from fa_cli.store import Store
 
-HEARTBEAT_SECONDS = 10.0
 DISPLAY_SECONDS = 2.0
 MAX_EVAL_ENVS = 5
 
@@ -263,8 +262,8 @@ def run_job(
     job: queue.ClaimedJob,
     *,
     should_stop: Callable[[], bool] = lambda: False,
-    lease_seconds: float = queue.DEFAULT_LEASE_SECONDS,
-    heartbeat_seconds: float = HEARTBEAT_SECONDS,
+    lease_seconds: float = DEFAULT_LEASE_SECONDS,
+    heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS,
     checkpoint_seconds: float | None = None,
     on_progress: ProgressHook | None = None,
     on_notice: Callable[[str], None] | None = None,

@@ -32,6 +32,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
+
 IDLE_POLL_SECONDS = 5.0
 # SIGUSR2: Slurm's warning before a time limit (`fa launch slurm` asks for it; submitit's convention).
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)
@@ -46,8 +48,8 @@ class WorkOptions:
     db_url: str
     max_jobs: int | None = None
     exit_when_empty: bool = False
-    lease_seconds: float = 120.0
-    heartbeat_seconds: float = 10.0
+    lease_seconds: float = DEFAULT_LEASE_SECONDS
+    heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS
     checkpoint_seconds: float | None = None
     # Infrastructure faults (fa_cli.faults): how long to retry an unusable database before stopping,
     # and the SQLite file's (device, inode) when fa work opened it, to notice it deleted or replaced.
