@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import time
 from collections.abc import Iterator
@@ -79,6 +80,29 @@ def test_databases_the_nodes_cannot_share_are_refused() -> None:
         check_reachable("postgresql+psycopg://postgres@127.0.0.1:5432/fa", 2)
     check_reachable("sqlite:////scratch/runs.sqlite", 1)
     check_reachable("postgresql+psycopg://fa@db.cluster:5432/fa", 8)
+
+
+def test_fa_work_treats_sigusr2_like_sigterm(tmp_path: Path, sqlite_url: str) -> None:
+    """Under someone's own sbatch script with --signal=USR2, `fa work` checkpoints and releases too."""
+    from conftest import FA, REPO
+
+    path = write_spec(tmp_path / "spec.toml", timesteps=65536)
+    path.write_text(path.read_text().replace("eval_points = 2", "eval_points = 32"))  # a checkpoint every 2048 steps
+    assert run_fa("plan", str(path), "--db", sqlite_url).returncode == 0
+    worker = subprocess.Popen([*FA, "work", "--db", sqlite_url, "--workers", "1"], cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        wait_for(lambda: (jobs(sqlite_url)[0].checkpoint_step or 0) >= 2048, what="the first checkpoint")
+        os.kill(worker.pid, signal.SIGUSR2)
+        out, _ = worker.communicate(timeout=120)
+    finally:
+        if worker.poll() is None:
+            os.killpg(worker.pid, signal.SIGKILL)
+            worker.wait()
+    assert worker.returncode == 0, out
+    job = jobs(sqlite_url)[0]
+    assert job.status == "queued" and job.lease_owner is None and job.checkpoint_step >= 2048 and job.attempts == 0
+    assert [a.outcome for a in attempts(sqlite_url, 1)] == ["released"]
 
 
 # --- against the real Slurm -------------------------------------------------------------
