@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import errno
 import os
+import socket
 import sqlite3
 import time
 from collections.abc import Callable
@@ -134,6 +135,95 @@ def check_identity(url: str, identity: tuple[int, int] | None) -> None:
     )
 
 
+def read_only_hint(url: str) -> str | None:
+    """Why a SQLite database cannot be written (a read-only mount, an immutable file), if it cannot."""
+    from fa_cli.store import read_only_reason
+
+    path = sqlite_path(url)
+    return read_only_reason(path) if path is not None else None
+
+
+class Reserve:
+    """A small file a worker keeps beside its SQLite database, given up when the disk is full.
+
+    On a full disk SQLite may not find even the few pages that giving a job back takes (a WAL
+    frame per page): deleting this file frees them, so the job goes back to the queue instead of
+    staying ``running`` until its lease expires. It is made again before the next claim (which
+    waits while the disk is still full) and deleted when the worker exits; one a killed worker
+    left behind is deleted by the next worker on the same host.
+    """
+
+    SIZE = 256 * 1024
+
+    def __init__(self, url: str):
+        path = sqlite_path(url)
+        self.host = socket.gethostname()
+        self.path = None if path is None else path.with_name(f".{path.name}.fa-reserve-{self.host}-{os.getpid()}")
+
+    def ensure(self) -> None:
+        """Make the file if it is missing. :raises OSError: ENOSPC/EDQUOT (a full disk: the caller backs off)"""
+        if self.path is None or self.path.exists():
+            return
+        partial = self.path.with_name(self.path.name + ".partial")
+        try:
+            with open(partial, "wb") as f:
+                for _ in range(self.SIZE // 65536):
+                    f.write(b"\0" * 65536)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(partial, self.path)
+        except OSError as exc:
+            partial.unlink(missing_ok=True)
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            self.path = None  # cannot keep one here (permissions): go without
+
+    def free(self) -> bool:
+        """Delete the file to give its space to the database; True if there was one."""
+        if self.path is None or not self.path.exists():
+            return False
+        self.path.unlink(missing_ok=True)
+        return True
+
+    def drop(self) -> None:
+        if self.path is not None:
+            self.path.unlink(missing_ok=True)
+
+    def clean_stale(self) -> None:
+        """Delete the reserves of workers on this host that are gone (killed)."""
+        if self.path is None:
+            return
+        prefix = self.path.name.rsplit("-", 1)[0] + "-"
+        for other in self.path.parent.glob(prefix + "*"):
+            pid = other.name.removeprefix(prefix).removesuffix(".partial")
+            if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+                other.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def with_reserve(reserve: Reserve, op: Callable[[], T]) -> Callable[[], T]:
+    """``op``, tried once more after freeing the reserve when a full disk refused it."""
+
+    def attempt() -> T:
+        try:
+            return op()
+        except Exception as exc:
+            if infrastructure_fault(exc) is None or not reserve.free():
+                raise
+            return op()
+
+    return attempt
+
+
 # --- backing off -------------------------------------------------------------------------------
 
 
@@ -144,10 +234,12 @@ class FaultGuard:
     :param stopping: True once the worker was asked to stop (the waits end early)
     """
 
-    def __init__(self, patience: float, say: Callable[[str], None], stopping: Callable[[], bool]):
+    def __init__(self, patience: float, say: Callable[[str], None], stopping: Callable[[], bool],
+                 hint: Callable[[], str | None] | None = None):
         self.patience = patience
         self.say = say
         self.stopping = stopping
+        self.hint = hint  # e.g. why a SQLite file is read-only, when SQLite only says "disk I/O error"
         self.since: float | None = None  # the first fault since the database last worked
         self.failures = 0
 
@@ -161,8 +253,13 @@ class FaultGuard:
     def elapsed(self) -> float:
         return 0.0 if self.since is None else time.monotonic() - self.since
 
+    def explain(self, reason: str) -> str:
+        extra = self.hint() if self.hint is not None else None
+        return f"{reason}: {extra}" if extra and extra not in reason else reason
+
     def note(self, reason: str, *, doing: str) -> float:
         """Count one fault (the clock starts at the first); says a line; returns how long to back off."""
+        reason = self.explain(reason)
         if self.since is None:
             self.since = time.monotonic()
         self.failures += 1
@@ -189,7 +286,9 @@ class FaultGuard:
                 if reason is None:
                     raise
                 if self.exhausted() or self.stopping():
-                    raise WorkerStop(f"the database stayed unusable for {self.elapsed():.0f}s ({reason}) while {doing}") from None
+                    raise WorkerStop(
+                        f"the database stayed unusable for {self.elapsed():.0f}s ({self.explain(reason)}) while {doing}"
+                    ) from None
                 self.wait(self.note(reason, doing=doing))
 
 

@@ -287,8 +287,6 @@ def read_only_reason(path: Path) -> str | None:
         pass
     if not path.exists():
         return None if os.access(folder, os.W_OK) else f"folder {folder} is not writable"
-    if not os.access(path, os.W_OK):
-        return "this user may not write it"
     import shutil
     import subprocess
 
@@ -300,6 +298,8 @@ def read_only_reason(path: Path) -> str | None:
                 return "the file is immutable (chattr +i)"
         except (OSError, subprocess.SubprocessError):
             pass
+    if not os.access(path, os.W_OK):
+        return "this user may not write it"
     return None
 
 

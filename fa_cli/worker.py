@@ -97,7 +97,10 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         send("exit")
         sys.exit(1)
     owner = worker_owner()
-    guard = faults.FaultGuard(options.fault_patience, lambda m: send("fault", message=m), lambda: stopping["count"] > 0)
+    guard = faults.FaultGuard(options.fault_patience, lambda m: send("fault", message=m), lambda: stopping["count"] > 0,
+                              hint=lambda: faults.read_only_hint(options.db_url))
+    reserve = faults.Reserve(options.db_url)  # room to give a job back on a full disk
+    reserve.clean_stale()
     checked = {"at": -math.inf}
 
     def check_database(force: bool = False) -> None:
@@ -113,19 +116,22 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
 
     try:
         _work_loop(index, options, store, owner, guard, check_database, progress, send, stopping, claims,
-                   faults=faults, provenance=provenance, queue=queue, run_job=run_job)
+                   faults=faults, provenance=provenance, queue=queue, run_job=run_job, reserve=reserve)
     except faults.StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
         send("fatal", message=str(exc))
         store.dispose()
+        reserve.drop()
         send("exit")
         sys.exit(1)
+    finally:
+        reserve.drop()
     store.dispose()
     send("exit")
 
 
 def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: Any, check_database: Any,
                progress: Any, send: Any, stopping: dict[str, int], claims: Any, *, faults: Any, provenance: Any,
-               queue: Any, run_job: Any) -> None:
+               queue: Any, run_job: Any, reserve: Any) -> None:
     """Claim, train and record jobs until stopped, out of jobs or out of ``max_jobs``.
 
     Infrastructure faults are retried (:class:`fa_cli.faults.FaultGuard`): a job they interrupt goes
@@ -140,6 +146,7 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             claims.value += 1
         try:
             check_database(force=True)
+            reserve.ensure()  # a full disk waits here, before a claim, not in the middle of a job
             job = queue.claim(store, owner, lease_seconds=options.lease_seconds)
         except Exception as exc:
             with claims.get_lock():
@@ -149,7 +156,7 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
                 raise
             if guard.exhausted():
                 raise faults.WorkerStop(
-                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({reason}); stopping "
+                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({guard.explain(reason)}); stopping "
                     "(no job of this worker is left running): fix the database, then run fa work again"
                 ) from None
             guard.wait(guard.note(reason, doing="claiming a job"))
@@ -212,28 +219,31 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             if kind == "infra":  # not the job's fault: back in the queue, the attempt not counted
                 backoff = guard.note(error, doing=f"running job {job.id}")
                 try:
-                    guard.retry(lambda: queue.release(store, job), doing=f"giving job {job.id} back to the queue")
+                    guard.retry(faults.with_reserve(reserve, lambda: queue.release(store, job)),
+                                doing=f"giving job {job.id} back to the queue")
                 except faults.WorkerStop as stop:
                     raise faults.WorkerStop(
                         f"database {store.url}: {stop}; job {job.id} stays `running` until its lease expires "
                         f"({options.lease_seconds:.0f}s after its last heartbeat), then a worker resumes it from its "
-                        "last checkpoint: fix the database, then run fa work again"
+                        "last checkpoint (that attempt counts): fix the database, then run fa work again"
                     ) from None
                 outcome = "released"
                 send("finished", job=job.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
             else:
                 detail = traceback.format_exc(limit=-3)
-                status = guard.retry(lambda: queue.fail(store, job, f"{error}\n{detail}"), doing=f"recording job {job.id}'s failure")
+                status = guard.retry(faults.with_reserve(reserve, lambda: queue.fail(store, job, f"{error}\n{detail}")),
+                                     doing=f"recording job {job.id}'s failure")
                 send("finished", job=job.id, outcome=f"error ({status})", error=error)
                 outcome = "failed"
         log.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
         if attempt_id is not None:
-            guard.retry(lambda: queue.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log)),
+            guard.retry(faults.with_reserve(reserve, lambda: queue.end_attempt(store, attempt_id, outcome=outcome,
+                                                                               log="\n".join(log))),
                         doing=f"closing job {job.id}'s attempt record")
         if backoff:
             if guard.exhausted():
                 raise faults.WorkerStop(
-                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({error}); stopping: job {job.id} "
+                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({guard.explain(error)}); stopping: job {job.id} "
                     "is back in the queue (its attempt not counted): fix the database, then run fa work again"
                 )
             guard.wait(backoff)

@@ -168,6 +168,7 @@ def test_disk_full_costs_no_attempt_and_the_job_finishes_once_space_is_back(tmp_
     assert "released" in attempt_outcomes(db), attempt_outcomes(db)  # the attempt the full disk cut short
     assert "or disk is full" in worker.output()
     assert "Traceback" not in worker.stderr()
+    assert not list(tiny_disk.glob(".runs.sqlite.fa-reserve-*"))
 
 
 def test_disk_that_stays_full_stops_the_worker_with_one_line_and_the_job_queued(tmp_path: Path, tiny_disk: Path, workers) -> None:
@@ -179,9 +180,33 @@ def test_disk_that_stays_full_stops_the_worker_with_one_line_and_the_job_queued(
     fill(tiny_disk)
     assert worker.wait() == 1, worker.output() + worker.stderr()
     line = one_error_line(worker.stderr())
-    assert "stayed unusable" in line and "or disk is full" in line, line
-    row = job_row(db)
+    assert "stayed unusable" in line and ("disk is full" in line or "No space left" in line), line
+    assert "no job of this worker is left running" in line or "back in the queue" in line, line
+    row = job_row(db)  # the worker's reserve file gave the release its room
     assert row.status == "queued" and row.attempts == 0 and row.error is None, (row.status, row.attempts, row.error)
+    assert not list(tiny_disk.glob(".runs.sqlite.fa-reserve-*"))  # and went with the worker
+
+
+def test_sqlite_made_immutable_mid_run_costs_no_attempt_and_the_worker_stops_in_one_line(tmp_path: Path, workers) -> None:
+    if not ROOT:
+        pytest.skip("chattr +i needs root")
+    path = tmp_path / "runs.sqlite"
+    db = f"sqlite:///{path}"
+    plan(tmp_path, db, timesteps=8192)
+    worker = Worker(db, *FAST_LEASE, "--exit-when-empty", "--fault-patience", "5", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 512, what="the first checkpoint")
+    files = [str(p) for p in sorted(tmp_path.glob("runs.sqlite*"))]
+    subprocess.run(["chattr", "+i", *files], check=True)
+    try:
+        assert worker.wait(timeout=180) == 1, worker.output() + worker.stderr()
+        line = one_error_line(worker.stderr())
+        assert "stayed unusable" in line and "job 1" in line, line
+    finally:
+        subprocess.run(["chattr", "-i", *files], check=True)
+    row = job_row(db)
+    assert row.error is None and row.status in ("queued", "running") and row.attempts <= 1, (row.status, row.attempts)
+    assert "database fault" in worker.output()
 
 
 # --- PostgreSQL stopped under a worker ------------------------------------------------------------
