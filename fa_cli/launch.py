@@ -485,7 +485,12 @@ def _waiting_reason(url: str, heartbeat_seconds: float) -> str | None:
 
 
 def _requeue_self() -> None:
-    task = os.environ.get("SLURM_JOB_ID")
+    # By array job and task: one task's own SLURM_JOB_ID is the array's id, which would requeue every task.
+    env = os.environ
+    if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
+        task = f"{env['SLURM_ARRAY_JOB_ID']}_{env['SLURM_ARRAY_TASK_ID']}"
+    else:
+        task = env.get("SLURM_JOB_ID", "")
     if not task:
         return
     done = subprocess.run(["scontrol", "requeue", task], capture_output=True, text=True, timeout=60)

@@ -198,19 +198,23 @@ def test_time_limit_signal_releases_with_a_checkpoint_and_another_task_finishes(
 ) -> None:
     # Two jobs of the same speed (seeds 0 and 1), rollouts of 256 steps, eval points (checkpoints) every 2048
     # steps: the other task is still busy when job 1 is released, so it is there to take it over.
-    plan(tmp_path, pg_url, slurm, eval_points=4, seeds=2, timesteps=8192)
+    plan(tmp_path, pg_url, slurm, eval_points=8, seeds=2, timesteps=16384)
     array = launch(slurm, tmp_path, pg_url, "--workers", "2")
     wait_for(lambda: (jobs(pg_url)[0].checkpoint_step or 0) >= 2048, what="job 1's first checkpoint")
     holder = parse_owner(jobs(pg_url)[0].lease_owner)
-    status = json.loads(fa(slurm, "status", "--db", pg_url, "--json").stdout)
-    shown = {r["id"]: r["slurm"] for r in status["running"]}
-    assert shown[1] == {"job": array, "array_task": holder["array_task"], "node": slurm.host}
-    table = fa(slurm, "status", "--db", pg_url)
-    assert f"{array}_{holder['array_task']} @ {slurm.host}" in " ".join(table.stdout.split())
     task = f"{array}_{holder['array_task']}"
     # What Slurm does --signal seconds before the time limit: SIGUSR2 to the batch step.
     signalled = subprocess.run(["scancel", "--batch", "--signal=USR2", task], capture_output=True, text=True, env=slurm.env)
     assert signalled.returncode == 0, signalled.stderr
+    # Meanwhile fa status names the other task and its node as job 2's holder.
+    other = parse_owner(jobs(pg_url)[1].lease_owner)
+    assert other["array_task"] != holder["array_task"]
+    status = json.loads(fa(slurm, "status", "--db", pg_url, "--json").stdout)
+    shown = {r["id"]: r["slurm"] for r in status["running"]}
+    assert shown.get(2) == {"job": array, "array_task": other["array_task"], "node": slurm.host}, (
+        status, [(j.id, j.status, j.steps_done, j.lease_owner) for j in jobs(pg_url)], attempts(pg_url))
+    table = fa(slurm, "status", "--db", pg_url)
+    assert f"{array}_{other['array_task']} @ {slurm.host}" in " ".join(table.stdout.split())
     wait_for(lambda: any(a.outcome == "released" for a in attempts(pg_url, 1)), what="job 1 to be released")
     released = [a for a in attempts(pg_url, 1) if a.outcome == "released"][0]
     assert released.end_step >= 2048 and released.end_step % 256 == 0  # a checkpoint at a whole rollout
@@ -220,14 +224,14 @@ def test_time_limit_signal_releases_with_a_checkpoint_and_another_task_finishes(
     wait_for(lambda: jobs(pg_url)[0].status == "done", what="job 1 to finish")
     finished = attempts(pg_url, 1)
     assert [a.outcome for a in finished] == ["released", "done"]
-    assert finished[1].start_step == released.end_step and finished[1].end_step == 8192
-    assert parse_owner(finished[1].owner)["array_task"] != holder["array_task"]
+    assert finished[1].start_step == released.end_step and finished[1].end_step == 16384
+    assert parse_owner(finished[1].owner)["array_task"] == other["array_task"]
     job = jobs(pg_url)[0]
-    assert job.steps_done == job.timesteps == 8192 and job.attempts == 1  # the released attempt is not counted
+    assert job.steps_done == job.timesteps == 16384 and job.attempts == 1  # the released attempt is not counted
     with open_store(pg_url, create=False).read() as conn:
         steps = conn.execute(select(Metric.timestep).where(Metric.job_id == 1, Metric.kind == "eval")
                              .order_by(Metric.id)).scalars().all()
-    assert steps == [2048, 4096, 6144, 8192]
+    assert steps == list(range(2048, 16384 + 1, 2048))
     log = Path(released.provenance["slurm"]["log"]).read_text()
     assert "stopped by SIGUSR2" in log and "requeued Slurm job" in log
     # The requeued task would find nothing to do; fa launch cancel removes it while it waits.
