@@ -12,6 +12,7 @@ import pytest
 from rich.console import Console
 from sqlalchemy import select
 
+from fa_cli.presets import ARCH_COST, TRAIN_STEPS_PER_SECOND
 from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, summarize
 from fa_cli.store import Attempt, open_store
 from fa_cli.worker import LiveDisplay
@@ -82,9 +83,10 @@ def test_eta_spreads_work_over_workers_and_falls_back_to_running_rates_then_esti
     assert (p.total, p.done, p.running, p.queued, p.failed, p.cancelled) == (6, 1, 1, 3, 1, 1)
     assert (p.steps_done, p.steps_total) == (1000 + 600 + 100, 5930)
     assert p.rate_sources == {f"{LUNAR}|mlp": MEASURED, f"{LUNAR}|frame_attention": RUNNING, "AntBulletEnv-v0|mlp": ESTIMATED}
-    # Ant has no measurement: its plan-time rate (930 steps/s), slowed as much as the measured groups
-    # ran slower than their own plan-time rates (6000 and 6000 / 2.2 steps/s): the median ratio.
-    ant_rate = 930 * float(np.median([100 / 6000, 50 / (6000 / 2.2)]))
+    # Ant has no measurement: its plan-time rate, slowed as much as the measured groups ran slower
+    # than their own plan-time rates (the median ratio).
+    lunar, ant = TRAIN_STEPS_PER_SECOND[LUNAR], TRAIN_STEPS_PER_SECOND["AntBulletEnv-v0"]
+    ant_rate = ant * float(np.median([100 / lunar, 50 / (lunar / ARCH_COST["frame_attention"])]))
     assert p.rates["AntBulletEnv-v0|mlp"] == pytest.approx(ant_rate) and p.estimated
     # 2 x 10 s of mlp + 400 / 50 = 8 s of attention + the Ant job, over 2 workers
     assert p.work_seconds == pytest.approx(20 + 8 + 930 / ant_rate)
