@@ -30,6 +30,7 @@ from fa_cli.spec import PlannedJob, job_fields
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
 
 
+PLAN_LOCK_KEY = 0x6670  # "fp": the PostgreSQL advisory lock planners insert jobs under
 
 class QueueError(FaError, RuntimeError):
     """A queue operation cannot be done; the message says why and what to do."""
@@ -129,7 +130,11 @@ def add_jobs(
     if rows and not dry_run:
         assert store is not None, "only a dry run may go without a database"
         with store.write() as conn:
-            # Re-check inside the write lock: another planner may have inserted meanwhile.
+            # Re-check inside the write lock: another planner may have inserted meanwhile. SQLite's
+            # BEGIN IMMEDIATE is that lock; PostgreSQL's READ COMMITTED needs one, or two planners
+            # both see a key missing and the second insert breaks the unique key.
+            if conn.dialect.name == "postgresql":
+                conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({PLAN_LOCK_KEY})")
             taken = set(conn.execute(select(Job.key).where(Job.key.in_([r["key"] for r in rows]))).scalars())
             fresh = [r for r in rows if r["key"] not in taken]
             for start in range(0, len(fresh), 1000):
