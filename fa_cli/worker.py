@@ -119,8 +119,12 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
                    faults=faults, provenance=provenance, queue=queue, run_job=run_job, reserve=reserve)
     except faults.StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
         send("fatal", message=str(exc))
-        store.dispose()
         reserve.drop()
+        if hasattr(events, "join_thread"):  # a multiprocessing queue: make sure the line reached fa work,
+            events.close()  # then exit without closing SQLite on a file that may be gone or immutable
+            events.join_thread()  # (closing it there has crashed the process before the line was sent)
+            os._exit(1)
+        store.dispose()
         send("exit")
         sys.exit(1)
     finally:
