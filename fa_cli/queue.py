@@ -489,6 +489,7 @@ def prune_checkpoints(store: Store, *, keep_seeds: Sequence[int] = (0,), dry_run
     if store.is_sqlite:
         with store.outside_transaction() as conn:
             conn.exec_driver_sql("VACUUM")
+            conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")  # VACUUM's pages go to the WAL first
     return PruneResult(result.dropped, result.dropped_bytes, kept, keep, size_before, _sqlite_size(store))
 
 

@@ -178,3 +178,35 @@ def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str)
     assert result.measured == {"LunarLanderContinuous-v3|mlp"}
     # mlp from the measured rate (921,600 / 256 / 3600 = 1 hour), frame_attention from the plan-time estimate
     assert result.cpu_hours["p"] == 1.0 + fa.cpu_hours
+
+
+def test_prune_keeps_the_kept_seeds_and_unfinished_jobs_checkpoints(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fa_cli.cli import app
+
+    url = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    plan_jobs(url, 4)  # seeds 0..3
+    store = open_store(url)
+    blob = bytes(range(256)) * 4096  # 1 MB each
+    for _ in range(3):  # seeds 0, 1, 2 finish
+        job = queue.claim(store, "w")
+        queue.record_progress(store, job, step=1024, checkpoint=blob, metrics=[], final=True)
+    running = queue.claim(store, "w")  # seed 3 stays unfinished, with a checkpoint
+    queue.record_progress(store, running, step=512, checkpoint=blob, metrics=[])
+
+    def kept() -> list[tuple[int, bool]]:
+        with store.read() as conn:
+            return sorted(conn.execute(select(Job.seed, Checkpoint.final).join(Job, Job.id == Checkpoint.job_id)).all())
+
+    runner = CliRunner()
+    dry = runner.invoke(app, ["prune", "--db", url, "--dry-run"])
+    assert dry.exit_code == 0 and "would drop 2 final checkpoint(s)" in dry.output
+    assert kept() == [(0, True), (1, True), (2, True), (3, False)]  # a dry run changes nothing
+    result = runner.invoke(app, ["prune", "--db", url, "--keep-seed", "0", "--keep-seed", "2"])
+    assert result.exit_code == 0 and "dropped 1 final checkpoint(s)" in result.output, result.output
+    assert kept() == [(0, True), (2, True), (3, False)]
+    pruned = queue.prune_checkpoints(store, keep_seeds=[0])
+    assert pruned.dropped == 1 and kept() == [(0, True), (3, False)]
+    assert pruned.size_after < pruned.size_before  # VACUUM gave the space back to the file system
+    store.dispose()

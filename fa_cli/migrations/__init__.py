@@ -76,6 +76,7 @@ def upgrade_schema(store: Store, revision: str) -> None:
     if store.is_sqlite:  # migrations rewrite and delete rows: give the space back
         with store.outside_transaction() as conn:
             conn.exec_driver_sql("VACUUM")
+            conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")  # VACUUM's pages go to the WAL first
 
 
 def schema_revision_on(conn: Connection) -> str | None:
