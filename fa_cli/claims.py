@@ -275,6 +275,10 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any]) -> ClaimResult:
     if b is not None:
         result.seeds_b = (b.done, b.planned)
     short = [s for s in (a, b) if s is not None and s.done < s.planned]
+    unstarted = [s for s in (a, b) if s is not None and s.done == 0]
+    if unstarted:
+        result.why = "no finished seed yet: " + ", ".join(f"{s.condition} 0/{s.planned}" for s in unstarted)
+        return result
 
     if claim.test == "attention_below_uniform":
         values = [r.attention[-1] for r in a.runs if r.status == "done" and r.attention]

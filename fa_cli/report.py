@@ -34,7 +34,8 @@ Statistics (all documented in the tables' headers and in README):
 - **P(beats MLP)** is ``rliable.metrics.probability_of_improvement``: the
   probability that a random seed of the arch has a higher final return than a
   random seed of PPO (MLP) in the same env, stack, noise and budget (ties count
-  half), with a bootstrap interval over both groups' seeds.
+  half), with a score interval (:func:`fa_cli.claims.probability_better`) that,
+  unlike a percentile bootstrap, does not collapse to [1, 1] when every pair agrees.
 - **Reward without locomotion**: an Ant condition whose mean final return is
   above :data:`ANT_HIGH_RETURN` while its mean forward distance is below
   :data:`ANT_STILL_DISTANCE` metres (the paper's "scores well and stands still").
@@ -258,15 +259,6 @@ def _iqm_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return scipy.stats.trim_mean(x, proportiontocut=0.25, axis=axis)
 
 
-def _improvement_stat(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    # rliable's P(X > Y) for one task (Mann-Whitney U / (n_x n_y), ties count half),
-    # vectorized over bootstrap resamples so 2000 of them cost one numpy call.
-    x, y = np.moveaxis(x, axis, -1), np.moveaxis(y, axis, -1)
-    greater = (x[..., :, None] > y[..., None, :]).mean(axis=(-2, -1))
-    equal = (x[..., :, None] == y[..., None, :]).mean(axis=(-2, -1))
-    return greater + 0.5 * equal
-
-
 def bootstrap_interval(
     samples: Sequence[np.ndarray], statistic: Callable[..., np.ndarray], *, axis: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -322,13 +314,17 @@ def curve_auc(timesteps: np.ndarray, values: np.ndarray) -> float:
 def probability_of_improvement(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
     """P(a random run of X beats a random run of Y), rliable's estimator, with a 95% interval.
 
+    The interval is the score interval of :func:`fa_cli.claims.probability_better`, not a
+    percentile bootstrap: over 3 x 3 seed pairs a bootstrap collapses to [1, 1] whenever
+    every pair agrees, while three seeds a side cannot rule out a coin flip.
+
     :param x: final returns of X's seeds
     :param y: final returns of Y's seeds
-    :returns: (estimate, low, high); the bounds are NaN when a group has one seed
+    :returns: (estimate, low, high)
     """
     xs, ys = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     estimate = float(rly.probability_of_improvement(xs[:, None], ys[:, None]))
-    low, high = bootstrap_interval((xs, ys), _improvement_stat)
+    _, low, high = claims.probability_better(xs, ys)
     return estimate, float(low), float(high)
 
 

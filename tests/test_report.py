@@ -62,8 +62,9 @@ def test_mean_and_sample_std() -> None:
 
 
 def test_probability_of_improvement() -> None:
+    # A clean sweep of 3 against 3: P = 1, but the interval is honest about three seeds.
     p, low, high = probability_of_improvement([10, 11, 12], [1, 2, 3])
-    assert (p, low, high) == (1.0, 1.0, 1.0)
+    assert p == 1.0 and high == 1.0 and 0.45 < low < 0.55
     p, low, high = probability_of_improvement([1, 2, 3], [1, 2, 3])
     assert p == pytest.approx(0.5)
     assert low < 0.5 < high
