@@ -280,7 +280,10 @@ def _alive_here(owner: str | None) -> bool | None:
         return False
     except (PermissionError, OverflowError, ValueError):
         return True
-    return True
+    try:  # a killed worker whose parent died too lingers as a zombie until something reaps it
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def _waiting_line(held: Any, *, wait: bool = True) -> str:
