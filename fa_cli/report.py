@@ -1121,7 +1121,7 @@ def _write_index(result: ReportResult, smoothing: int) -> None:
     ]
     if result.claims:
         counts = Counter(r.verdict for r in result.claims)
-        lines.append(f"- [claims.md](claims.md): the paper's claims evaluated on this database ("
+        lines.append("- [claims.md](claims.md): the paper's claims evaluated on this database ("
                      + ", ".join(f"{counts[v]} {v}" for v in claims.VERDICTS) + "); claims.json for programs.")
     if result.provenance:
         lines += ["", "## What trained these jobs", "",

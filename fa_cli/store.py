@@ -17,7 +17,6 @@ lock would have to be upgraded. PostgreSQL works through psycopg 3.
 
 from __future__ import annotations
 
-import errno
 import functools
 import os
 import sqlite3
@@ -43,7 +42,6 @@ from sqlalchemy import (
     event,
     make_url,
     inspect,
-    select,
 )
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError, SQLAlchemyError
 from sqlalchemy.ext.compiler import compiles

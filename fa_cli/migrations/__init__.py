@@ -17,7 +17,7 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy import Connection, inspect
 
-from fa_cli.store import SCHEMA_REVISION, Base, Store, StoreError, schema_revision
+from fa_cli.store import SCHEMA_REVISION, Base, Store
 
 SCRIPTS = Path(__file__).parent
 _LOCK_KEY = 0x6661  # "fa": the PostgreSQL advisory lock for schema changes
@@ -85,5 +85,3 @@ def schema_revision_on(conn: Connection) -> str | None:
         return conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
     return "0001" if "schema_version" in tables else None
 
-
-__all__ = ["create_schema", "upgrade_schema", "backup_path", "schema_revision", "StoreError"]
