@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -80,3 +81,31 @@ def write_spec(path: Path, *, env: str = "LunarLanderContinuous-v3", arch: str =
                noise: str = '"none"', timesteps: int = 512) -> Path:
     path.write_text(TINY_SPEC.format(env=env, arch=arch, stack=stack, noise=noise, timesteps=timesteps))
     return path
+
+
+def job_row(db: str, job_id: int = 1):
+    """One job's row, read through a store that is closed again (workers may be writing)."""
+    from sqlalchemy import select
+
+    from fa_cli.store import Job, open_store
+
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            return conn.execute(select(Job).where(Job.id == job_id)).one()
+    finally:
+        store.dispose()
+
+
+def wait_for(predicate, timeout: float = 300, what: str = "condition", *, tolerate_errors: bool = False) -> None:
+    """Poll ``predicate`` until true; with ``tolerate_errors`` an exception (a database mid-fault) counts as false."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if predicate():
+                return
+        except Exception:
+            if not tolerate_errors:
+                raise
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")

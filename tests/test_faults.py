@@ -9,6 +9,7 @@ Every worker started here runs in its own session and is killed by its process g
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import shutil
 import signal
@@ -23,9 +24,13 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from fa_cli.store import Attempt, Job, open_store
+from fa_cli.store import Attempt, open_store
 
-from conftest import FA, REPO, run_fa, write_spec
+from conftest import FA, REPO, job_row, run_fa, write_spec
+from conftest import wait_for as _wait_for
+
+# The database may be mid-fault while a test polls it: an error there counts as "not yet".
+wait_for = functools.partial(_wait_for, tolerate_errors=True)
 
 FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
 ROOT = os.geteuid() == 0
@@ -71,25 +76,8 @@ def workers() -> Iterator[list[Worker]]:
         worker.kill()
 
 
-def wait_for(predicate, timeout: float = 240, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            if predicate():
-                return
-        except Exception:  # the database may be mid-fault; try again
-            pass
-        time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
-def job_row(db: str, job_id: int = 1):
-    store = open_store(db, create=False)
-    try:
-        with store.read() as conn:
-            return conn.execute(select(Job).where(Job.id == job_id)).one()
-    finally:
-        store.dispose()
 
 
 def attempt_outcomes(db: str, job_id: int = 1) -> list[str | None]:

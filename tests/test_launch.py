@@ -28,7 +28,7 @@ from fa_cli.launch import (
 )
 from fa_cli.store import Attempt, Job, Metric, open_store
 
-from conftest import run_fa, write_spec
+from conftest import run_fa, wait_for, write_spec
 from slurm_cluster import LocalSlurm, SlurmUnavailable
 
 
@@ -131,13 +131,6 @@ def squeue(slurm: LocalSlurm, array: str) -> list[tuple[str, str]]:
     return [tuple(line.split("|")) for line in out.split()]
 
 
-def wait_for(predicate, timeout: float = 300, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.25)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def plan(tmp_path: Path, db: str, slurm: LocalSlurm, *, eval_points: int = 2, seeds: int = 1, **spec) -> None:

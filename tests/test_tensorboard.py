@@ -16,9 +16,9 @@ from sqlalchemy import select, update
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-from fa_cli.store import Checkpoint, Job, Metric, open_store
+from fa_cli.store import Checkpoint, Metric, open_store
 
-from conftest import FA, REPO, run_fa, write_spec
+from conftest import FA, REPO, job_row, run_fa, wait_for, write_spec
 
 FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
 LUNAR = "LunarLanderContinuous-v3"
@@ -35,18 +35,8 @@ def plan(tmp_path: Path, db: str, *, eval_points: int = 2, seeds: str = "[0]", *
     assert result.returncode == 0, result.stderr
 
 
-def job_row(db: str, job_id: int = 1):
-    with open_store(db, create=False).read() as conn:
-        return conn.execute(select(Job).where(Job.id == job_id)).one()
 
 
-def wait_for(predicate, timeout: float = 240, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def start_worker(db: str, *extra: str) -> subprocess.Popen[str]:

@@ -12,7 +12,7 @@ from sqlalchemy import select, update
 
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, open_store
 
-from conftest import FA, REPO, run_fa, write_spec
+from conftest import FA, REPO, job_row, run_fa, wait_for, write_spec
 
 FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
 
@@ -24,18 +24,8 @@ def start_worker(db: str, *extra: str) -> subprocess.Popen[str]:
     )
 
 
-def job_row(db: str, job_id: int = 1):
-    with open_store(db).read() as conn:
-        return conn.execute(select(Job).where(Job.id == job_id)).one()
 
 
-def wait_for(predicate, timeout: float = 240, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def eval_steps(db: str, job_id: int = 1) -> list[int]:
