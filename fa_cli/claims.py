@@ -261,7 +261,8 @@ def evaluate(claims: Sequence[Claim], conditions: Sequence[Any]) -> list[ClaimRe
 
 
 def _finals(summary: Any) -> np.ndarray:
-    return np.array([r.final_return for r in summary.runs if r.status == "done" and len(r.eval_y)], dtype=float)
+    """The finished seeds' final returns (a partial summary's unfinished seeds do not count)."""
+    return np.empty(0) if summary.partial else summary.finals
 
 
 def _evaluate_one(claim: Claim, by_condition: dict[str, Any]) -> ClaimResult:
