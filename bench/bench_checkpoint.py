@@ -78,7 +78,7 @@ class Subject:
         self.stores, self.jobs = {}, {}
         for name, url in urls.items():
             store = open_store(url)
-            queue.add_jobs(store, [PlannedJob(config)])
+            queue.add_jobs(store, [PlannedJob.of(config)])
             self.stores[name], self.jobs[name] = store, queue.claim(store, "bench")
         self.step = 0
 

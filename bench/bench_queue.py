@@ -129,7 +129,7 @@ def plan_small_jobs(url: str, n: int) -> None:
     from fa_cli.store import open_store
 
     store = open_store(url)
-    queue.add_jobs(store, [PlannedJob(JobConfig(env_id="LunarLanderContinuous-v3", seed=i, timesteps=1024, phase="q"))
+    queue.add_jobs(store, [PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", seed=i, timesteps=1024, phase="q"))
                            for i in range(n)])
     store.dispose()
 

@@ -310,6 +310,24 @@ def cancel(
 
 @app.command()
 @guarded
+def prioritize(
+    priority: Annotated[
+        int, typer.Option("--priority", min=-MAX_DB_INT, max=MAX_DB_INT, help="The new priority (higher runs first).")
+    ],
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to reorder.", callback=_ids_in_range)] = None,
+    where: Annotated[list[str] | None, typer.Option("--where", help="Reorder jobs with KEY=VALUE (repeatable).")] = None,
+    db: DbOption = None,
+) -> None:
+    """Reorder the queue: give unfinished jobs a new priority (higher runs first) without planning again."""
+    from fa_cli.queue import prioritize as prioritize_jobs
+    from fa_cli.store import open_store
+
+    count = prioritize_jobs(open_store(db, create=False, upgrade=True), priority, jobs or [], where=where or [])
+    console.print(f"set priority {priority} on {count} unfinished job(s)")
+
+
+@app.command()
+@guarded
 def upgrade(db: DbOption = None) -> None:
     """Upgrade the database's schema to this fa's (after a backup copy on SQLite); writing commands do it too."""
     from fa_cli.store import SCHEMA_REVISION, open_store, schema_revision

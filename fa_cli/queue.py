@@ -20,14 +20,17 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
 from fa_cli import checkpoints
-from fa_cli.config import DEFAULT_LEASE_SECONDS, FaError, JobConfig, NoiseConfig
-from fa_cli.spec import PlannedJob, job_fields
+from fa_cli.config import DEFAULT_LEASE_SECONDS, FaError, JobConfig
+from fa_cli.filters import FilterError, parse_filters
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
+
+if TYPE_CHECKING:
+    from fa_cli.spec import PlannedJob
 
 
 PLAN_LOCK_KEY = 0x6670  # "fp": the PostgreSQL advisory lock planners insert jobs under
@@ -76,8 +79,6 @@ def add_jobs(
     :param rates: ``env|arch`` -> measured steps/s of one worker (:func:`fa_cli.progress.measured_rates`);
         the CPU-hours of those groups come from them instead of the plan-time estimate
     """
-    from fa_cli.envs import noisy_positions, validate_env
-
     result = PlanResult()
     # A key hashes the whole config (dataclasses.asdict + JSON, ~0.1 ms): once per job, not per use.
     by_key: dict[str, PlannedJob] = {}
@@ -91,7 +92,6 @@ def add_jobs(
                 chunk = keys[start : start + 500]
                 existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
     rows = []
-    positions: dict[tuple[str, NoiseConfig, int], list[int]] = {}  # many jobs share env, noise and seed
     for key, job in by_key.items():
         config = job.config
         group = f"{config.env_id}|{config.arch}"
@@ -104,9 +104,6 @@ def add_jobs(
             result.existing[config.phase] += 1
             continue
         result.added[config.phase] += 1
-        where = (config.env_id, config.noise, config.seed)
-        if where not in positions:
-            positions[where] = noisy_positions(validate_env(config.env_id, config.noise), config.noise, config.seed)
         rows.append(
             {
                 "key": key,
@@ -124,7 +121,7 @@ def add_jobs(
                 "priority": job.priority,
                 "timesteps": config.timesteps,
                 "max_attempts": job.max_attempts,
-                "noisy_positions": list(positions[where]),
+                "noisy_positions": list(job.noisy_positions),
             }
         )
     if rows and not dry_run:
@@ -350,30 +347,29 @@ def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False) -> int
         return result.rowcount
 
 
+def _chosen_jobs(conn: Any, ids: Sequence[int], where: Sequence[str], statuses: Sequence[str]) -> list[int]:
+    """The ids of jobs in ``statuses`` named by ``ids`` (all must exist) or matching ``where``."""
+    if ids:
+        chosen = _select_ids(conn, ids)
+        return list(conn.execute(select(Job.id).where(Job.id.in_(chosen), Job.status.in_(statuses))).scalars())
+    try:
+        filters = parse_filters(where, option="--where")
+    except FilterError as exc:
+        raise QueueError(str(exc)) from None
+    return list(conn.execute(select(Job.id).where(Job.status.in_(statuses), filters.clause()).order_by(Job.id)).scalars())
+
+
 def cancel(store: Store, ids: Sequence[int] = (), *, where: Sequence[str] = ()) -> tuple[int, int]:
     """Cancel jobs: queued ones at once, running ones at their next heartbeat or checkpoint.
 
-    :param where: ``KEY=VALUE`` filters on job fields (phase, env, arch, frame_stack, noise, seed, ...)
+    :param where: ``KEY=VALUE`` filters on job fields (:data:`fa_cli.filters.FILTER_KEYS`)
     :returns: (cancelled now, running asked to stop)
     """
-    from fa_cli.spec import SpecError, _parse_filters
-
     if not ids and not where:
         raise QueueError("name job ids or pass --where KEY=VALUE")
-    try:
-        filters = _parse_filters([w for w in where])
-    except SpecError as exc:
-        raise QueueError(str(exc).replace("--only", "--where")) from None
     now = db_epoch()
     with store.write() as conn:
-        if ids:
-            chosen = _select_ids(conn, ids)
-        else:
-            chosen = []
-            for job_id, config in conn.execute(select(Job.id, Job.config).where(Job.status.in_(("queued", "running")))):
-                fields = job_fields(JobConfig.from_dict(config))
-                if all(fields[k] in v for k, v in filters.items()):
-                    chosen.append(job_id)
+        chosen = _chosen_jobs(conn, ids, where, ("queued", "running"))
         now_cancelled = conn.execute(
             update(Job)
             .where(Job.id.in_(chosen), Job.status == "queued")
@@ -383,6 +379,23 @@ def cancel(store: Store, ids: Sequence[int] = (), *, where: Sequence[str] = ()) 
             update(Job).where(Job.id.in_(chosen), Job.status == "running").values(cancel_requested=True)
         ).rowcount
     return now_cancelled, asked
+
+
+def prioritize(store: Store, priority: int, ids: Sequence[int] = (), *, where: Sequence[str] = ()) -> int:
+    """Give unfinished jobs a new priority (higher is claimed first; equal ones by id).
+
+    Reorders the queue without planning again: a running job keeps running and
+    the priority counts if it is released. Done, failed and cancelled jobs are
+    left as they are.
+
+    :param where: ``KEY=VALUE`` filters on job fields (:data:`fa_cli.filters.FILTER_KEYS`)
+    :returns: how many jobs got the priority
+    """
+    if not ids and not where:
+        raise QueueError("name job ids or pass --where KEY=VALUE")
+    with store.write() as conn:
+        chosen = _chosen_jobs(conn, ids, where, ("queued", "running"))
+        return conn.execute(update(Job).where(Job.id.in_(chosen)).values(priority=priority)).rowcount
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from fa_cli.config import (
     JobConfig,
     NoiseConfig,
 )
+from fa_cli.filters import FilterError, parse_filters
 from fa_cli.presets import ARCH_COST, DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
@@ -50,7 +51,6 @@ PHASE_KEYS = {
     "max_attempts": "claims before a job is failed",
 }
 NOISE_KEYS = {"type", "dims", "mode"}
-FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "dims", "seed")
 
 
 class SpecError(FaError, ValueError):
@@ -59,11 +59,22 @@ class SpecError(FaError, ValueError):
 
 @dataclass(frozen=True)
 class PlannedJob:
-    """A job to insert: its config plus queue settings that are not part of its identity."""
+    """A job to insert: its config, where its noise goes, and queue settings that are not part of its identity.
+
+    :param noisy_positions: the indices of one frame that carry noise (:func:`fa_cli.envs.noisy_positions`),
+        drawn here at planning so that the queue stores them without knowing about environments
+    """
 
     config: JobConfig
+    noisy_positions: tuple[int, ...]
     priority: int = 0
     max_attempts: int = DEFAULT_MAX_ATTEMPTS
+
+    @classmethod
+    def of(cls, config: JobConfig, *, priority: int = 0, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> PlannedJob:
+        """Plan ``config``, drawing its noisy positions from its seed."""
+        positions = _noisy_positions(config.env_id, config.noise, config.seed)
+        return cls(config, positions, priority=priority, max_attempts=max_attempts)
 
     @property
     def cpu_hours(self) -> float:
@@ -97,6 +108,13 @@ def load_spec(path: Path) -> dict[str, Any]:
         raise SpecError(f"{path}: TOML nested too deeply to parse; flatten the arrays or tables") from None
 
 
+@functools.lru_cache(maxsize=4096)  # a curriculum shares env, noise and seed across archs and stacks
+def _noisy_positions(env_id: str, noise: NoiseConfig, seed: int) -> tuple[int, ...]:
+    from fa_cli.envs import noisy_positions, validate_env
+
+    return tuple(noisy_positions(validate_env(env_id, noise), noise, seed))
+
+
 def expand_spec(
     path: Path,
     *,
@@ -106,7 +124,7 @@ def expand_spec(
 ) -> list[PlannedJob]:
     """Read, validate and expand a spec into planned jobs, in spec order.
 
-    :param only: ``KEY=VALUE`` filters (keys: see :data:`FILTER_KEYS`); a job must match all
+    :param only: ``KEY=VALUE`` filters (keys: see :data:`fa_cli.filters.FILTER_KEYS`); a job must match all
     :param timesteps: override every phase's budget
     :param seeds: override every phase's seeds with ``0..seeds-1``
     :raises SpecError: one line naming the file, phase and key
@@ -119,7 +137,10 @@ def expand_spec(
     phases = data.get("phase", [])
     if not isinstance(defaults, dict) or not isinstance(phases, list) or not phases:
         raise SpecError(f"{path}: a spec needs at least one [[phase]] table (and [defaults] must be a table)")
-    filters = _parse_filters(only or [])
+    try:
+        filters = parse_filters(only or [], option="--only")
+    except FilterError as exc:
+        raise SpecError(str(exc)) from None
     planned: list[PlannedJob] = []
     names: set[str] = set()
     for index, phase in enumerate(phases):
@@ -138,7 +159,7 @@ def expand_spec(
         if merged["name"] in names:
             raise SpecError(f"{where}: phase name used twice; give each phase its own name")
         names.add(merged["name"])
-        planned.extend(job for job in jobs if _matches(job.config, filters))
+        planned.extend(job for job in jobs if filters.matches(job.config))
     return planned
 
 
@@ -381,39 +402,8 @@ def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
                 eval_episodes=eval_episodes,
                 phase=merged["name"],
             )
-            job = PlannedJob(config, priority=priority, max_attempts=max_attempts)
+            job = PlannedJob.of(config, priority=priority, max_attempts=max_attempts)
             _check_columns(job)
             check_build(config, stack * widths[noise])
             jobs.append(job)
     return jobs
-
-
-def _parse_filters(only: list[str]) -> dict[str, set[str]]:
-    filters: dict[str, set[str]] = {}
-    for item in only:
-        key, sep, value = item.partition("=")
-        if not sep or not value:
-            raise SpecError(f"--only {item!r}: expected KEY=VALUE, e.g. --only arch=mlp")
-        if key not in FILTER_KEYS:
-            raise SpecError(f"--only {item!r}: unknown key {key!r}; allowed: {', '.join(FILTER_KEYS)}")
-        filters.setdefault(key, set()).add(value)
-    return filters
-
-
-def job_fields(config: JobConfig) -> dict[str, str]:
-    """The values ``--only`` / ``--where`` filters compare against, as strings."""
-    return {
-        "phase": config.phase,
-        "env": config.env_id,
-        "arch": config.arch,
-        "frame_stack": str(config.frame_stack),
-        "noise": config.noise.label,
-        "noise_type": config.noise.type,
-        "dims": str(config.noise.dims),
-        "seed": str(config.seed),
-    }
-
-
-def _matches(config: JobConfig, filters: dict[str, set[str]]) -> bool:
-    fields = job_fields(config)
-    return all(fields[key] in values for key, values in filters.items())

@@ -50,6 +50,7 @@ from sqlalchemy import func, select
 
 from fa_cli import records
 from fa_cli.config import FaError, JobConfig
+from fa_cli.filters import FilterError, Filters, parse_filters
 from fa_cli.store import Job, Metric, Store
 
 STATE_FILE = ".fa-tensorboard.json"
@@ -288,20 +289,12 @@ class PassResult:
     rebuilt: list[str] = field(default_factory=list)
 
 
-def _selected_jobs(conn: Any, filters: dict[str, set[str]]) -> list[Any]:
-    from fa_cli.spec import job_fields
-
-    rows = conn.execute(
-        select(Job.id, Job.key, Job.phase, Job.condition, Job.seed, Job.config, Job.created_at).order_by(Job.id)
+def _selected_jobs(conn: Any, filters: Filters) -> list[Any]:
+    return conn.execute(
+        select(Job.id, Job.key, Job.phase, Job.condition, Job.seed, Job.config, Job.created_at)
+        .where(filters.clause())
+        .order_by(Job.id)
     ).all()
-    if not filters:
-        return rows
-    chosen = []
-    for row in rows:
-        fields = job_fields(JobConfig.from_dict(row.config))
-        if all(fields[k] in v for k, v in filters.items()):
-            chosen.append(row)
-    return chosen
 
 
 class Exporter:
@@ -313,11 +306,9 @@ class Exporter:
     """
 
     def __init__(self, store: Store, out: Path, only: Sequence[str] = ()):
-        from fa_cli.spec import SpecError, _parse_filters
-
         try:
-            self.filters = _parse_filters(list(only))
-        except SpecError as exc:
+            self.filters = parse_filters(only, option="--only")
+        except FilterError as exc:
             raise ExportError(str(exc)) from None
         self.store, self.out = store, Path(out)
         try:

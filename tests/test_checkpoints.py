@@ -266,7 +266,7 @@ def test_a_legacy_checkpoint_is_refused_at_resume_and_render(legacy_blob: bytes,
 
     marker = tmp_path / "pwned"
     store = open_store(sqlite_url)
-    queue.add_jobs(store, [PlannedJob(small())])
+    queue.add_jobs(store, [PlannedJob.of(small())])
     job = queue.claim(store, "test")
     hostile = hostile_variants(legacy_blob, marker)["rng.pkl"]
     assert queue.record_progress(store, job, step=128, metrics=[], checkpoint=hostile).held
@@ -281,7 +281,7 @@ def test_a_legacy_checkpoint_is_refused_at_resume_and_render(legacy_blob: bytes,
 
 def test_conversion_in_the_database_on_both_databases(legacy_blob: bytes, db_url: str) -> None:
     store = open_store(db_url)
-    queue.add_jobs(store, [PlannedJob(small()), PlannedJob(small(seed=4))])
+    queue.add_jobs(store, [PlannedJob.of(small()), PlannedJob.of(small(seed=4))])
     first, second = queue.claim(store, "test"), queue.claim(store, "test")
     model, venv = trained(small(normalize=False), 128)
     fresh = pack_checkpoint(model, venv, step=128, job_id=second.id, attempt=1)
@@ -394,7 +394,7 @@ def test_a_blob_stored_as_text_is_corrupt_and_the_resume_falls_back(sqlite_url: 
 
     config = small(normalize=False)  # evals and checkpoints at 128, 256, 384, 512
     store = open_store(sqlite_url)
-    queue.add_jobs(store, [PlannedJob(config)])
+    queue.add_jobs(store, [PlannedJob.of(config)])
     job = queue.claim(store, "test")
     model, venv = trained(config, 128)
     queue.record_progress(store, job, step=128, metrics=[], checkpoint=pack_checkpoint(model, venv, step=128, job_id=job.id, attempt=1))
@@ -421,7 +421,7 @@ def test_a_blob_stored_as_text_is_corrupt_and_the_resume_falls_back(sqlite_url: 
 
 def test_a_resume_with_every_checkpoint_unreadable_starts_over(sqlite_url: str) -> None:
     store = open_store(sqlite_url)
-    queue.add_jobs(store, [PlannedJob(small())])
+    queue.add_jobs(store, [PlannedJob.of(small())])
     job = queue.claim(store, "test")
     queue.record_progress(store, job, step=128, metrics=[], checkpoint=b"not a zip")
     point = checkpoints.resume_point(store, job.id, 128)

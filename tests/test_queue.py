@@ -19,7 +19,7 @@ from conftest import run_fa
 def plan_jobs(url: str, n: int, *, max_attempts: int = 3) -> list[int]:
     store = open_store(url)
     planned = [
-        PlannedJob(JobConfig(env_id="LunarLanderContinuous-v3", seed=i, timesteps=1024, phase="q"), max_attempts=max_attempts)
+        PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", seed=i, timesteps=1024, phase="q"), max_attempts=max_attempts)
         for i in range(n)
     ]
     queue.add_jobs(store, planned)
@@ -172,8 +172,8 @@ def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str)
         conn.execute(update(Attempt).values(started_at=Attempt.ended_at - 4.0))
     rates = measured_rates(store)
     assert rates == {"LunarLanderContinuous-v3|mlp": 256.0}
-    mlp = PlannedJob(JobConfig(env_id="LunarLanderContinuous-v3", seed=7, timesteps=921_600, phase="p"))
-    fa = PlannedJob(JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", seed=7, timesteps=921_600, phase="p"))
+    mlp = PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", seed=7, timesteps=921_600, phase="p"))
+    fa = PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", seed=7, timesteps=921_600, phase="p"))
     result = queue.add_jobs(store, [mlp, fa], dry_run=True, rates=rates)
     assert result.measured == {"LunarLanderContinuous-v3|mlp"}
     # mlp from the measured rate (921,600 / 256 / 3600 = 1 hour), frame_attention from the plan-time estimate
