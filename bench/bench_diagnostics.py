@@ -5,7 +5,7 @@ as an fa job (``bench_overhead.fa_run``: plan on a fresh SQLite file, claim,
 ``train.run_job`` with its evals, heartbeats and checkpoints) in interleaved
 rounds, twice per round with the same seed:
 
-- ``with``: as every job runs: ``JobCallback.take_diagnostics`` reads SB3's
+- ``with``: as every job runs: ``DiagnosticsRecorder.take_diagnostics`` reads SB3's
   logger after every update and ``record_progress`` stores the ``ppo`` rows;
 - ``without``: the same job with ``take_diagnostics`` replaced by a no-op, so
   nothing is read or stored (the one difference between the two).
@@ -32,23 +32,23 @@ from common import interleave, log, median, spread  # noqa: E402
 def run(quick: bool) -> dict[str, Any]:
     import torch
 
-    from fa_cli.train import JobCallback
+    from fa_cli.train import DiagnosticsRecorder
 
     torch.set_num_threads(1)
     rounds = 3 if quick else 5
     out: dict[str, Any] = {"machine": common.machine(), "rounds": rounds, "envs": {}}
-    keep = JobCallback.take_diagnostics
+    keep = DiagnosticsRecorder.take_diagnostics
     for env_id, budget in budgets(quick).items():
         warm_up(env_id)
         with tempfile.TemporaryDirectory() as tmp:
             work = Path(tmp)
 
             def job(seed: int, diagnostics: bool) -> dict[str, Any]:
-                JobCallback.take_diagnostics = keep if diagnostics else (lambda self: None)
+                DiagnosticsRecorder.take_diagnostics = keep if diagnostics else (lambda self: None)
                 try:
                     return fa_run(env_id, budget["steps"], budget["ppo"], budget["eval_points"], 100 + seed, work)
                 finally:
-                    JobCallback.take_diagnostics = keep
+                    DiagnosticsRecorder.take_diagnostics = keep
 
             results = interleave(rounds, {"with": lambda r: job(r, True), "without": lambda r: job(r, False)}, label=env_id)
         ratios = [w["train_steps_per_cpu_s"] / wo["train_steps_per_cpu_s"] for w, wo in zip(results["with"], results["without"])]

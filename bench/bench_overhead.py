@@ -8,7 +8,7 @@ Per env, the RL Zoo preset (``fa_cli.presets``; clean observations, frame stack
   ``PPO("MlpPolicy", ..., **preset)`` and ``model.learn(steps)``;
 - ``fa``: the same budget planned as an fa job (``expand_spec`` + ``add_jobs`` on a
   fresh SQLite file) and trained through the worker's path in this process:
-  ``queue.claim`` then ``train.run_job`` (learn in chunks, the JobCallback with its
+  ``queue.claim`` then ``train.run_job`` (learn in chunks, the job's callbacks with their
   heartbeats, deterministic evals, checkpoints and metrics in one transaction each).
 
 Both run on one torch thread, with the same seed in a round (a new seed each

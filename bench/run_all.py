@@ -203,7 +203,7 @@ def notes_for(r: dict[str, Any]) -> dict[str, list[str]]:
         stock = "; ".join(f"{env} {s['ratio_vs_default']:.2f}x" for env, s in rows.items())
         notes["overhead"] = [
             "Reading: the fa job does everything the plain script does plus, per env step, one more wrapper call "
-            "(the behaviour probe) and, per vectorized step, the JobCallback (episode bookkeeping, a clock check; a "
+            "(the behaviour probe) and, per vectorized step, the job's callbacks (episode bookkeeping, a clock check; a "
             "heartbeat every 10 s); per eval point, a checkpoint and one transaction (milliseconds, table above); once, "
             "the eval env and the claim. Profiled with cProfile on a LunarLander job (16,384 steps): `learn()` takes "
             "2-3% longer in the fa job than in the plain script (the wrapper and the callback), and the fixed costs are "

@@ -8,7 +8,8 @@ from rich.console import Console
 from rich.table import Table
 from sqlalchemy import func, select
 
-from fa_cli.store import JOB_STATES, Job, Store, db_epoch
+from fa_cli.states import JOB_STATES, JobStatus
+from fa_cli.store import Job, Store, db_epoch
 
 
 def collect_status(store: Store) -> dict[str, Any]:
@@ -22,11 +23,11 @@ def collect_status(store: Store) -> dict[str, Any]:
                 Job.max_attempts, Job.lease_owner, Job.heartbeat_at, Job.lease_expires_at,
                 Job.steps_per_second, Job.last_eval_return, Job.cancel_requested,
             )
-            .where(Job.status == "running")
+            .where(Job.status == JobStatus.RUNNING)
             .order_by(Job.id)
         ).all()
         failed = conn.execute(
-            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == "failed").order_by(Job.id)
+            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == JobStatus.FAILED).order_by(Job.id)
         ).all()
     phases: dict[str, dict[str, int]] = {}
     for phase, state, count in counts:

@@ -49,6 +49,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.sql.expression import FunctionElement
 
 from fa_cli.config import DEFAULT_MAX_ATTEMPTS, FaError
+from fa_cli.states import JobStatus
 
 # The Alembic revision this fa writes; tests check it is the scripts' head.
 SCHEMA_REVISION = "0003"
@@ -56,7 +57,6 @@ SCHEMA_REVISION = "0003"
 # pre-Alembic ``schema_version`` table (version 1) is.
 KNOWN_REVISIONS = ("0001", "0002", "0003")
 DEFAULT_DB = "runs.sqlite"
-JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 
 
 class StoreError(FaError, RuntimeError):
@@ -112,7 +112,7 @@ class Job(Base):
     condition: Mapped[str] = mapped_column(String(256))
     seed: Mapped[int] = mapped_column(Integer)
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
-    status: Mapped[str] = mapped_column(String(16), default="queued")
+    status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED)
     priority: Mapped[int] = mapped_column(Integer, default=0)
     timesteps: Mapped[int] = mapped_column(Integer)
     steps_done: Mapped[int] = mapped_column(Integer, default=0)

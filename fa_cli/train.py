@@ -3,9 +3,16 @@
 The run learns in chunks that end on the job's eval steps (whole rollouts, see
 :meth:`JobConfig.eval_steps`). After each chunk it evaluates deterministically
 and writes the eval row, the training episodes since the last checkpoint and a
-new checkpoint in one transaction (:func:`fa_cli.queue.record_progress`). A
-callback inside SB3's rollout loop renews the lease, records training episodes
-and stops promptly on a signal, a cancel or a lost lease.
+new checkpoint in one transaction (:func:`fa_cli.queue.record_progress`).
+
+Inside SB3's rollout loop, small callbacks with one concern each, chained as SB3
+chains callbacks (:class:`JobCallbacks`, a ``CallbackList``), do the rest:
+:class:`EpisodeRecorder` keeps the training episodes, :class:`DiagnosticsRecorder`
+PPO's ``train/*`` values of each update, :class:`StopOnSignal` stops at the next step
+after a signal, :class:`LeaseKeeper` renews the lease and stops on a cancel or a lost
+lease, and :class:`ProgressReporter` feeds the live display. They share one
+:class:`JobRun`: why training stopped, the step the current rollout began at (where
+a stop checkpoints), the live figures.
 
 What a checkpoint holds, how it is stored and which one a job resumes from is
 :mod:`fa_cli.checkpoints`.
@@ -21,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
@@ -30,6 +37,7 @@ from fa_cli.checkpoints import build_model, load_model, pack_checkpoint, resume_
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, JobConfig
 from fa_cli.envs import build_vec_env, env_seed
 from fa_cli.nets import actor_attention
+from fa_cli.states import Outcome
 from fa_cli.store import Store
 
 DISPLAY_SECONDS = 2.0
@@ -50,57 +58,96 @@ class Progress:
 ProgressHook = Callable[[Progress], None]
 
 
-# --- the training loop --------------------------------------------------------------------
+# --- the callbacks inside SB3's rollout loop, one concern each -------------------------------
 
 
-class JobCallback(BaseCallback):
-    """Inside SB3's rollout loop: training episodes, heartbeats and prompt stops.
+@dataclass
+class JobRun:
+    """What one job's callbacks share with each other and with :func:`run_job`.
 
-    :param should_stop: returns True when the worker was asked to stop (signal)
+    :param job_id: the job's id (the live display names it)
+    :param budget: the job's total steps
     """
 
-    def __init__(
-        self,
-        store: Store,
-        job: queue.ClaimedJob,
-        should_stop: Callable[[], bool],
-        lease_seconds: float,
-        heartbeat_seconds: float,
-        on_progress: ProgressHook | None,
-    ):
+    job_id: int
+    budget: int
+    boundary: int = 0  # num_timesteps at the start of the current rollout: where a stop checkpoints
+    stop: Outcome | None = None  # set by the callback that stopped training: RELEASED, CANCELLED or LOST
+    steps_per_second: float | None = None  # over the last heartbeat interval
+    heartbeat_at: float | None = None  # time.monotonic() of the last heartbeat sent
+    last_eval_return: float | None = None  # set by run_job after each evaluation
+
+
+class JobCallbacks(CallbackList):
+    """The job's callbacks, chained (:class:`~stable_baselines3.common.callbacks.CallbackList`).
+
+    Besides calling each in turn, it keeps :attr:`JobRun.boundary`: the step each rollout
+    starts at, the last whole rollout a stop mid-rollout checkpoints at.
+
+    :param run: the state the callbacks share
+    :param callbacks: called in this order at every event
+    """
+
+    def __init__(self, run: JobRun, callbacks: list[BaseCallback]):
+        super().__init__(callbacks)
+        self.run = run
+
+    def _on_rollout_start(self) -> None:
+        super()._on_rollout_start()
+        self.run.boundary = self.num_timesteps
+
+
+class EpisodeRecorder(BaseCallback):
+    """Keep every training episode Monitor reports (its step at the end, return and length),
+    for the ``episodes`` rows (:func:`fa_cli.records.episodes_row`)."""
+
+    def __init__(self) -> None:
         super().__init__()
-        self.store, self.job = store, job
-        self.should_stop = should_stop
-        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
-        self.on_progress = on_progress
         self.episodes: list[tuple[int, float, int]] = []  # (step at its end, return, length)
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            episode = info.get("episode")
+            if episode is not None:
+                self.episodes.append((self.num_timesteps, float(episode["r"]), int(episode["l"])))
+        return True
+
+    def take(self, up_to: int) -> list[tuple[int, float, int]]:
+        """The episodes since the last call that ended at or before ``up_to``; later ones are dropped."""
+        episodes = [e for e in self.episodes if e[0] <= up_to]
+        self.episodes = []
+        return episodes
+
+
+class DiagnosticsRecorder(BaseCallback):
+    """Keep what each PPO update recorded in SB3's logger (the ``train/*`` keys), with the
+    ``rollout/*`` and ``time/*`` values SB3 would log beside them, for the ``ppo`` rows
+    (:func:`fa_cli.records.ppo_row`).
+
+    ``learn(log_interval=None)`` never dumps the logger, so the values of the last update
+    are still there when the next rollout starts (and when ``learn()`` ends, right after an
+    update); ``train/n_updates`` tells a new update from one taken already.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
         self.updates: list[tuple[int, dict[str, float]]] = []  # (step, PPO's diagnostics of that update)
         self._last_update: float | None = None
-        self._started: tuple[float, int] | None = None
-        self.stop_reason: str | None = None
-        self.boundary = 0  # num_timesteps at the start of the current rollout
-        self.last_eval_return: float | None = None
-        self._beat_at = self._shown_at = time.monotonic()
-        self._rate_mark: tuple[float, int] | None = None  # (time, steps) at the last heartbeat
-        self.steps_per_second: float | None = None
+        self._started: tuple[float, int] | None = None  # (time, steps) when this process began to train
 
     def _on_rollout_start(self) -> None:
         self.take_diagnostics()  # the update that just ran trained on the rollout that ended here
-        self.boundary = self.num_timesteps
-        if self._rate_mark is None:  # steps/s counts from the first step this process trains
-            self._rate_mark = (time.monotonic(), self.num_timesteps)
+        if self._started is None:  # time/fps counts from the first step this process trains
             self._started = (time.monotonic(), self.num_timesteps)
 
     def _on_training_end(self) -> None:
         self.take_diagnostics()  # learn() ends right after an update
 
-    def take_diagnostics(self) -> None:
-        """Keep what PPO's last ``train()`` recorded in SB3's logger (the ``train/*`` keys),
-        with the ``rollout/*`` and ``time/*`` values SB3 would log beside them.
+    def _on_step(self) -> bool:
+        return True
 
-        ``learn(log_interval=None)`` never dumps the logger, so the values of the last
-        update are still there; ``train/n_updates`` tells a new update from one taken already.
-        """
+    def take_diagnostics(self) -> None:
+        """Keep the last update's values, unless they were kept already."""
         values = self.model.logger.name_to_value
         n_updates = values.get("train/n_updates")
         if n_updates is None or n_updates == self._last_update:
@@ -121,21 +168,63 @@ class JobCallback(BaseCallback):
         record["time/total_timesteps"] = float(self.num_timesteps)
         self.updates.append((self.num_timesteps, record))
 
+    def take(self, up_to: int) -> list[tuple[int, dict[str, float]]]:
+        """The updates since the last call taken at or before ``up_to``; later ones are dropped."""
+        updates = [u for u in self.updates if u[0] <= up_to]
+        self.updates = []
+        return updates
+
+
+class StopOnSignal(BaseCallback):
+    """Stop training at the next step once the worker was asked to stop (SIGTERM, SIGUSR2, Ctrl-C);
+    the job is then checkpointed at its last whole rollout and released (:attr:`Outcome.RELEASED`).
+
+    :param run: the state the job's callbacks share
+    :param should_stop: returns True once the worker was asked to stop
+    """
+
+    def __init__(self, run: JobRun, should_stop: Callable[[], bool]):
+        super().__init__()
+        self.run, self.should_stop = run, should_stop
+
     def _on_step(self) -> bool:
-        for info in self.locals["infos"]:
-            episode = info.get("episode")
-            if episode is not None:
-                self.episodes.append((self.num_timesteps, float(episode["r"]), int(episode["l"])))
-        if self.should_stop():
-            self.stop_reason = "signal"
+        if self.run.stop is None and self.should_stop():
+            self.run.stop = Outcome.RELEASED
+        return self.run.stop is None
+
+
+class LeaseKeeper(BaseCallback):
+    """Renew the job's lease every ``heartbeat_seconds``, reporting the steps done and the
+    steps/s since the last heartbeat; stop training when the lease was lost (another worker
+    holds the job: :attr:`Outcome.LOST`) or the user cancelled the job (:attr:`Outcome.CANCELLED`).
+
+    Nothing is sent once another callback stopped the run.
+
+    :param store: the database
+    :param job: the job this worker holds
+    :param run: the state the job's callbacks share
+    :param lease_seconds: how long each renewal holds the lease
+    :param heartbeat_seconds: the time between renewals (shorter than ``lease_seconds``)
+    """
+
+    def __init__(self, store: Store, job: queue.ClaimedJob, run: JobRun, *, lease_seconds: float, heartbeat_seconds: float):
+        super().__init__()
+        self.store, self.job, self.run = store, job, run
+        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
+        self._beat_at = time.monotonic()
+        self._rate_mark: tuple[float, int] | None = None  # (time, steps) at the last heartbeat
+
+    def _on_rollout_start(self) -> None:
+        if self._rate_mark is None:  # steps/s counts from the first step this process trains
+            self._rate_mark = (time.monotonic(), self.num_timesteps)
+
+    def _on_step(self) -> bool:
+        if self.run.stop is not None:
             return False
         now = time.monotonic()
         if now - self._beat_at >= self.heartbeat_seconds:
-            self._beat_at = self._shown_at = now
+            self._beat_at = now
             return self.beat()
-        if now - self._shown_at >= DISPLAY_SECONDS:  # the live display moves between heartbeats
-            self._shown_at = now
-            self.report()
         return True
 
     def beat(self) -> bool:
@@ -144,37 +233,53 @@ class JobCallback(BaseCallback):
         if self._rate_mark is not None:  # steps/s over the last heartbeat interval, updates included
             mark_time, mark_steps = self._rate_mark
             if now > mark_time and self.num_timesteps > mark_steps:
-                self.steps_per_second = (self.num_timesteps - mark_steps) / (now - mark_time)
+                self.run.steps_per_second = (self.num_timesteps - mark_steps) / (now - mark_time)
         self._rate_mark = (now, self.num_timesteps)
         lease = queue.heartbeat(
             self.store,
             self.job,
             steps_done=self.num_timesteps,
-            steps_per_second=self.steps_per_second,
+            steps_per_second=self.run.steps_per_second,
             lease_seconds=self.lease_seconds,
         )
-        self.report()
+        self.run.heartbeat_at = now
         if not lease.held:
-            self.stop_reason = "lost"
+            self.run.stop = Outcome.LOST
         elif lease.cancel_requested:
-            self.stop_reason = "cancel"
-        return self.stop_reason is None
+            self.run.stop = Outcome.CANCELLED
+        return self.run.stop is None
+
+
+class ProgressReporter(BaseCallback):
+    """Feed the live display (``fa work``'s table): a :class:`Progress` after every heartbeat
+    and every ``DISPLAY_SECONDS`` between them, none once a signal stopped the run.
+
+    :param run: the state the job's callbacks share
+    :param on_progress: gets each :class:`Progress`; None shows nothing
+    """
+
+    def __init__(self, run: JobRun, on_progress: ProgressHook | None):
+        super().__init__()
+        self.run, self.on_progress = run, on_progress
+        self._shown_at = time.monotonic()
+        self._heartbeat_seen: float | None = None
+
+    def _on_step(self) -> bool:
+        now = time.monotonic()
+        if self.run.heartbeat_at != self._heartbeat_seen:  # the lease keeper just sent one: show its figures
+            self._heartbeat_seen = self.run.heartbeat_at
+            self._shown_at = now
+            self.report()
+        elif self.run.stop is None and now - self._shown_at >= DISPLAY_SECONDS:  # moves between heartbeats
+            self._shown_at = now
+            self.report()
+        return True
 
     def report(self) -> None:
+        """Show where the job is now."""
         if self.on_progress is not None:
-            self.on_progress(
-                Progress(self.job.id, self.num_timesteps, self.job.config.timesteps, self.steps_per_second, self.last_eval_return)
-            )
-
-    def take_records(self, up_to: int) -> list[dict[str, Any]]:
-        """The ``episodes`` and ``ppo`` rows of everything since the last call that happened
-        at or before ``up_to``; later ones are dropped (a stop mid-rollout resumes from the
-        rollout's start, which replays them)."""
-        episodes = [e for e in self.episodes if e[0] <= up_to]
-        updates = [u for u in self.updates if u[0] <= up_to]
-        self.episodes, self.updates = [], []
-        rows = (records.episodes_row(episodes, up_to), records.ppo_row(updates, up_to))
-        return [r for r in rows if r is not None]
+            run = self.run
+            self.on_progress(Progress(run.job_id, self.num_timesteps, run.budget, run.steps_per_second, run.last_eval_return))
 
 
 class AttentionMeter:
@@ -268,18 +373,21 @@ def run_job(
     on_progress: ProgressHook | None = None,
     on_notice: Callable[[str], None] | None = None,
     on_checkpoint: Callable[[int], None] | None = None,
-) -> str:
+) -> Outcome:
     """Train one claimed job until its budget, a stop or a lost lease.
 
     It checkpoints at every eval point and, with ``checkpoint_seconds``, also at the
     first rollout boundary after that much time without one (so a kill loses at most
-    about that much work, however far apart the eval points are).
+    about that much work, however far apart the eval points are). Inside SB3's rollout
+    loop the job's callbacks (:class:`JobCallbacks`) record training episodes and PPO's
+    diagnostics, stop on a signal, keep the lease and feed the live display.
 
     :param on_notice: gets one line when the resume skipped an unreadable checkpoint,
         naming the checkpoint used instead
     :param on_checkpoint: gets the step of each checkpoint the database took
-    :returns: ``done``, ``released`` (stopped by a signal, back in the queue),
-        ``cancelled`` or ``lost`` (another worker holds the lease now)
+    :returns: :attr:`Outcome.DONE`, :attr:`Outcome.RELEASED` (stopped by a signal, back in
+        the queue), :attr:`Outcome.CANCELLED` or :attr:`Outcome.LOST` (another worker holds
+        the lease now)
     :raises Exception: whatever training raised (a checkpoint in the old pickle format
         included); the worker records it as a failed attempt
     """
@@ -303,8 +411,24 @@ def run_job(
             # after the build, which reseeds the env with the job's seed.
             train_env.seed(env_seed(config.seed, 0, "train") + 7919 * start)
             restore_rng(checkpoint)
-        callback = JobCallback(store, job, should_stop, lease_seconds, heartbeat_seconds, on_progress)
-        callback.boundary = model.num_timesteps
+        run = JobRun(job.id, config.timesteps, boundary=model.num_timesteps)
+        episodes, diagnostics = EpisodeRecorder(), DiagnosticsRecorder()
+        reporter = ProgressReporter(run, on_progress)
+        callback = JobCallbacks(run, [
+            episodes,
+            diagnostics,
+            StopOnSignal(run, should_stop),
+            LeaseKeeper(store, job, run, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds),
+            reporter,
+        ])
+
+        def take_records(up_to: int) -> list[dict[str, Any]]:
+            """The ``episodes`` and ``ppo`` rows of everything since the last call that happened
+            at or before ``up_to``; later ones are dropped (a stop mid-rollout resumes from the
+            rollout's start, which replays them)."""
+            rows = (records.episodes_row(episodes.take(up_to), up_to), records.ppo_row(diagnostics.take(up_to), up_to))
+            return [r for r in rows if r is not None]
+
         eval_steps = config.eval_steps()
         if checkpoint_seconds is None:  # learn straight from one eval point to the next
             targets = [s for s in eval_steps if s > start]
@@ -315,17 +439,17 @@ def run_job(
             model.learn(
                 target - model.num_timesteps, reset_num_timesteps=False, callback=callback, log_interval=None, progress_bar=False
             )
-            if callback.stop_reason is not None:
-                return _stop(store, job, model, train_env, callback)
+            if run.stop is not None:
+                return _stop(store, job, model, train_env, run, take_records(run.boundary))
             is_eval = target in eval_steps
             if not is_eval and time.monotonic() - last_checkpoint < (checkpoint_seconds or 0.0):
                 continue
-            metrics = callback.take_records(target)
+            metrics = take_records(target)
             if is_eval:
                 # The full matrix only at the end: it is d x d per eval, the summary a few numbers.
                 row = evaluate(model, train_env, eval_env, config, noisy, keep_matrix=target == config.timesteps)
                 row["timestep"] = target
-                callback.last_eval_return = row["value"]
+                run.last_eval_return = row["value"]
                 metrics.append(row)
             blob = pack_checkpoint(model, train_env, step=target, job_id=job.id, attempt=job.attempt)
             lease = queue.record_progress(
@@ -334,35 +458,37 @@ def run_job(
                 step=target,
                 metrics=metrics,
                 checkpoint=blob,
-                last_eval_return=callback.last_eval_return if is_eval else None,
+                last_eval_return=run.last_eval_return if is_eval else None,
                 final=target == config.timesteps,
                 lease_seconds=lease_seconds,
             )
             last_checkpoint = time.monotonic()
             if lease.held and on_checkpoint is not None:
                 on_checkpoint(target)
-            callback.report()
+            reporter.report()
             if not lease.held:
-                return "lost"
+                return Outcome.LOST
             if lease.cancel_requested and target < config.timesteps:
                 queue.release(store, job, cancelled=True)
-                return "cancelled"
-        return "done"
+                return Outcome.CANCELLED
+        return Outcome.DONE
     finally:
         train_env.close()
         eval_env.close()
 
 
-def _stop(store: Store, job: queue.ClaimedJob, model: PPO, venv: VecEnv, callback: JobCallback) -> str:
-    """Checkpoint at the last whole rollout and hand the job back (signal or cancel)."""
-    if callback.stop_reason == "lost":
-        return "lost"
-    step = callback.boundary
-    blob = pack_checkpoint(model, venv, step=step, job_id=job.id, attempt=job.attempt)
-    lease = queue.record_progress(store, job, step=step, metrics=callback.take_records(step), checkpoint=blob)
-    if not lease.held:
-        return "lost"
-    cancelled = callback.stop_reason == "cancel"
-    queue.release(store, job, cancelled=cancelled)
-    return "cancelled" if cancelled else "released"
+def _stop(store: Store, job: queue.ClaimedJob, model: PPO, venv: VecEnv, run: JobRun, metrics: list[dict[str, Any]]) -> Outcome:
+    """Checkpoint at the last whole rollout and hand the job back (signal or cancel).
 
+    :param metrics: the rows of what happened up to that rollout's start
+    """
+    if run.stop is Outcome.LOST:
+        return Outcome.LOST
+    step = run.boundary
+    blob = pack_checkpoint(model, venv, step=step, job_id=job.id, attempt=job.attempt)
+    lease = queue.record_progress(store, job, step=step, metrics=metrics, checkpoint=blob)
+    if not lease.held:
+        return Outcome.LOST
+    cancelled = run.stop is Outcome.CANCELLED
+    queue.release(store, job, cancelled=cancelled)
+    return Outcome.CANCELLED if cancelled else Outcome.RELEASED
