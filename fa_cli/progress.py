@@ -30,6 +30,7 @@ from rich.table import Table
 from rich.text import Text
 from sqlalchemy import func, select
 
+from fa_cli.states import JobStatus
 from fa_cli.store import Attempt, Job, Store, db_epoch
 
 MEASURED, RUNNING, ESTIMATED = "finished attempts", "running jobs", "plan-time estimate"
@@ -94,7 +95,7 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
         ).all()
     attempt_rates = measured_rates(store)
     if workers is None:
-        workers = len({j.lease_owner for j in jobs if j.status == "running" and j.lease_owner
+        workers = len({j.lease_owner for j in jobs if j.status == JobStatus.RUNNING and j.lease_owner
                        and j.lease_expires_at is not None and j.lease_expires_at >= now})
     return summarize(jobs, attempt_rates, workers, live_steps or {})
 
@@ -121,7 +122,7 @@ def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, li
     p = QueueProgress(workers=workers)
     running_rates: dict[str, list[float]] = {}
     for j in jobs:
-        if j.status == "running" and j.steps_per_second:
+        if j.status == JobStatus.RUNNING and j.steps_per_second:
             running_rates.setdefault(f"{j.env_id}|{j.arch}", []).append(float(j.steps_per_second))
     def planned_rate(env: str, arch: str) -> float:
         return TRAIN_STEPS_PER_SECOND.get(env, DEFAULT_STEPS_PER_SECOND) / ARCH_COST.get(arch, 1.0)
@@ -131,16 +132,16 @@ def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, li
     speed = statistics.median(ratios) if ratios else 1.0  # this machine against the plan-time rates
     longest = 0.0
     for j in jobs:
-        if j.status == "cancelled":
+        if j.status == JobStatus.CANCELLED:
             p.cancelled += 1
             continue
         p.total += 1
         setattr(p, j.status, getattr(p, j.status) + 1)
         budget = int(j.timesteps)
-        steps = budget if j.status == "done" else min(budget, max(int(j.steps_done or 0), live_steps.get(j.id, 0)))
+        steps = budget if j.status == JobStatus.DONE else min(budget, max(int(j.steps_done or 0), live_steps.get(j.id, 0)))
         p.steps_total += budget
         p.steps_done += steps
-        if j.status not in ("queued", "running"):
+        if j.status not in (JobStatus.QUEUED, JobStatus.RUNNING):
             continue  # failed jobs wait for `fa retry`; they are not in the ETA
         group = f"{j.env_id}|{j.arch}"
         if group not in p.rates:

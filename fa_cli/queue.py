@@ -27,6 +27,7 @@ from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 from fa_cli import checkpoints
 from fa_cli.config import DEFAULT_LEASE_SECONDS, FaError, JobConfig
 from fa_cli.filters import FilterError, parse_filters
+from fa_cli.states import JobStatus, Outcome
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
 
 if TYPE_CHECKING:
@@ -117,7 +118,7 @@ def add_jobs(
                 "noise_dims": config.noise.dims,
                 "noise_mode": config.noise.mode,
                 "config": config.to_dict(),
-                "status": "queued",
+                "status": JobStatus.QUEUED,
                 "priority": job.priority,
                 "timesteps": config.timesteps,
                 "max_attempts": job.max_attempts,
@@ -140,7 +141,7 @@ def add_jobs(
 
 
 def _claimable(now: Any) -> Any:
-    return or_(Job.status == "queued", and_(Job.status == "running", Job.lease_expires_at < now))
+    return or_(Job.status == JobStatus.QUEUED, and_(Job.status == JobStatus.RUNNING, Job.lease_expires_at < now))
 
 
 def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECONDS) -> ClaimedJob | None:
@@ -154,9 +155,9 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
         # A dead worker's job with no attempts left is failed, not retried forever.
         conn.execute(
             update(Job)
-            .where(Job.status == "running", Job.lease_expires_at < now, Job.attempts >= Job.max_attempts)
+            .where(Job.status == JobStatus.RUNNING, Job.lease_expires_at < now, Job.attempts >= Job.max_attempts)
             .values(
-                status="failed",
+                status=JobStatus.FAILED,
                 finished_at=now,
                 lease_owner=None,
                 error=func.coalesce(Job.error, "") + "worker lost (lease expired) on the last attempt",
@@ -174,7 +175,7 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
             update(Job)
             .where(Job.id == next_id)
             .values(
-                status="running",
+                status=JobStatus.RUNNING,
                 attempts=Job.attempts + 1,
                 lease_owner=owner,
                 lease_expires_at=now + lease_seconds,
@@ -196,7 +197,7 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
 
 
 def _owned(job_id: int, owner: str) -> Any:
-    return and_(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+    return and_(Job.id == job_id, Job.lease_owner == owner, Job.status == JobStatus.RUNNING)
 
 
 def heartbeat(
@@ -255,7 +256,7 @@ def record_progress(
         if last_eval_return is not None:
             values["last_eval_return"] = last_eval_return
         if final:
-            values.update(status="done", finished_at=now, lease_owner=None, lease_expires_at=None, error=None)
+            values.update(status=JobStatus.DONE, finished_at=now, lease_owner=None, lease_expires_at=None, error=None)
         held = conn.execute(
             update(Job).where(_owned(job.id, job.owner)).values(**values).returning(Job.cancel_requested)
         ).first()
@@ -291,9 +292,9 @@ def release(store: Store, job: ClaimedJob, *, cancelled: bool = False) -> None:
     now = db_epoch()
     with store.write() as conn:
         if cancelled:
-            values: dict[str, Any] = {"status": "cancelled", "finished_at": now}
+            values: dict[str, Any] = {"status": JobStatus.CANCELLED, "finished_at": now}
         else:
-            values = {"status": "queued", "attempts": Job.attempts - 1}
+            values = {"status": JobStatus.QUEUED, "attempts": Job.attempts - 1}
         conn.execute(
             update(Job)
             .where(_owned(job.id, job.owner))
@@ -309,7 +310,7 @@ def fail(store: Store, job: ClaimedJob, error: str) -> str:
             update(Job)
             .where(_owned(job.id, job.owner))
             .values(
-                status=case((Job.attempts >= Job.max_attempts, "failed"), else_="queued"),
+                status=case((Job.attempts >= Job.max_attempts, JobStatus.FAILED), else_=JobStatus.QUEUED),
                 error=error,
                 lease_owner=None,
                 lease_expires_at=None,
@@ -318,7 +319,7 @@ def fail(store: Store, job: ClaimedJob, error: str) -> str:
             )
             .returning(Job.status)
         ).first()
-    return row.status if row else "lost"
+    return row.status if row else Outcome.LOST
 
 
 def _select_ids(conn: Any, ids: Sequence[int]) -> list[int]:
@@ -334,15 +335,15 @@ def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False) -> int
     if not ids and not failed:
         raise QueueError("name job ids or pass --failed")
     with store.write() as conn:
-        target = Job.status.in_(("failed", "cancelled"))
+        target = Job.status.in_((JobStatus.FAILED, JobStatus.CANCELLED))
         if ids:
             target = and_(target, Job.id.in_(_select_ids(conn, ids)))
         else:
-            target = Job.status == "failed"
+            target = Job.status == JobStatus.FAILED
         result = conn.execute(
             update(Job)
             .where(target)
-            .values(status="queued", attempts=0, error=None, cancel_requested=False, finished_at=None)
+            .values(status=JobStatus.QUEUED, attempts=0, error=None, cancel_requested=False, finished_at=None)
         )
         return result.rowcount
 
@@ -369,14 +370,14 @@ def cancel(store: Store, ids: Sequence[int] = (), *, where: Sequence[str] = ()) 
         raise QueueError("name job ids or pass --where KEY=VALUE")
     now = db_epoch()
     with store.write() as conn:
-        chosen = _chosen_jobs(conn, ids, where, ("queued", "running"))
+        chosen = _chosen_jobs(conn, ids, where, (JobStatus.QUEUED, JobStatus.RUNNING))
         now_cancelled = conn.execute(
             update(Job)
-            .where(Job.id.in_(chosen), Job.status == "queued")
-            .values(status="cancelled", finished_at=now)
+            .where(Job.id.in_(chosen), Job.status == JobStatus.QUEUED)
+            .values(status=JobStatus.CANCELLED, finished_at=now)
         ).rowcount
         asked = conn.execute(
-            update(Job).where(Job.id.in_(chosen), Job.status == "running").values(cancel_requested=True)
+            update(Job).where(Job.id.in_(chosen), Job.status == JobStatus.RUNNING).values(cancel_requested=True)
         ).rowcount
     return now_cancelled, asked
 
@@ -394,7 +395,7 @@ def prioritize(store: Store, priority: int, ids: Sequence[int] = (), *, where: S
     if not ids and not where:
         raise QueueError("name job ids or pass --where KEY=VALUE")
     with store.write() as conn:
-        chosen = _chosen_jobs(conn, ids, where, ("queued", "running"))
+        chosen = _chosen_jobs(conn, ids, where, (JobStatus.QUEUED, JobStatus.RUNNING))
         return conn.execute(update(Job).where(Job.id.in_(chosen)).values(priority=priority)).rowcount
 
 
@@ -413,7 +414,7 @@ def held_jobs(store: Store) -> list[HeldJob]:
     with store.read() as conn:
         rows = conn.execute(
             select(Job.id, Job.lease_owner, (Job.lease_expires_at - now).label("left"))
-            .where(Job.status == "running", Job.lease_expires_at >= now)
+            .where(Job.status == JobStatus.RUNNING, Job.lease_expires_at >= now)
             .order_by(Job.id)
         ).all()
     return [HeldJob(r.id, r.lease_owner, float(r.left)) for r in rows]
@@ -437,7 +438,7 @@ def start_attempt(store: Store, job: ClaimedJob, provenance: dict[str, Any]) -> 
         conn.execute(
             update(Attempt)
             .where(Attempt.job_id == job.id, Attempt.ended_at.is_(None))
-            .values(ended_at=db_epoch(), outcome="lost")
+            .values(ended_at=db_epoch(), outcome=Outcome.LOST)
         )
         return conn.execute(
             insert(Attempt)
@@ -485,13 +486,13 @@ def prune_checkpoints(store: Store, *, keep_seeds: Sequence[int] = (0,), dry_run
     doomed = (
         select(Checkpoint.id, Checkpoint.size)
         .join(Job, Job.id == Checkpoint.job_id)
-        .where(Job.status == "done", Job.seed.not_in(keep))
+        .where(Job.status == JobStatus.DONE, Job.seed.not_in(keep))
     )
     with store.read() as conn:
         rows = conn.execute(doomed).all()
         kept = conn.execute(
             select(func.count()).select_from(Checkpoint).join(Job, Job.id == Checkpoint.job_id)
-            .where(Job.status == "done", Job.seed.in_(keep))
+            .where(Job.status == JobStatus.DONE, Job.seed.in_(keep))
         ).scalar_one()
     result = PruneResult(len(rows), sum(r.size for r in rows), kept, keep)
     if dry_run or not rows:

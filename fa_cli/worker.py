@@ -33,6 +33,7 @@ from rich.live import Live
 from rich.table import Table
 
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
+from fa_cli.states import Outcome
 
 IDLE_POLL_SECONDS = 5.0
 # SIGUSR2: Slurm's warning before a time limit (`fa launch slurm` asks for it; submitit's convention).
@@ -231,14 +232,14 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
                         f"({options.lease_seconds:.0f}s after its last heartbeat), then a worker resumes it from its "
                         "last checkpoint (that attempt counts): fix the database, then run fa work again"
                     ) from None
-                outcome = "released"
+                outcome = Outcome.RELEASED
                 send("finished", job=job.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
             else:
                 detail = traceback.format_exc(limit=-3)
                 status = guard.retry(faults.with_reserve(reserve, lambda: queue.fail(store, job, f"{error}\n{detail}")),
                                      doing=f"recording job {job.id}'s failure")
                 send("finished", job=job.id, outcome=f"error ({status})", error=error)
-                outcome = "failed"
+                outcome = Outcome.FAILED
         log.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
         if attempt_id is not None:
             guard.retry(faults.with_reserve(reserve, lambda: queue.end_attempt(store, attempt_id, outcome=outcome,
@@ -251,7 +252,7 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
                     "is back in the queue (its attempt not counted): fix the database, then run fa work again"
                 )
             guard.wait(backoff)
-        elif outcome == "done":
+        elif outcome == Outcome.DONE:
             guard.ok()
 
 
