@@ -249,14 +249,17 @@ def probability_better(a: Sequence[float], b: Sequence[float], *, confidence: fl
 
 
 def evaluate(claims: Sequence[Claim], conditions: Sequence[Any]) -> list[ClaimResult]:
-    """Evaluate claims on a report's condition summaries (:class:`fa_cli.report.ConditionSummary`).
+    """Evaluate claims on a report's condition summaries (:class:`fa_cli.report.stats.ConditionSummary`).
 
-    A condition with several budgets is taken at its largest.
+    A claim names its conditions as they are labelled (``env|arch|F4|uniform-20``), so each
+    summary is found by the label its typed condition renders. A condition with several
+    budgets is taken at its largest.
     """
     by_condition: dict[str, Any] = {}
     for c in conditions:
-        if c.condition not in by_condition or c.budget > by_condition[c.condition].budget:
-            by_condition[c.condition] = c
+        label = c.condition.label
+        if label not in by_condition or c.budget > by_condition[label].budget:
+            by_condition[label] = c
     return [_evaluate_one(claim, by_condition) for claim in claims]
 
 
@@ -278,7 +281,7 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any]) -> ClaimResult:
     short = [s for s in (a, b) if s is not None and s.done < s.planned]
     unstarted = [s for s in (a, b) if s is not None and s.done == 0]
     if unstarted:
-        result.why = "no finished seed yet: " + ", ".join(f"{s.condition} 0/{s.planned}" for s in unstarted)
+        result.why = "no finished seed yet: " + ", ".join(f"{s.condition.label} 0/{s.planned}" for s in unstarted)
         return result
 
     if claim.test == "attention_below_uniform":
@@ -311,7 +314,7 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any]) -> ClaimResult:
         threshold = -claim.margin if claim.test == "not_worse" else 0.0
         side = (result.low > threshold, result.high < threshold)
     if short:
-        result.why = "short of seeds: " + ", ".join(f"{s.condition} {s.done}/{s.planned}" for s in short)
+        result.why = "short of seeds: " + ", ".join(f"{s.condition.label} {s.done}/{s.planned}" for s in short)
     elif math.isnan(result.low):
         result.why = "one seed: no interval"
     elif side[0]:

@@ -3,7 +3,7 @@
 Four panels (approximate KL, clip fraction, entropy loss, explained variance)
 against steps, one line per condition: the mean over the condition's seeds at
 each PPO update, with a 95% bootstrap band, the same seeds and the same
-bootstrap as the learning curves (:mod:`fa_cli.report`). The values are the
+bootstrap as the learning curves (:mod:`fa_cli.report.figures`). The values are the
 ``ppo`` metrics rows the worker stores (:mod:`fa_cli.records`).
 """
 
@@ -71,15 +71,15 @@ def _thin(grid: np.ndarray, matrix: np.ndarray, limit: int = MAX_POINTS) -> tupl
 
 
 def condition_curve(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, ...] | None:
-    """Seeds' curves of one key -> (steps, mean, low, high), as :class:`fa_cli.report._CurveMaker` does."""
-    from fa_cli.report import _mean_stat, align_curves, bootstrap_interval
+    """Seeds' curves of one key -> (steps, mean, low, high), as :class:`fa_cli.report.figures.CurveMaker` does."""
+    from fa_cli.report.stats import align_curves, bootstrap_interval, mean_statistic
 
     aligned = align_curves(curves)
     if aligned is None:
         return None
     grid, matrix = _thin(*aligned)
     mean = matrix.mean(axis=0)
-    low, high = bootstrap_interval((matrix,), _mean_stat, axis=0)
+    low, high = bootstrap_interval((matrix,), mean_statistic, axis=0)
     # One seed has no interval: no band rather than a made-up one.
     return grid, mean, np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
 
@@ -87,7 +87,7 @@ def condition_curve(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np
 def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, figures: dict, skipped: dict) -> None:
     """Draw ``diagnostics_<env>`` for every env with PPO diagnostics (the report's hook).
 
-    :param conditions: :class:`fa_cli.report.ConditionSummary` objects; per condition the
+    :param conditions: :class:`fa_cli.report.stats.ConditionSummary` objects; per condition the
         group with the most finished seeds (then the biggest budget), its ``used`` seeds
     """
     chosen: dict[str, Any] = {}

@@ -106,13 +106,14 @@ def _check_upgraded(store: Store) -> None:
 
 
 def test_the_report_reads_an_upgraded_database(tmp_path: Path) -> None:
-    from fa_cli.report import load_runs
+    from fa_cli.report.data import load_runs
 
     path = tmp_path / "old.sqlite"
     make_version_one(f"sqlite:///{path}")
     store = open_store(str(path), create=False, upgrade=True)
     (run,) = load_runs(store, metric="train")
-    assert run.frame_stack == 4 and run.noise_label == "c"
+    # The condition comes from the upgraded columns, not from the old row's condition string ('c').
+    assert run.condition.frame_stack == 4 and run.condition.label == "LunarLanderContinuous-v3|frame_attention|F4|uniform-2"
     # 50 bins of 4096 steps: episodes at 100 -> bin 1, 2048 -> 25, 3000 -> 36, 4096 -> 49 (the last bin)
     assert list(run.train_y) == [-5.0, 3.0, 7.5, 1.0]
     assert run.attention[0].real_to_noisy == pytest.approx(0.55)

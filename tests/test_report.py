@@ -6,27 +6,28 @@ from __future__ import annotations
 import io
 import json
 import math
+from dataclasses import FrozenInstanceError
 from pathlib import Path
 
+import matplotlib.image
 import numpy as np
 import pytest
+from matplotlib.colors import to_hex, to_rgb
 from rich.console import Console
 from sqlalchemy import insert
 
-from fa_cli import records
+from fa_cli import plots, records
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.presets import ANT, LUNAR
-from fa_cli.report import (
+from fa_cli.report import ReportError, build_report, print_summary
+from fa_cli.report.data import Condition, load_runs
+from fa_cli.report.stats import (
     ANT_HIGH_RETURN,
-    ReportError,
     align_curves,
-    build_report,
     curve_auc,
     iqm,
-    load_runs,
     mean_and_std,
     moving_average,
-    print_summary,
     probability_of_improvement,
     reward_without_locomotion,
 )
@@ -199,21 +200,93 @@ def _row(result, condition: str) -> dict:
 # --- the report on it ---------------------------------------------------------------------
 
 
+def _pixels(png: Path, colour: str, tol: float = 0.03) -> tuple[int, float]:
+    """Pixels of ``png`` drawn in ``colour``: how many, and the share of the image's width their columns span."""
+    image = matplotlib.image.imread(png)[..., :3]
+    mask = np.abs(image - np.array(to_rgb(colour))).max(axis=-1) < tol
+    columns = np.flatnonzero(mask.any(axis=0))
+    return int(mask.sum()), (columns[-1] - columns[0] + 1) / image.shape[1] if len(columns) else 0.0
+
+
 def test_every_figure_is_written(report, filled_db) -> None:
     _, ids = filled_db
-    expected = {f"clean_{LUNAR}", f"clean_{ANT}", "noise_grid", "stack_sweep", "ablation",
-                f"attention_{ids['ramp_fa_0']}"}
+    attention = f"attention_{ids['ramp_fa_0']}"
+    # Each figure's series in their colours (plots.CLEAN_COLOURS, ARCH_COLOURS; red strips mark noisy features).
+    colours = {f"clean_{LUNAR}": ("tab:red", "tab:blue"), f"clean_{ANT}": ("tab:red", "tab:blue"),
+               "noise_grid": ("tab:orange", "tab:purple"), "stack_sweep": ("tab:orange",),
+               "ablation": ("tab:orange", "tab:purple"), attention: ("tab:purple", "red", "tab:green")}
+    expected = set(colours)
     assert set(report.figures) == expected
     assert report.skipped == {}
     for name in expected:
         png, svg = report.out_dir / f"{name}.png", report.out_dir / f"{name}.svg"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
         assert "<svg" in svg.read_text()[:2000] and svg.stat().st_size > 5000
+        # Content, not only size (a blank plot would pass that): every series is drawn, in its colour,
+        # across its axes, not just as a legend entry (a legend's line is a few percent of the width).
+        for colour in colours[name]:
+            count, span = _pixels(png, colour)
+            assert count > 150 and span > 0.2, (name, colour, count, span)
+            assert to_hex(colour) in svg.read_text(), (name, colour)
     index = report.index.read_text()
     for name in expected:
         assert f"({name}.png)" in index and f"({name}.svg)" in index
     for table in ("summary.md", "summary.csv", "summary.json"):
         assert (report.out_dir / table).stat().st_size > 0 and f"({table})" in index
+
+
+def test_figures_draw_the_chosen_conditions_curves(filled_db, tmp_path, monkeypatch) -> None:
+    """What the figures are given: the right conditions' mean curves and bands, not only some picture."""
+    db, _ = filled_db
+    drawn: dict[str, object] = {}
+    real_clean, real_grid = plots.plot_clean, plots.plot_noise_grid
+
+    def clean(env_id, series, **kwargs):
+        drawn[env_id] = series
+        return real_clean(env_id, series, **kwargs)
+
+    def grid(panels, *args, **kwargs):
+        drawn["noise_grid"] = panels
+        return real_grid(panels, *args, **kwargs)
+
+    monkeypatch.setattr(plots, "plot_clean", clean)
+    monkeypatch.setattr(plots, "plot_noise_grid", grid)
+    build_report(db, tmp_path / "r")
+
+    mlp, fa = drawn[LUNAR]
+    assert (mlp.arch, mlp.label) == ("mlp", "PPO (MLP), F=4 (n=3)")
+    assert (fa.arch, fa.label) == ("frame_attention", "Frame Attention, F=4 (n=3)")
+    for series, final in ((mlp, 210.0), (fa, 190.0)):  # seeds' finals 200/210/220 and 180/190/200
+        assert series.timesteps == pytest.approx(STEPS) and series.mean == pytest.approx(final * SHAPE)
+        assert np.all(series.low <= series.mean) and np.all(series.mean <= series.high)
+        assert np.all(series.high[1:] > series.low[1:])  # three seeds that differ: a real band
+    panels = drawn["noise_grid"]
+    assert set(panels) == {("ramp", LUNAR), ("uniform", LUNAR), ("gaussian", ANT), ("ramp", ANT)}
+    ramp = {(s.arch, s.dims): s for s in panels[("ramp", LUNAR)]}
+    assert set(ramp) == {("mlp", 10), ("frame_attention", 10)}
+    assert ramp[("mlp", 10)].mean == pytest.approx(60.0 * SHAPE)
+    assert ramp[("frame_attention", 10)].mean == pytest.approx(160.0 * SHAPE)
+    (gauss_mlp, gauss_fa) = panels[("gaussian", ANT)]
+    # One finished seed has no interval: its band is its line. The failed seed is left out.
+    assert gauss_mlp.mean == pytest.approx(400.0 * SHAPE) and gauss_mlp.low == pytest.approx(gauss_mlp.mean)
+    assert gauss_fa.mean == pytest.approx(450.0 * SHAPE) and "n=2" in gauss_fa.label
+    (partial,) = panels[("ramp", ANT)]
+    assert partial.partial and "partial" in partial.label
+
+
+def test_a_condition_is_a_typed_record_labelled_as_the_config_labels_it(report) -> None:
+    for noise in (NoiseConfig(), NoiseConfig("uniform", 20), NoiseConfig("ramp", 8, "corrupt")):
+        cfg = _cfg(LUNAR, "frame_attention", 0, 2, noise)
+        condition = Condition(cfg.env_id, cfg.arch, cfg.frame_stack, noise.type, noise.dims, noise.mode)
+        assert condition.label == str(condition) == cfg.condition and condition.noise_label == noise.label
+    with pytest.raises(FrozenInstanceError):
+        condition.arch = "mlp"  # type: ignore[misc]
+    gaussian = Condition(ANT, "mlp", 4, "gaussian", 10, "append")
+    (summary,) = [c for c in report.conditions if c.condition == gaussian]
+    assert all(r.condition == gaussian for r in summary.runs) and summary.noise_label == "gaussian-10"
+    # Report order: Ant before LunarLander, clean before noise, fewer dims first, MLP first.
+    keys = [c.condition.sort_key() for c in report.conditions]
+    assert keys == sorted(keys) and report.conditions[0].condition == Condition(ANT, "mlp", 4)
 
 
 def test_statistics_in_the_tables_match_hand_computation(report) -> None:

@@ -1,0 +1,153 @@
+"""The report: read the database, aggregate seeds, compute statistics, write figures and tables.
+
+A report reads only the database (jobs and metrics as the worker writes them),
+so it works on a database copied from any machine, finished or not. It groups
+jobs by condition (env, arch, frame stack, noise: a typed
+:class:`~fa_cli.report.data.Condition`) and budget, and writes:
+
+- figures (PNG and SVG, through :mod:`fa_cli.plots`): ``clean_<env>`` (paper
+  Figs 2-3), ``noise_grid`` (Fig 4), ``stack_sweep``, ``ablation``,
+  ``diagnostics_<env>`` and ``attention_<job>``;
+- tables: ``summary.md``, ``summary.csv``, ``summary.json`` (and, with a claims
+  file, ``claims.md`` and ``claims.json``);
+- ``index.md``, linking all of them with a line on what each shows.
+
+One module per concern, in the order a report runs them:
+
+- :mod:`fa_cli.report.data`: loading; jobs and metrics as typed records (rows read by column name);
+- :mod:`fa_cli.report.stats`: bootstrap intervals, IQM, P(improvement), AUC and the
+  per-condition summaries (the statistics' rules are in its docstring);
+- :mod:`fa_cli.report.figures`: which figures exist for which conditions, drawn by :mod:`fa_cli.plots`;
+- :mod:`fa_cli.report.tables`: Markdown, CSV and JSON tables, ``index.md`` and the terminal summary.
+
+This module holds :func:`build_report`, which runs them, and :class:`ReportResult`, what it returns.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fa_cli import claims
+from fa_cli.report.data import METRICS, Condition, ReportError, Run, load_provenance, load_runs
+from fa_cli.report.figures import choose_attention, draw_figures
+from fa_cli.report.stats import ConditionSummary, summarize
+from fa_cli.report.tables import print_claims, print_summary, write_index, write_tables
+from fa_cli.store import Store, open_store
+
+__all__ = [
+    "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report", "print_claims",
+    "print_summary",
+]
+
+
+@dataclass
+class ReportResult:
+    """What :func:`build_report` wrote and computed.
+
+    :param db: the database URL (password hidden)
+    :param out_dir: the output folder
+    :param metric: ``eval`` or ``train`` (what the learning curves show)
+    :param conditions: one summary per condition and budget, in report order
+    :param figures: figure name -> [PNG path, SVG path]
+    :param skipped: figure name -> why it was not drawn
+    :param tables: the summary tables (Markdown, CSV, JSON)
+    :param index: ``index.md``
+    :param status_counts: jobs per status over the whole database
+    :param failed_jobs: id, condition, seed and first error line of each failed job
+    :param attention_job: the job the attention figure shows, if any
+    :param seconds: time taken
+    :param provenance: the distinct software and machines that trained the jobs (:func:`load_provenance`)
+    """
+
+    db: str
+    out_dir: Path
+    metric: str
+    conditions: list[ConditionSummary]
+    figures: dict[str, list[Path]]
+    skipped: dict[str, str]
+    tables: list[Path]
+    index: Path
+    status_counts: dict[str, int]
+    failed_jobs: list[dict[str, Any]]
+    attention_job: int | None
+    seconds: float
+    provenance: list[dict[str, Any]] = field(default_factory=list)
+    claims: list[claims.ClaimResult] = field(default_factory=list)
+
+
+def build_report(
+    store: Store | str | None,
+    out_dir: Path | str,
+    *,
+    metric: str = "eval",
+    smoothing: int = 0,
+    attention_job: int | None = None,
+    seeds_required: int | None = None,
+    claims_file: Path | str | None = None,
+) -> ReportResult:
+    """Read the database and write figures, tables and ``index.md`` into ``out_dir``.
+
+    Everything is read and checked before anything is written, so an unusable
+    database or a bad ``attention_job`` leaves no output folder behind.
+
+    :param store: an open :class:`~fa_cli.store.Store`, or a URL / path to open read-only
+    :param out_dir: output folder (created)
+    :param metric: ``eval`` (deterministic eval returns) or ``train`` (training episode
+        returns, binned into :data:`~fa_cli.report.data.TRAIN_BINS` bins per run) for the
+        learning curves; tables always use eval returns
+    :param smoothing: trailing moving average over this many curve points (0 or 1: none)
+    :param attention_job: job for the attention figure; None picks the finished noisy
+        frame_attention job with the most eval points
+    :param seeds_required: seeds a condition should have (the "planned" count); None: as planned
+    :param claims_file: a claims file (:mod:`fa_cli.claims`) to evaluate into ``claims.md``
+    :raises ReportError: no jobs, no metrics yet, bad arguments or an unusable attention job
+    :raises StoreError: the database cannot be opened
+    """
+    started = time.perf_counter()
+    if metric not in METRICS:
+        raise ReportError(f"unknown metric {metric!r}: use one of {', '.join(METRICS)}")
+    if smoothing < 0:
+        raise ReportError(f"smoothing must be >= 0 points (got {smoothing})")
+    if seeds_required is not None and seeds_required < 1:
+        raise ReportError(f"seeds_required must be >= 1 (got {seeds_required})")
+    if not isinstance(store, Store):
+        store = open_store(store, create=False)
+    out_dir = Path(out_dir)
+
+    claim_list = claims.load_claims(Path(claims_file)) if claims_file is not None else None
+    runs = load_runs(store, metric)
+    conditions = summarize(runs, seeds_required)
+    attention = choose_attention(store, runs, attention_job)
+    claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
+
+    try:  # find an unwritable --out now, as one line, not half-way through the figures
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".fa-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ReportError(f"cannot write the report to {out_dir}: {exc.strerror or exc}; pass another --out") from None
+    figures, skipped = draw_figures(store, conditions, attention, metric=metric, smoothing=smoothing, out_dir=out_dir)
+
+    status_counts = dict(sorted(Counter(r.status for r in runs).items()))
+    failed_jobs = [
+        {"job_id": r.job_id, "condition": r.condition.label, "seed": r.seed,
+         "error": (r.error or "").strip().splitlines()[-1][:200] if (r.error or "").strip() else ""}
+        for r in runs if r.status == "failed"
+    ]
+    result = ReportResult(
+        db=store.url, out_dir=out_dir, metric=metric, conditions=conditions, figures=figures,
+        skipped=skipped, tables=[], index=out_dir / "index.md", status_counts=status_counts,
+        failed_jobs=failed_jobs, attention_job=attention.run.job_id if attention else None, seconds=0.0,
+        provenance=load_provenance(store), claims=claim_results,
+    )
+    result.tables = write_tables(result, smoothing)
+    if claim_list is not None:
+        result.tables += claims.write(claim_results, Path(claims_file), out_dir)
+    write_index(result, smoothing)
+    result.seconds = time.perf_counter() - started
+    return result

@@ -1,0 +1,266 @@
+"""What a report reads: jobs and metrics as typed records, rows read by column name.
+
+Everything here is a bulk ``SELECT`` of only the columns a report needs; JSON
+fields are extracted by the database (``json_extract`` on SQLite, ``->`` on
+PostgreSQL), so attention matrices, the bulk of an eval row, are read only for
+the one job the attention figure shows (:func:`load_attention_matrix`).
+
+A job's condition is a :class:`Condition`, built from the ``jobs`` table's own
+columns (env, arch, frame stack, noise type, dims and mode); its label
+``env|arch|F<stack>|<noise label>`` is rendered from those fields, never parsed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select
+
+from fa_cli import provenance, records
+from fa_cli.config import FaError, NoiseConfig
+from fa_cli.store import Attempt, Job, Metric, Store
+
+METRICS = ("eval", "train")
+# Training episodes are binned per run into this many equal bins of the budget.
+TRAIN_BINS = 50
+
+# The order conditions are reported and drawn in.
+NOISE_ORDER = ("none", "ramp", "uniform", "gaussian")
+ARCH_ORDER = ("mlp", "frame_attention", "feature_attention", "selective_attention", "hard_gated_attention")
+ENV_ORDER = ("AntBulletEnv-v0", "LunarLanderContinuous-v3")  # Fig 4: Ant left, Lunar right
+
+
+class ReportError(FaError, RuntimeError):
+    """The report cannot be built; the message says why and what to do."""
+
+
+def order_index(value: str, order: tuple[str, ...]) -> int:
+    """Position of ``value`` in ``order``; anything not listed comes after every listed value."""
+    return order.index(value) if value in order else len(order)
+
+
+@dataclass(frozen=True)
+class Condition:
+    """What a report groups seeds by: env, arch, frame stack and noise (not the seed, budget or phase).
+
+    :param env_id: gymnasium id
+    :param arch: architecture name
+    :param frame_stack: frames stacked F
+    :param noise_type: ``none``, ``ramp``, ``uniform`` or ``gaussian``
+    :param noise_dims: noisy dimensions k (0 for ``none``)
+    :param noise_mode: ``append`` or ``corrupt``
+    """
+
+    env_id: str
+    arch: str
+    frame_stack: int
+    noise_type: str = "none"
+    noise_dims: int = 0
+    noise_mode: str = "append"
+
+    @property
+    def clean(self) -> bool:
+        return self.noise_type == "none"
+
+    @property
+    def noise_label(self) -> str:
+        """``clean``, ``uniform-20``, ``ramp-8-corrupt``: :attr:`fa_cli.config.NoiseConfig.label`."""
+        return NoiseConfig(self.noise_type, self.noise_dims, self.noise_mode).label
+
+    @property
+    def label(self) -> str:
+        """``env|arch|F<stack>|<noise label>``, as :attr:`fa_cli.config.JobConfig.condition` writes it."""
+        return f"{self.env_id}|{self.arch}|F{self.frame_stack}|{self.noise_label}"
+
+    def __str__(self) -> str:
+        return self.label
+
+    def sort_key(self) -> tuple:
+        """Report order: env (Ant first), noise type, dims, mode, stack, then arch (MLP first)."""
+        return (order_index(self.env_id, ENV_ORDER), self.env_id, order_index(self.noise_type, NOISE_ORDER),
+                self.noise_dims, self.noise_mode, self.frame_stack, order_index(self.arch, ARCH_ORDER), self.arch)
+
+
+@dataclass(frozen=True)
+class AttentionPoint:
+    """One eval point's attention summary (:func:`fa_cli.records.attention_summary`)."""
+
+    timestep: int
+    all_to_noisy: float | None  # every query together (the mix of the two groups below)
+    real_to_noisy: float | None
+    noisy_to_noisy: float | None
+    entropy: float | None
+    uniform_share: float | None
+
+
+@dataclass
+class Run:
+    """One job as the report sees it: its identity and its measured points, sorted by timestep."""
+
+    job_id: int
+    condition: Condition
+    phase: str
+    seed: int
+    status: str
+    budget: int
+    steps_done: int
+    noisy_positions: list[int]
+    error: str | None
+    eval_t: np.ndarray = field(default_factory=lambda: np.empty(0))
+    eval_y: np.ndarray = field(default_factory=lambda: np.empty(0))
+    final_behaviour: dict[str, float] = field(default_factory=dict)
+    attention: list[AttentionPoint] = field(default_factory=list)
+    versions: set[tuple] = field(default_factory=set)  # provenance.result_versions of its attempts
+    # Training episodes binned: bin centres and mean return per non-empty bin.
+    train_t: np.ndarray = field(default_factory=lambda: np.empty(0))
+    train_y: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+    @property
+    def final_return(self) -> float:
+        return float(self.eval_y[-1]) if len(self.eval_y) else math.nan
+
+
+def load_runs(store: Store, metric: str = "eval") -> list[Run]:
+    """Read jobs and metrics with a few bulk SELECTs of only the needed columns.
+
+    :param store: the database
+    :param metric: ``eval`` reads eval rows only; ``train`` also reads training episodes,
+        as the mean return per bin (:data:`TRAIN_BINS` equal bins of each run's budget)
+    :raises ReportError: no jobs, or no metrics of the kind needed
+    """
+    url = store.url
+    with store.read() as conn:
+        job_rows = conn.execute(
+            select(
+                Job.id, Job.phase, Job.env_id, Job.arch, Job.seed, Job.status, Job.timesteps,
+                Job.steps_done, Job.noisy_positions, Job.error,
+                Job.frame_stack, Job.noise_type, Job.noise_dims, Job.noise_mode,
+            ).order_by(Job.id)
+        ).all()
+        if not job_rows:
+            raise ReportError(f"no jobs in {url}: run `fa plan SPEC` and then `fa work` first")
+        eval_rows = conn.execute(
+            select(
+                Metric.job_id, Metric.timestep, Metric.value,
+                Metric.data["behaviour"].label("behaviour"),
+                Metric.data[("attention", "noise_share")].as_float().label("all_to_noisy"),
+                Metric.data[("attention", "real_to_noisy")].as_float().label("real_to_noisy"),
+                Metric.data[("attention", "noisy_to_noisy")].as_float().label("noisy_to_noisy"),
+                Metric.data[("attention", "entropy")].as_float().label("entropy"),
+                Metric.data[("attention", "uniform_share")].as_float().label("uniform_share"),
+            )
+            .where(Metric.kind == records.EVAL)
+            .order_by(Metric.job_id, Metric.timestep)
+        ).all()
+        train_rows: list[Any] = []
+        if metric == "train":
+            # One row per stretch of training, its episodes as columns (fa_cli.records).
+            train_rows = conn.execute(
+                select(Metric.job_id, Metric.data)
+                .where(Metric.kind == records.EPISODES)
+                .order_by(Metric.job_id, Metric.timestep)
+            ).all()
+        wanted = eval_rows if metric == "eval" else train_rows
+        if not wanted:
+            kinds = dict(conn.execute(select(Metric.kind, func.count()).group_by(Metric.kind)).all())
+            states = Counter(r.status for r in job_rows)
+            jobs = f"{len(job_rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in sorted(states.items()))
+            if not kinds:
+                raise ReportError(f"no metrics in {url} yet ({jobs}): run `fa work` first")
+            if metric == "eval":
+                raise ReportError(
+                    f"no evaluations in {url} yet ({jobs}; only training episodes): "
+                    "let `fa work` reach the first evaluation, or use --metric train"
+                )
+            raise ReportError(f"no training episodes in {url} ({jobs}): use --metric eval")
+
+    runs: dict[int, Run] = {}
+    for r in job_rows:
+        condition = Condition(
+            env_id=r.env_id, arch=r.arch, frame_stack=int(r.frame_stack or 1), noise_type=r.noise_type or "none",
+            noise_dims=int(r.noise_dims or 0), noise_mode=r.noise_mode or "append",
+        )
+        runs[r.id] = Run(
+            job_id=r.id, condition=condition, phase=r.phase, seed=r.seed, status=r.status, budget=int(r.timesteps),
+            steps_done=int(r.steps_done or 0), noisy_positions=[int(p) for p in (r.noisy_positions or [])],
+            error=r.error,
+        )
+
+    # Eval rows arrive sorted by job then timestep: split them into per-run arrays.
+    by_job: dict[int, list[Any]] = defaultdict(list)
+    for row in eval_rows:
+        by_job[row.job_id].append(row)
+    for job_id, rows in by_job.items():
+        run = runs.get(job_id)
+        if run is None:
+            continue
+        run.eval_t = np.array([row.timestep for row in rows], dtype=float)
+        run.eval_y = np.array([row.value for row in rows], dtype=float)
+        behaviour = rows[-1].behaviour or {}
+        run.final_behaviour = {k: float(v) for k, v in behaviour.items() if isinstance(v, (int, float))}
+        run.attention = [point for point in map(_attention_point, rows) if point is not None]
+
+    with store.read() as conn:
+        for row in conn.execute(select(Attempt.job_id, Attempt.provenance)):
+            if row.job_id in runs and row.provenance:
+                runs[row.job_id].versions.add(provenance.result_versions(row.provenance))
+
+    episodes: dict[int, list[tuple[int, float, int]]] = defaultdict(list)
+    for row in train_rows:
+        episodes[row.job_id].extend(records.expand_episodes(row.data))
+    for job_id, triples in episodes.items():
+        run = runs.get(job_id)
+        if run is None or not triples:
+            continue
+        run.train_t, run.train_y = _bin_episodes(triples, run.budget)
+    return list(runs.values())
+
+
+def _attention_point(row: Any) -> AttentionPoint | None:
+    values = (row.all_to_noisy, row.real_to_noisy, row.noisy_to_noisy, row.entropy, row.uniform_share)
+    if all(v is None for v in values):
+        return None
+    return AttentionPoint(int(row.timestep), *values)
+
+
+def _bin_episodes(triples: list[tuple[int, float, int]], budget: int) -> tuple[np.ndarray, np.ndarray]:
+    """Training episodes as the mean return per bin: :data:`TRAIN_BINS` equal bins of the budget,
+    a bin's x at its centre (bin b covers [b, b + 1) * budget / TRAIN_BINS)."""
+    steps = np.array([t for t, _, _ in triples], dtype=np.int64)
+    returns = np.array([r for _, r, _ in triples], dtype=float)
+    bins = np.minimum(steps * TRAIN_BINS // budget, TRAIN_BINS - 1)
+    sums, counts = np.bincount(bins, returns, TRAIN_BINS), np.bincount(bins, minlength=TRAIN_BINS)
+    filled = counts > 0
+    return (np.flatnonzero(filled) + 0.5) * budget / TRAIN_BINS, sums[filled] / counts[filled]
+
+
+def load_attention_matrix(store: Store, job_id: int) -> tuple[int, np.ndarray] | None:
+    """The mean attention matrix of ``job_id``'s latest eval that has one: (timestep, matrix), or None."""
+    with store.read() as conn:
+        rows = conn.execute(
+            select(Metric.timestep, Metric.data[("attention", "matrix")].label("matrix"))
+            .where(Metric.job_id == job_id, Metric.kind == records.EVAL)
+            .order_by(Metric.timestep.desc())
+        )
+        # Rows stream newest first; only the first matrix found is parsed.
+        found = next((row for row in rows if row.matrix), None)
+    if found is None:
+        return None
+    return int(found.timestep), np.asarray(found.matrix, dtype=float)
+
+
+def load_provenance(store: Store) -> list[dict[str, Any]]:
+    """What trained the jobs: one entry per distinct software and machine, with its attempt count."""
+    groups: Counter[str] = Counter()
+    with store.read() as conn:
+        for row in conn.execute(select(Attempt.provenance)):
+            recorded = row.provenance
+            if recorded:
+                entry = {k: recorded.get(k) for k in ("fa", "git_commit", "git_dirty", "python", "packages", "host", "cpu")}
+                groups[json.dumps(entry, sort_keys=True)] += 1
+    return [{**json.loads(key), "attempts": n} for key, n in sorted(groups.items(), key=lambda kv: -kv[1])]

@@ -1,0 +1,406 @@
+"""The report's statistics: bootstrap intervals, IQM, probability of improvement, AUC, and the
+per-condition summaries built from them (:func:`summarize`).
+
+Nothing here reads the database or writes a file; every number a table or a figure shows
+comes from here. The rules (see also the README):
+
+- A condition's numbers come from its **finished** seeds. When none has
+  finished, the latest eval of each unfinished seed is used and the condition is
+  marked ``partial``. Running, queued, failed and cancelled jobs are always
+  counted in the table, never dropped silently.
+- **Intervals** are 95% percentile bootstrap intervals with
+  :data:`BOOTSTRAP_RESAMPLES` resamples from ``scipy.stats.bootstrap``, with a
+  fixed seed so a report is reproducible. This is rliable's stratified
+  bootstrap: within one condition (one task) stratifying by task is resampling
+  runs, and for two conditions each is resampled independently, as rliable's
+  ``StratifiedBootstrap`` does. (``rliable.library`` itself imports the
+  ``arch`` package, whose 7.x release fails to import under pandas 3, so only
+  ``rliable.metrics`` is used here, for the point estimates.)
+- **IQM** is ``rliable.metrics.aggregate_iqm`` over the seeds' final returns
+  (a 25% trimmed mean: with fewer than 4 seeds nothing is trimmed and it equals
+  the mean).
+- **AUC** is the trapezoid area under a seed's eval curve divided by the span
+  of its eval points, i.e. the mean eval return over training, averaged over
+  seeds. The worker's first eval is at ``budget / eval_points``, not 0, so
+  dividing by the span (not the whole budget) keeps it a true mean.
+- **P(beats MLP)** is ``rliable.metrics.probability_of_improvement``: the
+  probability that a random seed of the arch has a higher final return than a
+  random seed of PPO (MLP) in the same env, stack, noise and budget (ties count
+  half), with a score interval (:func:`fa_cli.claims.probability_better`) that,
+  unlike a percentile bootstrap, does not collapse to [1, 1] when every pair agrees.
+- **Reward without locomotion**: an Ant condition whose mean final return is
+  above :data:`ANT_HIGH_RETURN` while its mean forward distance is below
+  :data:`ANT_STILL_DISTANCE` metres (the paper's "scores well and stands still").
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.stats
+from rliable import metrics as rly
+
+from fa_cli import claims
+from fa_cli.report.data import Condition, Run
+
+BOOTSTRAP_RESAMPLES = 2000
+CONFIDENCE = 0.95
+BOOTSTRAP_SEED = 0
+# The Ant "scores well and stands still" flag. PyBullet's Ant earns +1 per step for
+# staying up (z > 0.26) plus progress, so an ant that only stands can approach ~1000
+# over a 1000-step episode, while a walking PPO policy scores ~2000-2900. 500 is well
+# above a falling or flailing policy. An episode lasts 1000 steps x 0.0165 s = 16.5 s;
+# under 1 m in that time is under 6 cm/s, i.e. no locomotion.
+ANT_HIGH_RETURN = 500.0
+ANT_STILL_DISTANCE = 1.0
+BEHAVIOUR_KEYS = ("forward_distance", "forward_speed", "landed", "fuel")
+
+
+# --- estimators ---------------------------------------------------------------------------
+
+
+def mean_statistic(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """The mean, vectorized over resamples (a statistic for :func:`bootstrap_interval`)."""
+    return np.mean(x, axis=axis)
+
+
+def iqm_statistic(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """rliable.metrics.aggregate_iqm for a single task, vectorized over resamples."""
+    return scipy.stats.trim_mean(x, proportiontocut=0.25, axis=axis)
+
+
+def bootstrap_interval(
+    samples: Sequence[np.ndarray], statistic: Callable[..., np.ndarray], *, axis: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """95% percentile bootstrap interval of ``statistic`` (``scipy.stats.bootstrap``).
+
+    Each sample is resampled independently along ``axis`` (runs), which is
+    rliable's stratified bootstrap for one task.
+
+    :param samples: one array per group; runs along ``axis``
+    :param statistic: vectorized statistic taking one array per group and ``axis``
+    :param axis: the runs axis
+    :returns: (low, high); NaN when a group has fewer than 2 runs (no interval exists)
+    """
+    data = tuple(np.asarray(s, dtype=float) for s in samples)
+    if any(s.shape[axis] < 2 for s in data):
+        shape = np.delete(np.array(data[0].shape), axis) if data[0].ndim > 1 else ()
+        nan = np.full(tuple(shape), np.nan)
+        return nan, nan.copy()
+    result = scipy.stats.bootstrap(
+        data, statistic, n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=CONFIDENCE,
+        method="percentile", vectorized=True, axis=axis, rng=np.random.default_rng(BOOTSTRAP_SEED),
+    )
+    return np.asarray(result.confidence_interval.low), np.asarray(result.confidence_interval.high)
+
+
+def iqm(values: Sequence[float]) -> float:
+    """Interquartile mean of ``values`` (``rliable.metrics.aggregate_iqm``, runs x 1 task)."""
+    return float(rly.aggregate_iqm(np.asarray(values, dtype=float)[:, None]))
+
+
+def mean_and_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof=1) over seeds; std is NaN for one seed."""
+    v = np.asarray(values, dtype=float)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else math.nan
+
+
+def curve_auc(timesteps: np.ndarray, values: np.ndarray) -> float:
+    """Area under an eval curve over the span of its points, divided by that span.
+
+    That is the mean return over training (a single point is its own mean).
+
+    :param timesteps: eval timesteps, increasing
+    :param values: eval returns
+    """
+    t, y = np.asarray(timesteps, dtype=float), np.asarray(values, dtype=float)
+    if len(t) == 0:
+        return math.nan
+    if len(t) == 1 or t[-1] == t[0]:
+        return float(y.mean())
+    return float(np.trapezoid(y, t) / (t[-1] - t[0]))
+
+
+def probability_of_improvement(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
+    """P(a random run of X beats a random run of Y), rliable's estimator, with a 95% interval.
+
+    The interval is the score interval of :func:`fa_cli.claims.probability_better`, not a
+    percentile bootstrap: over 3 x 3 seed pairs a bootstrap collapses to [1, 1] whenever
+    every pair agrees, while three seeds a side cannot rule out a coin flip.
+
+    :param x: final returns of X's seeds
+    :param y: final returns of Y's seeds
+    :returns: (estimate, low, high)
+    """
+    xs, ys = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    estimate = float(rly.probability_of_improvement(xs[:, None], ys[:, None]))
+    _, low, high = claims.probability_better(xs, ys)
+    return estimate, float(low), float(high)
+
+
+def reward_without_locomotion(env_id: str, mean_return: float, forward_distance: float | None) -> bool:
+    """Ant scores well (> :data:`ANT_HIGH_RETURN`) but barely moves (< :data:`ANT_STILL_DISTANCE` m)."""
+    if not env_id.startswith("Ant") or forward_distance is None or math.isnan(forward_distance):
+        return False
+    return mean_return > ANT_HIGH_RETURN and abs(forward_distance) < ANT_STILL_DISTANCE
+
+
+# --- curves -------------------------------------------------------------------------------
+
+
+def moving_average(values: np.ndarray, k: int) -> np.ndarray:
+    """Trailing moving average over ``k`` points along the last axis (shorter windows at the start).
+
+    Trailing, so a point never averages in evaluations that came after it.
+    """
+    y = np.asarray(values, dtype=float)
+    if k <= 1 or y.shape[-1] == 0:
+        return y
+    csum = np.cumsum(y, axis=-1)
+    shifted = np.zeros_like(csum)
+    shifted[..., k:] = csum[..., :-k]
+    counts = np.minimum(np.arange(1, y.shape[-1] + 1), k)
+    return (csum - shifted) / counts
+
+
+def align_curves(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Put seeds' curves on common timesteps: (grid, runs x grid matrix).
+
+    Seeds of one config evaluate at the same steps, so this is normally exact.
+    Otherwise (unfinished seeds, another eval cadence) the grid is every timestep
+    inside the range all seeds cover, and each curve is interpolated onto it.
+    """
+    curves = [(t, y) for t, y in curves if len(t)]
+    if not curves:
+        return None
+    first = curves[0][0]
+    if all(len(t) == len(first) and np.array_equal(t, first) for t, _ in curves):
+        return first, np.vstack([y for _, y in curves])
+    lo, hi = max(t[0] for t, _ in curves), min(t[-1] for t, _ in curves)
+    grid = np.unique(np.concatenate([t for t, _ in curves]))
+    grid = grid[(grid >= lo) & (grid <= hi)]
+    if len(grid) == 0:
+        return None
+    return grid, np.vstack([np.interp(grid, t, y) for t, y in curves])
+
+
+def curve_band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seeds x points -> (mean, low, high) per point; one seed has no interval, so its band is its line."""
+    low, high = bootstrap_interval((matrix,), mean_statistic, axis=0)
+    mean = matrix.mean(axis=0)
+    return mean, np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
+
+
+# --- conditions -----------------------------------------------------------------------------
+
+
+@dataclass
+class ConditionSummary:
+    """The seeds of one condition and budget, and their statistics (NaN where undefined).
+
+    :param condition: env, arch, stack and noise (:class:`~fa_cli.report.data.Condition`)
+    :param planned: jobs planned (all but cancelled), or ``seeds_required`` if larger
+    :param n_used: seeds the statistics come from
+    :param partial: statistics come from unfinished seeds' latest evals
+    :param final_mean: mean over seeds of the final eval return
+    :param auc_mean: mean over seeds of the normalized area under the eval curve
+    :param p_beats_mlp: P(this arch beats PPO-MLP) in the same env, stack, noise and budget
+    :param behaviour: mean over seeds of each behaviour metric at the final eval
+    """
+
+    condition: Condition
+    budget: int
+    planned: int = 0
+    done: int = 0
+    running: int = 0
+    queued: int = 0
+    failed: int = 0
+    cancelled: int = 0
+    job_ids: list[int] = field(default_factory=list)
+    n_used: int = 0
+    partial: bool = False
+    final_timestep: int | None = None
+    final_mean: float = math.nan
+    final_std: float = math.nan
+    final_low: float = math.nan
+    final_high: float = math.nan
+    iqm: float = math.nan
+    iqm_low: float = math.nan
+    iqm_high: float = math.nan
+    auc_mean: float = math.nan
+    p_beats_mlp: float = math.nan
+    p_low: float = math.nan
+    p_high: float = math.nan
+    behaviour: dict[str, float] = field(default_factory=dict)
+    reward_without_locomotion: bool = False
+    # Attention at the final eval, mean over seeds with a 95% bootstrap CI (attention archs only).
+    real_to_noisy: float = math.nan
+    real_to_noisy_low: float = math.nan
+    real_to_noisy_high: float = math.nan
+    noisy_to_noisy: float = math.nan
+    noisy_to_noisy_low: float = math.nan
+    noisy_to_noisy_high: float = math.nan
+    uniform_share: float = math.nan
+    attention_entropy: float = math.nan
+    # Software that trained the seeds used: distinct (python, torch, SB3, ...) version sets.
+    version_sets: int = 0
+    runs: list[Run] = field(default_factory=list, repr=False)
+    used: list[Run] = field(default_factory=list, repr=False)
+
+    # The condition's fields, read through (figures and tables select on them).
+    @property
+    def env_id(self) -> str:
+        return self.condition.env_id
+
+    @property
+    def arch(self) -> str:
+        return self.condition.arch
+
+    @property
+    def frame_stack(self) -> int:
+        return self.condition.frame_stack
+
+    @property
+    def noise_type(self) -> str:
+        return self.condition.noise_type
+
+    @property
+    def noise_dims(self) -> int:
+        return self.condition.noise_dims
+
+    @property
+    def noise_mode(self) -> str:
+        return self.condition.noise_mode
+
+    @property
+    def noise_label(self) -> str:
+        return self.condition.noise_label
+
+    @property
+    def has_data(self) -> bool:
+        return self.n_used > 0
+
+    @property
+    def finals(self) -> np.ndarray:
+        return np.array([r.final_return for r in self.used])
+
+    def sort_key(self) -> tuple:
+        return (*self.condition.sort_key(), self.budget)
+
+    def row(self) -> dict[str, Any]:
+        """A flat, JSON-able row (NaN becomes None)."""
+        c = self.condition
+        out: dict[str, Any] = {
+            "condition": c.label, "env_id": c.env_id, "arch": c.arch,
+            "frame_stack": c.frame_stack, "noise": c.noise_label, "noise_type": c.noise_type,
+            "noise_dims": c.noise_dims, "noise_mode": c.noise_mode, "budget": self.budget,
+            "planned": self.planned, "done": self.done, "running": self.running, "queued": self.queued,
+            "failed": self.failed, "cancelled": self.cancelled, "n_used": self.n_used, "partial": self.partial,
+            "final_timestep": self.final_timestep,
+            "final_mean": self.final_mean, "final_std": self.final_std,
+            "final_ci_low": self.final_low, "final_ci_high": self.final_high,
+            "iqm": self.iqm, "iqm_ci_low": self.iqm_low, "iqm_ci_high": self.iqm_high,
+            "auc": self.auc_mean,
+            "p_beats_mlp": self.p_beats_mlp, "p_ci_low": self.p_low, "p_ci_high": self.p_high,
+        }
+        for key in BEHAVIOUR_KEYS:
+            out[key] = self.behaviour.get(key, math.nan)
+        for key in sorted(set(self.behaviour) - set(BEHAVIOUR_KEYS)):
+            out[key] = self.behaviour[key]
+        out["reward_without_locomotion"] = self.reward_without_locomotion
+        out.update(
+            attn_real_to_noisy=self.real_to_noisy, attn_real_to_noisy_ci_low=self.real_to_noisy_low,
+            attn_real_to_noisy_ci_high=self.real_to_noisy_high, attn_noisy_to_noisy=self.noisy_to_noisy,
+            attn_noisy_to_noisy_ci_low=self.noisy_to_noisy_low, attn_noisy_to_noisy_ci_high=self.noisy_to_noisy_high,
+            attn_uniform_share=self.uniform_share, attn_entropy=self.attention_entropy,
+            mixed_versions=self.version_sets > 1,
+        )
+        out["job_ids"] = " ".join(map(str, self.job_ids))
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+
+
+def summarize(runs: Iterable[Run], seeds_required: int | None = None) -> list[ConditionSummary]:
+    """Group runs by condition and budget and compute each group's statistics, in report order.
+
+    Budgets are kept apart because a condition does not include the budget: a smoke
+    phase and the paper phase of the same condition are two rows.
+
+    :param runs: every job read from the database
+    :param seeds_required: seeds each condition should have; None means as many as planned
+    """
+    groups: dict[tuple[Condition, int], list[Run]] = defaultdict(list)
+    for run in runs:
+        groups[(run.condition, run.budget)].append(run)
+
+    summaries: list[ConditionSummary] = []
+    for (condition, budget), members in groups.items():
+        s = ConditionSummary(condition=condition, budget=budget, runs=sorted(members, key=lambda r: r.seed))
+        states = Counter(r.status for r in members)
+        s.done, s.running, s.queued = states["done"], states["running"], states["queued"]
+        s.failed, s.cancelled = states["failed"], states["cancelled"]
+        s.planned = max(len(members) - s.cancelled, seeds_required or 0)
+        s.job_ids = sorted(r.job_id for r in members)
+        finished = [r for r in s.runs if r.status == "done" and len(r.eval_y)]
+        unfinished = [r for r in s.runs if r.status != "done" and len(r.eval_y)]
+        s.used, s.partial = (finished, False) if finished else (unfinished, bool(unfinished))
+        _fill_statistics(s)
+        summaries.append(s)
+    summaries.sort(key=ConditionSummary.sort_key)
+    _fill_improvement(summaries)
+    return summaries
+
+
+def _fill_statistics(s: ConditionSummary) -> None:
+    s.n_used = len(s.used)
+    if not s.used:
+        return
+    finals = s.finals
+    s.final_timestep = int(min(r.eval_t[-1] for r in s.used))
+    s.final_mean, s.final_std = mean_and_std(finals)
+    low, high = bootstrap_interval((finals,), mean_statistic)
+    s.final_low, s.final_high = float(low), float(high)
+    s.iqm = iqm(finals)
+    low, high = bootstrap_interval((finals,), iqm_statistic)
+    s.iqm_low, s.iqm_high = float(low), float(high)
+    s.auc_mean = float(np.mean([curve_auc(r.eval_t, r.eval_y) for r in s.used]))
+    keys = sorted({k for r in s.used for k in r.final_behaviour})
+    for key in keys:
+        values = [r.final_behaviour[key] for r in s.used if key in r.final_behaviour]
+        s.behaviour[key] = float(np.mean(values))
+    s.reward_without_locomotion = reward_without_locomotion(
+        s.env_id, s.final_mean, s.behaviour.get("forward_distance")
+    )
+    finals_attention = [r.attention[-1] for r in s.used if r.attention]
+    for name in ("real_to_noisy", "noisy_to_noisy"):
+        values = np.array([getattr(a, name) for a in finals_attention if getattr(a, name) is not None], dtype=float)
+        if len(values):
+            low, high = bootstrap_interval((values,), mean_statistic)
+            setattr(s, name, float(values.mean()))
+            setattr(s, f"{name}_low", float(low))
+            setattr(s, f"{name}_high", float(high))
+    entropies = [a.entropy for a in finals_attention if a.entropy is not None]
+    if entropies:
+        s.attention_entropy = float(np.mean(entropies))
+    shares = [a.uniform_share for a in finals_attention if a.uniform_share is not None]
+    if shares:
+        s.uniform_share = float(np.mean(shares))
+    s.version_sets = len(set().union(*(r.versions for r in s.used)))
+
+
+def _fill_improvement(summaries: list[ConditionSummary]) -> None:
+    """P(beats MLP) against the MLP condition of the same env, stack, noise and budget."""
+    def baseline_key(s: ConditionSummary) -> tuple:
+        c = s.condition
+        return (c.env_id, c.frame_stack, c.noise_type, c.noise_dims, c.noise_mode, s.budget)
+
+    baseline = {baseline_key(s): s for s in summaries if s.arch == "mlp" and s.has_data}
+    for s in summaries:
+        mlp = baseline.get(baseline_key(s))
+        if s.arch == "mlp" or mlp is None or not s.has_data:
+            continue
+        s.p_beats_mlp, s.p_low, s.p_high = probability_of_improvement(s.finals, mlp.finals)

@@ -1,0 +1,296 @@
+"""The report's tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``index.md``, and the
+terminal summary (rich tables of the conditions and of the claims).
+
+Everything here formats numbers :mod:`fa_cli.report.stats` computed and lists the figures
+:mod:`fa_cli.report.figures` drew; nothing is computed or read from the database.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import Counter
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rich.console import Console
+from rich.table import Table
+from rich.text import Text
+
+from fa_cli import claims
+from fa_cli.report.data import TRAIN_BINS
+from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, BOOTSTRAP_RESAMPLES, CONFIDENCE, ConditionSummary
+
+if TYPE_CHECKING:
+    from fa_cli.report import ReportResult
+
+
+def _fmt(value: float | None, digits: int = 1) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{value:,.{digits}f}"
+
+
+def _fmt_ci(low: float, high: float, digits: int = 1) -> str:
+    if math.isnan(low) or math.isnan(high):
+        return "[n/a]"
+    return f"[{low:,.{digits}f}, {high:,.{digits}f}]"
+
+
+def _seeds_text(c: ConditionSummary) -> str:
+    extra = [f"{n} {name}" for name, n in
+             (("running", c.running), ("queued", c.queued), ("failed", c.failed), ("cancelled", c.cancelled)) if n]
+    return f"{c.done}/{c.planned}" + (f" ({', '.join(extra)})" if extra else "")
+
+
+def _behaviour_text(c: ConditionSummary) -> str:
+    parts = []
+    if "forward_distance" in c.behaviour:
+        parts.append(f"dist {c.behaviour['forward_distance']:.2f} m")
+    if "landed" in c.behaviour:
+        parts.append(f"landed {100 * c.behaviour['landed']:.0f}%")
+    if "fuel" in c.behaviour:
+        parts.append(f"fuel {c.behaviour['fuel']:.1f}")
+    return ", ".join(parts)
+
+
+def _flags_text(c: ConditionSummary) -> str:
+    flags = []
+    if c.partial:
+        flags.append(f"partial (latest evals, step >= {c.final_timestep:,})")
+    if not c.has_data:
+        flags.append("no evals yet")
+    if c.reward_without_locomotion:
+        flags.append("reward without locomotion")
+    if c.version_sets > 1:
+        flags.append(f"mixed versions ({c.version_sets} sets)")
+    return "; ".join(flags)
+
+
+def _attention_text(c: ConditionSummary) -> str:
+    parts = []
+    if not math.isnan(c.real_to_noisy):
+        parts.append(f"{c.real_to_noisy:.2f} {_fmt_ci(c.real_to_noisy_low, c.real_to_noisy_high, 2)}")
+    if not math.isnan(c.noisy_to_noisy):
+        parts.append(f"{c.noisy_to_noisy:.2f} {_fmt_ci(c.noisy_to_noisy_low, c.noisy_to_noisy_high, 2)}")
+    text = " / ".join(parts)
+    if text and not math.isnan(c.uniform_share):
+        text += f" ({c.uniform_share:.2f})"
+    if not math.isnan(c.attention_entropy):
+        text += ("; " if text else "") + f"H {c.attention_entropy:.2f}"
+    return text
+
+
+def _p_text(c: ConditionSummary) -> str:
+    if math.isnan(c.p_beats_mlp):
+        return ""
+    return f"{c.p_beats_mlp:.2f} {_fmt_ci(c.p_low, c.p_high, 2)}"
+
+
+def _md_cell(text: str) -> str:
+    # A pipe splits a Markdown table cell even inside a code span unless escaped.
+    return text.replace("|", "\\|")
+
+
+def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
+    """Write ``summary.md``, ``summary.csv`` and ``summary.json``; returns their paths."""
+    out = result.out_dir
+    rows = [c.row() for c in result.conditions]
+    csv_path, json_path, md_path = out / "summary.csv", out / "summary.json", out / "summary.md"
+
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    with csv_path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in columns})
+
+    payload = {
+        "database": result.db,
+        "metric": result.metric,
+        "smoothing": smoothing,
+        "status_counts": result.status_counts,
+        "settings": settings(),
+        "conditions": rows,
+        "failed_jobs": result.failed_jobs,
+        "figures": {name: [p.name for p in paths] for name, paths in result.figures.items()},
+        "skipped_figures": result.skipped,
+        "attention_job": result.attention_job,
+        "provenance": result.provenance,
+    }
+    json_path.write_text(json.dumps(payload, indent=2) + "\n")
+
+    lines = [
+        "# Summary",
+        "",
+        f"Database `{result.db}`; jobs: " + ", ".join(f"{n} {s}" for s, n in result.status_counts.items()) + ".",
+        "",
+        "Final = eval return at each seed's last evaluation, mean ± sample std over the seeds used. "
+        "IQM = rliable interquartile mean with a 95% stratified-bootstrap interval "
+        f"({BOOTSTRAP_RESAMPLES} resamples). AUC = mean eval return over training (trapezoid area / span "
+        "of eval points). P(>mlp) = rliable probability that a seed of this arch beats a PPO-MLP seed "
+        "in the same env, stack, noise and budget. Seeds = finished / planned; statistics use finished "
+        "seeds only, or, marked partial, the latest eval of unfinished ones when none has finished. "
+        f"Reward without locomotion = Ant mean return > {ANT_HIGH_RETURN:g} with mean forward distance "
+        f"< {ANT_STILL_DISTANCE:g} m. Attention (attention archs with noise, final eval, mean over seeds "
+        "[95% CI]): the attention mass a real-feature query puts on noisy keys, and a noisy query puts on "
+        "noisy keys, against k/d, the share a uniform row would give; H = mean entropy of an attention row "
+        "in nats. Mixed versions = the seeds used ran on different Python/torch/SB3/gymnasium/pybullet/numpy "
+        "versions (see index.md).",
+        "",
+        "| Condition | Budget | Seeds | Final (mean ± std) | IQM [95% CI] | AUC | P(>mlp) [95% CI] | Behaviour "
+        "| Attention real→noisy / noisy→noisy (k/d) | Flags |",
+        "|---|---:|---|---:|---|---:|---|---|---|---|",
+    ]
+    for c in result.conditions:
+        final = f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a"
+        iqm_text = f"{_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)}" if c.has_data else "n/a"
+        lines.append(
+            f"| `{_md_cell(c.condition.label)}` | {c.budget:,} | {_seeds_text(c)} | {final} | {iqm_text} | {_fmt(c.auc_mean)} "
+            f"| {_p_text(c)} | {_behaviour_text(c)} | {_attention_text(c)} | {_flags_text(c)} |"
+        )
+    if result.failed_jobs:
+        lines += ["", "## Failed jobs", "", "| Job | Condition | Seed | Last error line |", "|---:|---|---:|---|"]
+        for f in result.failed_jobs:
+            lines.append(f"| {f['job_id']} | `{_md_cell(f['condition'])}` | {f['seed']} | {_md_cell(f['error'])} |")
+    md_path.write_text("\n".join(lines) + "\n")
+    return [md_path, csv_path, json_path]
+
+
+def settings() -> dict[str, Any]:
+    """The statistics' settings, as ``summary.json`` records them."""
+    return {
+        "bootstrap_resamples": BOOTSTRAP_RESAMPLES,
+        "confidence": CONFIDENCE,
+        "bootstrap": "scipy.stats.bootstrap, percentile, runs resampled within each group",
+        "ant_high_return": ANT_HIGH_RETURN,
+        "ant_still_distance_m": ANT_STILL_DISTANCE,
+        "train_bins": TRAIN_BINS,
+        "std": "sample (ddof=1)",
+        "auc": "trapezoid over eval points / span of eval points",
+    }
+
+
+_FIGURE_NOTES = {
+    "diagnostics": "PPO's approximate KL, clip fraction, entropy loss and explained variance at every update, "
+                   "one line per condition, mean over seeds with a 95% bootstrap band (fa_cli/diagnostics.py)",
+    "clean": "learning curves on clean observations, PPO-MLP (red) against Frame Attention (blue), "
+             "mean over seeds with a 95% bootstrap band (paper Figs 2-3)",
+    "noise_grid": "learning curves under observation noise: rows ramp / uniform / gaussian, columns env, "
+                  "orange PPO-MLP, purple Frame Attention, line style = number of noisy dims (paper Fig 4)",
+    "stack_sweep": "final eval return against frame stack on clean observations, mean with 95% bootstrap CI",
+    "ablation": "final eval return per architecture and noise condition, mean with 95% bootstrap CI",
+    "attention": "the job's mean attention matrix at its last eval (noisy features marked red on both axes), "
+                 "the attention mass real-feature queries and noisy queries put on noisy keys over training "
+                 "against the uniform share k/d, and the entropy of attention rows against its maximum ln d",
+}
+
+
+def _figure_note(name: str) -> str:
+    return _FIGURE_NOTES.get(name.split("_")[0] if name.startswith(("clean_", "attention_", "diagnostics_")) else name, "")
+
+
+def write_index(result: ReportResult, smoothing: int) -> None:
+    """Write ``index.md``: every figure and table with a line on what it shows, and what trained the jobs."""
+    curves = "eval returns" if result.metric == "eval" else f"training episode returns ({TRAIN_BINS} bins per run)"
+    if smoothing > 1:
+        curves += f", moving average of {smoothing} points"
+    lines = [
+        "# fa report",
+        "",
+        f"Database `{result.db}`. Learning curves show {curves}. Jobs: "
+        + ", ".join(f"{n} {s}" for s, n in result.status_counts.items()) + ".",
+        "",
+        "## Figures",
+        "",
+    ]
+    for name, paths in result.figures.items():
+        links = " · ".join(f"[{p.suffix[1:].upper()}]({p.name})" for p in paths)
+        lines.append(f"- **{name}** ({links}): {_figure_note(name)}.")
+    if result.skipped:
+        lines += ["", "Not drawn:", ""]
+        lines += [f"- **{name}**: {why}." for name, why in result.skipped.items()]
+    lines += [
+        "",
+        "## Tables",
+        "",
+        "- [summary.md](summary.md): per condition, seeds finished / planned with running, queued, failed and "
+        "cancelled counts, final return, IQM, AUC, P(beats PPO-MLP), behaviour and flags.",
+        "- [summary.csv](summary.csv): the same, one row per condition and budget, for spreadsheets.",
+        "- [summary.json](summary.json): the same plus settings, failed jobs' errors and the figure list.",
+    ]
+    if result.claims:
+        counts = Counter(r.verdict for r in result.claims)
+        lines.append("- [claims.md](claims.md): the paper's claims evaluated on this database ("
+                     + ", ".join(f"{counts[v]} {v}" for v in claims.VERDICTS) + "); claims.json for programs.")
+    if result.provenance:
+        lines += ["", "## What trained these jobs", "",
+                  "| Attempts | fa (commit) | Python | torch | SB3 | gymnasium | pybullet | numpy | Host | CPU |",
+                  "|---:|---|---|---|---|---|---|---|---|---|"]
+        for entry in result.provenance:
+            packages = entry.get("packages") or {}
+            commit = (entry.get("git_commit") or "")[:10] + ("+changes" if entry.get("git_dirty") else "")
+            cells = [str(entry["attempts"]), f"{entry.get('fa')} ({commit or 'no checkout'})", entry.get("python")]
+            cells += [packages.get(k) for k in ("torch", "stable-baselines3", "gymnasium", "pybullet", "numpy")]
+            cells += [entry.get("host"), entry.get("cpu")]
+            lines.append("| " + " | ".join(_md_cell(str(c or "?")) for c in cells) + " |")
+    result.index.write_text("\n".join(lines) + "\n")
+
+
+# --- terminal ---------------------------------------------------------------------------
+
+
+def print_summary(result: ReportResult, console: Console | None = None) -> Table:
+    """Print the per-condition summary as a rich Table (and what was written) and return the table.
+
+    :param result: what :func:`build_report` returned
+    :param console: where to print; None makes a new :class:`rich.console.Console`
+    """
+    console = console or Console()
+    table = Table(title=f"fa report: {result.db}", caption=f"written to {result.out_dir}/ (index.md)")
+    for name, justify in (("Condition", "left"), ("Seeds", "left"), ("Final mean ± std", "right"),
+                          ("IQM [95% CI]", "right"), ("AUC", "right"), ("P(>mlp)", "right"),
+                          ("Behaviour", "left"), ("Flags", "left")):
+        table.add_column(name, justify=justify)
+    # Show the budget next to a condition only where one condition has several budgets.
+    several = Counter(c.condition for c in result.conditions)
+    several = {k: n > 1 for k, n in several.items()}
+    for c in result.conditions:
+        style = "yellow" if c.partial else ("dim" if not c.has_data else None)
+        cells = (
+            f"{c.condition.label} @{c.budget:,}" if several[c.condition] else c.condition.label,
+            _seeds_text(c),
+            f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a",
+            f"{_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)}" if c.has_data else "n/a",
+            _fmt(c.auc_mean),
+            _p_text(c),
+            _behaviour_text(c),
+            _flags_text(c),
+        )
+        # Text, not markup: "[n/a]" and "[1.0, 2.0]" must print as written.
+        table.add_row(*(Text(cell) for cell in cells), style=style)
+    console.print(table)
+    if result.skipped:
+        console.print(Text("not drawn: " + "; ".join(f"{k} ({v})" for k, v in result.skipped.items())))
+    return table
+
+
+def print_claims(result: ReportResult, console: Console) -> None:
+    """The claims and their verdicts, one line each."""
+    colours = {"supported": "green", "contradicted": "red", "inconclusive": "yellow"}
+    table = Table(title="claims (rule: claims.md)")
+    for name in ("claim", "effect [95% CI]", "P(a>b) [95% CI]", "verdict"):
+        table.add_column(name)
+    unplanned = [r for r in result.claims if r.why.startswith("not planned")]
+    for r in result.claims:
+        if r in unplanned:
+            continue
+        digits = 3 if r.claim.test == "attention_below_uniform" else 1
+        effect = f"{_fmt(r.effect, digits)} {_fmt_ci(r.low, r.high, digits)}"
+        p = "" if math.isnan(r.p_better) else f"{r.p_better:.2f} {_fmt_ci(r.p_low, r.p_high, 2)}"
+        verdict = Text(r.verdict + (f" ({r.why})" if r.verdict == "inconclusive" else ""), style=colours[r.verdict])
+        table.add_row(Text(r.claim.id), Text(effect), Text(p), verdict)
+    console.print(table)
+    if unplanned:
+        console.print(Text(f"{len(unplanned)} claim(s) compare conditions this database does not plan (see claims.md)"))
