@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import time
 from pathlib import Path
@@ -151,7 +152,10 @@ def test_cli_retry_cancel_and_their_errors(db_url: str) -> None:
     assert cancelled.returncode == 0 and "cancelled 2 queued" in cancelled.stdout and "asked 1 running" in cancelled.stdout
     assert queue.heartbeat(store, running, steps_done=1).cancel_requested
     status = run_fa("status", "--db", db_url, "--json")
-    assert status.returncode == 0 and '"cancelled": 2' in status.stdout and running.owner in status.stdout
+    assert status.returncode == 0, status.stderr
+    shown = json.loads(status.stdout)
+    assert shown["totals"] == {"queued": 0, "running": 1, "done": 0, "failed": 0, "cancelled": 2}
+    assert [(r["id"], r["lease_owner"]) for r in shown["running"]] == [(running.id, running.owner)]
 
 
 def test_missing_driver_names_the_pip_command() -> None:

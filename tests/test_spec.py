@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -139,9 +140,23 @@ def test_unreachable_database_is_one_line(tmp_path: Path) -> None:
     assert result.exit_code == 2 and "no database" in result.output
 
 
-def test_shipped_specs_expand() -> None:
-    for path in sorted((REPO / "jobs").glob("*.toml")):
-        assert expand_spec(path), path
+SHIPPED_PHASES = {  # jobs per phase of each shipped spec
+    "example.toml": {"example-clean": 6, "example-uniform-20": 6},
+    "grid.toml": {"grid-clean": 12, "grid-noise": 144},
+    "paper.toml": {"clean": 12, "stack-sweep": 36, "noise": 144, "ablation": 90, "ramp-additive": 6, "ramp-additive-ant": 12},
+    "smoke.toml": {"smoke-clean": 4, "smoke-noise": 6, "smoke-stack": 4, "smoke-attention": 2},
+}
+
+
+def test_shipped_specs_expand_to_their_phases_with_noise_where_it_belongs() -> None:
+    assert {p.name for p in (REPO / "jobs").glob("*.toml")} == set(SHIPPED_PHASES)
+    for name, phases in SHIPPED_PHASES.items():
+        jobs = expand_spec(REPO / "jobs" / name)
+        assert Counter(j.config.phase for j in jobs) == phases, name
+        for job in jobs:
+            noise = job.config.noise
+            assert len(job.noisy_positions) == (0 if noise.type == "none" else noise.dims)
+            assert list(job.noisy_positions) == sorted(set(job.noisy_positions))
 
 
 def test_a_file_that_is_not_a_database_is_one_line(tmp_path: Path) -> None:

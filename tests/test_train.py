@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -163,7 +164,10 @@ def test_bad_checksum_is_a_clear_error(trained: str) -> None:
 
 def test_status_json_counts(trained: str) -> None:
     result = run_fa("status", "--db", trained, "--json")
-    assert result.returncode == 0 and '"done": 10' in result.stdout
+    assert result.returncode == 0, result.stderr
+    shown = json.loads(result.stdout)
+    assert shown["totals"] == {"queued": 0, "running": 0, "done": 10, "failed": 0, "cancelled": 0}
+    assert shown["progress"]["steps_done"] == shown["progress"]["steps_total"] and shown["running"] == []
 
 
 def test_report_and_render_through_the_cli(trained: str, tmp_path: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -33,6 +34,11 @@ def eval_steps(db: str, job_id: int = 1) -> list[int]:
         return list(conn.execute(
             select(Metric.timestep).where(Metric.job_id == job_id, Metric.kind == "eval").order_by(Metric.id)
         ).scalars())
+
+
+def jobs(db: str) -> list:
+    with open_store(db).read() as conn:
+        return conn.execute(select(Job.arch, Job.seed, Job.status, Job.priority, Job.attempts).order_by(Job.id)).all()
 
 
 def plan(tmp_path: Path, db: str, **spec) -> None:
@@ -154,13 +160,24 @@ def test_every_command_on_postgresql(tmp_path: Path, pg_url: str) -> None:
     assert worked.returncode == 0, worked.stdout + worked.stderr
     assert eval_steps(pg_url, 1) == [256, 512, 768, 1024] and eval_steps(pg_url, 2) == [256, 512, 768, 1024]
     status = run_fa("status", "--db", pg_url, "--json")
-    assert status.returncode == 0 and '"done": 2' in status.stdout
+    assert status.returncode == 0 and json.loads(status.stdout)["totals"] == {
+        "queued": 0, "running": 0, "done": 2, "failed": 0, "cancelled": 0}
     report = run_fa("report", "--db", pg_url, "--out", str(tmp_path / "report"))
     assert report.returncode == 0, report.stderr
     video = run_fa("render-policy", "2", "--db", pg_url, "--out", str(tmp_path / "fa.mp4"), "--max-steps", "10")
     assert video.returncode == 0 and (tmp_path / "fa.mp4").stat().st_size > 0
-    assert run_fa("cancel", "--where", "arch=mlp", "--db", pg_url).returncode == 0
-    assert run_fa("retry", "--failed", "--db", pg_url).returncode == 0
+    # a second seed queues two more jobs; cancel, retry and prioritize act on them and leave the done ones alone
+    assert run_fa("plan", str(tmp_path / "spec.toml"), "--seeds", "2", "--db", pg_url).returncode == 0
+    cancelled = run_fa("cancel", "--where", "arch=mlp", "--db", pg_url)
+    assert cancelled.returncode == 0 and "cancelled 1 queued job(s); asked 0 running" in cancelled.stdout
+    assert [(r.arch, r.seed, r.status) for r in jobs(pg_url)] == [
+        ("mlp", 0, "done"), ("frame_attention", 0, "done"), ("mlp", 1, "cancelled"), ("frame_attention", 1, "queued")]
+    retried = run_fa("retry", "3", "--db", pg_url)
+    assert retried.returncode == 0 and "queued 1 job(s) again" in retried.stdout
+    reordered = run_fa("prioritize", "--where", "seed=1", "--where", "seed=0", "--priority", "5", "--db", pg_url)
+    assert reordered.returncode == 0 and "on 2 unfinished" in reordered.stdout
+    assert [(r.status, r.priority, r.attempts) for r in jobs(pg_url)] == [
+        ("done", 0, 1), ("done", 0, 1), ("queued", 5, 0), ("queued", 5, 0)]
 
 
 def test_checkpoint_minutes_bounds_the_loss_between_far_apart_eval_points(tmp_path: Path, sqlite_url: str) -> None:
