@@ -179,8 +179,9 @@ def noise_grid_figure(conditions, curve: CurveMaker, ylabel: str, out_dir: Path,
         modes = {c.noise_mode for c in mine if c.frame_stack == stacks[env]}
         mode = "append" if "append" in modes else sorted(modes)[0]
         mine = [c for c in mine if c.frame_stack == stacks[env] and c.noise_mode == mode]
+        # Fewer dims first, then the archs in their order (an arch fa does not list last, by name).
         keys = sorted({(c.noise_type, c.noise_dims, c.arch) for c in mine},
-                      key=lambda k: (k[1], ARCH_ORDER.index(k[2]) if k[2] in ARCH_ORDER else 99))
+                      key=lambda k: (k[1], order_index(k[2], ARCH_ORDER), k[2]))
         for noise_type, dims, arch in keys:
             chosen = _best(c for c in mine if (c.noise_type, c.noise_dims, c.arch) == (noise_type, dims, arch))
             made = chosen and curve.series(chosen, f"{ARCH_LABELS.get(arch, arch)}, {dims} dims", dims=dims)
