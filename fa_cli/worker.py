@@ -26,7 +26,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.live import Live
@@ -34,6 +34,9 @@ from rich.table import Table
 
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.states import Outcome
+
+if TYPE_CHECKING:  # the parent process of fa work never imports torch
+    from fa_cli.train import Progress
 
 IDLE_POLL_SECONDS = 5.0
 # SIGUSR2: Slurm's warning before a time limit (`fa launch slurm` asks for it; submitit's convention).
@@ -86,7 +89,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
 
     from fa_cli import faults, provenance, queue
     from fa_cli.store import open_store
-    from fa_cli.train import Progress, run_job
+    from fa_cli.train import run_job
 
     def send(kind: str, **fields: Any) -> None:
         events.put({"kind": kind, "worker": index, **fields})
@@ -113,7 +116,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
 
     def progress(p: Progress) -> None:
         check_database()
-        send("progress", job=p.job_id, steps=p.steps, budget=p.budget, rate=p.steps_per_second, last_eval=p.last_eval_return)
+        send("progress", **progress_fields(p))
 
     try:
         _work_loop(index, options, store, owner, guard, check_database, progress, send, stopping, claims,
@@ -132,6 +135,12 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         reserve.drop()
     store.dispose()
     send("exit")
+
+
+def progress_fields(p: Progress) -> dict[str, Any]:
+    """A ``progress`` event's fields for :meth:`LiveDisplay.apply`: one job's steps, budget, steps/s
+    and last eval return, as :class:`fa_cli.train.ProgressReporter` reports them."""
+    return {"job": p.job_id, "steps": p.steps, "budget": p.budget, "rate": p.steps_per_second, "last_eval": p.last_eval_return}
 
 
 def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: Any, check_database: Any,
