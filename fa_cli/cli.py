@@ -142,7 +142,8 @@ def plan(
     from fa_cli.spec import expand_spec
     from fa_cli.store import NoDatabase, open_store
 
-    planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds)
+    # The trial build of each policy imports torch (~2 s): a dry run checks everything else.
+    planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds, build=not dry_run)
     if not planned:
         fail(f"{spec}: no job matches --only {' '.join(only or [])}; nothing was planned")
     if dry_run:  # compare with the database if there is one; write nothing

@@ -15,9 +15,10 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from fa_cli.architectures import ARCHS  # the architectures' one registry (torch-free)
+
 NOISE_TYPES = ("none", "ramp", "uniform", "gaussian")
 NOISE_MODES = ("append", "corrupt")
-ARCHS = ("mlp", "frame_attention", "feature_attention", "selective_attention", "hard_gated_attention")
 ATTENTION_IN = ("actor", "both")
 
 # --- Defaults ----------------------------------------------------------------------------
@@ -128,7 +129,7 @@ class JobConfig:
     """A fully resolved run. ``phase`` is a label only and is not part of the key.
 
     :param env_id: gymnasium id, e.g. ``LunarLanderContinuous-v3``
-    :param arch: one of :data:`ARCHS`
+    :param arch: one of :data:`fa_cli.architectures.ARCHS`
     :param frame_stack: number of stacked frames F (>= 1)
     :param noise: the observation noise
     :param seed: seeds the agent, the envs and the noise

@@ -34,22 +34,17 @@ import math
 import os
 import sys
 from collections.abc import Iterator
-from typing import Any, SupportsFloat
+from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import (
-    DummyVecEnv,
-    VecEnv,
-    VecFrameStack,
-    VecNormalize,
-    unwrap_vec_normalize,
-)
 
 from fa_cli.config import ConfigError, JobConfig, NoiseConfig
 from fa_cli.presets import ANT, LUNAR
+
+if TYPE_CHECKING:  # SB3 imports torch; planning reads this module (validate_env), training builds envs
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 # Fixed salts keep the position, value and per-env noise-seed streams apart even
 # when they start from the same integer seed. Changing one changes every run's
@@ -431,6 +426,8 @@ def make_env(
         env = NoiseObservation(env, noise, seed, noise_seed=noise_seed)
     env = BehaviourRecorder(env)
     if monitor:
+        from stable_baselines3.common.monitor import Monitor  # SB3 imports torch: only where an env is built
+
         env = Monitor(env)
     return env
 
@@ -473,6 +470,8 @@ def build_vec_env(
     :param n_envs: number of envs (default: ``cfg.n_envs`` for training, 1 for eval)
     :param render_mode: ``None`` except for render-policy
     """
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecNormalize
+
     validate_env(cfg.env_id, cfg.noise)
     phase = "train" if training else "eval"
     n = n_envs if n_envs is not None else (cfg.n_envs if training else 1)
@@ -510,4 +509,6 @@ def find_vecnormalize(venv: VecEnv) -> VecNormalize | None:
 
     :param venv: a vectorised env, possibly wrapped (e.g. by VecFrameStack)
     """
+    from stable_baselines3.common.vec_env import unwrap_vec_normalize
+
     return unwrap_vec_normalize(venv)

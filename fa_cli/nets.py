@@ -38,7 +38,9 @@ from torch import nn
 from torch.nn import functional as F
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
-from fa_cli.config import ARCHS, ATTENTION_IN, ConfigError
+from fa_cli.architectures import ACTIVATIONS as ACTIVATION_PATHS
+from fa_cli.architectures import ARCHITECTURES, EXTRACTOR_POLICY_KWARGS, check_arch_kwargs, import_path
+from fa_cli.config import ATTENTION_IN, ConfigError
 
 # --------------------------------------------------------------------------- helpers
 
@@ -641,12 +643,26 @@ class HardGatedAttentionExtractor(_NewestFrameAttention):
         return self.mlp(gate * attended + (1.0 - gate) * x)
 
 
-EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
-    "frame_attention": FrameAttentionExtractor,
-    "feature_attention": FeatureAttentionExtractor,
-    "selective_attention": SelectiveAttentionExtractor,
-    "hard_gated_attention": HardGatedAttentionExtractor,
-}
+def _registered_extractors() -> dict[str, type[BaseFeaturesExtractor]]:
+    """Arch name -> extractor class, for every arch of :mod:`fa_cli.architectures` that has one.
+
+    The registry names the classes by import path (so that it needs no torch); each must be
+    one of this module's extractors, or importing this module fails at once.
+    """
+    extractors = {}
+    for arch in ARCHITECTURES.values():
+        if arch.extractor is None:
+            continue
+        module, _, name = arch.extractor.partition(":")
+        cls = globals().get(name)
+        if module != "fa_cli.nets" or not (isinstance(cls, type) and issubclass(cls, BaseFeaturesExtractor)):
+            raise ImportError(f"fa_cli.architectures names {arch.extractor} for {arch.name!r}, not an extractor of fa_cli.nets")
+        extractors[arch.name] = cls
+    return extractors
+
+
+# A dict, not the registry itself: benchmarks swap a class in for a side-by-side run (bench/bench_arch.py).
+EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = _registered_extractors()
 
 # --------------------------------------------------------------------------- actor-only policy
 
@@ -728,50 +744,21 @@ class ActorOnlyAttentionPolicy(ActorCriticPolicy):
 
 # --------------------------------------------------------------------------- from a job's config to SB3
 
-ARCH_DEFAULTS: dict[str, dict[str, int]] = {
-    # Vanilla PPO: SB3's MlpPolicy with the preset's net_arch; nothing to set.
-    "mlp": {},
-    # d_model: token width; heads: attention heads (d_k = d_model / heads);
-    # out_dim: hidden size of the shallow MLP g; features_dim: the latent m fed to
-    # the preset's policy/value MLPs. The paper gives no values: these keep every
-    # extractor's latent at the width of the preset's first hidden layer.
-    "frame_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64},
-    "feature_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64},
-    # bottleneck: width of the linear bottleneck before g.
-    "selective_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64, "bottleneck": 8},
-    "hard_gated_attention": {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64},
-}
+# Each arch's documented extractor kwargs (fa_cli.architectures); mlp has none.
+ARCH_DEFAULTS: dict[str, dict[str, int]] = {name: dict(arch.defaults) for name, arch in ARCHITECTURES.items()}
 
-ACTIVATIONS: dict[str, type[nn.Module]] = {
-    "relu": nn.ReLU,
-    "tanh": nn.Tanh,
-    "elu": nn.ELU,
-    "leaky_relu": nn.LeakyReLU,
-}
-
-# policy_for sets these for attention archs; a spec that sets them too would be silently overridden.
-_OWNED_POLICY_KWARGS = ("features_extractor_class", "features_extractor_kwargs", "share_features_extractor")
+ACTIVATIONS: dict[str, type[nn.Module]] = {name: import_path(path) for name, path in ACTIVATION_PATHS.items()}
 
 
 def validate_arch_kwargs(arch: str, arch_kwargs: dict[str, Any]) -> dict[str, Any]:
     """Check an arch's hyperparameters; return them merged over :data:`ARCH_DEFAULTS`.
 
-    :param arch: one of :data:`fa_cli.config.ARCHS`
+    :param arch: one of :data:`fa_cli.architectures.ARCHS`
     :param arch_kwargs: overrides of the arch's defaults
     :raises ConfigError: unknown arch or key, a size that is not a positive
         integer, or ``d_model`` not divisible by ``heads``
     """
-    if arch not in ARCH_DEFAULTS:
-        raise ConfigError(f"unknown arch {arch!r}; allowed: {', '.join(ARCHS)}")
-    allowed = ARCH_DEFAULTS[arch]
-    for key in arch_kwargs:
-        if key not in allowed:
-            names = ", ".join(allowed) or "none (it has no attention hyperparameters)"
-            raise ConfigError(f"unknown arch_kwargs key {key!r} for arch {arch!r}; allowed: {names}")
-    merged = {**allowed, **arch_kwargs}
-    if merged:
-        _check_sizes(**merged)
-    return merged
+    return check_arch_kwargs(arch, arch_kwargs)  # torch-free, so that fa plan checks the same
 
 
 def resolve_activation(value: str | type[nn.Module]) -> type[nn.Module]:
@@ -821,7 +808,7 @@ def policy_for(
     ``activation_fn`` given by name becomes the torch class. Every arch, ``mlp``
     included, gets torch's fused Adam (see :func:`_use_fused_adam`).
 
-    :param arch: one of :data:`fa_cli.config.ARCHS`
+    :param arch: one of :data:`fa_cli.architectures.ARCHS`
     :param policy_kwargs: the preset's (JSON-able) policy_kwargs; not modified
     :param arch_kwargs: overrides of the arch's hyperparameters
     :param attention_in: ``actor`` or ``both`` (ignored for ``mlp``)
@@ -837,7 +824,7 @@ def policy_for(
         return "MlpPolicy", kwargs
     if attention_in not in ATTENTION_IN:
         raise ConfigError(f"unknown attention_in {attention_in!r}; allowed: {', '.join(ATTENTION_IN)}")
-    for key in _OWNED_POLICY_KWARGS:
+    for key in EXTRACTOR_POLICY_KWARGS:
         if key in kwargs:
             raise ConfigError(f"policy_kwargs.{key} is set by arch {arch!r}; remove it from the spec")
     kwargs["features_extractor_class"] = EXTRACTORS[arch]

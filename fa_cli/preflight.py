@@ -3,11 +3,16 @@
 :func:`check_ppo` checks a job's ``ppo`` table against SB3's own ``PPO.__init__``
 signature and annotations (and those of ``ActorCriticPolicy`` for
 ``policy_kwargs`` and of torch's ``Adam`` for ``optimizer_kwargs``), plus the
-ranges SB3 leaves to fail at training time. :func:`check_build` then builds each
-distinct policy once, on an observation space of the job's width, with SB3's own
-``PPO.__init__`` on a stand-in env (so SB3's own assertions run) and one forward
-pass; the sizes that bound its cost (observation width, rollout buffer, weights)
-are checked first, against the limits in :mod:`fa_cli.config`.
+ranges SB3 leaves to fail at training time. :func:`check_sizes` checks a job's
+``arch_kwargs`` against the registry's documented parameters
+(:mod:`fa_cli.architectures`) and the sizes that bound its cost (observation
+width, rollout buffer, attention scores, weights) against the limits in
+:mod:`fa_cli.config`. Both are torch-free: the signatures are read from SB3's
+and torch's source files, not imported, so ``fa plan --dry-run`` starts in well
+under a second. :func:`check_build` then builds each distinct policy once, on
+an observation space of the job's width, with SB3's own ``PPO.__init__`` on a
+stand-in env (so SB3's own assertions run) and one forward pass: that needs
+torch, and runs when ``fa plan`` writes.
 
 Every error is a :class:`~fa_cli.config.ConfigError` whose message starts with the
 key (``key 'ppo.n_steps' ...``); :mod:`fa_cli.spec` adds the file and phase.
@@ -15,6 +20,9 @@ key (``key 'ppo.n_steps' ...``); :mod:`fa_cli.spec` adds the file and phase.
 
 from __future__ import annotations
 
+import ast
+import functools
+import importlib.util
 import inspect
 import json
 import math
@@ -22,8 +30,10 @@ import types
 import typing
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+from fa_cli.architectures import ACTIVATIONS, ARCHITECTURES, EXTRACTOR_POLICY_KWARGS, check_arch_kwargs, import_path
 from fa_cli.config import (
     MAX_ATTENTION_VALUES,
     MAX_EPOCHS,
@@ -206,8 +216,6 @@ def _check_net_arch(key: str, value: Any) -> None:
 
 
 def _check_activation(key: str, value: Any) -> None:
-    from fa_cli.nets import ACTIVATIONS
-
     if not isinstance(value, str) or value.lower() not in ACTIVATIONS:
         raise ConfigError(f"key {key!r} has {value!r}; allowed: {', '.join(ACTIVATIONS)}")
 
@@ -220,29 +228,110 @@ def _check_betas(key: str, value: Any) -> None:
 
 
 def _check_optimizer_kwargs(key: str, value: Any) -> None:
-    import torch
-
     if not isinstance(value, dict):
         raise ConfigError(f"key {key!r} has {value!r}; expected a table of torch.optim.Adam keywords")
-    _check_kwargs(key, value, _signature(torch.optim.Adam.__init__), {}, ADAM_RANGES, {"betas": _check_betas})
+    _check_kwargs(key, value, signature("Adam"), {}, ADAM_RANGES, {"betas": _check_betas})
 
 
 def _check_policy_kwargs(key: str, value: Any) -> None:
-    from stable_baselines3.common.policies import ActorCriticPolicy
-
     if not isinstance(value, dict):
         raise ConfigError(f"key {key!r} has {value!r}; expected a table of SB3 policy keywords")
     special = {"net_arch": _check_net_arch, "activation_fn": _check_activation, "optimizer_kwargs": _check_optimizer_kwargs}
-    _check_kwargs(key, value, _signature(ActorCriticPolicy.__init__), FA_SETS_POLICY, {}, special)
+    _check_kwargs(key, value, signature("ActorCriticPolicy"), FA_SETS_POLICY, {}, special)
 
 
-_SIGNATURES: dict[Any, inspect.Signature] = {}
+# --- SB3's and torch's signatures, without importing them ----------------------------------------
+# Importing SB3 imports torch (1.7 s, most of what fa plan --dry-run took). What the checks need of
+# a parameter is its name, its kind and its annotation, and all three are in the source file: read
+# them with ast. A name that only the import defines (Schedule, Tensor, th.device) stands in as
+# _Opaque, which, like the real class, no value from a spec matches (_matches ends in False).
+# tests/test_bad_input.py compares the result with inspect.signature of the imported classes.
+
+# class -> (its "module:Class" import path, its source file in the installed package)
+_SIGNATURE_SOURCES = {
+    "PPO": ("stable_baselines3:PPO", "stable_baselines3/ppo/ppo.py"),
+    "ActorCriticPolicy": ("stable_baselines3.common.policies:ActorCriticPolicy", "stable_baselines3/common/policies.py"),
+    "Adam": ("torch.optim:Adam", "torch/optim/adam.py"),
+}
 
 
-def _signature(func: Any) -> inspect.Signature:
-    if func not in _SIGNATURES:
-        _SIGNATURES[func] = inspect.signature(func)
-    return _SIGNATURES[func]
+class _Opaque:
+    """A class an annotation names that only importing its package defines."""
+
+    def __class_getitem__(cls, item: Any) -> type[_Opaque]:
+        return cls
+
+
+_ANNOTATION_NAMES: dict[str, Any] = {
+    "int": int, "float": float, "bool": bool, "str": str, "dict": dict, "list": list, "tuple": tuple, "type": type,
+    "Any": Any, "Optional": typing.Optional, "Union": typing.Union,
+}
+
+
+def _annotation(node: ast.expr | None) -> Any:
+    """The value an annotation's expression has, with :class:`_Opaque` for what only an import defines."""
+    if node is None:
+        return inspect.Parameter.empty
+    if isinstance(node, ast.Constant):
+        return node.value  # None, Ellipsis, or a string forward reference (as inspect would leave it)
+    if isinstance(node, ast.Name):
+        return _ANNOTATION_NAMES.get(node.id, _Opaque)
+    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.BitOr):
+        left, right = _annotation(node.left), _annotation(node.right)
+        return typing.Union[left, right]  # what "X | Y" gives, for typing's aliases too
+    if isinstance(node, ast.Subscript):
+        origin = _annotation(node.value)
+        item = node.slice
+        args = tuple(_annotation(e) for e in item.elts) if isinstance(item, ast.Tuple) else _annotation(item)
+        return _Opaque if origin is _Opaque else origin[args]
+    if isinstance(node, ast.List):
+        return [_annotation(e) for e in node.elts]  # Callable[[float], float]'s argument list
+    return _Opaque  # an attribute (th.device) or anything else
+
+
+def _read_signature(package_file: str, class_name: str) -> inspect.Signature:
+    """``class_name.__init__``'s signature, from the installed package's source file (no import)."""
+    top = package_file.split("/", 1)[0]
+    spec = importlib.util.find_spec(top)  # a top-level package: found, not imported
+    if spec is None or not spec.submodule_search_locations:
+        raise LookupError(f"{top} is not installed as a package")
+    path = Path(next(iter(spec.submodule_search_locations))).parent / package_file
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef) and node.name == class_name:
+            for item in node.body:
+                if isinstance(item, ast.FunctionDef) and item.name == "__init__":
+                    return _signature_of(item.args)
+    raise LookupError(f"no {class_name}.__init__ in {path}")
+
+
+def _signature_of(args: ast.arguments) -> inspect.Signature:
+    kinds = inspect.Parameter
+    params = [kinds(a.arg, kinds.POSITIONAL_ONLY, annotation=_annotation(a.annotation)) for a in args.posonlyargs]
+    params += [kinds(a.arg, kinds.POSITIONAL_OR_KEYWORD, annotation=_annotation(a.annotation)) for a in args.args]
+    if args.vararg:
+        params.append(kinds(args.vararg.arg, kinds.VAR_POSITIONAL, annotation=_annotation(args.vararg.annotation)))
+    params += [kinds(a.arg, kinds.KEYWORD_ONLY, annotation=_annotation(a.annotation)) for a in args.kwonlyargs]
+    if args.kwarg:
+        params.append(kinds(args.kwarg.arg, kinds.VAR_KEYWORD, annotation=_annotation(args.kwarg.annotation)))
+    return inspect.Signature(params)
+
+
+@functools.cache
+def signature(name: str, *, imported: bool = False) -> inspect.Signature:
+    """The ``__init__`` signature of ``PPO``, ``ActorCriticPolicy`` or ``Adam``.
+
+    :param name: a key of :data:`_SIGNATURE_SOURCES`
+    :param imported: import the class and ask :func:`inspect.signature` (the reference the
+        source reading is tested against), instead of reading its source without importing it
+    """
+    path, source = _SIGNATURE_SOURCES[name]
+    if not imported:
+        try:
+            return _read_signature(source, name)
+        except (OSError, SyntaxError, LookupError, TypeError, ValueError):
+            pass  # a layout this reader does not know: the import is slow, not wrong
+    return inspect.signature(import_path(path).__init__)
 
 
 def check_ppo(ppo: dict[str, Any], n_envs: int) -> None:
@@ -252,9 +341,7 @@ def check_ppo(ppo: dict[str, Any], n_envs: int) -> None:
     :param n_envs: the job's parallel envs (a rollout is ``n_steps x n_envs`` steps)
     :raises ConfigError: an unknown key, one fa sets itself, a wrong type or a value out of range
     """
-    from stable_baselines3 import PPO
-
-    _check_kwargs("ppo", ppo, _signature(PPO.__init__), FA_SETS_PPO, PPO_RANGES, {"policy_kwargs": _check_policy_kwargs})
+    _check_kwargs("ppo", ppo, signature("PPO"), FA_SETS_PPO, PPO_RANGES, {"policy_kwargs": _check_policy_kwargs})
     rollout = ppo.get("n_steps", 2048) * n_envs
     if rollout > MAX_ROLLOUT_STEPS:
         raise ConfigError(
@@ -263,7 +350,99 @@ def check_ppo(ppo: dict[str, Any], n_envs: int) -> None:
         )
 
 
-# --- building each distinct policy once -----------------------------------------------------
+# --- sizes, against the limits, without building anything -----------------------------------------
+
+
+def _action_dim(actions: Any) -> int:
+    import gymnasium as gym
+
+    if isinstance(actions, gym.spaces.Discrete):
+        return int(actions.n)
+    if isinstance(actions, gym.spaces.MultiDiscrete):
+        return int(actions.nvec.sum())
+    return int(math.prod(actions.shape or (1,)))
+
+
+def _mlp_weights(in_dim: int, sizes: list[int]) -> tuple[int, int]:
+    weights, last = 0, in_dim
+    for size in sizes:
+        weights += (last + 1) * size
+        last = size
+    return weights, last
+
+
+def _weights(config: JobConfig, width: int, policy_kwargs: dict[str, Any], arch_kwargs: dict[str, Any],
+             action_dim: int) -> int:
+    """Weights of the job's policy, counted before anything is allocated: the actor and critic
+    MLPs and their heads, and the extractor(s) by the registry's count (:mod:`fa_cli.architectures`)."""
+    net_arch = policy_kwargs.get("net_arch", {"pi": [64, 64], "vf": [64, 64]})
+    pi = net_arch.get("pi", []) if isinstance(net_arch, dict) else net_arch
+    vf = net_arch.get("vf", []) if isinstance(net_arch, dict) else net_arch
+    pi_in = vf_in = width
+    arch = ARCHITECTURES[config.arch]
+    extractor = arch.extractor_weights(width // config.frame_stack, config.frame_stack, arch_kwargs)
+    if arch.has_extractor:
+        pi_in = arch_kwargs["features_dim"]
+        if config.attention_in == "both":  # the critic gets its own extractor; else it reads the flat observation
+            vf_in = pi_in
+            extractor *= 2
+    pi_weights, pi_last = _mlp_weights(pi_in, pi)
+    vf_weights, vf_last = _mlp_weights(vf_in, vf)
+    return extractor + pi_weights + vf_weights + (pi_last + 1) * action_dim + (vf_last + 1) + action_dim
+
+
+def _too_many_weights(weights: int) -> ConfigError:
+    return ConfigError(
+        f"the policy would have about {weights:,} weights; fa's limit is {MAX_PARAMETERS:,} "
+        "(MAX_PARAMETERS in fa_cli/config.py): use smaller ppo.policy_kwargs.net_arch or arch_kwargs"
+    )
+
+
+def check_sizes(config: JobConfig, width: int) -> dict[str, Any]:
+    """Check a job's ``arch_kwargs`` and every size that bounds its cost; torch-free.
+
+    :param config: the job (its ppo table already passed :func:`check_ppo`)
+    :param width: values in one stacked observation, ``frame_stack x (d + appended noise)``
+    :return: the job's ``arch_kwargs`` merged over its arch's defaults
+    :raises ConfigError: an ``arch_kwargs`` key the arch does not document, a size that is not
+        an integer >= 1, ``d_model`` not divisible by ``heads``, a ``policy_kwargs`` key the arch
+        sets itself, or the rollout buffer, the attention scores or the policy's weights over
+        fa's limits
+    """
+    from fa_cli.envs import action_space
+
+    rollout_values = config.rollout_steps * width
+    if rollout_values > MAX_ROLLOUT_VALUES:
+        raise ConfigError(
+            f"the rollout buffer would hold {config.rollout_steps:,} steps x {width:,} observation values "
+            f"= {rollout_values:,}; fa's limit is {MAX_ROLLOUT_VALUES:,} (MAX_ROLLOUT_VALUES in "
+            "fa_cli/config.py): use fewer ppo.n_steps, n_envs, frame_stack or noise dims"
+        )
+    for key, value in config.arch_kwargs.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"key 'arch_kwargs.{key}' must be an integer >= 1 (got {value!r})")
+    merged = check_arch_kwargs(config.arch, config.arch_kwargs)
+    policy_kwargs = config.ppo.get("policy_kwargs", {})
+    if ARCHITECTURES[config.arch].has_extractor:
+        for key in EXTRACTOR_POLICY_KWARGS:
+            if key in policy_kwargs:
+                raise ConfigError(f"policy_kwargs.{key} is set by arch {config.arch!r}; remove it from the spec")
+        tokens = width // config.frame_stack
+        batch = max(config.ppo.get("batch_size", 64), config.n_envs)
+        scores = batch * merged["heads"] * tokens**2
+        if scores > MAX_ATTENTION_VALUES:
+            raise ConfigError(
+                f"attention over {tokens:,} tokens would hold {batch:,} x {merged['heads']} heads x {tokens:,}^2 "
+                f"= {scores:,} scores a minibatch; fa's limit is {MAX_ATTENTION_VALUES:,} (MAX_ATTENTION_VALUES "
+                "in fa_cli/config.py): use fewer noise dims, heads or a smaller ppo.batch_size"
+            )
+    weights = _weights(config, width, policy_kwargs, merged, _action_dim(action_space(config.env_id)))
+    if weights > MAX_PARAMETERS:
+        raise _too_many_weights(weights)
+    return merged
+
+
+# --- building each distinct policy once (torch) --------------------------------------------------
 
 
 class _NoOptimizer:
@@ -307,77 +486,6 @@ def _stand_in_env(n_envs: int, observation_space: Any, action_space: Any) -> Any
     return StandIn(n_envs, observation_space, action_space)
 
 
-def _action_dim(actions: Any) -> int:
-    import gymnasium as gym
-
-    if isinstance(actions, gym.spaces.Discrete):
-        return int(actions.n)
-    if isinstance(actions, gym.spaces.MultiDiscrete):
-        return int(actions.nvec.sum())
-    return int(math.prod(actions.shape or (1,)))
-
-
-def _mlp_weights(in_dim: int, sizes: list[int]) -> tuple[int, int]:
-    weights, last = 0, in_dim
-    for size in sizes:
-        weights += (last + 1) * size
-        last = size
-    return weights, last
-
-
-def _estimated_weights(config: JobConfig, width: int, policy_kwargs: dict[str, Any], arch_kwargs: dict[str, Any],
-                       action_dim: int) -> int:
-    """Weights of the job's policy, counted before anything is allocated.
-
-    The actor and critic MLPs are counted exactly. An attention extractor is counted
-    exactly on torch's meta device (no memory) only when a loose bound (ten tensors,
-    each at most the product of the three largest sizes) could exceed the limit: meta
-    tensors import torch._dynamo (1.5 s), which an ordinary spec should not pay.
-    Otherwise the extractor is left to the trial build, which counts it.
-    """
-    net_arch = policy_kwargs.get("net_arch", {"pi": [64, 64], "vf": [64, 64]})
-    pi = net_arch.get("pi", []) if isinstance(net_arch, dict) else net_arch
-    vf = net_arch.get("vf", []) if isinstance(net_arch, dict) else net_arch
-    pi_in = vf_in = width
-    extractor = 0
-    if config.arch != "mlp":
-        pi_in = arch_kwargs["features_dim"]
-        if config.attention_in == "both":
-            vf_in = pi_in
-        top = sorted([config.frame_stack, width // config.frame_stack, *arch_kwargs.values()])[-3:]
-        if 10 * math.prod(top) > MAX_PARAMETERS:
-            extractor = _meta_weights(config, width, arch_kwargs) * (2 if config.attention_in == "both" else 1)
-    pi_weights, pi_last = _mlp_weights(pi_in, pi)
-    vf_weights, vf_last = _mlp_weights(vf_in, vf)
-    return extractor + pi_weights + vf_weights + (pi_last + 1) * action_dim + (vf_last + 1) + action_dim
-
-
-def _meta_weights(config: JobConfig, width: int, arch_kwargs: dict[str, Any]) -> int:
-    import gymnasium as gym
-    import numpy as np
-    import torch
-
-    from fa_cli.nets import EXTRACTORS
-
-    space = gym.spaces.Box(-np.inf, np.inf, (width,), np.float32)
-    try:
-        with torch.device("meta"):
-            module = EXTRACTORS[config.arch](space, frame_stack=config.frame_stack, **arch_kwargs)
-    except RuntimeError:  # "Storage size calculation overflowed": more than any memory holds
-        raise ConfigError(
-            f"the policy's attention extractor would be too large to exist; fa's limit is {MAX_PARAMETERS:,} "
-            "weights (MAX_PARAMETERS in fa_cli/config.py): use smaller arch_kwargs"
-        ) from None
-    return sum(p.numel() for p in module.parameters())
-
-
-def _too_many_weights(weights: int) -> ConfigError:
-    return ConfigError(
-        f"the policy would have about {weights:,} weights; fa's limit is {MAX_PARAMETERS:,} "
-        "(MAX_PARAMETERS in fa_cli/config.py): use smaller ppo.policy_kwargs.net_arch or arch_kwargs"
-    )
-
-
 # The trial forward pass (one observation) is skipped above this many attention scores
 # (64 MiB), which only a run near MAX_ATTENTION_VALUES reaches.
 _TRIAL_SCORES = 2**24
@@ -387,27 +495,18 @@ _BUILT: dict[str, None] = {}  # what has been built in this process (a spec's jo
 def check_build(config: JobConfig, width: int) -> None:
     """Build the job's policy once per distinct architecture, on an observation of ``width`` values.
 
-    :param config: the job (its ppo table already passed :func:`check_ppo`)
+    Imports torch and SB3 (about 2 s), so ``fa plan`` runs it only when it writes: a dry
+    run stops at :func:`check_sizes`, which catches everything but SB3's own assertions
+    in ``PPO.__init__`` and what the forward pass itself would raise.
+
+    :param config: the job (it already passed :func:`check_ppo` and :func:`check_sizes`)
     :param width: values in one stacked observation, ``frame_stack x (d + appended noise)``
-    :raises ConfigError: the rollout buffer or the policy over fa's limits, or anything SB3,
-        torch or fa's extractors raise while building the model and running one forward pass
+    :raises ConfigError: anything SB3, torch or fa's extractors raise while building the
+        model and running one forward pass, or the built policy over fa's weight limit
     """
     from fa_cli.envs import action_space
-    from fa_cli.nets import validate_arch_kwargs
 
-    rollout_values = config.rollout_steps * width
-    if rollout_values > MAX_ROLLOUT_VALUES:
-        raise ConfigError(
-            f"the rollout buffer would hold {config.rollout_steps:,} steps x {width:,} observation values "
-            f"= {rollout_values:,}; fa's limit is {MAX_ROLLOUT_VALUES:,} (MAX_ROLLOUT_VALUES in "
-            "fa_cli/config.py): use fewer ppo.n_steps, n_envs, frame_stack or noise dims"
-        )
-    arch_kwargs = {key: value for key, value in config.arch_kwargs.items()}
-    for key, value in arch_kwargs.items():
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ConfigError(f"key 'arch_kwargs.{key}' must be an integer >= 1 (got {value!r})")
-    merged = validate_arch_kwargs(config.arch, arch_kwargs)
-    actions = action_space(config.env_id)
+    merged = check_arch_kwargs(config.arch, config.arch_kwargs)
     ppo = dict(config.ppo)
     policy_kwargs = ppo.pop("policy_kwargs", {})
     identity = json.dumps(
@@ -416,26 +515,12 @@ def check_build(config: JobConfig, width: int) -> None:
     )
     if identity in _BUILT:
         return
-    if config.arch != "mlp":
-        tokens = width // config.frame_stack
-        batch = max(ppo.get("batch_size", 64), config.n_envs)
-        scores = batch * merged["heads"] * tokens**2
-        if scores > MAX_ATTENTION_VALUES:
-            raise ConfigError(
-                f"attention over {tokens:,} tokens would hold {batch:,} x {merged['heads']} heads x {tokens:,}^2 "
-                f"= {scores:,} scores a minibatch; fa's limit is {MAX_ATTENTION_VALUES:,} (MAX_ATTENTION_VALUES "
-                "in fa_cli/config.py): use fewer noise dims, heads or a smaller ppo.batch_size"
-            )
-    action_dim = _action_dim(actions)
-    weights = _estimated_weights(config, width, policy_kwargs, merged, action_dim)
-    if weights > MAX_PARAMETERS:
-        raise _too_many_weights(weights)
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny tensors: a second thread only spins (10x slower on a busy machine)
     try:
-        weights = _build(config, width, actions, ppo, policy_kwargs, merged)
+        weights = _build(config, width, action_space(config.env_id), ppo, policy_kwargs, merged)
     except ConfigError:
         raise
     except (AssertionError, TypeError, ValueError, RuntimeError, KeyError, IndexError, AttributeError) as exc:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+from fa_cli.architectures import ARCH_COST  # re-exported: fa_cli.progress and the tests read it here
+
 ANT = "AntBulletEnv-v0"
 LUNAR = "LunarLanderContinuous-v3"
 
@@ -67,24 +69,17 @@ DEFAULT_PRESET: dict[str, Any] = {
     "ppo": {},
 }
 
-# Single-core training throughput of vanilla PPO (mlp) with the preset, steps/s, and
-# each attention arch's time per step relative to mlp; both measured on this project's
-# 2-core machine (BENCHMARKS.md, sections 2 and 6). Used only for CPU-hour estimates.
-# The arch costs (issue 15): the LunarLander ratios measured at low load (2026-12-14
-# 19:30, load 1.1-2.9: 2.30, 2.83, 2.69, 2.84), times the change of each arch's time per
-# step from issue 15's extractors, measured side by side per phase (BENCHMARKS.md,
-# section 6b: minibatch and rollout call, weighted by that run's update/rollout split).
+# Single-core training throughput of vanilla PPO (mlp) with the preset, steps/s, measured on
+# this project's 2-core machine (BENCHMARKS.md, section 2). Used only for CPU-hour estimates,
+# with each arch's time per step relative to mlp (its cost, fa_cli.architectures).
 TRAIN_STEPS_PER_SECOND: dict[str, float] = {ANT: 930.0, LUNAR: 6000.0}
 DEFAULT_STEPS_PER_SECOND = 1000.0
-ARCH_COST: dict[str, float] = {
-    "mlp": 1.0,
-    "frame_attention": 2.26,
-    "feature_attention": 2.82,
-    "selective_attention": 2.73,
-    "hard_gated_attention": 2.84,
-}
 
 
 def preset_for(env_id: str) -> dict[str, Any]:
     """A deep copy of the env's preset (so callers may modify it)."""
     return copy.deepcopy(PRESETS.get(env_id, DEFAULT_PRESET))
+
+
+__all__ = ["ANT", "ARCH_COST", "DEFAULT_PRESET", "DEFAULT_STEPS_PER_SECOND", "LUNAR", "PRESETS",
+           "TRAIN_STEPS_PER_SECOND", "preset_for"]

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli import config as limits
+from fa_cli.architectures import ARCHITECTURES
 from fa_cli.config import (
     ARCHS,
     DEFAULT_EVAL_EPISODES,
@@ -121,12 +122,16 @@ def expand_spec(
     only: list[str] | None = None,
     timesteps: int | None = None,
     seeds: int | None = None,
+    build: bool = True,
 ) -> list[PlannedJob]:
     """Read, validate and expand a spec into planned jobs, in spec order.
 
     :param only: ``KEY=VALUE`` filters (keys: see :data:`fa_cli.filters.FILTER_KEYS`); a job must match all
     :param timesteps: override every phase's budget
     :param seeds: override every phase's seeds with ``0..seeds-1``
+    :param build: also build each distinct policy once, with torch and SB3
+        (:func:`fa_cli.preflight.check_build`, about 2 s); without it every other check
+        still runs, torch-free (``fa plan --dry-run``)
     :raises SpecError: one line naming the file, phase and key
     """
     data = load_spec(path)
@@ -153,7 +158,7 @@ def expand_spec(
         if seeds is not None:
             merged["seeds"] = seeds
         try:
-            jobs = _expand_phase(merged)
+            jobs = _expand_phase(merged, build=build)
         except (ConfigError, SpecError) as exc:
             raise SpecError(f"{where}: {exc}") from None
         if merged["name"] in names:
@@ -279,14 +284,12 @@ def _seeds(value: Any) -> list[int]:
 
 
 def _arch_kwargs_for(arch: str, given: dict[str, Any], phase_archs: list[str]) -> dict[str, Any]:
-    from fa_cli.nets import ARCH_DEFAULTS  # torch import; only needed once we expand
-
-    allowed_somewhere = set().union(*(ARCH_DEFAULTS[a] for a in phase_archs))
+    allowed_somewhere = set().union(*(ARCHITECTURES[a].defaults for a in phase_archs))
     unknown = set(given) - allowed_somewhere
     if unknown:
         allowed = ", ".join(sorted(allowed_somewhere)) or "none for these archs"
         raise SpecError(f"unknown key 'arch_kwargs.{sorted(unknown)[0]}'; allowed: {allowed}")
-    own = ARCH_DEFAULTS[arch]
+    own = ARCHITECTURES[arch].defaults
     return {**own, **{k: v for k, v in given.items() if k in own}}
 
 
@@ -330,10 +333,10 @@ def _check_columns(job: PlannedJob) -> None:
             )
 
 
-def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
+def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[PlannedJob]:
     from fa_cli.envs import validate_env
 
-    from fa_cli.preflight import check_build, check_ppo
+    from fa_cli.preflight import check_build, check_ppo, check_sizes
 
     unknown = set(merged) - set(PHASE_KEYS)
     if unknown:
@@ -404,6 +407,8 @@ def _expand_phase(merged: dict[str, Any]) -> list[PlannedJob]:
             )
             job = PlannedJob.of(config, priority=priority, max_attempts=max_attempts)
             _check_columns(job)
-            check_build(config, stack * widths[noise])
+            check_sizes(config, stack * widths[noise])  # torch-free: what a dry run checks
+            if build:
+                check_build(config, stack * widths[noise])
             jobs.append(job)
     return jobs

@@ -1,0 +1,200 @@
+"""The architectures a spec's ``arch`` can name: one registry, torch-free.
+
+Each :class:`Architecture` holds what every layer needs to know about one arch
+without building it: its name and order (``fa plan``, filters, the report's
+rows), where its SB3 features extractor lives (``fa_cli.nets`` imports it), the
+documented defaults of that extractor's keyword arguments (a spec's
+``arch_kwargs`` override them), its cost per step relative to vanilla PPO
+(CPU-hour estimates), its number of weights (plan-time size limits), and its
+label and colours in figures and tables.
+
+This module imports nothing heavy, so that the commands that never train (``fa
+plan``, ``fa status``, ``fa cancel``, ``fa retry``, ``fa report``) never pay for
+torch. :mod:`fa_cli.nets` holds the classes and builds its tables from here;
+``tests/test_nets.py`` checks that the two agree (signatures, defaults, weights).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+# --- what an extractor's keyword arguments mean -------------------------------------------------
+# Every one is a size, an integer >= 1; d_model must also be divisible by heads (d_k = d_model / heads).
+ARCH_PARAMETERS: Mapping[str, str] = MappingProxyType({
+    "d_model": "token width",
+    "heads": "attention heads (d_model must be divisible by heads)",
+    "out_dim": "hidden size of the shallow MLP g",
+    "features_dim": "the latent m fed to the preset's policy and value MLPs",
+    "bottleneck": "width of the linear bottleneck before g",
+})
+
+# The paper gives no values: these keep every extractor's latent at the width of the
+# LunarLander preset's hidden layers (64), with d_k = 16.
+_ATTENTION_DEFAULTS = {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64}
+
+# policy_kwargs that fa_cli.nets.policy_for sets for an attention arch: a spec setting them too
+# would be silently overridden, so plan refuses them (torch-free, from here).
+EXTRACTOR_POLICY_KWARGS = ("features_extractor_class", "features_extractor_kwargs", "share_features_extractor")
+
+# policy_kwargs.activation_fn by name, as "module:Class" (fa_cli.nets imports them).
+ACTIVATIONS: Mapping[str, str] = MappingProxyType({
+    "relu": "torch.nn:ReLU",
+    "tanh": "torch.nn:Tanh",
+    "elu": "torch.nn:ELU",
+    "leaky_relu": "torch.nn:LeakyReLU",
+})
+
+
+# --- weights, counted without building anything --------------------------------------------------
+# Exactly the parameters of fa_cli.nets' extractors (tests/test_nets.py compares with numel()),
+# so a spec's sizes meet MAX_PARAMETERS at plan time without torch or a meta device.
+
+
+def _shallow_mlp(in_dim: int, out_dim: int, features_dim: int) -> int:
+    return in_dim * out_dim + out_dim + out_dim * features_dim + features_dim
+
+
+def _frame_attention_weights(d: int, frames: int, k: Mapping[str, int]) -> int:
+    m = k["d_model"]
+    # position P (d x F), embed W and b (F -> d_model), fused QKV and W^O (no bias), then g.
+    return d * frames + frames * m + m + 4 * m * m + _shallow_mlp(d * m, k["out_dim"], k["features_dim"])
+
+
+def _newest_frame_weights(d: int, m: int) -> int:
+    # per-feature token weight and bias (d x d_model each), fused QKV and W^O (no bias).
+    return 2 * d * m + 4 * m * m
+
+
+def _feature_attention_weights(d: int, frames: int, k: Mapping[str, int]) -> int:
+    m = k["d_model"]
+    return _newest_frame_weights(d, m) + _shallow_mlp(d * m, k["out_dim"], k["features_dim"])
+
+
+def _selective_attention_weights(d: int, frames: int, k: Mapping[str, int]) -> int:
+    m, b = k["d_model"], k["bottleneck"]
+    return _newest_frame_weights(d, m) + d * m * b + b + _shallow_mlp(b, k["out_dim"], k["features_dim"])
+
+
+def _hard_gated_attention_weights(d: int, frames: int, k: Mapping[str, int]) -> int:
+    m = k["d_model"]
+    # per-feature read-outs [u_i, v_i] (d x d_model x 2) and [c_i, e_i] (d x 2), then g on d values.
+    return _newest_frame_weights(d, m) + 2 * d * m + 2 * d + _shallow_mlp(d, k["out_dim"], k["features_dim"])
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """One architecture: vanilla PPO, or PPO with an attention features extractor.
+
+    :param name: what a spec's ``arch`` says, e.g. ``"frame_attention"``
+    :param label: its name in figures and tables
+    :param colour: its matplotlib colour in figures that compare architectures (paper Fig 4)
+    :param cost: time per training step relative to ``mlp``, for CPU-hour estimates
+        (measured on LunarLander, BENCHMARKS.md sections 6 and 6b)
+    :param extractor: ``"module:Class"`` of its SB3 ``BaseFeaturesExtractor``; None for vanilla PPO
+    :param defaults: the documented defaults of the extractor's keyword arguments (beside
+        ``observation_space`` and ``frame_stack``); a spec's ``arch_kwargs`` override them
+    :param clean_colour: its colour on clean observations (paper Figs 2-3), if the paper gives one
+    :param weights: ``weights(d, frames, kwargs)``, the extractor's number of weights for ``d``
+        features a frame, ``frames`` frames and its full keyword arguments; None for vanilla PPO
+    """
+
+    name: str
+    label: str
+    colour: str
+    cost: float
+    extractor: str | None = None
+    defaults: Mapping[str, int] = field(default_factory=dict)
+    clean_colour: str | None = None
+    weights: Callable[[int, int, Mapping[str, int]], int] | None = None
+
+    def __post_init__(self) -> None:
+        # Frozen all the way down: a caller that edits the defaults would change every job planned after.
+        object.__setattr__(self, "defaults", MappingProxyType(dict(self.defaults)))
+
+    @property
+    def has_extractor(self) -> bool:
+        """Whether it has an attention extractor (and so ``arch_kwargs``)."""
+        return self.extractor is not None
+
+    def extractor_weights(self, d: int, frames: int, kwargs: Mapping[str, int]) -> int:
+        """Weights of one extractor (0 for vanilla PPO); ``kwargs`` as :func:`check_arch_kwargs` returns them."""
+        return 0 if self.weights is None else self.weights(d, frames, kwargs)
+
+
+# In the order reports, tables and error messages list them: vanilla PPO, the paper's Frame
+# Attention, then the variants of section III.D. Colours follow the paper (clean: PPO red, Frame
+# Attention blue; noise: orange and purple). Costs (issue 15): the LunarLander ratios measured at
+# low load (2026-12-14 19:30, load 1.1-2.9: 2.30, 2.83, 2.69, 2.84), times the change of each
+# arch's time per step from issue 15's extractors, measured side by side per phase
+# (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that run's update/rollout split).
+_REGISTRY = (
+    Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
+    Architecture(
+        "frame_attention", "Frame Attention", "tab:purple", 2.26, "fa_cli.nets:FrameAttentionExtractor",
+        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights,
+    ),
+    Architecture(
+        "feature_attention", "Feature-Attention", "tab:green", 2.82, "fa_cli.nets:FeatureAttentionExtractor",
+        _ATTENTION_DEFAULTS, weights=_feature_attention_weights,
+    ),
+    Architecture(
+        "selective_attention", "Selective-Attention", "tab:brown", 2.73, "fa_cli.nets:SelectiveAttentionExtractor",
+        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights,
+    ),
+    Architecture(
+        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.84, "fa_cli.nets:HardGatedAttentionExtractor",
+        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights,
+    ),
+)
+
+ARCHITECTURES: Mapping[str, Architecture] = MappingProxyType({a.name: a for a in _REGISTRY})
+ARCHS: tuple[str, ...] = tuple(ARCHITECTURES)
+
+# The tables figures and reports read, derived (fa_cli.plots and fa_cli.report hold copies until
+# they switch; tests/test_nets.py checks they are equal).
+ARCH_ORDER = ARCHS
+ARCH_LABELS: Mapping[str, str] = MappingProxyType({a.name: a.label for a in _REGISTRY})
+ARCH_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.colour for a in _REGISTRY})
+CLEAN_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.clean_colour for a in _REGISTRY if a.clean_colour})
+ARCH_COST: Mapping[str, float] = MappingProxyType({a.name: a.cost for a in _REGISTRY})
+
+
+def check_arch_kwargs(name: str, arch_kwargs: Mapping[str, Any]) -> dict[str, int]:
+    """Check an arch's ``arch_kwargs``; return them merged over its defaults.
+
+    Every key must be one of the arch's documented parameters and every value an
+    integer >= 1, with ``d_model`` divisible by ``heads``: what the extractors in
+    :mod:`fa_cli.nets` check when they are built, checked here without torch.
+
+    :param name: an arch of :data:`ARCHS`
+    :param arch_kwargs: overrides of its defaults
+    :raises ~fa_cli.config.ConfigError: unknown arch or key, a size that is not a positive
+        integer, or ``d_model`` not divisible by ``heads``
+    """
+    from fa_cli.config import ConfigError  # config reads ARCHS from here: import it only when needed
+
+    if name not in ARCHITECTURES:
+        raise ConfigError(f"unknown arch {name!r}; allowed: {', '.join(ARCHS)}")
+    allowed = ARCHITECTURES[name].defaults
+    for key in arch_kwargs:
+        if key not in allowed:
+            names = ", ".join(allowed) or "none (it has no attention hyperparameters)"
+            raise ConfigError(f"unknown arch_kwargs key {key!r} for arch {name!r}; allowed: {names}")
+    merged = {**allowed, **arch_kwargs}
+    for key, value in merged.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"{key} must be an integer >= 1 (got {value!r})")
+    if merged and merged["d_model"] % merged["heads"]:
+        raise ConfigError(f"d_model ({merged['d_model']}) must be divisible by heads ({merged['heads']})")
+    return merged
+
+
+def import_path(path: str) -> Any:
+    """The object at ``"module:attribute"`` (imports the module)."""
+    import importlib
+
+    module, _, attribute = path.partition(":")
+    return getattr(importlib.import_module(module), attribute)
