@@ -55,15 +55,16 @@ def run(quick: bool) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         db = str(Path(tmp) / "paper.sqlite")
         subprocess.run([*fa, "plan", "jobs/paper.toml", "--db", db], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
+        nowhere = str(Path(tmp) / "none.sqlite")  # no database: the dry run counts against none
         contenders = {
-            "fa plan jobs/paper.toml --dry-run": [*fa, "plan", "jobs/paper.toml", "--dry-run", "--db", str(Path(tmp) / "none.sqlite")],
+            "fa plan jobs/paper.toml --dry-run": [*fa, "plan", "jobs/paper.toml", "--dry-run", "--db", nowhere],
             "fa status": [*fa, "status", "--db", db],
             "python -c pass": [PYTHON, "-c", "pass"],
             "python -c 'import torch'": [PYTHON, "-c", "import torch"],
         }
         timed_run(contenders["fa status"])  # warm the page cache once, for every contender alike
-        results = interleave(rounds, {name: (lambda r, args=args: timed_run(args)) for name, args in contenders.items()},
-                             label="startup")
+        runs = {name: (lambda r, args=args: timed_run(args)) for name, args in contenders.items()}
+        results = interleave(rounds, runs, label="startup")
     for name, rows in results.items():
         walls, cpus = [r["wall_s"] for r in rows], [r["cpu_s"] for r in rows]
         out["commands"][name] = {

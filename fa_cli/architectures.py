@@ -2,7 +2,7 @@
 
 Each :class:`Architecture` holds what every layer needs to know about one arch
 without building it: its name and order (``fa plan``, filters, the report's
-rows), where its SB3 features extractor lives (``fa_cli.nets`` imports it), the
+rows), where its SB3 features extractor lives (``fa_cli.nets`` defines it), the
 documented defaults of that extractor's keyword arguments (a spec's
 ``arch_kwargs`` override them), its cost per step relative to vanilla PPO
 (CPU-hour estimates), its number of weights (plan-time size limits), and its
@@ -11,7 +11,7 @@ label and colours in figures and tables.
 This module imports nothing heavy, so that the commands that never train (``fa
 plan``, ``fa status``, ``fa cancel``, ``fa retry``, ``fa report``) never pay for
 torch. :mod:`fa_cli.nets` holds the classes and builds its tables from here;
-``tests/test_nets.py`` checks that the two agree (signatures, defaults, weights).
+``tests/test_architectures.py`` checks that the two agree (signatures, defaults, weights).
 """
 
 from __future__ import annotations
@@ -49,8 +49,8 @@ ACTIVATIONS: Mapping[str, str] = MappingProxyType({
 
 
 # --- weights, counted without building anything --------------------------------------------------
-# Exactly the parameters of fa_cli.nets' extractors (tests/test_nets.py compares with numel()),
-# so a spec's sizes meet MAX_PARAMETERS at plan time without torch or a meta device.
+# Exactly the parameters of fa_cli.nets' extractors (tests/test_architectures.py compares them
+# with numel()), so a spec's sizes meet MAX_PARAMETERS at plan time without torch or a meta device.
 
 
 def _shallow_mlp(in_dim: int, out_dim: int, features_dim: int) -> int:
@@ -154,7 +154,7 @@ ARCHITECTURES: Mapping[str, Architecture] = MappingProxyType({a.name: a for a in
 ARCHS: tuple[str, ...] = tuple(ARCHITECTURES)
 
 # The tables figures and reports read, derived (fa_cli.plots and fa_cli.report hold copies until
-# they switch; tests/test_nets.py checks they are equal).
+# they switch; tests/test_architectures.py checks they are equal).
 ARCH_ORDER = ARCHS
 ARCH_LABELS: Mapping[str, str] = MappingProxyType({a.name: a.label for a in _REGISTRY})
 ARCH_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.colour for a in _REGISTRY})

@@ -656,7 +656,9 @@ def _registered_extractors() -> dict[str, type[BaseFeaturesExtractor]]:
         module, _, name = arch.extractor.partition(":")
         cls = globals().get(name)
         if module != "fa_cli.nets" or not (isinstance(cls, type) and issubclass(cls, BaseFeaturesExtractor)):
-            raise ImportError(f"fa_cli.architectures names {arch.extractor} for {arch.name!r}, not an extractor of fa_cli.nets")
+            raise ImportError(
+                f"fa_cli.architectures names {arch.extractor} for {arch.name!r}, not an extractor of fa_cli.nets"
+            )
         extractors[arch.name] = cls
     return extractors
 

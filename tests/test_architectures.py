@@ -94,7 +94,8 @@ def test_signatures_read_from_source_equal_the_imported_ones(name: str) -> None:
     """What check_ppo sees without importing SB3 and torch is what inspect sees after importing them."""
     read, imported = preflight._read_signature(preflight._SIGNATURE_SOURCES[name][1], name), preflight.signature(
         name, imported=True)
-    assert [(p.name, p.kind) for p in read.parameters.values()] == [(p.name, p.kind) for p in imported.parameters.values()]
+    kinds = [(p.name, p.kind) for p in imported.parameters.values()]
+    assert [(p.name, p.kind) for p in read.parameters.values()] == kinds
     for param in imported.parameters.values():
         mine = read.parameters[param.name].annotation
         assert preflight._describe(mine) == preflight._describe(param.annotation), param.name
