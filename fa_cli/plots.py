@@ -14,7 +14,7 @@ with the number of noisy dimensions shown by the line style.
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,23 +27,12 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 from matplotlib.ticker import MaxNLocator
 
-# Paper Figs 2-3 (clean observations).
-CLEAN_COLOURS = {"mlp": "tab:red", "frame_attention": "tab:blue"}
-# Paper Fig 4 (noise), reused by every figure that compares architectures.
-ARCH_COLOURS = {
-    "mlp": "tab:orange",
-    "frame_attention": "tab:purple",
-    "feature_attention": "tab:green",
-    "selective_attention": "tab:brown",
-    "hard_gated_attention": "tab:cyan",
-}
-ARCH_LABELS = {
-    "mlp": "PPO (MLP)",
-    "frame_attention": "Frame Attention",
-    "feature_attention": "Feature-Attention",
-    "selective_attention": "Selective-Attention",
-    "hard_gated_attention": "Hard-Gated Attention",
-}
+# The architectures' labels and colours come from their registry: CLEAN_COLOURS for paper
+# Figs 2-3 (clean observations: PPO red, Frame Attention blue), ARCH_COLOURS for Fig 4 (noise:
+# PPO orange, Frame Attention purple) and every figure that compares architectures, ARCH_LABELS
+# for legends and labels.
+from fa_cli.architectures import ARCH_COLOURS, ARCH_LABELS, CLEAN_COLOURS
+
 # Fig 4: dotted and dashed lines for 10, 20, 40, 100 noisy dimensions.
 WIDTH_STYLES: dict[int, str | tuple[int, tuple[int, ...]]] = {10: ":", 20: "-.", 40: "--", 100: "-"}
 _EXTRA_STYLES: list[tuple[int, tuple[int, ...]]] = [
@@ -104,7 +93,7 @@ def safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text)
 
 
-def arch_colour(arch: str, palette: dict[str, str] = ARCH_COLOURS) -> str:
+def arch_colour(arch: str, palette: Mapping[str, str] = ARCH_COLOURS) -> str:
     """The colour of ``arch`` in ``palette``, or a stable fallback for an arch it lacks."""
     if arch in palette:
         return palette[arch]

@@ -60,21 +60,15 @@ def test_the_registry_counts_each_extractor_s_weights_exactly(arch, d: int, fram
 
 
 def test_the_registry_holds_the_labels_colours_order_and_costs_the_other_tables_still_hold() -> None:
-    # fa_cli.plots and the report keep copies until they switch to the registry; they must agree.
-    import importlib
-
+    # fa_cli.plots and the report read their tables from the registry: the same objects.
     from fa_cli import plots, presets
+    from fa_cli.report import data as report_data
 
-    try:  # the report is being split into a package; its order lives in report.data there
-        report_order = importlib.import_module("fa_cli.report.data").ARCH_ORDER
-    except ModuleNotFoundError:
-        report_order = importlib.import_module("fa_cli.report").ARCH_ORDER
     assert architectures.ARCHS == ("mlp", "frame_attention", "feature_attention", "selective_attention",
                                    "hard_gated_attention")
-    assert dict(architectures.ARCH_LABELS) == plots.ARCH_LABELS
-    assert dict(architectures.ARCH_COLOURS) == plots.ARCH_COLOURS
-    assert dict(architectures.CLEAN_COLOURS) == plots.CLEAN_COLOURS
-    assert architectures.ARCH_ORDER == tuple(report_order)
+    assert plots.ARCH_LABELS is architectures.ARCH_LABELS and plots.ARCH_COLOURS is architectures.ARCH_COLOURS
+    assert plots.CLEAN_COLOURS is architectures.CLEAN_COLOURS
+    assert report_data.ARCH_ORDER is architectures.ARCH_ORDER
     assert presets.ARCH_COST is architectures.ARCH_COST and architectures.ARCH_COST["mlp"] == 1.0
 
 

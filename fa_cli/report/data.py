@@ -22,6 +22,7 @@ import numpy as np
 from sqlalchemy import func, select
 
 from fa_cli import provenance, records
+from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, then the attention variants
 from fa_cli.config import FaError, NoiseConfig
 from fa_cli.store import Attempt, Job, Metric, Store
 
@@ -31,7 +32,6 @@ TRAIN_BINS = 50
 
 # The order conditions are reported and drawn in.
 NOISE_ORDER = ("none", "ramp", "uniform", "gaussian")
-ARCH_ORDER = ("mlp", "frame_attention", "feature_attention", "selective_attention", "hard_gated_attention")
 ENV_ORDER = ("AntBulletEnv-v0", "LunarLanderContinuous-v3")  # Fig 4: Ant left, Lunar right
 
 
