@@ -33,7 +33,6 @@ in the same rounds: a before/after ratio measured side by side.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import platform
@@ -49,7 +48,9 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from common import load_nets_copy  # noqa: E402
 from fa_cli.config import ARCHS, JobConfig, NoiseConfig  # noqa: E402
 from fa_cli.envs import build_vec_env  # noqa: E402
 from fa_cli.nets import policy_for  # noqa: E402
@@ -134,15 +135,6 @@ def build(config: JobConfig, adam_unfused: bool = False) -> PPO:
     return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
 
 
-def _load_nets(path: Path) -> Any:
-    """Another copy of fa_cli/nets.py, loaded as its own module."""
-    spec = importlib.util.spec_from_file_location("nets_baseline", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
-
-
 def build_with(nets_module: Any, config: JobConfig, adam_unfused: bool = False) -> PPO:
     """``build``, with the job's extractor class taken from ``nets_module`` (same class name)."""
     import fa_cli.nets as nets
@@ -170,7 +162,7 @@ def run(
     """Interleave the archs: round r trains every arch's model by ``steps`` more steps,
     starting with a different arch each round (so none always goes first)."""
     runs = []
-    old = _load_nets(baseline) if baseline else None
+    old = load_nets_copy(baseline) if baseline else None
     for arch in archs:
         config = job_config(arch, attention_in, n_steps, seed, arch_kwargs, env_id)
         runs.append(ArchRuns(arch, build(config, adam_unfused), arch))

@@ -30,8 +30,6 @@ extractors evaluate the folded form (fa_cli/nets.py), and the floor counts that.
 
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import os
 import statistics
 import sys
@@ -43,7 +41,7 @@ import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402  (puts the repo on sys.path)
-from common import log  # noqa: E402
+from common import load_nets_copy, log  # noqa: E402
 
 PHASES = ("forward", "backward", "optimizer", "rollout")
 
@@ -101,20 +99,12 @@ def floor_counts(arch: str, batch: int, d: int, frames: int, kw: dict[str, int])
     return {"forward_macs": float(macs), "attention_weights": float(weights)}
 
 
-def _load_nets(path: Path) -> Any:
-    spec = importlib.util.spec_from_file_location("nets_baseline", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
-
-
 def _contenders(archs: list[str], baseline: Path | None) -> dict[str, Any]:
     """name -> (arch, PPO model); ``<arch> (baseline)`` ones use the baseline file's extractor class."""
     import bench_arch
 
     models: dict[str, Any] = {}
-    old = _load_nets(baseline) if baseline else None
+    old = load_nets_copy(baseline) if baseline else None
     for arch in archs:
         config = bench_arch.job_config(arch, "actor", 256, 0)
         models[arch] = (arch, bench_arch.build(config))

@@ -28,6 +28,7 @@ Ratios are taken per round (side by side) and reported as medians.
 
 from __future__ import annotations
 
+import importlib
 import sys
 import tempfile
 import time
@@ -242,7 +243,7 @@ def fa_run(env_id: str, steps: int, overrides: dict[str, Any], eval_points: int,
 
 def warm_up(env_id: str) -> None:
     """Pay the one-time costs (imports, pybullet's first connect, torch's first layers) before any round."""
-    from stable_baselines3.common.env_util import make_vec_env  # noqa: F401
+    importlib.import_module("stable_baselines3.common.env_util")  # the plain script's make_vec_env
 
     from fa_cli.config import JobConfig
     from fa_cli.envs import build_vec_env

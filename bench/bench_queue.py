@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import os
 import subprocess
@@ -154,7 +155,7 @@ def drain(url: str, index: int, ready: Any, go: Any, results: Any, async_commit:
 
         event.listen(store.engine, "connect", no_flush)
         store.engine.dispose()  # reconnect with the setting
-    with store.read() as conn:  # connect (and warm the pool) before the clock starts
+    with store.read():  # connect (and warm the pool) before the clock starts
         pass
     owner = f"bench-{index}"
     ready.release()
@@ -244,8 +245,10 @@ def summarize(rows: list[dict[str, Any]], key: str = "seconds") -> dict[str, Any
 def run(quick: bool) -> dict[str, Any]:
     from bench_report import build_database
 
-    import fa_cli.nets  # noqa: F401  (warm imports: expand_spec needs torch for ARCH_DEFAULTS)
-    import fa_cli.report  # noqa: F401
+    # Warm imports, so that no round pays for them: expand_spec's trial builds (fa_cli.preflight)
+    # import torch and SB3, and build_report the report's modules.
+    for module in ("fa_cli.nets", "fa_cli.report"):
+        importlib.import_module(module)
 
     rounds = 3
     claim_rounds = 2 if quick else 3  # each round spawns 8 + 1 processes per database

@@ -32,7 +32,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
-from common import PG_ADMIN_URL, PYTHON, REPO, interleave, log, median, spread  # noqa: E402
+from common import PG_ADMIN_URL, PYTHON, REPO, interleave, median, spread  # noqa: E402
 
 sys.path.insert(0, str(REPO / "tests"))
 

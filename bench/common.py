@@ -9,6 +9,8 @@ benchmark module has ``run(quick: bool) -> dict`` (JSON-able) and
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -166,14 +168,21 @@ def interleave(rounds: int, contenders: dict[str, Callable[[int], dict[str, Any]
     return results
 
 
+def load_nets_copy(path: Path) -> Any:
+    """Another copy of fa_cli/nets.py (``--baseline``), loaded as its own module beside the current one."""
+    spec = importlib.util.spec_from_file_location("nets_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    return module
+
+
 def log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def bench_parser() -> "argparse.ArgumentParser":
+def bench_parser() -> argparse.ArgumentParser:
     """The options every benchmark takes: ``[--quick] [--json FILE]``; add your own."""
-    import argparse
-
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--json", type=Path, help="write the result here")
