@@ -1,7 +1,7 @@
 """Checkpoint cost: time and size of one checkpoint, per env and arch, as a share of a run.
 
 For each env (AntBulletEnv-v0, LunarLanderContinuous-v3) and arch
-(``fa_cli.config.ARCHS``), the job is the preset with the paper's noise setting
+(``fa_cli.architectures.ARCHS``), the job is the preset with the paper's noise setting
 (uniform noise on 20 appended features, frame stack 4), built as a worker
 builds it (``build_vec_env`` + ``build_model``), with Adam's state allocated (as
 after the first update, so the checkpoint holds the optimizer's moments). One

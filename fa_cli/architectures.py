@@ -9,8 +9,8 @@ documented defaults of that extractor's keyword arguments (a spec's
 label and colours in figures and tables.
 
 This module imports nothing heavy, so that the commands that never train (``fa
-plan``, ``fa status``, ``fa cancel``, ``fa retry``, ``fa report``) never pay for
-torch. :mod:`fa_cli.nets` holds the classes and builds its tables from here;
+plan`` but for its trial builds, ``fa status``, ``fa cancel``, ``fa retry``, ``fa
+report``) never pay for torch. :mod:`fa_cli.nets` holds the classes and builds its tables from here;
 ``tests/test_architectures.py`` checks that the two agree (signatures, defaults, weights).
 """
 
@@ -153,8 +153,8 @@ _REGISTRY = (
 ARCHITECTURES: Mapping[str, Architecture] = MappingProxyType({a.name: a for a in _REGISTRY})
 ARCHS: tuple[str, ...] = tuple(ARCHITECTURES)
 
-# The tables figures and reports read, derived (fa_cli.plots and fa_cli.report hold copies until
-# they switch; tests/test_architectures.py checks they are equal).
+# The tables figures and reports read, derived; fa_cli.plots and fa_cli.report.data import these
+# very objects (tests/test_architectures.py checks they are the registry's).
 ARCH_ORDER = ARCHS
 ARCH_LABELS: Mapping[str, str] = MappingProxyType({a.name: a.label for a in _REGISTRY})
 ARCH_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.colour for a in _REGISTRY})

@@ -1,6 +1,6 @@
 """``fa launch slurm``: the queue's workers as a Slurm job array, written as a plain sbatch script.
 
-fa writes one sbatch script per launch (``slurm/fa-<time>.sbatch``, readable and
+fa writes one sbatch script per launch (``slurm/fa-<tag>-<time>.sbatch``, readable and
 resubmittable by hand) and submits it with ``sbatch --parsable``. It needs
 nothing but ``sbatch``, ``squeue``, ``scontrol`` and ``scancel``: not slurmdbd
 (``sacct``), which many clusters' users and this project's test cluster lack, and

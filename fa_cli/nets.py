@@ -6,14 +6,14 @@ first, newest last (README, reading 3). Each one keeps the attention
 weights of its last forward, detached, on ``last_attention`` (batch x heads x
 tokens x tokens) so evaluation can report what the agent looked at.
 
-- :class:`FrameAttentionExtractor` is section III of the paper (settled
+- :class:`FrameAttentionExtractor` is section III of the paper (README,
   reading 4): tokens are the d feature histories.
 - :class:`FeatureAttentionExtractor`, :class:`SelectiveAttentionExtractor` and
   :class:`HardGatedAttentionExtractor` are the project's readings of the
-  variants of section III.D (reading 6): tokens are the d features of
+  variants of section III.D (README, reading 6): tokens are the d features of
   the newest frame.
 - :class:`ActorOnlyAttentionPolicy` puts the extractor in the actor only; the
-  critic reads the flat stacked observation through the preset's MLP (settled
+  critic reads the flat stacked observation through the preset's MLP (README,
   reading 5).
 
 :func:`policy_for` turns a job's arch, ``policy_kwargs`` and ``arch_kwargs``

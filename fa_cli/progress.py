@@ -10,7 +10,7 @@ comes from the first of:
    time from claim to end (so evaluation, checkpoints and start-up count);
 2. the steps/s the running jobs of that env and arch report at their heartbeats;
 3. the plan-time estimate (:data:`fa_cli.presets.TRAIN_STEPS_PER_SECOND` over
-   :data:`fa_cli.presets.ARCH_COST`), scaled by how fast this queue's measured
+   :data:`fa_cli.architectures.ARCH_COST`), scaled by how fast this queue's measured
    groups ran against their own plan-time estimates (the median ratio; so a
    slower or busier machine slows the guess too), and marked as an estimate.
 

@@ -1,4 +1,4 @@
-"""The job queue: plan, claim, lease, heartbeat, checkpoint, release, retry, cancel.
+"""The job queue: plan, claim, lease, heartbeat, checkpoint, release, retry, cancel, prioritize.
 
 Every state change is one short transaction. A claim is atomic on both
 databases through one statement::
