@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+os.environ.setdefault("COLUMNS", "200")  # rich tables of in-process commands as wide as a subprocess's
 FA = [sys.executable, "-m", "fa_cli.cli"]
 
 
@@ -53,10 +55,43 @@ def db_url(request: pytest.FixtureRequest) -> str:
     return request.getfixturevalue("sqlite_url" if request.param == "sqlite" else "pg_url")
 
 
+# Commands whose point is not a process of their own run in this one through Typer's
+# CliRunner: each subprocess would pay Python's start and the imports again (2-4 s).
+# `fa work` (worker processes, signals) and `fa launch` (Slurm) stay real processes.
+IN_PROCESS = {"plan", "status", "retry", "cancel", "prioritize", "upgrade", "backup", "prune", "report",
+              "render-policy", "logs", "tensorboard"}
+
+
 def run_fa(*args: str, cwd: Path | None = None, timeout: float = 600, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    """Run the real ``fa``: in-process for the commands in :data:`IN_PROCESS`, else in a subprocess.
+
+    Either way the result is a ``CompletedProcess`` (returncode, stdout, stderr); an exception
+    that escapes the CLI is exit status 1 with its traceback on stderr, as a process would show.
+    """
+    if args and args[0] in IN_PROCESS and cwd is None:
+        return run_fa_in_process(*args, env=env)
+    return run_fa_process(*args, cwd=cwd, timeout=timeout, env=env)
+
+
+def run_fa_process(*args: str, cwd: Path | None = None, timeout: float = 600, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     """Run the real ``fa`` in a subprocess (workers are real processes)."""
     full_env = {**os.environ, "COLUMNS": "200", **(env or {})}
     return subprocess.run([*FA, *args], cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout, env=full_env)
+
+
+def run_fa_in_process(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    import traceback
+
+    from typer.testing import CliRunner
+
+    from fa_cli.cli import app
+
+    result = CliRunner().invoke(app, list(args), env={"COLUMNS": "200", **(env or {})})
+    gc.collect()  # close the command's database connections, as a process's exit would (SQLite then drops its WAL)
+    stderr = result.stderr
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        stderr += "".join(traceback.format_exception(result.exception))
+    return subprocess.CompletedProcess(["fa", *args], result.exit_code, result.stdout, stderr)
 
 
 TINY_SPEC = """

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import re
 import shutil
 import signal
 import socket
@@ -22,9 +23,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from sqlalchemy import select
+from sqlalchemy import select, update
 
-from fa_cli.store import Attempt, open_store
+from fa_cli.store import Attempt, Job, open_store
 
 from conftest import FA, REPO, job_row, run_fa, write_spec
 from conftest import wait_for as _wait_for
@@ -335,16 +336,28 @@ def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path:
     workers.append(first)
     wait_for(lambda: job_row(db).status == "running" and job_row(db).steps_done > 0, what="the job to run")
     first.kill()
+    # The dead worker's lease is moved by hand, not waited out: no timing in the test depends on the machine's load.
+    set_lease_expiry(db, seconds_from_now=3600)
     quick = run_fa("work", "--db", db, "--workers", "1", *lease, "--exit-when-empty", "--no-wait", timeout=120)
     assert quick.returncode == 0, quick.stderr
     assert "job 1 is held by" in quick.stdout and "a worker that is gone" in quick.stdout, quick.stdout
-    assert "claimable in" in quick.stdout
+    left = re.search(r"claimable in (\d+)s", quick.stdout)
+    assert left and 3000 < int(left.group(1)) <= 3600, quick.stdout  # the lease as moved, less the start-up
     assert job_row(db).status == "running"  # --no-wait took nothing
-    patient = run_fa("work", "--db", db, "--workers", "1", *lease, "--exit-when-empty", timeout=300)
-    assert patient.returncode == 0, patient.stderr
-    assert "waiting: job 1 is held by" in patient.stdout, patient.stdout
+    patient = Worker(db, *lease, "--exit-when-empty", log=tmp_path / "patient.log")
+    workers.append(patient)
+    wait_for(lambda: "waiting: job 1 is held by" in patient.output(), what="the patient worker to wait")
+    set_lease_expiry(db, seconds_from_now=-1)  # the lease runs out: the waiting worker must take the job
+    assert patient.wait(timeout=300) == 0, patient.stderr()
     row = job_row(db)
-    assert (row.status, row.attempts, row.steps_done) == ("done", 2, 2048), patient.stdout
+    assert (row.status, row.attempts, row.steps_done) == ("done", 2, 2048), patient.output()
+
+
+def set_lease_expiry(db: str, *, seconds_from_now: float) -> None:
+    from fa_cli.store import db_epoch
+
+    with open_store(db).write() as conn:
+        conn.execute(update(Job).where(Job.id == 1).values(lease_expires_at=db_epoch() + seconds_from_now))
 
 
 # --- read-only databases, a 0-byte file, --dry-run --------------------------------------------------
