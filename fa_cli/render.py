@@ -310,8 +310,8 @@ class _Camera(gym.Wrapper):
     Sits outermost around the Monitor inside DummyVecEnv, so each shot is taken
     before DummyVecEnv resets a finished episode (a reset leaves :attr:`shot` as it
     was). It also decides each episode's world: SB3 seeds only the first reset
-    (and PPO.load reseeds with the bare job seed), so the render loop sets
-    :attr:`next_seed` before every reset instead.
+    (and loading the checkpoint reseeds with the bare job seed, as PPO.load
+    does), so the render loop sets :attr:`next_seed` before every reset instead.
 
     :param env: the job's env (make_env's stack)
     """
