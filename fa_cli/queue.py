@@ -135,6 +135,10 @@ def add_jobs(
                 conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({PLAN_LOCK_KEY})")
             taken = set(conn.execute(select(Job.key).where(Job.key.in_([r["key"] for r in rows]))).scalars())
             fresh = [r for r in rows if r["key"] not in taken]
+            for row in rows:
+                if row["key"] in taken:  # planned by the other planner: say so, as if it had been there first
+                    result.added[row["phase"]] -= 1
+                    result.existing[row["phase"]] += 1
             for start in range(0, len(fresh), 1000):
                 conn.execute(insert(Job), fresh[start : start + 1000])
     return result

@@ -214,3 +214,42 @@ def test_prune_keeps_the_kept_seeds_and_unfinished_jobs_checkpoints(tmp_path: Pa
     assert pruned.dropped == 1 and kept() == [(0, True), (3, False)]
     assert pruned.size_after < pruned.size_before  # VACUUM gave the space back to the file system
     store.dispose()
+
+
+def test_a_planner_that_loses_a_race_inserts_nothing_twice_and_says_so(db_url: str) -> None:
+    """add_jobs reads which keys exist, then writes; another planner commits the same keys in between."""
+    import threading
+
+    from sqlalchemy import create_engine
+
+    planned = [PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", seed=i, timesteps=1024, phase="q")) for i in range(3)]
+    store = open_store(db_url)
+    rival = create_engine(db_url)
+    with rival.connect() as conn:
+        # The rival holds what a planner's write holds (SQLite's write lock, PostgreSQL's plan lock)
+        # and has inserted two of the three jobs, not yet committed: our read cannot see them.
+        if conn.dialect.name == "sqlite":
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+        else:
+            conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({queue.PLAN_LOCK_KEY})")
+        rows = [{**_row_for(job), "status": "queued"} for job in planned[:2]]
+        conn.execute(Job.__table__.insert(), rows)
+        outcome: list = []
+        planner = threading.Thread(target=lambda: outcome.append(queue.add_jobs(store, planned)))
+        planner.start()
+        time.sleep(1.0)  # the planner reads (and misses the rival's rows) then waits for the lock; any order works
+        conn.commit()
+    planner.join(timeout=120)
+    rival.dispose()
+    result = outcome[0]
+    assert (result.added["q"], result.existing["q"]) == (1, 2)
+    with store.read() as conn:
+        assert sorted(conn.execute(select(Job.seed)).scalars()) == [0, 1, 2]  # each once, no unique-key error
+
+
+def _row_for(job: PlannedJob) -> dict:
+    c = job.config
+    return {"key": c.key, "phase": "rival", "env_id": c.env_id, "arch": c.arch, "condition": c.condition, "seed": c.seed,
+            "frame_stack": c.frame_stack, "noise_type": c.noise.type, "noise_dims": c.noise.dims,
+            "noise_mode": c.noise.mode, "config": c.to_dict(), "priority": 0, "timesteps": c.timesteps,
+            "max_attempts": 3, "noisy_positions": []}
