@@ -174,7 +174,8 @@ def plan(
     )
     if result.measured:
         table.caption = (f"CPU-hours of {', '.join(sorted(g.replace('|', ' ') for g in result.measured))} from measured "
-                         "rates (finished attempts); the rest from plan-time estimates (fa_cli/presets.py)")
+                         "rates (finished attempts); the rest from plan-time estimates (steps/s per env in "
+                         "fa_cli/presets.py times the cost per arch in fa_cli/architectures.py)")
     console.print(table)
 
 
