@@ -66,12 +66,20 @@ def test_eight_workers_drain_100_jobs_exactly_once(db_url: str, tmp_path: Path) 
     print(f"8 workers drained 100 jobs in {elapsed:.2f}s ({100 / elapsed:.0f} jobs/s incl. process start)")
 
 
+def expire_leases(store) -> None:
+    """Every running job's lease lapsed a second ago, by the database's clock."""
+    from fa_cli.store import db_epoch
+
+    with store.write() as conn:
+        conn.execute(update(Job).where(Job.status == "running").values(lease_expires_at=db_epoch() - 1))
+
+
 def test_stale_lease_is_reclaimed_and_the_old_owner_is_locked_out(db_url: str) -> None:
     plan_jobs(db_url, 1)
     store = open_store(db_url)
-    first = queue.claim(store, "dead-worker", lease_seconds=0.5)
+    first = queue.claim(store, "dead-worker", lease_seconds=60)
     assert first is not None and queue.claim(store, "other", lease_seconds=60) is None  # held
-    time.sleep(1.0)
+    expire_leases(store)  # the dead worker's lease runs out (moved by hand: no sleep a loaded machine stretches)
     second = queue.claim(store, "new-worker", lease_seconds=60)
     assert second is not None and second.id == first.id and second.attempt == 2
     assert not queue.heartbeat(store, first, steps_done=10).held
@@ -99,8 +107,8 @@ def test_failing_job_ends_failed_after_max_attempts_and_others_go_on(db_url: str
 def test_expired_lease_on_last_attempt_fails_the_job(db_url: str) -> None:
     (job_id,) = plan_jobs(db_url, 1, max_attempts=1)
     store = open_store(db_url)
-    assert queue.claim(store, "dies", lease_seconds=0.3) is not None
-    time.sleep(0.8)
+    assert queue.claim(store, "dies", lease_seconds=60) is not None
+    expire_leases(store)
     assert queue.claim(store, "next") is None
     with store.read() as conn:
         job = conn.execute(select(Job)).one()
