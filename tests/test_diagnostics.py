@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from sqlalchemy import select
 
 from fa_cli.diagnostics import DIAGNOSTIC_KEYS, condition_curve, load_diagnostics
@@ -13,6 +14,8 @@ from fa_cli.store import Metric, open_store
 
 from conftest import run_fa
 from test_tensorboard import LUNAR, plan
+
+pytestmark = pytest.mark.slow  # fa work on six jobs
 
 
 def test_report_draws_ppo_diagnostics_per_env_as_the_mean_over_seeds(tmp_path: Path, sqlite_url: str) -> None:

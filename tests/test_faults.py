@@ -30,6 +30,8 @@ from fa_cli.store import Attempt, Job, open_store
 from conftest import FA, REPO, job_row, run_fa, write_spec
 from conftest import wait_for as _wait_for
 
+pytestmark = pytest.mark.slow  # real faults: a private PostgreSQL stopped and made read-only, full disks, immutable files
+
 # The database may be mid-fault while a test polls it: an error there counts as "not yet".
 wait_for = functools.partial(_wait_for, tolerate_errors=True)
 

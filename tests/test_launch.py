@@ -31,6 +31,8 @@ from fa_cli.store import Attempt, Job, Metric, open_store
 from conftest import run_fa, wait_for, write_spec
 from slurm_cluster import LocalSlurm, SlurmUnavailable
 
+pytestmark = pytest.mark.slow  # a real single-node Slurm
+
 
 # --- without Slurm ---------------------------------------------------------------------
 

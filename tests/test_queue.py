@@ -7,6 +7,7 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
+import pytest
 from sqlalchemy import func, select, update
 
 from fa_cli import checkpoints, queue
@@ -44,6 +45,7 @@ def drain(url: str, out: str) -> None:
     Path(out).write_text("\n".join(map(str, ran)))
 
 
+@pytest.mark.slow  # 8 worker processes
 def test_eight_workers_drain_100_jobs_exactly_once(db_url: str, tmp_path: Path) -> None:
     ids = plan_jobs(db_url, 100)
     context = mp.get_context("spawn")

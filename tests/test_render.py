@@ -24,6 +24,8 @@ from conftest import run_fa
 from fa_cli.render import RenderError, RenderResult, render_policy
 from fa_cli.store import Checkpoint, Job, Store, open_store
 
+pytestmark = pytest.mark.slow  # trained jobs rendered to videos
+
 torch.set_num_threads(1)
 
 LUNAR = "LunarLanderContinuous-v3"

@@ -12,6 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pytest
 from sqlalchemy import select, update
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
@@ -19,6 +20,8 @@ from tensorboard.plugins.hparams import plugin_data_pb2
 from fa_cli.store import Checkpoint, Metric, open_store
 
 from conftest import FA, REPO, job_row, run_fa, wait_for, write_spec
+
+pytestmark = pytest.mark.slow  # fa work and the exporter following it
 
 FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
 LUNAR = "LunarLanderContinuous-v3"

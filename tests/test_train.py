@@ -18,6 +18,8 @@ from fa_cli.checkpoints import CheckpointError, load_model, unpack_checkpoint
 
 from conftest import run_fa
 
+pytestmark = pytest.mark.slow  # real jobs of every arch in both envs through fa work
+
 SPEC = """
 [defaults]
 seeds = [0]

@@ -9,11 +9,14 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 from sqlalchemy import select, update
 
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, open_store
 
 from conftest import FA, REPO, job_row, run_fa, wait_for, write_spec
+
+pytestmark = pytest.mark.slow  # real fa work processes killed and interrupted
 
 FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
 
