@@ -354,8 +354,15 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
         for message in dict.fromkeys(display.fatal):
             print(f"error: {message}", file=sys.stderr, flush=True)
         return 1
-    if crashed and not signals_seen["count"]:
-        console.print(f"[red]{len(crashed)} worker process(es) exited with an error[/]")
+    if crashed and not signals_seen["count"]:  # died without its fatal line: say how, on stderr
+        for index, process in enumerate(processes):
+            if process in crashed:
+                code = process.exitcode or 0
+                how = f"exited with status {code}"
+                if code < 0:
+                    how = f"was killed by {signal.Signals(-code).name if -code in signal.valid_signals() else -code}"
+                print(f"error: worker {index} {how} before saying why; a job it held is claimable again when its "
+                      "lease expires (fa status shows it)", file=sys.stderr, flush=True)
         return 1
     return 0
 

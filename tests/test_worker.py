@@ -219,3 +219,28 @@ def test_second_signal_exits_at_once_and_lease_expiry_covers_the_rest(tmp_path: 
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     done = job_row(db)
     assert done.status == "done" and done.steps_done == 32768
+
+
+def test_a_worker_process_killed_under_fa_work_is_named_on_stderr(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    plan(tmp_path, db, timesteps=32768)
+    worker = subprocess.Popen(
+        [*FA, "work", "--db", db, "--workers", "1", *FAST_LEASE],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    try:
+        wait_for(lambda: job_row(db).status == "running" and job_row(db).steps_done > 0, what="the job to run")
+        children = subprocess.run(["pgrep", "-P", str(worker.pid)], capture_output=True, text=True).stdout.split()
+        spawned = [int(pid) for pid in children
+                   if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")]
+        assert len(spawned) == 1, children  # the one worker process (not the resource tracker)
+        os.kill(spawned[0], signal.SIGKILL)  # the worker dies without a word; fa work itself lives
+        output, errors = worker.communicate(timeout=120)
+    finally:
+        if worker.poll() is None:
+            os.killpg(worker.pid, signal.SIGKILL)
+            worker.wait()
+    assert worker.returncode == 1, output + errors
+    lines = [line for line in errors.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: worker 0 was killed by SIGKILL before saying why"), errors
+    assert job_row(db).status == "running"  # its lease, not fa work, gives the job back
