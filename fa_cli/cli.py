@@ -363,6 +363,10 @@ def prune(
     keep_seeds: Annotated[
         list[int] | None, typer.Option("--keep-seed", help="Seeds whose final checkpoint stays (repeatable; default 0).")
     ] = None,
+    keep_where: Annotated[
+        list[str] | None,
+        typer.Option("--keep-where", help="Keep the kept seeds' checkpoints only for jobs with KEY=VALUE (repeatable)."),
+    ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Say what would go; change nothing.")] = False,
     db: DbOption = None,
 ) -> None:
@@ -371,11 +375,14 @@ def prune(
     from fa_cli.store import open_store
 
     store = open_store(db, create=False, upgrade=not dry_run)
-    result = prune_checkpoints(store, keep_seeds=keep_seeds if keep_seeds else [0], dry_run=dry_run)
+    result = prune_checkpoints(
+        store, keep_seeds=keep_seeds if keep_seeds else [0], keep_where=keep_where or [], dry_run=dry_run
+    )
     verb = "would drop" if dry_run else "dropped"
+    where = f" where {', '.join(keep_where)}" if keep_where else ""
     console.print(
         f"{verb} {result.dropped} final checkpoint(s) of done jobs ({result.dropped_bytes / 1e6:.1f} MB); "
-        f"kept {result.kept} (seeds {', '.join(map(str, result.keep_seeds))})"
+        f"kept {result.kept} (seeds {', '.join(map(str, result.keep_seeds))}{where})"
         + (f"; file {result.size_before / 1e6:.1f} MB -> {result.size_after / 1e6:.1f} MB" if result.size_after else "")
     )
 

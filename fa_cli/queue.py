@@ -479,25 +479,28 @@ class PruneResult:
     size_after: int | None = None
 
 
-def prune_checkpoints(store: Store, *, keep_seeds: Sequence[int] = (0,), dry_run: bool = False) -> PruneResult:
+def prune_checkpoints(
+    store: Store, *, keep_seeds: Sequence[int] = (0,), keep_where: Sequence[str] = (), dry_run: bool = False
+) -> PruneResult:
     """Drop the checkpoints of ``done`` jobs whose seed is not kept; unfinished jobs keep theirs.
 
     A done job's checkpoint only serves ``fa render-policy``: keeping one seed per
     condition is enough for videos and shrinks a database to what git can carry.
     On SQLite the file is then compacted (VACUUM), so the space is really returned.
+
+    :param keep_where: ``KEY=VALUE`` filters (:data:`fa_cli.filters.FILTER_KEYS`): if given, a kept seed's
+        checkpoint stays only where its job also matches them (e.g. the conditions a video shows)
     """
     keep = tuple(sorted(set(keep_seeds)))
-    doomed = (
-        select(Checkpoint.id, Checkpoint.size)
-        .join(Job, Job.id == Checkpoint.job_id)
-        .where(Job.status == JobStatus.DONE, Job.seed.not_in(keep))
-    )
+    try:
+        wanted = parse_filters(keep_where, option="--keep-where")
+    except FilterError as exc:
+        raise QueueError(str(exc)) from None
+    kept_here = and_(Job.seed.in_(keep), wanted.clause())
+    done_checkpoints = select(Checkpoint.id, Checkpoint.size).join(Job, Job.id == Checkpoint.job_id)
     with store.read() as conn:
-        rows = conn.execute(doomed).all()
-        kept = conn.execute(
-            select(func.count()).select_from(Checkpoint).join(Job, Job.id == Checkpoint.job_id)
-            .where(Job.status == JobStatus.DONE, Job.seed.in_(keep))
-        ).scalar_one()
+        rows = conn.execute(done_checkpoints.where(Job.status == JobStatus.DONE, ~kept_here)).all()
+        kept = len(conn.execute(done_checkpoints.where(Job.status == JobStatus.DONE, kept_here)).all())
     result = PruneResult(len(rows), sum(r.size for r in rows), kept, keep)
     if dry_run or not rows:
         return result

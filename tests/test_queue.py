@@ -226,6 +226,32 @@ def test_prune_keeps_the_kept_seeds_and_unfinished_jobs_checkpoints(tmp_path: Pa
     store.dispose()
 
 
+def test_prune_keep_where_keeps_only_the_conditions_named(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fa_cli.cli import app
+
+    url = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    store = open_store(url)
+    configs = [JobConfig(env_id="LunarLanderContinuous-v3", arch=arch, seed=0, timesteps=1024, phase="q")
+               for arch in ("mlp", "frame_attention")]
+    queue.add_jobs(store, [PlannedJob.of(c) for c in configs])
+    for _ in configs:
+        queue.record_progress(store, queue.claim(store, "w"), step=1024, checkpoint=b"c" * 1000, metrics=[], final=True)
+
+    def kept_archs() -> list[str]:
+        with store.read() as conn:
+            return sorted(conn.execute(select(Job.arch).join(Checkpoint, Checkpoint.job_id == Job.id)).scalars())
+
+    runner = CliRunner()
+    bad = runner.invoke(app, ["prune", "--db", url, "--keep-where", "colour=red"])
+    assert bad.exit_code == 2 and "--keep-where 'colour=red': unknown key" in bad.output and kept_archs() == ["frame_attention", "mlp"]
+    result = runner.invoke(app, ["prune", "--db", url, "--keep-where", "arch=frame_attention"])
+    assert result.exit_code == 0 and "dropped 1 final" in result.output and "kept 1 (seeds 0 where arch=frame_attention)" in result.output
+    assert kept_archs() == ["frame_attention"]
+    store.dispose()
+
+
 def test_a_planner_that_loses_a_race_inserts_nothing_twice_and_says_so(db_url: str) -> None:
     """add_jobs reads which keys exist, then writes; another planner commits the same keys in between."""
     import threading
