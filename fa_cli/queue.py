@@ -500,7 +500,9 @@ def prune_checkpoints(
     done_checkpoints = select(Checkpoint.id, Checkpoint.size).join(Job, Job.id == Checkpoint.job_id)
     with store.read() as conn:
         rows = conn.execute(done_checkpoints.where(Job.status == JobStatus.DONE, ~kept_here)).all()
-        kept = len(conn.execute(done_checkpoints.where(Job.status == JobStatus.DONE, kept_here)).all())
+        kept = conn.execute(
+            select(func.count()).select_from(done_checkpoints.where(Job.status == JobStatus.DONE, kept_here).subquery())
+        ).scalar_one()
     result = PruneResult(len(rows), sum(r.size for r in rows), kept, keep)
     if dry_run or not rows:
         return result

@@ -118,10 +118,15 @@ def tiny_disk(tmp_path: Path) -> Iterator[Path]:
     try:
         yield where
     finally:
-        for _ in range(50):
-            if subprocess.run(["umount", str(where)], capture_output=True).returncode == 0:
-                break
-            time.sleep(0.2)
+        unmount(where)
+
+
+def unmount(where: Path) -> None:
+    """Unmount, retrying while a just-killed process still holds a file there."""
+    for _ in range(50):
+        if subprocess.run(["umount", str(where)], capture_output=True).returncode == 0:
+            return
+        time.sleep(0.2)
 
 
 def fill(disk: Path) -> Path:
@@ -417,10 +422,7 @@ def test_database_on_a_read_only_mount_reads_and_refuses_writes_in_one_line(tmp_
         fresh = run_fa("plan", str(tmp_path / "spec.toml"), "--db", str(mount / "new.sqlite"))
         assert fresh.returncode == 1 and "cannot create database" in one_error_line(fresh.stderr), fresh.stderr
     finally:
-        for _ in range(50):
-            if subprocess.run(["umount", str(mount)], capture_output=True).returncode == 0:
-                break
-            time.sleep(0.2)
+        unmount(mount)
 
 
 def test_reading_commands_leave_a_zero_byte_file_alone(tmp_path: Path) -> None:
