@@ -493,10 +493,10 @@ def _requeue_self() -> None:
         task = env.get("SLURM_JOB_ID", "")
     if not task:
         return
+    # Said before the call: a successful requeue ends this batch step at once, often before a line after it is written.
+    _say(f"requeueing Slurm job {task} (this array task): it starts again when Slurm schedules it")
     done = subprocess.run(["scontrol", "requeue", task], capture_output=True, text=True, timeout=60)
-    if done.returncode == 0:
-        _say(f"requeued Slurm job {task} (this array task): it starts again when Slurm schedules it")
-    else:
+    if done.returncode != 0:
         _say(f"could not requeue Slurm job {task}: {' '.join((done.stderr or done.stdout).split())}")
 
 

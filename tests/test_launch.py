@@ -228,7 +228,7 @@ def test_time_limit_signal_releases_with_a_checkpoint_and_another_task_finishes(
                              .order_by(Metric.id)).scalars().all()
     assert steps == list(range(2048, 16384 + 1, 2048))
     log = Path(released.provenance["slurm"]["log"]).read_text()
-    assert "stopped by SIGUSR2" in log and "requeued Slurm job" in log
+    assert "stopped by SIGUSR2" in log and "requeueing Slurm job" in log
     # The requeued task would find nothing to do; fa launch cancel removes it while it waits.
     cancelled = fa(slurm, "launch", "cancel", "--db", pg_url)
     assert cancelled.returncode == 0 and "removed 1 pending task(s)" in cancelled.stdout, cancelled.stdout + cancelled.stderr
