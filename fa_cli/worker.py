@@ -466,7 +466,8 @@ class LiveDisplay:
         if self._live is not None:
             self._live.console.print(line)
         else:
-            self.console.print(line, highlight=False)
+            # soft_wrap: one event, one line, whatever the width (a log file's lines are never wrapped).
+            self.console.print(line, highlight=False, soft_wrap=True)
             sys.stdout.flush()
 
     def table(self) -> Table:
