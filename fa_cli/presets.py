@@ -76,10 +76,15 @@ TRAIN_STEPS_PER_SECOND: dict[str, float] = {ANT: 930.0, LUNAR: 6000.0}
 DEFAULT_STEPS_PER_SECOND = 1000.0
 
 
+def planned_steps_per_second(env_id: str, arch: str) -> float:
+    """The plan-time estimate of one worker's training rate: the env's mlp rate over the arch's relative cost."""
+    return TRAIN_STEPS_PER_SECOND.get(env_id, DEFAULT_STEPS_PER_SECOND) / ARCH_COST.get(arch, 1.0)
+
+
 def preset_for(env_id: str) -> dict[str, Any]:
     """A deep copy of the env's preset (so callers may modify it)."""
     return copy.deepcopy(PRESETS.get(env_id, DEFAULT_PRESET))
 
 
 __all__ = ["ANT", "ARCH_COST", "DEFAULT_PRESET", "DEFAULT_STEPS_PER_SECOND", "LUNAR", "PRESETS",
-           "TRAIN_STEPS_PER_SECOND", "preset_for"]
+           "TRAIN_STEPS_PER_SECOND", "planned_steps_per_second", "preset_for"]

@@ -9,8 +9,7 @@ comes from the first of:
 1. finished attempts of jobs with that env and arch: their steps over their
    time from claim to end (so evaluation, checkpoints and start-up count);
 2. the steps/s the running jobs of that env and arch report at their heartbeats;
-3. the plan-time estimate (:data:`fa_cli.presets.TRAIN_STEPS_PER_SECOND` over
-   :data:`fa_cli.architectures.ARCH_COST`), scaled by how fast this queue's measured
+3. the plan-time estimate (:func:`fa_cli.presets.planned_steps_per_second`), scaled by how fast this queue's measured
    groups ran against their own plan-time estimates (the median ratio; so a
    slower or busier machine slows the guess too), and marked as an estimate.
 
@@ -117,16 +116,13 @@ def measured_rates(store: Store) -> dict[str, float]:
 def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, live_steps: dict[int, int]) -> QueueProgress:
     """The progress of ``jobs`` (rows with id, env_id, arch, status, timesteps, steps_done,
     steps_per_second) given the measured rates per ``env|arch``."""
-    from fa_cli.presets import ARCH_COST, DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND
+    from fa_cli.presets import planned_steps_per_second as planned_rate
 
     p = QueueProgress(workers=workers)
     running_rates: dict[str, list[float]] = {}
     for j in jobs:
         if j.status == JobStatus.RUNNING and j.steps_per_second:
             running_rates.setdefault(f"{j.env_id}|{j.arch}", []).append(float(j.steps_per_second))
-    def planned_rate(env: str, arch: str) -> float:
-        return TRAIN_STEPS_PER_SECOND.get(env, DEFAULT_STEPS_PER_SECOND) / ARCH_COST.get(arch, 1.0)
-
     known = {**{g: sum(r) / len(r) for g, r in running_rates.items()}, **attempt_rates}
     ratios = [rate / planned_rate(*g.split("|", 1)) for g, rate in known.items()]
     speed = statistics.median(ratios) if ratios else 1.0  # this machine against the plan-time rates

@@ -30,7 +30,7 @@ from fa_cli.config import (
     NoiseConfig,
 )
 from fa_cli.filters import FilterError, parse_filters
-from fa_cli.presets import ARCH_COST, DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, preset_for
+from fa_cli.presets import planned_steps_per_second, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
 PHASE_KEYS = {
@@ -81,8 +81,7 @@ class PlannedJob:
     def cpu_hours(self) -> float:
         """Estimated single-core hours (measured rates; attention costs measured on LunarLander,
         an upper bound for Ant, whose simulator dominates its step time)."""
-        rate = TRAIN_STEPS_PER_SECOND.get(self.config.env_id, DEFAULT_STEPS_PER_SECOND)
-        return self.config.timesteps * ARCH_COST[self.config.arch] / rate / 3600.0
+        return self.config.timesteps / planned_steps_per_second(self.config.env_id, self.config.arch) / 3600.0
 
 
 def load_spec(path: Path) -> dict[str, Any]:

@@ -422,3 +422,45 @@ def test_attention_split_and_software_versions_per_condition(tmp_path: Path) -> 
     index = (tmp_path / "r" / "index.md").read_text()
     assert "## What trained these jobs" in index and "2.12.0" in index
     store.dispose()
+
+
+def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
+    from fa_cli.presets import planned_steps_per_second
+    from fa_cli.store import Attempt
+
+    store = open_store(str(tmp_path / "cost.sqlite"))
+    with store.write() as conn:
+        done = [_add_job(conn, _cfg(LUNAR, "mlp", seed), "done") for seed in range(2)]
+        left = _add_job(conn, _cfg(LUNAR, "mlp", 2), "queued", 2)  # 4,000 of 10,000 steps done, released
+        never = _add_job(conn, _cfg(LUNAR, "frame_attention", 0), "queued", 0)
+        # mlp: job 1 ran 0-10,000 in 100 s; job 2 was released at 4,000 after 50 s, then ran 4,000-10,000 in
+        # 60 s; job 3 ran 0-4,000 in 40 s and was released. Attempts 1 and 2 overlap (1,000-1,125 s), the rest
+        # follow with gaps: busy wall time 125 + 60 + 40 = 225 s, though 250 worker-seconds were spent.
+        spans = [(done[0], "done", 0, 10_000, 1000.0, 1100.0), (done[1], "released", 0, 4_000, 1075.0, 1125.0),
+                 (done[1], "done", 4_000, 10_000, 2000.0, 2060.0), (left, "released", 0, 4_000, 3000.0, 3040.0)]
+        for n, (job, outcome, start, end, started, ended) in enumerate(spans):
+            conn.execute(insert(Attempt).values(job_id=job, attempt=n + 1, owner="h/1", start_step=start, end_step=end,
+                                                started_at=started, ended_at=ended, outcome=outcome, provenance={}))
+        conn.execute(insert(Attempt).values(job_id=never, attempt=1, owner="h/2", start_step=0, started_at=3100.0,
+                                            provenance={}))  # still running: no time counted yet
+    result = build_report(store, tmp_path / "r")
+    mlp, attention = result.compute
+    assert (mlp.arch, mlp.jobs, mlp.done, mlp.attempts) == ("mlp", 3, 2, {"done": 2, "released": 2})
+    assert mlp.worker_seconds == pytest.approx(250.0) and mlp.steps_trained == 24_000
+    assert mlp.measured_rate == pytest.approx(24_000 / 250) and mlp.steps_left == 6_000
+    assert mlp.planned_hours == pytest.approx(30_000 / planned_steps_per_second(LUNAR, "mlp") / 3600)
+    slowdown = planned_steps_per_second(LUNAR, "mlp") / (24_000 / 250)
+    assert mlp.projected_hours(slowdown) == pytest.approx((250 + 6_000 / (24_000 / 250)) / 3600)
+    assert attention.attempts == {"running": 1} and attention.measured_rate is None
+    assert attention.projected_hours(slowdown) == pytest.approx(attention.planned_hours * slowdown)
+    assert result.busy_seconds == pytest.approx(225.0)
+    payload = json.loads((tmp_path / "r" / "summary.json").read_text())["compute"]
+    assert payload["worker_hours"] == pytest.approx(250 / 3600, abs=1e-4)
+    assert payload["plan_slowdown"] == pytest.approx(slowdown, rel=1e-4)
+    assert [g["projection_measured"] for g in payload["groups"]] == [True, False]
+    index = (tmp_path / "r" / "index.md").read_text()
+    row = [line for line in index.splitlines() if line.startswith("| LunarLanderContinuous-v3 | mlp |")][0]
+    assert "| 2 / 3 | 2 done, 2 released | 0.07 | 96 |" in row
+    assert "Busy wall time (at least one attempt running): 0.06 h." in index
+    assert f"{attention.planned_hours * slowdown:.2f}* |" in index
+    store.dispose()

@@ -170,6 +170,10 @@ def test_every_command_on_postgresql(tmp_path: Path, pg_url: str) -> None:
         "queued": 0, "running": 0, "done": 2, "failed": 0, "cancelled": 0}
     report = run_fa("report", "--db", pg_url, "--out", str(tmp_path / "report"))
     assert report.returncode == 0, report.stderr
+    cost = json.loads((tmp_path / "report" / "summary.json").read_text())["compute"]
+    assert [(g["arch"], g["done"], g["attempts"]) for g in cost["groups"]] == [
+        ("mlp", 1, {"done": 1}), ("frame_attention", 1, {"done": 1})]
+    assert cost["worker_hours"] > 0 and 0 < cost["busy_wall_hours"] <= cost["worker_hours"]
     video = run_fa("render-policy", "2", "--db", pg_url, "--out", str(tmp_path / "fa.mp4"), "--max-steps", "10")
     assert video.returncode == 0 and (tmp_path / "fa.mp4").stat().st_size > 0
     # a second seed queues two more jobs; cancel, retry and prioritize act on them and leave the done ones alone

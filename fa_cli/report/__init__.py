@@ -10,7 +10,8 @@ jobs by condition (env, arch, frame stack, noise: a typed
   ``diagnostics_<env>`` and ``attention_<job>``;
 - tables: ``summary.md``, ``summary.csv``, ``summary.json`` (and, with a claims
   file, ``claims.md`` and ``claims.json``);
-- ``index.md``, linking all of them with a line on what each shows.
+- ``index.md``, linking all of them with a line on what each shows, what trained
+  the jobs and what they cost (worker-hours against the plan's estimate).
 
 One module per concern, in the order a report runs them:
 
@@ -32,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli import claims
-from fa_cli.report.data import METRICS, Condition, ReportError, Run, load_provenance, load_runs
+from fa_cli.report.data import METRICS, ComputeGroup, Condition, ReportError, Run, load_compute, load_provenance, load_runs
 from fa_cli.report.figures import choose_attention, draw_figures
 from fa_cli.report.stats import ConditionSummary, summarize
 from fa_cli.report.tables import print_claims, print_summary, write_index, write_tables
@@ -61,6 +62,8 @@ class ReportResult:
     :param attention_job: the job the attention figure shows, if any
     :param seconds: time taken
     :param provenance: the distinct software and machines that trained the jobs (:func:`load_provenance`)
+    :param compute: what each env and arch's jobs cost (:func:`load_compute`)
+    :param busy_seconds: wall time during which at least one attempt ran
     """
 
     db: str
@@ -77,6 +80,8 @@ class ReportResult:
     seconds: float
     provenance: list[dict[str, Any]] = field(default_factory=list)
     claims: list[claims.ClaimResult] = field(default_factory=list)
+    compute: list[ComputeGroup] = field(default_factory=list)
+    busy_seconds: float = 0.0
 
 
 def build_report(
@@ -122,6 +127,7 @@ def build_report(
     runs = load_runs(store, metric)
     conditions = summarize(runs, seeds_required)
     attention = choose_attention(store, runs, attention_job)
+    compute, busy_seconds = load_compute(store)
     claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
 
     try:  # find an unwritable --out now, as one line, not half-way through the figures
@@ -144,6 +150,7 @@ def build_report(
         skipped=skipped, tables=[], index=out_dir / "index.md", status_counts=status_counts,
         failed_jobs=failed_jobs, attention_job=attention.run.job_id if attention else None, seconds=0.0,
         provenance=load_provenance(store), claims=claim_results,
+        compute=compute, busy_seconds=busy_seconds,
     )
     result.tables = write_tables(result, smoothing)
     if claim_list is not None:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import case, func, select
 
 from fa_cli import provenance, records
 from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, then the attention variants
@@ -264,3 +264,105 @@ def load_provenance(store: Store) -> list[dict[str, Any]]:
                 entry = {k: recorded.get(k) for k in ("fa", "git_commit", "git_dirty", "python", "packages", "host", "cpu")}
                 groups[json.dumps(entry, sort_keys=True)] += 1
     return [{**json.loads(key), "attempts": n} for key, n in sorted(groups.items(), key=lambda kv: -kv[1])]
+
+
+@dataclass(frozen=True)
+class ComputeGroup:
+    """What one env and arch's jobs cost: their attempts' worker time against the plan-time estimate.
+
+    :param jobs: jobs planned (cancelled ones not counted); ``done`` of them finished
+    :param attempts: attempts by outcome (``running`` for an open one)
+    :param worker_seconds: the ended attempts' time from claim to end, summed (one worker each)
+    :param steps_trained: the ended attempts' steps, summed (released ones included)
+    :param budget_steps: the jobs' budgets, summed
+    :param steps_left: the unfinished jobs' budgets less their steps done (failed ones included)
+    :param planned_rate: steps/s of one worker that ``fa plan`` assumed (:func:`fa_cli.presets.planned_steps_per_second`)
+    """
+
+    env_id: str
+    arch: str
+    jobs: int
+    done: int
+    attempts: dict[str, int]
+    worker_seconds: float
+    steps_trained: int
+    budget_steps: int
+    steps_left: int
+    planned_rate: float
+
+    @property
+    def measured_rate(self) -> float | None:
+        """Steps/s of one worker over the ended attempts (start-up, evaluation and checkpoints count)."""
+        return self.steps_trained / self.worker_seconds if self.worker_seconds > 0 and self.steps_trained else None
+
+    @property
+    def planned_hours(self) -> float:
+        """The whole group's worker-hours at the plan-time rate."""
+        return self.budget_steps / self.planned_rate / 3600.0
+
+    def projected_hours(self, slowdown: float) -> float:
+        """Worker-hours spent plus what is left at the measured rate; before any attempt of the group
+        ended, its plan-time estimate times ``slowdown`` (:func:`plan_slowdown`)."""
+        rate = self.measured_rate
+        return self.planned_hours * slowdown if rate is None else (self.worker_seconds + self.steps_left / rate) / 3600.0
+
+    def row(self, slowdown: float) -> dict[str, Any]:
+        rate = self.measured_rate
+        return {
+            "env_id": self.env_id, "arch": self.arch, "jobs": self.jobs, "done": self.done, "attempts": self.attempts,
+            "worker_hours": round(self.worker_seconds / 3600.0, 4), "steps_trained": self.steps_trained,
+            "budget_steps": self.budget_steps, "steps_left": self.steps_left,
+            "measured_steps_per_second": None if rate is None else round(rate, 2),
+            "planned_steps_per_second": round(self.planned_rate, 2), "planned_hours": round(self.planned_hours, 4),
+            "projected_hours": round(self.projected_hours(slowdown), 4), "projection_measured": rate is not None,
+        }
+
+
+def plan_slowdown(groups: list[ComputeGroup]) -> float:
+    """How much slower than the plan-time rates the groups with a measured rate ran (the median ratio; 1 if none)."""
+    ratios = [g.planned_rate / g.measured_rate for g in groups if g.measured_rate]
+    return float(np.median(ratios)) if ratios else 1.0
+
+
+def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
+    """Per env and arch, what the jobs cost (:class:`ComputeGroup`), in report order; and the busy wall time.
+
+    The busy wall time is the union of the ended attempts' intervals: the seconds during which at least
+    one attempt was running, so stops between sittings do not count.
+    """
+    from fa_cli.presets import planned_steps_per_second
+
+    with store.read() as conn:
+        jobs = conn.execute(
+            select(Job.env_id, Job.arch, func.count(), func.sum(Job.timesteps),
+                   func.sum(case((Job.status != "done", Job.timesteps - Job.steps_done), else_=0)),
+                   func.sum(case((Job.status == "done", 1), else_=0)))
+            .where(Job.status != "cancelled").group_by(Job.env_id, Job.arch)
+        ).all()
+        attempts = conn.execute(
+            select(Job.env_id, Job.arch, Attempt.outcome, func.count(),
+                   func.sum(Attempt.ended_at - Attempt.started_at), func.sum(Attempt.end_step - Attempt.start_step))
+            .join(Job, Job.id == Attempt.job_id)
+            .group_by(Job.env_id, Job.arch, Attempt.outcome)
+        ).all()
+        intervals = conn.execute(
+            select(Attempt.started_at, Attempt.ended_at).where(Attempt.ended_at.is_not(None)).order_by(Attempt.started_at)
+        ).all()
+    spent: dict[tuple[str, str], list[Any]] = defaultdict(lambda: [Counter(), 0.0, 0])
+    for env, arch, outcome, count, seconds, steps in attempts:
+        entry = spent[(env, arch)]
+        entry[0][outcome or "running"] += count  # an open attempt has no outcome yet
+        entry[1] += float(seconds or 0.0)
+        entry[2] += int(steps or 0)
+    groups = [
+        ComputeGroup(env, arch, int(count), int(done or 0), dict(spent[(env, arch)][0]), spent[(env, arch)][1],
+                     spent[(env, arch)][2], int(budget or 0), int(left or 0), planned_steps_per_second(env, arch))
+        for env, arch, count, budget, left, done in jobs
+    ]
+    groups.sort(key=lambda g: (order_index(g.env_id, ENV_ORDER), order_index(g.arch, ARCH_ORDER)))
+    busy, end = 0.0, -math.inf
+    for started, ended in intervals:  # merge the intervals, in order of their start
+        if ended > end:
+            busy += ended - max(started, end)
+            end = ended
+    return groups, busy

@@ -19,7 +19,7 @@ from rich.table import Table
 from rich.text import Text
 
 from fa_cli import claims
-from fa_cli.report.data import TRAIN_BINS
+from fa_cli.report.data import TRAIN_BINS, plan_slowdown
 from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, BOOTSTRAP_RESAMPLES, CONFIDENCE, ConditionSummary
 
 if TYPE_CHECKING:
@@ -118,6 +118,7 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "skipped_figures": result.skipped,
         "attention_job": result.attention_job,
         "provenance": result.provenance,
+        "compute": compute_payload(result),
     }
     json_path.write_text(json.dumps(payload, indent=2) + "\n")
 
@@ -156,6 +157,52 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
             lines.append(f"| {f['job_id']} | `{_md_cell(f['condition'])}` | {f['seed']} | {_md_cell(f['error'])} |")
     md_path.write_text("\n".join(lines) + "\n")
     return [md_path, csv_path, json_path]
+
+
+def compute_payload(result: ReportResult) -> dict[str, Any]:
+    """What the jobs cost, for ``summary.json``: per env and arch, and in all."""
+    slowdown = plan_slowdown(result.compute)
+    return {
+        "groups": [g.row(slowdown) for g in result.compute],
+        "worker_hours": round(sum(g.worker_seconds for g in result.compute) / 3600.0, 4),
+        "busy_wall_hours": round(result.busy_seconds / 3600.0, 4),
+        "planned_hours": round(sum(g.planned_hours for g in result.compute), 4),
+        "projected_hours": round(sum(g.projected_hours(slowdown) for g in result.compute), 4),
+        "plan_slowdown": round(slowdown, 4),
+    }
+
+
+def _compute_lines(result: ReportResult) -> list[str]:
+    """``index.md``'s "What it cost": worker-hours per env and arch against the plan's estimate."""
+    slowdown = plan_slowdown(result.compute)
+    lines = [
+        "", "## What it cost", "",
+        "Worker-hours: the ended attempts' time from claim to end, one worker each (start-up, evaluation and "
+        "checkpoints count; stopped attempts too). Plan = what `fa plan` estimated for the whole group from its "
+        "plan-time rate (steps/s per env in fa_cli/presets.py over the cost per arch in fa_cli/architectures.py). "
+        "Projection = worker-hours spent plus the steps left at the group's measured rate; * = no attempt of the "
+        f"group has ended yet, so its plan estimate times {slowdown:.2f}, the median slowdown of the measured groups.",
+        "",
+        "| Env | Arch | Jobs done / planned | Attempts | Worker-hours | Steps/s measured | Steps/s plan "
+        "| Plan h | Projection h |",
+        "|---|---|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for g in result.compute:
+        attempts = ", ".join(f"{n} {outcome}" for outcome, n in sorted(g.attempts.items(), key=lambda kv: -kv[1])) or "none"
+        star = "" if g.measured_rate else "*"
+        lines.append(
+            f"| {g.env_id} | {g.arch} | {g.done} / {g.jobs} | {attempts} | {g.worker_seconds / 3600:.2f} "
+            f"| {_fmt(g.measured_rate, 0)} | {g.planned_rate:.0f} | {g.planned_hours:.2f} "
+            f"| {g.projected_hours(slowdown):.2f}{star} |"
+        )
+    total = compute_payload(result)
+    lines.append(
+        f"| **all** | | {sum(g.done for g in result.compute)} / {sum(g.jobs for g in result.compute)} | "
+        f"{sum(sum(g.attempts.values()) for g in result.compute)} | {total['worker_hours']:.2f} | | "
+        f"| {total['planned_hours']:.2f} | {total['projected_hours']:.2f} |"
+    )
+    lines += ["", f"Busy wall time (at least one attempt running): {result.busy_seconds / 3600:.2f} h."]
+    return lines
 
 
 def settings() -> dict[str, Any]:
@@ -235,6 +282,8 @@ def write_index(result: ReportResult, smoothing: int) -> None:
             cells += [packages.get(k) for k in ("torch", "stable-baselines3", "gymnasium", "pybullet", "numpy")]
             cells += [entry.get("host"), entry.get("cpu")]
             lines.append("| " + " | ".join(_md_cell(str(c or "?")) for c in cells) + " |")
+    if result.compute:
+        lines += _compute_lines(result)
     result.index.write_text("\n".join(lines) + "\n")
 
 
