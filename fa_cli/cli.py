@@ -408,11 +408,14 @@ def report(
 ) -> None:
     """Learning curves, the paper's figures, robust statistics, behaviour, attention and claims."""
     from fa_cli.report import build_report, print_claims, print_summary
+    from fa_cli.report.tables import cost_line
 
     result = build_report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
     print_summary(result, console)
     if result.claims:
         print_claims(result, console)
+    if result.compute:
+        console.print(cost_line(result), highlight=False, soft_wrap=True)
     console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s")
 
 

@@ -21,6 +21,7 @@ from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.presets import ANT, LUNAR
 from fa_cli.report import ReportError, build_report, print_summary
 from fa_cli.report.data import Condition, load_runs
+from fa_cli.report.tables import cost_line
 from fa_cli.report.stats import (
     ANT_HIGH_RETURN,
     align_curves,
@@ -463,4 +464,5 @@ def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
     assert "| 2 / 3 | 2 done, 2 released | 0.07 | 96 |" in row
     assert "Busy wall time (at least one attempt running): 0.06 h." in index
     assert f"{attention.planned_hours * slowdown:.2f}* |" in index
+    assert cost_line(result).startswith("cost: 0.07 worker-hours in 0.06 h of busy wall time; the plan estimated ")
     store.dispose()

@@ -343,3 +343,11 @@ def print_claims(result: ReportResult, console: Console) -> None:
     console.print(table)
     if unplanned:
         console.print(Text(f"{len(unplanned)} claim(s) compare conditions this database does not plan (see claims.md)"))
+
+
+def cost_line(result: ReportResult) -> str:
+    """One line: worker-hours spent, busy wall time, and the whole queue's plan estimate against the projection."""
+    total = compute_payload(result)
+    return (f"cost: {total['worker_hours']:.2f} worker-hours in {total['busy_wall_hours']:.2f} h of busy wall time; "
+            f"the plan estimated {total['planned_hours']:.2f} worker-hours for all {sum(g.jobs for g in result.compute)} "
+            f"jobs, projection from the measured rates {total['projected_hours']:.2f} (index.md, What it cost)")
