@@ -449,8 +449,7 @@ class LiveDisplay:
             if progress is not None:  # a log, not a terminal: the queue's progress after each job
                 from fa_cli.progress import progress_line
 
-                self.console.print(progress_line(progress), highlight=False, soft_wrap=True)
-                sys.stdout.flush()
+                self.say(progress_line(progress))
         elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used
             self.say(f"worker {event['worker']}: job {event['job']}: {event['message']}")
         elif kind in ("fault", "waiting"):  # a database fault being retried; a lease --exit-when-empty waits for
@@ -463,10 +462,12 @@ class LiveDisplay:
             row.update(state="exited")
 
     def say(self, line: str) -> None:
+        """One event, one line, stamped with the local time (so a long run's log says when)."""
+        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}"
         if self._live is not None:
-            self._live.console.print(line)
+            self._live.console.print(line, highlight=False)
         else:
-            # soft_wrap: one event, one line, whatever the width (a log file's lines are never wrapped).
+            # soft_wrap: never wrapped, whatever the width (rich assumes 80 columns for a log file).
             self.console.print(line, highlight=False, soft_wrap=True)
             sys.stdout.flush()
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
@@ -144,8 +145,9 @@ def test_always_failing_job_is_failed_after_max_attempts(tmp_path: Path, sqlite_
     # A narrow console (as rich assumes for a pipe or a log file): each event is still one whole line.
     result = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty", env={"COLUMNS": "40"})
     assert result.returncode == 0, result.stdout + result.stderr
-    starts = [line for line in result.stdout.splitlines() if line.startswith("worker 0: job 1 (")]
+    starts = [line for line in result.stdout.splitlines() if "worker 0: job 1 (" in line]
     assert len(starts) == 3 and all(line.endswith(f"attempt {n}") for n, line in enumerate(starts, 1)), result.stdout
+    assert all(re.match(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d worker 0: job 1 \(", line) for line in starts)  # stamped
     failed = job_row(db)
     assert failed.status == "failed" and failed.attempts == 3 and "batch_size" in failed.error
     with store.read() as conn:
