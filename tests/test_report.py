@@ -320,7 +320,10 @@ def test_unfinished_and_failed_jobs_are_counted(report, filled_db) -> None:
     assert partial["partial"] is True and partial["done"] == 0 and partial["running"] == 2
     # Latest evals: seed 0 at step 4000 (100 * 0.4), seed 1 at 6000 (200 * 0.6).
     assert partial["final_mean"] == pytest.approx((40.0 + 120.0) / 2)
+    assert partial["finals_by_seed"] == "0:40.0 1:120.0"  # three seeds are shown, not only summarized
+    assert _row(report, f"{LUNAR}|mlp|F4|ramp-10")["finals_by_seed"] == "0:50.0 1:60.0 2:70.0"
     md = (report.out_dir / "summary.md").read_text()
+    assert "| 0:50.0 1:60.0 2:70.0 |" in md
     assert "1/3 (1 running, 1 queued)" in md and "2/3 (1 failed)" in md and "partial" in md
     assert f"| {ids['failed']} |" in md and "NaN in policy logits" in md
     assert report.status_counts == {"done": 33, "failed": 1, "queued": 1, "running": 3}

@@ -292,6 +292,10 @@ class ConditionSummary:
     def sort_key(self) -> tuple:
         return (*self.condition.sort_key(), self.budget)
 
+    def finals_by_seed(self) -> str:
+        """Each used seed's final eval return, ``seed:return`` in seed order (three seeds are best shown, not summarized)."""
+        return " ".join(f"{r.seed}:{r.final_return:.1f}" for r in sorted(self.used, key=lambda r: r.seed))
+
     def row(self) -> dict[str, Any]:
         """A flat, JSON-able row (NaN becomes None)."""
         c = self.condition
@@ -321,6 +325,7 @@ class ConditionSummary:
             mixed_versions=self.version_sets > 1,
         )
         out["job_ids"] = " ".join(map(str, self.job_ids))
+        out["finals_by_seed"] = self.finals_by_seed()
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
 
 

@@ -127,7 +127,8 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "",
         f"Database `{result.db}`; jobs: " + ", ".join(f"{n} {s}" for s, n in result.status_counts.items()) + ".",
         "",
-        "Final = eval return at each seed's last evaluation, mean ± sample std over the seeds used. "
+        "Final = eval return at each seed's last evaluation, mean ± sample std over the seeds used; "
+        "Final per seed = seed:final of each seed used. "
         "IQM = rliable interquartile mean with a 95% stratified-bootstrap interval "
         f"({BOOTSTRAP_RESAMPLES} resamples). AUC = mean eval return over training (trapezoid area / span "
         "of eval points). P(>mlp) = rliable probability that a seed of this arch beats a PPO-MLP seed "
@@ -140,15 +141,16 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "in nats. Mixed versions = the seeds used ran on different Python/torch/SB3/gymnasium/pybullet/numpy "
         "versions (see index.md).",
         "",
-        "| Condition | Budget | Seeds | Final (mean ± std) | IQM [95% CI] | AUC | P(>mlp) [95% CI] | Behaviour "
-        "| Attention real→noisy / noisy→noisy (k/d) | Flags |",
-        "|---|---:|---|---:|---|---:|---|---|---|---|",
+        "| Condition | Budget | Seeds | Final (mean ± std) | Final per seed | IQM [95% CI] | AUC | P(>mlp) [95% CI] "
+        "| Behaviour | Attention real→noisy / noisy→noisy (k/d) | Flags |",
+        "|---|---:|---|---:|---|---|---:|---|---|---|---|",
     ]
     for c in result.conditions:
         final = f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a"
         iqm_text = f"{_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)}" if c.has_data else "n/a"
         lines.append(
-            f"| `{_md_cell(c.condition.label)}` | {c.budget:,} | {_seeds_text(c)} | {final} | {iqm_text} | {_fmt(c.auc_mean)} "
+            f"| `{_md_cell(c.condition.label)}` | {c.budget:,} | {_seeds_text(c)} | {final} | {c.finals_by_seed()} "
+            f"| {iqm_text} | {_fmt(c.auc_mean)} "
             f"| {_p_text(c)} | {_behaviour_text(c)} | {_attention_text(c)} | {_flags_text(c)} |"
         )
     if result.failed_jobs:
