@@ -207,7 +207,8 @@ def plot_noise_grid(
     if any_partial:
         handles.append(Line2D([], [], color="gray", linewidth=1.1, alpha=0.6, label="thin: unfinished seeds (partial)"))
     if handles:
-        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4 * cols), fontsize="small")
+        # Two entries per column of panels: a wider legend is cut off at the figure's edges (one env: 5.2 inches).
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 2 * cols), fontsize="small")
     return save(fig, out_dir, name)
 
 
