@@ -253,7 +253,7 @@ def tensorboard_command(
         rebuilt = f"; {len(result.rebuilt)} written again after a resume rewrote their rows" if result.rebuilt else ""
         console.print(
             f"{result.points:,} new point(s) in {len(result.runs)} of {result.jobs} job run(s){rebuilt} -> {out}"
-            f"\nview with: tensorboard --logdir {out}", highlight=False,
+            f"\nview with: tensorboard --logdir {out}", highlight=False, soft_wrap=True,
         )
         return
 
@@ -261,7 +261,7 @@ def tensorboard_command(
         if result.points or result.rebuilt:
             rebuilt = f" ({len(result.rebuilt)} written again)" if result.rebuilt else ""
             console.print(f"{time.strftime('%H:%M:%S')} {result.points:,} new point(s) in {len(result.runs)} run(s){rebuilt}",
-                          highlight=False)
+                          highlight=False, soft_wrap=True)
             sys.stdout.flush()
 
     import signal
@@ -272,7 +272,7 @@ def tensorboard_command(
 
     signal.signal(signal.SIGTERM, on_term)
     console.print(f"following {store.url} into {out} every {interval:g}s (Ctrl-C stops); "
-                  f"view with: tensorboard --logdir {out}", highlight=False)
+                  f"view with: tensorboard --logdir {out}", highlight=False, soft_wrap=True)
     sys.stdout.flush()
     try:
         follow_export(store, out, only=only or [], interval=interval, on_pass=on_pass)
@@ -292,7 +292,7 @@ def retry(
     from fa_cli.store import open_store
 
     count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed)
-    console.print(f"queued {count} job(s) again")
+    console.print(f"queued {count} job(s) again", soft_wrap=True)
 
 
 @app.command()
@@ -307,7 +307,7 @@ def cancel(
     from fa_cli.store import open_store
 
     now, asked = cancel_jobs(open_store(db, create=False, upgrade=True), jobs or [], where=where or [])
-    console.print(f"cancelled {now} queued job(s); asked {asked} running job(s) to stop")
+    console.print(f"cancelled {now} queued job(s); asked {asked} running job(s) to stop", soft_wrap=True)
 
 
 @app.command()
@@ -325,7 +325,7 @@ def prioritize(
     from fa_cli.store import open_store
 
     count = prioritize_jobs(open_store(db, create=False, upgrade=True), priority, jobs or [], where=where or [])
-    console.print(f"set priority {priority} on {count} unfinished job(s)")
+    console.print(f"set priority {priority} on {count} unfinished job(s)", soft_wrap=True)
 
 
 @app.command()
@@ -335,7 +335,7 @@ def upgrade(db: DbOption = None) -> None:
     from fa_cli.store import SCHEMA_REVISION, open_store, schema_revision
 
     store = open_store(db, create=False, upgrade=True)
-    console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})")
+    console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})", soft_wrap=True)
 
 
 @app.command()
@@ -383,7 +383,8 @@ def prune(
     console.print(
         f"{verb} {result.dropped} final checkpoint(s) of done jobs ({result.dropped_bytes / 1e6:.1f} MB); "
         f"kept {result.kept} (seeds {', '.join(map(str, result.keep_seeds))}{where})"
-        + (f"; file {result.size_before / 1e6:.1f} MB -> {result.size_after / 1e6:.1f} MB" if result.size_after else "")
+        + (f"; file {result.size_before / 1e6:.1f} MB -> {result.size_after / 1e6:.1f} MB" if result.size_after else ""),
+        soft_wrap=True,
     )
 
 
@@ -416,7 +417,7 @@ def report(
         print_claims(result, console)
     if result.compute:
         console.print(cost_line(result), highlight=False, soft_wrap=True)
-    console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s")
+    console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s", soft_wrap=True)
 
 
 @app.command("render-policy")
@@ -448,7 +449,7 @@ def render_policy(
         store, job, out or Path(f"job{job}.mp4"), episodes=episodes, checkpoint=checkpoint, seed=seed,
         side_by_side=side_by_side, max_steps=max_steps, console=err_console,
     )
-    console.print(result.summary(), highlight=False)
+    console.print(result.summary(), highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -513,13 +514,13 @@ def launch_slurm_command(
     if dry_run:
         print(result.text, end="")
         console.print(f"# dry run: would write {result.script} and run `sbatch --parsable {result.script}` "
-                      f"({result.open_jobs} open job(s){spare}); nothing submitted", highlight=False)
+                      f"({result.open_jobs} open job(s){spare}); nothing submitted", highlight=False, soft_wrap=True)
         return
     console.print(
         f"submitted Slurm array job {result.job_id}: {workers} task(s) ({result.name}) for {result.open_jobs} open job(s){spare}\n"
         f"script {result.script}\nlogs   {result.script.parent / 'logs'}/fa-{result.job_id}_<task>.out\n"
         f"`fa status` shows each job's task and node, `fa logs JOB` its attempts, `fa launch cancel` ends the tasks",
-        highlight=False,
+        highlight=False, soft_wrap=True,
     )
 
 
@@ -535,11 +536,11 @@ def launch_cancel_command(
 
     result = cancel_launch(db, job=job, now=now)
     if not result.array_jobs:
-        console.print("no Slurm task of this database's launches is queued or running", highlight=False)
+        console.print("no Slurm task of this database's launches is queued or running", highlight=False, soft_wrap=True)
         return
     how = "ended by scancel" if now else "asked to checkpoint, release their jobs and exit (SIGTERM)"
     console.print(f"Slurm job(s) {', '.join(result.array_jobs)}: removed {result.pending} pending task(s); "
-                  f"{result.running} running task(s) {how}", highlight=False)
+                  f"{result.running} running task(s) {how}", highlight=False, soft_wrap=True)
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ from fa_cli.config import JobConfig
 from fa_cli.spec import PlannedJob
 from fa_cli.store import Attempt, Checkpoint, Job, open_store
 
-from conftest import run_fa
+from conftest import run_fa, run_fa_process
 
 
 def plan_jobs(url: str, n: int, *, max_attempts: int = 3) -> list[int]:
@@ -246,8 +246,10 @@ def test_prune_keep_where_keeps_only_the_conditions_named(tmp_path: Path) -> Non
     runner = CliRunner()
     bad = runner.invoke(app, ["prune", "--db", url, "--keep-where", "colour=red"])
     assert bad.exit_code == 2 and "--keep-where 'colour=red': unknown key" in bad.output and kept_archs() == ["frame_attention", "mlp"]
-    result = runner.invoke(app, ["prune", "--db", url, "--keep-where", "arch=frame_attention"])
-    assert result.exit_code == 0 and "dropped 1 final" in result.output and "kept 1 (seeds 0 where arch=frame_attention)" in result.output
+    # A real process at a narrow width (rich reads COLUMNS once, when the console is made): one line all the same.
+    result = run_fa_process("prune", "--db", url, "--keep-where", "arch=frame_attention", env={"COLUMNS": "40"})
+    assert result.returncode == 0 and "dropped 1 final" in result.stdout and "kept 1 (seeds 0 where arch=frame_attention)" in result.stdout
+    assert len(result.stdout.strip().splitlines()) == 1, result.stdout
     assert kept_archs() == ["frame_attention"]
     store.dispose()
 
