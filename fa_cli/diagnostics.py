@@ -84,19 +84,57 @@ def condition_curve(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np
     return grid, mean, np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
 
 
-def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, figures: dict, skipped: dict) -> None:
-    """Draw ``diagnostics_<env>`` for every env with PPO diagnostics (the report's hook).
-
-    :param conditions: :class:`fa_cli.report.stats.ConditionSummary` objects; per condition the
-        group with the most finished seeds (then the biggest budget), its ``used`` seeds
-    """
-    chosen: dict[str, Any] = {}
+def _chosen(conditions: Sequence[Any]) -> dict[Any, Any]:
+    """Per condition, the summary with the most finished seeds (then the biggest budget) that has seeds to show."""
+    chosen: dict[Any, Any] = {}
     for c in conditions:
         if not c.used:
             continue
         best = chosen.get(c.condition)
         if best is None or (c.done, c.budget) > (best.done, best.budget):
             chosen[c.condition] = c
+    return chosen
+
+
+LATE_FRACTION = 0.8  # the late-training table reads the updates after this fraction of the budget
+
+
+def write_late_table(store: Store, conditions: Sequence[Any], out_dir: Path) -> Path | None:
+    """Write ``diagnostics.md``: per condition, the median of each diagnostic over the updates of its last
+    20% of training (steps >= :data:`LATE_FRACTION` x budget), all its seeds' updates pooled; None if none stored."""
+    chosen = _chosen(conditions)
+    data = load_diagnostics(store, (r.job_id for c in chosen.values() for r in c.used))
+    if not data:
+        return None
+    lines = [
+        "# PPO's diagnostics late in training", "",
+        f"Per condition: the median of each diagnostic over every PPO update after {LATE_FRACTION:.0%} of the "
+        "budget, the updates of all its seeds pooled (the seeds of summary.md); `updates` counts them. The whole "
+        "curves are in the diagnostics figures.", "",
+        "| Condition | Seeds | Updates | " + " | ".join(DIAGNOSTIC_KEYS.values()) + " |",
+        "|---|---:|---:|" + "---:|" * len(DIAGNOSTIC_KEYS),
+    ]
+    for c in chosen.values():
+        cells, updates = [], 0
+        for key in DIAGNOSTIC_KEYS:
+            late = [v[t >= LATE_FRACTION * c.budget] for t, v in (data.get(r.job_id, {}).get(key, (np.array([]),) * 2)
+                                                                    for r in c.used)]
+            pooled = np.concatenate(late) if late else np.array([])
+            updates = max(updates, len(pooled))
+            cells.append(f"{np.median(pooled):.3f}" if len(pooled) else "n/a")
+        lines.append(f"| `{c.condition.label.replace('|', chr(92) + '|')}` | {len(c.used)} | {updates} | " + " | ".join(cells) + " |")
+    path = out_dir / "diagnostics.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, figures: dict, skipped: dict) -> None:
+    """Draw ``diagnostics_<env>`` for every env with PPO diagnostics (the report's hook).
+
+    :param conditions: :class:`fa_cli.report.stats.ConditionSummary` objects; per condition the
+        group with the most finished seeds (then the biggest budget), its ``used`` seeds
+    """
+    chosen = _chosen(conditions)
     data = load_diagnostics(store, (r.job_id for c in chosen.values() for r in c.used))
     if not data:  # none stored (a database from before fa kept them, or nothing trained yet): no figure, no note
         return

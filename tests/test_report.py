@@ -469,3 +469,22 @@ def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
     assert f"{attention.planned_hours * slowdown:.2f}* |" in index
     assert cost_line(result).startswith("cost: 0.07 worker-hours in 0.06 h of busy wall time; the plan estimated ")
     store.dispose()
+
+
+def test_late_training_diagnostics_are_medians_over_the_last_fifth_of_updates(tmp_path: Path) -> None:
+    store = open_store(str(tmp_path / "diag.sqlite"))
+    with store.write() as conn:
+        for seed in range(2):
+            job_id = _add_job(conn, _cfg(LUNAR, "mlp", seed), "done", final=100)
+            # Updates every 1,000 steps of the 10,000 budget; the last fifth is steps 8,000-10,000 (3 updates).
+            updates = [(t, {"train/approx_kl": t / 1e5 + seed, "train/clip_fraction": 0.1,
+                            "train/explained_variance": 0.5 if t < 8000 else 0.9}) for t in range(1000, 10_001, 1000)]
+            conn.execute(insert(Metric).values(**records.ppo_row(updates, 10_000), job_id=job_id, attempt=1))
+    result = build_report(store, tmp_path / "r")
+    table = (tmp_path / "r" / "diagnostics.md").read_text()
+    row = [line for line in table.splitlines() if "mlp\\|F4\\|clean" in line][0]
+    # Pooled KL late: seed 0 0.08, 0.09, 0.10 and seed 1 1.08, 1.09, 1.10 -> median (0.10 + 1.08) / 2.
+    assert row.endswith("| 2 | 6 | 0.590 | 0.100 | n/a | 0.900 |"), row
+    assert (tmp_path / "r" / "diagnostics.md") in result.tables
+    assert "[diagnostics.md](diagnostics.md)" in (tmp_path / "r" / "index.md").read_text()
+    store.dispose()

@@ -8,8 +8,9 @@ jobs by condition (env, arch, frame stack, noise: a typed
 - figures (PNG and SVG, through :mod:`fa_cli.plots`): ``clean_<env>`` (paper
   Figs 2-3), ``noise_grid`` (Fig 4), ``stack_sweep``, ``ablation``,
   ``diagnostics_<env>`` and ``attention_<job>``;
-- tables: ``summary.md``, ``summary.csv``, ``summary.json`` (and, with a claims
-  file, ``claims.md`` and ``claims.json``);
+- tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``diagnostics.md``
+  (PPO's diagnostics late in training) and, with a claims file, ``claims.md`` and
+  ``claims.json``;
 - ``index.md``, linking all of them with a line on what each shows, what trained
   the jobs and what they cost (worker-hours against the plan's estimate).
 
@@ -33,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli import claims
+from fa_cli.diagnostics import write_late_table
 from fa_cli.report.data import METRICS, ComputeGroup, Condition, ReportError, Run, load_compute, load_provenance, load_runs
 from fa_cli.report.figures import choose_attention, draw_figures
 from fa_cli.report.stats import ConditionSummary, summarize
@@ -153,6 +155,9 @@ def build_report(
         compute=compute, busy_seconds=busy_seconds,
     )
     result.tables = write_tables(result, smoothing)
+    late = write_late_table(store, conditions, out_dir)
+    if late is not None:
+        result.tables.append(late)
     if claim_list is not None:
         result.tables += claims.write(claim_results, Path(claims_file), out_dir)
     write_index(result, smoothing)

@@ -269,6 +269,9 @@ def write_index(result: ReportResult, smoothing: int) -> None:
         "- [summary.csv](summary.csv): the same, one row per condition and budget, for spreadsheets.",
         "- [summary.json](summary.json): the same plus settings, failed jobs' errors and the figure list.",
     ]
+    if any(p.name == "diagnostics.md" for p in result.tables):
+        lines.append("- [diagnostics.md](diagnostics.md): per condition, PPO's approximate KL, clip fraction, entropy "
+                     "loss and explained variance late in training (medians over the updates of the last 20% of the budget).")
     if result.claims:
         counts = Counter(r.verdict for r in result.claims)
         lines.append("- [claims.md](claims.md): the paper's claims evaluated on this database ("
