@@ -122,7 +122,8 @@ def write_late_table(store: Store, conditions: Sequence[Any], out_dir: Path) -> 
             pooled = np.concatenate(late) if late else np.array([])
             updates = max(updates, len(pooled))
             cells.append(f"{np.median(pooled):.3f}" if len(pooled) else "n/a")
-        lines.append(f"| `{c.condition.label.replace('|', chr(92) + '|')}` | {len(c.used)} | {updates} | " + " | ".join(cells) + " |")
+        label = c.condition.label.replace("|", "\\|")  # a Markdown table cell
+        lines.append(f"| `{label}` | {len(c.used)} | {updates} | " + " | ".join(cells) + " |")
     path = out_dir / "diagnostics.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -180,8 +180,8 @@ def _compute_lines(result: ReportResult) -> list[str]:
     lines = [
         "", "## What it cost", "",
         "Worker-hours: the ended attempts' time from claim to end, one worker each (start-up, evaluation and "
-        "checkpoints count; released attempts too, and a lost one until its expired lease was found). Plan = what `fa plan` estimated for the whole group from its "
-        "plan-time rate (steps/s per env in fa_cli/presets.py over the cost per arch in fa_cli/architectures.py). "
+        "checkpoints count; released attempts too, and a lost one until its expired lease was found). "
+        "Plan = what `fa plan` estimated for the whole group from its plan-time rate (steps/s per env in fa_cli/presets.py over the cost per arch in fa_cli/architectures.py). "
         "Projection = worker-hours spent plus the steps left at the group's measured rate; * = no attempt of the "
         f"group has ended yet, so its plan estimate times {slowdown:.2f}, the median slowdown of the measured groups.",
         "",
