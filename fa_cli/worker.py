@@ -321,11 +321,13 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
         for i in range(workers)
     ]
     signals_seen = {"count": 0}
+    display = LiveDisplay(workers, console, db_url=options.db_url)
 
     def on_signal(signum: int, _frame: Any) -> None:
         signals_seen["count"] += 1
         if signals_seen["count"] == 1:
-            console.print("[yellow]stopping: checkpointing running jobs (signal again to exit at once)[/]")
+            display.stopping = True  # the workers are leaving: the ETA counts none of them
+            display.say("[yellow]stopping: checkpointing running jobs (signal again to exit at once)[/]")
             for process in processes:
                 if process.pid and process.is_alive():
                     os.kill(process.pid, signal.SIGTERM)
@@ -338,7 +340,6 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, *STOP_SIGNALS)}
     for process in processes:
         process.start()
-    display = LiveDisplay(workers, console, db_url=options.db_url)
     try:
         with display.live():
             while any(p.is_alive() for p in processes):
@@ -380,6 +381,7 @@ class LiveDisplay:
         self._progress: Any = None
         self._progress_at = -math.inf
         self.fatal: list[str] = []  # the lines of workers that stopped on a database fault
+        self.stopping = False  # set on the first stop signal: no worker will claim again
 
     def queue_progress(self, *, refresh: bool = False) -> Any:
         """The whole queue's progress (fa_cli.progress), read at most every PROGRESS_SECONDS;
@@ -395,7 +397,7 @@ class LiveDisplay:
             try:
                 if self._store is None:
                     self._store = open_store(self.db_url, create=False)
-                alive = sum(1 for r in self.rows.values() if r.get("state") != "exited")
+                alive = 0 if self.stopping else sum(1 for r in self.rows.values() if r.get("state") != "exited")
                 live = {r["job"]: r["steps"] for r in self.rows.values() if r.get("state") == "running"}
                 self._progress = queue_progress(self._store, workers=alive, live_steps=live)
             except Exception:  # the display must never stop the work; keep the last one

@@ -97,6 +97,8 @@ def test_sigint_checkpoints_and_releases_then_corrupt_checkpoint_falls_back(tmp_
     os.kill(worker.pid, signal.SIGINT)
     out, _ = worker.communicate(timeout=120)
     assert worker.returncode == 0, out
+    after = out[out.index("stopping: checkpointing running jobs"):]  # stamped, like every line fa work prints
+    assert "job 1 released" in after and "ETA: no live worker" in after, out  # the stopping workers are not counted
     released = job_row(db)
     assert released.status == "queued" and released.lease_owner is None and released.attempts == 0
     assert released.checkpoint_step >= 4096
