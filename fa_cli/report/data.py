@@ -277,6 +277,8 @@ class ComputeGroup:
     :param budget_steps: the jobs' budgets, summed
     :param steps_left: the unfinished jobs' budgets less their steps done (failed ones included)
     :param planned_rate: steps/s of one worker that ``fa plan`` assumed (:func:`fa_cli.presets.planned_steps_per_second`)
+    :param measured_rate: steps/s of one worker over the finished attempts, the rate ``fa plan`` and the ETA use
+        (:func:`fa_cli.progress.measured_rates`); None before any attempt of the group ended
     """
 
     env_id: str
@@ -289,11 +291,7 @@ class ComputeGroup:
     budget_steps: int
     steps_left: int
     planned_rate: float
-
-    @property
-    def measured_rate(self) -> float | None:
-        """Steps/s of one worker over the ended attempts (start-up, evaluation and checkpoints count)."""
-        return self.steps_trained / self.worker_seconds if self.worker_seconds > 0 and self.steps_trained else None
+    measured_rate: float | None
 
     @property
     def planned_hours(self) -> float:
@@ -331,6 +329,7 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
     one attempt was running, so stops between sittings do not count.
     """
     from fa_cli.presets import planned_steps_per_second
+    from fa_cli.progress import measured_rates
 
     with store.read() as conn:
         jobs = conn.execute(
@@ -348,15 +347,18 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
         intervals = conn.execute(
             select(Attempt.started_at, Attempt.ended_at).where(Attempt.ended_at.is_not(None)).order_by(Attempt.started_at)
         ).all()
-    spent: dict[tuple[str, str], list[Any]] = defaultdict(lambda: [Counter(), 0.0, 0])
+    outcomes: dict[tuple[str, str], Counter[str]] = defaultdict(Counter)
+    seconds_spent: Counter[tuple[str, str]] = Counter()
+    steps_trained: Counter[tuple[str, str]] = Counter()
     for env, arch, outcome, count, seconds, steps in attempts:
-        entry = spent[(env, arch)]
-        entry[0][outcome or "running"] += count  # an open attempt has no outcome yet
-        entry[1] += float(seconds or 0.0)
-        entry[2] += int(steps or 0)
+        outcomes[(env, arch)][outcome or "running"] += count  # an open attempt has no outcome yet
+        seconds_spent[(env, arch)] += float(seconds or 0.0)
+        steps_trained[(env, arch)] += int(steps or 0)
+    rates = measured_rates(store)
     groups = [
-        ComputeGroup(env, arch, int(count), int(done or 0), dict(spent[(env, arch)][0]), spent[(env, arch)][1],
-                     spent[(env, arch)][2], int(budget or 0), int(left or 0), planned_steps_per_second(env, arch))
+        ComputeGroup(env, arch, int(count), int(done or 0), dict(outcomes[(env, arch)]), seconds_spent[(env, arch)],
+                     steps_trained[(env, arch)], int(budget or 0), int(left or 0), planned_steps_per_second(env, arch),
+                     rates.get(f"{env}|{arch}"))
         for env, arch, count, budget, left, done in jobs
     ]
     groups.sort(key=lambda g: (order_index(g.env_id, ENV_ORDER), order_index(g.arch, ARCH_ORDER)))
