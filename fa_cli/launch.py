@@ -378,13 +378,25 @@ def cancel_launch(db: str | None, *, job: str | None = None, now: bool = False) 
     running = sum(1 for _, _, s in tasks if s in ("RUNNING", "CONFIGURING", "COMPLETING"))
     if arrays:
         if now:
-            _slurm("scancel", *arrays)
+            scancel(*arrays)
         else:
-            _slurm("scancel", "--state=PENDING", *arrays)
+            scancel("--state=PENDING", *arrays)
             _slurm("scancel", "--state=SUSPENDED", *arrays, check=False)
             if running:
-                _slurm("scancel", "--batch", "--signal=TERM", "--state=RUNNING", *arrays)
+                scancel("--batch", "--signal=TERM", "--state=RUNNING", *arrays)
     return CancelResult(arrays, pending, running)
+
+
+def scancel(*args: str) -> None:
+    """``scancel ARGS``, where a job that has left Slurm's queue is already what was asked.
+
+    Between squeue and scancel a task can end and its array job leave the queue:
+    scancel then says "Invalid job id specified" for it (and still acts on the others).
+    """
+    done = _slurm("scancel", *args, check=False)
+    message = " ".join((done.stderr or done.stdout).split())
+    if done.returncode != 0 and "Invalid job id specified" not in message:
+        raise LaunchError(f"`scancel {' '.join(args)}` failed: {message or f'exit status {done.returncode}'}")
 
 
 # --- the owner string and provenance of a worker under Slurm ------------------------------

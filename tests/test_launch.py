@@ -255,6 +255,24 @@ def test_launch_cancel_checkpoints_and_releases_then_a_new_launch_finishes(
     assert [(a.outcome, a.start_step) for a in attempts(pg_url, 1)] == [("released", 0), ("done", record.end_step)]
 
 
+def test_cancelling_a_job_that_just_left_the_queue_is_not_an_error(
+    slurm: LocalSlurm, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A task can end between fa launch cancel's squeue and its scancel (CI saw it): the job is gone,
+    # which is what was asked, so no error; any other scancel failure still is one.
+    from fa_cli.launch import scancel
+
+    monkeypatch.setenv("SLURM_CONF", str(slurm.conf))
+    ended = subprocess.run(["sbatch", "--parsable", "--wrap", "true"], capture_output=True, text=True, env=slurm.env)
+    assert ended.returncode == 0, ended.stderr
+    job = ended.stdout.strip().split(";")[0]
+    wait_for(lambda: not squeue(slurm, job), what="the job to leave the queue")
+    scancel("--batch", "--signal=TERM", "--state=RUNNING", job)
+    scancel("--state=PENDING", job)
+    with pytest.raises(LaunchError, match="scancel --no-such-option"):
+        scancel("--no-such-option")
+
+
 def test_logs_show_a_failed_jobs_traceback_and_slurm_log(tmp_path: Path, pg_url: str, slurm: LocalSlurm) -> None:
     plan(tmp_path, pg_url, slurm)
     # fa plan refuses what SB3 would refuse, so break the stored config as a hand edit could:
