@@ -167,16 +167,18 @@ def plot_noise_grid(
     ylabel: str,
     out_dir: Path,
     name: str = "noise_grid",
+    row_titles: Mapping[str, str] | None = None,
 ) -> list[Path]:
     """Paper Fig 4: rows are noise types, columns envs; colour is the arch, line style the width.
 
-    :param panels: ``(noise_type, env_id)`` -> the curves of that panel (may be missing)
-    :param noise_types: row order
+    :param panels: ``(row, env_id)`` -> the curves of that panel (may be missing)
+    :param noise_types: row order (the rows' keys: noise types, or other names given a title)
     :param envs: column order
     :param stacks: the frame stack shown per env (titles)
     :param ylabel: what the y axis measures
     :param out_dir: where to write
     :param name: file name without extension
+    :param row_titles: row -> how panel titles name it (default: "<row> noise")
     """
     rows, cols = len(noise_types), len(envs)
     fig = Figure(figsize=(5.2 * cols, 3.0 * rows + 0.9), layout="constrained")
@@ -194,7 +196,8 @@ def plot_noise_grid(
                 any_partial |= s.partial
             if not panels.get((noise, env)):
                 ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, color="gray")
-            ax.set_title(f"{env_title(env)}, {noise} noise (F={stacks.get(env, '?')})", fontsize="medium")
+            title = (row_titles or {}).get(noise, f"{noise} noise")
+            ax.set_title(f"{env_title(env)}, {title} (F={stacks.get(env, '?')})", fontsize="medium")
             ax.grid(alpha=0.3)
             if i == rows - 1:
                 ax.set_xlabel("timesteps")

@@ -275,6 +275,35 @@ def test_figures_draw_the_chosen_conditions_curves(filled_db, tmp_path, monkeypa
     assert partial.partial and "partial" in partial.label
 
 
+def test_noise_added_to_real_features_gets_its_own_noise_grid_row(tmp_path, monkeypatch) -> None:
+    # The appended ramp (a clean clock) and the additive ramp (corrupt mode) are two readings: never one panel.
+    store = open_store(str(tmp_path / "runs.sqlite"))
+    with store.write() as conn:
+        for seed in (0, 1):
+            for arch, final in (("mlp", 200), ("frame_attention", 100)):
+                _add_job(conn, _cfg(LUNAR, arch, seed, noise=NoiseConfig("ramp", 10)), "done", final=final)
+                _add_job(conn, _cfg(LUNAR, arch, seed, noise=NoiseConfig("ramp", 8, "corrupt")), "done", final=final - 50)
+    drawn: dict[str, object] = {}
+    real_grid = plots.plot_noise_grid
+
+    def grid(panels, rows, *args, **kwargs):
+        drawn.update(panels=panels, rows=rows, titles=kwargs["row_titles"])
+        return real_grid(panels, rows, *args, **kwargs)
+
+    monkeypatch.setattr(plots, "plot_noise_grid", grid)
+    result = build_report(store, tmp_path / "r")
+    assert "noise_grid" in result.figures
+    assert drawn["rows"] == ["ramp", "ramp-corrupt"]
+    assert drawn["titles"] == {"ramp": "ramp noise, appended dims", "ramp-corrupt": "ramp noise, added to real features"}
+    appended = {(s.arch, s.dims): s.mean[-1] for s in drawn["panels"][("ramp", LUNAR)]}
+    added = {(s.arch, s.dims): s.mean[-1] for s in drawn["panels"][("ramp-corrupt", LUNAR)]}
+    assert appended == pytest.approx({("mlp", 10): 200.0, ("frame_attention", 10): 100.0})
+    assert added == pytest.approx({("mlp", 8): 150.0, ("frame_attention", 8): 50.0})
+    svg = (tmp_path / "r" / "noise_grid.svg").read_text()
+    assert "added to real features" in svg and "appended dims" in svg
+    store.dispose()
+
+
 def test_a_condition_is_a_typed_record_labelled_as_the_config_labels_it(report) -> None:
     for noise in (NoiseConfig(), NoiseConfig("uniform", 20), NoiseConfig("ramp", 8, "corrupt")):
         cfg = _cfg(LUNAR, "frame_attention", 0, 2, noise)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from fa_cli import plots
+from fa_cli.config import NOISE_MODES
 from fa_cli.plots import ARCH_LABELS, CurveSeries, PointSeries
 from fa_cli.report.data import ARCH_ORDER, ENV_ORDER, NOISE_ORDER, ReportError, Run, load_attention_matrix, order_index
 from fa_cli.report.stats import ConditionSummary, align_curves, curve_band, moving_average
@@ -163,8 +164,23 @@ def clean_figures(conditions, curve: CurveMaker, ylabel: str, out_dir: Path, fig
         skipped["clean_<env>"] = "no runs of mlp or frame_attention on clean observations with data"
 
 
+def noise_row(noise_type: str, mode: str) -> str:
+    """The noise grid's row of a condition: the noise type, with ``-corrupt`` for noise added onto real features.
+
+    The two readings never share a panel: appended noisy features (the paper's Fig 4) and noise added to
+    the env's own features (e.g. the additive ramp) answer different questions.
+    """
+    return noise_type if mode == "append" else f"{noise_type}-{mode}"
+
+
+def noise_row_title(row: str) -> str:
+    noise_type, _, mode = row.partition("-")
+    return f"{noise_type} noise, added to real features" if mode == "corrupt" else f"{noise_type} noise, appended dims"
+
+
 def noise_grid_figure(conditions, curve: CurveMaker, ylabel: str, out_dir: Path, figures, skipped) -> None:
-    """``noise_grid`` (paper Fig 4): rows noise types, columns envs, one curve per arch and noise width."""
+    """``noise_grid`` (paper Fig 4): rows noise types (appended, then added to real features), columns envs,
+    one curve per arch and noise width."""
     noisy = [c for c in conditions if c.noise_type in NOISE_ORDER[1:] and curve(c) is not None]
     if not noisy:
         skipped["noise_grid"] = "no runs with observation noise have data"
@@ -175,20 +191,19 @@ def noise_grid_figure(conditions, curve: CurveMaker, ylabel: str, out_dir: Path,
     for env in envs:
         mine = [c for c in noisy if c.env_id == env]
         stacks[env] = _preferred_stack(c.frame_stack for c in mine)
-        # The paper's reading is `append`; a `corrupt` run is drawn only where no append run exists.
-        modes = {c.noise_mode for c in mine if c.frame_stack == stacks[env]}
-        mode = "append" if "append" in modes else sorted(modes)[0]
-        mine = [c for c in mine if c.frame_stack == stacks[env] and c.noise_mode == mode]
+        mine = [c for c in mine if c.frame_stack == stacks[env]]
         # Fewer dims first, then the archs in their order (an arch fa does not list last, by name).
-        keys = sorted({(c.noise_type, c.noise_dims, c.arch) for c in mine},
-                      key=lambda k: (k[1], order_index(k[2], ARCH_ORDER), k[2]))
-        for noise_type, dims, arch in keys:
-            chosen = _best(c for c in mine if (c.noise_type, c.noise_dims, c.arch) == (noise_type, dims, arch))
+        keys = sorted({(c.noise_type, c.noise_mode, c.noise_dims, c.arch) for c in mine},
+                      key=lambda k: (k[2], order_index(k[3], ARCH_ORDER), k[3]))
+        for noise_type, mode, dims, arch in keys:
+            chosen = _best(c for c in mine if (c.noise_type, c.noise_mode, c.noise_dims, c.arch) == (noise_type, mode, dims, arch))
             made = chosen and curve.series(chosen, f"{ARCH_LABELS.get(arch, arch)}, {dims} dims", dims=dims)
             if made:
-                panels[(noise_type, env)].append(made)
-    rows = [t for t in NOISE_ORDER[1:] if any((t, e) in panels for e in envs)]
-    figures["noise_grid"] = plots.plot_noise_grid(panels, rows, envs, stacks=stacks, ylabel=ylabel, out_dir=out_dir)
+                panels[(noise_row(noise_type, mode), env)].append(made)
+    rows = [noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES
+            if any((noise_row(t, m), e) in panels for e in envs)]
+    figures["noise_grid"] = plots.plot_noise_grid(panels, rows, envs, stacks=stacks, ylabel=ylabel, out_dir=out_dir,
+                                                  row_titles={r: noise_row_title(r) for r in rows})
 
 
 def _points(groups: list[ConditionSummary], x: Callable[[ConditionSummary], Any]) -> PointSeries:

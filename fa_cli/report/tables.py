@@ -226,7 +226,9 @@ _FIGURE_NOTES = {
                    "one line per condition, mean over seeds with a 95% bootstrap band (fa_cli/diagnostics.py)",
     "clean": "learning curves on clean observations, PPO-MLP (red) against Frame Attention (blue), "
              "mean over seeds with a 95% bootstrap band (paper Figs 2-3)",
-    "noise_grid": "learning curves under observation noise: rows ramp / uniform / gaussian, columns env, "
+    "noise_grid": "learning curves under observation noise: rows ramp / uniform / gaussian on appended dims, "
+                  "each followed, where such runs exist, by the same noise added to the real features (corrupt mode, "
+                  "e.g. the additive ramp), columns env, "
                   "orange PPO-MLP, purple Frame Attention, line style = number of noisy dims (paper Fig 4)",
     "stack_sweep": "final eval return against frame stack on clean observations, mean with 95% bootstrap CI",
     "ablation": "final eval return per architecture and noise condition, mean with 95% bootstrap CI",
