@@ -1,7 +1,8 @@
 """PPO's own diagnostics in ``fa report``: one figure per env, ``diagnostics_<env>``.
 
-Four panels (approximate KL, clip fraction, entropy loss, explained variance)
-against steps, one line per condition: the mean over the condition's seeds at
+A row of panels per diagnostic (approximate KL, clip fraction, entropy loss,
+explained variance) against steps, a column per observation setting (clean,
+each noise of the noise grid), one line per condition: the mean over the condition's seeds at
 each PPO update, with a 95% bootstrap band, the same seeds and the same
 bootstrap as the learning curves (:mod:`fa_cli.report.figures`). The values are the
 ``ppo`` metrics rows the worker stores (:mod:`fa_cli.records`).
@@ -15,9 +16,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.colors import to_hex
 from sqlalchemy import select
 
 from fa_cli import plots, records
+from fa_cli.config import NOISE_MODES
 from fa_cli.plots import ARCH_LABELS, CurveSeries
 from fa_cli.store import Metric, Store
 
@@ -129,8 +133,39 @@ def write_late_table(store: Store, conditions: Sequence[Any], out_dir: Path) -> 
     return path
 
 
+def _columns(chosen: Sequence[Any]) -> tuple[dict[str, str], dict[str, list[Any]], int | None]:
+    """One env's conditions by figure column: clean at the preferred stack, clean at other stacks, then a
+    column per noise row of the noise grid (appended, then added to real features), at the preferred stack.
+
+    :return: column -> title, column -> its conditions (in drawing order), the preferred stack
+    """
+    from fa_cli.report.data import NOISE_ORDER
+    from fa_cli.report.figures import _preferred_stack, noise_row, noise_row_title
+
+    stack = _preferred_stack(c.frame_stack for c in chosen)
+    titles: dict[str, str] = {}
+    members: dict[str, list[Any]] = defaultdict(list)
+    for c in sorted(chosen, key=lambda c: c.condition.sort_key()):
+        if c.noise_type == "none":
+            column = "clean" if c.frame_stack == stack else "clean-stacks"
+            titles.setdefault(column, f"clean (F={stack})" if column == "clean" else "clean, other frame stacks")
+        elif c.frame_stack == stack:
+            column = noise_row(c.noise_type, c.noise_mode)
+            titles.setdefault(column, f"{noise_row_title(column)} (F={stack})")
+        else:
+            continue  # noise at another stack: in diagnostics.md, not in the figure
+        members[column].append(c)
+    ranked = ["clean", "clean-stacks"] + [noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES]
+    ordered = {k: titles[k] for k in sorted(titles, key=lambda k: ranked.index(k) if k in ranked else len(ranked))}
+    return ordered, members, stack
+
+
 def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, figures: dict, skipped: dict) -> None:
     """Draw ``diagnostics_<env>`` for every env with PPO diagnostics (the report's hook).
+
+    A grid per env: a row per diagnostic, a column per observation setting (see :func:`_columns`), so
+    that a panel holds a handful of lines: colour the arch, line style the noise width as in the noise
+    grid; in the other frame stacks' column each condition has a colour of its own.
 
     :param conditions: :class:`fa_cli.report.stats.ConditionSummary` objects; per condition the
         group with the most finished seeds (then the biggest budget), its ``used`` seeds
@@ -141,22 +176,29 @@ def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, 
         return
     drawn = False
     for env in sorted({c.env_id for c in chosen.values()}):
-        panels: dict[str, list[CurveSeries]] = {key: [] for key in DIAGNOSTIC_KEYS}
-        for c in sorted((c for c in chosen.values() if c.env_id == env),
-                        key=lambda c: (c.arch != "mlp", c.arch, c.frame_stack, c.noise_type != "none", c.noise_dims, c.noise_label)):
-            for key in DIAGNOSTIC_KEYS:
-                curves = [data[r.job_id][key] for r in c.used if key in data.get(r.job_id, {})]
-                made = condition_curve(curves)
-                if made is None:
-                    continue
-                grid, mean, low, high = made
-                label = (f"{ARCH_LABELS.get(c.arch, c.arch)}, F={c.frame_stack}, {c.noise_label} "
-                         f"(n={len(curves)}{', partial' if c.partial else ''})")
-                panels[key].append(CurveSeries(label=label, arch=c.arch, timesteps=grid, mean=mean, low=low, high=high,
-                                               dims=c.noise_dims, partial=c.partial))
-        if any(panels.values()):
+        columns, members, stack = _columns([c for c in chosen.values() if c.env_id == env])
+        panels: dict[tuple[str, str], list[CurveSeries]] = defaultdict(list)
+        for column, group in members.items():
+            # The other stacks' column: a colour per condition along viridis (none of it the archs' orange or purple).
+            shades = [to_hex(colormaps["viridis"](x)) for x in np.linspace(0.0, 0.85, len(group))]
+            for c, shade in zip(group, shades):
+                own_colour = shade if column == "clean-stacks" else None
+                label = (f"{ARCH_LABELS.get(c.arch, c.arch)}, F={c.frame_stack}" if column.startswith("clean")
+                         else f"{ARCH_LABELS.get(c.arch, c.arch)}, {c.noise_dims} dims")
+                for key in DIAGNOSTIC_KEYS:
+                    curves = [data[r.job_id][key] for r in c.used if key in data.get(r.job_id, {})]
+                    made = condition_curve(curves)
+                    if made is None:
+                        continue
+                    grid, mean, low, high = made
+                    text = f"{label} (n={len(curves)}{', partial' if c.partial else ''})"
+                    panels[(key, column)].append(CurveSeries(
+                        label=text, arch=c.arch, timesteps=grid, mean=mean, low=low, high=high,
+                        dims=0 if column.startswith("clean") else c.noise_dims, partial=c.partial, colour=own_colour))
+        if panels:
             name = f"diagnostics_{plots.safe_name(env)}"
-            figures[name] = plots.plot_diagnostics(env, panels, titles=DIAGNOSTIC_KEYS, out_dir=out_dir, name=name)
+            figures[name] = plots.plot_diagnostics(env, panels, titles=DIAGNOSTIC_KEYS, columns=columns,
+                                                   out_dir=out_dir, name=name)
             drawn = True
     if not drawn:
         skipped["diagnostics_<env>"] = "no condition's seeds share PPO diagnostics at common steps"

@@ -56,6 +56,7 @@ class CurveSeries:
     :param high: upper bound of the 95% interval
     :param dims: noisy dimensions (chooses the line style in the noise grid)
     :param partial: built from unfinished runs (drawn thinner, marked in the legend)
+    :param colour: a colour of its own, where the arch's would not tell lines apart (None: the arch's)
     """
 
     label: str
@@ -66,6 +67,7 @@ class CurveSeries:
     high: np.ndarray
     dims: int = 0
     partial: bool = False
+    colour: str | None = None
 
 
 @dataclass(frozen=True)
@@ -372,47 +374,58 @@ def plot_attention(
 
 def plot_diagnostics(
     env_id: str,
-    panels: dict[str, Sequence[CurveSeries]],
+    panels: Mapping[tuple[str, str], Sequence[CurveSeries]],
     *,
-    titles: dict[str, str],
+    titles: Mapping[str, str],
+    columns: Mapping[str, str],
     out_dir: Path,
     name: str,
 ) -> list[Path]:
-    """PPO's diagnostics in one env: a panel per logger key (approx KL, clip fraction, entropy
-    loss, explained variance), one line per condition with its 95% band over seeds.
+    """PPO's diagnostics in one env: a row per logger key (approx KL, clip fraction, entropy loss,
+    explained variance), a column per observation setting, one line per condition with its 95% band.
 
-    Colours are the architectures' where each (arch, noise dims) pair is one condition,
-    else one colour per condition; line style = number of noisy dims as in Fig 4.
+    Colour is the arch's (or the series' own), line style the number of noisy dims as in Fig 4;
+    rows share their y axis, so a diagnostic reads across settings.
 
-    :param panels: logger key -> one curve per condition (the same conditions in every panel)
-    :param titles: logger key -> panel title
+    :param panels: ``(logger key, column)`` -> the curves of that panel
+    :param titles: logger key -> row title, in row order
+    :param columns: column -> title, in column order
     """
-    labels = list(dict.fromkeys(s.label for series in panels.values() for s in series))
-    pairs = {(s.arch, s.dims) for series in panels.values() for s in series}
-    by_arch = len(pairs) == len(labels)
-    cycle = [f"C{i}" for i in range(10)] if len(labels) <= 10 else [tuple(c) for c in _tab20()]
-    colour = {label: cycle[i % len(cycle)] for i, label in enumerate(labels)}
-    fig = Figure(figsize=(11, 7.5 + 0.22 * max(0, len(labels) - 4)), layout="constrained")
-    axes = fig.subplots(2, 2, sharex=True).ravel()
-    for ax, key in zip(axes, panels):
-        for s in panels[key]:
-            _draw_curve(ax, s, arch_colour(s.arch) if by_arch else colour[s.label],
-                        linestyle=width_style(s.dims) if s.dims else "-", band_alpha=0.15)
-        ax.set_title(f"{titles.get(key, key)}  ({key})", fontsize="medium")
-        ax.grid(alpha=0.3)
-        if not panels[key]:
-            ax.text(0.5, 0.5, "not recorded", transform=ax.transAxes, ha="center", color="gray")
-    for ax in axes[2:]:
-        ax.set_xlabel("timesteps")
-    handles = [Line2D([], [], color=(arch_colour(s.arch) if by_arch else colour[s.label]),
-                      linestyle=width_style(s.dims) if s.dims else "-", label=s.label)
-               for s in {s.label: s for series in panels.values() for s in series}.values()]
-    fig.legend(handles=handles, loc="outside lower center", ncols=2 if len(handles) > 1 else 1, fontsize="small")
+    keys, cols = list(titles), list(columns)
+    fig = Figure(figsize=(3.4 * len(cols) + 0.8, 2.3 * len(keys) + 1.4), layout="constrained")
+    axes = fig.subplots(len(keys), len(cols), squeeze=False, sharex=True, sharey="row")
+    archs: dict[str, None] = {}
+    widths: set[int] = set()
+    own: dict[str, str] = {}
+    any_partial = False
+    for i, key in enumerate(keys):
+        for j, column in enumerate(cols):
+            ax = axes[i][j]
+            for s in panels.get((key, column), ()):
+                _draw_curve(ax, s, s.colour or arch_colour(s.arch), width_style(s.dims) if s.dims else "-",
+                            band_alpha=0.15)
+                if s.colour:
+                    own.setdefault(s.label.split(" (n=")[0], s.colour)
+                else:
+                    archs[s.arch] = None
+                if s.dims:
+                    widths.add(s.dims)
+                any_partial |= s.partial
+            if not panels.get((key, column)):
+                ax.text(0.5, 0.5, "not recorded", transform=ax.transAxes, ha="center", color="gray")
+            if i == 0:
+                ax.set_title(columns[column], fontsize="medium")
+            if j == 0:
+                ax.set_ylabel(f"{titles[key]}\n({key})", fontsize="small")
+            if i == len(keys) - 1:
+                ax.set_xlabel("timesteps")
+            ax.grid(alpha=0.3)
+    handles = [Patch(color=arch_colour(a), label=ARCH_LABELS.get(a, a)) for a in archs]
+    handles += [Line2D([], [], color="black", linestyle=width_style(w), label=f"{w} noisy dims") for w in sorted(widths)]
+    handles += [Line2D([], [], color=c, label=label) for label, c in own.items()]
+    if any_partial:
+        handles.append(Line2D([], [], color="gray", linewidth=1.1, alpha=0.6, label="thin: unfinished seeds (partial)"))
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 2 * len(cols)), fontsize="small")
     fig.suptitle(f"{env_title(env_id)}: PPO diagnostics (mean over seeds, 95% bootstrap band)")
     return save(fig, out_dir, name)
-
-
-def _tab20() -> list[tuple[float, ...]]:
-    from matplotlib import colormaps
-
-    return list(colormaps["tab20"].colors)

@@ -500,6 +500,41 @@ def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
     store.dispose()
 
 
+def test_diagnostics_figure_has_a_column_per_observation_setting(tmp_path: Path, monkeypatch) -> None:
+    store = open_store(str(tmp_path / "diag.sqlite"))
+    conditions = [("mlp", 4, None), ("frame_attention", 4, None), ("mlp", 2, None), ("mlp", 4, NoiseConfig("uniform", 20)),
+                  ("frame_attention", 4, NoiseConfig("uniform", 20)), ("mlp", 4, NoiseConfig("ramp", 8, "corrupt"))]
+    with store.write() as conn:
+        for n, (arch, stack, noise) in enumerate(conditions):
+            job_id = _add_job(conn, _cfg(LUNAR, arch, 0, stack, noise), "done", final=100)
+            updates = [(t, {"train/approx_kl": n + t / 1e4, "train/clip_fraction": 0.1}) for t in range(1000, 10_001, 1000)]
+            conn.execute(insert(Metric).values(**records.ppo_row(updates, 10_000), job_id=job_id, attempt=1))
+    drawn: dict[str, object] = {}
+    real = plots.plot_diagnostics
+
+    def capture(env_id, panels, **kwargs):
+        drawn.update(panels=panels, columns=kwargs["columns"])
+        return real(env_id, panels, **kwargs)
+
+    monkeypatch.setattr(plots, "plot_diagnostics", capture)
+    result = build_report(store, tmp_path / "r")
+    assert f"diagnostics_{LUNAR}" in result.figures
+    assert drawn["columns"] == {"clean": "clean (F=4)", "clean-stacks": "clean, other frame stacks",
+                                "ramp-corrupt": "ramp noise, added to real features (F=4)",
+                                "uniform": "uniform noise, appended dims (F=4)"}
+    kl = {column: [(s.label, s.arch, s.dims, s.colour, s.mean[-1]) for s in series]
+          for (key, column), series in drawn["panels"].items() if key == "train/approx_kl"}
+    assert kl["clean"] == [("PPO (MLP), F=4 (n=1)", "mlp", 0, None, pytest.approx(1.0)),
+                           ("Frame Attention, F=4 (n=1)", "frame_attention", 0, None, pytest.approx(2.0))]
+    ((label, arch, dims, colour, last),) = kl["clean-stacks"]
+    assert (label, dims, last) == ("PPO (MLP), F=2 (n=1)", 0, pytest.approx(3.0)) and colour.startswith("#")
+    assert [(s[0], s[2], s[3]) for s in kl["uniform"]] == [("PPO (MLP), 20 dims (n=1)", 20, None),
+                                                            ("Frame Attention, 20 dims (n=1)", 20, None)]
+    assert [s[0] for s in kl["ramp-corrupt"]] == ["PPO (MLP), 8 dims (n=1)"]
+    assert ("train/explained_variance", "clean") not in drawn["panels"]  # not recorded: an empty panel says so
+    store.dispose()
+
+
 def test_late_training_diagnostics_are_medians_over_the_last_fifth_of_updates(tmp_path: Path) -> None:
     store = open_store(str(tmp_path / "diag.sqlite"))
     with store.write() as conn:

@@ -222,8 +222,9 @@ def settings() -> dict[str, Any]:
 
 
 _FIGURE_NOTES = {
-    "diagnostics": "PPO's approximate KL, clip fraction, entropy loss and explained variance at every update, "
-                   "one line per condition, mean over seeds with a 95% bootstrap band (fa_cli/diagnostics.py)",
+    "diagnostics": "PPO's approximate KL, clip fraction, entropy loss and explained variance at every update "
+                   "(rows) per observation setting (columns: clean, other stacks, each noise of the noise grid), one line "
+                   "per condition, mean over seeds with a 95% bootstrap band (fa_cli/diagnostics.py)",
     "clean": "learning curves on clean observations, PPO-MLP (red) against Frame Attention (blue), "
              "mean over seeds with a 95% bootstrap band (paper Figs 2-3)",
     "noise_grid": "learning curves under observation noise: rows ramp / uniform / gaussian on appended dims, "
