@@ -358,6 +358,23 @@ def test_unfinished_and_failed_jobs_are_counted(report, filled_db) -> None:
     assert report.status_counts == {"done": 33, "failed": 1, "queued": 1, "running": 3}
 
 
+def test_versus_table_sets_each_arch_beside_ppo_in_the_same_setting(report) -> None:
+    text = (report.out_dir / "versus.md").read_text()
+    # Clean LunarLander: PPO 200/210/220, Frame Attention 180/190/200; Welch: se^2 = 2 x 100/3, df 4, t 2.776.
+    clean = [line for line in text.splitlines() if line.startswith(f"| `{LUNAR}\\|F4\\|clean`")]
+    assert clean == [f"| `{LUNAR}\\|F4\\|clean` | 10,000 | frame_attention | 3 / 3 | 210.0 ± 10.0 | 190.0 ± 10.0 "
+                     "| -20.0 [-42.7, 2.7] | 0.06 [0.00, 0.55] | landed 80%, fuel 30.0 / landed 80%, fuel 30.0 |  |"]
+    ramp = [line for line in text.splitlines() if f"{LUNAR}\\|F4\\|ramp-10" in line]
+    assert len(ramp) == 1 and "| 100.0 [" in ramp[0] and "1.00 [0.50, 1.00]" in ramp[0]
+    # One PPO seed against two: no interval, said so; a setting whose PPO seeds are all unfinished has no row.
+    gauss = [line for line in text.splitlines() if f"{ANT}\\|F4\\|gaussian-10" in line]
+    assert len(gauss) == 1 and "| 2 / 1 |" in gauss[0] and "| 50.0 [n/a] |" in gauss[0]
+    assert f"{ANT}\\|F4\\|ramp-20" not in text and "| mlp |" not in text
+    assert "[versus.md](versus.md)" in report.index.read_text()
+    row = _row(report, f"{LUNAR}|frame_attention|F4|clean")
+    assert (row["minus_mlp"], row["minus_mlp_ci_low"], row["minus_mlp_ci_high"]) == pytest.approx((-20.0, -42.67, 2.67), abs=0.01)
+
+
 def test_print_summary_is_a_rich_table(report) -> None:
     console = Console(file=io.StringIO(), width=260)
     table = print_summary(report, console)

@@ -8,7 +8,7 @@ jobs by condition (env, arch, frame stack, noise: a typed
 - figures (PNG and SVG, through :mod:`fa_cli.plots`): ``clean_<env>`` (paper
   Figs 2-3), ``noise_grid`` (Fig 4), ``stack_sweep``, ``ablation``,
   ``diagnostics_<env>`` and ``attention_<job>``;
-- tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``diagnostics.md``
+- tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``versus.md``, ``diagnostics.md``
   (PPO's diagnostics late in training) and, with a claims file, ``claims.md`` and
   ``claims.json``;
 - ``index.md``, linking all of them with a line on what each shows, what trained
@@ -38,7 +38,7 @@ from fa_cli.diagnostics import write_late_table
 from fa_cli.report.data import METRICS, ComputeGroup, Condition, ReportError, Run, load_compute, load_provenance, load_runs
 from fa_cli.report.figures import choose_attention, draw_figures
 from fa_cli.report.stats import ConditionSummary, summarize
-from fa_cli.report.tables import print_claims, print_summary, write_index, write_tables
+from fa_cli.report.tables import print_claims, print_summary, write_index, write_tables, write_versus
 from fa_cli.store import Store, open_store
 
 __all__ = [
@@ -155,6 +155,9 @@ def build_report(
         compute=compute, busy_seconds=busy_seconds,
     )
     result.tables = write_tables(result, smoothing)
+    versus = write_versus(result)
+    if versus is not None:
+        result.tables.append(versus)
     late = write_late_table(store, conditions, out_dir)
     if late is not None:
         result.tables.append(late)

@@ -236,6 +236,11 @@ class ConditionSummary:
     p_beats_mlp: float = math.nan
     p_low: float = math.nan
     p_high: float = math.nan
+    # mean(final) - mean(PPO-MLP's final) in the same setting, with its Welch 95% interval.
+    diff_mlp: float = math.nan
+    diff_mlp_low: float = math.nan
+    diff_mlp_high: float = math.nan
+    mlp: ConditionSummary | None = field(default=None, repr=False)  # that PPO-MLP condition
     behaviour: dict[str, float] = field(default_factory=dict)
     reward_without_locomotion: bool = False
     # Attention at the final eval, mean over seeds with a 95% bootstrap CI (attention archs only).
@@ -311,6 +316,7 @@ class ConditionSummary:
             "iqm": self.iqm, "iqm_ci_low": self.iqm_low, "iqm_ci_high": self.iqm_high,
             "auc": self.auc_mean,
             "p_beats_mlp": self.p_beats_mlp, "p_ci_low": self.p_low, "p_ci_high": self.p_high,
+            "minus_mlp": self.diff_mlp, "minus_mlp_ci_low": self.diff_mlp_low, "minus_mlp_ci_high": self.diff_mlp_high,
         }
         for key in BEHAVIOUR_KEYS:
             out[key] = self.behaviour.get(key, math.nan)
@@ -398,7 +404,8 @@ def _fill_statistics(s: ConditionSummary) -> None:
 
 
 def _fill_improvement(summaries: list[ConditionSummary]) -> None:
-    """P(beats MLP) against the MLP condition of the same env, stack, noise and budget."""
+    """P(beats MLP) and the difference of mean finals against the MLP condition of the same env, stack,
+    noise and budget."""
     def baseline_key(s: ConditionSummary) -> tuple:
         c = s.condition
         return (c.env_id, c.frame_stack, c.noise_type, c.noise_dims, c.noise_mode, s.budget)
@@ -408,4 +415,6 @@ def _fill_improvement(summaries: list[ConditionSummary]) -> None:
         mlp = baseline.get(baseline_key(s))
         if s.arch == "mlp" or mlp is None or not s.has_data:
             continue
+        s.mlp = mlp
         s.p_beats_mlp, s.p_low, s.p_high = probability_of_improvement(s.finals, mlp.finals)
+        s.diff_mlp, s.diff_mlp_low, s.diff_mlp_high = claims.welch_interval(s.finals, mlp.finals)

@@ -161,6 +161,42 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
     return [md_path, csv_path, json_path]
 
 
+def write_versus(result: ReportResult) -> Path | None:
+    """Write ``versus.md``: each architecture against PPO-MLP in the same env, stack, noise and budget,
+    where both have finished seeds; None when no such pair exists."""
+    pairs = [c for c in result.conditions if c.mlp is not None and not c.partial and not c.mlp.partial]
+    if not pairs:
+        return None
+    lines = [
+        "# Head to head: each architecture against PPO-MLP",
+        "",
+        "Per setting (env, frame stack, noise, budget) where PPO-MLP and another architecture both have finished "
+        "seeds. Final = eval return at each seed's last evaluation, mean ± sample std. Difference = mean minus "
+        f"PPO-MLP's mean with its Welch {CONFIDENCE:.0%} interval; P(> PPO) = the probability that a seed of the "
+        "architecture beats a seed of PPO-MLP, with a score interval that stays honest at three seeds a side "
+        "(3 x 3 pairs all agreeing gives [0.50, 1.00], not [1, 1]). No verdicts here: claims.md applies stated rules.",
+        "",
+        "| Setting | Budget | Arch | Seeds (arch / PPO) | PPO-MLP final | Final | Difference [95% CI] "
+        "| P(> PPO) [95% CI] | Behaviour (PPO-MLP / arch) | Attention real→noisy (k/d) |",
+        "|---|---:|---|---|---:|---:|---|---|---|---|",
+    ]
+    for c in pairs:
+        mlp, cond = c.mlp, c.condition
+        setting = f"{cond.env_id}|F{cond.frame_stack}|{cond.noise_label}"
+        attention = (f"{c.real_to_noisy:.2f} ({c.uniform_share:.2f})"
+                     if c.noise_type != "none" and not (math.isnan(c.real_to_noisy) or math.isnan(c.uniform_share))
+                     else "")
+        lines.append(
+            f"| `{_md_cell(setting)}` | {c.budget:,} | {c.arch} | {c.n_used} / {mlp.n_used} "
+            f"| {_fmt(mlp.final_mean)} ± {_fmt(mlp.final_std)} | {_fmt(c.final_mean)} ± {_fmt(c.final_std)} "
+            f"| {_fmt(c.diff_mlp)} {_fmt_ci(c.diff_mlp_low, c.diff_mlp_high)} | {_p_text(c)} "
+            f"| {_behaviour_text(mlp) or '-'} / {_behaviour_text(c) or '-'} | {attention} |"
+        )
+    path = result.out_dir / "versus.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def compute_payload(result: ReportResult) -> dict[str, Any]:
     """What the jobs cost, for ``summary.json``: per env and arch, and in all."""
     slowdown = plan_slowdown(result.compute)
@@ -272,6 +308,9 @@ def write_index(result: ReportResult, smoothing: int) -> None:
         "- [summary.csv](summary.csv): the same, one row per condition and budget, for spreadsheets.",
         "- [summary.json](summary.json): the same plus settings, failed jobs' errors and the figure list.",
     ]
+    if any(p.name == "versus.md" for p in result.tables):
+        lines.append("- [versus.md](versus.md): each architecture against PPO-MLP in the same setting: both finals, "
+                     "the difference with its 95% interval, P(beats PPO-MLP), behaviour and attention side by side.")
     if any(p.name == "diagnostics.md" for p in result.tables):
         lines.append("- [diagnostics.md](diagnostics.md): per condition, PPO's approximate KL, clip fraction, entropy "
                      "loss and explained variance late in training (medians over the updates of the last 20% of the budget).")
