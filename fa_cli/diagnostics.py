@@ -140,9 +140,9 @@ def _columns(chosen: Sequence[Any]) -> tuple[dict[str, str], dict[str, list[Any]
     :return: column -> title, column -> its conditions (in drawing order), the preferred stack
     """
     from fa_cli.report.data import NOISE_ORDER
-    from fa_cli.report.figures import _preferred_stack, noise_row, noise_row_title
+    from fa_cli.report.figures import preferred_stack, noise_row, noise_row_title
 
-    stack = _preferred_stack(c.frame_stack for c in chosen)
+    stack = preferred_stack(c.frame_stack for c in chosen)
     titles: dict[str, str] = {}
     members: dict[str, list[Any]] = defaultdict(list)
     for c in sorted(chosen, key=lambda c: c.condition.sort_key()):

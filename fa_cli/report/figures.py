@@ -125,7 +125,7 @@ def _archs(conditions: Iterable[ConditionSummary]) -> list[str]:
     return sorted({c.arch for c in conditions}, key=lambda a: order_index(a, ARCH_ORDER))
 
 
-def _preferred_stack(stacks: Iterable[int]) -> int | None:
+def preferred_stack(stacks: Iterable[int]) -> int | None:
     counts = Counter(stacks)
     if not counts:
         return None
@@ -147,7 +147,7 @@ def clean_figures(conditions, curve: CurveMaker, ylabel: str, out_dir: Path, fig
         shared = by_arch["mlp"] & by_arch["frame_attention"]
         series = []
         for arch in CLEAN_ARCHS:
-            stack = _preferred_stack(shared) if shared else _preferred_stack(by_arch[arch])
+            stack = preferred_stack(shared) if shared else preferred_stack(by_arch[arch])
             if stack is None:
                 continue
             chosen = _best(c for c in clean if c.arch == arch and c.frame_stack == stack)
@@ -190,7 +190,7 @@ def noise_grid_figure(conditions, curve: CurveMaker, ylabel: str, out_dir: Path,
     panels: dict[tuple[str, str], list[CurveSeries]] = defaultdict(list)
     for env in envs:
         mine = [c for c in noisy if c.env_id == env]
-        stacks[env] = _preferred_stack(c.frame_stack for c in mine)
+        stacks[env] = preferred_stack(c.frame_stack for c in mine)
         mine = [c for c in mine if c.frame_stack == stacks[env]]
         # Fewer dims first, then the archs in their order (an arch fa does not list last, by name).
         keys = sorted({(c.noise_type, c.noise_mode, c.noise_dims, c.arch) for c in mine},
@@ -242,7 +242,7 @@ def ablation_figure(conditions, out_dir: Path, figures, skipped) -> None:
     for env in _envs(conditions):
         mine = [c for c in conditions if c.env_id == env and c.has_data]
         noisy_stacks = [c.frame_stack for c in mine if not c.condition.clean]
-        stack = _preferred_stack(noisy_stacks or [c.frame_stack for c in mine])
+        stack = preferred_stack(noisy_stacks or [c.frame_stack for c in mine])
         mine = [c for c in mine if c.frame_stack == stack]
         if not mine:
             continue
