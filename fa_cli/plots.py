@@ -295,6 +295,63 @@ def plot_ablation(
     return save(fig, out_dir, name)
 
 
+def plot_robustness(
+    panels: Mapping[tuple[str, str], Sequence[PointSeries]],
+    columns: Mapping[str, str],
+    envs: Sequence[str],
+    *,
+    clean: Mapping[str, Mapping[str, float]],
+    stacks: Mapping[str, int],
+    out_dir: Path,
+    name: str = "robustness",
+) -> list[Path]:
+    """Final eval return against the number of noisy dims: a row per env, a column per noise row.
+
+    :param panels: ``(noise row, env)`` -> one point series per arch, ``x`` the noisy dims
+    :param columns: noise row -> its title, in column order
+    :param envs: row order
+    :param clean: env -> arch -> clean final return at the same stack (dashed level lines)
+    :param stacks: the frame stack shown per env (titles)
+    """
+    cols = list(columns)
+    fig = Figure(figsize=(4.0 * len(cols) + 0.6, 3.4 * len(envs) + 0.8), layout="constrained")
+    axes = fig.subplots(len(envs), len(cols), squeeze=False, sharey="row")
+    archs: dict[str, None] = {}
+    any_partial = False
+    for i, env in enumerate(envs):
+        for j, column in enumerate(cols):
+            ax = axes[i][j]
+            widths: set[int] = set()
+            for s in panels.get((column, env), ()):
+                x = np.asarray(s.x, dtype=float)
+                widths.update(int(v) for v in x)
+                _draw_points(ax, s, x, connect=True)
+                archs[s.arch] = None
+                any_partial |= any(s.partial)
+            for arch, level in clean.get(env, {}).items():
+                if (column, env) in panels and not np.isnan(level):
+                    ax.axhline(level, color=arch_colour(arch), linestyle="--", linewidth=1.0, alpha=0.7)
+            if widths:
+                ax.set_xscale("log")
+                ax.set_xticks(sorted(widths), [str(w) for w in sorted(widths)])
+                ax.minorticks_off()
+                ax.set_xlim(min(widths) / 1.5, max(widths) * 1.5)
+            else:
+                ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, color="gray")
+            ax.set_title(f"{columns[column]} (F={stacks.get(env, '?')})", fontsize="medium")
+            ax.set_xlabel("noisy dims")
+            if j == 0:
+                ax.set_ylabel(f"{env_title(env)}\nfinal eval return (mean, 95% CI)")
+            ax.grid(alpha=0.3)
+    handles = [Line2D([], [], color=arch_colour(a), marker="o", label=ARCH_LABELS.get(a, a)) for a in archs]
+    handles.append(Line2D([], [], color="gray", linestyle="--", label="dashed: the arch's clean final return"))
+    if any_partial:
+        handles.append(Line2D([], [], color="gray", marker="o", mfc="white", linestyle="none",
+                              label="hollow: unfinished seeds (partial)"))
+    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 2 * len(cols)), fontsize="small")
+    return save(fig, out_dir, name)
+
+
 def plot_attention(
     *,
     title: str,

@@ -215,7 +215,8 @@ def test_every_figure_is_written(report, filled_db) -> None:
     # Each figure's series in their colours (plots.CLEAN_COLOURS, ARCH_COLOURS; red strips mark noisy features).
     colours = {f"clean_{LUNAR}": ("tab:red", "tab:blue"), f"clean_{ANT}": ("tab:red", "tab:blue"),
                "noise_grid": ("tab:orange", "tab:purple"), "stack_sweep": ("tab:orange",),
-               "ablation": ("tab:orange", "tab:purple"), attention: ("tab:purple", "red", "tab:green")}
+               "ablation": ("tab:orange", "tab:purple"), "robustness": ("tab:orange", "tab:purple"),
+               attention: ("tab:purple", "red", "tab:green")}
     expected = set(colours)
     assert set(report.figures) == expected
     assert report.skipped == {}
@@ -302,6 +303,29 @@ def test_noise_added_to_real_features_gets_its_own_noise_grid_row(tmp_path, monk
     svg = (tmp_path / "r" / "noise_grid.svg").read_text()
     assert "added to real features" in svg and "appended dims" in svg
     store.dispose()
+
+
+def test_robustness_figure_puts_final_returns_against_noise_width(filled_db, tmp_path, monkeypatch) -> None:
+    db, _ = filled_db
+    drawn: dict[str, object] = {}
+    real = plots.plot_robustness
+
+    def capture(panels, columns, envs, **kwargs):
+        drawn.update(panels=panels, columns=columns, envs=envs, clean=kwargs["clean"])
+        return real(panels, columns, envs, **kwargs)
+
+    monkeypatch.setattr(plots, "plot_robustness", capture)
+    result = build_report(db, tmp_path / "r")
+    assert "robustness" in result.figures
+    assert drawn["envs"] == [ANT, LUNAR] and list(drawn["columns"]) == ["ramp", "uniform", "gaussian"]
+    points = {key: {(s.arch, tuple(s.x)): (list(s.mean), list(s.partial)) for s in series}
+              for key, series in drawn["panels"].items()}
+    # Seeds' finals: ramp-10 PPO 50/60/70, Frame Attention 150/160/170; uniform-20 100/110/120 both.
+    assert points[("ramp", LUNAR)] == {("mlp", (10,)): ([60.0], [False]), ("frame_attention", (10,)): ([160.0], [False])}
+    assert points[("uniform", LUNAR)] == {("mlp", (20,)): ([110.0], [False]),
+                                          ("frame_attention", (20,)): ([110.0], [False])}
+    assert points[("ramp", ANT)] == {("mlp", (20,)): ([pytest.approx(80.0)], [True])}  # unfinished seeds only
+    assert drawn["clean"][LUNAR] == {"mlp": pytest.approx(210.0), "frame_attention": pytest.approx(190.0)}
 
 
 def test_a_condition_is_a_typed_record_labelled_as_the_config_labels_it(report) -> None:

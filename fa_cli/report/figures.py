@@ -262,6 +262,41 @@ def ablation_figure(conditions, out_dir: Path, figures, skipped) -> None:
     figures["ablation"] = plots.plot_ablation(panels, stacks=stacks, out_dir=out_dir)
 
 
+def robustness_figure(conditions, out_dir: Path, figures, skipped) -> None:
+    """``robustness``: final return against the number of noisy dims, a panel per env and noise row of the
+    noise grid, a line per arch, each arch's clean final return (same stack) as a dashed level."""
+    panels: dict[tuple[str, str], list[PointSeries]] = {}
+    clean_levels: dict[str, dict[str, float]] = {}
+    stacks: dict[str, int] = {}
+    for env in _envs(conditions):
+        mine = [c for c in conditions if c.env_id == env and c.has_data]
+        noisy = [c for c in mine if not c.condition.clean]
+        if not noisy:
+            continue
+        stacks[env] = stack = preferred_stack(c.frame_stack for c in noisy)
+        clean_levels[env] = {c.arch: c.final_mean for c in
+                             (_best(x for x in mine if x.condition.clean and x.frame_stack == stack and x.arch == a)
+                              for a in _archs(mine)) if c is not None}
+        for row in dict.fromkeys(noise_row(c.noise_type, c.noise_mode) for c in sorted(noisy, key=ConditionSummary.sort_key)):
+            here = [c for c in noisy if c.frame_stack == stack and noise_row(c.noise_type, c.noise_mode) == row]
+            series = []
+            for arch in _archs(here):
+                widths = sorted({c.noise_dims for c in here if c.arch == arch})
+                groups = [_best(c for c in here if c.arch == arch and c.noise_dims == w) for w in widths]
+                groups = [g for g in groups if g is not None]
+                if groups:
+                    series.append(_points(groups, lambda c: c.noise_dims))
+            if series:
+                panels[(row, env)] = series
+    if not panels:
+        skipped["robustness"] = "no run with observation noise has a final eval return"
+        return
+    rows = [noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES if any(k[0] == noise_row(t, m) for k in panels)]
+    figures["robustness"] = plots.plot_robustness(
+        panels, {r: noise_row_title(r) for r in rows}, [e for e in stacks if any(k[1] == e for k in panels)],
+        clean=clean_levels, stacks=stacks, out_dir=out_dir)
+
+
 def _noise(c: ConditionSummary) -> tuple[str, int, str]:
     return (c.noise_type, c.noise_dims, c.noise_mode)
 
@@ -300,6 +335,7 @@ def draw_figures(
     noise_grid_figure(conditions, curve, ylabel, out_dir, figures, skipped)
     stack_sweep_figure(conditions, out_dir, figures, skipped)
     ablation_figure(conditions, out_dir, figures, skipped)
+    robustness_figure(conditions, out_dir, figures, skipped)
     diagnostics_figures(store, conditions, out_dir, figures, skipped)
     attention_figure(attention, out_dir, figures, skipped)
     return figures, skipped

@@ -269,6 +269,9 @@ _FIGURE_NOTES = {
                   "orange PPO-MLP, purple Frame Attention, line style = number of noisy dims (paper Fig 4)",
     "stack_sweep": "final eval return against frame stack on clean observations, mean with 95% bootstrap CI",
     "ablation": "final eval return per architecture and noise condition, mean with 95% bootstrap CI",
+    "robustness": "final eval return against the number of noisy dims, a panel per env and noise (appended, or "
+                  "added to real features), a line per architecture with 95% bootstrap CIs, dashed: each "
+                  "architecture's final return on clean observations at the same stack",
     "attention": "the job's mean attention matrix at its last eval (noisy features marked red on both axes), "
                  "the attention mass real-feature queries and noisy queries put on noisy keys over training "
                  "against the uniform share k/d, and the entropy of attention rows against its maximum ln d",
