@@ -6,7 +6,7 @@ jobs by condition (env, arch, frame stack, noise: a typed
 :class:`~fa_cli.report.data.Condition`) and budget, and writes:
 
 - figures (PNG and SVG, through :mod:`fa_cli.plots`): ``clean_<env>`` (paper
-  Figs 2-3), ``noise_grid`` (Fig 4), ``stack_sweep``, ``ablation``,
+  Figs 2-3), ``noise_grid`` (Fig 4), ``stack_sweep``, ``ablation``, ``robustness``,
   ``diagnostics_<env>`` and ``attention_<job>``;
 - tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``versus.md``, ``diagnostics.md``
   (PPO's diagnostics late in training) and, with a claims file, ``claims.md`` and
