@@ -96,8 +96,10 @@ def job_config(
     seed: int,
     arch_kwargs: dict[str, Any] | None = None,
     env_id: str = LUNAR,
+    noise_dims: int = 20,
 ) -> JobConfig:
-    """The benchmark's job: the env's preset (LunarLander by default), uniform noise on 20 appended features, F = 4."""
+    """The benchmark's job: the env's preset (LunarLander by default), uniform noise on ``noise_dims`` (20)
+    appended features (none for 0), F = 4."""
     preset = preset_for(env_id)
     ppo = preset["ppo"]
     if n_steps is not None:
@@ -106,7 +108,7 @@ def job_config(
         env_id=env_id,
         arch=arch,
         frame_stack=4,
-        noise=NoiseConfig(type="uniform", dims=20),
+        noise=NoiseConfig(type="uniform", dims=noise_dims) if noise_dims else NoiseConfig(),
         seed=seed,
         timesteps=preset["timesteps"],
         n_envs=preset["n_envs"],

@@ -84,6 +84,10 @@ def _hard_gated_attention_weights(d: int, frames: int, k: Mapping[str, int]) -> 
     return _newest_frame_weights(d, m) + 2 * d * m + 2 * d + _shallow_mlp(d, k["out_dim"], k["features_dim"])
 
 
+# Tokens a frame holds where the costs were measured: LunarLander's 8 features and 20 appended noisy ones.
+REFERENCE_TOKENS = 28
+
+
 @dataclass(frozen=True)
 class Architecture:
     """One architecture: vanilla PPO, or PPO with an attention features extractor.
@@ -99,6 +103,9 @@ class Architecture:
     :param clean_colour: its colour on clean observations (paper Figs 2-3), if the paper gives one
     :param weights: ``weights(d, frames, kwargs)``, the extractor's number of weights for ``d``
         features a frame, ``frames`` frames and its full keyword arguments; None for vanilla PPO
+    :param scaling: how its extra cost over ``mlp`` grows with the tokens d of a frame: the shares,
+        at :data:`REFERENCE_TOKENS`, that stay constant, grow with d and grow with d^2 (see
+        :meth:`relative_cost`)
     """
 
     name: str
@@ -109,6 +116,7 @@ class Architecture:
     defaults: Mapping[str, int] = field(default_factory=dict)
     clean_colour: str | None = None
     weights: Callable[[int, int, Mapping[str, int]], int] | None = None
+    scaling: tuple[float, float, float] = (1.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         # Frozen all the way down: a caller that edits the defaults would change every job planned after.
@@ -118,6 +126,20 @@ class Architecture:
     def has_extractor(self) -> bool:
         """Whether it has an attention extractor (and so ``arch_kwargs``)."""
         return self.extractor is not None
+
+    def relative_cost(self, tokens: int | None = None) -> float:
+        """Time per training step relative to ``mlp`` with ``tokens`` features a frame (None: at the reference).
+
+        ``cost`` was measured at :data:`REFERENCE_TOKENS`; away from it the extra over ``mlp`` is
+        scaled as ``c + l r + q r^2`` with ``r = tokens / REFERENCE_TOKENS`` and ``(c, l, q)`` =
+        :attr:`scaling` (per-call overhead; per-token projections and g's first layer; the d x d
+        attention weights), fitted by ``bench/bench_tokens.py``.
+        """
+        if tokens is None:
+            return self.cost
+        constant, linear, quadratic = self.scaling
+        r = tokens / REFERENCE_TOKENS
+        return 1.0 + (self.cost - 1.0) * (constant + linear * r + quadratic * r * r)
 
     def extractor_weights(self, d: int, frames: int, kwargs: Mapping[str, int]) -> int:
         """Weights of one extractor (0 for vanilla PPO); ``kwargs`` as :func:`check_arch_kwargs` returns them."""
@@ -130,23 +152,25 @@ class Architecture:
 # low load (2026-12-14 19:30, load 1.1-2.9: 2.30, 2.83, 2.69, 2.84), times the change of each
 # arch's time per step from issue 15's extractors, measured side by side per phase
 # (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that run's update/rollout split).
+# Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
+# (BENCHMARKS.md, section 6c): Frame Attention at 108 tokens is about 9x mlp against 2.3-2.7x at 28.
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
         "frame_attention", "Frame Attention", "tab:purple", 2.26, "fa_cli.nets:FrameAttentionExtractor",
-        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights,
+        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.49, 0.19, 0.32),
     ),
     Architecture(
         "feature_attention", "Feature-Attention", "tab:green", 2.82, "fa_cli.nets:FeatureAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_feature_attention_weights,
+        _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.48, 0.0, 0.52),
     ),
     Architecture(
         "selective_attention", "Selective-Attention", "tab:brown", 2.73, "fa_cli.nets:SelectiveAttentionExtractor",
-        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights,
+        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.63, 0.04, 0.33),
     ),
     Architecture(
         "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.84, "fa_cli.nets:HardGatedAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights,
+        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.31, 0.44, 0.25),
     ),
 )
 

@@ -137,7 +137,7 @@ def plan(
     ] = None,
 ) -> None:
     """Expand a curriculum spec into the job table (idempotent)."""
-    from fa_cli.progress import measured_rates
+    from fa_cli.progress import group_text, measured_rates
     from fa_cli.queue import add_jobs
     from fa_cli.spec import expand_spec
     from fa_cli.store import NoDatabase, open_store
@@ -173,9 +173,12 @@ def plan(
         f"{sum(result.cpu_hours.values()):.1f}",
     )
     if result.measured:
-        table.caption = (f"CPU-hours of {', '.join(sorted(g.replace('|', ' ') for g in result.measured))} from measured "
+        named = sorted(group_text(g) for g in result.measured)
+        which = ", ".join(named) if len(named) <= 3 else f"{len(named)} groups (env, arch and noise width)"
+        table.caption = (f"CPU-hours of {which} from measured "
                          "rates (finished attempts); the rest from plan-time estimates (steps/s per env in "
-                         "fa_cli/presets.py times the cost per arch in fa_cli/architectures.py)")
+                         "fa_cli/presets.py over each arch's cost at the frame's tokens in fa_cli/architectures.py), "
+                         "scaled as the measured groups ran against theirs")
     console.print(table)
 
 

@@ -41,7 +41,7 @@ import numpy as np
 from gymnasium import spaces
 
 from fa_cli.config import ConfigError, JobConfig, NoiseConfig
-from fa_cli.presets import ANT, LUNAR
+from fa_cli.presets import ANT, LUNAR, OBS_DIMS
 
 if TYPE_CHECKING:  # SB3 imports torch; planning reads this module (validate_env), training builds envs
     from stable_baselines3.common.vec_env import VecEnv, VecNormalize
@@ -59,9 +59,6 @@ _PHASE_CODES = {"train": 0, "eval": 1}
 _SEED_STRIDE = 1000
 _EVAL_SEED_OFFSET = 500
 
-# Observation sizes of the two paper envs, so validation need not build a
-# pybullet world (obs 28 for Ant, 8 for LunarLander).
-_KNOWN_OBS_DIMS = {ANT: 28, LUNAR: 8}
 
 # Ramp noise: 0.001 per episode step, growing for 1000 steps (reading 2).
 RAMP_SLOPE = 0.001
@@ -113,8 +110,8 @@ def _ensure_registered(env_id: str) -> None:
 @functools.lru_cache(maxsize=None)
 def _observation_dim(env_id: str) -> int:
     """The env's own observation size; builds the env once for ids not hard-coded."""
-    if env_id in _KNOWN_OBS_DIMS:
-        return _KNOWN_OBS_DIMS[env_id]
+    if env_id in OBS_DIMS:  # the paper envs: no pybullet world built to validate a spec
+        return OBS_DIMS[env_id]
     _ensure_registered(env_id)
     try:
         gym.spec(env_id)

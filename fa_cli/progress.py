@@ -1,17 +1,20 @@
 """How far the whole queue is: jobs and steps of the total, and an ETA from measured rates.
 
 ``fa status`` and ``fa work``'s live display show it. The ETA is the work left
-(each queued or running job's remaining steps at its env and arch's rate),
-spread over the live workers, but never shorter than the longest single job
-left (one job runs on one worker). A rate, in steps per second of one worker,
-comes from the first of:
+(each queued or running job's remaining steps at its rate group's rate: env,
+arch and appended noise width, :func:`rate_group`), spread over the live
+workers, but never shorter than the longest single job left (one job runs on
+one worker). A rate, in steps per second of one worker, comes from the first of
+(:class:`RateModel`):
 
-1. finished attempts of jobs with that env and arch: their steps over their
-   time from claim to end (so evaluation, checkpoints and start-up count);
-2. the steps/s the running jobs of that env and arch report at their heartbeats;
-3. the plan-time estimate (:func:`fa_cli.presets.planned_steps_per_second`), scaled by how fast this queue's measured
-   groups ran against their own plan-time estimates (the median ratio; so a
-   slower or busier machine slows the guess too), and marked as an estimate.
+1. finished attempts of the group's jobs: their steps over their time from
+   claim to end (so evaluation, checkpoints and start-up count);
+2. the steps/s the group's running jobs report at their heartbeats;
+3. the plan-time estimate at the group's tokens
+   (:func:`fa_cli.presets.planned_steps_per_second`), scaled by how fast the
+   arch's other groups (else all groups) ran against their own plan-time
+   estimates (the median ratio; so a slower or busier machine slows the guess
+   too), and marked as an estimate.
 
 Live workers are the distinct lease holders of running jobs whose lease has not
 expired (``fa status``), or the worker processes of this ``fa work``.
@@ -43,8 +46,8 @@ class QueueProgress:
     :param workers: the workers the ETA spreads the work over
     :param work_seconds: the work left, in seconds of one worker
     :param eta_seconds: when the queue should be empty, or None (nothing left or no worker)
-    :param rates: ``env|arch`` -> steps/s of one worker, for the groups with work left
-    :param rate_sources: ``env|arch`` -> where its rate came from
+    :param rates: rate group (``env|arch|appended noisy dims``) -> steps/s of one worker, for the groups with work left
+    :param rate_sources: rate group -> where its rate came from
     """
 
     total: int = 0
@@ -89,8 +92,8 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
     with store.read() as conn:
         now = conn.execute(select(db_epoch())).scalar_one()
         jobs = conn.execute(
-            select(Job.id, Job.env_id, Job.arch, Job.status, Job.timesteps, Job.steps_done, Job.steps_per_second,
-                   Job.lease_owner, Job.lease_expires_at)
+            select(Job.id, Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, Job.status, Job.timesteps,
+                   Job.steps_done, Job.steps_per_second, Job.lease_owner, Job.lease_expires_at)
         ).all()
     attempt_rates = measured_rates(store)
     if workers is None:
@@ -99,33 +102,93 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
     return summarize(jobs, attempt_rates, workers, live_steps or {})
 
 
+def rate_group(env_id: str, arch: str, noise_dims: int | None, noise_mode: str | None) -> str:
+    """The group whose rate a job trains at: ``env|arch|k``, k the noisy features it appends to a frame.
+
+    Appended noise widens every frame, and an attention arch's tokens are a frame's features: its
+    time per step grows with them (nearly 5x from 28 to 108 tokens for Frame Attention), so each
+    width has a rate of its own. Noise added onto real features (``corrupt``) appends nothing.
+    """
+    return f"{env_id}|{arch}|{int(noise_dims or 0) if noise_mode == 'append' else 0}"
+
+
+def group_text(group: str) -> str:
+    """``LunarLanderContinuous-v3 frame_attention +20 noisy`` for ``LunarLanderContinuous-v3|frame_attention|20``."""
+    env, arch, appended = group.split("|")
+    return f"{env} {arch}" + (f" +{appended} noisy" if appended != "0" else "")
+
+
+def planned_rate(group: str) -> float:
+    """The plan-time rate of a rate group (:func:`fa_cli.presets.planned_steps_per_second` at its tokens)."""
+    from fa_cli.presets import frame_tokens, planned_steps_per_second
+
+    env, arch, appended = group.split("|")
+    return planned_steps_per_second(env, arch, frame_tokens(env, int(appended)))
+
+
 def measured_rates(store: Store) -> dict[str, float]:
-    """``env|arch`` -> steps/s of one worker over the finished attempts of that group's jobs
+    """Rate group (:func:`rate_group`) -> steps/s of one worker over the finished attempts of its jobs
     (their steps over their time from claim to end: evaluation, checkpoints and start-up count)."""
+    return {group: steps / seconds for group, (steps, seconds) in measured_totals(store).items()}
+
+
+def measured_totals(store: Store) -> dict[str, tuple[float, float]]:
+    """Rate group -> (steps, seconds) of the finished attempts of its jobs that trained (see :func:`measured_rates`)."""
     with store.read() as conn:
         measured = conn.execute(
-            select(Job.env_id, Job.arch, func.sum(Attempt.end_step - Attempt.start_step),
+            select(Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, func.sum(Attempt.end_step - Attempt.start_step),
                    func.sum(Attempt.ended_at - Attempt.started_at))
             .join(Job, Job.id == Attempt.job_id)
             .where(Attempt.ended_at.is_not(None), Attempt.end_step > Attempt.start_step, Attempt.ended_at > Attempt.started_at)
-            .group_by(Job.env_id, Job.arch)
+            .group_by(Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode)
         ).all()
-    return {f"{env}|{arch}": float(steps) / float(seconds) for env, arch, steps, seconds in measured if seconds}
+    steps: dict[str, float] = {}
+    seconds: dict[str, float] = {}
+    for env, arch, dims, mode, n, t in measured:  # corrupt noise of any width and clean runs share a group
+        group = rate_group(env, arch, dims, mode)
+        steps[group] = steps.get(group, 0.0) + float(n)
+        seconds[group] = seconds.get(group, 0.0) + float(t)
+    return {g: (steps[g], seconds[g]) for g in steps if seconds[g]}
+
+
+class RateModel:
+    """Steps/s of one worker for any rate group (:func:`rate_group`), from the first of: finished
+    attempts of its jobs; the heartbeat rates of its running jobs; its plan-time rate, scaled by how fast
+    the groups of the same arch that have a rate ran against their own plan-time rates (the median ratio;
+    of all groups where the arch has none: so a slower or busier machine slows the guess too).
+
+    :param measured: group -> steps/s over finished attempts (:func:`measured_rates`)
+    :param running: group -> steps/s the running jobs report
+    """
+
+    def __init__(self, measured: dict[str, float], running: dict[str, float] | None = None) -> None:
+        self.measured, self.running = measured, running or {}
+        ratios: dict[str, list[float]] = {}
+        for group, rate in {**self.running, **self.measured}.items():
+            ratios.setdefault(group.split("|")[1], []).append(rate / planned_rate(group))
+        self.arch_speed = {arch: statistics.median(r) for arch, r in ratios.items()}
+        pooled = [x for r in ratios.values() for x in r]
+        self.speed = statistics.median(pooled) if pooled else 1.0  # this machine against the plan-time rates
+
+    def rate(self, group: str) -> tuple[float, str]:
+        """(steps/s, where it came from: MEASURED, RUNNING or ESTIMATED)."""
+        if group in self.measured:
+            return self.measured[group], MEASURED
+        if group in self.running:
+            return self.running[group], RUNNING
+        return planned_rate(group) * self.arch_speed.get(group.split("|")[1], self.speed), ESTIMATED
 
 
 def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, live_steps: dict[int, int]) -> QueueProgress:
-    """The progress of ``jobs`` (rows with id, env_id, arch, status, timesteps, steps_done,
-    steps_per_second) given the measured rates per ``env|arch``."""
-    from fa_cli.presets import planned_steps_per_second as planned_rate
-
+    """The progress of ``jobs`` (rows with id, env_id, arch, noise_dims, noise_mode, status, timesteps,
+    steps_done, steps_per_second) given the measured rates per rate group (:func:`measured_rates`)."""
     p = QueueProgress(workers=workers)
     running_rates: dict[str, list[float]] = {}
     for j in jobs:
         if j.status == JobStatus.RUNNING and j.steps_per_second:
-            running_rates.setdefault(f"{j.env_id}|{j.arch}", []).append(float(j.steps_per_second))
-    known = {**{g: sum(r) / len(r) for g, r in running_rates.items()}, **attempt_rates}
-    ratios = [rate / planned_rate(*g.split("|", 1)) for g, rate in known.items()]
-    speed = statistics.median(ratios) if ratios else 1.0  # this machine against the plan-time rates
+            running_rates.setdefault(rate_group(j.env_id, j.arch, j.noise_dims, j.noise_mode), []).append(
+                float(j.steps_per_second))
+    model = RateModel(attempt_rates, {g: sum(r) / len(r) for g, r in running_rates.items()})
     longest = 0.0
     for j in jobs:
         if j.status == JobStatus.CANCELLED:
@@ -139,16 +202,10 @@ def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, li
         p.steps_done += steps
         if j.status not in (JobStatus.QUEUED, JobStatus.RUNNING):
             continue  # failed jobs wait for `fa retry`; they are not in the ETA
-        group = f"{j.env_id}|{j.arch}"
+        group = rate_group(j.env_id, j.arch, j.noise_dims, j.noise_mode)
         if group not in p.rates:
-            if group in attempt_rates:
-                p.rates[group], p.rate_sources[group] = attempt_rates[group], MEASURED
-            elif group in running_rates:
-                rates = running_rates[group]
-                p.rates[group], p.rate_sources[group] = sum(rates) / len(rates), RUNNING
-            else:
-                p.rates[group], p.rate_sources[group] = planned_rate(j.env_id, j.arch) * speed, ESTIMATED
-                p.estimated = True
+            p.rates[group], p.rate_sources[group] = model.rate(group)
+            p.estimated |= p.rate_sources[group] == ESTIMATED
         seconds = (budget - steps) / p.rates[group]
         p.work_seconds += seconds
         longest = max(longest, seconds)

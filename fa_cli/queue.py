@@ -77,9 +77,13 @@ def add_jobs(
 
     :param store: the database; None (with ``dry_run``) counts against an empty one
     :param dry_run: count only, write nothing
-    :param rates: ``env|arch`` -> measured steps/s of one worker (:func:`fa_cli.progress.measured_rates`);
-        the CPU-hours of those groups come from them instead of the plan-time estimate
+    :param rates: rate group -> measured steps/s of one worker (:func:`fa_cli.progress.measured_rates`);
+        the CPU-hours of those groups come from them, and the other groups' plan-time estimates are
+        scaled by how fast the measured ones ran against theirs (:class:`fa_cli.progress.RateModel`)
     """
+    from fa_cli.progress import MEASURED, RateModel, rate_group
+
+    model = RateModel(rates) if rates else None
     result = PlanResult()
     # A key hashes the whole config (dataclasses.asdict + JSON, ~0.1 ms): once per job, not per use.
     by_key: dict[str, PlannedJob] = {}
@@ -95,12 +99,14 @@ def add_jobs(
     rows = []
     for key, job in by_key.items():
         config = job.config
-        group = f"{config.env_id}|{config.arch}"
-        if rates and group in rates:
-            result.cpu_hours[config.phase] += config.timesteps / rates[group] / 3600.0
-            result.measured.add(group)
-        else:
+        if model is None:
             result.cpu_hours[config.phase] += job.cpu_hours
+        else:
+            group = rate_group(config.env_id, config.arch, config.noise.dims, config.noise.mode)
+            rate, source = model.rate(group)
+            result.cpu_hours[config.phase] += config.timesteps / rate / 3600.0
+            if source == MEASURED:
+                result.measured.add(group)
         if key in existing:
             result.existing[config.phase] += 1
             continue

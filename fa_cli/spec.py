@@ -30,7 +30,7 @@ from fa_cli.config import (
     NoiseConfig,
 )
 from fa_cli.filters import FilterError, parse_filters
-from fa_cli.presets import planned_steps_per_second, preset_for
+from fa_cli.presets import frame_tokens, planned_steps_per_second, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
 PHASE_KEYS = {
@@ -79,9 +79,11 @@ class PlannedJob:
 
     @property
     def cpu_hours(self) -> float:
-        """Estimated single-core hours (measured rates; attention costs measured on LunarLander,
-        an upper bound for Ant, whose simulator dominates its step time)."""
-        return self.config.timesteps / planned_steps_per_second(self.config.env_id, self.config.arch) / 3600.0
+        """Estimated single-core hours at the plan-time rate for its env, arch and tokens a frame (attention
+        costs measured on LunarLander: an upper bound for Ant, whose simulator dominates its step time)."""
+        c = self.config
+        tokens = frame_tokens(c.env_id, c.noise.dims if c.noise.mode == "append" else 0)
+        return c.timesteps / planned_steps_per_second(c.env_id, c.arch, tokens) / 3600.0
 
 
 def load_spec(path: Path) -> dict[str, Any]:

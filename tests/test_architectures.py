@@ -72,6 +72,29 @@ def test_the_registry_holds_the_labels_colours_order_and_costs_the_other_tables_
     assert presets.ARCH_COST is architectures.ARCH_COST and architectures.ARCH_COST["mlp"] == 1.0
 
 
+def test_an_attention_archs_cost_grows_with_the_tokens_of_a_frame() -> None:
+    from fa_cli.presets import LUNAR, TRAIN_STEPS_PER_SECOND, frame_tokens, planned_steps_per_second
+
+    ref = architectures.REFERENCE_TOKENS
+    mlp = architectures.ARCHITECTURES["mlp"]
+    assert mlp.relative_cost(None) == mlp.relative_cost(8) == mlp.relative_cost(108) == 1.0
+    for name in architectures.ARCHS[1:]:
+        arch = architectures.ARCHITECTURES[name]
+        assert sum(arch.scaling) == pytest.approx(1.0) and min(arch.scaling) >= 0.0
+        # As measured at the reference; cheaper below it, more than linearly dearer above it.
+        assert arch.relative_cost(None) == pytest.approx(arch.relative_cost(ref)) == pytest.approx(arch.cost)
+        assert 1.0 < arch.relative_cost(8) < arch.cost < arch.relative_cost(48) < arch.relative_cost(108)
+        assert arch.relative_cost(108) - 1.0 > (arch.cost - 1.0) * 108 / ref * 1.2
+        c, l, q = arch.scaling
+        r = 108 / ref
+        assert arch.relative_cost(108) == pytest.approx(1.0 + (arch.cost - 1.0) * (c + l * r + q * r * r))
+    fa = architectures.ARCHITECTURES["frame_attention"]
+    assert frame_tokens(LUNAR, 100) == 108 and frame_tokens("Pendulum-v1", 10) is None
+    assert planned_steps_per_second(LUNAR, "frame_attention", 108) == pytest.approx(
+        TRAIN_STEPS_PER_SECOND[LUNAR] / fa.relative_cost(108))
+    assert planned_steps_per_second(LUNAR, "frame_attention") == pytest.approx(TRAIN_STEPS_PER_SECOND[LUNAR] / fa.cost)
+
+
 def test_an_architecture_is_frozen_defaults_included() -> None:
     arch = architectures.ARCHITECTURES["selective_attention"]
     with pytest.raises(AttributeError):

@@ -7,12 +7,12 @@ import json
 from pathlib import Path
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 from rich.console import Console
 from sqlalchemy import select
 
-from fa_cli.presets import ARCH_COST, TRAIN_STEPS_PER_SECOND
+from fa_cli.architectures import ARCHITECTURES
+from fa_cli.presets import TRAIN_STEPS_PER_SECOND
 from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, summarize
 from fa_cli.store import Attempt, open_store
 from fa_cli.worker import LiveDisplay
@@ -36,8 +36,8 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
     status = run_fa("status", "--db", db, "--json")
     assert status.returncode == 0, status.stderr
     progress = json.loads(status.stdout)["progress"]
-    rate = progress["rates"][f"{LUNAR}|mlp"]
-    assert progress["rate_sources"] == {f"{LUNAR}|mlp": MEASURED} and rate > 0
+    rate = progress["rates"][f"{LUNAR}|mlp|0"]  # env, arch, appended noisy dims
+    assert progress["rate_sources"] == {f"{LUNAR}|mlp|0": MEASURED} and rate > 0
     assert {k: progress[k] for k in ("total", "done", "running", "queued", "failed", "cancelled", "steps_done",
                                      "steps_total", "workers", "eta_seconds", "fraction")} == {
         "total": 2, "done": 1, "running": 0, "queued": 1, "failed": 0, "cancelled": 1, "steps_done": 512,
@@ -66,31 +66,39 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
 
 
 def test_eta_spreads_work_over_workers_and_falls_back_to_running_rates_then_estimates() -> None:
-    def job(i, env, arch, status, budget, steps=0, rate=None):
+    def job(i, env, arch, status, budget, steps=0, rate=None, dims=0):
         return SimpleNamespace(id=i, env_id=env, arch=arch, status=status, timesteps=budget, steps_done=steps,
-                               steps_per_second=rate)
+                               steps_per_second=rate, noise_dims=dims, noise_mode="append")
 
     jobs = [
         job(1, LUNAR, "mlp", "done", 1000, 1000),
         job(2, LUNAR, "mlp", "queued", 1000),
         job(3, LUNAR, "mlp", "queued", 1000),
-        job(4, LUNAR, "frame_attention", "running", 1000, 500, rate=50.0),
+        job(4, LUNAR, "frame_attention", "running", 1000, 500, rate=50.0, dims=20),
         job(5, "AntBulletEnv-v0", "mlp", "queued", 930),
         job(6, LUNAR, "mlp", "failed", 1000, 100),
         job(7, LUNAR, "mlp", "cancelled", 1000),
+        job(8, LUNAR, "frame_attention", "queued", 1000, dims=100),
     ]
-    p = summarize(jobs, {f"{LUNAR}|mlp": 100.0}, workers=2, live_steps={4: 600})
-    assert (p.total, p.done, p.running, p.queued, p.failed, p.cancelled) == (6, 1, 1, 3, 1, 1)
-    assert (p.steps_done, p.steps_total) == (1000 + 600 + 100, 5930)
-    assert p.rate_sources == {f"{LUNAR}|mlp": MEASURED, f"{LUNAR}|frame_attention": RUNNING, "AntBulletEnv-v0|mlp": ESTIMATED}
-    # Ant has no measurement: its plan-time rate, slowed as much as the measured groups ran slower
-    # than their own plan-time rates (the median ratio).
+    p = summarize(jobs, {f"{LUNAR}|mlp|0": 100.0}, workers=2, live_steps={4: 600})
+    assert (p.total, p.done, p.running, p.queued, p.failed, p.cancelled) == (7, 1, 1, 4, 1, 1)
+    assert (p.steps_done, p.steps_total) == (1000 + 600 + 100, 6930)
+    assert p.rate_sources == {f"{LUNAR}|mlp|0": MEASURED, f"{LUNAR}|frame_attention|20": RUNNING,
+                              "AntBulletEnv-v0|mlp|0": ESTIMATED, f"{LUNAR}|frame_attention|100": ESTIMATED}
+    # Ant mlp has no measurement: its plan-time rate, slowed as much as mlp's measured group ran slower
+    # than its own plan-time rate.
     lunar, ant = TRAIN_STEPS_PER_SECOND[LUNAR], TRAIN_STEPS_PER_SECOND["AntBulletEnv-v0"]
-    ant_rate = ant * float(np.median([100 / lunar, 50 / (lunar / ARCH_COST["frame_attention"])]))
-    assert p.rates["AntBulletEnv-v0|mlp"] == pytest.approx(ant_rate) and p.estimated
-    # 2 x 10 s of mlp + 400 / 50 = 8 s of attention + the Ant job, over 2 workers
-    assert p.work_seconds == pytest.approx(20 + 8 + 930 / ant_rate)
-    assert p.eta_seconds == pytest.approx(max((20 + 8 + 930 / ant_rate) / 2, 930 / ant_rate))
+    ant_rate = ant * 100 / lunar
+    assert p.rates["AntBulletEnv-v0|mlp|0"] == pytest.approx(ant_rate) and p.estimated
+    # Frame Attention at 100 noisy dims (108 tokens): its plan-time rate at those tokens, slowed as the
+    # arch's running group at 20 (28 tokens) ran against its own.
+    fa = ARCHITECTURES["frame_attention"]
+    wide_rate = lunar / fa.relative_cost(108) * 50.0 / (lunar / fa.relative_cost(28))
+    assert p.rates[f"{LUNAR}|frame_attention|100"] == pytest.approx(wide_rate) and wide_rate < 50.0 / 3
+    # 2 x 10 s of mlp + 400 / 50 = 8 s of attention + the Ant job + the wide one, over 2 workers
+    work = 20 + 8 + 930 / ant_rate + 1000 / wide_rate
+    assert p.work_seconds == pytest.approx(work)
+    assert p.eta_seconds == pytest.approx(max(work / 2, 1000 / wide_rate))
     # Never shorter than the longest job left.
-    assert summarize(jobs[:3], {f"{LUNAR}|mlp": 100.0}, workers=8, live_steps={}).eta_seconds == 10
+    assert summarize(jobs[:3], {f"{LUNAR}|mlp|0": 100.0}, workers=8, live_steps={}).eta_seconds == 10
     assert summarize(jobs, {}, workers=0, live_steps={}).eta_seconds is None

@@ -185,13 +185,16 @@ def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str)
     with store.write() as conn:  # the attempt took 4 s: 256 steps/s
         conn.execute(update(Attempt).values(started_at=Attempt.ended_at - 4.0))
     rates = measured_rates(store)
-    assert rates == {"LunarLanderContinuous-v3|mlp": 256.0}
+    assert rates == {"LunarLanderContinuous-v3|mlp|0": 256.0}  # env, arch, appended noisy dims
     mlp = PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", seed=7, timesteps=921_600, phase="p"))
     fa = PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", seed=7, timesteps=921_600, phase="p"))
     result = queue.add_jobs(store, [mlp, fa], dry_run=True, rates=rates)
-    assert result.measured == {"LunarLanderContinuous-v3|mlp"}
-    # mlp from the measured rate (921,600 / 256 / 3600 = 1 hour), frame_attention from the plan-time estimate
-    assert result.cpu_hours["p"] == 1.0 + fa.cpu_hours
+    assert result.measured == {"LunarLanderContinuous-v3|mlp|0"}
+    # mlp from the measured rate (921,600 / 256 / 3600 = 1 hour); frame_attention from its plan-time estimate,
+    # slowed as much as the measured group ran slower than its own (256 against 6,000 steps/s)
+    assert result.cpu_hours["p"] == pytest.approx(1.0 + fa.cpu_hours * 6000 / 256)
+    # Without measurements, the plan-time estimates as they are.
+    assert queue.add_jobs(store, [mlp, fa], dry_run=True).cpu_hours["p"] == pytest.approx(mlp.cpu_hours + fa.cpu_hours)
 
 
 def test_prune_keeps_the_kept_seeds_and_unfinished_jobs_checkpoints(tmp_path: Path) -> None:

@@ -522,21 +522,22 @@ def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
     assert (mlp.arch, mlp.jobs, mlp.done, mlp.attempts) == ("mlp", 3, 2, {"done": 2, "released": 2})
     assert mlp.worker_seconds == pytest.approx(250.0) and mlp.steps_trained == 24_000
     assert mlp.measured_rate == pytest.approx(24_000 / 250) and mlp.steps_left == 6_000
-    assert mlp.planned_hours == pytest.approx(30_000 / planned_steps_per_second(LUNAR, "mlp") / 3600)
-    slowdown = planned_steps_per_second(LUNAR, "mlp") / (24_000 / 250)
-    assert mlp.projected_hours(slowdown) == pytest.approx((250 + 6_000 / (24_000 / 250)) / 3600)
-    assert attention.attempts == {"running": 1} and attention.measured_rate is None
-    assert attention.projected_hours(slowdown) == pytest.approx(attention.planned_hours * slowdown)
+    assert mlp.planned_hours == pytest.approx(30_000 / planned_steps_per_second(LUNAR, "mlp", 8) / 3600)
+    slowdown = planned_steps_per_second(LUNAR, "mlp", 8) / (24_000 / 250)
+    assert mlp.projected_hours == pytest.approx((250 + 6_000 / (24_000 / 250)) / 3600) and not mlp.estimated
+    # Frame Attention: nothing measured, its plan-time hours slowed as much as mlp's measured group ran slower.
+    assert attention.attempts == {"running": 1} and attention.measured_rate is None and attention.estimated
+    assert attention.planned_hours == pytest.approx(10_000 / planned_steps_per_second(LUNAR, "frame_attention", 8) / 3600)
+    assert attention.projected_hours == pytest.approx(attention.planned_hours * slowdown)
     assert result.busy_seconds == pytest.approx(225.0)
     payload = json.loads((tmp_path / "r" / "summary.json").read_text())["compute"]
     assert payload["worker_hours"] == pytest.approx(250 / 3600, abs=1e-4)
-    assert payload["plan_slowdown"] == pytest.approx(slowdown, rel=1e-4)
     assert [g["projection_measured"] for g in payload["groups"]] == [True, False]
     index = (tmp_path / "r" / "index.md").read_text()
     row = [line for line in index.splitlines() if line.startswith("| LunarLanderContinuous-v3 | mlp |")][0]
     assert "| 2 / 3 | 2 done, 2 released | 0.07 | 96 |" in row
     assert "Busy wall time (at least one attempt running): 0.06 h." in index
-    assert f"{attention.planned_hours * slowdown:.2f}* |" in index
+    assert f"{attention.projected_hours:.2f}* |" in index
     assert cost_line(result).startswith("cost: 0.07 worker-hours in 0.06 h of busy wall time; the plan estimated ")
     store.dispose()
 

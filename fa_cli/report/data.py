@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import case, func, select
+from sqlalchemy import func, select
 
 from fa_cli import provenance, records
 from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, then the attention variants
@@ -276,9 +276,13 @@ class ComputeGroup:
     :param steps_trained: the ended attempts' steps, summed (released ones included)
     :param budget_steps: the jobs' budgets, summed
     :param steps_left: the unfinished jobs' budgets less their steps done (failed ones included)
-    :param planned_rate: steps/s of one worker that ``fa plan`` assumed (:func:`fa_cli.presets.planned_steps_per_second`)
-    :param measured_rate: steps/s of one worker over the finished attempts, the rate ``fa plan`` and the ETA use
-        (:func:`fa_cli.progress.measured_rates`); None before any attempt of the group ended
+    :param planned_seconds: the jobs' budgets at the plan-time rates ``fa plan`` assumes, each at its
+        frame's tokens (:func:`fa_cli.progress.planned_rate`), in seconds of one worker
+    :param left_seconds: the steps left, each job's at its rate group's rate as the ETA takes it
+        (:class:`fa_cli.progress.RateModel`), in seconds of one worker
+    :param measured_rate: steps/s of one worker over the group's finished attempts, all widths together
+        (:func:`fa_cli.progress.measured_totals`); None before any attempt of the group ended
+    :param estimated: some job left has no rate measured for its rate group: a scaled plan-time rate
     """
 
     env_id: str
@@ -290,21 +294,27 @@ class ComputeGroup:
     steps_trained: int
     budget_steps: int
     steps_left: int
-    planned_rate: float
+    planned_seconds: float
+    left_seconds: float
     measured_rate: float | None
+    estimated: bool
 
     @property
     def planned_hours(self) -> float:
-        """The whole group's worker-hours at the plan-time rate."""
-        return self.budget_steps / self.planned_rate / 3600.0
+        """The whole group's worker-hours at the plan-time rates."""
+        return self.planned_seconds / 3600.0
 
-    def projected_hours(self, slowdown: float) -> float:
-        """Worker-hours spent plus what is left at the measured rate; before any attempt of the group
-        ended, its plan-time estimate times ``slowdown`` (:func:`plan_slowdown`)."""
-        rate = self.measured_rate
-        return self.planned_hours * slowdown if rate is None else (self.worker_seconds + self.steps_left / rate) / 3600.0
+    @property
+    def planned_rate(self) -> float:
+        """The plan's steps/s over the whole group: its jobs' budgets over their planned time."""
+        return self.budget_steps / self.planned_seconds if self.planned_seconds else 0.0
 
-    def row(self, slowdown: float) -> dict[str, Any]:
+    @property
+    def projected_hours(self) -> float:
+        """Worker-hours spent plus the steps left at the ETA's rates."""
+        return (self.worker_seconds + self.left_seconds) / 3600.0
+
+    def row(self) -> dict[str, Any]:
         rate = self.measured_rate
         return {
             "env_id": self.env_id, "arch": self.arch, "jobs": self.jobs, "done": self.done, "attempts": self.attempts,
@@ -312,14 +322,8 @@ class ComputeGroup:
             "budget_steps": self.budget_steps, "steps_left": self.steps_left,
             "measured_steps_per_second": None if rate is None else round(rate, 2),
             "planned_steps_per_second": round(self.planned_rate, 2), "planned_hours": round(self.planned_hours, 4),
-            "projected_hours": round(self.projected_hours(slowdown), 4), "projection_measured": rate is not None,
+            "projected_hours": round(self.projected_hours, 4), "projection_measured": not self.estimated,
         }
-
-
-def plan_slowdown(groups: list[ComputeGroup]) -> float:
-    """How much slower than the plan-time rates the groups with a measured rate ran (the median ratio; 1 if none)."""
-    ratios = [g.planned_rate / g.measured_rate for g in groups if g.measured_rate]
-    return float(np.median(ratios)) if ratios else 1.0
 
 
 def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
@@ -328,15 +332,12 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
     The busy wall time is the union of the ended attempts' intervals: the seconds during which at least
     one attempt was running, so stops between sittings do not count.
     """
-    from fa_cli.presets import planned_steps_per_second
-    from fa_cli.progress import measured_rates
+    from fa_cli.progress import ESTIMATED, RateModel, measured_totals, planned_rate, rate_group
 
     with store.read() as conn:
         jobs = conn.execute(
-            select(Job.env_id, Job.arch, func.count(), func.sum(Job.timesteps),
-                   func.sum(case((Job.status != "done", Job.timesteps - Job.steps_done), else_=0)),
-                   func.sum(case((Job.status == "done", 1), else_=0)))
-            .where(Job.status != "cancelled").group_by(Job.env_id, Job.arch)
+            select(Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, Job.status, Job.timesteps, Job.steps_done)
+            .where(Job.status != "cancelled")
         ).all()
         attempts = conn.execute(
             select(Job.env_id, Job.arch, Attempt.outcome, func.count(),
@@ -354,12 +355,34 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
         outcomes[(env, arch)][outcome or "running"] += count  # an open attempt has no outcome yet
         seconds_spent[(env, arch)] += float(seconds or 0.0)
         steps_trained[(env, arch)] += int(steps or 0)
-    rates = measured_rates(store)
+    totals = measured_totals(store)
+    model = RateModel({g: steps / seconds for g, (steps, seconds) in totals.items()})
+    measured: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0.0, 0.0])
+    for group, (steps, seconds) in totals.items():
+        env, arch, _ = group.split("|")
+        measured[(env, arch)][0] += steps
+        measured[(env, arch)][1] += seconds
+    sums: dict[tuple[str, str], dict[str, Any]] = {}
+    for env, arch, dims, mode, status, budget, steps_done in jobs:
+        s = sums.setdefault((env, arch), dict(jobs=0, done=0, budget=0, left=0, planned=0.0, left_seconds=0.0,
+                                              estimated=False))
+        group = rate_group(env, arch, dims, mode)
+        left = 0 if status == "done" else max(0, int(budget) - int(steps_done or 0))
+        s["jobs"] += 1
+        s["done"] += int(status == "done")
+        s["budget"] += int(budget)
+        s["left"] += left
+        s["planned"] += int(budget) / planned_rate(group)
+        if left:
+            rate, source = model.rate(group)
+            s["left_seconds"] += left / rate
+            s["estimated"] |= source == ESTIMATED
     groups = [
-        ComputeGroup(env, arch, int(count), int(done or 0), dict(outcomes[(env, arch)]), seconds_spent[(env, arch)],
-                     steps_trained[(env, arch)], int(budget or 0), int(left or 0), planned_steps_per_second(env, arch),
-                     rates.get(f"{env}|{arch}"))
-        for env, arch, count, budget, left, done in jobs
+        ComputeGroup(env, arch, s["jobs"], s["done"], dict(outcomes[(env, arch)]), seconds_spent[(env, arch)],
+                     steps_trained[(env, arch)], s["budget"], s["left"], s["planned"], s["left_seconds"],
+                     measured[(env, arch)][0] / measured[(env, arch)][1] if (env, arch) in measured else None,
+                     s["estimated"])
+        for (env, arch), s in sums.items()
     ]
     groups.sort(key=lambda g: (order_index(g.env_id, ENV_ORDER), order_index(g.arch, ARCH_ORDER)))
     busy, end = 0.0, -math.inf

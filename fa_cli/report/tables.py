@@ -19,7 +19,7 @@ from rich.table import Table
 from rich.text import Text
 
 from fa_cli import claims
-from fa_cli.report.data import TRAIN_BINS, plan_slowdown
+from fa_cli.report.data import TRAIN_BINS
 from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, BOOTSTRAP_RESAMPLES, CONFIDENCE, ConditionSummary
 
 if TYPE_CHECKING:
@@ -199,27 +199,27 @@ def write_versus(result: ReportResult) -> Path | None:
 
 def compute_payload(result: ReportResult) -> dict[str, Any]:
     """What the jobs cost, for ``summary.json``: per env and arch, and in all."""
-    slowdown = plan_slowdown(result.compute)
     return {
-        "groups": [g.row(slowdown) for g in result.compute],
+        "groups": [g.row() for g in result.compute],
         "worker_hours": round(sum(g.worker_seconds for g in result.compute) / 3600.0, 4),
         "busy_wall_hours": round(result.busy_seconds / 3600.0, 4),
         "planned_hours": round(sum(g.planned_hours for g in result.compute), 4),
-        "projected_hours": round(sum(g.projected_hours(slowdown) for g in result.compute), 4),
-        "plan_slowdown": round(slowdown, 4),
+        "projected_hours": round(sum(g.projected_hours for g in result.compute), 4),
     }
 
 
 def _compute_lines(result: ReportResult) -> list[str]:
     """``index.md``'s "What it cost": worker-hours per env and arch against the plan's estimate."""
-    slowdown = plan_slowdown(result.compute)
     lines = [
         "", "## What it cost", "",
         "Worker-hours: the ended attempts' time from claim to end, one worker each (start-up, evaluation and "
         "checkpoints count; released attempts too, and a lost one until its expired lease was found). "
-        "Plan = what `fa plan` estimated for the whole group from its plan-time rate (steps/s per env in fa_cli/presets.py over the cost per arch in fa_cli/architectures.py). "
-        "Projection = worker-hours spent plus the steps left at the group's measured rate; * = no attempt of the "
-        f"group has ended yet, so its plan estimate times {slowdown:.2f}, the median slowdown of the measured groups.",
+        "Plan = what `fa plan` estimates for the whole group at its plan-time rates (steps/s per env in "
+        "fa_cli/presets.py over the arch's cost at each job's tokens a frame, fa_cli/architectures.py); "
+        "steps/s plan is their mean over the group's jobs. "
+        "Projection = worker-hours spent plus the steps left, each job's at the rate of its env, arch and noise "
+        "width, as `fa status` takes them for the ETA; * = some of them have no measured rate yet: their plan-time "
+        "rate, scaled by how fast the arch's measured widths (else all) ran against their plan.",
         "",
         "| Env | Arch | Jobs done / planned | Attempts | Worker-hours | Steps/s measured | Steps/s plan "
         "| Plan h | Projection h |",
@@ -227,11 +227,11 @@ def _compute_lines(result: ReportResult) -> list[str]:
     ]
     for g in result.compute:
         attempts = ", ".join(f"{n} {outcome}" for outcome, n in sorted(g.attempts.items(), key=lambda kv: -kv[1])) or "none"
-        star = "" if g.measured_rate else "*"
+        star = "*" if g.estimated else ""
         lines.append(
             f"| {g.env_id} | {g.arch} | {g.done} / {g.jobs} | {attempts} | {g.worker_seconds / 3600:.2f} "
             f"| {_fmt(g.measured_rate, 0)} | {g.planned_rate:.0f} | {g.planned_hours:.2f} "
-            f"| {g.projected_hours(slowdown):.2f}{star} |"
+            f"| {g.projected_hours:.2f}{star} |"
         )
     total = compute_payload(result)
     lines.append(
