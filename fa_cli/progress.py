@@ -106,7 +106,7 @@ def rate_group(env_id: str, arch: str, noise_dims: int | None, noise_mode: str |
     """The group whose rate a job trains at: ``env|arch|k``, k the noisy features it appends to a frame.
 
     Appended noise widens every frame, and an attention arch's tokens are a frame's features: its
-    time per step grows with them (nearly 5x from 28 to 108 tokens for Frame Attention), so each
+    time per step grows with them (4-5x from 28 to 108 tokens for Frame Attention), so each
     width has a rate of its own. Noise added onto real features (``corrupt``) appends nothing.
     """
     return f"{env_id}|{arch}|{int(noise_dims or 0) if noise_mode == 'append' else 0}"
