@@ -256,14 +256,15 @@ def test_launch_cancel_checkpoints_and_releases_then_a_new_launch_finishes(
 
 
 def test_cancelling_a_job_that_just_left_the_queue_is_not_an_error(
-    slurm: LocalSlurm, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, slurm: LocalSlurm, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # A task can end between fa launch cancel's squeue and its scancel (CI saw it): the job is gone,
     # which is what was asked, so no error; any other scancel failure still is one.
     from fa_cli.launch import scancel
 
     monkeypatch.setenv("SLURM_CONF", str(slurm.conf))
-    ended = subprocess.run(["sbatch", "--parsable", "--wrap", "true"], capture_output=True, text=True, env=slurm.env)
+    ended = subprocess.run(["sbatch", "--parsable", f"--output={tmp_path / 'job.out'}", "--wrap", "true"],
+                           capture_output=True, text=True, env=slurm.env)
     assert ended.returncode == 0, ended.stderr
     job = ended.stdout.strip().split(";")[0]
     wait_for(lambda: not squeue(slurm, job), what="the job to leave the queue")
