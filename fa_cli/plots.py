@@ -328,8 +328,9 @@ def plot_robustness(
                 _draw_points(ax, s, x, connect=True)
                 archs[s.arch] = None
                 any_partial |= any(s.partial)
+            here = {s.arch for s in panels.get((column, env), ())}
             for arch, level in clean.get(env, {}).items():
-                if (column, env) in panels and not np.isnan(level):
+                if arch in here and not np.isnan(level):  # the clean level of an arch this panel shows
                     ax.axhline(level, color=arch_colour(arch), linestyle="--", linewidth=1.0, alpha=0.7)
             if widths:
                 ax.set_xscale("log")
