@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib import rc_context
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import PatchCollection
 from matplotlib.figure import Figure
@@ -125,8 +126,10 @@ def save(fig: Figure, out_dir: Path, name: str) -> list[Path]:
     # The layout just computed for the PNG holds for the SVG too (it is in figure
     # fractions); freezing it skips a second constrained-layout pass, the costliest step.
     fig.set_layout_engine("none")
-    # No date in the SVG, so re-running a report on the same data gives the same file.
-    fig.savefig(svg, metadata={"Date": None})
+    # No date in the SVG and its element ids salted by the figure's name, not drawn at random:
+    # re-running a report on the same data gives the same file.
+    with rc_context({"svg.hashsalt": name}):
+        fig.savefig(svg, metadata={"Date": None})
     return [png, svg]
 
 

@@ -237,6 +237,15 @@ def test_every_figure_is_written(report, filled_db) -> None:
         assert (report.out_dir / table).stat().st_size > 0 and f"({table})" in index
 
 
+def test_a_report_redrawn_from_the_same_data_writes_the_same_svgs(filled_db, tmp_path) -> None:
+    db, _ = filled_db
+    first, second = build_report(db, tmp_path / "a"), build_report(db, tmp_path / "b")
+    assert set(first.figures) == set(second.figures)
+    for name, paths in first.figures.items():
+        svg = [p for p in paths if p.suffix == ".svg"][0]
+        assert svg.read_bytes() == (tmp_path / "b" / svg.name).read_bytes(), name
+
+
 def test_figures_draw_the_chosen_conditions_curves(filled_db, tmp_path, monkeypatch) -> None:
     """What the figures are given: the right conditions' mean curves and bands, not only some picture."""
     db, _ = filled_db
