@@ -91,6 +91,11 @@ class ConfigError(FaError, ValueError):
     """A configuration value is invalid; the message says which and what is allowed."""
 
 
+def appended_dims(dims: int | None, mode: str | None) -> int:
+    """Features noise of ``dims`` in ``mode`` adds to each frame (``corrupt`` noise adds none)."""
+    return int(dims or 0) if mode == "append" else 0
+
+
 @dataclass(frozen=True)
 class NoiseConfig:
     """Observation noise of one run (README, readings 1 and 2).
@@ -114,6 +119,11 @@ class NoiseConfig:
                 raise ConfigError(f"noise dims must be 0 when noise type is 'none' (got {self.dims})")
         elif self.dims < 1:
             raise ConfigError(f"noise dims must be >= 1 for noise type {self.type!r} (got {self.dims})")
+
+    @property
+    def appended(self) -> int:
+        """Features this noise adds to each frame: k in ``append`` mode, none in ``corrupt`` mode."""
+        return appended_dims(self.dims, self.mode)
 
     @property
     def label(self) -> str:

@@ -21,7 +21,6 @@ from matplotlib.colors import to_hex
 from sqlalchemy import select
 
 from fa_cli import plots, records
-from fa_cli.config import NOISE_MODES
 from fa_cli.plots import ARCH_LABELS, CurveSeries
 from fa_cli.store import Metric, Store
 
@@ -139,8 +138,7 @@ def _columns(chosen: Sequence[Any]) -> tuple[dict[str, str], dict[str, list[Any]
 
     :return: column -> title, column -> its conditions (in drawing order), the preferred stack
     """
-    from fa_cli.report.data import NOISE_ORDER
-    from fa_cli.report.figures import preferred_stack, noise_row, noise_row_title
+    from fa_cli.report.figures import noise_row, noise_row_title, ordered_noise_rows, preferred_stack
 
     stack = preferred_stack(c.frame_stack for c in chosen)
     titles: dict[str, str] = {}
@@ -155,9 +153,8 @@ def _columns(chosen: Sequence[Any]) -> tuple[dict[str, str], dict[str, list[Any]
         else:
             continue  # noise at another stack: in diagnostics.md, not in the figure
         members[column].append(c)
-    ranked = ["clean", "clean-stacks"] + [noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES]
-    ordered = {k: titles[k] for k in sorted(titles, key=lambda k: ranked.index(k) if k in ranked else len(ranked))}
-    return ordered, members, stack
+    order = [k for k in ("clean", "clean-stacks") if k in titles] + ordered_noise_rows(titles)
+    return {k: titles[k] for k in order}, members, stack
 
 
 def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, figures: dict, skipped: dict) -> None:

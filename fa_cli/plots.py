@@ -466,7 +466,7 @@ def plot_diagnostics(
                 _draw_curve(ax, s, s.colour or arch_colour(s.arch), width_style(s.dims) if s.dims else "-",
                             band_alpha=0.15)
                 if s.colour:
-                    own.setdefault(s.label.split(" (n=")[0], s.colour)
+                    own.setdefault(s.label, s.colour)
                 else:
                     archs[s.arch] = None
                 if s.dims:

@@ -32,6 +32,7 @@ from rich.table import Table
 from rich.text import Text
 from sqlalchemy import func, select
 
+from fa_cli.config import appended_dims
 from fa_cli.states import JobStatus
 from fa_cli.store import Attempt, Job, Store, db_epoch
 
@@ -109,7 +110,7 @@ def rate_group(env_id: str, arch: str, noise_dims: int | None, noise_mode: str |
     time per step grows with them (4-5x from 28 to 108 tokens for Frame Attention), so each
     width has a rate of its own. Noise added onto real features (``corrupt``) appends nothing.
     """
-    return f"{env_id}|{arch}|{int(noise_dims or 0) if noise_mode == 'append' else 0}"
+    return f"{env_id}|{arch}|{appended_dims(noise_dims, noise_mode)}"
 
 
 def group_text(group: str) -> str:

@@ -82,7 +82,7 @@ class PlannedJob:
         """Estimated single-core hours at the plan-time rate for its env, arch and tokens a frame (attention
         costs measured on LunarLander: an upper bound for Ant, whose simulator dominates its step time)."""
         c = self.config
-        tokens = frame_tokens(c.env_id, c.noise.dims if c.noise.mode == "append" else 0)
+        tokens = frame_tokens(c.env_id, c.noise.appended)
         return c.timesteps / planned_steps_per_second(c.env_id, c.arch, tokens) / 3600.0
 
 
@@ -375,7 +375,7 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
     eval_episodes = _positive_int(merged, "eval_episodes", DEFAULT_EVAL_EPISODES, "MAX_EVAL_EPISODES")
     jobs = []
     for env_id in envs:
-        widths = {noise: validate_env(env_id, noise) + (noise.dims if noise.mode == "append" else 0) for noise in noises}
+        widths = {noise: validate_env(env_id, noise) + noise.appended for noise in noises}
         preset = preset_for(env_id)
         n_envs = _positive_int(merged, "n_envs", preset["n_envs"], "MAX_N_ENVS")
         normalize = merged.get("normalize", preset["normalize"])

@@ -357,11 +357,12 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
         steps_trained[(env, arch)] += int(steps or 0)
     totals = measured_totals(store)
     model = RateModel({g: steps / seconds for g, (steps, seconds) in totals.items()})
-    measured: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0.0, 0.0])
+    measured_steps: Counter[tuple[str, str]] = Counter()  # all widths of an env and arch together
+    measured_seconds: Counter[tuple[str, str]] = Counter()
     for group, (steps, seconds) in totals.items():
         env, arch, _ = group.split("|")
-        measured[(env, arch)][0] += steps
-        measured[(env, arch)][1] += seconds
+        measured_steps[(env, arch)] += steps
+        measured_seconds[(env, arch)] += seconds
     sums: dict[tuple[str, str], dict[str, Any]] = {}
     for env, arch, dims, mode, status, budget, steps_done in jobs:
         s = sums.setdefault((env, arch), dict(jobs=0, done=0, budget=0, left=0, planned=0.0, left_seconds=0.0,
@@ -380,7 +381,7 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
     groups = [
         ComputeGroup(env, arch, s["jobs"], s["done"], dict(outcomes[(env, arch)]), seconds_spent[(env, arch)],
                      steps_trained[(env, arch)], s["budget"], s["left"], s["planned"], s["left_seconds"],
-                     measured[(env, arch)][0] / measured[(env, arch)][1] if (env, arch) in measured else None,
+                     measured_steps[(env, arch)] / measured_seconds[(env, arch)] if measured_seconds[(env, arch)] else None,
                      s["estimated"])
         for (env, arch), s in sums.items()
     ]

@@ -173,6 +173,12 @@ def noise_row(noise_type: str, mode: str) -> str:
     return noise_type if mode == "append" else f"{noise_type}-{mode}"
 
 
+def ordered_noise_rows(rows: Iterable[str]) -> list[str]:
+    """The noise rows among ``rows``, in the noise grid's order: each noise type appended, then added to real features."""
+    present = set(rows)
+    return [r for r in (noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES) if r in present]
+
+
 def noise_row_title(row: str) -> str:
     noise_type, _, mode = row.partition("-")
     return f"{noise_type} noise, added to real features" if mode == "corrupt" else f"{noise_type} noise, appended dims"
@@ -200,8 +206,7 @@ def noise_grid_figure(conditions, curve: CurveMaker, ylabel: str, out_dir: Path,
             made = chosen and curve.series(chosen, f"{ARCH_LABELS.get(arch, arch)}, {dims} dims", dims=dims)
             if made:
                 panels[(noise_row(noise_type, mode), env)].append(made)
-    rows = [noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES
-            if any((noise_row(t, m), e) in panels for e in envs)]
+    rows = ordered_noise_rows(row for row, _ in panels)
     figures["noise_grid"] = plots.plot_noise_grid(panels, rows, envs, stacks=stacks, ylabel=ylabel, out_dir=out_dir,
                                                   row_titles={r: noise_row_title(r) for r in rows})
 
@@ -291,7 +296,7 @@ def robustness_figure(conditions, out_dir: Path, figures, skipped) -> None:
     if not panels:
         skipped["robustness"] = "no run with observation noise has a final eval return"
         return
-    rows = [noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES if any(k[0] == noise_row(t, m) for k in panels)]
+    rows = ordered_noise_rows(row for row, _ in panels)
     figures["robustness"] = plots.plot_robustness(
         panels, {r: noise_row_title(r) for r in rows}, [e for e in stacks if any(k[1] == e for k in panels)],
         clean=clean_levels, stacks=stacks, out_dir=out_dir)
