@@ -85,68 +85,6 @@ def shallow_mlp(in_dim: int, out_dim: int, features_dim: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(in_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, features_dim), nn.ReLU())
 
 
-# Logits more than this far below their row's maximum are raised to it before the
-# softmax. exp(-30) ~ 1e-13 is below float32 resolution next to the row's largest
-# weight (exp(0) = 1), so no weight float32 can tell apart changes, but exp() and
-# softmax's backward stay out of denormal floats, which x86 CPUs process many times
-# slower: on logits spread over ~100 (sharp attention, or unnormalised inputs such as
-# uniform noise in +-10) the plain softmax measured 5x slower here than on N(0, 1) ones.
-_LOGIT_FLOOR = 30.0
-
-
-class _FlooredSoftmax(th.autograd.Function):
-    """``softmax(scores, dim)`` with logits floored at (row max - :data:`_LOGIT_FLOOR`), in one autograd node.
-
-    The forward overwrites ``scores`` with the weights (``exp(max(s - max_j s, -floor))``,
-    then divided by the row sum): one row maximum instead of the two that a floor
-    followed by ``th.softmax`` takes, and no new buffer. The caller passes a tensor
-    that nothing else saved for backward (matmul saves only its inputs).
-
-    Backward is softmax's own, ``y (g - <g, y>)``: the floor is treated as the
-    identity, which for a floored logit passes ``y_j (g_j - <g, y>)`` with
-    ``y_j < 1e-13``, i.e. nothing float32 can see.
-    """
-
-    @staticmethod
-    def forward(ctx: Any, scores: th.Tensor, dim: int) -> th.Tensor:
-        peak = scores.amax(dim=dim, keepdim=True)
-        weights = scores.sub_(peak).clamp_(min=-_LOGIT_FLOOR).exp_()
-        weights.div_(weights.sum(dim=dim, keepdim=True))
-        ctx.mark_dirty(scores)
-        ctx.save_for_backward(weights)
-        ctx.dim = dim
-        return weights
-
-    @staticmethod
-    def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor, None]:
-        (weights,) = ctx.saved_tensors
-        return th._softmax_backward_data(grad, weights, ctx.dim, weights.dtype), None
-
-
-def _softmax(scores: th.Tensor, dim: int) -> th.Tensor:
-    """``softmax(scores, dim)`` with logits floored at (row max - :data:`_LOGIT_FLOOR`); see :class:`_FlooredSoftmax`.
-
-    ``scores`` is overwritten (it must be a fresh result that autograd did not save).
-    """
-    return _FlooredSoftmax.apply(scores, dim)
-
-
-def _scaled_dot_product(q: th.Tensor, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-    """``softmax(Q K^T / sqrt(d_k)) V`` per head, and the weights.
-
-    The weights are computed explicitly rather than by
-    ``F.scaled_dot_product_attention``: they are needed anyway (``last_attention``)
-    and for sequences of a few dozen tokens the explicit form measured faster on CPU.
-
-    :param q: (B, heads, T, d_k); ``k``, ``v`` likewise
-    :return: U (B, heads, T, d_k) and A (B, heads, T, T)
-    """
-    weights = _softmax(th.matmul(q * q.shape[-1] ** -0.5, k.transpose(-2, -1)), dim=-1)
-    return th.matmul(weights, v), weights
-
-
-# --------------------------------------------------------------------------- Frame Attention
-
 _TINY_DOUBLE = 2.2250738585072014e-308  # the smallest normal double; half of it is subnormal
 
 
@@ -174,6 +112,31 @@ class _FlushDenormals:
         if not self.was_on:
             th.set_flush_denormal(False)
 
+
+class _FlushedSoftmax(th.autograd.Function):
+    """``softmax(scores, dim)``, forward and backward with subnormal floats flushed (:class:`_FlushDenormals`), in one autograd node.
+
+    The backward runs in the autograd engine, outside the forward's ``with`` block, so
+    it flushes again itself. The weights are torch's own softmax's; only values below
+    1.2e-38 become 0, which float32 cannot tell apart next to the row's largest weight.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, scores: th.Tensor, dim: int) -> th.Tensor:  # type: ignore[override]
+        with _FlushDenormals():
+            weights = th.softmax(scores, dim)
+        ctx.save_for_backward(weights)
+        ctx.dim = dim
+        return weights
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor, None]:  # type: ignore[override]
+        (weights,) = ctx.saved_tensors
+        with _FlushDenormals():
+            return th._softmax_backward_data(grad, weights, ctx.dim, weights.dtype), None
+
+
+# --------------------------------------------------------------------------- Frame Attention
 
 # Optimizer steps taken in this process (any optimizer): fused Adam changes weights in place
 # without bumping their versions, so the folds kept for no-grad forwards also key on this.
@@ -488,20 +451,27 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         return observations[:, self.newest :]
 
     def _fold(self) -> tuple[th.Tensor, th.Tensor]:
-        """Per-feature Q, K, V weights and biases, ``W^QKV w_i`` and ``W^QKV b_i``, as (heads, 3, d, d_k) views."""
-        d, heads, d_k = self.d, self.heads, self.d_k
-        weight = (self.token_weight @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
-        bias = (self.token_bias @ self.qkv.weight.T).view(d, 3, heads, d_k).permute(2, 1, 0, 3)
-        return weight, bias
+        """Per-feature Q, K, V weights and biases, ``W^QKV w_i`` and ``W^QKV b_i``, as (3, heads, d, d_k) views.
+
+        The Q rows carry the scores' 1/sqrt(d_k), so the scores need no scaling pass of their own.
+        """
+        d, heads, d_k, d_model = self.d, self.heads, self.d_k, self.d_model
+        folded = []
+        for token in (self.token_weight, self.token_bias):
+            qkv = token @ self.qkv.weight.T  # (d, 3 d_model): Q | K | V
+            qkv = th.cat((qkv[:, :d_model] * d_k**-0.5, qkv[:, d_model:]), dim=1)
+            folded.append(qkv.view(d, 3, heads, d_k).permute(1, 2, 0, 3))
+        return folded[0], folded[1]
 
     def attend(self, x: th.Tensor) -> th.Tensor:
         """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights.
 
         Embedding and QKV projection are both linear in x_i, so they are folded
         into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``; without
-        autograd, once per change of the weights: :func:`_inference_fold`) and the
-        tokens' Q, K, V come from one multiply-add, laid out so that each head's Q, K
-        and V are strided views that batched matmul reads without a copy.
+        autograd, once per change of the weights: :func:`_inference_fold`) and each
+        of Q, K and V comes from one multiply-add, (B, heads, d, d_k), as batched
+        matmul reads it. The softmax is torch's with subnormals flushed
+        (:class:`_FlushedSoftmax`).
 
         :param x: (B, d) newest-frame features
         """
@@ -511,10 +481,11 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
             weight, bias = self._fold()
         else:
             weight, bias = _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), self._fold)
-        qkv = th.addcmul(bias, x.view(batch, 1, 1, self.d, 1), weight)  # (B, heads, 3, d, d_k)
-        q, k, v = qkv.unbind(2)
-        u, weights = _scaled_dot_product(q, k, v)
+        x = x.reshape(batch, 1, self.d, 1)
+        q, k, v = (th.addcmul(bias[part], x, weight[part]) for part in range(3))
+        weights = _FlushedSoftmax.apply(th.matmul(q, k.transpose(-2, -1)), -1)
         self.last_attention = weights.detach()
+        u = th.matmul(weights, v)
         return self.out_proj(u.transpose(1, 2).reshape(batch, self.d, self.d_model))
 
 

@@ -146,7 +146,7 @@ def test_large_logits_stay_exact_in_float32() -> None:
     assert (A < 1e-13).any()  # some logits lie beyond the floor
     assert th.allclose(out.double(), ref, atol=1e-4, rtol=1e-4)
     assert th.allclose(weights.double(), A, atol=1e-6)
-    # The softmax shortcuts (the variants' floor, Frame Attention's flush of subnormals) leave backward finite.
+    # The softmax with subnormals flushed (every attention arch) leaves backward finite.
     for cls in ATTENTION_CLASSES:
         net = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
         for p in net.parameters():
@@ -232,13 +232,14 @@ def test_forward_without_autograd_follows_the_weights(cls: type) -> None:
         assert th.equal(m(x), fresh())
 
 
-def test_subnormal_flush_is_local_to_the_extractors() -> None:
+@pytest.mark.parametrize("cls", ATTENTION_CLASSES)
+def test_subnormal_flush_is_local_to_the_extractors(cls: type) -> None:
     tiny = 2.2250738585072014e-308  # a variable, so the product is computed at run time
-    m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    m = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     m(stacked(4)).sum().backward()
     with th.no_grad():
         m(stacked(4))
-    assert tiny * 0.5 != 0.0  # flushing is off again
+    assert tiny * 0.5 != 0.0  # flushing is off again, after forward, backward and a no-grad forward
     if th.set_flush_denormal(True):  # on where supported: the extractors leave it on
         try:
             m(stacked(4)).sum().backward()
@@ -321,6 +322,20 @@ def test_feature_attention_forward_is_its_equations() -> None:
     x = stacked(4, seed=6, dtype=th.float64)
     z_hat = feature_attention_reference(m, x)
     assert th.allclose(m(x), m.mlp(th.relu(z_hat).flatten(1)), atol=1e-10)
+
+
+def test_feature_attention_is_its_equations_in_float32_on_far_spread_logits() -> None:
+    # Noisy features in +-10 with large weights: many attention weights are subnormal or 0 in
+    # float32, which the flushed softmax sets to 0; nothing float32 can see changes.
+    th.manual_seed(7)
+    m = FeatureAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    for p in m.parameters():
+        p.data.normal_(0, 2.0)
+    x = stacked(5, seed=7, scale=10.0)
+    z_hat = m.attend(m.newest_frame(x))
+    reference = feature_attention_reference(m.double(), x.double())
+    assert (m.last_attention < 1e-30).any()  # some weights lie in or below the subnormal range
+    assert th.allclose(z_hat.double(), reference, atol=1e-4, rtol=1e-4)
 
 
 def test_selective_attention_passes_a_narrow_bottleneck() -> None:
