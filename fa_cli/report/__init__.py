@@ -35,7 +35,9 @@ from typing import Any
 
 from fa_cli import claims
 from fa_cli.diagnostics import write_late_table
-from fa_cli.report.data import METRICS, ComputeGroup, Condition, ReportError, Run, load_compute, load_provenance, load_runs
+from fa_cli.report.data import (
+    METRICS, ComputeGroup, Condition, ReportError, Run, Sitting, load_compute, load_provenance, load_runs, load_sittings,
+)
 from fa_cli.report.figures import choose_attention, draw_figures
 from fa_cli.report.stats import ConditionSummary, summarize
 from fa_cli.report.tables import print_claims, print_summary, write_index, write_tables, write_versus
@@ -66,6 +68,7 @@ class ReportResult:
     :param provenance: the distinct software and machines that trained the jobs (:func:`load_provenance`)
     :param compute: what each env and arch's jobs cost (:func:`load_compute`)
     :param busy_seconds: wall time during which at least one attempt ran
+    :param sittings: the run's stretches between stops (:func:`load_sittings`)
     """
 
     db: str
@@ -84,6 +87,7 @@ class ReportResult:
     claims: list[claims.ClaimResult] = field(default_factory=list)
     compute: list[ComputeGroup] = field(default_factory=list)
     busy_seconds: float = 0.0
+    sittings: list[Sitting] = field(default_factory=list)
 
 
 def build_report(
@@ -152,7 +156,7 @@ def build_report(
         skipped=skipped, tables=[], index=out_dir / "index.md", status_counts=status_counts,
         failed_jobs=failed_jobs, attention_job=attention.run.job_id if attention else None, seconds=0.0,
         provenance=load_provenance(store), claims=claim_results,
-        compute=compute, busy_seconds=busy_seconds,
+        compute=compute, busy_seconds=busy_seconds, sittings=load_sittings(store),
     )
     result.tables = write_tables(result, smoothing)
     versus = write_versus(result)

@@ -24,6 +24,7 @@ from sqlalchemy import func, select
 from fa_cli import provenance, records
 from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, then the attention variants
 from fa_cli.config import FaError, NoiseConfig
+from fa_cli.states import Outcome
 from fa_cli.store import Attempt, Job, Metric, Store
 
 METRICS = ("eval", "train")
@@ -392,3 +393,88 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
             busy += ended - max(started, end)
             end = ended
     return groups, busy
+
+
+# No attempt running for this long: the run was stopped, and a later attempt begins a new sitting.
+# While fa work runs, a worker claims its next job as soon as one ends (well under a second); a
+# stop and a start take longer than this (the workers' shutdown and their torch imports).
+SITTING_GAP_SECONDS = 20.0
+
+
+@dataclass(frozen=True)
+class Sitting:
+    """One stretch of a run: attempts running with no gap of :data:`SITTING_GAP_SECONDS` between them.
+
+    A sitting is what a start of ``fa work`` (or of several, side by side) to its stop trained;
+    the attempts that the stop ended were released with a checkpoint, and the next sitting's
+    attempts of those jobs resumed from it.
+
+    :param number: 1 for the first sitting, in order of time
+    :param started_at: the first claim (epoch seconds)
+    :param ended_at: the last attempt's end; None while an attempt is still running
+    :param busy_seconds: wall time with at least one ended attempt of the sitting running
+    :param worker_seconds: the ended attempts' time from claim to end, summed
+    :param outcomes: attempts by outcome (``running`` for an open one)
+    :param resumed: (job id, step) of each attempt that began from a checkpoint
+    :param released: (job id, checkpoint step) of each attempt that ended released
+    :param commits: fa's git commits the attempts ran (short), in order of first use
+    :param hosts: the hosts they ran on, in order of first use
+    """
+
+    number: int
+    started_at: float
+    ended_at: float | None
+    busy_seconds: float
+    worker_seconds: float
+    outcomes: dict[str, int]
+    resumed: list[tuple[int, int]]
+    released: list[tuple[int, int]]
+    commits: list[str]
+    hosts: list[str]
+
+    def row(self) -> dict[str, Any]:
+        return {
+            "sitting": self.number, "started_at": self.started_at, "ended_at": self.ended_at,
+            "busy_hours": round(self.busy_seconds / 3600.0, 4), "worker_hours": round(self.worker_seconds / 3600.0, 4),
+            "attempts": self.outcomes, "resumed": [list(r) for r in self.resumed],
+            "released": [list(r) for r in self.released], "commits": self.commits, "hosts": self.hosts,
+        }
+
+
+def load_sittings(store: Store) -> list[Sitting]:
+    """The run's sittings (:class:`Sitting`), in order of time, from the attempts alone."""
+    with store.read() as conn:
+        attempts = conn.execute(
+            select(Attempt.job_id, Attempt.started_at, Attempt.ended_at, Attempt.start_step, Attempt.end_step,
+                   Attempt.outcome, Attempt.provenance)
+            .order_by(Attempt.started_at, Attempt.id)
+        ).all()
+    stretches: list[list[Any]] = []
+    end = -math.inf
+    for attempt in attempts:
+        if attempt.started_at - end >= SITTING_GAP_SECONDS or not stretches:
+            stretches.append([])
+        stretches[-1].append(attempt)
+        end = max(end, math.inf if attempt.ended_at is None else attempt.ended_at)
+    sittings = []
+    for number, stretch in enumerate(stretches, start=1):
+        ended = [a for a in stretch if a.ended_at is not None]
+        busy, last = 0.0, -math.inf
+        for a in ended:  # already in order of their start: merge the intervals
+            if a.ended_at > last:
+                busy += a.ended_at - max(a.started_at, last)
+                last = a.ended_at
+        recorded = [a.provenance or {} for a in stretch]
+        sittings.append(Sitting(
+            number=number,
+            started_at=stretch[0].started_at,
+            ended_at=None if len(ended) < len(stretch) else max(a.ended_at for a in ended),
+            busy_seconds=busy,
+            worker_seconds=sum(a.ended_at - a.started_at for a in ended),
+            outcomes=dict(Counter(a.outcome or "running" for a in stretch).most_common()),
+            resumed=[(a.job_id, a.start_step) for a in stretch if a.start_step],
+            released=[(a.job_id, a.end_step or 0) for a in stretch if a.outcome == Outcome.RELEASED],
+            commits=list(dict.fromkeys((r.get("git_commit") or "no checkout")[:7] for r in recorded)),
+            hosts=list(dict.fromkeys(r.get("host") or "?" for r in recorded)),
+        ))
+    return sittings

@@ -11,6 +11,7 @@ import csv
 import json
 import math
 from collections import Counter
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -19,7 +20,7 @@ from rich.table import Table
 from rich.text import Text
 
 from fa_cli import claims
-from fa_cli.report.data import TRAIN_BINS
+from fa_cli.report.data import SITTING_GAP_SECONDS, TRAIN_BINS
 from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, BOOTSTRAP_RESAMPLES, CONFIDENCE, ConditionSummary
 
 if TYPE_CHECKING:
@@ -119,6 +120,7 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "attention_job": result.attention_job,
         "provenance": result.provenance,
         "compute": compute_payload(result),
+        "sittings": [sitting.row() for sitting in result.sittings],
     }
     json_path.write_text(json.dumps(payload, indent=2) + "\n")
 
@@ -243,6 +245,39 @@ def _compute_lines(result: ReportResult) -> list[str]:
     return lines
 
 
+def _utc(epoch: float | None) -> str:
+    return "running" if epoch is None else datetime.fromtimestamp(epoch, timezone.utc).strftime("%Y-%m-%d %H:%M")
+
+
+def _job_steps(pairs: list[tuple[int, int]], word: str) -> str:
+    return "; ".join(f"{job} {word} {step:,}" for job, step in pairs) or "-"
+
+
+def _sitting_lines(result: ReportResult) -> list[str]:
+    """``index.md``'s "Sittings": each stretch of the run between stops, and what each stop left behind."""
+    lines = [
+        "", "## Sittings", "",
+        f"A sitting: attempts running with no gap of {SITTING_GAP_SECONDS:.0f} s or more between them, "
+        "i.e. one start of `fa work` (or several side by side) to its stop. A stop (Ctrl-C, SIGTERM, `fa cancel`) "
+        "releases each running job with a checkpoint at its last rollout start, so it loses at most one rollout "
+        "of steps per released job and the workers' start-up; the next sitting resumes those jobs from their "
+        "checkpoints. Busy h: wall time with an attempt running; worker-h: the attempts' time summed.",
+        "",
+        "| # | Started (UTC) | Ended (UTC) | Busy h | Worker-h | Attempts | Resumed (job from step) "
+        "| Released (job at step) | fa commit | Host |",
+        "|---:|---|---|---:|---:|---|---|---|---|---|",
+    ]
+    for sitting in result.sittings:
+        attempts = ", ".join(f"{n} {outcome}" for outcome, n in sitting.outcomes.items())
+        lines.append(
+            f"| {sitting.number} | {_utc(sitting.started_at)} | {_utc(sitting.ended_at)} "
+            f"| {sitting.busy_seconds / 3600:.2f} | {sitting.worker_seconds / 3600:.2f} | {attempts} "
+            f"| {_job_steps(sitting.resumed, 'from')} | {_job_steps(sitting.released, 'at')} "
+            f"| {_md_cell(', '.join(sitting.commits))} | {_md_cell(', '.join(sitting.hosts))} |"
+        )
+    return lines
+
+
 def settings() -> dict[str, Any]:
     """The statistics' settings, as ``summary.json`` records them."""
     return {
@@ -334,6 +369,8 @@ def write_index(result: ReportResult, smoothing: int) -> None:
             lines.append("| " + " | ".join(_md_cell(str(c or "?")) for c in cells) + " |")
     if result.compute:
         lines += _compute_lines(result)
+    if result.sittings:
+        lines += _sitting_lines(result)
     result.index.write_text("\n".join(lines) + "\n")
 
 
