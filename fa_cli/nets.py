@@ -27,6 +27,7 @@ variants use the same attention block.
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -188,13 +189,32 @@ def _frame_attention_fold(
     return embed, proj, g_cat, value[:, :frames].reshape(heads * frames, d_model), value[:, frames].sum(0)
 
 
+# Samples of a batch whose attention weights and scores are formed together, at most this many
+# values of weights a group (the whole batch when it has fewer): the softmax and the products
+# around it then run on tensors that stay in the core's cache between them instead of passing
+# through memory each time. Frame Attention's weights are B*d*d*heads values, 200,704 for a
+# minibatch of 64 at 28 tokens (one group) but 3.0 M (12 MB) at 108 tokens, where groups of 8
+# measured 40-45% faster for forward and backward (values per group from 150 k to 750 k alike).
+_ATTENTION_GROUP_VALUES = 400_000
+
+
+def _sample_groups(batch: int, per_sample: int) -> list[tuple[int, int]]:
+    """[start, stop) ranges that split ``batch`` samples into equal groups of at most
+    :data:`_ATTENTION_GROUP_VALUES` attention weights (one range when the batch has fewer)."""
+    groups = max(1, min(batch, math.ceil(batch * per_sample / _ATTENTION_GROUP_VALUES)))
+    size = math.ceil(batch / groups)
+    return [(start, min(start + size, batch)) for start in range(0, batch, size)]
+
+
 def _frame_attention_core(
     h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
     """From H~ and the folded weights to ReLU(Z^), with what the backward reuses.
 
     Batched products over the attention weights are laid out with the F (= 4) side as
-    rows, (B, F, d*heads): measured 2-3x faster here than with F as columns.
+    rows, (B, F, d*heads): measured 2-3x faster here than with F as columns. The batch
+    runs in groups of samples (:func:`_sample_groups`), each written into its rows of
+    the outputs.
 
     :param h_tilde: H + P, (B, d, F) contiguous
     :return: ``y`` = ReLU(Z^) (B*d, d_model); ``queries`` (B, F, d*heads), column i*heads + h is
@@ -202,17 +222,24 @@ def _frame_attention_core(
         ``attended`` (B*d, heads*F), row i = [A_h H~]_i
     """
     batch, d, frames = h_tilde.shape
-    q_eff = th.addmm(g_cat[frames], h_tilde.view(batch * d, frames), g_cat[:frames], beta=scale, alpha=scale)
-    queries = q_eff.view(batch, d, heads, frames).permute(0, 3, 1, 2).reshape(batch, frames, d * heads)
-    # Scores laid out (B, key j, query i * head): the softmax runs over dim 1, whose inner
-    # stride is d*heads contiguous values (measured faster than over a last dimension of d).
-    scores = th.bmm(h_tilde, queries)
-    with _FlushDenormals():
-        attention = th.softmax(scores, dim=1)
-    del scores
-    attended_t = th.bmm(h_tilde.transpose(1, 2), attention)  # (B, F, d*heads): [A_h H~]^T for all heads
-    attended = attended_t.view(batch, frames, d, heads).permute(0, 2, 3, 1).reshape(batch * d, heads * frames)
-    y = th.addmm(value_bias, attended, value_out).relu_()
+    y = h_tilde.new_empty(batch * d, value_out.shape[1])
+    queries = h_tilde.new_empty(batch, frames, d * heads)
+    attention = h_tilde.new_empty(batch, d, d * heads)
+    attended = h_tilde.new_empty(batch * d, heads * frames)
+    for start, stop in _sample_groups(batch, d * d * heads):
+        h_part, n = h_tilde[start:stop], stop - start
+        rows = slice(start * d, stop * d)
+        q_eff = th.addmm(g_cat[frames], h_part.reshape(n * d, frames), g_cat[:frames], beta=scale, alpha=scale)
+        queries[start:stop].copy_(q_eff.view(n, d, heads, frames).permute(0, 3, 1, 2).reshape(n, frames, d * heads))
+        # Scores laid out (B, key j, query i * head): the softmax runs over dim 1, whose inner
+        # stride is d*heads contiguous values (measured faster than over a last dimension of d).
+        scores = th.bmm(h_part, queries[start:stop])
+        with _FlushDenormals():
+            th._softmax(scores, 1, False, out=attention[start:stop])
+        del scores
+        attended_t = th.bmm(h_part.transpose(1, 2), attention[start:stop])  # (n, F, d*heads): [A_h H~]^T, all heads
+        attended[rows].copy_(attended_t.view(n, frames, d, heads).permute(0, 2, 3, 1).reshape(n * d, heads * frames))
+        th.addmm(value_bias, attended[rows], value_out, out=y[rows]).relu_()
     return y, queries, attention, attended
 
 
@@ -222,10 +249,10 @@ class _FrameAttentionFunction(th.autograd.Function):
     The backward reuses the folded weights and what the forward made anyway (H~, the
     effective queries, the attention weights, A_h H~, the output) and saves nothing
     else; it keeps every product over the attention weights in the rows-of-F layout
-    (see :func:`_frame_attention_core`), accumulates the three paths into H~ (values,
-    keys, queries) in place and in the observations' own layout (B, F, d), and takes
-    the folds' gradients by hand. tests/test_nets.py checks the gradients against
-    autograd through the plain equations.
+    (see :func:`_frame_attention_core`), runs in the forward's groups of samples,
+    accumulates the three paths into H~ (values, keys, queries) in place and in the
+    observations' own layout (B, F, d), and takes the folds' gradients by hand.
+    tests/test_nets.py checks the gradients against autograd through the plain equations.
     """
 
     @staticmethod
@@ -261,30 +288,37 @@ class _FrameAttentionFunction(th.autograd.Function):
         batch, d, _f = h_tilde.shape
         d_model = embed.shape[0]
         d_k = d_model // heads
-        # Z^ = attended value_out + value_bias, then ReLU.
-        grad_z = th.ops.aten.threshold_backward(grad_y.reshape(batch * d, d_model), y, 0)
-        grad_value_out = attended.t() @ grad_z
-        grad_value_bias = grad_z.sum(0)
-        grad_attended = grad_z @ value_out.t()  # (B*d, heads*F)
-        grad_attended_t = grad_attended.view(batch, d, heads, frames).permute(0, 3, 1, 2).reshape(batch, frames, d * heads)
-        # attended_t = H~^T A: into A, and into H~ (kept as (B, F, d), as are all H~ gradients here).
-        grad_attention = th.bmm(h_tilde, grad_attended_t)  # (B, d, d*heads)
-        grad_h_t = th.bmm(grad_attended_t, attention.transpose(1, 2))  # (B, F, d)
-        with _FlushDenormals():
-            grad_scores = th._softmax_backward_data(grad_attention, attention, 1, attention.dtype)
-        del grad_attention
-        # scores = H~ queries (per sample): into H~ (the keys) and into the queries.
-        grad_h_t.baddbmm_(queries, grad_scores.transpose(1, 2))
-        grad_queries = th.bmm(h_tilde.transpose(1, 2), grad_scores)  # (B, F, d*heads)
-        del grad_scores
-        grad_q = grad_queries.view(batch, frames, d, heads).permute(0, 2, 3, 1).reshape(batch * d, heads * frames)
-        # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
-        grad_h_t.baddbmm_(
-            g_cat[:frames].expand(batch, frames, heads * frames), grad_q.view(batch, d, -1).transpose(1, 2), alpha=scale
-        )
-        grad_g_cat = th.empty_like(g_cat)
-        th.mm(h_tilde.view(batch * d, frames).t(), grad_q, out=grad_g_cat[:frames])
-        th.sum(grad_q, 0, out=grad_g_cat[frames])
+        grad_y = grad_y.reshape(batch * d, d_model)
+        grad_value_out = value_out.new_zeros(value_out.shape)
+        grad_value_bias = value_out.new_zeros(d_model)
+        grad_g_cat = g_cat.new_zeros(g_cat.shape)
+        grad_h_t = h_tilde.new_empty(batch, frames, d)  # all H~ gradients are kept as (B, F, d)
+        for start, stop in _sample_groups(batch, d * d * heads):
+            h_part, n, rows = h_tilde[start:stop], stop - start, slice(start * d, stop * d)
+            attention_part, grad_h_part = attention[start:stop], grad_h_t[start:stop]
+            # Z^ = attended value_out + value_bias, then ReLU.
+            grad_z = th.ops.aten.threshold_backward(grad_y[rows], y[rows], 0)
+            grad_value_out.addmm_(attended[rows].t(), grad_z)
+            grad_value_bias += grad_z.sum(0)
+            grad_attended = grad_z @ value_out.t()  # (n*d, heads*F)
+            grad_attended_t = grad_attended.view(n, d, heads, frames).permute(0, 3, 1, 2).reshape(n, frames, d * heads)
+            # attended_t = H~^T A: into A, and into H~.
+            grad_attention = th.bmm(h_part, grad_attended_t)  # (n, d, d*heads)
+            th.bmm(grad_attended_t, attention_part.transpose(1, 2), out=grad_h_part)
+            with _FlushDenormals():
+                grad_scores = th._softmax_backward_data(grad_attention, attention_part, 1, attention.dtype)
+            del grad_attention
+            # scores = H~ queries (per sample): into H~ (the keys) and into the queries.
+            grad_h_part.baddbmm_(queries[start:stop], grad_scores.transpose(1, 2))
+            grad_queries = th.bmm(h_part.transpose(1, 2), grad_scores)  # (n, F, d*heads)
+            del grad_scores
+            grad_q = grad_queries.view(n, frames, d, heads).permute(0, 2, 3, 1).reshape(n * d, heads * frames)
+            # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
+            grad_h_part.baddbmm_(
+                g_cat[:frames].expand(n, frames, heads * frames), grad_q.view(n, d, -1).transpose(1, 2), alpha=scale
+            )
+            grad_g_cat[:frames].addmm_(h_part.reshape(n * d, frames).t(), grad_q)
+            grad_g_cat[frames] += grad_q.sum(0)
         grad_g = grad_g_cat.mul_(scale).view(frames + 1, heads, frames).transpose(0, 1)  # (heads, F+1, F)
         # The folds: g_h = Pq_h^T Pk_h[:, :F]; value_h = Pv_h^T W_h^O^T; proj = W^{QKV} embed.
         q_proj, k_proj, v_proj = proj.view(3, heads, d_k, frames + 1).unbind(0)

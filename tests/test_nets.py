@@ -173,6 +173,48 @@ def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5() 
     assert th.allclose(ours_x, x.grad, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("group_values", [None, 3 * D * D * SMALL["heads"], D * D * SMALL["heads"]])
+def test_frame_attention_in_groups_of_samples_is_the_same_function(group_values: int | None, monkeypatch) -> None:
+    # Large frames run the batch in groups of samples (cache-sized attention weights): groups of 3 of 16
+    # samples (the last one short) and of 1 give the plain equations' outputs, weights and gradients.
+    from fa_cli import nets
+
+    if group_values is not None:
+        monkeypatch.setattr(nets, "_ATTENTION_GROUP_VALUES", group_values)
+    expected = {None: 1, 3 * D * D * SMALL["heads"]: 6, D * D * SMALL["heads"]: 16}[group_values]
+    assert len(nets._sample_groups(16, D * D * SMALL["heads"])) == expected
+    th.manual_seed(11)
+    m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    for p in m.parameters():
+        p.data.normal_(0, 0.3)
+    x = stacked(16, seed=11, scale=3.0).requires_grad_(True)
+    weights = th.randn(16, SMALL["features_dim"])
+    (m(x) * weights).sum().backward()
+    ours = {name: p.grad.clone() for name, p in m.named_parameters()}
+    ours_x, ours_attention = x.grad.clone(), m.last_attention.clone()
+    with th.no_grad():
+        no_grad_out = m(x)
+    m.zero_grad()
+    x.grad = None
+    reference, A = paper_frame_attention(m, x)
+    (reference * weights).sum().backward()
+    assert th.allclose(no_grad_out, reference, atol=1e-6) and th.allclose(ours_attention, A, atol=1e-6)
+    for name, p in m.named_parameters():
+        assert th.allclose(ours[name], p.grad, atol=1e-5, rtol=1e-5), (name, (ours[name] - p.grad).abs().max())
+    assert th.allclose(ours_x, x.grad, atol=1e-5, rtol=1e-5)
+
+
+def test_sample_groups_cover_the_batch_in_equal_groups() -> None:
+    from fa_cli.nets import _ATTENTION_GROUP_VALUES, _sample_groups
+
+    assert _sample_groups(64, 28 * 28 * 4) == [(0, 64)]  # LunarLander at 20 noisy dims: one group
+    groups = _sample_groups(64, 108 * 108 * 4)  # at 100 noisy dims: 12 MB of weights, split
+    assert groups[0] == (0, 8) and groups[-1][1] == 64 and len(groups) == 8
+    assert all(b == c for (_, b), (c, _) in zip(groups, groups[1:]))
+    assert all((stop - start) * 108 * 108 * 4 <= _ATTENTION_GROUP_VALUES for start, stop in groups)
+    assert _sample_groups(5, 10**9) == [(i, i + 1) for i in range(5)]  # never fewer than one sample
+
+
 @pytest.mark.parametrize("cls", ATTENTION_CLASSES)
 def test_forward_without_autograd_is_the_same_function(cls: type) -> None:
     th.manual_seed(9)
