@@ -189,20 +189,22 @@ def _frame_attention_fold(
     return embed, proj, g_cat, value[:, :frames].reshape(heads * frames, d_model), value[:, frames].sum(0)
 
 
-# Samples of a batch whose attention weights and scores are formed together, at most this many
-# values of weights a group (the whole batch when it has fewer): the softmax and the products
-# around it then run on tensors that stay in the core's cache between them instead of passing
-# through memory each time. Frame Attention's weights are B*d*d*heads values, 200,704 for a
-# minibatch of 64 at 28 tokens (one group) but 3.0 M (12 MB) at 108 tokens, where groups of 8
-# measured 40-45% faster for forward and backward (values per group from 150 k to 750 k alike).
-_ATTENTION_GROUP_VALUES = 400_000
+# The batch's samples are attended in groups of about this many attention weights, and at least
+# _ATTENTION_GROUP_SAMPLES samples a group: the softmax and the products around it then run on
+# tensors that stay in the core's cache between them instead of passing through memory each
+# time, and groups are not so small that each op's fixed cost dominates. Frame Attention's weights
+# are B*d*d*heads values: a minibatch of 64 at 28 tokens holds 200,704 (two groups of 32 measured
+# 4-10% faster than one), at 108 tokens 3.0 M, 12 MB (groups of 8 measured 25-45% faster).
+_ATTENTION_GROUP_VALUES = 150_000
+_ATTENTION_GROUP_SAMPLES = 8
 
 
 def _sample_groups(batch: int, per_sample: int) -> list[tuple[int, int]]:
-    """[start, stop) ranges that split ``batch`` samples into equal groups of at most
-    :data:`_ATTENTION_GROUP_VALUES` attention weights (one range when the batch has fewer)."""
-    groups = max(1, min(batch, math.ceil(batch * per_sample / _ATTENTION_GROUP_VALUES)))
-    size = math.ceil(batch / groups)
+    """[start, stop) ranges that split ``batch`` samples into equal groups (the last one may be shorter)
+    of about :data:`_ATTENTION_GROUP_VALUES` attention weights and at least :data:`_ATTENTION_GROUP_SAMPLES`
+    samples, or the whole batch when it is that small."""
+    size = max(_ATTENTION_GROUP_SAMPLES, _ATTENTION_GROUP_VALUES // per_sample)
+    size = math.ceil(batch / math.ceil(batch / size))  # equal groups
     return [(start, min(start + size, batch)) for start in range(0, batch, size)]
 
 

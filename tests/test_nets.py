@@ -173,16 +173,17 @@ def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5() 
     assert th.allclose(ours_x, x.grad, atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("group_values", [None, 3 * D * D * SMALL["heads"], D * D * SMALL["heads"]])
-def test_frame_attention_in_groups_of_samples_is_the_same_function(group_values: int | None, monkeypatch) -> None:
-    # Large frames run the batch in groups of samples (cache-sized attention weights): groups of 3 of 16
-    # samples (the last one short) and of 1 give the plain equations' outputs, weights and gradients.
+@pytest.mark.parametrize("group", [None, (3, 1), (1, 1)])
+def test_frame_attention_in_groups_of_samples_is_the_same_function(group: tuple[int, int] | None, monkeypatch) -> None:
+    # The batch runs in groups of samples (cache-sized attention weights): one group, groups of 3 of
+    # 16 samples (the last one short) and of 1 give the plain equations' outputs, weights and gradients.
     from fa_cli import nets
 
-    if group_values is not None:
-        monkeypatch.setattr(nets, "_ATTENTION_GROUP_VALUES", group_values)
-    expected = {None: 1, 3 * D * D * SMALL["heads"]: 6, D * D * SMALL["heads"]: 16}[group_values]
-    assert len(nets._sample_groups(16, D * D * SMALL["heads"])) == expected
+    per_sample = D * D * SMALL["heads"]
+    if group is not None:
+        monkeypatch.setattr(nets, "_ATTENTION_GROUP_VALUES", group[0] * per_sample)
+        monkeypatch.setattr(nets, "_ATTENTION_GROUP_SAMPLES", group[1])
+    assert len(nets._sample_groups(16, per_sample)) == {None: 1, (3, 1): 6, (1, 1): 16}[group]
     th.manual_seed(11)
     m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     for p in m.parameters():
@@ -205,14 +206,19 @@ def test_frame_attention_in_groups_of_samples_is_the_same_function(group_values:
 
 
 def test_sample_groups_cover_the_batch_in_equal_groups() -> None:
-    from fa_cli.nets import _ATTENTION_GROUP_VALUES, _sample_groups
+    from fa_cli.nets import _sample_groups
 
-    assert _sample_groups(64, 28 * 28 * 4) == [(0, 64)]  # LunarLander at 20 noisy dims: one group
-    groups = _sample_groups(64, 108 * 108 * 4)  # at 100 noisy dims: 12 MB of weights, split
-    assert groups[0] == (0, 8) and groups[-1][1] == 64 and len(groups) == 8
-    assert all(b == c for (_, b), (c, _) in zip(groups, groups[1:]))
-    assert all((stop - start) * 108 * 108 * 4 <= _ATTENTION_GROUP_VALUES for start, stop in groups)
-    assert _sample_groups(5, 10**9) == [(i, i + 1) for i in range(5)]  # never fewer than one sample
+    def sizes(batch: int, tokens: int) -> list[int]:
+        groups = _sample_groups(batch, tokens * tokens * 4)
+        assert groups[0][0] == 0 and groups[-1][1] == batch
+        assert all(b == c for (_, b), (c, _) in zip(groups, groups[1:]))  # contiguous, no overlap
+        return [stop - start for start, stop in groups]
+
+    assert sizes(64, 28) == [32, 32]  # a LunarLander minibatch at 20 noisy dims
+    assert sizes(64, 48) == [16] * 4 and sizes(64, 68) == [8] * 8
+    assert sizes(64, 108) == [8] * 8  # at 100 noisy dims: 8 samples is the smallest group
+    assert sizes(16, 28) == [16] and sizes(5, 108) == [5]  # a rollout and an evaluation step: one group
+    assert sizes(100, 108) == [8] * 12 + [4]
 
 
 @pytest.mark.parametrize("cls", ATTENTION_CLASSES)
