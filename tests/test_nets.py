@@ -135,7 +135,8 @@ def test_frame_attention_rejects_a_stack_that_does_not_divide() -> None:
 
 
 def test_large_logits_stay_exact_in_float32() -> None:
-    # Noisy features spread the logits far; the softmax floor must not change the result.
+    # Noisy features spread the logits far: many attention weights are subnormal or 0 in float32,
+    # which the flushed softmax sets to 0; nothing float32 can see changes.
     th.manual_seed(3)
     m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     for p in m.parameters():
@@ -143,9 +144,17 @@ def test_large_logits_stay_exact_in_float32() -> None:
     x = stacked(5, seed=3, scale=10.0)
     out, weights = m(x), m.last_attention
     ref, A = paper_frame_attention(m.double(), x.double())
-    assert (A < 1e-13).any()  # some logits lie beyond the floor
+    assert (A < 1e-13).any()  # some weights far below their row's largest
     assert th.allclose(out.double(), ref, atol=1e-4, rtol=1e-4)
     assert th.allclose(weights.double(), A, atol=1e-6)
+    # The same for the variants' attention block (Feature-Attention's, which the others share).
+    th.manual_seed(7)
+    feature = FeatureAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+    for p in feature.parameters():
+        p.data.normal_(0, 2.0)
+    z_hat = feature.attend(feature.newest_frame(x))
+    assert (feature.last_attention < 1e-30).any()  # some weights in or below the subnormal range
+    assert th.allclose(z_hat.double(), feature_attention_reference(feature.double(), x.double()), atol=1e-4, rtol=1e-4)
     # The softmax with subnormals flushed (every attention arch) leaves backward finite.
     for cls in ATTENTION_CLASSES:
         net = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
@@ -155,28 +164,11 @@ def test_large_logits_stay_exact_in_float32() -> None:
         assert all(th.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
 
 
-def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5() -> None:
-    th.manual_seed(8)
-    m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
-    for p in m.parameters():
-        p.data.normal_(0, 0.3)
-    x = stacked(16, seed=8, scale=3.0).requires_grad_(True)
-    weights = th.randn(16, SMALL["features_dim"])
-    (m(x) * weights).sum().backward()
-    ours = {name: p.grad.clone() for name, p in m.named_parameters()}
-    ours_x = x.grad.clone()
-    m.zero_grad()
-    x.grad = None
-    (paper_frame_attention(m, x)[0] * weights).sum().backward()
-    for name, p in m.named_parameters():
-        assert th.allclose(ours[name], p.grad, atol=1e-5, rtol=1e-5), (name, (ours[name] - p.grad).abs().max())
-    assert th.allclose(ours_x, x.grad, atol=1e-5, rtol=1e-5)
-
-
 @pytest.mark.parametrize("group", [None, (3, 1), (1, 1)])
-def test_frame_attention_in_groups_of_samples_is_the_same_function(group: tuple[int, int] | None, monkeypatch) -> None:
-    # The batch runs in groups of samples (cache-sized attention weights): one group, groups of 3 of
-    # 16 samples (the last one short) and of 1 give the plain equations' outputs, weights and gradients.
+def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5(group: tuple[int, int] | None,
+                                                                             monkeypatch) -> None:
+    # The batch runs in groups of samples (cache-sized attention weights): in one group, in groups of 3
+    # of 16 samples (the last one short) and of 1, outputs, weights and gradients are the plain equations'.
     from fa_cli import nets
 
     per_sample = D * D * SMALL["heads"]
@@ -370,20 +362,6 @@ def test_feature_attention_forward_is_its_equations() -> None:
     x = stacked(4, seed=6, dtype=th.float64)
     z_hat = feature_attention_reference(m, x)
     assert th.allclose(m(x), m.mlp(th.relu(z_hat).flatten(1)), atol=1e-10)
-
-
-def test_feature_attention_is_its_equations_in_float32_on_far_spread_logits() -> None:
-    # Noisy features in +-10 with large weights: many attention weights are subnormal or 0 in
-    # float32, which the flushed softmax sets to 0; nothing float32 can see changes.
-    th.manual_seed(7)
-    m = FeatureAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
-    for p in m.parameters():
-        p.data.normal_(0, 2.0)
-    x = stacked(5, seed=7, scale=10.0)
-    z_hat = m.attend(m.newest_frame(x))
-    reference = feature_attention_reference(m.double(), x.double())
-    assert (m.last_attention < 1e-30).any()  # some weights lie in or below the subnormal range
-    assert th.allclose(z_hat.double(), reference, atol=1e-4, rtol=1e-4)
 
 
 def test_selective_attention_passes_a_narrow_bottleneck() -> None:
