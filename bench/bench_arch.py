@@ -160,13 +160,14 @@ def run(
     arch_kwargs: dict[str, Any],
     env_id: str = LUNAR,
     baseline: Path | None = None,
+    noise_dims: int = 20,
 ) -> list[ArchRuns]:
     """Interleave the archs: round r trains every arch's model by ``steps`` more steps,
     starting with a different arch each round (so none always goes first)."""
     runs = []
     old = load_nets_copy(baseline) if baseline else None
     for arch in archs:
-        config = job_config(arch, attention_in, n_steps, seed, arch_kwargs, env_id)
+        config = job_config(arch, attention_in, n_steps, seed, arch_kwargs, env_id, noise_dims)
         runs.append(ArchRuns(arch, build(config, adam_unfused), arch))
         if old is not None and arch != "mlp":
             runs.append(ArchRuns(arch, build_with(old, config, adam_unfused), f"{arch} (baseline)"))
@@ -266,7 +267,8 @@ def settings(result: dict[str, Any]) -> str:
     """One line: what was trained, and how long."""
     kwargs = result.get("arch_kwargs") or {}
     return (
-        f"{result['env_id']}, uniform noise on 20 appended features, frame stack {result['frame_stack']}, Zoo preset"
+        f"{result['env_id']}, uniform noise on {result.get('noise', 'uniform-20').split('-')[1]} appended features, "
+        f"frame stack {result['frame_stack']}, Zoo preset"
         f"{' (n_steps 256)' if result.get('quick') else ''}, attention_in={result['attention_in']}, "
         f"{result['rounds']} rounds x {result['steps_per_round']} steps per arch, torch {result['torch']} on 1 thread, "
         f"{'fused' if result.get('adam_fused', True) else 'unfused (experiment)'} Adam"
@@ -306,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baseline", type=Path, help="another fa_cli/nets.py: its attention extractors train alongside")
     parser.add_argument("--attention-in", choices=("actor", "both"), default="actor")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--noise-dims", type=int, default=20, help="uniform noise on this many appended features (default 20)")
     parser.add_argument(
         "--arch-kwargs", type=json.loads, default={}, help='JSON overrides for the attention archs, e.g. \'{"d_model": 32}\''
     )
@@ -321,12 +324,12 @@ def main(argv: list[str] | None = None) -> int:
     started, load_start = time.perf_counter(), os.getloadavg()[0]
     runs = run(
         args.archs, rounds, steps, n_steps, args.attention_in, args.seed, args.adam_unfused, args.arch_kwargs,
-        args.env, args.baseline,
+        args.env, args.baseline, args.noise_dims,
     )
     result = {
         "env_id": args.env,
         "baseline": str(args.baseline) if args.baseline else None,
-        "noise": "uniform-20",
+        "noise": f"uniform-{args.noise_dims}",
         "frame_stack": 4,
         "attention_in": args.attention_in,
         "rounds": rounds,
