@@ -204,6 +204,8 @@ def _sample_groups(batch: int, per_sample: int) -> list[tuple[int, int]]:
     of about :data:`_ATTENTION_GROUP_VALUES` attention weights and at least :data:`_ATTENTION_GROUP_SAMPLES`
     samples, or the whole batch when it is that small."""
     size = max(_ATTENTION_GROUP_SAMPLES, _ATTENTION_GROUP_VALUES // per_sample)
+    if batch <= size:
+        return [(0, batch)]
     size = math.ceil(batch / math.ceil(batch / size))  # equal groups
     return [(start, min(start + size, batch)) for start in range(0, batch, size)]
 

@@ -211,6 +211,7 @@ def test_sample_groups_cover_the_batch_in_equal_groups() -> None:
     assert sizes(64, 108) == [8] * 8  # at 100 noisy dims: 8 samples is the smallest group
     assert sizes(16, 28) == [16] and sizes(5, 108) == [5]  # a rollout and an evaluation step: one group
     assert sizes(100, 108) == [8] * 12 + [4]
+    assert _sample_groups(0, 28 * 28 * 4) == [(0, 0)]  # an empty batch is one empty group
 
 
 @pytest.mark.parametrize("cls", ATTENTION_CLASSES)
