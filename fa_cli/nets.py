@@ -195,7 +195,7 @@ def _frame_attention_fold(
 # time, and groups are not so small that each op's fixed cost dominates. Frame Attention's weights
 # are B*d*d*heads values: a minibatch of 64 at 28 tokens holds 200,704 (two groups of 32 measured
 # 4-10% faster than one), at 108 tokens 3.0 M, 12 MB (groups of 8 measured 25-45% faster).
-_ATTENTION_GROUP_VALUES = 150_000
+_ATTENTION_GROUP_VALUES = 400_000
 _ATTENTION_GROUP_SAMPLES = 8
 
 
@@ -210,15 +210,45 @@ def _sample_groups(batch: int, per_sample: int) -> list[tuple[int, int]]:
     return [(start, min(start + size, batch)) for start in range(0, batch, size)]
 
 
+def _attend_group(
+    h_part: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float,
+    out: tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor] | None = None,
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """:func:`_frame_attention_core` for one group of samples: into new tensors, or into ``out``'s (its rows)."""
+    n, d, frames = h_part.shape
+    q_eff = th.addmm(g_cat[frames], h_part.view(n * d, frames), g_cat[:frames], beta=scale, alpha=scale)
+    q_layout = q_eff.view(n, d, heads, frames).permute(0, 3, 1, 2)  # (n, F, d, heads)
+    if out is None:
+        queries = q_layout.reshape(n, frames, d * heads)
+    else:
+        queries = out[1]
+        queries.view(n, frames, d, heads).copy_(q_layout)
+    # Scores laid out (B, key j, query i * head): the softmax runs over dim 1, whose inner
+    # stride is d*heads contiguous values (measured faster than over a last dimension of d).
+    scores = th.bmm(h_part, queries)
+    with _FlushDenormals():
+        attention = th.softmax(scores, dim=1) if out is None else th._softmax(scores, 1, False, out=out[2])
+    del scores
+    attended_t = th.bmm(h_part.transpose(1, 2), attention)  # (n, F, d*heads): [A_h H~]^T for all heads
+    a_layout = attended_t.view(n, frames, d, heads).permute(0, 2, 3, 1)  # (n, d, heads, F)
+    if out is None:
+        attended = a_layout.reshape(n * d, heads * frames)
+    else:
+        attended = out[3]
+        attended.view(n, d, heads, frames).copy_(a_layout)
+    y = th.addmm(value_bias, attended, value_out, out=None if out is None else out[0]).relu_()
+    return y, queries, attention, attended
+
+
 def _frame_attention_core(
     h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
     """From H~ and the folded weights to ReLU(Z^), with what the backward reuses.
 
     Batched products over the attention weights are laid out with the F (= 4) side as
-    rows, (B, F, d*heads): measured 2-3x faster here than with F as columns. The batch
-    runs in groups of samples (:func:`_sample_groups`), each written into its rows of
-    the outputs.
+    rows, (B, F, d*heads): measured 2-3x faster here than with F as columns. A batch of
+    several groups of samples (:func:`_sample_groups`) is attended group by group, each
+    written into its rows of the outputs.
 
     :param h_tilde: H + P, (B, d, F) contiguous
     :return: ``y`` = ReLU(Z^) (B*d, d_model); ``queries`` (B, F, d*heads), column i*heads + h is
@@ -226,25 +256,19 @@ def _frame_attention_core(
         ``attended`` (B*d, heads*F), row i = [A_h H~]_i
     """
     batch, d, frames = h_tilde.shape
-    y = h_tilde.new_empty(batch * d, value_out.shape[1])
-    queries = h_tilde.new_empty(batch, frames, d * heads)
-    attention = h_tilde.new_empty(batch, d, d * heads)
-    attended = h_tilde.new_empty(batch * d, heads * frames)
-    for start, stop in _sample_groups(batch, d * d * heads):
-        h_part, n = h_tilde[start:stop], stop - start
+    groups = _sample_groups(batch, d * d * heads)
+    if len(groups) == 1:
+        return _attend_group(h_tilde, g_cat, value_out, value_bias, heads, scale)
+    outputs = (
+        h_tilde.new_empty(batch * d, value_out.shape[1]), h_tilde.new_empty(batch, frames, d * heads),
+        h_tilde.new_empty(batch, d, d * heads), h_tilde.new_empty(batch * d, heads * frames),
+    )
+    y, queries, attention, attended = outputs
+    for start, stop in groups:
         rows = slice(start * d, stop * d)
-        q_eff = th.addmm(g_cat[frames], h_part.reshape(n * d, frames), g_cat[:frames], beta=scale, alpha=scale)
-        queries[start:stop].copy_(q_eff.view(n, d, heads, frames).permute(0, 3, 1, 2).reshape(n, frames, d * heads))
-        # Scores laid out (B, key j, query i * head): the softmax runs over dim 1, whose inner
-        # stride is d*heads contiguous values (measured faster than over a last dimension of d).
-        scores = th.bmm(h_part, queries[start:stop])
-        with _FlushDenormals():
-            th._softmax(scores, 1, False, out=attention[start:stop])
-        del scores
-        attended_t = th.bmm(h_part.transpose(1, 2), attention[start:stop])  # (n, F, d*heads): [A_h H~]^T, all heads
-        attended[rows].copy_(attended_t.view(n, frames, d, heads).permute(0, 2, 3, 1).reshape(n * d, heads * frames))
-        th.addmm(value_bias, attended[rows], value_out, out=y[rows]).relu_()
-    return y, queries, attention, attended
+        _attend_group(h_tilde[start:stop], g_cat, value_out, value_bias, heads, scale,
+                      out=(y[rows], queries[start:stop], attention[start:stop], attended[rows]))
+    return outputs
 
 
 class _FrameAttentionFunction(th.autograd.Function):

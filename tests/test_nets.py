@@ -206,8 +206,8 @@ def test_sample_groups_cover_the_batch_in_equal_groups() -> None:
         assert all(b == c for (_, b), (c, _) in zip(groups, groups[1:]))  # contiguous, no overlap
         return [stop - start for start, stop in groups]
 
-    assert sizes(64, 28) == [32, 32]  # a LunarLander minibatch at 20 noisy dims
-    assert sizes(64, 48) == [16] * 4 and sizes(64, 68) == [8] * 8
+    assert sizes(64, 28) == [64]  # a LunarLander minibatch at 20 noisy dims: one group
+    assert sizes(64, 48) == [32, 32] and sizes(64, 68) == [16] * 4
     assert sizes(64, 108) == [8] * 8  # at 100 noisy dims: 8 samples is the smallest group
     assert sizes(16, 28) == [16] and sizes(5, 108) == [5]  # a rollout and an evaluation step: one group
     assert sizes(100, 108) == [8] * 12 + [4]
