@@ -153,25 +153,26 @@ class Architecture:
 # arch's time per step from issue 15's extractors, measured side by side per phase
 # (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that run's update/rollout split).
 # Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
-# on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1): Frame Attention at 108 tokens is
-# 9.9x mlp against 2.1x at 28.
+# on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), measured 2026-12-17 with the
+# extractors as they are (Frame Attention in cache-sized groups of samples): Frame Attention at 108
+# tokens is 7.6x mlp against 2.0x at 28, the variants 10.5-11.6x.
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
         "frame_attention", "Frame Attention", "tab:purple", 2.26, "fa_cli.nets:FrameAttentionExtractor",
-        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.30, 0.22, 0.48),
+        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.43, 0.25, 0.32),
     ),
     Architecture(
         "feature_attention", "Feature-Attention", "tab:green", 2.82, "fa_cli.nets:FeatureAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.11, 0.63, 0.26),
+        _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.28, 0.38, 0.34),
     ),
     Architecture(
         "selective_attention", "Selective-Attention", "tab:brown", 2.73, "fa_cli.nets:SelectiveAttentionExtractor",
-        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.09, 0.71, 0.20),
+        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.31, 0.32, 0.37),
     ),
     Architecture(
         "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.84, "fa_cli.nets:HardGatedAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.27, 0.45, 0.28),
+        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.32, 0.48, 0.20),
     ),
 )
 
