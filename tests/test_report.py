@@ -559,33 +559,34 @@ def test_sittings_are_the_stretches_between_stops_with_what_each_stop_released(t
     first, second = {"git_commit": "aaaaaaa1234", "host": "laptop"}, {"git_commit": "bbbbbbb5678", "host": "server"}
     with store.write() as conn:
         a, b, c = (_add_job(conn, _cfg(LUNAR, "mlp", seed), "done") for seed in range(3))
-        # Sitting 1: job a done, then c claimed 5 s after it ended (no stop: the same fa work), and a stop at
-        # 1300 released b and c with checkpoints. Sitting 2, started 10 minutes later on another machine
-        # and commit, resumed both; c is still running.
-        spans = [(a, "done", 0, 10_000, 1000.0, 1100.0, first), (b, "released", 0, 6_000, 1010.0, 1300.0, first),
-                 (c, "released", 0, 2_000, 1105.0, 1300.0, first),
-                 (b, "done", 6_000, 10_000, 1900.0, 2000.0, second), (c, None, 2_000, None, 1901.0, None, second)]
+        # Sitting 1, one worker: job a done, b claimed 5 s later (the same fa work), then a stop at 1300
+        # released b. Sitting 2, ten minutes later on another machine and commit, two workers: b resumed
+        # and done, c released by a stop at 2001. Sitting 3: a restart 9 s after that stop; c still runs.
+        spans = [(a, "done", 0, 10_000, 1000.0, 1100.0, first), (b, "released", 0, 6_000, 1105.0, 1300.0, first),
+                 (b, "done", 6_000, 10_000, 1900.0, 2000.0, second), (c, "released", 0, 2_000, 1901.0, 2001.0, second),
+                 (c, None, 2_000, None, 2010.0, None, second)]
         for n, (job, outcome, start, end, started, ended, prov) in enumerate(spans):
             conn.execute(insert(Attempt).values(job_id=job, attempt=1, owner=f"h/{n}", start_step=start, end_step=end,
                                                 started_at=started, ended_at=ended, outcome=outcome, provenance=prov))
-    assert 1105.0 - 1100.0 < SITTING_GAP_SECONDS < 1900.0 - 1300.0
+    assert 1105.0 - 1100.0 < SITTING_GAP_SECONDS and 2010.0 - 2001.0 < SITTING_GAP_SECONDS < 1900.0 - 1300.0
     result = build_report(store, tmp_path / "r")
-    one, two = result.sittings
+    one, two, three = result.sittings
     assert (one.number, one.started_at, one.ended_at) == (1, 1000.0, 1300.0)
-    assert one.busy_seconds == pytest.approx(300.0) and one.worker_seconds == pytest.approx(100 + 290 + 195)
-    assert one.outcomes == {"released": 2, "done": 1} and one.resumed == []
-    assert one.released == [(b, 6_000), (c, 2_000)] and one.commits == ["aaaaaaa"] and one.hosts == ["laptop"]
-    assert (two.number, two.started_at, two.ended_at) == (2, 1900.0, None)  # an attempt still runs
-    assert two.busy_seconds == pytest.approx(100.0) and two.outcomes == {"done": 1, "running": 1}
-    assert two.resumed == [(b, 6_000), (c, 2_000)] and two.released == [] and two.commits == ["bbbbbbb"]
+    assert one.busy_seconds == pytest.approx(295.0) and one.worker_seconds == pytest.approx(295.0)
+    assert one.outcomes == {"done": 1, "released": 1} and one.resumed == [] and one.released == [(b, 6_000)]
+    assert one.commits == ["aaaaaaa"] and one.hosts == ["laptop"]
+    assert (two.started_at, two.ended_at, two.busy_seconds, two.worker_seconds) == (1900.0, 2001.0, 101.0, 200.0)
+    assert two.resumed == [(b, 6_000)] and two.released == [(c, 2_000)] and two.commits == ["bbbbbbb"]
+    assert (three.number, three.started_at, three.ended_at) == (3, 2010.0, None)  # an attempt still runs
+    assert three.outcomes == {"running": 1} and three.resumed == [(c, 2_000)] and three.busy_seconds == 0.0
     index = (tmp_path / "r" / "index.md").read_text()
-    rows = [line for line in index.split("## Sittings")[1].splitlines() if line.startswith(("| 1 |", "| 2 |"))]
-    assert rows[0] == (f"| 1 | 1970-01-01 00:16 | 1970-01-01 00:21 | 0.08 | 0.16 | 2 released, 1 done | - "
-                       f"| {b} at 6,000; {c} at 2,000 | aaaaaaa | laptop |")
-    assert rows[1].startswith(f"| 2 | 1970-01-01 00:31 | running | 0.03 | 0.03 | 1 done, 1 running "
-                              f"| {b} from 6,000; {c} from 2,000 | - | bbbbbbb | server |")
+    rows = [line for line in index.split("## Sittings")[1].splitlines() if line.startswith(("| 1 |", "| 3 |"))]
+    assert rows == [
+        f"| 1 | 1970-01-01 00:16 | 1970-01-01 00:21 | 0.08 | 0.08 | 1 done, 1 released | - | {b} at 6,000 | aaaaaaa | laptop |",
+        f"| 3 | 1970-01-01 00:33 | running | 0.00 | 0.00 | 1 running | {c} from 2,000 | - | bbbbbbb | server |",
+    ]
     payload = json.loads((tmp_path / "r" / "summary.json").read_text())["sittings"]
-    assert [s["released"] for s in payload] == [[[b, 6_000], [c, 2_000]], []]
+    assert [s["released"] for s in payload] == [[[b, 6_000]], [[c, 2_000]], []]
     store.dispose()
 
 

@@ -395,15 +395,17 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
     return groups, busy
 
 
-# No attempt running for this long: the run was stopped, and a later attempt begins a new sitting.
-# While fa work runs, a worker claims its next job as soon as one ends (well under a second); a
-# stop and a start take longer than this (the workers' shutdown and their torch imports).
+# A new sitting begins with an attempt claimed while nothing ran, after a gap of this long or after
+# a stop: while fa work runs, a worker claims its next job as soon as one ends (well under a
+# second); a stop ends its attempts released (or lost, found when their leases expired), and a
+# quick restart can follow it within seconds.
 SITTING_GAP_SECONDS = 20.0
+STOPPED = (Outcome.RELEASED, Outcome.LOST)
 
 
 @dataclass(frozen=True)
 class Sitting:
-    """One stretch of a run: attempts running with no gap of :data:`SITTING_GAP_SECONDS` between them.
+    """One stretch of a run, from a start of ``fa work`` to its stop (see :data:`SITTING_GAP_SECONDS`).
 
     A sitting is what a start of ``fa work`` (or of several, side by side) to its stop trained;
     the attempts that the stop ended were released with a checkpoint, and the next sitting's
@@ -450,12 +452,15 @@ def load_sittings(store: Store) -> list[Sitting]:
             .order_by(Attempt.started_at, Attempt.id)
         ).all()
     stretches: list[list[Any]] = []
-    end = -math.inf
+    end, last_outcome = -math.inf, None  # the latest end so far, and how that attempt ended
     for attempt in attempts:
-        if attempt.started_at - end >= SITTING_GAP_SECONDS or not stretches:
+        idle = attempt.started_at >= end  # nothing was running when this attempt was claimed
+        if not stretches or (idle and (attempt.started_at - end >= SITTING_GAP_SECONDS or last_outcome in STOPPED)):
             stretches.append([])
         stretches[-1].append(attempt)
-        end = max(end, math.inf if attempt.ended_at is None else attempt.ended_at)
+        ended = math.inf if attempt.ended_at is None else attempt.ended_at
+        if ended >= end:
+            end, last_outcome = ended, attempt.outcome
     sittings = []
     for number, stretch in enumerate(stretches, start=1):
         ended = [a for a in stretch if a.ended_at is not None]

@@ -257,11 +257,14 @@ def _sitting_lines(result: ReportResult) -> list[str]:
     """``index.md``'s "Sittings": each stretch of the run between stops, and what each stop left behind."""
     lines = [
         "", "## Sittings", "",
-        f"A sitting: attempts running with no gap of {SITTING_GAP_SECONDS:.0f} s or more between them, "
-        "i.e. one start of `fa work` (or several side by side) to its stop. A stop (Ctrl-C, SIGTERM, `fa cancel`) "
-        "releases each running job with a checkpoint at its last rollout start, so it loses at most one rollout "
-        "of steps per released job and the workers' start-up; the next sitting resumes those jobs from their "
-        "checkpoints. Busy h: wall time with an attempt running; worker-h: the attempts' time summed.",
+        "A sitting: one start of `fa work` (or several side by side) to its stop, read from the attempts: a new "
+        f"one begins with an attempt claimed while nothing ran, {SITTING_GAP_SECONDS:.0f} s or more after the last "
+        "attempt ended or right after a stop. A stop (Ctrl-C, SIGTERM) releases each running job with a checkpoint "
+        "at its last rollout start, so it loses at most one rollout of steps per released job and the workers' "
+        "start-up; the next sitting resumes those jobs from their checkpoints. An attempt whose worker died is "
+        "lost, and counts until its expired lease was found, when the job was claimed again: a restart after such "
+        "a death stays in its sitting. Busy h: wall time with an ended attempt running; worker-h: the ended "
+        "attempts' time summed.",
         "",
         "| # | Started (UTC) | Ended (UTC) | Busy h | Worker-h | Attempts | Resumed (job from step) "
         "| Released (job at step) | fa commit | Host |",
