@@ -387,12 +387,17 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
         for (env, arch), s in sums.items()
     ]
     groups.sort(key=lambda g: (order_index(g.env_id, ENV_ORDER), order_index(g.arch, ARCH_ORDER)))
+    return groups, union_seconds(intervals)
+
+
+def union_seconds(intervals: Any) -> float:
+    """The length of the union of (start, end) intervals given in order of their start."""
     busy, end = 0.0, -math.inf
-    for started, ended in intervals:  # merge the intervals, in order of their start
+    for started, ended in intervals:
         if ended > end:
             busy += ended - max(started, end)
             end = ended
-    return groups, busy
+    return busy
 
 
 # A new sitting begins with an attempt claimed while nothing ran, after a gap of this long or after
@@ -464,17 +469,12 @@ def load_sittings(store: Store) -> list[Sitting]:
     sittings = []
     for number, stretch in enumerate(stretches, start=1):
         ended = [a for a in stretch if a.ended_at is not None]
-        busy, last = 0.0, -math.inf
-        for a in ended:  # already in order of their start: merge the intervals
-            if a.ended_at > last:
-                busy += a.ended_at - max(a.started_at, last)
-                last = a.ended_at
         recorded = [a.provenance or {} for a in stretch]
         sittings.append(Sitting(
             number=number,
             started_at=stretch[0].started_at,
             ended_at=None if len(ended) < len(stretch) else max(a.ended_at for a in ended),
-            busy_seconds=busy,
+            busy_seconds=union_seconds((a.started_at, a.ended_at) for a in ended),
             worker_seconds=sum(a.ended_at - a.started_at for a in ended),
             outcomes=dict(Counter(a.outcome or "running" for a in stretch).most_common()),
             resumed=[(a.job_id, a.start_step) for a in stretch if a.start_step],
