@@ -189,12 +189,13 @@ def _frame_attention_fold(
     return embed, proj, g_cat, value[:, :frames].reshape(heads * frames, d_model), value[:, frames].sum(0)
 
 
-# The batch's samples are attended in groups of about this many attention weights, and at least
-# _ATTENTION_GROUP_SAMPLES samples a group: the softmax and the products around it then run on
-# tensors that stay in the core's cache between them instead of passing through memory each
+# The batch's samples are attended in groups of at most about this many attention weights, and at
+# least _ATTENTION_GROUP_SAMPLES samples a group: the softmax and the products around it then run
+# on tensors that stay in the core's cache between them instead of passing through memory each
 # time, and groups are not so small that each op's fixed cost dominates. Frame Attention's weights
-# are B*d*d*heads values: a minibatch of 64 at 28 tokens holds 200,704 (two groups of 32 measured
-# 4-10% faster than one), at 108 tokens 3.0 M, 12 MB (groups of 8 measured 25-45% faster).
+# are B*d*d*heads values: a minibatch of 64 at 28 tokens holds 200,704, one group (two groups of 32
+# measured 3-6% slower per minibatch on quiet cores); at 108 tokens 3.0 M, 12 MB, in groups of 8
+# (12% less time per PPO step, BENCHMARKS.md section 6).
 _ATTENTION_GROUP_VALUES = 400_000
 _ATTENTION_GROUP_SAMPLES = 8
 
