@@ -10,11 +10,18 @@ claim on the database's finished seeds. Four tests:
 - ``attention_below_uniform``: in ``a``, real-feature queries put less attention
   on noisy keys than the uniform share k/d (the paper's mechanism).
 
+``for`` expands a claim over a grid, one comparison per combination; ``pool``
+names grid keys to pool instead of expand ("under every noise width", read as
+one statement): the claim's effect is then the mean over the pooled conditions
+(strata) of each stratum's effect, every stratum's seeds counting in one
+interval.
+
 **The rule, and what three seeds can show.** The effect of a comparison is the
 difference of the two conditions' mean final returns (at three seeds the IQM
 *is* the mean: rliable trims 25% from each end, nothing of three) with a
 Welch t 95% interval, which widens as it should when seeds are few and
-disagree. A claim is **supported** when the interval lies on the claimed side
+disagree; pooled, the mean of the strata's differences with the variance of that
+mean and Satterthwaite's degrees of freedom (the same interval at one stratum). A claim is **supported** when the interval lies on the claimed side
 (above 0; above ``-margin`` for ``not_worse``; above ``value`` for
 ``at_least``; below 0 for the attention claim), **contradicted** when it lies
 entirely on the other side, and **inconclusive** otherwise, or when a condition
@@ -67,32 +74,45 @@ class ConditionRef:
         return f"{self.env}|{self.arch}|F{self.frame_stack}|{self.noise}"
 
 
+Stratum = tuple[ConditionRef, "ConditionRef | None"]  # (a, b) of one comparison; b None for one-condition tests
+
+
 @dataclass(frozen=True)
 class Claim:
-    """One comparison of one claim (a claim with a ``for`` grid is several)."""
+    """One comparison of one claim (a claim with a ``for`` grid is several), over one or more strata.
+
+    :param strata: the (a, b) pairs compared: one, or one per combination of the pooled grid keys
+    :param a_label: a's condition label; pooled values shown in braces, e.g. ``...|uniform-{10,20,40,100}``
+    :param b_label: b's, or None for a test of one condition
+    """
 
     id: str
     paper: str
     test: str
-    a: ConditionRef
-    b: ConditionRef | None = None
+    strata: tuple[Stratum, ...]
+    a_label: str
+    b_label: str | None = None
     margin: float = 0.0
     value: float | None = None
     where: str = ""
+
+    @property
+    def pooled(self) -> bool:
+        return len(self.strata) > 1
 
 
 @dataclass
 class ClaimResult:
     """A claim evaluated on a database.
 
-    :param effect: mean(a) - mean(b) (or mean(a) - value, or real->noisy share - k/d)
+    :param effect: mean(a) - mean(b) (or mean(a) - value, or real->noisy share - k/d); pooled: the mean over strata
     :param low: lower end of its 95% Welch interval
     :param high: upper end
     :param p_better: P(a seed of a beats a seed of b), ties half; NaN when not a comparison
     """
 
     claim: Claim
-    seeds_a: tuple[int, int] = (0, 0)  # (finished, planned)
+    seeds_a: tuple[int, int] = (0, 0)  # (finished, planned), summed over the strata
     seeds_b: tuple[int, int] | None = None
     mean_a: float = math.nan
     mean_b: float = math.nan
@@ -108,7 +128,8 @@ class ClaimResult:
     def row(self) -> dict[str, Any]:
         c = self.claim
         out = {
-            "id": c.id, "paper": c.paper, "test": c.test, "a": c.a.condition, "b": c.b.condition if c.b else None,
+            "id": c.id, "paper": c.paper, "test": c.test, "a": c.a_label, "b": c.b_label,
+            "strata": [[a.condition, b.condition if b else None] for a, b in c.strata],
             "margin": c.margin, "value": c.value, "seeds_a": f"{self.seeds_a[0]}/{self.seeds_a[1]}",
             "seeds_b": f"{self.seeds_b[0]}/{self.seeds_b[1]}" if self.seeds_b else None,
             "mean_a": self.mean_a, "mean_b": self.mean_b, "effect": self.effect, "ci_low": self.low,
@@ -143,7 +164,7 @@ def load_claims(path: Path) -> list[Claim]:
 
 
 def _expand(entry: dict[str, Any], defaults: dict[str, Any], where: str) -> list[Claim]:
-    unknown = set(entry) - {"id", "paper", "source", "test", "a", "b", "margin", "value", "for"}
+    unknown = set(entry) - {"id", "paper", "source", "test", "a", "b", "margin", "value", "for", "pool"}
     if unknown:
         raise ClaimsError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
     for key in ("id", "paper", "test", "a"):
@@ -160,18 +181,28 @@ def _expand(entry: dict[str, Any], defaults: dict[str, Any], where: str) -> list
     grid = entry.get("for", {})
     if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
         raise ClaimsError(f"{where}: 'for' must map names to non-empty lists, e.g. for = {{ dims = [10, 20] }}")
-    names = list(grid)  # in the order written: ids read like the grid, e.g. fa-beats-ppo-uniform-20
+    pool = entry.get("pool", [])
+    if not isinstance(pool, list) or not all(name in grid for name in pool):
+        raise ClaimsError(f"{where}: 'pool' must list names of its 'for' grid, e.g. pool = [\"dims\"] with for = {{ dims = [10, 20] }}")
+    # In the order written: ids read like the grid, e.g. fa-beats-ppo-uniform-20.
+    expanded = [n for n in grid if n not in pool]
+    shown = {n: "{" + ",".join(str(v) for v in grid[n]) + "}" for n in pool}  # a pooled key in a label
     claims = []
-    for values in itertools.product(*(grid[n] for n in names)):
-        fill = dict(zip(names, values))
-        suffix = "".join(f"-{v}" for v in values)
+    for values in itertools.product(*(grid[n] for n in expanded)):
+        fill = dict(zip(expanded, values))
+        strata = tuple(
+            (_condition(entry["a"], defaults, fill | dict(zip(pool, pooled)), where),
+             _condition(entry["b"], defaults, fill | dict(zip(pool, pooled)), where) if needs_b else None)
+            for pooled in itertools.product(*(grid[n] for n in pool))
+        )
         claims.append(
             Claim(
-                id=f"{entry['id']}{suffix}",
+                id=entry["id"] + "".join(f"-{v}" for v in values),
                 paper=str(entry["paper"]),
                 test=test,
-                a=_condition(entry["a"], defaults, fill, where),
-                b=_condition(entry["b"], defaults, fill, where) if needs_b else None,
+                strata=strata,
+                a_label=_label(entry["a"], defaults, fill | shown, where),
+                b_label=_label(entry["b"], defaults, fill | shown, where) if needs_b else None,
                 margin=float(entry.get("margin", 0.0)),
                 value=float(entry["value"]) if "value" in entry else None,
                 where=str(entry.get("source", "")),
@@ -180,7 +211,8 @@ def _expand(entry: dict[str, Any], defaults: dict[str, Any], where: str) -> list
     return claims
 
 
-def _condition(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> ConditionRef:
+def _filled(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> dict[str, str]:
+    """The condition table ``raw`` over the defaults, each value with its placeholders filled."""
     if not isinstance(raw, dict):
         raise ClaimsError(f"{where}: a condition is a table such as {{ arch = \"mlp\", noise = \"clean\" }}")
     merged = {k: v for k, v in defaults.items() if k in _CONDITION_KEYS} | raw
@@ -191,10 +223,24 @@ def _condition(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: 
     if missing:
         raise ClaimsError(f"{where}: condition lacks {', '.join(sorted(missing))} (set it there or in [defaults])")
     try:
-        text = {k: str(v).format(**fill) for k, v in merged.items()}
-        return ConditionRef(env=text["env"], arch=text["arch"], frame_stack=int(text["frame_stack"]), noise=text["noise"])
+        return {k: str(v).format(**fill) for k, v in merged.items()}
     except (KeyError, ValueError) as exc:
         raise ClaimsError(f"{where}: cannot fill the condition {raw}: {exc}") from None
+
+
+def _condition(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> ConditionRef:
+    text = _filled(raw, defaults, fill, where)
+    try:
+        stack = int(text["frame_stack"])
+    except ValueError:
+        raise ClaimsError(f"{where}: frame_stack must be a whole number, not {text['frame_stack']!r}") from None
+    return ConditionRef(env=text["env"], arch=text["arch"], frame_stack=stack, noise=text["noise"])
+
+
+def _label(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> str:
+    """A condition's label as :attr:`ConditionRef.condition` writes it; pooled values may stand in braces."""
+    text = _filled(raw, defaults, fill, where)
+    return f"{text['env']}|{text['arch']}|F{text['frame_stack']}|{text['noise']}"
 
 
 # --- statistics ---------------------------------------------------------------------------
@@ -203,19 +249,30 @@ def _condition(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: 
 def welch_interval(a: Sequence[float], b: Sequence[float] | None = None, *, confidence: float = CONFIDENCE
                    ) -> tuple[float, float, float]:
     """mean(a) - mean(b) (or mean(a) alone) with its Welch t interval: (effect, low, high)."""
-    a = np.asarray(a, dtype=float)
-    effect = float(a.mean()) - (float(np.mean(b)) if b is not None else 0.0)
-    var = a.var(ddof=1) / len(a) if len(a) > 1 else math.nan
-    parts = [(var, len(a))]
-    if b is not None:
-        b = np.asarray(b, dtype=float)
-        parts.append((b.var(ddof=1) / len(b) if len(b) > 1 else math.nan, len(b)))
-    se2 = sum(v for v, _ in parts)
+    return pooled_interval([(a, b)], confidence=confidence)
+
+
+def pooled_interval(strata: Sequence[tuple[Sequence[float], Sequence[float] | None]], *,
+                    confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """The mean over strata of mean(a) - mean(b) (or of mean(a)), with a t interval: (effect, low, high).
+
+    Its variance is that of the mean of independent differences, (1/W^2) sum of
+    var(a)/n_a + var(b)/n_b over the W strata, and its degrees of freedom
+    Satterthwaite's over all 2W variance terms: Welch's interval at one stratum.
+    """
+    effects, parts = [], []  # parts: (variance of a mean, sample size) for every sample of every stratum
+    for a, b in strata:
+        a = np.asarray(a, dtype=float)
+        effects.append(float(a.mean()) - (float(np.mean(b)) if b is not None else 0.0))
+        for sample in (a,) if b is None else (a, np.asarray(b, dtype=float)):
+            parts.append((sample.var(ddof=1) / len(sample) if len(sample) > 1 else math.nan, len(sample)))
+    effect = float(np.mean(effects))
+    se2 = sum(v for v, _ in parts) / len(strata) ** 2
     if not math.isfinite(se2):
         return effect, math.nan, math.nan
     if se2 == 0:
         return effect, effect, effect
-    df = se2**2 / sum(v**2 / (n - 1) for v, n in parts if v > 0)
+    df = sum(v for v, _ in parts) ** 2 / sum(v**2 / (n - 1) for v, n in parts if v > 0)
     half = float(scipy.stats.t.ppf(0.5 + confidence / 2, df)) * math.sqrt(se2)
     return effect, effect - half, effect + half
 
@@ -229,17 +286,32 @@ def probability_better(a: Sequence[float], b: Sequence[float], *, confidence: fl
     evaluated at the candidate A rather than the estimate (Newcombe's score
     method), so it stays honest when every pair agrees.
     """
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    m, n = len(a), len(b)
-    wins = (a[:, None] > b[None, :]).sum() + 0.5 * (a[:, None] == b[None, :]).sum()
-    estimate = float(wins / (m * n))
-    z = float(scipy.stats.norm.ppf(0.5 + confidence / 2))
+    return pooled_probability_better([(a, b)], confidence=confidence)
 
-    # The interval is every A whose distance from the estimate is within z standard deviations
-    # at A itself; found on a fine grid (the set is an interval around the estimate).
+
+def pooled_probability_better(strata: Sequence[tuple[Sequence[float], Sequence[float]]], *,
+                              confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """The mean over strata of P(a seed of ``a`` beats one of ``b`` in the same stratum), with a score interval.
+
+    As :func:`probability_better` (its one-stratum case), with the variance of the mean
+    over W strata, (1/W^2) sum of each stratum's V(A) at its own m and n, evaluated at
+    the candidate A.
+    """
+    estimates = []
     p = np.linspace(0.0, 1.0, 20001)
     q1, q2 = p / (2 - p), 2 * p * p / (1 + p)
-    variance = np.maximum((p * (1 - p) + (m - 1) * (q1 - p * p) + (n - 1) * (q2 - p * p)) / (m * n), 0.0)
+    variance = np.zeros_like(p)
+    for a, b in strata:
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        m, n = len(a), len(b)
+        wins = (a[:, None] > b[None, :]).sum() + 0.5 * (a[:, None] == b[None, :]).sum()
+        estimates.append(float(wins / (m * n)))
+        variance += np.maximum((p * (1 - p) + (m - 1) * (q1 - p * p) + (n - 1) * (q2 - p * p)) / (m * n), 0.0)
+    estimate = float(np.mean(estimates))
+    variance /= len(strata) ** 2
+    z = float(scipy.stats.norm.ppf(0.5 + confidence / 2))
+    # The interval is every A whose distance from the estimate is within z standard deviations
+    # at A itself; found on a fine grid (the set is an interval around the estimate).
     inside = p[(p - estimate) ** 2 <= z * z * variance]
     low, high = (float(inside.min()), float(inside.max())) if len(inside) else (estimate, estimate)
     return estimate, min(low, estimate), max(high, estimate)
@@ -268,49 +340,55 @@ def _finals(summary: Any) -> np.ndarray:
     return np.empty(0) if summary.partial else summary.finals
 
 
+def _attention_gaps(summary: Any) -> list[tuple[float, float]]:
+    """(real->noisy share, k/d) at the last eval point of each finished seed that has them."""
+    last = [r.attention[-1] for r in summary.runs if r.status == "done" and r.attention]
+    return [(p.real_to_noisy, p.uniform_share) for p in last if p.real_to_noisy is not None and p.uniform_share is not None]
+
+
 def _evaluate_one(claim: Claim, by_condition: dict[str, Any]) -> ClaimResult:
     result = ClaimResult(claim)
-    a = by_condition.get(claim.a.condition)
-    b = by_condition.get(claim.b.condition) if claim.b else None
-    if a is None or (claim.b is not None and b is None):
-        result.why = f"not planned in this database: {claim.a.condition if a is None else claim.b.condition}"
-        return result
-    result.seeds_a = (a.done, a.planned)
-    if b is not None:
-        result.seeds_b = (b.done, b.planned)
-    short = [s for s in (a, b) if s is not None and s.done < s.planned]
-    unstarted = [s for s in (a, b) if s is not None and s.done == 0]
+    pairs = []
+    for ref_a, ref_b in claim.strata:
+        a = by_condition.get(ref_a.condition)
+        b = by_condition.get(ref_b.condition) if ref_b else None
+        if a is None or (ref_b is not None and b is None):
+            result.why = f"not planned in this database: {ref_a.condition if a is None else ref_b.condition}"
+            return result
+        pairs.append((a, b))
+    summaries = [s for pair in pairs for s in pair if s is not None]
+    result.seeds_a = (sum(a.done for a, _ in pairs), sum(a.planned for a, _ in pairs))
+    if claim.strata[0][1] is not None:
+        result.seeds_b = (sum(b.done for _, b in pairs), sum(b.planned for _, b in pairs))
+    short = [s for s in summaries if s.done < s.planned]
+    unstarted = [s for s in summaries if s.done == 0]
     if unstarted:
         result.why = "no finished seed yet: " + ", ".join(f"{s.condition.label} 0/{s.planned}" for s in unstarted)
         return result
 
     if claim.test == "attention_below_uniform":
-        values = [r.attention[-1] for r in a.runs if r.status == "done" and r.attention]
-        shares = [(p.real_to_noisy, p.uniform_share) for p in values
-                  if p.real_to_noisy is not None and p.uniform_share is not None]
-        if not shares:
+        shares = [_attention_gaps(a) for a, _ in pairs]
+        if not all(shares):
             result.why = "no attention summary with noise in this condition"
             return result
-        gaps = [share - uniform for share, uniform in shares]
-        result.mean_a = float(np.mean([s for s, _ in shares]))
-        result.mean_b = float(np.mean([u for _, u in shares]))
-        result.effect, result.low, result.high = welch_interval(gaps)
+        result.mean_a = float(np.mean([np.mean([s for s, _ in stratum]) for stratum in shares]))
+        result.mean_b = float(np.mean([np.mean([u for _, u in stratum]) for stratum in shares]))
+        result.effect, result.low, result.high = pooled_interval([([s - u for s, u in stratum], None) for stratum in shares])
         side = (result.high < 0, result.low > 0)  # (claimed side, other side)
     else:
-        finals_a = _finals(a)
-        finals_b = _finals(b) if b is not None else None
-        if len(finals_a) == 0 or (finals_b is not None and len(finals_b) == 0):
+        finals = [(_finals(a), _finals(b) if b is not None else None) for a, b in pairs]
+        if any(len(fa) == 0 or (fb is not None and len(fb) == 0) for fa, fb in finals):
             result.why = "no finished seed yet"
             return result
-        result.mean_a = float(finals_a.mean())
-        if finals_b is not None:
-            result.mean_b = float(finals_b.mean())
-            result.effect, result.low, result.high = welch_interval(finals_a, finals_b)
-            result.p_better, result.p_low, result.p_high = probability_better(finals_a, finals_b)
+        result.mean_a = float(np.mean([fa.mean() for fa, _ in finals]))
+        if claim.test in ("better", "not_worse"):
+            result.mean_b = float(np.mean([fb.mean() for _, fb in finals]))
+            result.effect, result.low, result.high = pooled_interval(finals)
+            result.p_better, result.p_low, result.p_high = pooled_probability_better(finals)
         else:
             assert claim.value is not None
             result.mean_b = claim.value
-            result.effect, result.low, result.high = welch_interval(finals_a - claim.value)
+            result.effect, result.low, result.high = pooled_interval([(fa - claim.value, None) for fa, _ in finals])
         threshold = -claim.margin if claim.test == "not_worse" else 0.0
         side = (result.low > threshold, result.high < threshold)
     if short:
@@ -331,7 +409,9 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any]) -> ClaimResult:
 RULE = (
     "Effect = mean final eval return of a minus b (at 3 seeds the IQM is the mean), with a Welch t 95% "
     "interval; for `at_least`, a's mean minus the published value; for `attention_below_uniform`, the "
-    "share of attention real-feature queries put on noisy keys minus k/d. Verdict: supported when the "
+    "share of attention real-feature queries put on noisy keys minus k/d. A claim pooled over several "
+    "conditions (strata, e.g. every noise width) takes the mean of the strata's effects, with the variance "
+    "of that mean and Satterthwaite's degrees of freedom, and the mean of their P(a>b). Verdict: supported when the "
     "interval lies on the claimed side (> 0; > -margin for `not_worse`; < 0 for attention), contradicted "
     "when it lies entirely on the other side, else inconclusive; a condition short of its planned seeds "
     "is inconclusive. P(a>b) = probability a random seed of a beats one of b, with a score interval that "
@@ -362,14 +442,14 @@ def markdown(results: Sequence[ClaimResult], source: Path) -> str:
         c = r.claim
         paper = f"**{c.id}**" + (f": {c.paper}" if c.paper != last_paper else "")
         last_paper = c.paper
-        other = c.b.condition if c.b else (f"{c.value:g}" if c.value is not None else "k/d")
+        other = c.b_label or (f"{c.value:g}" if c.value is not None else "k/d")
         test = c.test + (f" (margin {c.margin:g})" if c.test == "not_worse" else "")
         seeds = f"{r.seeds_a[0]}/{r.seeds_a[1]}" + (f", {r.seeds_b[0]}/{r.seeds_b[1]}" if r.seeds_b else "")
         digits = 3 if c.test == "attention_below_uniform" else 1
         effect = f"{_num(r.effect, digits)} [{_num(r.low, digits)}, {_num(r.high, digits)}]"
         p = "" if math.isnan(r.p_better) else f"{r.p_better:.2f} [{r.p_low:.2f}, {r.p_high:.2f}]"
         verdict = f"**{r.verdict}**" + (f" ({r.why})" if r.verdict == "inconclusive" and r.why else "")
-        cells = [paper, test, f"`{c.a.condition}`", f"`{other}`", seeds, _num(r.mean_a, digits), _num(r.mean_b, digits),
+        cells = [paper, test + (f", pooled over {len(c.strata)}" if c.pooled else ""), f"`{c.a_label}`", f"`{other}`", seeds, _num(r.mean_a, digits), _num(r.mean_b, digits),
                  effect, p, verdict]
         lines.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
     return "\n".join(lines) + "\n"
