@@ -12,7 +12,7 @@ split of wall time into rollout (env + policy forward) and update (PPO epochs),
 and time per step relative to ``mlp``, from CPU time (the ratio of the medians).
 Each round starts with a different arch (the order rotating). The targets:
 ``frame_attention`` at most 1.8x the time per step of ``mlp``, each variant at most
-2.0x (issue 15; an earlier target was 1.3x).
+2.0x (an earlier target was 1.3x).
 
     .venv/bin/python bench/bench_arch.py                 # 3 rounds x 5 archs x 16384 steps
     .venv/bin/python bench/bench_arch.py --quick         # 2 rounds x 5 archs x 4096 steps
@@ -223,7 +223,7 @@ def frame_attention_kwargs(arch_kwargs: dict[str, Any]) -> dict[str, Any]:
     return {k: arch_kwargs.get(k, params[k].default) for k in ("d_model", "heads") if k in params}
 
 
-TARGET = 1.8  # frame_attention's time per step, at most this multiple of mlp's (issue 15)
+TARGET = 1.8  # frame_attention's time per step, at most this multiple of mlp's
 VARIANT_TARGET = 2.0  # each variant's (feature, selective, hard-gated attention)
 VARIANTS = ("feature_attention", "selective_attention", "hard_gated_attention")
 

@@ -1,4 +1,4 @@
-"""How long the commands that never train take, Python's start included (issue 14: under 1 s).
+"""How long the commands that never train take, Python's start included (target: under 1 s).
 
 ``fa plan jobs/paper.toml --dry-run`` (258 jobs: expansion, every torch-free check,
 the CPU-hour estimate) and ``fa status`` (against a database with that

@@ -148,9 +148,9 @@ class Architecture:
 
 # In the order reports, tables and error messages list them: vanilla PPO, the paper's Frame
 # Attention, then the variants of section III.D. Colours follow the paper (clean: PPO red, Frame
-# Attention blue; noise: orange and purple). Costs (issue 15): the LunarLander ratios measured at
+# Attention blue; noise: orange and purple). Costs: the LunarLander ratios measured at
 # low load (2026-12-14 19:30, load 1.1-2.9: 2.30, 2.83, 2.69, 2.84), times the change of each
-# arch's time per step from issue 15's extractors, measured side by side per phase
+# arch's time per step from the hand-written extractors (2026-12-15), measured side by side per phase
 # (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that run's update/rollout split).
 # Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
 # on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), measured 2026-12-17 with the

@@ -48,7 +48,7 @@ MAX_DB_INT = 2**31 - 1
 MAX_SEED = MAX_DB_INT
 # Seeds in one phase.  [3]
 MAX_SEEDS = 10_000
-# Jobs one spec may expand to (before --only).  [282]
+# Jobs one phase of a spec may expand to (before --only).  [144]
 MAX_PLANNED_JOBS = 100_000
 # One job's training budget in steps; rounded up to whole rollouts it still fits MAX_DB_INT.  [4,000,000]
 MAX_TIMESTEPS = 1_000_000_000

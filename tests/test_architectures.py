@@ -1,4 +1,4 @@
-"""The architecture registry (fa_cli/architectures.py) and a core that does not import torch (issue 14).
+"""The architecture registry (fa_cli/architectures.py) and a core that does not import torch.
 
 The registry is torch-free and names nets' classes by import path: these tests check that it and
 fa_cli.nets agree (classes, defaults, weight counts), that the tables figures and reports still

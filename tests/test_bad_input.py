@@ -1,4 +1,4 @@
-"""Bad input, as a hostile user would give it (issue 13): one line on stderr, exit 2, nothing changed.
+"""Bad input, as a hostile user would give it: one line on stderr, exit 2, nothing changed.
 
 Each case here first reproduced a traceback, a hang or a job that planned and then failed every
 attempt; the spec checks run in-process through expand_spec or Typer's CliRunner (no subprocess).

@@ -1,4 +1,4 @@
-"""Infrastructure faults, for real (issue 13): a full disk (a tiny tmpfs), a PostgreSQL server that
+"""Infrastructure faults, for real: a full disk (a tiny tmpfs), a PostgreSQL server that
 is stopped, a database deleted under a worker, read-only files and mounts, a lease left by a kill,
 concurrent schema creation and ``fa backup``. No mock of the database anywhere.
 
