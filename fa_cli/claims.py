@@ -20,8 +20,9 @@ interval.
 difference of the two conditions' mean final returns (at three seeds the IQM
 *is* the mean: rliable trims 25% from each end, nothing of three) with a
 Welch t 95% interval, which widens as it should when seeds are few and
-disagree; pooled, the mean of the strata's differences with the variance of that
-mean and Satterthwaite's degrees of freedom (the same interval at one stratum). A claim is **supported** when the interval lies on the claimed side
+disagree; pooled, the mean of the strata's differences with the variance of
+that mean and Satterthwaite's degrees of freedom (Welch's interval at one
+stratum). A claim is **supported** when the interval lies on the claimed side
 (above 0; above ``-margin`` for ``not_worse``; above ``value`` for
 ``at_least``; below 0 for the attention claim), **contradicted** when it lies
 entirely on the other side, and **inconclusive** otherwise, or when a condition
@@ -74,7 +75,7 @@ class ConditionRef:
         return f"{self.env}|{self.arch}|F{self.frame_stack}|{self.noise}"
 
 
-Stratum = tuple[ConditionRef, "ConditionRef | None"]  # (a, b) of one comparison; b None for one-condition tests
+Stratum = tuple[ConditionRef, ConditionRef | None]  # (a, b) of one comparison; b None for one-condition tests
 
 
 @dataclass(frozen=True)
