@@ -72,7 +72,12 @@ class ConditionRef:
 
     @property
     def condition(self) -> str:
-        return f"{self.env}|{self.arch}|F{self.frame_stack}|{self.noise}"
+        return condition_label(self.env, self.arch, self.frame_stack, self.noise)
+
+
+def condition_label(env: str, arch: str, frame_stack: Any, noise: str) -> str:
+    """A condition's label, ``env|arch|F4|noise`` (a pooled claim's may hold braces, ``F{1,2}``)."""
+    return f"{env}|{arch}|F{frame_stack}|{noise}"
 
 
 Stratum = tuple[ConditionRef, ConditionRef | None]  # (a, b) of one comparison; b None for one-condition tests
@@ -191,10 +196,10 @@ def _expand(entry: dict[str, Any], defaults: dict[str, Any], where: str) -> list
     claims = []
     for values in itertools.product(*(grid[n] for n in expanded)):
         fill = dict(zip(expanded, values))
+        cells = [fill | dict(zip(pool, pooled)) for pooled in itertools.product(*(grid[n] for n in pool))]
         strata = tuple(
-            (_condition(entry["a"], defaults, fill | dict(zip(pool, pooled)), where),
-             _condition(entry["b"], defaults, fill | dict(zip(pool, pooled)), where) if needs_b else None)
-            for pooled in itertools.product(*(grid[n] for n in pool))
+            (_condition(entry["a"], defaults, cell, where), _condition(entry["b"], defaults, cell, where) if needs_b else None)
+            for cell in cells
         )
         claims.append(
             Claim(
@@ -241,7 +246,7 @@ def _condition(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: 
 def _label(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> str:
     """A condition's label as :attr:`ConditionRef.condition` writes it; pooled values may stand in braces."""
     text = _filled(raw, defaults, fill, where)
-    return f"{text['env']}|{text['arch']}|F{text['frame_stack']}|{text['noise']}"
+    return condition_label(text["env"], text["arch"], text["frame_stack"], text["noise"])
 
 
 # --- statistics ---------------------------------------------------------------------------
