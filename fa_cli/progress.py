@@ -8,13 +8,23 @@ one worker). A rate, in steps per second of one worker, comes from the first of
 (:class:`RateModel`):
 
 1. finished attempts of the group's jobs: their steps over their time from
-   claim to end (so evaluation, checkpoints and start-up count);
-2. the steps/s the group's running jobs report at their heartbeats;
+   claim to end (so evaluation, checkpoints and start-up count), scaled by the
+   running workers' **pace** (below);
+2. the group's running jobs: their open attempts' steps over their time so far
+   (else the steps/s they report at their heartbeats);
 3. the plan-time estimate at the group's tokens
    (:func:`fa_cli.presets.planned_steps_per_second`), scaled by how fast the
    arch's other groups (else all groups) ran against their own plan-time
    estimates (the median ratio; so a slower or busier machine slows the guess
    too), and marked as an estimate.
+
+The pace: finished attempts may have run on other machines, or on these cores
+under another load (a database moved between machines carries its rates). Where
+running jobs have trained for :data:`PACE_MIN_SECONDS` in a group that also has
+finished attempts, the median of their open attempts' rates over the group's
+finished rate says how fast the workers run now against then, and every
+finished rate is scaled by it (the ETA is about these workers); ``pace`` is
+None where no running job can say.
 
 Live workers are the distinct lease holders of running jobs whose lease has not
 expired (``fa status``), or the worker processes of this ``fa work``.
@@ -38,6 +48,10 @@ from fa_cli.store import Attempt, Job, Store, db_epoch
 
 MEASURED, RUNNING, ESTIMATED = "finished attempts", "running jobs", "plan-time estimate"
 
+# A running attempt's rate counts towards the pace once it has run this long: its start-up
+# (imports, envs, the checkpoint read; 10-30 s) is then a small part of its time.
+PACE_MIN_SECONDS = 300.0
+
 
 @dataclass
 class QueueProgress:
@@ -49,6 +63,8 @@ class QueueProgress:
     :param eta_seconds: when the queue should be empty, or None (nothing left or no worker)
     :param rates: rate group (``env|arch|appended noisy dims``) -> steps/s of one worker, for the groups with work left
     :param rate_sources: rate group -> where its rate came from
+    :param pace: the running jobs' rates against their groups' finished attempts (median), which
+        scales the finished rates; None where no running job has trained long enough in such a group
     """
 
     total: int = 0
@@ -65,6 +81,7 @@ class QueueProgress:
     estimated: bool = False
     rates: dict[str, float] = field(default_factory=dict)
     rate_sources: dict[str, str] = field(default_factory=dict)
+    pace: float | None = None
 
     @property
     def fraction(self) -> float:
@@ -81,6 +98,7 @@ class QueueProgress:
         data["work_seconds"] = round(self.work_seconds, 1)
         data["eta_seconds"] = None if self.eta_seconds is None else round(self.eta_seconds, 1)
         data["rates"] = {k: round(v, 2) for k, v in self.rates.items()}
+        data["pace"] = None if self.pace is None else float(f"{self.pace:.4g}")
         return data
 
 
@@ -96,11 +114,21 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
             select(Job.id, Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, Job.status, Job.timesteps,
                    Job.steps_done, Job.steps_per_second, Job.lease_owner, Job.lease_expires_at)
         ).all()
+        open_attempts = conn.execute(
+            select(Attempt.job_id, Attempt.started_at, Attempt.start_step).where(Attempt.ended_at.is_(None))
+        ).all()
     attempt_rates = measured_rates(store)
+    live_steps = live_steps or {}
     if workers is None:
         workers = len({j.lease_owner for j in jobs if j.status == JobStatus.RUNNING and j.lease_owner
                        and j.lease_expires_at is not None and j.lease_expires_at >= now})
-    return summarize(jobs, attempt_rates, workers, live_steps or {})
+    steps_now = {j.id: max(int(j.steps_done or 0), live_steps.get(j.id, 0)) for j in jobs if j.status == JobStatus.RUNNING}
+    attempt_paces = {
+        a.job_id: (steps_now[a.job_id] - a.start_step) / (now - a.started_at)
+        for a in open_attempts
+        if a.job_id in steps_now and now - a.started_at >= PACE_MIN_SECONDS and steps_now[a.job_id] > a.start_step
+    }
+    return summarize(jobs, attempt_rates, workers, live_steps, attempt_paces)
 
 
 def rate_group(env_id: str, arch: str, noise_dims: int | None, noise_mode: str | None) -> str:
@@ -154,16 +182,18 @@ def measured_totals(store: Store) -> dict[str, tuple[float, float]]:
 
 class RateModel:
     """Steps/s of one worker for any rate group (:func:`rate_group`), from the first of: finished
-    attempts of its jobs; the heartbeat rates of its running jobs; its plan-time rate, scaled by how fast
-    the groups of the same arch that have a rate ran against their own plan-time rates (the median ratio;
-    of all groups where the arch has none: so a slower or busier machine slows the guess too).
+    attempts of its jobs (times ``pace``); the rates of its running jobs; its plan-time rate, scaled by how
+    fast the groups of the same arch that have a rate ran against their own plan-time rates (the median
+    ratio; of all groups where the arch has none: so a slower or busier machine slows the guess too).
 
     :param measured: group -> steps/s over finished attempts (:func:`measured_rates`)
-    :param running: group -> steps/s the running jobs report
+    :param running: group -> steps/s of the running jobs
+    :param pace: the running workers' speed against the finished attempts' (module docstring)
     """
 
-    def __init__(self, measured: dict[str, float], running: dict[str, float] | None = None) -> None:
-        self.measured, self.running = measured, running or {}
+    def __init__(self, measured: dict[str, float], running: dict[str, float] | None = None, pace: float = 1.0) -> None:
+        self.measured = {group: rate * pace for group, rate in measured.items()}
+        self.running = running or {}
         ratios: dict[str, list[float]] = {}
         for group, rate in {**self.running, **self.measured}.items():
             ratios.setdefault(group.split("|")[1], []).append(rate / planned_rate(group))
@@ -180,16 +210,31 @@ class RateModel:
         return planned_rate(group) * self.arch_speed.get(group.split("|")[1], self.speed), ESTIMATED
 
 
-def summarize(jobs: list[Any], attempt_rates: dict[str, float], workers: int, live_steps: dict[int, int]) -> QueueProgress:
+def summarize(
+    jobs: list[Any], attempt_rates: dict[str, float], workers: int, live_steps: dict[int, int],
+    attempt_paces: dict[int, float] | None = None,
+) -> QueueProgress:
     """The progress of ``jobs`` (rows with id, env_id, arch, noise_dims, noise_mode, status, timesteps,
-    steps_done, steps_per_second) given the measured rates per rate group (:func:`measured_rates`)."""
+    steps_done, steps_per_second) given the measured rates per rate group (:func:`measured_rates`).
+
+    :param attempt_paces: running job id -> steps/s of its open attempt so far, for those that have
+        trained :data:`PACE_MIN_SECONDS` (the others' rates are their heartbeats')
+    """
     p = QueueProgress(workers=workers)
+    attempt_paces = attempt_paces or {}
     running_rates: dict[str, list[float]] = {}
+    now_vs_then: list[float] = []
     for j in jobs:
-        if j.status == JobStatus.RUNNING and j.steps_per_second:
-            running_rates.setdefault(rate_group(j.env_id, j.arch, j.noise_dims, j.noise_mode), []).append(
-                float(j.steps_per_second))
-    model = RateModel(attempt_rates, {g: sum(r) / len(r) for g, r in running_rates.items()})
+        if j.status != JobStatus.RUNNING:
+            continue
+        group = rate_group(j.env_id, j.arch, j.noise_dims, j.noise_mode)
+        rate = attempt_paces.get(j.id) or (float(j.steps_per_second) if j.steps_per_second else None)
+        if rate:
+            running_rates.setdefault(group, []).append(rate)
+        if j.id in attempt_paces and group in attempt_rates:
+            now_vs_then.append(attempt_paces[j.id] / attempt_rates[group])
+    p.pace = statistics.median(now_vs_then) if now_vs_then else None
+    model = RateModel(attempt_rates, {g: sum(r) / len(r) for g, r in running_rates.items()}, p.pace or 1.0)
     longest = 0.0
     for j in jobs:
         if j.status == JobStatus.CANCELLED:
@@ -241,7 +286,8 @@ def eta_text(p: QueueProgress) -> str:
     if p.eta_seconds is None:
         return f"ETA: no live worker ({duration(p.work_seconds)} of one worker's time left{guess})"
     workers = f"{p.workers} worker{'s' if p.workers != 1 else ''}"
-    return f"ETA {duration(p.eta_seconds)} ({workers}{guess})"
+    pace = f", at {p.pace:.2f}x the finished jobs' pace" if p.pace is not None and abs(p.pace - 1.0) >= 0.05 else ""
+    return f"ETA {duration(p.eta_seconds)} ({workers}{pace}{guess})"
 
 
 def progress_line(p: QueueProgress) -> str:

@@ -9,11 +9,12 @@ from types import SimpleNamespace
 
 import pytest
 from rich.console import Console
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.presets import TRAIN_STEPS_PER_SECOND
-from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, summarize
+from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, eta_text, summarize
+from fa_cli.queue import claim, heartbeat, start_attempt
 from fa_cli.store import Attempt, open_store
 from fa_cli.worker import LiveDisplay
 
@@ -64,6 +65,22 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
     assert live.steps_done == 768 and live.workers == 2
     assert abs(live.eta_seconds - 256 / rate) < 0.2  # one job left: no faster with two workers
 
+    # A worker that trains slower than the finished attempt did (another machine, more load): once its
+    # attempt has run PACE_MIN_SECONDS, its pace scales the finished rate, and the ETA says the rest of
+    # the job takes as long as its first half did.
+    store = open_store(db)
+    job = claim(store, "slow-host/1")
+    start_attempt(store, job, provenance={})
+    heartbeat(store, job, steps_done=256, steps_per_second=1000.0)  # a heartbeat's 10 s window can flatter
+    with store.write() as conn:
+        conn.execute(update(Attempt).where(Attempt.ended_at.is_(None)).values(started_at=Attempt.started_at - 600))
+    progress = json.loads(run_fa("status", "--db", db, "--json").stdout)["progress"]
+    pace = (256 / 600) / rate
+    assert progress["pace"] == pytest.approx(pace, rel=0.02) and progress["workers"] == 1
+    assert progress["rates"][f"{LUNAR}|mlp|0"] == pytest.approx(256 / 600, rel=0.02)
+    assert progress["eta_seconds"] == pytest.approx(600, rel=0.02)
+    assert f"(1 worker, at {pace:.2f}x the finished jobs' pace)" in run_fa("status", "--db", db).stdout
+
 
 def test_eta_spreads_work_over_workers_and_falls_back_to_running_rates_then_estimates() -> None:
     def job(i, env, arch, status, budget, steps=0, rate=None, dims=0):
@@ -99,6 +116,14 @@ def test_eta_spreads_work_over_workers_and_falls_back_to_running_rates_then_esti
     work = 20 + 8 + 930 / ant_rate + 1000 / wide_rate
     assert p.work_seconds == pytest.approx(work)
     assert p.eta_seconds == pytest.approx(max(work / 2, 1000 / wide_rate))
+    # A running job's open attempt rate (given once it has trained long enough) replaces its heartbeat's,
+    # and where its group has finished attempts too, the ratio scales every finished rate.
+    paced = summarize(jobs + [job(9, LUNAR, "mlp", "running", 1000, 500, rate=80.0)], {f"{LUNAR}|mlp|0": 100.0},
+                      workers=2, live_steps={}, attempt_paces={4: 40.0, 9: 50.0})
+    assert paced.pace == pytest.approx(0.5)  # job 9: 50 against mlp's finished 100; job 4's group has none
+    assert paced.rates[f"{LUNAR}|mlp|0"] == pytest.approx(50.0) and paced.rates[f"{LUNAR}|frame_attention|20"] == 40.0
+    assert p.pace is None and "pace" not in eta_text(p)
+    assert "(2 workers, at 0.50x the finished jobs' pace, some rates estimated)" in eta_text(paced)
     # Never shorter than the longest job left.
     assert summarize(jobs[:3], {f"{LUNAR}|mlp|0": 100.0}, workers=8, live_steps={}).eta_seconds == 10
     assert summarize(jobs, {}, workers=0, live_steps={}).eta_seconds is None
