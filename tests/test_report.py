@@ -556,7 +556,8 @@ def test_sittings_are_the_stretches_between_stops_with_what_each_stop_released(t
     from fa_cli.store import Attempt
 
     store = open_store(str(tmp_path / "sittings.sqlite"))
-    first, second = {"git_commit": "aaaaaaa1234", "host": "laptop"}, {"git_commit": "bbbbbbb5678", "host": "server"}
+    first = {"git_commit": "aaaaaaa1234", "host": "laptop"}
+    second = {"git_commit": "bbbbbbb5678", "host": "server", "cpu": "AMD EPYC"}
     with store.write() as conn:
         a, b, c = (_add_job(conn, _cfg(LUNAR, "mlp", seed), "done") for seed in range(3))
         # Sitting 1, one worker: job a done, b claimed 5 s later (the same fa work), then a stop at 1300
@@ -577,16 +578,25 @@ def test_sittings_are_the_stretches_between_stops_with_what_each_stop_released(t
     assert one.commits == ["aaaaaaa"] and one.hosts == ["laptop"]
     assert (two.started_at, two.ended_at, two.busy_seconds, two.worker_seconds) == (1900.0, 2001.0, 101.0, 200.0)
     assert two.resumed == [(b, 6_000)] and two.released == [(c, 2_000)] and two.commits == ["bbbbbbb"]
+    assert two.hosts == ["server (AMD EPYC)"]
+    # Pace: the run trained 22,000 steps in 495 s; sitting 1's 16,000 would have taken 360 s at that rate
+    # and took 295, sitting 2's 6,000 took 200 s for 135.
+    assert one.pace == pytest.approx(16_000 / (22_000 / 495) / 295) and one.pace > 1
+    assert two.pace == pytest.approx(6_000 / (22_000 / 495) / 200) and two.pace < 1
     assert (three.number, three.started_at, three.ended_at) == (3, 2010.0, None)  # an attempt still runs
     assert three.outcomes == {"running": 1} and three.resumed == [(c, 2_000)] and three.busy_seconds == 0.0
+    assert three.pace is None
     index = (tmp_path / "r" / "index.md").read_text()
     rows = [line for line in index.split("## Sittings")[1].splitlines() if line.startswith(("| 1 |", "| 3 |"))]
     assert rows == [
-        f"| 1 | 1970-01-01 00:16 | 1970-01-01 00:21 | 0.08 | 0.08 | 1 done, 1 released | - | {b} at 6,000 | aaaaaaa | laptop |",
-        f"| 3 | 1970-01-01 00:33 | running | 0.00 | 0.00 | 1 running | {c} from 2,000 | - | bbbbbbb | server |",
+        f"| 1 | 1970-01-01 00:16 | 1970-01-01 00:21 | 0.08 | 0.08 | 1.22x | 1 done, 1 released | - | {b} at 6,000 "
+        "| aaaaaaa | laptop |",
+        f"| 3 | 1970-01-01 00:33 | running | 0.00 | 0.00 | - | 1 running | {c} from 2,000 | - | bbbbbbb "
+        "| server (AMD EPYC) |",
     ]
     payload = json.loads((tmp_path / "r" / "summary.json").read_text())["sittings"]
     assert [s["released"] for s in payload] == [[[b, 6_000]], [[c, 2_000]], []]
+    assert [s["pace"] for s in payload] == [round(one.pace, 3), round(two.pace, 3), None]
     store.dispose()
 
 

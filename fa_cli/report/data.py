@@ -421,11 +421,15 @@ class Sitting:
     :param ended_at: the last attempt's end; None while an attempt is still running
     :param busy_seconds: wall time with at least one ended attempt of the sitting running
     :param worker_seconds: the ended attempts' time from claim to end, summed
+    :param pace: how fast the sitting trained against the whole run: the time its ended attempts
+        would have taken at the run's rates (each attempt's steps at its rate group's steps/s over all
+        finished attempts, :func:`fa_cli.progress.measured_rates`) over the time they took; above 1 is
+        faster. None where none of them trained. Machines, and their load, differ between sittings.
     :param outcomes: attempts by outcome (``running`` for an open one)
     :param resumed: (job id, step) of each attempt that began from a checkpoint
     :param released: (job id, checkpoint step) of each attempt that ended released
     :param commits: fa's git commits the attempts ran (short), in order of first use
-    :param hosts: the hosts they ran on, in order of first use
+    :param hosts: the hosts they ran on, each with its CPU model where recorded, in order of first use
     """
 
     number: int
@@ -433,6 +437,7 @@ class Sitting:
     ended_at: float | None
     busy_seconds: float
     worker_seconds: float
+    pace: float | None
     outcomes: dict[str, int]
     resumed: list[tuple[int, int]]
     released: list[tuple[int, int]]
@@ -443,19 +448,23 @@ class Sitting:
         return {
             "sitting": self.number, "started_at": self.started_at, "ended_at": self.ended_at,
             "busy_hours": round(self.busy_seconds / 3600.0, 4), "worker_hours": round(self.worker_seconds / 3600.0, 4),
-            "attempts": self.outcomes, "resumed": [list(r) for r in self.resumed],
+            "pace": None if self.pace is None else round(self.pace, 3), "attempts": self.outcomes, "resumed": [list(r) for r in self.resumed],
             "released": [list(r) for r in self.released], "commits": self.commits, "hosts": self.hosts,
         }
 
 
 def load_sittings(store: Store) -> list[Sitting]:
     """The run's sittings (:class:`Sitting`), in order of time, from the attempts alone."""
+    from fa_cli.progress import measured_rates, rate_group
+
     with store.read() as conn:
         attempts = conn.execute(
             select(Attempt.job_id, Attempt.started_at, Attempt.ended_at, Attempt.start_step, Attempt.end_step,
-                   Attempt.outcome, Attempt.provenance)
+                   Attempt.outcome, Attempt.provenance, Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode)
+            .join(Job, Job.id == Attempt.job_id)
             .order_by(Attempt.started_at, Attempt.id)
         ).all()
+    run_rates = measured_rates(store)
     stretches: list[list[Any]] = []
     end, last_outcome = -math.inf, None  # the latest end so far, and how that attempt ended
     for attempt in attempts:
@@ -470,16 +479,20 @@ def load_sittings(store: Store) -> list[Sitting]:
     for number, stretch in enumerate(stretches, start=1):
         ended = [a for a in stretch if a.ended_at is not None]
         recorded = [a.provenance or {} for a in stretch]
+        trained = [a for a in ended if (a.end_step or 0) > a.start_step and a.ended_at > a.started_at]
+        at_run_rates = sum((a.end_step - a.start_step) / run_rates[rate_group(a.env_id, a.arch, a.noise_dims, a.noise_mode)]
+                           for a in trained)
         sittings.append(Sitting(
             number=number,
             started_at=stretch[0].started_at,
             ended_at=None if len(ended) < len(stretch) else max(a.ended_at for a in ended),
             busy_seconds=union_seconds((a.started_at, a.ended_at) for a in ended),
             worker_seconds=sum(a.ended_at - a.started_at for a in ended),
+            pace=at_run_rates / sum(a.ended_at - a.started_at for a in trained) if trained else None,
             outcomes=dict(Counter(a.outcome or "running" for a in stretch).most_common()),
             resumed=[(a.job_id, a.start_step) for a in stretch if a.start_step],
             released=[(a.job_id, a.end_step or 0) for a in stretch if a.outcome == Outcome.RELEASED],
             commits=list(dict.fromkeys((r.get("git_commit") or "no checkout")[:7] for r in recorded)),
-            hosts=list(dict.fromkeys(r.get("host") or "?" for r in recorded)),
+            hosts=list(dict.fromkeys((r.get("host") or "?") + (f" ({r['cpu']})" if r.get("cpu") else "") for r in recorded)),
         ))
     return sittings

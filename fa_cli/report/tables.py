@@ -264,17 +264,20 @@ def _sitting_lines(result: ReportResult) -> list[str]:
         "start-up; the next sitting resumes those jobs from their checkpoints. An attempt whose worker died is "
         "lost, and counts until its expired lease was found, when the job was claimed again: a restart after such "
         "a death stays in its sitting. Busy h: wall time with an ended attempt running; worker-h: the ended "
-        "attempts' time summed.",
+        "attempts' time summed; pace: the time those attempts would have taken at the whole run's rates (each "
+        "one's steps at the steps/s of its env, arch and noise width over all finished attempts) over the time "
+        "they took, so 0.50x trained half as fast as the run on the whole (another machine, more load, or slower code).",
         "",
-        "| # | Started (UTC) | Ended (UTC) | Busy h | Worker-h | Attempts | Resumed (job from step) "
-        "| Released (job at step) | fa commit | Host |",
-        "|---:|---|---|---:|---:|---|---|---|---|---|",
+        "| # | Started (UTC) | Ended (UTC) | Busy h | Worker-h | Pace | Attempts | Resumed (job from step) "
+        "| Released (job at step) | fa commit | Host (CPU) |",
+        "|---:|---|---|---:|---:|---:|---|---|---|---|---|",
     ]
     for sitting in result.sittings:
         attempts = ", ".join(f"{n} {outcome}" for outcome, n in sitting.outcomes.items())
         lines.append(
             f"| {sitting.number} | {_utc(sitting.started_at)} | {_utc(sitting.ended_at)} "
-            f"| {sitting.busy_seconds / 3600:.2f} | {sitting.worker_seconds / 3600:.2f} | {attempts} "
+            f"| {sitting.busy_seconds / 3600:.2f} | {sitting.worker_seconds / 3600:.2f} "
+            f"| {'-' if sitting.pace is None else f'{sitting.pace:.2f}x'} | {attempts} "
             f"| {_job_steps(sitting.resumed, 'from')} | {_job_steps(sitting.released, 'at')} "
             f"| {_md_cell(', '.join(sitting.commits))} | {_md_cell(', '.join(sitting.hosts))} |"
         )
