@@ -21,6 +21,7 @@ What a checkpoint holds, how it is stored and which one a job resumes from is
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -42,6 +43,11 @@ from fa_cli.store import Store
 
 DISPLAY_SECONDS = 2.0
 MAX_EVAL_ENVS = 5
+# A job's steps/s (heartbeats, the live display) is taken over at least this much of the latest
+# training: a PPO update passes without a step, so a window shorter than a rollout and its update
+# swings between the rollout's speed and a fraction of it (measured: 70 to 1,300 steps/s, ten
+# seconds apart, for a job that trained at 470).
+RATE_WINDOW_SECONDS = 300.0
 
 
 @dataclass
@@ -73,7 +79,7 @@ class JobRun:
     budget: int
     boundary: int = 0  # num_timesteps at the start of the current rollout: where a stop checkpoints
     stop: Outcome | None = None  # set by the callback that stopped training: RELEASED, CANCELLED or LOST
-    steps_per_second: float | None = None  # over the last heartbeat interval
+    steps_per_second: float | None = None  # over the latest RATE_WINDOW_SECONDS of training (TrailingRate)
     heartbeat_at: float | None = None  # time.monotonic() of the last heartbeat sent
     last_eval_return: float | None = None  # set by run_job after each evaluation
 
@@ -193,9 +199,32 @@ class StopOnSignal(BaseCallback):
         return self.run.stop is None
 
 
+class TrailingRate:
+    """Steps/s over the latest stretch of at least ``window`` seconds (or all of it, while shorter).
+
+    ``add(now, steps)`` at each heartbeat returns the rate from the newest mark that is at least
+    ``window`` old (else the first) to now, updates included; None until two marks differ.
+    """
+
+    def __init__(self, window: float = RATE_WINDOW_SECONDS) -> None:
+        self.window = window
+        self.marks: deque[tuple[float, int]] = deque()
+
+    def add(self, now: float, steps: int) -> float | None:
+        while len(self.marks) > 1 and self.marks[1][0] <= now - self.window:
+            self.marks.popleft()
+        rate = None
+        if self.marks:
+            since, steps_then = self.marks[0]
+            if now > since and steps > steps_then:
+                rate = (steps - steps_then) / (now - since)
+        self.marks.append((now, steps))
+        return rate
+
+
 class LeaseKeeper(BaseCallback):
     """Renew the job's lease every ``heartbeat_seconds``, reporting the steps done and the
-    steps/s since the last heartbeat; stop training when the lease was lost (another worker
+    steps/s of the latest training (:class:`TrailingRate`); stop training when the lease was lost (another worker
     holds the job: :attr:`Outcome.LOST`) or the user cancelled the job (:attr:`Outcome.CANCELLED`).
 
     Nothing is sent once another callback stopped the run.
@@ -212,11 +241,11 @@ class LeaseKeeper(BaseCallback):
         self.store, self.job, self.run = store, job, run
         self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
         self._beat_at = time.monotonic()
-        self._rate_mark: tuple[float, int] | None = None  # (time, steps) at the last heartbeat
+        self._rate = TrailingRate()
 
     def _on_rollout_start(self) -> None:
-        if self._rate_mark is None:  # steps/s counts from the first step this process trains
-            self._rate_mark = (time.monotonic(), self.num_timesteps)
+        if not self._rate.marks:  # steps/s counts from the first step this process trains
+            self._rate.add(time.monotonic(), self.num_timesteps)
 
     def _on_step(self) -> bool:
         if self.run.stop is not None:
@@ -230,11 +259,8 @@ class LeaseKeeper(BaseCallback):
     def beat(self) -> bool:
         """Renew the lease; returns False (stop) when it was lost or the job was cancelled."""
         now = time.monotonic()
-        if self._rate_mark is not None:  # steps/s over the last heartbeat interval, updates included
-            mark_time, mark_steps = self._rate_mark
-            if now > mark_time and self.num_timesteps > mark_steps:
-                self.run.steps_per_second = (self.num_timesteps - mark_steps) / (now - mark_time)
-        self._rate_mark = (now, self.num_timesteps)
+        if self._rate.marks:
+            self.run.steps_per_second = self._rate.add(now, self.num_timesteps) or self.run.steps_per_second
         lease = queue.heartbeat(
             self.store,
             self.job,

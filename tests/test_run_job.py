@@ -8,6 +8,7 @@ import io
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from rich.console import Console
 from sqlalchemy import select
@@ -19,7 +20,7 @@ from fa_cli.config import JobConfig
 from fa_cli.spec import PlannedJob
 from fa_cli.states import JobStatus, Outcome
 from fa_cli.store import Metric, open_store
-from fa_cli.train import Progress, run_job
+from fa_cli.train import Progress, TrailingRate, run_job
 from fa_cli.worker import LiveDisplay, progress_fields
 
 from conftest import job_row
@@ -179,6 +180,24 @@ def test_the_live_display_gets_each_jobs_progress_from_heartbeats_and_checkpoint
             assert f"{p.last_eval_return:.1f}" in shown.getvalue()
     assert display.rows[0]["steps"] == 512 and display.rows[0]["last_eval"] == evals[512]
     assert "0m00s" in shown.getvalue()  # nothing left: the ETA says so
+
+
+def test_a_jobs_steps_per_second_spans_its_updates_not_just_the_last_heartbeat() -> None:
+    # A job that trains 1,000 steps in a 10 s rollout, then updates for 30 s without a step: 25 steps/s.
+    # Heartbeats every 10 s saw 100 steps/s in rollouts and 0 across an update; the trailing window
+    # of 120 s here (300 in jobs) holds three whole cycles and says 25 once it is full.
+    rate = TrailingRate(window=120.0)
+    assert rate.add(0.0, 0) is None  # the first rollout starts
+    seen, steps = [], 0
+    for cycle in range(8):
+        start = 40.0 * cycle
+        for t in (start + 10.0, start + 20.0, start + 30.0, start + 40.0):
+            steps += 1000 if t == start + 10.0 else 0
+            seen.append((t, rate.add(t, steps)))
+    late = [r for t, r in seen if t >= 120.0]
+    assert all(abs(r - 25.0) <= 25.0 * 40 / 120 for r in late)  # within one cycle's share of the window
+    assert [r for t, r in seen if t % 40 == 0 and t >= 120.0] == [pytest.approx(25.0)] * 6  # at 120, 160 ... 320
+    assert len(rate.marks) <= 120 / 10 + 2  # marks older than the window are dropped
 
 
 def one_line_error(result, *expected: str) -> str:
