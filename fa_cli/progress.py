@@ -22,9 +22,11 @@ The pace: finished attempts may have run on other machines, or on these cores
 under another load (a database moved between machines carries its rates). Where
 running jobs have trained for :data:`PACE_MIN_SECONDS` in a group that also has
 finished attempts, the median of their open attempts' rates over the group's
-finished rate says how fast the workers run now against then, and every
-finished rate is scaled by it (the ETA is about these workers); ``pace`` is
-None where no running job can say.
+finished rate says how fast the workers run now against then; where they all
+train groups that nothing finished in yet (a new arch), the same comparison is
+made through the plan-time rates (their median rate over plan-time rate against
+the finished groups' median). Every finished rate is scaled by it (the ETA is
+about these workers); ``pace`` is None where no running job can say.
 
 Live workers are the distinct lease holders of running jobs whose lease has not
 expired (``fa status``), or the worker processes of this ``fa work``.
@@ -224,6 +226,7 @@ def summarize(
     attempt_paces = attempt_paces or {}
     running_rates: dict[str, list[float]] = {}
     now_vs_then: list[float] = []
+    paced_groups: dict[int, str] = {}  # running job id -> its rate group, for the jobs with an attempt pace
     for j in jobs:
         if j.status != JobStatus.RUNNING:
             continue
@@ -231,9 +234,16 @@ def summarize(
         rate = attempt_paces.get(j.id) or (float(j.steps_per_second) if j.steps_per_second else None)
         if rate:
             running_rates.setdefault(group, []).append(rate)
-        if j.id in attempt_paces and group in attempt_rates:
-            now_vs_then.append(attempt_paces[j.id] / attempt_rates[group])
-    p.pace = statistics.median(now_vs_then) if now_vs_then else None
+        if j.id in attempt_paces:
+            paced_groups[j.id] = group
+            if group in attempt_rates:
+                now_vs_then.append(attempt_paces[j.id] / attempt_rates[group])
+    if now_vs_then:
+        p.pace = statistics.median(now_vs_then)
+    elif paced_groups and attempt_rates:  # only new groups run: compare both with their plan-time rates
+        now = statistics.median(attempt_paces[i] / planned_rate(g) for i, g in paced_groups.items())
+        then = statistics.median(rate / planned_rate(g) for g, rate in attempt_rates.items())
+        p.pace = now / then
     model = RateModel(attempt_rates, {g: sum(r) / len(r) for g, r in running_rates.items()}, p.pace or 1.0)
     longest = 0.0
     for j in jobs:

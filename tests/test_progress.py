@@ -13,7 +13,7 @@ from sqlalchemy import select, update
 
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.presets import TRAIN_STEPS_PER_SECOND
-from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, eta_text, summarize
+from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, eta_text, planned_rate, summarize
 from fa_cli.queue import claim, heartbeat, start_attempt
 from fa_cli.store import Attempt, open_store
 from fa_cli.worker import LiveDisplay
@@ -123,6 +123,12 @@ def test_eta_spreads_work_over_workers_and_falls_back_to_running_rates_then_esti
     assert paced.pace == pytest.approx(0.5)  # job 9: 50 against mlp's finished 100; job 4's group has none
     assert paced.rates[f"{LUNAR}|mlp|0"] == pytest.approx(50.0) and paced.rates[f"{LUNAR}|frame_attention|20"] == 40.0
     assert p.pace is None and "pace" not in eta_text(p)
+    # Only a group that nothing finished in runs: the pace through the plan-time rates (job 4 at 40 where
+    # frame_attention|20 plans some rate, against mlp's 100 over its own plan-time rate).
+    fa20, mlp0 = planned_rate(f"{LUNAR}|frame_attention|20"), planned_rate(f"{LUNAR}|mlp|0")
+    new_arch = summarize(jobs, {f"{LUNAR}|mlp|0": 100.0}, workers=2, live_steps={}, attempt_paces={4: 40.0})
+    assert new_arch.pace == pytest.approx((40.0 / fa20) / (100.0 / mlp0))
+    assert new_arch.rates[f"{LUNAR}|mlp|0"] == pytest.approx(100.0 * new_arch.pace)
     assert "(2 workers, at 0.50x the finished jobs' pace, some rates estimated)" in eta_text(paced)
     # Never shorter than the longest job left.
     assert summarize(jobs[:3], {f"{LUNAR}|mlp|0": 100.0}, workers=8, live_steps={}).eta_seconds == 10
