@@ -202,13 +202,22 @@ def work(
     fault_patience: Annotated[
         float, typer.Option(min=0.0, help="Seconds to keep retrying a full, read-only or unreachable database before stopping.")
     ] = 600.0,
+    stop_after: Annotated[
+        str | None, typer.Option(help="Stop by itself after this long (2h30m, 90m, 45s), as Ctrl-C does: checkpoint and release.")
+    ] = None,
 ) -> None:
     """Train queued jobs with N worker processes; Ctrl-C checkpoints and releases them."""
+    from fa_cli.config import FaError
+    from fa_cli.progress import parse_duration
     from fa_cli.store import open_store
     from fa_cli.worker import WorkOptions, run_workers
 
     if heartbeat_seconds >= lease_seconds:
         fail(f"--heartbeat-seconds ({heartbeat_seconds}) must be shorter than --lease-seconds ({lease_seconds})")
+    try:
+        stop_seconds = None if stop_after is None else parse_duration(stop_after)
+    except FaError as exc:
+        fail(f"--stop-after: {exc}")
     from fa_cli.faults import file_identity
 
     store = open_store(db)  # fail fast, here, on a bad URL or schema
@@ -217,7 +226,7 @@ def work(
     checkpoint_seconds = None if checkpoint_minutes is None else checkpoint_minutes * 60.0
     options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds, checkpoint_seconds,
                           fault_patience=fault_patience, db_identity=file_identity(url), wait_for_leases=not no_wait)
-    raise typer.Exit(run_workers(options, workers, console))
+    raise typer.Exit(run_workers(options, workers, console, stop_after=stop_seconds))
 
 
 @app.command()

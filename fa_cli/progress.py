@@ -34,6 +34,7 @@ expired (``fa status``), or the worker processes of this ``fa work``.
 
 from __future__ import annotations
 
+import re
 import statistics
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -44,7 +45,7 @@ from rich.table import Table
 from rich.text import Text
 from sqlalchemy import func, select
 
-from fa_cli.config import appended_dims
+from fa_cli.config import FaError, appended_dims
 from fa_cli.states import JobStatus
 from fa_cli.store import Attempt, Job, Store, db_epoch
 
@@ -280,6 +281,24 @@ def duration(seconds: float) -> str:
         return f"{days}d{hours:02d}h"
     hours += 24 * days
     return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
+
+
+_DURATION = re.compile(r"(?:(\d+(?:\.\d+)?)h)?(?:(\d+(?:\.\d+)?)m)?(?:(\d+(?:\.\d+)?)s)?")
+
+
+def parse_duration(text: str) -> float:
+    """Seconds in ``2h30m``, ``90m``, ``45s``, ``1.5h`` or ``1h05m30s`` (what :func:`duration` writes, read back).
+
+    :raises FaError: anything else, or no time at all
+    """
+    match = _DURATION.fullmatch(text.strip().lower())
+    if not text.strip() or match is None:
+        raise FaError(f"{text!r} is not a duration: write hours, minutes and seconds such as 2h30m, 90m or 45s")
+    hours, minutes, seconds = (float(part or 0.0) for part in match.groups())
+    total = 3600.0 * hours + 60.0 * minutes + seconds
+    if total <= 0:
+        raise FaError(f"{text!r} is no time at all: give a duration above zero, such as 2h30m")
+    return total
 
 
 def _steps(n: int) -> str:

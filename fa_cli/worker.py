@@ -308,9 +308,10 @@ def _waiting_line(held: Any, *, wait: bool = True) -> str:
     return f"waiting: job {held.id} is held by {who}; {when} (--no-wait exits instead)"
 
 
-def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
+def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_after: float | None = None) -> int:
     """Start ``workers`` processes, show their progress, and wait for them.
 
+    :param stop_after: seconds after which to stop as the first Ctrl-C does (``fa work --stop-after``)
     :returns: the exit status for ``fa work`` (0 unless a worker process crashed)
     """
     context = mp.get_context("spawn")
@@ -323,14 +324,18 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
     signals_seen = {"count": 0}
     display = LiveDisplay(workers, console, db_url=options.db_url)
 
+    def stop(why: str) -> None:
+        display.stopping = True  # the workers are leaving: the ETA counts none of them
+        display.say(f"[yellow]stopping{why}: checkpointing running jobs (signal again to exit at once)[/]")
+        for process in processes:
+            if process.pid and process.is_alive():
+                os.kill(process.pid, signal.SIGTERM)
+
     def on_signal(signum: int, _frame: Any) -> None:
         signals_seen["count"] += 1
         if signals_seen["count"] == 1:
-            display.stopping = True  # the workers are leaving: the ETA counts none of them
-            display.say("[yellow]stopping: checkpointing running jobs (signal again to exit at once)[/]")
-            for process in processes:
-                if process.pid and process.is_alive():
-                    os.kill(process.pid, signal.SIGTERM)
+            if not display.stopping:
+                stop("")
         else:
             for process in processes:
                 if process.is_alive():
@@ -340,10 +345,15 @@ def run_workers(options: WorkOptions, workers: int, console: Console) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, *STOP_SIGNALS)}
     for process in processes:
         process.start()
+    deadline = None if stop_after is None else time.monotonic() + stop_after
     try:
         with display.live():
             while any(p.is_alive() for p in processes):
                 display.drain(events, timeout=0.5)
+                if deadline is not None and time.monotonic() >= deadline and not display.stopping:
+                    from fa_cli.progress import duration
+
+                    stop(f" (--stop-after {duration(stop_after)} reached)")
             display.drain(events, timeout=0)
     finally:
         for process in processes:

@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 
 from fa_cli import config as limits
 from fa_cli.cli import app
+from fa_cli.progress import duration, parse_duration
 from fa_cli.queue import queue_counts
 from fa_cli.spec import SpecError, expand_spec
 from fa_cli.store import open_store
@@ -155,6 +156,18 @@ def test_job_ids_beyond_any_column_are_no_such_job(db_url: str, tmp_path: Path, 
 def test_typer_usage_errors_are_one_line_like_fa_errors(args: list[str], expected: str) -> None:
     line = assert_one_line(runner.invoke(app, args), expected)
     assert "--help" in line and "╭" not in line
+
+
+@pytest.mark.parametrize(("value", "expected"), [("2x", "is not a duration"), ("0m", "no time at all"), ("", "not a duration")])
+def test_a_bad_stop_after_is_one_line_before_any_database_is_touched(tmp_path: Path, value: str, expected: str) -> None:
+    db = tmp_path / "never.sqlite"
+    assert_one_line(runner.invoke(app, ["work", "--stop-after", value, "--db", str(db)]), f"--stop-after: {value!r}", expected)
+    assert not db.exists()
+
+
+def test_durations_read_back_what_fa_writes() -> None:
+    assert [parse_duration(t) for t in ("2h30m", "90m", "45s", "1.5h", "1h05m30s", duration(9000.0))] == [
+        9000.0, 5400.0, 45.0, 5400.0, 3930.0, 9000.0]
 
 
 def test_help_and_no_arguments_still_show_help() -> None:

@@ -29,10 +29,6 @@ def start_worker(db: str, *extra: str) -> subprocess.Popen[str]:
     )
 
 
-
-
-
-
 def eval_steps(db: str, job_id: int = 1) -> list[int]:
     with open_store(db).read() as conn:
         return list(conn.execute(
@@ -118,6 +114,20 @@ def test_sigint_checkpoints_and_releases_then_corrupt_checkpoint_falls_back(tmp_
     done = job_row(db)
     assert done.status == "done" and done.steps_done == 8192
     assert eval_steps(db) == [2048, 4096, 6144, 8192]
+
+
+def test_stop_after_ends_the_sitting_by_itself_as_ctrl_c_would(tmp_path: Path, sqlite_url: str) -> None:
+    db = sqlite_url
+    plan(tmp_path, db, timesteps=1_000_000)  # far more than 20 s of training
+    worker = start_worker(db, "--stop-after", "20s")
+    out, _ = worker.communicate(timeout=300)
+    assert worker.returncode == 0, out
+    after = out[out.index("stopping (--stop-after 0m20s reached): checkpointing running jobs"):]
+    assert "job 1 released" in after, out
+    released = job_row(db)
+    assert released.status == "queued" and released.lease_owner is None and released.attempts == 0
+    with open_store(db).read() as conn:
+        assert conn.execute(select(Attempt.outcome)).scalars().all() == ["released"]
 
 
 def test_cancel_stops_a_running_job_at_a_checkpoint(tmp_path: Path, sqlite_url: str) -> None:
