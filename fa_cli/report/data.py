@@ -448,7 +448,8 @@ class Sitting:
         return {
             "sitting": self.number, "started_at": self.started_at, "ended_at": self.ended_at,
             "busy_hours": round(self.busy_seconds / 3600.0, 4), "worker_hours": round(self.worker_seconds / 3600.0, 4),
-            "pace": None if self.pace is None else round(self.pace, 3), "attempts": self.outcomes, "resumed": [list(r) for r in self.resumed],
+            "pace": None if self.pace is None else round(self.pace, 3), "attempts": self.outcomes,
+            "resumed": [list(r) for r in self.resumed],
             "released": [list(r) for r in self.released], "commits": self.commits, "hosts": self.hosts,
         }
 
@@ -493,6 +494,6 @@ def load_sittings(store: Store) -> list[Sitting]:
             resumed=[(a.job_id, a.start_step) for a in stretch if a.start_step],
             released=[(a.job_id, a.end_step or 0) for a in stretch if a.outcome == Outcome.RELEASED],
             commits=list(dict.fromkeys((r.get("git_commit") or "no checkout")[:7] for r in recorded)),
-            hosts=list(dict.fromkeys((r.get("host") or "?") + (f" ({r['cpu']})" if r.get("cpu") else "") for r in recorded)),
+            hosts=list(dict.fromkeys(f"{r.get('host') or '?'}" + (f" ({r['cpu']})" if r.get("cpu") else "") for r in recorded)),
         ))
     return sittings
