@@ -14,9 +14,9 @@ one worker). A rate, in steps per second of one worker, comes from the first of
    (else the steps/s they report at their heartbeats);
 3. the plan-time estimate at the group's tokens
    (:func:`fa_cli.presets.planned_steps_per_second`), scaled by how fast the
-   arch's other groups (else all groups) ran against their own plan-time
-   estimates (the median ratio; so a slower or busier machine slows the guess
-   too), and marked as an estimate.
+   arch's other groups (else the running groups, else all finished ones) ran
+   against their own plan-time estimates (the median ratio; so a slower or
+   busier machine slows the guess too), and marked as an estimate.
 
 The pace: finished attempts may have run on other machines, or on these cores
 under another load (a database moved between machines carries its rates). Where
@@ -187,7 +187,8 @@ class RateModel:
     """Steps/s of one worker for any rate group (:func:`rate_group`), from the first of: finished
     attempts of its jobs (times ``pace``); the rates of its running jobs; its plan-time rate, scaled by how
     fast the groups of the same arch that have a rate ran against their own plan-time rates (the median
-    ratio; of all groups where the arch has none: so a slower or busier machine slows the guess too).
+    ratio, running groups first), else by how fast all running groups do, else all finished ones: the
+    machine as it runs now says more about a new arch than finished attempts that may have run elsewhere.
 
     :param measured: group -> steps/s over finished attempts (:func:`measured_rates`)
     :param running: group -> steps/s of the running jobs
@@ -197,11 +198,16 @@ class RateModel:
     def __init__(self, measured: dict[str, float], running: dict[str, float] | None = None, pace: float = 1.0) -> None:
         self.measured = {group: rate * pace for group, rate in measured.items()}
         self.running = running or {}
-        ratios: dict[str, list[float]] = {}
-        for group, rate in {**self.running, **self.measured}.items():
-            ratios.setdefault(group.split("|")[1], []).append(rate / planned_rate(group))
-        self.arch_speed = {arch: statistics.median(r) for arch, r in ratios.items()}
-        pooled = [x for r in ratios.values() for x in r]
+
+        def ratios(rates: dict[str, float]) -> dict[str, list[float]]:
+            by_arch: dict[str, list[float]] = {}
+            for group, rate in rates.items():
+                by_arch.setdefault(group.split("|")[1], []).append(rate / planned_rate(group))
+            return by_arch
+
+        now, then = ratios(self.running), ratios(self.measured)
+        self.arch_speed = {arch: statistics.median(r) for arch, r in {**then, **now}.items()}
+        pooled = [x for r in now.values() for x in r] or [x for r in then.values() for x in r]
         self.speed = statistics.median(pooled) if pooled else 1.0  # this machine against the plan-time rates
 
     def rate(self, group: str) -> tuple[float, str]:

@@ -129,6 +129,13 @@ def test_eta_spreads_work_over_workers_and_falls_back_to_running_rates_then_esti
     new_arch = summarize(jobs, {f"{LUNAR}|mlp|0": 100.0}, workers=2, live_steps={}, attempt_paces={4: 40.0})
     assert new_arch.pace == pytest.approx((40.0 / fa20) / (100.0 / mlp0))
     assert new_arch.rates[f"{LUNAR}|mlp|0"] == pytest.approx(100.0 * new_arch.pace)
+    # A third arch, never run: its plan-time rate at the running group's speed (this machine now), not
+    # at the median over the finished groups too (which may have run elsewhere).
+    hard = f"{LUNAR}|hard_gated_attention|20"
+    with_new = summarize(jobs + [job(10, LUNAR, "hard_gated_attention", "queued", 1000, dims=20)],
+                         {f"{LUNAR}|mlp|0": 100.0}, workers=2, live_steps={}, attempt_paces={4: 40.0})
+    assert with_new.rate_sources[hard] == ESTIMATED
+    assert with_new.rates[hard] == pytest.approx(planned_rate(hard) * 40.0 / fa20)
     assert "(2 workers, at 0.50x the finished jobs' pace, some rates estimated)" in eta_text(paced)
     # Never shorter than the longest job left.
     assert summarize(jobs[:3], {f"{LUNAR}|mlp|0": 100.0}, workers=8, live_steps={}).eta_seconds == 10
