@@ -408,6 +408,55 @@ def test_versus_table_sets_each_arch_beside_ppo_in_the_same_setting(report) -> N
     assert (row["minus_mlp"], row["minus_mlp_ci_low"], row["minus_mlp_ci_high"]) == pytest.approx((-20.0, -42.67, 2.67), abs=0.01)
 
 
+def test_ranking_orders_the_architectures_of_each_ablation_setting(tmp_path: Path) -> None:
+    path = tmp_path / "runs.sqlite"
+    store = open_store(str(path))
+    uni, gauss, ramp = NoiseConfig("uniform", 20), NoiseConfig("gaussian", 20), NoiseConfig("ramp", 20)
+    finals = {
+        uni: {"frame_attention": [200, 210, 220], "feature_attention": [190, 200, 210], "mlp": [10, 20, 30]},
+        gauss: {"mlp": [300, 310, 320], "frame_attention": [100, 110, 120], "feature_attention": [50, 60, 70],
+                "selective_attention": [80]},
+        ramp: {"mlp": [1, 2, 3], "frame_attention": [4, 5, 6]},  # a pair, not an ablation: no section
+    }
+    with store.write() as conn:
+        for noise, by_arch in finals.items():
+            for arch, values in by_arch.items():
+                for seed, final in enumerate(values):
+                    _add_job(conn, _cfg(LUNAR, arch, seed, noise=noise), "done", final=final)
+        for seed in (1, 2):  # the single-seed arch's other seeds are still queued
+            _add_job(conn, _cfg(LUNAR, "selective_attention", seed, noise=gauss), "queued", 0)
+    result = build_report(store, tmp_path / "report")
+    store.dispose()
+    text = (result.out_dir / "ranking.md").read_text()
+    assert "[ranking.md](ranking.md)" in result.index.read_text()
+    sections = text.split("\n## ")[1:]
+    assert [s.splitlines()[0] for s in sections] == [
+        f"`{LUNAR}\\|F4\\|uniform-20` at 10,000 steps", f"`{LUNAR}\\|F4\\|gaussian-20` at 10,000 steps", "Mean rank"]
+    # 210 vs 200: Welch se^2 = 2 x 100/3, df 4, t 2.776: 10 [-12.7, 32.7] reaches 0; 200 vs 20 does not.
+    uniform = sections[0].splitlines()
+    assert "Order: frame_attention ≈ feature_attention > mlp" in uniform
+    assert [line.split(" | ")[1] for line in uniform if line.startswith("| ") and line[2].isdigit()] == [
+        "frame_attention", "feature_attention", "mlp"]
+    assert "| 1 | frame_attention | 3/3 | 210.0 ± 10.0 | 0:200.0 1:210.0 2:220.0 | 210.0 [" in sections[0]
+    assert "| 10.0 [-12.7, 32.7] |" in sections[0] and "| 180.0 [157.3, 202.7] |" in sections[0]
+    # A single seed forms no interval: its steps are "≈", its difference has no interval.
+    assert "Order: mlp > frame_attention ≈ selective_attention ≈ feature_attention" in sections[1]
+    assert "| 3 | selective_attention | 1/3 (2 queued) | 80.0 ± n/a |" in sections[1]
+    assert "| 20.0 [n/a] |" in sections[1]
+    # Mean rank: over the one setting that ranks all four; every rank listed.
+    mean_rank = {line.split(" | ")[2]: line.split(" | ")[3:] for line in sections[2].splitlines()
+                 if line.startswith(f"| {LUNAR}")}
+    assert mean_rank["frame_attention"] == ["F4 uniform-20: 1 of 3, F4 gaussian-20: 2 of 4", "2.00 |"]
+    assert mean_rank["feature_attention"] == ["F4 uniform-20: 2 of 3, F4 gaussian-20: 4 of 4", "4.00 |"]
+    assert mean_rank["selective_attention"] == ["F4 gaussian-20: 3 of 4", "3.00 |"]
+    assert list(mean_rank) == ["mlp", "frame_attention", "selective_attention", "feature_attention"]
+
+
+def test_no_ranking_without_three_architectures_in_a_setting(report) -> None:
+    assert not (report.out_dir / "ranking.md").exists()
+    assert "ranking.md" not in report.index.read_text()
+
+
 def test_print_summary_is_a_rich_table(report) -> None:
     console = Console(file=io.StringIO(), width=260)
     table = print_summary(report, console)

@@ -8,7 +8,8 @@ jobs by condition (env, arch, frame stack, noise: a typed
 - figures (PNG and SVG, through :mod:`fa_cli.plots`): ``clean_<env>`` (paper
   Figs 2-3), ``noise_grid`` (Fig 4), ``stack_sweep``, ``ablation``, ``robustness``,
   ``diagnostics_<env>`` and ``attention_<job>``;
-- tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``versus.md``, ``diagnostics.md``
+- tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``versus.md``, ``ranking.md`` (the
+  architectures in order where three or more ran a setting), ``diagnostics.md``
   (PPO's diagnostics late in training) and, with a claims file, ``claims.md`` and
   ``claims.json``;
 - ``index.md``, linking all of them with a line on what each shows, what trained
@@ -40,7 +41,9 @@ from fa_cli.report.data import (
 )
 from fa_cli.report.figures import choose_attention, draw_figures
 from fa_cli.report.stats import ConditionSummary, summarize
-from fa_cli.report.tables import print_claims, print_summary, write_index, write_tables, write_versus
+from fa_cli.report.tables import (
+    print_claims, print_summary, write_index, write_ranking, write_tables, write_versus,
+)
 from fa_cli.store import Store, open_store
 
 __all__ = [
@@ -162,6 +165,9 @@ def build_report(
     versus = write_versus(result)
     if versus is not None:
         result.tables.append(versus)
+    ranked = write_ranking(result)
+    if ranked is not None:
+        result.tables.append(ranked)
     late = write_late_table(store, conditions, out_dir)
     if late is not None:
         result.tables.append(late)

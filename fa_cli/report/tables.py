@@ -199,6 +199,88 @@ def write_versus(result: ReportResult) -> Path | None:
     return path
 
 
+# The ranking's settings: where at least this many architectures have finished seeds (an ablation, not a pair).
+RANKING_MIN_ARCHS = 3
+
+
+def _setting_key(c: ConditionSummary) -> tuple:
+    cond = c.condition
+    return (cond.env_id, cond.frame_stack, cond.noise_type, cond.noise_dims, cond.noise_mode, c.budget)
+
+
+def ranking(result: ReportResult) -> list[tuple[ConditionSummary, ...]]:
+    """The settings (env, stack, noise, budget) where :data:`RANKING_MIN_ARCHS` or more architectures have
+    finished seeds, each as its conditions ordered by mean final eval return, best first, in report order."""
+    settings: dict[tuple, list[ConditionSummary]] = {}
+    for c in result.conditions:
+        if c.has_data and not c.partial:
+            settings.setdefault(_setting_key(c), []).append(c)
+    return [tuple(sorted(members, key=lambda c: (-c.final_mean, c.arch)))
+            for members in settings.values() if len(members) >= RANKING_MIN_ARCHS]
+
+
+def _order_text(ranked: tuple[ConditionSummary, ...]) -> str:
+    """``a > b ≈ c``: ">" where the Welch interval of the two means lies above 0, "≈" where it reaches 0 or
+    cannot be formed (a single seed)."""
+    text = ranked[0].arch
+    for above, below in zip(ranked, ranked[1:]):
+        _, low, _ = claims.welch_interval(above.finals, below.finals)
+        text += (" > " if low > 0 else " ≈ ") + below.arch
+    return text
+
+
+def write_ranking(result: ReportResult) -> Path | None:
+    """Write ``ranking.md``: in each setting with three or more architectures, the architectures in order
+    of their mean final return, each against the next, and their mean rank over the settings of an env and
+    budget that have them all; None when no setting has three."""
+    settings = ranking(result)
+    if not settings:
+        return None
+    lines = [
+        "# The architectures ranked",
+        "",
+        f"Per setting (env, frame stack, noise, budget) where {RANKING_MIN_ARCHS} or more architectures have "
+        "finished seeds: the architectures in order of their mean final eval return, best first. Each row's "
+        f"difference is its mean minus the next row's, with the Welch {CONFIDENCE:.0%} interval; in the order "
+        "line, \">\" marks a step whose interval lies above 0 (the seeds tell the two apart), \"≈\" one whose "
+        "interval reaches 0 (they do not, or a single seed cannot say). Only neighbours are compared; "
+        "claims.md tests the pairs a claim names.",
+    ]
+    groups: dict[tuple, list[tuple[ConditionSummary, ...]]] = {}
+    for ranked in settings:
+        cond = ranked[0].condition
+        lines += ["", f"## `{_md_cell(f'{cond.env_id}|F{cond.frame_stack}|{cond.noise_label}')}` "
+                      f"at {ranked[0].budget:,} steps", "", f"Order: {_order_text(ranked)}", "",
+                  "| Rank | Arch | Seeds | Final (mean ± std) | Final per seed | IQM [95% CI] | Minus the next [95% CI] |",
+                  "|---:|---|---|---:|---|---|---|"]
+        for rank, c in enumerate(ranked, 1):
+            step = ""
+            if rank < len(ranked):
+                diff, low, high = claims.welch_interval(c.finals, ranked[rank].finals)
+                step = f"{_fmt(diff)} {_fmt_ci(low, high)}"
+            lines.append(f"| {rank} | {c.arch} | {_seeds_text(c)} | {_fmt(c.final_mean)} ± {_fmt(c.final_std)} "
+                         f"| {c.finals_by_seed()} | {_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)} | {step} |")
+        groups.setdefault((cond.env_id, ranked[0].budget), []).append(ranked)
+    lines += ["", "## Mean rank", "",
+              "Per env and budget, each architecture's rank in every ranked setting (of how many), and its mean "
+              "rank over the settings that rank every one of these architectures.", "",
+              "| Env | Budget | Arch | Ranks (setting: rank of n) | Mean rank |", "|---|---:|---|---|---:|"]
+    for (env_id, budget), members in groups.items():
+        archs = sorted({c.arch for ranked in members for c in ranked})
+        rank_of = [{c.arch: i for i, c in enumerate(ranked, 1)} for ranked in members]
+        rows = []
+        for arch in archs:
+            ranks = ", ".join(f"F{ranked[0].frame_stack} {ranked[0].noise_label}: {ranks[arch]} of {len(ranked)}"
+                              for ranked, ranks in zip(members, rank_of) if arch in ranks)
+            full = [ranks[arch] for ranks in rank_of if len(ranks) == len(archs)]
+            rows.append((sum(full) / len(full) if full else math.nan, arch, ranks))
+        for mean_rank, arch, ranks in sorted(rows, key=lambda row: (math.isnan(row[0]), row[0], row[1])):
+            lines.append(f"| {env_id} | {budget:,} | {arch} | {ranks} | {_fmt(mean_rank, 2)} |")
+    path = result.out_dir / "ranking.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def compute_payload(result: ReportResult) -> dict[str, Any]:
     """What the jobs cost, for ``summary.json``: per env and arch, and in all."""
     return {
@@ -355,6 +437,9 @@ def write_index(result: ReportResult, smoothing: int) -> None:
     if any(p.name == "versus.md" for p in result.tables):
         lines.append("- [versus.md](versus.md): each architecture against PPO-MLP in the same setting: both finals, "
                      "the difference with its 95% interval, P(beats PPO-MLP), behaviour and attention side by side.")
+    if any(p.name == "ranking.md" for p in result.tables):
+        lines.append("- [ranking.md](ranking.md): where three or more architectures ran the same setting (the "
+                     "ablation), their order by final return, each against the next, and their mean rank.")
     if any(p.name == "diagnostics.md" for p in result.tables):
         lines.append("- [diagnostics.md](diagnostics.md): per condition, PPO's approximate KL, clip fraction, entropy "
                      "loss and explained variance late in training (medians over the updates of the last 20% of the budget).")
