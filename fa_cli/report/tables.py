@@ -1,5 +1,5 @@
-"""The report's tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``index.md``, and the
-terminal summary (rich tables of the conditions and of the claims).
+"""The report's tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``versus.md``, ``ranking.md``,
+``index.md``, and the terminal summary (rich tables of the conditions and of the claims).
 
 Everything here formats numbers :mod:`fa_cli.report.stats` computed and lists the figures
 :mod:`fa_cli.report.figures` drew; nothing is computed or read from the database.
