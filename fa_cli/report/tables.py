@@ -219,12 +219,11 @@ def ranking(result: ReportResult) -> list[tuple[ConditionSummary, ...]]:
             for members in settings.values() if len(members) >= RANKING_MIN_ARCHS]
 
 
-def _order_text(ranked: tuple[ConditionSummary, ...]) -> str:
-    """``a > b ≈ c``: ">" where the Welch interval of the two means lies above 0, "≈" where it reaches 0 or
-    cannot be formed (a single seed)."""
+def _order_text(ranked: tuple[ConditionSummary, ...], steps: list[tuple[float, float, float]]) -> str:
+    """``a > b ≈ c``: ">" where the Welch interval of a step (:func:`fa_cli.claims.welch_interval` of two
+    neighbours) lies above 0, "≈" where it reaches 0 or cannot be formed (a single seed)."""
     text = ranked[0].arch
-    for above, below in zip(ranked, ranked[1:]):
-        _, low, _ = claims.welch_interval(above.finals, below.finals)
+    for (_, low, _), below in zip(steps, ranked[1:]):
         text += (" > " if low > 0 else " ≈ ") + below.arch
     return text
 
@@ -249,15 +248,13 @@ def write_ranking(result: ReportResult) -> Path | None:
     groups: dict[tuple, list[tuple[ConditionSummary, ...]]] = {}
     for ranked in settings:
         cond = ranked[0].condition
+        steps = [claims.welch_interval(above.finals, below.finals) for above, below in zip(ranked, ranked[1:])]
         lines += ["", f"## `{_md_cell(f'{cond.env_id}|F{cond.frame_stack}|{cond.noise_label}')}` "
-                      f"at {ranked[0].budget:,} steps", "", f"Order: {_order_text(ranked)}", "",
+                      f"at {ranked[0].budget:,} steps", "", f"Order: {_order_text(ranked, steps)}", "",
                   "| Rank | Arch | Seeds | Final (mean ± std) | Final per seed | IQM [95% CI] | Minus the next [95% CI] |",
                   "|---:|---|---|---:|---|---|---|"]
         for rank, c in enumerate(ranked, 1):
-            step = ""
-            if rank < len(ranked):
-                diff, low, high = claims.welch_interval(c.finals, ranked[rank].finals)
-                step = f"{_fmt(diff)} {_fmt_ci(low, high)}"
+            step = f"{_fmt(steps[rank - 1][0])} {_fmt_ci(*steps[rank - 1][1:])}" if rank < len(ranked) else ""
             lines.append(f"| {rank} | {c.arch} | {_seeds_text(c)} | {_fmt(c.final_mean)} ± {_fmt(c.final_std)} "
                          f"| {c.finals_by_seed()} | {_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)} | {step} |")
         groups.setdefault((cond.env_id, ranked[0].budget), []).append(ranked)
@@ -267,13 +264,13 @@ def write_ranking(result: ReportResult) -> Path | None:
               "| Env | Budget | Arch | Ranks (setting: rank of n) | Mean rank |", "|---|---:|---|---|---:|"]
     for (env_id, budget), members in groups.items():
         archs = sorted({c.arch for ranked in members for c in ranked})
-        rank_of = [{c.arch: i for i, c in enumerate(ranked, 1)} for ranked in members]
+        positions = [{c.arch: i for i, c in enumerate(ranked, 1)} for ranked in members]  # arch -> rank, per setting
         rows = []
         for arch in archs:
-            ranks = ", ".join(f"F{ranked[0].frame_stack} {ranked[0].noise_label}: {ranks[arch]} of {len(ranked)}"
-                              for ranked, ranks in zip(members, rank_of) if arch in ranks)
-            full = [ranks[arch] for ranks in rank_of if len(ranks) == len(archs)]
-            rows.append((sum(full) / len(full) if full else math.nan, arch, ranks))
+            listed = ", ".join(f"F{ranked[0].frame_stack} {ranked[0].noise_label}: {place[arch]} of {len(ranked)}"
+                               for ranked, place in zip(members, positions) if arch in place)
+            complete = [place[arch] for place in positions if len(place) == len(archs)]
+            rows.append((sum(complete) / len(complete) if complete else math.nan, arch, listed))
         for mean_rank, arch, ranks in sorted(rows, key=lambda row: (math.isnan(row[0]), row[0], row[1])):
             lines.append(f"| {env_id} | {budget:,} | {arch} | {ranks} | {_fmt(mean_rank, 2)} |")
     path = result.out_dir / "ranking.md"
