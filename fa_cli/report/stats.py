@@ -297,6 +297,17 @@ class ConditionSummary:
     def sort_key(self) -> tuple:
         return (*self.condition.sort_key(), self.budget)
 
+    def setting_key(self) -> tuple:
+        """What architectures are compared within: env, frame stack, noise and budget."""
+        c = self.condition
+        return (c.env_id, c.frame_stack, c.noise_type, c.noise_dims, c.noise_mode, self.budget)
+
+    @property
+    def setting_label(self) -> str:
+        """``env|F<stack>|<noise>``: the condition's label without its arch."""
+        c = self.condition
+        return f"{c.env_id}|F{c.frame_stack}|{c.noise_label}"
+
     def finals_by_seed(self) -> str:
         """Each used seed's final eval return, ``seed:return`` in seed order (three seeds are best shown, not summarized)."""
         return " ".join(f"{r.seed}:{r.final_return:.1f}" for r in sorted(self.used, key=lambda r: r.seed))
@@ -406,13 +417,9 @@ def _fill_statistics(s: ConditionSummary) -> None:
 def _fill_improvement(summaries: list[ConditionSummary]) -> None:
     """P(beats MLP) and the difference of mean finals against the MLP condition of the same env, stack,
     noise and budget."""
-    def baseline_key(s: ConditionSummary) -> tuple:
-        c = s.condition
-        return (c.env_id, c.frame_stack, c.noise_type, c.noise_dims, c.noise_mode, s.budget)
-
-    baseline = {baseline_key(s): s for s in summaries if s.arch == "mlp" and s.has_data}
+    baseline = {s.setting_key(): s for s in summaries if s.arch == "mlp" and s.has_data}
     for s in summaries:
-        mlp = baseline.get(baseline_key(s))
+        mlp = baseline.get(s.setting_key())
         if s.arch == "mlp" or mlp is None or not s.has_data:
             continue
         s.mlp = mlp

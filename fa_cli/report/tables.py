@@ -183,13 +183,12 @@ def write_versus(result: ReportResult) -> Path | None:
         "|---|---:|---|---|---:|---:|---|---|---|---|",
     ]
     for c in pairs:
-        mlp, cond = c.mlp, c.condition
-        setting = f"{cond.env_id}|F{cond.frame_stack}|{cond.noise_label}"
+        mlp = c.mlp
         attention = (f"{c.real_to_noisy:.2f} ({c.uniform_share:.2f})"
                      if c.noise_type != "none" and not (math.isnan(c.real_to_noisy) or math.isnan(c.uniform_share))
                      else "")
         lines.append(
-            f"| `{_md_cell(setting)}` | {c.budget:,} | {c.arch} | {c.n_used} / {mlp.n_used} "
+            f"| `{_md_cell(c.setting_label)}` | {c.budget:,} | {c.arch} | {c.n_used} / {mlp.n_used} "
             f"| {_fmt(mlp.final_mean)} ± {_fmt(mlp.final_std)} | {_fmt(c.final_mean)} ± {_fmt(c.final_std)} "
             f"| {_fmt(c.diff_mlp)} {_fmt_ci(c.diff_mlp_low, c.diff_mlp_high)} | {_p_text(c)} "
             f"| {_behaviour_text(mlp) or '-'} / {_behaviour_text(c) or '-'} | {attention} |"
@@ -203,18 +202,13 @@ def write_versus(result: ReportResult) -> Path | None:
 RANKING_MIN_ARCHS = 3
 
 
-def _setting_key(c: ConditionSummary) -> tuple:
-    cond = c.condition
-    return (cond.env_id, cond.frame_stack, cond.noise_type, cond.noise_dims, cond.noise_mode, c.budget)
-
-
 def ranking(result: ReportResult) -> list[tuple[ConditionSummary, ...]]:
     """The settings (env, stack, noise, budget) where :data:`RANKING_MIN_ARCHS` or more architectures have
     finished seeds, each as its conditions ordered by mean final eval return, best first, in report order."""
     settings: dict[tuple, list[ConditionSummary]] = {}
     for c in result.conditions:
         if c.has_data and not c.partial:
-            settings.setdefault(_setting_key(c), []).append(c)
+            settings.setdefault(c.setting_key(), []).append(c)
     return [tuple(sorted(members, key=lambda c: (-c.final_mean, c.arch)))
             for members in settings.values() if len(members) >= RANKING_MIN_ARCHS]
 
@@ -247,17 +241,15 @@ def write_ranking(result: ReportResult) -> Path | None:
     ]
     groups: dict[tuple, list[tuple[ConditionSummary, ...]]] = {}
     for ranked in settings:
-        cond = ranked[0].condition
         steps = [claims.welch_interval(above.finals, below.finals) for above, below in zip(ranked, ranked[1:])]
-        lines += ["", f"## `{_md_cell(f'{cond.env_id}|F{cond.frame_stack}|{cond.noise_label}')}` "
-                      f"at {ranked[0].budget:,} steps", "", f"Order: {_order_text(ranked, steps)}", "",
+        lines += ["", f"## `{_md_cell(ranked[0].setting_label)}` at {ranked[0].budget:,} steps", "", f"Order: {_order_text(ranked, steps)}", "",
                   "| Rank | Arch | Seeds | Final (mean ± std) | Final per seed | IQM [95% CI] | Minus the next [95% CI] |",
                   "|---:|---|---|---:|---|---|---|"]
         for rank, c in enumerate(ranked, 1):
             step = f"{_fmt(steps[rank - 1][0])} {_fmt_ci(*steps[rank - 1][1:])}" if rank < len(ranked) else ""
             lines.append(f"| {rank} | {c.arch} | {_seeds_text(c)} | {_fmt(c.final_mean)} ± {_fmt(c.final_std)} "
                          f"| {c.finals_by_seed()} | {_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)} | {step} |")
-        groups.setdefault((cond.env_id, ranked[0].budget), []).append(ranked)
+        groups.setdefault((ranked[0].env_id, ranked[0].budget), []).append(ranked)
     lines += ["", "## Mean rank", "",
               "Per env and budget, each architecture's rank in every ranked setting (of how many), and its mean "
               "rank over the settings that rank every one of these architectures.", "",
