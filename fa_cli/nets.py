@@ -27,6 +27,7 @@ variants use the same attention block.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from typing import Any
 
@@ -39,6 +40,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
+from fa_cli import native
 from fa_cli.architectures import ACTIVATIONS as ACTIVATION_PATHS
 from fa_cli.architectures import ARCHITECTURES, EXTRACTOR_POLICY_KWARGS, check_arch_kwargs, import_path
 from fa_cli.config import ATTENTION_IN, ConfigError
@@ -135,6 +137,60 @@ class _FlushedSoftmax(th.autograd.Function):
         (weights,) = ctx.saved_tensors
         with _FlushDenormals():
             return th._softmax_backward_data(grad, weights, ctx.dim, weights.dtype), None
+
+
+class _NativeAttention(th.autograd.Function):
+    """``softmax(q k^T) v`` over the last two dimensions and its weights, forward and backward in the C kernel (:mod:`fa_cli.native`).
+
+    For q, k, v of shape (..., d, e), float32, contiguous; the weights are those of
+    :class:`_FlushedSoftmax` (values below 1.2e-38 are 0) up to float32 rounding. One
+    pass per block keeps its d x d scores in the core's cache from the product through
+    the softmax to the value product, where torch's batched products and softmax pass
+    them through memory kernel by kernel.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, kernels: Any, q: th.Tensor, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # type: ignore[override]
+        q, k, v = q.contiguous(), k.contiguous(), v.contiguous()
+        *lead, d, e = q.shape
+        blocks = math.prod(lead)
+        weights, u = q.new_empty(*lead, d, d), th.empty_like(q)
+        with _FlushDenormals():
+            failed = kernels.attend(blocks, d, e, _ptr(q), _ptr(k), _ptr(v), _ptr(weights), _ptr(u))
+        _check_kernel(failed)
+        ctx.save_for_backward(q, k, v, weights)
+        ctx.kernels = kernels
+        ctx.mark_non_differentiable(weights)
+        ctx.set_materialize_grads(False)
+        return u, weights
+
+    @staticmethod
+    def backward(ctx: Any, grad_u: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
+        q, k, v, weights = ctx.saved_tensors
+        *lead, d, e = q.shape
+        grad_u = grad_u.contiguous()
+        grad_q, grad_k, grad_v = th.empty_like(q), th.empty_like(k), th.empty_like(v)
+        with _FlushDenormals():
+            failed = ctx.kernels.attend_backward(math.prod(lead), d, e, _ptr(q), _ptr(k), _ptr(v), _ptr(weights),
+                                                 _ptr(grad_u), _ptr(grad_q), _ptr(grad_k), _ptr(grad_v))
+        _check_kernel(failed)
+        return None, grad_q, grad_k, grad_v
+
+
+def _ptr(tensor: th.Tensor) -> int:
+    return tensor.data_ptr()
+
+
+def _check_kernel(failed: int) -> None:
+    if failed:
+        raise MemoryError("the attention's C kernel could not allocate its scratch memory")
+
+
+def _native_kernels(tensor: th.Tensor) -> Any:
+    """The C kernels where they apply (float32 on the CPU, built and not disabled), else None."""
+    if tensor.dtype != th.float32 or tensor.device.type != "cpu":
+        return None
+    return native.kernels()
 
 
 # --------------------------------------------------------------------------- Frame Attention
@@ -272,6 +328,95 @@ def _frame_attention_core(
     return outputs
 
 
+def _native_core(
+    kernels: Any, h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """:func:`_frame_attention_core` with the scores, softmax and value product in the C kernel (:mod:`fa_cli.native`).
+
+    The kernel reads the effective queries and writes A_h H~ in the layout the products
+    around it use, (B*d, heads*F), so nothing is permuted here.
+
+    :return: ``y`` = ReLU(Z^) (B*d, d_model); ``q_eff`` (B*d, heads*F), row i, column h*F + f is
+        [(h~_i G_h + r_h)/sqrt(d_k)]_f; ``attention`` and ``attended`` as :func:`_frame_attention_core`'s
+    """
+    batch, d, frames = h_tilde.shape
+    q_eff = th.addmm(g_cat[frames], h_tilde.view(batch * d, frames), g_cat[:frames], beta=scale, alpha=scale)
+    attention = h_tilde.new_empty(batch, d, d * heads)
+    attended = h_tilde.new_empty(batch * d, heads * frames)
+    with _FlushDenormals():
+        failed = kernels.fa_attend(batch, d, frames, d * heads, _ptr(h_tilde), _ptr(q_eff), _ptr(attention), _ptr(attended))
+    _check_kernel(failed)
+    y = th.addmm(value_bias, attended, value_out).relu_()
+    return y, q_eff, attention, attended
+
+
+def _core_backward(
+    grad_y: th.Tensor, h_tilde: th.Tensor, queries: th.Tensor, attention: th.Tensor, attended: th.Tensor, y: th.Tensor,
+    g_cat: th.Tensor, value_out: th.Tensor, heads: int, scale: float,
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """The backward of :func:`_frame_attention_core`, in its groups of samples.
+
+    :return: the gradients of H~ as (B, F, d), of ``g_cat`` before the 1/sqrt(d_k) scale,
+        of ``value_out`` and of ``value_bias``
+    """
+    batch, d, frames = h_tilde.shape
+    d_model = value_out.shape[1]
+    grad_value_out = value_out.new_zeros(value_out.shape)
+    grad_value_bias = value_out.new_zeros(d_model)
+    grad_g_cat = g_cat.new_zeros(g_cat.shape)
+    grad_h_t = h_tilde.new_empty(batch, frames, d)  # all H~ gradients are kept as (B, F, d)
+    for start, stop in _sample_groups(batch, d * d * heads):
+        h_part, n, rows = h_tilde[start:stop], stop - start, slice(start * d, stop * d)
+        attention_part, grad_h_part = attention[start:stop], grad_h_t[start:stop]
+        # Z^ = attended value_out + value_bias, then ReLU.
+        grad_z = th.ops.aten.threshold_backward(grad_y[rows], y[rows], 0)
+        grad_value_out.addmm_(attended[rows].t(), grad_z)
+        grad_value_bias += grad_z.sum(0)
+        grad_attended = grad_z @ value_out.t()  # (n*d, heads*F)
+        grad_attended_t = grad_attended.view(n, d, heads, frames).permute(0, 3, 1, 2).reshape(n, frames, d * heads)
+        # attended_t = H~^T A: into A, and into H~.
+        grad_attention = th.bmm(h_part, grad_attended_t)  # (n, d, d*heads)
+        th.bmm(grad_attended_t, attention_part.transpose(1, 2), out=grad_h_part)
+        with _FlushDenormals():
+            grad_scores = th._softmax_backward_data(grad_attention, attention_part, 1, attention.dtype)
+        del grad_attention
+        # scores = H~ queries (per sample): into H~ (the keys) and into the queries.
+        grad_h_part.baddbmm_(queries[start:stop], grad_scores.transpose(1, 2))
+        grad_queries = th.bmm(h_part.transpose(1, 2), grad_scores)  # (n, F, d*heads)
+        del grad_scores
+        grad_q = grad_queries.view(n, frames, d, heads).permute(0, 2, 3, 1).reshape(n * d, heads * frames)
+        # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
+        grad_h_part.baddbmm_(
+            g_cat[:frames].expand(n, frames, heads * frames), grad_q.view(n, d, -1).transpose(1, 2), alpha=scale
+        )
+        grad_g_cat[:frames].addmm_(h_part.reshape(n * d, frames).t(), grad_q)
+        grad_g_cat[frames] += grad_q.sum(0)
+    return grad_h_t, grad_g_cat, grad_value_out, grad_value_bias
+
+
+def _native_core_backward(
+    kernels: Any, grad_y: th.Tensor, h_tilde: th.Tensor, q_eff: th.Tensor, attention: th.Tensor, attended: th.Tensor,
+    y: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, heads: int, scale: float,
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """The backward of :func:`_native_core`: :func:`_core_backward`'s gradients, the attention's part in the C kernel."""
+    batch, d, frames = h_tilde.shape
+    grad_z = th.ops.aten.threshold_backward(grad_y, y, 0)
+    grad_value_out = attended.t() @ grad_z
+    grad_value_bias = grad_z.sum(0)
+    grad_attended = grad_z @ value_out.t()  # (B*d, heads*F), the kernel's layout
+    grad_h_t = h_tilde.new_empty(batch, frames, d)
+    grad_q = h_tilde.new_empty(batch * d, heads * frames)
+    with _FlushDenormals():
+        failed = kernels.fa_attend_backward(batch, d, frames, d * heads, _ptr(h_tilde), _ptr(q_eff), _ptr(attention),
+                                            _ptr(grad_attended), _ptr(grad_h_t), _ptr(grad_q))
+    _check_kernel(failed)
+    # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
+    grad_h_t.baddbmm_(g_cat[:frames].expand(batch, frames, heads * frames), grad_q.view(batch, d, -1).transpose(1, 2),
+                      alpha=scale)
+    grad_g_cat = th.cat((h_tilde.view(batch * d, frames).t() @ grad_q, grad_q.sum(0, keepdim=True)))
+    return grad_h_t, grad_g_cat, grad_value_out, grad_value_bias
+
+
 class _FrameAttentionFunction(th.autograd.Function):
     """Frame Attention from the observations to ReLU(Z^), as one autograd node with a hand-written backward.
 
@@ -280,7 +425,8 @@ class _FrameAttentionFunction(th.autograd.Function):
     else; it keeps every product over the attention weights in the rows-of-F layout
     (see :func:`_frame_attention_core`), runs in the forward's groups of samples,
     accumulates the three paths into H~ (values, keys, queries) in place and in the
-    observations' own layout (B, F, d), and takes the folds' gradients by hand.
+    observations' own layout (B, F, d), and takes the folds' gradients by hand. With the
+    C kernel (:func:`_native_core`) the attention's part of both passes is the kernel's.
     tests/test_nets.py checks the gradients against autograd through the plain equations.
     """
 
@@ -303,9 +449,14 @@ class _FrameAttentionFunction(th.autograd.Function):
         embed, proj, g_cat, value_out, value_bias = _frame_attention_fold(
             embed_weight, embed_bias, qkv_weight, out_weight, frames, heads
         )
-        y, queries, attention, attended = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, heads, scale)
+        kernels = _native_kernels(h_tilde)
+        if kernels is None:
+            y, queries, attention, attended = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, heads, scale)
+        else:
+            y, queries, attention, attended = _native_core(kernels, h_tilde, g_cat, value_out, value_bias, heads, scale)
         ctx.save_for_backward(h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight)
         ctx.sizes = (frames, heads, scale)
+        ctx.kernels = kernels
         ctx.mark_non_differentiable(attention)
         ctx.set_materialize_grads(False)  # no zero gradient for the weights output (B*d*d*heads values)
         return y.view(batch, -1), attention
@@ -318,36 +469,10 @@ class _FrameAttentionFunction(th.autograd.Function):
         d_model = embed.shape[0]
         d_k = d_model // heads
         grad_y = grad_y.reshape(batch * d, d_model)
-        grad_value_out = value_out.new_zeros(value_out.shape)
-        grad_value_bias = value_out.new_zeros(d_model)
-        grad_g_cat = g_cat.new_zeros(g_cat.shape)
-        grad_h_t = h_tilde.new_empty(batch, frames, d)  # all H~ gradients are kept as (B, F, d)
-        for start, stop in _sample_groups(batch, d * d * heads):
-            h_part, n, rows = h_tilde[start:stop], stop - start, slice(start * d, stop * d)
-            attention_part, grad_h_part = attention[start:stop], grad_h_t[start:stop]
-            # Z^ = attended value_out + value_bias, then ReLU.
-            grad_z = th.ops.aten.threshold_backward(grad_y[rows], y[rows], 0)
-            grad_value_out.addmm_(attended[rows].t(), grad_z)
-            grad_value_bias += grad_z.sum(0)
-            grad_attended = grad_z @ value_out.t()  # (n*d, heads*F)
-            grad_attended_t = grad_attended.view(n, d, heads, frames).permute(0, 3, 1, 2).reshape(n, frames, d * heads)
-            # attended_t = H~^T A: into A, and into H~.
-            grad_attention = th.bmm(h_part, grad_attended_t)  # (n, d, d*heads)
-            th.bmm(grad_attended_t, attention_part.transpose(1, 2), out=grad_h_part)
-            with _FlushDenormals():
-                grad_scores = th._softmax_backward_data(grad_attention, attention_part, 1, attention.dtype)
-            del grad_attention
-            # scores = H~ queries (per sample): into H~ (the keys) and into the queries.
-            grad_h_part.baddbmm_(queries[start:stop], grad_scores.transpose(1, 2))
-            grad_queries = th.bmm(h_part.transpose(1, 2), grad_scores)  # (n, F, d*heads)
-            del grad_scores
-            grad_q = grad_queries.view(n, frames, d, heads).permute(0, 2, 3, 1).reshape(n * d, heads * frames)
-            # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
-            grad_h_part.baddbmm_(
-                g_cat[:frames].expand(n, frames, heads * frames), grad_q.view(n, d, -1).transpose(1, 2), alpha=scale
-            )
-            grad_g_cat[:frames].addmm_(h_part.reshape(n * d, frames).t(), grad_q)
-            grad_g_cat[frames] += grad_q.sum(0)
+        core_backward = _core_backward if ctx.kernels is None else functools.partial(_native_core_backward, ctx.kernels)
+        grad_h_t, grad_g_cat, grad_value_out, grad_value_bias = core_backward(
+            grad_y, h_tilde, queries, attention, attended, y, g_cat, value_out, heads, scale
+        )
         grad_g = grad_g_cat.mul_(scale).view(frames + 1, heads, frames).transpose(0, 1)  # (heads, F+1, F)
         # The folds: g_h = Pq_h^T Pk_h[:, :F]; value_h = Pv_h^T W_h^O^T; proj = W^{QKV} embed.
         q_proj, k_proj, v_proj = proj.view(3, heads, d_k, frames + 1).unbind(0)
@@ -404,8 +529,10 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
     With autograd on, the whole of it up to ReLU(Z^) is one autograd node with a
     hand-written backward (:class:`_FrameAttentionFunction`); without autograd
     (rollouts, ``predict``, evaluation) the folded weights are kept between calls
-    while the weights do not change (:func:`_inference_fold`). The softmax runs with
-    subnormal floats flushed (:class:`_FlushDenormals`). The result, its gradients
+    while the weights do not change (:func:`_inference_fold`). The scores, their
+    softmax and the value product run, forward and backward, in the C kernel of
+    :mod:`fa_cli.native` where it could be built, else as torch ops; either way the
+    softmax runs with subnormal floats flushed (:class:`_FlushDenormals`). The result, its gradients
     and the attention weights are those of the plain evaluation up to float rounding
     (tests/test_nets.py computes the plain equations independently and compares).
     ``last_attention`` holds the weights of the last forward, with autograd or without.
@@ -465,7 +592,11 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
         )
         batch = observations.shape[0]
         h_tilde = (self.position + observations.view(batch, self.frames, self.d).transpose(1, 2)).contiguous()
-        y, _, attention, _ = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
+        kernels = _native_kernels(h_tilde)
+        if kernels is None:
+            y, _, attention, _ = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
+        else:
+            y, _, attention, _ = _native_core(kernels, h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
         return y.view(batch, -1), attention
 
 
@@ -514,7 +645,7 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         return observations[:, self.newest :]
 
     def _fold(self) -> tuple[th.Tensor, th.Tensor]:
-        """Per-feature Q, K, V weights and biases, ``W^QKV w_i`` and ``W^QKV b_i``, as (3, heads, d, d_k) views.
+        """Per-feature Q, K, V weights and biases, ``W^QKV w_i`` and ``W^QKV b_i``, each (3, heads, d, d_k).
 
         The Q rows carry the scores' 1/sqrt(d_k), so the scores need no scaling pass of their own.
         """
@@ -523,7 +654,7 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         for token in (self.token_weight, self.token_bias):
             qkv = token @ self.qkv.weight.T  # (d, 3 d_model): Q | K | V
             qkv = th.cat((qkv[:, :d_model] * d_k**-0.5, qkv[:, d_model:]), dim=1)
-            folded.append(qkv.view(d, 3, heads, d_k).permute(1, 2, 0, 3))
+            folded.append(qkv.view(d, 3, heads, d_k).permute(1, 2, 0, 3).contiguous())  # so Q, K, V come contiguous
         return folded[0], folded[1]
 
     def attend(self, x: th.Tensor) -> th.Tensor:
@@ -533,8 +664,9 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``; without
         autograd, once per change of the weights: :func:`_inference_fold`) and each
         of Q, K and V comes from one multiply-add, (B, heads, d, d_k), as batched
-        matmul reads it. The softmax is torch's with subnormals flushed
-        (:class:`_FlushedSoftmax`).
+        matmul reads it. Scores, softmax and value product are the C kernel's
+        (:class:`_NativeAttention`) where it could be built, else torch's products and
+        softmax with subnormals flushed (:class:`_FlushedSoftmax`).
 
         :param x: (B, d) newest-frame features
         """
@@ -546,9 +678,13 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
             weight, bias = _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), self._fold)
         x = x.reshape(batch, 1, self.d, 1)
         q, k, v = (th.addcmul(bias[part], x, weight[part]) for part in range(3))
-        weights = _FlushedSoftmax.apply(th.matmul(q, k.transpose(-2, -1)), -1)
+        kernels = _native_kernels(q)
+        if kernels is None:
+            weights = _FlushedSoftmax.apply(th.matmul(q, k.transpose(-2, -1)), -1)
+            u = th.matmul(weights, v)
+        else:
+            u, weights = _NativeAttention.apply(kernels, q, k, v)
         self.last_attention = weights.detach()
-        u = th.matmul(weights, v)
         return self.out_proj(u.transpose(1, 2).reshape(batch, self.d, self.d_model))
 
 

@@ -65,6 +65,8 @@ def _git_commit() -> tuple[str | None, bool | None]:
 @functools.cache
 def collect() -> dict[str, Any]:
     """This process's provenance (computed once: it does not change while it runs)."""
+    from fa_cli import native  # it reads cpu_model from here
+
     commit, dirty = _git_commit()
     return {
         "fa": _version("fa-cli"),
@@ -77,6 +79,7 @@ def collect() -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "platform": platform.platform(),
         "slurm": slurm_environment(),  # job, array task, node and log file under Slurm; None elsewhere
+        "attention_core": native.describe(),  # the attention's C kernel, or torch ops and why
     }
 
 

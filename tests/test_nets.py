@@ -15,6 +15,7 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 from torch import nn
 
+from fa_cli import native
 from fa_cli.config import ARCHS, ConfigError
 from fa_cli.nets import (
     ARCH_DEFAULTS,
@@ -34,6 +35,18 @@ th.set_num_threads(1)
 FRAMES, D = 3, 5  # F != d, so a transposed reading cannot pass by accident
 SMALL = dict(d_model=8, heads=2, out_dim=6, features_dim=4)
 ATTENTION_CLASSES = tuple(EXTRACTORS.values())
+
+
+@pytest.fixture(params=["c", "torch"])
+def core(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Frame Attention's core evaluated by the C kernel (fa_cli.native) and by torch ops: each test runs with both."""
+    if request.param == "c":
+        monkeypatch.delenv("FA_NATIVE", raising=False)
+        if native.kernels() is None:
+            pytest.skip(f"the C kernel is not available here: {native.describe()}")
+    else:
+        monkeypatch.setenv("FA_NATIVE", "0")
+    return request.param
 
 
 def box(n: int) -> gym.spaces.Box:
@@ -71,7 +84,7 @@ def paper_frame_attention(m: FrameAttentionExtractor, x: th.Tensor) -> tuple[th.
 
 
 @pytest.mark.parametrize("scale", [1.0, 10.0])
-def test_frame_attention_forward_is_the_papers_equations(scale: float) -> None:
+def test_frame_attention_forward_is_the_papers_equations(scale: float, core: str) -> None:
     th.manual_seed(0)
     m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     for p in m.parameters():  # away from init, so every term (P, biases) matters
@@ -103,7 +116,7 @@ def test_frame_attention_gradients_match_the_papers_equations() -> None:
         assert th.allclose(folded[name], p.grad, atol=1e-9), name
 
 
-def test_frame_attention_weights_are_d_by_d_and_rows_sum_to_one() -> None:
+def test_frame_attention_weights_are_d_by_d_and_rows_sum_to_one(core: str) -> None:
     m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     assert m.last_attention is None
     m(stacked(9))
@@ -134,7 +147,7 @@ def test_frame_attention_rejects_a_stack_that_does_not_divide() -> None:
         FrameAttentionExtractor(box(12), frame_stack=4, d_model=10, heads=4)
 
 
-def test_large_logits_stay_exact_in_float32() -> None:
+def test_large_logits_stay_exact_in_float32(core: str) -> None:
     # Noisy features spread the logits far: many attention weights are subnormal or 0 in float32,
     # which the flushed softmax sets to 0; nothing float32 can see changes.
     th.manual_seed(3)
@@ -164,11 +177,13 @@ def test_large_logits_stay_exact_in_float32() -> None:
         assert all(th.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
 
 
-@pytest.mark.parametrize("group", [None, (3, 1), (1, 1)])
-def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5(group: tuple[int, int] | None,
+@pytest.mark.parametrize(("core", "group"), [("c", None), ("torch", None), ("torch", (3, 1)), ("torch", (1, 1))],
+                         indirect=["core"])
+def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5(core: str, group: tuple[int, int] | None,
                                                                              monkeypatch) -> None:
-    # The batch runs in groups of samples (cache-sized attention weights): in one group, in groups of 3
-    # of 16 samples (the last one short) and of 1, outputs, weights and gradients are the plain equations'.
+    # The C kernel runs sample by sample; the torch path runs the batch in groups of samples (cache-sized
+    # attention weights): in one group, in groups of 3 of 16 samples (the last one short) and of 1. Either
+    # way, outputs, weights and gradients are the plain equations'.
     from fa_cli import nets
 
     per_sample = D * D * SMALL["heads"]
@@ -215,7 +230,7 @@ def test_sample_groups_cover_the_batch_in_equal_groups() -> None:
 
 
 @pytest.mark.parametrize("cls", ATTENTION_CLASSES)
-def test_forward_without_autograd_is_the_same_function(cls: type) -> None:
+def test_forward_without_autograd_is_the_same_function(cls: type, core: str) -> None:
     th.manual_seed(9)
     m = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     x = stacked(16, seed=9, scale=5.0)
@@ -274,7 +289,7 @@ def test_forward_without_autograd_follows_the_weights(cls: type) -> None:
 
 
 @pytest.mark.parametrize("cls", ATTENTION_CLASSES)
-def test_subnormal_flush_is_local_to_the_extractors(cls: type) -> None:
+def test_subnormal_flush_is_local_to_the_extractors(cls: type, core: str) -> None:
     tiny = 2.2250738585072014e-308  # a variable, so the product is computed at run time
     m = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     m(stacked(4)).sum().backward()

@@ -82,6 +82,7 @@ def test_sigkill_after_first_checkpoint_then_resume_ends_at_exact_budget(tmp_pat
     assert [(a.attempt, a.outcome) for a in attempts] == [(1, "lost"), (2, "done")]
     assert attempts[1].start_step >= 2048 and attempts[1].end_step == 8192 and "resuming from step" in attempts[1].log
     assert all(a.provenance["packages"]["torch"] and a.provenance["host"] for a in attempts)
+    assert all(a.provenance["attention_core"].startswith(("C kernel", "torch ops")) for a in attempts)
     print(f"kill-and-resume test took {time.perf_counter() - started:.1f}s")
 
 

@@ -1,0 +1,304 @@
+/* The attention of fa's extractors, scores, softmax and value product in one pass per block.
+
+   fa_cli/native.py compiles this file on first use and fa_cli/nets.py calls it through
+   ctypes; without a C compiler nets.py runs the same functions as torch ops. Two kernels,
+   each with its backward:
+
+   fa_attend, Frame Attention's folded attention (nets.FrameAttentionExtractor). Per sample
+   b, with d tokens, F frames, H heads and C = d * H columns c = i * H + h (query i, head h):
+
+     scores[j, c] = sum_f h~[j, f] q[c, f]           keys and values are H~ itself
+     weights[j, c] = softmax over j of scores[j, c]
+     att[c, f] = sum_j weights[j, c] h~[j, f]         row i of A_h H~, head h
+
+   with h (n, d, F), q (n, C, F), weights (n, d, C), att (n, C, F).
+
+   attend, the variants' attention block (nets._NewestFrameAttention): per block (sample
+   and head) softmax(q k^T) v, with q, k, v and u (N, d, e) and weights (N, d, d).
+
+   Every array is float32, C-contiguous. A block's scores (12.5 kB at 28 tokens) stay in
+   the core's cache from the product through the softmax to the value product, where
+   torch's ops pass them through memory kernel by kernel. The inner loops run over
+   contiguous values, and the compiler vectorizes them. */
+
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* exp(x) for x <= 0 (a score minus its column's maximum): Cephes' expf polynomial, within
+   2 float32 ulp; 0 below -87.3, where exp(x) is a subnormal float, as the torch path's
+   flushed softmax gives. */
+static inline float exp_nonpositive(float x) {
+    const float below = x < -87.3f;
+    x = below ? -87.3f : x; /* keeps 2^n a normal float; the result is 0 then anyway */
+    float n = __builtin_floorf(x * 1.44269504088896341f + 0.5f);
+    float r = x - n * 0.693359375f + n * 2.12194440e-4f;
+    float p = ((((1.9875691500e-4f * r + 1.3981999507e-3f) * r + 8.3334519073e-3f) * r
+                + 4.1665795894e-2f) * r + 1.6666665459e-1f) * r + 5.0000001201e-1f;
+    float y = p * r * r + r + 1.0f;
+    int32_t bits = ((int32_t)n + 127) << 23;
+    float two_n;
+    memcpy(&two_n, &bits, sizeof two_n);
+    return below ? 0.0f : y * two_n;
+}
+
+/* (rows, cols) -> (cols, rows), the input's rows `ld_in` floats apart and the output's `ld_out` */
+static void transpose_strided(int rows, int cols, const float *restrict in, int ld_in, float *restrict out, int ld_out) {
+    for (int r = 0; r < rows; r++)
+        for (int c = 0; c < cols; c++) out[(size_t)c * ld_out + r] = in[(size_t)r * ld_in + c];
+}
+
+/* (rows, cols) -> (cols, rows) */
+static void transpose(int rows, int cols, const float *restrict in, float *restrict out) {
+    transpose_strided(rows, cols, in, cols, out, rows);
+}
+
+/* rows (d, C) = h (d, F) times cols (F, C) */
+static void product(int d, int F, int C, const float *restrict h, const float *restrict cols, float *restrict rows) {
+    for (int j = 0; j < d; j++) {
+        float *row = rows + (size_t)j * C;
+        for (int c = 0; c < C; c++) row[c] = h[j * F] * cols[c];
+        for (int f = 1; f < F; f++) {
+            const float hf = h[j * F + f], *col = cols + (size_t)f * C;
+            for (int c = 0; c < C; c++) row[c] += hf * col[c];
+        }
+    }
+}
+
+/* out (F, C) = h^T (F, d) times rows (d, C) */
+static void product_t(int d, int F, int C, const float *restrict h, const float *restrict rows, float *restrict out) {
+    memset(out, 0, sizeof(float) * F * C);
+    for (int j = 0; j < d; j++) {
+        const float *row = rows + (size_t)j * C;
+        for (int f = 0; f < F; f++) {
+            const float hf = h[j * F + f];
+            float *o = out + (size_t)f * C;
+            for (int c = 0; c < C; c++) o[c] += hf * row[c];
+        }
+    }
+}
+
+/* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
+int fa_attend(int n, int d, int F, int C, const float *restrict h, const float *restrict q, float *restrict weights, float *restrict att) {
+    float *scratch = malloc(sizeof(float) * ((size_t)2 * F * C + 2 * C));
+    if (!scratch) return 1;
+    float *q_t = scratch, *att_t = q_t + (size_t)F * C, *col_max = att_t + (size_t)F * C, *col_sum = col_max + C;
+    for (int b = 0; b < n; b++) {
+        const float *hb = h + (size_t)b * d * F;
+        float *wb = weights + (size_t)b * d * C;
+        transpose(C, F, q + (size_t)b * C * F, q_t);
+        product(d, F, C, hb, q_t, wb);
+        memcpy(col_max, wb, sizeof(float) * C);
+        for (int j = 1; j < d; j++) {
+            const float *row = wb + (size_t)j * C;
+            for (int c = 0; c < C; c++) col_max[c] = row[c] > col_max[c] ? row[c] : col_max[c];
+        }
+        memset(col_sum, 0, sizeof(float) * C);
+        for (int j = 0; j < d; j++) {
+            float *row = wb + (size_t)j * C;
+            for (int c = 0; c < C; c++) {
+                row[c] = exp_nonpositive(row[c] - col_max[c]);
+                col_sum[c] += row[c];
+            }
+        }
+        for (int c = 0; c < C; c++) col_sum[c] = 1.0f / col_sum[c];
+        for (int j = 0; j < d; j++) {
+            float *row = wb + (size_t)j * C;
+            for (int c = 0; c < C; c++) row[c] *= col_sum[c];
+        }
+        product_t(d, F, C, hb, wb, att_t);
+        transpose(F, C, att_t, att + (size_t)b * C * F);
+    }
+    free(scratch);
+    return 0;
+}
+
+/* The backward of fa_attend: from grad_att (n, C, F) to grad_h (n, F, d), the sum of the
+   values' and the keys' paths, and grad_q (n, C, F). Returns 0, or 1 as fa_attend. */
+int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, const float *restrict q, const float *restrict weights,
+                       const float *restrict grad_att, float *restrict grad_h, float *restrict grad_q) {
+    float *scratch = malloc(sizeof(float) * ((size_t)d * C + (size_t)3 * F * C + C));
+    if (!scratch) return 1;
+    float *grad_scores = scratch, *q_t = grad_scores + (size_t)d * C, *g_t = q_t + (size_t)F * C;
+    float *gq_t = g_t + (size_t)F * C, *col_dot = gq_t + (size_t)F * C;
+    for (int b = 0; b < n; b++) {
+        const float *hb = h + (size_t)b * d * F, *wb = weights + (size_t)b * d * C;
+        float *gh = grad_h + (size_t)b * F * d;
+        transpose(C, F, q + (size_t)b * C * F, q_t);
+        transpose(C, F, grad_att + (size_t)b * C * F, g_t);
+        /* Into the weights (h g_t), then the softmax's backward in place:
+           grad_scores = weights * (grad_weights - column sum of weights * grad_weights). */
+        product(d, F, C, hb, g_t, grad_scores);
+        memset(col_dot, 0, sizeof(float) * C);
+        for (int j = 0; j < d; j++) {
+            const float *row = grad_scores + (size_t)j * C, *w = wb + (size_t)j * C;
+            for (int c = 0; c < C; c++) col_dot[c] += row[c] * w[c];
+        }
+        for (int j = 0; j < d; j++) {
+            float *row = grad_scores + (size_t)j * C;
+            const float *w = wb + (size_t)j * C;
+            for (int c = 0; c < C; c++) row[c] = w[c] * (row[c] - col_dot[c]);
+        }
+        /* Into h~ as values (g_t[f] . weights[j]) and as keys (q_t[f] . grad_scores[j]). */
+        for (int f = 0; f < F; f++) {
+            const float *g = g_t + (size_t)f * C, *qf = q_t + (size_t)f * C;
+            for (int j = 0; j < d; j++) {
+                const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
+                float sum = 0.0f;
+                for (int c = 0; c < C; c++) sum += g[c] * w[c] + qf[c] * row[c];
+                gh[f * d + j] = sum;
+            }
+        }
+        /* Into the queries: h~^T grad_scores. */
+        product_t(d, F, C, hb, grad_scores, gq_t);
+        transpose(F, C, gq_t, grad_q + (size_t)b * C * F);
+    }
+    free(scratch);
+    return 0;
+}
+
+/* The variants' blocks are small matrix products (d x e by e x d, d x d by d x e), written as one
+   product helper: 4 rows by 8 columns of the output at a time, held in registers (GCC's and
+   Clang's vector types) while the inner dimension runs. The keys are padded to a multiple of 8,
+   dp, so that every score row is whole vectors; the pads' scores are set far below any real one,
+   and their weights come out 0. */
+typedef float vec8 __attribute__((vector_size(32)));
+#define PAD_SCORE -1.0e30f
+
+static inline int padded(int d) { return (d + 7) & ~7; }
+static inline vec8 load8(const float *p) { vec8 x; memcpy(&x, p, sizeof x); return x; }
+static inline void store8(float *p, vec8 x) { memcpy(p, &x, sizeof x); }
+
+/* out (m, n) = a (m, k) times b (k, n); each argument's rows `ld*` floats apart */
+static void matmul(int m, int k, int n, const float *restrict a, int lda, const float *restrict b, int ldb,
+                   float *restrict out, int ldo) {
+    if (n % 8) { /* not whole vectors: the plain loops */
+        for (int i = 0; i < m; i++)
+            for (int c = 0; c < n; c++) {
+                float sum = 0.0f;
+                for (int p = 0; p < k; p++) sum += a[(size_t)i * lda + p] * b[(size_t)p * ldb + c];
+                out[(size_t)i * ldo + c] = sum;
+            }
+        return;
+    }
+    /* 4 rows by 16 columns (8 accumulators: enough to keep both FMA units busy), else by 8 */
+    const int wide = n % 16 == 0;
+    int i = 0;
+    for (; i + 4 <= m; i += 4) {
+        const float *a0 = a + (size_t)i * lda, *a1 = a0 + lda, *a2 = a1 + lda, *a3 = a2 + lda;
+        float *o = out + (size_t)i * ldo;
+        for (int c = 0; c < n; c += wide ? 16 : 8) {
+            vec8 s0 = {0}, s1 = {0}, s2 = {0}, s3 = {0}, t0 = {0}, t1 = {0}, t2 = {0}, t3 = {0};
+            for (int p = 0; p < k; p++) {
+                const float *bp = b + (size_t)p * ldb + c;
+                const vec8 x = load8(bp);
+                s0 += a0[p] * x;
+                s1 += a1[p] * x;
+                s2 += a2[p] * x;
+                s3 += a3[p] * x;
+                if (wide) {
+                    const vec8 y = load8(bp + 8);
+                    t0 += a0[p] * y;
+                    t1 += a1[p] * y;
+                    t2 += a2[p] * y;
+                    t3 += a3[p] * y;
+                }
+            }
+            store8(o + c, s0);
+            store8(o + ldo + c, s1);
+            store8(o + 2 * (size_t)ldo + c, s2);
+            store8(o + 3 * (size_t)ldo + c, s3);
+            if (wide) {
+                store8(o + c + 8, t0);
+                store8(o + ldo + c + 8, t1);
+                store8(o + 2 * (size_t)ldo + c + 8, t2);
+                store8(o + 3 * (size_t)ldo + c + 8, t3);
+            }
+        }
+    }
+    for (; i < m; i++)
+        for (int c = 0; c < n; c += 8) {
+            vec8 sum = {0};
+            for (int p = 0; p < k; p++) sum += a[(size_t)i * lda + p] * load8(b + (size_t)p * ldb + c);
+            store8(out + (size_t)i * ldo + c, sum);
+        }
+}
+
+/* The largest of a row of whole vectors (n a multiple of 8), in 8 lanes so the compiler vectorizes it */
+static inline float row_max8(int n, const float *restrict row) {
+    float lanes[8];
+    memcpy(lanes, row, sizeof lanes);
+    for (int j = 8; j < n; j += 8)
+        for (int l = 0; l < 8; l++) lanes[l] = row[j + l] > lanes[l] ? row[j + l] : lanes[l];
+    float largest = lanes[0];
+    for (int l = 1; l < 8; l++) largest = lanes[l] > largest ? lanes[l] : largest;
+    return largest;
+}
+
+/* The variants' attention: weights (N, d, d), row i the softmax over j of q_i . k_j (q carries
+   1/sqrt(d_k)), and u (N, d, e) = weights v. Returns 0, or 1 when scratch memory could not be had. */
+int attend(int N, int d, int e, const float *restrict q, const float *restrict k, const float *restrict v,
+           float *restrict weights, float *restrict u) {
+    const int dp = padded(d);
+    float *scratch = malloc(sizeof(float) * ((size_t)e * dp + (size_t)d * dp));
+    if (!scratch) return 1;
+    float *k_t = scratch, *w = k_t + (size_t)e * dp;
+    memset(k_t, 0, sizeof(float) * e * dp); /* the pad columns stay 0 */
+    for (int b = 0; b < N; b++) {
+        const size_t block = (size_t)b * d * e;
+        transpose_strided(d, e, k + block, e, k_t, dp);
+        matmul(d, e, dp, q + block, e, k_t, dp, w, dp);
+        for (int i = 0; i < d; i++) {
+            float *row = w + (size_t)i * dp;
+            for (int j = d; j < dp; j++) row[j] = PAD_SCORE;
+            const float row_max = row_max8(dp, row);
+            float row_sum = 0.0f;
+            for (int j = 0; j < dp; j++) {
+                row[j] = exp_nonpositive(row[j] - row_max);
+                row_sum += row[j];
+            }
+            const float inverse = 1.0f / row_sum;
+            for (int j = 0; j < dp; j++) row[j] *= inverse;
+            memcpy(weights + (size_t)b * d * d + (size_t)i * d, row, sizeof(float) * d);
+        }
+        matmul(d, d, e, w, dp, v + block, e, u + block, e);
+    }
+    free(scratch);
+    return 0;
+}
+
+/* The backward of attend: from grad_u (N, d, e) to grad_q, grad_k, grad_v (N, d, e). */
+int attend_backward(int N, int d, int e, const float *restrict q, const float *restrict k, const float *restrict v,
+                    const float *restrict weights, const float *restrict grad_u, float *restrict grad_q,
+                    float *restrict grad_k, float *restrict grad_v) {
+    const int dp = padded(d);
+    float *scratch = malloc(sizeof(float) * ((size_t)e * dp + (size_t)2 * d * dp + (size_t)2 * d * d));
+    if (!scratch) return 1;
+    float *v_t = scratch, *w = v_t + (size_t)e * dp, *grad_scores = w + (size_t)d * dp;
+    float *w_t = grad_scores + (size_t)d * dp, *grad_scores_t = w_t + (size_t)d * d;
+    memset(v_t, 0, sizeof(float) * e * dp); /* the pad columns stay 0 */
+    memset(w, 0, sizeof(float) * d * dp);
+    for (int b = 0; b < N; b++) {
+        const size_t block = (size_t)b * d * e;
+        const float *wb = weights + (size_t)b * d * d;
+        for (int i = 0; i < d; i++) memcpy(w + (size_t)i * dp, wb + (size_t)i * d, sizeof(float) * d);
+        transpose_strided(d, e, v + block, e, v_t, dp);
+        /* Into the weights (grad_u v^T), then the softmax's backward, row by row (0 in the pads). */
+        matmul(d, e, dp, grad_u + block, e, v_t, dp, grad_scores, dp);
+        for (int i = 0; i < d; i++) {
+            float *row = grad_scores + (size_t)i * dp;
+            const float *wi = w + (size_t)i * dp;
+            float dot = 0.0f;
+            for (int j = 0; j < dp; j++) dot += wi[j] * row[j];
+            for (int j = 0; j < dp; j++) row[j] = wi[j] * (row[j] - dot);
+        }
+        /* grad_q = grad_scores k; grad_k = grad_scores^T q; grad_v = weights^T grad_u. */
+        matmul(d, d, e, grad_scores, dp, k + block, e, grad_q + block, e);
+        transpose_strided(d, d, grad_scores, dp, grad_scores_t, d); /* its first d columns */
+        transpose(d, d, wb, w_t);
+        matmul(d, d, e, grad_scores_t, d, q + block, e, grad_k + block, e);
+        matmul(d, d, e, w_t, d, grad_u + block, e, grad_v + block, e);
+    }
+    free(scratch);
+    return 0;
+}

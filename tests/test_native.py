@@ -1,0 +1,102 @@
+"""Frame Attention's C kernel: the same function as the torch path at the paper's sizes, built once, and a fallback."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+from fa_cli import native
+from fa_cli.nets import EXTRACTORS, FrameAttentionExtractor
+
+th.set_num_threads(1)
+
+needs_compiler = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler (cc) on this machine")
+
+
+@pytest.fixture
+def fresh_native(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
+    """:mod:`fa_cli.native` building into an empty cache of its own, loaded anew (and again after the test)."""
+    monkeypatch.setenv("FA_NATIVE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("FA_NATIVE", raising=False)
+    monkeypatch.delenv("CC", raising=False)
+    native._loaded.cache_clear()
+    yield tmp_path / "cache"
+    native._loaded.cache_clear()
+
+
+def _paper_sized(seed: int, cls: type = FrameAttentionExtractor) -> tuple[th.nn.Module, th.Tensor]:
+    """The default sizes on LunarLander with 20 noisy dims: 28 tokens, F = 4, 4 heads, d_model 64; a minibatch of 64."""
+    th.manual_seed(seed)
+    frames, tokens = 4, 28
+    m = cls(gym.spaces.Box(-np.inf, np.inf, (frames * tokens,), np.float32), frame_stack=frames)
+    for p in m.parameters():  # away from init, so the scores spread as trained ones do
+        p.data.normal_(0, 0.3)
+    x = th.randn(64, frames * tokens) * 3.0
+    return m, x
+
+
+def _evaluate(m: th.nn.Module, x: th.Tensor) -> tuple[th.Tensor, ...]:
+    """Output, attention, no-grad output, and the gradients of every parameter and of x."""
+    x = x.clone().requires_grad_(True)
+    m.zero_grad()
+    out = m(x)
+    attention = m.last_attention.clone()
+    (out * th.linspace(-1.0, 1.0, out.numel()).view_as(out)).sum().backward()
+    with th.no_grad():
+        no_grad = m(x)
+    return (out.detach(), attention, no_grad, x.grad, *(p.grad.clone() for p in m.parameters()))
+
+
+@needs_compiler
+@pytest.mark.parametrize("arch", list(EXTRACTORS))
+def test_the_c_kernel_is_the_torch_paths_function_at_the_papers_sizes(arch: str, fresh_native, monkeypatch) -> None:
+    # Both paths are checked against the plain equations in tests/test_nets.py (at small sizes, where the
+    # einsum reference is cheap); here the C kernel meets the torch path at the sizes the runs use.
+    assert native.describe().startswith("C kernel attention-")
+    m, x = _paper_sized(0, EXTRACTORS[arch])
+    with_c = _evaluate(m, x)
+    monkeypatch.setenv("FA_NATIVE", "0")
+    assert native.kernels() is None and native.describe() == "torch ops (FA_NATIVE=0)"
+    with_torch = _evaluate(m, x)
+    names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
+    for name, c, t in zip(names, with_c, with_torch):
+        # To 1e-5 of each tensor's scale: outputs reach the hundreds, and a ReLU's input that cancels to
+        # about 0 keeps the absolute rounding of its terms.
+        assert (c - t).abs().max() <= 1e-5 * t.abs().max(), (name, (c - t).abs().max(), t.abs().max())
+    assert (with_c[1] == 0).any()  # spread scores: some weights are flushed to 0, on both paths alike
+
+
+@needs_compiler
+def test_the_library_is_built_once_per_source_and_reused(fresh_native, monkeypatch, tmp_path) -> None:
+    assert native.kernels() is not None
+    (library,) = fresh_native.glob("attention-*.so")
+    built = library.stat().st_mtime_ns
+    native._loaded.cache_clear()
+    assert native.kernels() is not None  # a second process finds it built
+    assert list(fresh_native.glob("*.so")) == [library] and library.stat().st_mtime_ns == built
+    # A changed source is another library, built next to the first.
+    changed = tmp_path / "attention.c"
+    changed.write_text(native.SOURCE.read_text() + "\n/* changed */\n")
+    monkeypatch.setattr(native, "SOURCE", changed)
+    native._loaded.cache_clear()
+    assert native.kernels() is not None and len(list(fresh_native.glob("*.so"))) == 2
+    assert not list(fresh_native.rglob("tmp*"))  # nothing half-built left behind
+
+
+@pytest.mark.parametrize(("compiler", "reason"), [
+    ("no-such-cc", "torch ops (no C compiler: no-such-cc not found)"),
+    ("false", "torch ops (building attention.c failed"),
+])
+def test_without_a_working_compiler_the_torch_path_runs(fresh_native, monkeypatch, compiler, reason) -> None:
+    monkeypatch.setenv("CC", compiler)
+    assert native.kernels() is None and native.describe().startswith(reason)
+    m, x = _paper_sized(1)
+    out = m(x)
+    monkeypatch.setenv("FA_NATIVE", "0")
+    assert th.equal(out, m(x))  # the same torch ops as with the kernel turned off
+    assert not list(fresh_native.glob("*.so"))
