@@ -144,3 +144,31 @@ def wait_for(predicate, timeout: float = 300, what: str = "condition", *, tolera
                 raise
         time.sleep(0.2)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+# --------------------------------------------------------------------------- the two tiers
+
+_LEFT_OUT = pytest.StashKey[int]()  # how many slow tests this run leaves out
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--slow", action="store_true",
+                     help="also run the slow tier (tests marked slow: real worker processes, faults, Slurm, trained jobs)")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Leave the slow tier out unless ``--slow`` asks for it or ``-m`` chooses the tests itself."""
+    if config.getoption("--slow") or config.option.markexpr:
+        return
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [item for item in items if not item.get_closest_marker("slow")]
+        config.stash[_LEFT_OUT] = len(slow)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    left_out = config.stash.get(_LEFT_OUT, 0)
+    if left_out:
+        terminalreporter.write_line(f"{left_out} slow tests left out (real worker processes, faults, Slurm, trained jobs): "
+                                    "`python -m pytest -q --slow` runs everything")

@@ -25,6 +25,7 @@ from test_tensorboard import LUNAR, plan
 # --- the queue's progress ---------------------------------------------------------------------
 
 
+@pytest.mark.slow  # a real fa work process trains a job
 def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tmp_path: Path, sqlite_url: str) -> None:
     db = sqlite_url
     plan(tmp_path, db, seeds="[0, 1, 2]")  # three 512-step jobs

@@ -183,12 +183,42 @@ def filled_db(tmp_path_factory) -> tuple[str, dict[str, int]]:
 
 
 @pytest.fixture(scope="module")
-def report(filled_db, tmp_path_factory):
+def built(filled_db, tmp_path_factory):
+    """The report on the filled database, drawn once for the module, and what each figure was given to draw."""
     db, _ = filled_db
+    drawn: dict[str, object] = {}
+    real_clean, real_grid, real_robustness = plots.plot_clean, plots.plot_noise_grid, plots.plot_robustness
+
+    def clean(env_id, series, **kwargs):
+        drawn[env_id] = series
+        return real_clean(env_id, series, **kwargs)
+
+    def grid(panels, *args, **kwargs):
+        drawn["noise_grid"] = panels
+        return real_grid(panels, *args, **kwargs)
+
+    def robustness(panels, columns, envs, **kwargs):
+        drawn["robustness"] = dict(panels=panels, columns=columns, envs=envs, clean=kwargs["clean"])
+        return real_robustness(panels, columns, envs, **kwargs)
+
     store = open_store(db, create=False)
-    result = build_report(store, tmp_path_factory.mktemp("out") / "report")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(plots, "plot_clean", clean)
+        patch.setattr(plots, "plot_noise_grid", grid)
+        patch.setattr(plots, "plot_robustness", robustness)
+        result = build_report(store, tmp_path_factory.mktemp("out") / "report")
     store.dispose()
-    return result
+    return result, drawn
+
+
+@pytest.fixture(scope="module")
+def report(built):
+    return built[0]
+
+
+@pytest.fixture(scope="module")
+def drawn(built) -> dict[str, object]:
+    return built[1]
 
 
 def _row(result, condition: str) -> dict:
@@ -237,33 +267,17 @@ def test_every_figure_is_written(report, filled_db) -> None:
         assert (report.out_dir / table).stat().st_size > 0 and f"({table})" in index
 
 
-def test_a_report_redrawn_from_the_same_data_writes_the_same_svgs(filled_db, tmp_path) -> None:
+def test_a_report_redrawn_from_the_same_data_writes_the_same_svgs(report, filled_db, tmp_path) -> None:
     db, _ = filled_db
-    first, second = build_report(db, tmp_path / "a"), build_report(db, tmp_path / "b")
-    assert set(first.figures) == set(second.figures)
-    for name, paths in first.figures.items():
+    second = build_report(db, tmp_path / "b")
+    assert set(report.figures) == set(second.figures)
+    for name, paths in report.figures.items():
         svg = [p for p in paths if p.suffix == ".svg"][0]
         assert svg.read_bytes() == (tmp_path / "b" / svg.name).read_bytes(), name
 
 
-def test_figures_draw_the_chosen_conditions_curves(filled_db, tmp_path, monkeypatch) -> None:
+def test_figures_draw_the_chosen_conditions_curves(drawn) -> None:
     """What the figures are given: the right conditions' mean curves and bands, not only some picture."""
-    db, _ = filled_db
-    drawn: dict[str, object] = {}
-    real_clean, real_grid = plots.plot_clean, plots.plot_noise_grid
-
-    def clean(env_id, series, **kwargs):
-        drawn[env_id] = series
-        return real_clean(env_id, series, **kwargs)
-
-    def grid(panels, *args, **kwargs):
-        drawn["noise_grid"] = panels
-        return real_grid(panels, *args, **kwargs)
-
-    monkeypatch.setattr(plots, "plot_clean", clean)
-    monkeypatch.setattr(plots, "plot_noise_grid", grid)
-    build_report(db, tmp_path / "r")
-
     mlp, fa = drawn[LUNAR]
     assert (mlp.arch, mlp.label) == ("mlp", "PPO (MLP), F=4 (n=3)")
     assert (fa.arch, fa.label) == ("frame_attention", "Frame Attention, F=4 (n=3)")
@@ -314,18 +328,9 @@ def test_noise_added_to_real_features_gets_its_own_noise_grid_row(tmp_path, monk
     store.dispose()
 
 
-def test_robustness_figure_puts_final_returns_against_noise_width(filled_db, tmp_path, monkeypatch) -> None:
-    db, _ = filled_db
-    drawn: dict[str, object] = {}
-    real = plots.plot_robustness
-
-    def capture(panels, columns, envs, **kwargs):
-        drawn.update(panels=panels, columns=columns, envs=envs, clean=kwargs["clean"])
-        return real(panels, columns, envs, **kwargs)
-
-    monkeypatch.setattr(plots, "plot_robustness", capture)
-    result = build_report(db, tmp_path / "r")
-    assert "robustness" in result.figures
+def test_robustness_figure_puts_final_returns_against_noise_width(report, drawn) -> None:
+    assert "robustness" in report.figures
+    drawn = drawn["robustness"]
     assert drawn["envs"] == [ANT, LUNAR] and list(drawn["columns"]) == ["ramp", "uniform", "gaussian"]
     points = {key: {(s.arch, tuple(s.x)): (list(s.mean), list(s.partial)) for s in series}
               for key, series in drawn["panels"].items()}
