@@ -79,8 +79,8 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
                                text=True, timeout=120)
                 os.replace(built, library)
         except (OSError, subprocess.SubprocessError) as exc:
-            error = getattr(exc, "stderr", None) or str(exc)
-            return None, f"torch ops (building {SOURCE.name} failed: {error.strip().splitlines()[-1] if error.strip() else exc})"
+            errors = [line for line in (getattr(exc, "stderr", None) or "").splitlines() if "error" in line]
+            return None, f"torch ops (building {SOURCE.name} failed: {errors[0] if errors else exc})"
     try:
         lib = ctypes.CDLL(str(library))
     except OSError as exc:
