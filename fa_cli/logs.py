@@ -50,6 +50,7 @@ def collect_logs(store: Store, job_id: int, *, attempt: int | None = None) -> di
             "end_step": row.end_step,
             "outcome": row.outcome or ("running" if row.ended_at is None else None),
             "git_commit": provenance.get("git_commit"),
+            "attention_core": provenance.get("attention_core"),  # the C kernel or torch ops (fa_cli.native)
             "log": row.log,
         })
     if attempt is not None:
@@ -105,7 +106,8 @@ def print_logs(report: dict[str, Any], console: Console) -> None:
             f"{_span(a['started_at'], a['ended_at'])}, {steps}",
             highlight=False, soft_wrap=True,
         )
-        console.print(f"worker {escape(a['owner'])}", highlight=False)
+        core = f"; attention: {a['attention_core']}" if a.get("attention_core") else ""
+        console.print(f"worker {escape(a['owner'])}{escape(core)}", highlight=False)
         if slurm and slurm.get("log"):
             here = "" if Path(slurm["log"]).exists() else " (not on this machine)"
             console.print(f"Slurm log: {escape(slurm['log'])}{here}", highlight=False)

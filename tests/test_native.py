@@ -100,3 +100,21 @@ def test_without_a_working_compiler_the_torch_path_runs(fresh_native, monkeypatc
     monkeypatch.setenv("FA_NATIVE", "0")
     assert th.equal(out, m(x))  # the same torch ops as with the kernel turned off
     assert not list(fresh_native.glob("*.so"))
+
+
+def test_every_attempt_says_which_attention_ran_it_and_fa_logs_shows_it(tmp_path: Path, sqlite_url: str) -> None:
+    from conftest import run_fa
+    from test_tensorboard import plan
+
+    from fa_cli import provenance
+    from fa_cli.queue import claim, start_attempt
+    from fa_cli.store import open_store
+
+    plan(tmp_path, sqlite_url, arch='"frame_attention"')
+    store = open_store(sqlite_url)
+    start_attempt(store, claim(store, "here/1"), provenance=provenance.collect())
+    store.dispose()
+    assert provenance.collect()["attention_core"] == native.describe()
+    shown = run_fa("logs", "1", "--db", sqlite_url)
+    assert shown.returncode == 0, shown.stderr
+    assert f"worker here/1; attention: {native.describe()}" in shown.stdout
