@@ -53,29 +53,83 @@ static void transpose(int rows, int cols, const float *restrict in, float *restr
     transpose_strided(rows, cols, in, cols, out, rows);
 }
 
-/* rows (d, C) = h (d, F) times cols (F, C) */
-static void product(int d, int F, int C, const float *restrict h, const float *restrict cols, float *restrict rows) {
-    for (int j = 0; j < d; j++) {
-        float *row = rows + (size_t)j * C;
-        for (int c = 0; c < C; c++) row[c] = h[j * F] * cols[c];
-        for (int f = 1; f < F; f++) {
-            const float hf = h[j * F + f], *col = cols + (size_t)f * C;
-            for (int c = 0; c < C; c++) row[c] += hf * col[c];
+/* Both kernels' products are small matrix products (28 x 4 by 4 x 112 for Frame Attention,
+   28 x 16 by 16 x 32 for the variants), written as one helper: 4 rows by 16 (or 8) columns of
+   the output at a time, held in registers (GCC's and Clang's vector types) while the inner
+   dimension runs. The variants pad their keys to a multiple of 8, dp, so that every score row is
+   whole vectors; the pads' scores are set far below any real one, and their weights come out 0. */
+typedef float vec8 __attribute__((vector_size(32)));
+#define PAD_SCORE -1.0e30f
+
+static inline int padded(int d) { return (d + 7) & ~7; }
+static inline vec8 load8(const float *p) { vec8 x; memcpy(&x, p, sizeof x); return x; }
+static inline void store8(float *p, vec8 x) { memcpy(p, &x, sizeof x); }
+
+/* out (m, n) = a (m, k) times b (k, n); a's element (i, p) is a[i * a_row + p * a_col] (so a transposed
+   is the same product with the strides swapped), b's and out's rows `ldb` and `ldo` floats apart */
+static void matmul(int m, int k, int n, const float *restrict a, int a_row, int a_col, const float *restrict b,
+                   int ldb, float *restrict out, int ldo) {
+    if (n % 8) { /* not whole vectors: the plain loops */
+        for (int i = 0; i < m; i++)
+            for (int c = 0; c < n; c++) {
+                float sum = 0.0f;
+                for (int p = 0; p < k; p++) sum += a[(size_t)i * a_row + (size_t)p * a_col] * b[(size_t)p * ldb + c];
+                out[(size_t)i * ldo + c] = sum;
+            }
+        return;
+    }
+    /* 4 rows by 16 columns (8 accumulators: enough to keep both FMA units busy), else by 8 */
+    const int wide = n % 16 == 0;
+    int i = 0;
+    for (; i + 4 <= m; i += 4) {
+        const float *a0 = a + (size_t)i * a_row, *a1 = a0 + a_row, *a2 = a1 + a_row, *a3 = a2 + a_row;
+        float *o = out + (size_t)i * ldo;
+        for (int c = 0; c < n; c += wide ? 16 : 8) {
+            vec8 s0 = {0}, s1 = {0}, s2 = {0}, s3 = {0}, t0 = {0}, t1 = {0}, t2 = {0}, t3 = {0};
+            for (int p = 0; p < k; p++) {
+                const float *bp = b + (size_t)p * ldb + c;
+                const vec8 x = load8(bp);
+                s0 += a0[(size_t)p * a_col] * x;
+                s1 += a1[(size_t)p * a_col] * x;
+                s2 += a2[(size_t)p * a_col] * x;
+                s3 += a3[(size_t)p * a_col] * x;
+                if (wide) {
+                    const vec8 y = load8(bp + 8);
+                    t0 += a0[(size_t)p * a_col] * y;
+                    t1 += a1[(size_t)p * a_col] * y;
+                    t2 += a2[(size_t)p * a_col] * y;
+                    t3 += a3[(size_t)p * a_col] * y;
+                }
+            }
+            store8(o + c, s0);
+            store8(o + ldo + c, s1);
+            store8(o + 2 * (size_t)ldo + c, s2);
+            store8(o + 3 * (size_t)ldo + c, s3);
+            if (wide) {
+                store8(o + c + 8, t0);
+                store8(o + ldo + c + 8, t1);
+                store8(o + 2 * (size_t)ldo + c + 8, t2);
+                store8(o + 3 * (size_t)ldo + c + 8, t3);
+            }
         }
     }
+    for (; i < m; i++)
+        for (int c = 0; c < n; c += 8) {
+            vec8 sum = {0};
+            for (int p = 0; p < k; p++) sum += a[(size_t)i * a_row + (size_t)p * a_col] * load8(b + (size_t)p * ldb + c);
+            store8(out + (size_t)i * ldo + c, sum);
+        }
 }
 
-/* out (F, C) = h^T (F, d) times rows (d, C) */
-static void product_t(int d, int F, int C, const float *restrict h, const float *restrict rows, float *restrict out) {
-    memset(out, 0, sizeof(float) * F * C);
-    for (int j = 0; j < d; j++) {
-        const float *row = rows + (size_t)j * C;
-        for (int f = 0; f < F; f++) {
-            const float hf = h[j * F + f];
-            float *o = out + (size_t)f * C;
-            for (int c = 0; c < C; c++) o[c] += hf * row[c];
-        }
-    }
+/* The largest of a row of whole vectors (n a multiple of 8), in 8 lanes so the compiler vectorizes it */
+static inline float row_max8(int n, const float *restrict row) {
+    float lanes[8];
+    memcpy(lanes, row, sizeof lanes);
+    for (int j = 8; j < n; j += 8)
+        for (int l = 0; l < 8; l++) lanes[l] = row[j + l] > lanes[l] ? row[j + l] : lanes[l];
+    float largest = lanes[0];
+    for (int l = 1; l < 8; l++) largest = lanes[l] > largest ? lanes[l] : largest;
+    return largest;
 }
 
 /* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
@@ -87,7 +141,7 @@ int fa_attend(int n, int d, int F, int C, const float *restrict h, const float *
         const float *hb = h + (size_t)b * d * F;
         float *wb = weights + (size_t)b * d * C;
         transpose(C, F, q + (size_t)b * C * F, q_t);
-        product(d, F, C, hb, q_t, wb);
+        matmul(d, F, C, hb, F, 1, q_t, C, wb, C);
         memcpy(col_max, wb, sizeof(float) * C);
         for (int j = 1; j < d; j++) {
             const float *row = wb + (size_t)j * C;
@@ -106,7 +160,7 @@ int fa_attend(int n, int d, int F, int C, const float *restrict h, const float *
             float *row = wb + (size_t)j * C;
             for (int c = 0; c < C; c++) row[c] *= col_sum[c];
         }
-        product_t(d, F, C, hb, wb, att_t);
+        matmul(F, d, C, hb, 1, F, wb, C, att_t, C); /* h~^T: strides swapped */
         transpose(F, C, att_t, att + (size_t)b * C * F);
     }
     free(scratch);
@@ -128,7 +182,7 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
         transpose(C, F, grad_att + (size_t)b * C * F, g_t);
         /* Into the weights (h g_t), then the softmax's backward in place:
            grad_scores = weights * (grad_weights - column sum of weights * grad_weights). */
-        product(d, F, C, hb, g_t, grad_scores);
+        matmul(d, F, C, hb, F, 1, g_t, C, grad_scores, C);
         memset(col_dot, 0, sizeof(float) * C);
         for (int j = 0; j < d; j++) {
             const float *row = grad_scores + (size_t)j * C, *w = wb + (size_t)j * C;
@@ -142,7 +196,22 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
         /* Into h~ as values (g_t[f] . weights[j]) and as keys (q_t[f] . grad_scores[j]). */
         for (int f = 0; f < F; f++) {
             const float *g = g_t + (size_t)f * C, *qf = q_t + (size_t)f * C;
-            for (int j = 0; j < d; j++) {
+            int j = 0;
+            for (; j + 4 <= d; j += 4) { /* four sums at once: four chains of additions, not one */
+                const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
+                float s0 = 0.0f, s1 = 0.0f, s2 = 0.0f, s3 = 0.0f;
+                for (int c = 0; c < C; c++) {
+                    s0 += g[c] * w[c] + qf[c] * row[c];
+                    s1 += g[c] * w[C + c] + qf[c] * row[C + c];
+                    s2 += g[c] * w[2 * C + c] + qf[c] * row[2 * C + c];
+                    s3 += g[c] * w[3 * C + c] + qf[c] * row[3 * C + c];
+                }
+                gh[f * d + j] = s0;
+                gh[f * d + j + 1] = s1;
+                gh[f * d + j + 2] = s2;
+                gh[f * d + j + 3] = s3;
+            }
+            for (; j < d; j++) {
                 const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
                 float sum = 0.0f;
                 for (int c = 0; c < C; c++) sum += g[c] * w[c] + qf[c] * row[c];
@@ -150,89 +219,11 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
             }
         }
         /* Into the queries: h~^T grad_scores. */
-        product_t(d, F, C, hb, grad_scores, gq_t);
+        matmul(F, d, C, hb, 1, F, grad_scores, C, gq_t, C);
         transpose(F, C, gq_t, grad_q + (size_t)b * C * F);
     }
     free(scratch);
     return 0;
-}
-
-/* The variants' blocks are small matrix products (d x e by e x d, d x d by d x e), written as one
-   product helper: 4 rows by 8 columns of the output at a time, held in registers (GCC's and
-   Clang's vector types) while the inner dimension runs. The keys are padded to a multiple of 8,
-   dp, so that every score row is whole vectors; the pads' scores are set far below any real one,
-   and their weights come out 0. */
-typedef float vec8 __attribute__((vector_size(32)));
-#define PAD_SCORE -1.0e30f
-
-static inline int padded(int d) { return (d + 7) & ~7; }
-static inline vec8 load8(const float *p) { vec8 x; memcpy(&x, p, sizeof x); return x; }
-static inline void store8(float *p, vec8 x) { memcpy(p, &x, sizeof x); }
-
-/* out (m, n) = a (m, k) times b (k, n); each argument's rows `ld*` floats apart */
-static void matmul(int m, int k, int n, const float *restrict a, int lda, const float *restrict b, int ldb,
-                   float *restrict out, int ldo) {
-    if (n % 8) { /* not whole vectors: the plain loops */
-        for (int i = 0; i < m; i++)
-            for (int c = 0; c < n; c++) {
-                float sum = 0.0f;
-                for (int p = 0; p < k; p++) sum += a[(size_t)i * lda + p] * b[(size_t)p * ldb + c];
-                out[(size_t)i * ldo + c] = sum;
-            }
-        return;
-    }
-    /* 4 rows by 16 columns (8 accumulators: enough to keep both FMA units busy), else by 8 */
-    const int wide = n % 16 == 0;
-    int i = 0;
-    for (; i + 4 <= m; i += 4) {
-        const float *a0 = a + (size_t)i * lda, *a1 = a0 + lda, *a2 = a1 + lda, *a3 = a2 + lda;
-        float *o = out + (size_t)i * ldo;
-        for (int c = 0; c < n; c += wide ? 16 : 8) {
-            vec8 s0 = {0}, s1 = {0}, s2 = {0}, s3 = {0}, t0 = {0}, t1 = {0}, t2 = {0}, t3 = {0};
-            for (int p = 0; p < k; p++) {
-                const float *bp = b + (size_t)p * ldb + c;
-                const vec8 x = load8(bp);
-                s0 += a0[p] * x;
-                s1 += a1[p] * x;
-                s2 += a2[p] * x;
-                s3 += a3[p] * x;
-                if (wide) {
-                    const vec8 y = load8(bp + 8);
-                    t0 += a0[p] * y;
-                    t1 += a1[p] * y;
-                    t2 += a2[p] * y;
-                    t3 += a3[p] * y;
-                }
-            }
-            store8(o + c, s0);
-            store8(o + ldo + c, s1);
-            store8(o + 2 * (size_t)ldo + c, s2);
-            store8(o + 3 * (size_t)ldo + c, s3);
-            if (wide) {
-                store8(o + c + 8, t0);
-                store8(o + ldo + c + 8, t1);
-                store8(o + 2 * (size_t)ldo + c + 8, t2);
-                store8(o + 3 * (size_t)ldo + c + 8, t3);
-            }
-        }
-    }
-    for (; i < m; i++)
-        for (int c = 0; c < n; c += 8) {
-            vec8 sum = {0};
-            for (int p = 0; p < k; p++) sum += a[(size_t)i * lda + p] * load8(b + (size_t)p * ldb + c);
-            store8(out + (size_t)i * ldo + c, sum);
-        }
-}
-
-/* The largest of a row of whole vectors (n a multiple of 8), in 8 lanes so the compiler vectorizes it */
-static inline float row_max8(int n, const float *restrict row) {
-    float lanes[8];
-    memcpy(lanes, row, sizeof lanes);
-    for (int j = 8; j < n; j += 8)
-        for (int l = 0; l < 8; l++) lanes[l] = row[j + l] > lanes[l] ? row[j + l] : lanes[l];
-    float largest = lanes[0];
-    for (int l = 1; l < 8; l++) largest = lanes[l] > largest ? lanes[l] : largest;
-    return largest;
 }
 
 /* The variants' attention: weights (N, d, d), row i the softmax over j of q_i . k_j (q carries
@@ -247,7 +238,7 @@ int attend(int N, int d, int e, const float *restrict q, const float *restrict k
     for (int b = 0; b < N; b++) {
         const size_t block = (size_t)b * d * e;
         transpose_strided(d, e, k + block, e, k_t, dp);
-        matmul(d, e, dp, q + block, e, k_t, dp, w, dp);
+        matmul(d, e, dp, q + block, e, 1, k_t, dp, w, dp);
         for (int i = 0; i < d; i++) {
             float *row = w + (size_t)i * dp;
             for (int j = d; j < dp; j++) row[j] = PAD_SCORE;
@@ -261,7 +252,7 @@ int attend(int N, int d, int e, const float *restrict q, const float *restrict k
             for (int j = 0; j < dp; j++) row[j] *= inverse;
             memcpy(weights + (size_t)b * d * d + (size_t)i * d, row, sizeof(float) * d);
         }
-        matmul(d, d, e, w, dp, v + block, e, u + block, e);
+        matmul(d, d, e, w, dp, 1, v + block, e, u + block, e);
     }
     free(scratch);
     return 0;
@@ -272,10 +263,9 @@ int attend_backward(int N, int d, int e, const float *restrict q, const float *r
                     const float *restrict weights, const float *restrict grad_u, float *restrict grad_q,
                     float *restrict grad_k, float *restrict grad_v) {
     const int dp = padded(d);
-    float *scratch = malloc(sizeof(float) * ((size_t)e * dp + (size_t)2 * d * dp + (size_t)2 * d * d));
+    float *scratch = malloc(sizeof(float) * ((size_t)e * dp + (size_t)2 * d * dp));
     if (!scratch) return 1;
     float *v_t = scratch, *w = v_t + (size_t)e * dp, *grad_scores = w + (size_t)d * dp;
-    float *w_t = grad_scores + (size_t)d * dp, *grad_scores_t = w_t + (size_t)d * d;
     memset(v_t, 0, sizeof(float) * e * dp); /* the pad columns stay 0 */
     memset(w, 0, sizeof(float) * d * dp);
     for (int b = 0; b < N; b++) {
@@ -284,7 +274,7 @@ int attend_backward(int N, int d, int e, const float *restrict q, const float *r
         for (int i = 0; i < d; i++) memcpy(w + (size_t)i * dp, wb + (size_t)i * d, sizeof(float) * d);
         transpose_strided(d, e, v + block, e, v_t, dp);
         /* Into the weights (grad_u v^T), then the softmax's backward, row by row (0 in the pads). */
-        matmul(d, e, dp, grad_u + block, e, v_t, dp, grad_scores, dp);
+        matmul(d, e, dp, grad_u + block, e, 1, v_t, dp, grad_scores, dp);
         for (int i = 0; i < d; i++) {
             float *row = grad_scores + (size_t)i * dp;
             const float *wi = w + (size_t)i * dp;
@@ -293,11 +283,9 @@ int attend_backward(int N, int d, int e, const float *restrict q, const float *r
             for (int j = 0; j < dp; j++) row[j] = wi[j] * (row[j] - dot);
         }
         /* grad_q = grad_scores k; grad_k = grad_scores^T q; grad_v = weights^T grad_u. */
-        matmul(d, d, e, grad_scores, dp, k + block, e, grad_q + block, e);
-        transpose_strided(d, d, grad_scores, dp, grad_scores_t, d); /* its first d columns */
-        transpose(d, d, wb, w_t);
-        matmul(d, d, e, grad_scores_t, d, q + block, e, grad_k + block, e);
-        matmul(d, d, e, w_t, d, grad_u + block, e, grad_v + block, e);
+        matmul(d, d, e, grad_scores, dp, 1, k + block, e, grad_q + block, e);
+        matmul(d, d, e, grad_scores, 1, dp, q + block, e, grad_k + block, e); /* the transposes: strides swapped */
+        matmul(d, d, e, w, 1, dp, grad_u + block, e, grad_v + block, e);
     }
     free(scratch);
     return 0;
