@@ -151,29 +151,29 @@ class Architecture:
 # Attention blue; noise: orange and purple). Costs: the LunarLander ratios measured at
 # low load (2026-12-14 19:30, load 1.1-2.9: 2.30, 2.83, 2.69, 2.84), times the change of each
 # arch's time per step from each change of the extractors since (the hand-written extractors,
-# 2026-12-15; the attention's C kernel, 2026-12-17: 0.929, 0.939, 0.920, 0.933), each measured
+# 2026-12-15; the attention's C kernel, 2026-12-17: 0.910, 0.920, 0.906, 0.921), each measured
 # side by side per phase (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that
 # run's update/rollout split).
 # Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
 # on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), measured 2026-12-17 with the
-# C kernel, 4 rounds: Frame Attention at 108 tokens is 5.4x mlp against 1.75x at 28, the variants
-# 8.0-8.6x.
+# kernel's first version (d4c0213), 4 rounds: Frame Attention at 108 tokens is 5.4x mlp against 1.75x
+# at 28, the variants 8.0-8.6x.
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
-        "frame_attention", "Frame Attention", "tab:purple", 2.10, "fa_cli.nets:FrameAttentionExtractor",
+        "frame_attention", "Frame Attention", "tab:purple", 2.06, "fa_cli.nets:FrameAttentionExtractor",
         _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27),
     ),
     Architecture(
-        "feature_attention", "Feature-Attention", "tab:green", 2.65, "fa_cli.nets:FeatureAttentionExtractor",
+        "feature_attention", "Feature-Attention", "tab:green", 2.59, "fa_cli.nets:FeatureAttentionExtractor",
         _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.20, 0.65, 0.15),
     ),
     Architecture(
-        "selective_attention", "Selective-Attention", "tab:brown", 2.51, "fa_cli.nets:SelectiveAttentionExtractor",
+        "selective_attention", "Selective-Attention", "tab:brown", 2.47, "fa_cli.nets:SelectiveAttentionExtractor",
         {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.24, 0.65, 0.11),
     ),
     Architecture(
-        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.65, "fa_cli.nets:HardGatedAttentionExtractor",
+        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.62, "fa_cli.nets:HardGatedAttentionExtractor",
         _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.42, 0.46, 0.12),
     ),
 )
