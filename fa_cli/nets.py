@@ -350,6 +350,15 @@ def _native_core(
     return y, q_eff, attention, attended
 
 
+def _core(
+    kernels: Any, h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """:func:`_native_core` where the C kernels are given, else :func:`_frame_attention_core` (torch ops)."""
+    if kernels is None:
+        return _frame_attention_core(h_tilde, g_cat, value_out, value_bias, heads, scale)
+    return _native_core(kernels, h_tilde, g_cat, value_out, value_bias, heads, scale)
+
+
 def _core_backward(
     grad_y: th.Tensor, h_tilde: th.Tensor, queries: th.Tensor, attention: th.Tensor, attended: th.Tensor, y: th.Tensor,
     g_cat: th.Tensor, value_out: th.Tensor, heads: int, scale: float,
@@ -450,10 +459,7 @@ class _FrameAttentionFunction(th.autograd.Function):
             embed_weight, embed_bias, qkv_weight, out_weight, frames, heads
         )
         kernels = _native_kernels(h_tilde)
-        if kernels is None:
-            y, queries, attention, attended = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, heads, scale)
-        else:
-            y, queries, attention, attended = _native_core(kernels, h_tilde, g_cat, value_out, value_bias, heads, scale)
+        y, queries, attention, attended = _core(kernels, h_tilde, g_cat, value_out, value_bias, heads, scale)
         ctx.save_for_backward(h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight)
         ctx.sizes = (frames, heads, scale)
         ctx.kernels = kernels
@@ -592,11 +598,8 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
         )
         batch = observations.shape[0]
         h_tilde = (self.position + observations.view(batch, self.frames, self.d).transpose(1, 2)).contiguous()
-        kernels = _native_kernels(h_tilde)
-        if kernels is None:
-            y, _, attention, _ = _frame_attention_core(h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
-        else:
-            y, _, attention, _ = _native_core(kernels, h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
+        y, _, attention, _ = _core(_native_kernels(h_tilde), h_tilde, g_cat, value_out, value_bias, self.heads,
+                                   self.d_k**-0.5)
         return y.view(batch, -1), attention
 
 
