@@ -5,8 +5,8 @@ products of small matrices and a softmax) with the attention weights passing thr
 memory between them; the C kernels do all three per block (a sample's Frame Attention,
 a sample's head of the variants) while its scores stay in the core's cache, forward and
 backward (BENCHMARKS.md, section 6). It is plain C with no torch headers, so compiling it
-takes a second or two with the system's C compiler (``$CC``, else ``cc``), where a
-torch C++ extension would compile against torch's headers; the shared library is kept in
+takes a second or two with the system's C compiler (``$CC``, else ``cc``), with
+nothing of torch's to compile against; the shared library is kept in
 ``$FA_NATIVE_CACHE`` (default ``~/.cache/fa/native``) under a name that hashes the
 source, the flags and the CPU, so it is built once per machine and rebuilt when any
 of them changes. Several processes may build it at once: each writes its own file and
