@@ -168,12 +168,24 @@ def interleave(rounds: int, contenders: dict[str, Callable[[int], dict[str, Any]
     return results
 
 
-def load_nets_copy(path: Path) -> Any:
-    """Another copy of fa_cli/nets.py (``--baseline``), loaded as its own module beside the current one."""
-    spec = importlib.util.spec_from_file_location("nets_baseline", path)
+def _load_module(path: Path, name: str) -> Any:
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
     spec.loader.exec_module(module)
+    return module
+
+
+def load_nets_copy(path: Path) -> Any:
+    """Another copy of fa_cli/nets.py (``--baseline``), loaded as its own module beside the current one.
+
+    Where the copy sits in a copy of the whole package (``git archive REV fa_cli | tar -x -C
+    /tmp/before``), its own ``native.py`` and C kernel source come with it, so the baseline runs
+    the kernel of its revision, not the current one.
+    """
+    module = _load_module(path, "nets_baseline")
+    if (path.parent / "native.py").exists() and hasattr(module, "native"):
+        module.native = _load_module(path.parent / "native.py", "native_baseline")
     return module
 
 

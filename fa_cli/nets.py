@@ -139,26 +139,32 @@ class _FlushedSoftmax(th.autograd.Function):
             return th._softmax_backward_data(grad, weights, ctx.dim, weights.dtype), None
 
 
-class _NativeAttention(th.autograd.Function):
-    """``softmax(q k^T) v`` over the last two dimensions and its weights, forward and backward in the C kernel (:mod:`fa_cli.native`).
+class _NativeVariantAttention(th.autograd.Function):
+    """The variants' attention from the newest frame's features to ``[A_1 V_1 | ... | A_H V_H]``, and its weights, in the C kernel (:mod:`fa_cli.native`).
 
-    For q, k, v of shape (..., d, e), float32, contiguous; the weights are those of
-    :class:`_FlushedSoftmax` (values below 1.2e-38 are 0) up to float32 rounding. One
-    pass per block keeps its d x d scores in the core's cache from the product through
-    the softmax to the value product, where torch's batched products and softmax pass
-    them through memory kernel by kernel.
+    For x (B, d) (rows may be a view's, any stride; values contiguous) and the folds
+    ``weight``, ``bias`` (3, heads, d, d_k) of :meth:`_NewestFrameAttention._fold`, float32:
+    the kernel forms each sample's and head's tokens ``x_i w_i + b_i`` in the core's cache,
+    then the scores, softmax and value product, and writes u as (B, d, d_model), the layout
+    the output projection reads; the weights (B, heads, d, d) are those of
+    :class:`_FlushedSoftmax` (values below 1.2e-38 are 0) up to float32 rounding. The
+    backward forms the tokens again (nothing but x, the folds and the weights is saved)
+    and sums the folds' gradients over the batch in the kernel.
     """
 
     @staticmethod
-    def forward(ctx: Any, kernels: Any, q: th.Tensor, k: th.Tensor, v: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # type: ignore[override]
-        q, k, v = q.contiguous(), k.contiguous(), v.contiguous()
-        *lead, d, e = q.shape
-        blocks = math.prod(lead)
-        weights, u = q.new_empty(*lead, d, d), th.empty_like(q)
+    def forward(ctx: Any, kernels: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # type: ignore[override]
+        if x.stride(1) != 1:
+            x = x.contiguous()
+        weight, bias = weight.contiguous(), bias.contiguous()
+        _, heads, d, d_k = weight.shape
+        batch = x.shape[0]
+        weights, u = x.new_empty(batch, heads, d, d), x.new_empty(batch, d, heads * d_k)
         with _FlushDenormals():
-            failed = kernels.attend(blocks, d, e, _ptr(q), _ptr(k), _ptr(v), _ptr(weights), _ptr(u))
+            failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(weight), _ptr(bias),
+                                            _ptr(weights), _ptr(u))
         _check_kernel(failed)
-        ctx.save_for_backward(q, k, v, weights)
+        ctx.save_for_backward(x, weight, bias, weights)
         ctx.kernels = kernels
         ctx.mark_non_differentiable(weights)
         ctx.set_materialize_grads(False)
@@ -166,15 +172,18 @@ class _NativeAttention(th.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_u: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
-        q, k, v, weights = ctx.saved_tensors
-        *lead, d, e = q.shape
+        x, weight, bias, weights = ctx.saved_tensors
+        _, heads, d, d_k = weight.shape
         grad_u = grad_u.contiguous()
-        grad_q, grad_k, grad_v = th.empty_like(q), th.empty_like(k), th.empty_like(v)
+        grad_x = x.new_empty(x.shape[0], d) if ctx.needs_input_grad[1] else None
+        grad_weight, grad_bias = th.empty_like(weight), th.empty_like(bias)
         with _FlushDenormals():
-            failed = ctx.kernels.attend_backward(math.prod(lead), d, e, _ptr(q), _ptr(k), _ptr(v), _ptr(weights),
-                                                 _ptr(grad_u), _ptr(grad_q), _ptr(grad_k), _ptr(grad_v))
+            failed = ctx.kernels.variant_attend_backward(
+                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(weight), _ptr(bias), _ptr(weights), _ptr(grad_u),
+                None if grad_x is None else _ptr(grad_x), _ptr(grad_weight), _ptr(grad_bias),
+            )
         _check_kernel(failed)
-        return None, grad_q, grad_k, grad_v
+        return None, grad_x, grad_weight, grad_bias
 
 
 def _ptr(tensor: th.Tensor) -> int:
@@ -666,10 +675,11 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         Embedding and QKV projection are both linear in x_i, so they are folded
         into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``; without
         autograd, once per change of the weights: :func:`_inference_fold`) and each
-        of Q, K and V comes from one multiply-add, (B, heads, d, d_k), as batched
-        matmul reads it. Scores, softmax and value product are the C kernel's
-        (:class:`_NativeAttention`) where it could be built, else torch's products and
-        softmax with subnormals flushed (:class:`_FlushedSoftmax`).
+        of Q, K and V comes from one multiply-add. Where the C kernel could be built
+        (:class:`_NativeVariantAttention`) it forms them per block and runs the scores,
+        softmax and value product; else Q, K and V are torch tensors (B, heads, d, d_k),
+        as batched matmul reads them, and the softmax runs with subnormals flushed
+        (:class:`_FlushedSoftmax`).
 
         :param x: (B, d) newest-frame features
         """
@@ -679,16 +689,15 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
             weight, bias = self._fold()
         else:
             weight, bias = _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), self._fold)
-        x = x.reshape(batch, 1, self.d, 1)
-        q, k, v = (th.addcmul(bias[part], x, weight[part]) for part in range(3))
-        kernels = _native_kernels(q)
+        kernels = _native_kernels(x)
         if kernels is None:
+            q, k, v = (th.addcmul(bias[part], x.reshape(batch, 1, self.d, 1), weight[part]) for part in range(3))
             weights = _FlushedSoftmax.apply(th.matmul(q, k.transpose(-2, -1)), -1)
-            u = th.matmul(weights, v)
+            u = th.matmul(weights, v).transpose(1, 2).reshape(batch, self.d, self.d_model)
         else:
-            u, weights = _NativeAttention.apply(kernels, q, k, v)
+            u, weights = _NativeVariantAttention.apply(kernels, x, weight, bias)
         self.last_attention = weights.detach()
-        return self.out_proj(u.transpose(1, 2).reshape(batch, self.d, self.d_model))
+        return self.out_proj(u)
 
 
 class FeatureAttentionExtractor(_NewestFrameAttention):

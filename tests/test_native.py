@@ -1,4 +1,4 @@
-"""Frame Attention's C kernel: the same function as the torch path at the paper's sizes, built once, and a fallback."""
+"""The attention's C kernels: the same functions as the torch path at the paper's sizes and off them, built once, and a fallback."""
 
 from __future__ import annotations
 
@@ -69,6 +69,29 @@ def test_the_c_kernel_is_the_torch_paths_function_at_the_papers_sizes(arch: str,
         # about 0 keeps the absolute rounding of its terms.
         assert (c - t).abs().max() <= 1e-5 * t.abs().max(), (name, (c - t).abs().max(), t.abs().max())
     assert (with_c[1] == 0).any()  # spread scores: some weights are flushed to 0, on both paths alike
+
+
+@needs_compiler
+@pytest.mark.parametrize("arch", [arch for arch in EXTRACTORS if arch != "frame_attention"])
+@pytest.mark.parametrize(("tokens", "d_model", "heads"), [(5, 12, 3), (9, 48, 2), (16, 32, 1)])
+def test_the_variants_kernel_at_sizes_off_its_vector_width(arch, tokens, d_model, heads, fresh_native, monkeypatch) -> None:
+    # Tokens not a multiple of 8 (the keys' padding), heads of 4, 24 and 32 values (the products'
+    # plain loops, 8 columns at a time, and 16), and a frame stack of 3 (the newest frame a strided view).
+    th.manual_seed(tokens)
+    m = EXTRACTORS[arch](gym.spaces.Box(-np.inf, np.inf, (3 * tokens,), np.float32), frame_stack=3, d_model=d_model,
+                         heads=heads)
+    for p in m.parameters():
+        p.data.normal_(0, 0.3)
+    x = th.randn(7, 3 * tokens) * 3.0
+    with_c = _evaluate(m, x)
+    m.zero_grad()
+    (m(x) * th.linspace(-1.0, 1.0, with_c[0].numel()).view_as(with_c[0])).sum().backward()  # x without a gradient
+    assert all(th.equal(p.grad, g) for p, g in zip(m.parameters(), with_c[4:]))
+    monkeypatch.setenv("FA_NATIVE", "0")
+    with_torch = _evaluate(m, x)
+    names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
+    for name, c, t in zip(names, with_c, with_torch):
+        assert (c - t).abs().max() <= 1e-5 * t.abs().max(), (name, (c - t).abs().max(), t.abs().max())
 
 
 @needs_compiler

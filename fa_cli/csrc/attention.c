@@ -13,8 +13,9 @@
 
    with h (n, d, F), q (n, C, F), weights (n, d, C), att (n, C, F).
 
-   attend, the variants' attention block (nets._NewestFrameAttention): per block (sample
-   and head) softmax(q k^T) v, with q, k, v and u (N, d, e) and weights (N, d, d).
+   variant_attend, the variants' attention block (nets._NewestFrameAttention): per sample and
+   head softmax(q k^T) v, the tokens q, k, v formed in the kernel from the newest frame's
+   features and their folded weights.
 
    Every array is float32, C-contiguous. A block's scores (12.5 kB at 28 tokens) stay in
    the core's cache from the product through the softmax to the value product, where
@@ -226,66 +227,143 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
     return 0;
 }
 
-/* The variants' attention: weights (N, d, d), row i the softmax over j of q_i . k_j (q carries
-   1/sqrt(d_k)), and u (N, d, e) = weights v. Returns 0, or 1 when scratch memory could not be had. */
-int attend(int N, int d, int e, const float *restrict q, const float *restrict k, const float *restrict v,
-           float *restrict weights, float *restrict u) {
+/* The variants' attention from the newest frame's features (nets._NewestFrameAttention). Per
+   sample b and head h, with d tokens, H heads of e = d_k values, and the folds of the tokens'
+   embedding into the Q, K, V projections, w and c (3, H, d, e), part 0 (the queries) carrying
+   1/sqrt(d_k):
+
+     q_i = x_i w[0, h, i] + c[0, h, i]; k_j and v_j likewise from parts 1 and 2
+     weights[b, h, i, j] = softmax over j of q_i . k_j
+     u[b, i, h e + s] = sum_j weights[b, h, i, j] v_j[s]
+
+   with x (n, d) whose rows are `ldx` floats apart (the newest frame, a view of the stacked
+   observation), weights (n, H, d, d) and u (n, d, H e), the layout the output projection reads.
+   A block's tokens are formed in the cache from x and never stored: the backward forms them
+   again. The keys are formed transposed (e, dp), padded with 0 to whole vectors; their pad
+   scores are then set far below any real one, so the pads' weights come out 0. */
+
+/* out[i, s] = x[i] w[i, s] + c[i, s], for the rows i < rows of `cols` values */
+static inline void tokens(int rows, int cols, const float *restrict x, const float *restrict w, const float *restrict c,
+                          float *restrict out) {
+    for (int i = 0; i < rows; i++)
+        for (int s = 0; s < cols; s++) out[(size_t)i * cols + s] = x[i] * w[(size_t)i * cols + s] + c[(size_t)i * cols + s];
+}
+
+/* out[s, j] = x[j] w_t[s, j] + c_t[s, j]: the tokens transposed, from folds stored transposed */
+static inline void tokens_t(int rows, int cols, const float *restrict x, const float *restrict w_t, const float *restrict c_t,
+                            float *restrict out) {
+    for (int s = 0; s < rows; s++)
+        for (int j = 0; j < cols; j++)
+            out[(size_t)s * cols + j] = x[j] * w_t[(size_t)s * cols + j] + c_t[(size_t)s * cols + j];
+}
+
+/* One part of the folds, (H, d, e), transposed to (H, e, dp), 0 in the pad columns */
+static void folds_t(int H, int d, int e, int dp, const float *restrict part, float *restrict out) {
+    memset(out, 0, sizeof(float) * H * e * dp);
+    for (int h = 0; h < H; h++) transpose_strided(d, e, part + (size_t)h * d * e, e, out + (size_t)h * e * dp, dp);
+}
+
+/* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
+int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict w,
+                   const float *restrict c, float *restrict weights, float *restrict u) {
     const int dp = padded(d);
-    float *scratch = malloc(sizeof(float) * ((size_t)e * dp + (size_t)d * dp));
+    const size_t part = (size_t)H * d * e, folded = (size_t)H * e * dp;
+    float *scratch = malloc(sizeof(float) * (2 * folded + (size_t)2 * d * e + (size_t)e * dp + (size_t)d * dp + dp));
     if (!scratch) return 1;
-    float *k_t = scratch, *w = k_t + (size_t)e * dp;
-    memset(k_t, 0, sizeof(float) * e * dp); /* the pad columns stay 0 */
-    for (int b = 0; b < N; b++) {
-        const size_t block = (size_t)b * d * e;
-        transpose_strided(d, e, k + block, e, k_t, dp);
-        matmul(d, e, dp, q + block, e, 1, k_t, dp, w, dp);
-        for (int i = 0; i < d; i++) {
-            float *row = w + (size_t)i * dp;
-            for (int j = d; j < dp; j++) row[j] = PAD_SCORE;
-            const float row_max = row_max8(dp, row);
-            float row_sum = 0.0f;
-            for (int j = 0; j < dp; j++) {
-                row[j] = exp_nonpositive(row[j] - row_max);
-                row_sum += row[j];
+    float *wk_t = scratch, *ck_t = wk_t + folded, *q = ck_t + folded, *v = q + (size_t)d * e;
+    float *k_t = v + (size_t)d * e, *scores = k_t + (size_t)e * dp, *xp = scores + (size_t)d * dp;
+    folds_t(H, d, e, dp, w + part, wk_t);
+    folds_t(H, d, e, dp, c + part, ck_t);
+    memset(xp, 0, sizeof(float) * dp);
+    for (int b = 0; b < n; b++) {
+        memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
+        for (int h = 0; h < H; h++) {
+            const size_t head = (size_t)h * d * e;
+            tokens(d, e, xp, w + head, c + head, q);
+            tokens(d, e, xp, w + 2 * part + head, c + 2 * part + head, v);
+            tokens_t(e, dp, xp, wk_t + (size_t)h * e * dp, ck_t + (size_t)h * e * dp, k_t);
+            matmul(d, e, dp, q, e, 1, k_t, dp, scores, dp);
+            float *wb = weights + ((size_t)b * H + h) * d * d;
+            for (int i = 0; i < d; i++) {
+                float *row = scores + (size_t)i * dp;
+                for (int j = d; j < dp; j++) row[j] = PAD_SCORE;
+                const float row_max = row_max8(dp, row);
+                float row_sum = 0.0f;
+                for (int j = 0; j < dp; j++) {
+                    row[j] = exp_nonpositive(row[j] - row_max);
+                    row_sum += row[j];
+                }
+                const float inverse = 1.0f / row_sum;
+                for (int j = 0; j < dp; j++) row[j] *= inverse;
+                memcpy(wb + (size_t)i * d, row, sizeof(float) * d);
             }
-            const float inverse = 1.0f / row_sum;
-            for (int j = 0; j < dp; j++) row[j] *= inverse;
-            memcpy(weights + (size_t)b * d * d + (size_t)i * d, row, sizeof(float) * d);
+            matmul(d, d, e, scores, dp, 1, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
         }
-        matmul(d, d, e, w, dp, 1, v + block, e, u + block, e);
     }
     free(scratch);
     return 0;
 }
 
-/* The backward of attend: from grad_u (N, d, e) to grad_q, grad_k, grad_v (N, d, e). */
-int attend_backward(int N, int d, int e, const float *restrict q, const float *restrict k, const float *restrict v,
-                    const float *restrict weights, const float *restrict grad_u, float *restrict grad_q,
-                    float *restrict grad_k, float *restrict grad_v) {
+/* The backward of variant_attend: from grad_u (n, d, H e) to the folds' gradients grad_w and
+   grad_c (3, H, d, e), summed over the samples, and to grad_x (n, d), unless it is NULL. */
+int variant_attend_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict w,
+                            const float *restrict c, const float *restrict weights, const float *restrict grad_u,
+                            float *restrict grad_x, float *restrict grad_w, float *restrict grad_c) {
     const int dp = padded(d);
-    float *scratch = malloc(sizeof(float) * ((size_t)e * dp + (size_t)2 * d * dp));
+    const size_t part = (size_t)H * d * e, folded = (size_t)H * e * dp;
+    float *scratch = malloc(sizeof(float) * (2 * folded + (size_t)5 * d * e + (size_t)e * dp + (size_t)2 * d * dp + dp));
     if (!scratch) return 1;
-    float *v_t = scratch, *w = v_t + (size_t)e * dp, *grad_scores = w + (size_t)d * dp;
-    memset(v_t, 0, sizeof(float) * e * dp); /* the pad columns stay 0 */
-    memset(w, 0, sizeof(float) * d * dp);
-    for (int b = 0; b < N; b++) {
-        const size_t block = (size_t)b * d * e;
-        const float *wb = weights + (size_t)b * d * d;
-        for (int i = 0; i < d; i++) memcpy(w + (size_t)i * dp, wb + (size_t)i * d, sizeof(float) * d);
-        transpose_strided(d, e, v + block, e, v_t, dp);
-        /* Into the weights (grad_u v^T), then the softmax's backward, row by row (0 in the pads). */
-        matmul(d, e, dp, grad_u + block, e, 1, v_t, dp, grad_scores, dp);
-        for (int i = 0; i < d; i++) {
-            float *row = grad_scores + (size_t)i * dp;
-            const float *wi = w + (size_t)i * dp;
-            float dot = 0.0f;
-            for (int j = 0; j < dp; j++) dot += wi[j] * row[j];
-            for (int j = 0; j < dp; j++) row[j] = wi[j] * (row[j] - dot);
+    float *wv_t = scratch, *cv_t = wv_t + folded, *q = cv_t + folded, *k = q + (size_t)d * e;
+    float *grads = k + (size_t)d * e; /* grad_q, grad_k, grad_v, (d, e) each */
+    float *v_t = grads + (size_t)3 * d * e, *wp = v_t + (size_t)e * dp, *grad_scores = wp + (size_t)d * dp;
+    float *xp = grad_scores + (size_t)d * dp;
+    folds_t(H, d, e, dp, w + 2 * part, wv_t);
+    folds_t(H, d, e, dp, c + 2 * part, cv_t);
+    memset(wp, 0, sizeof(float) * d * dp); /* the pad columns stay 0 */
+    memset(xp, 0, sizeof(float) * dp);
+    memset(grad_w, 0, sizeof(float) * 3 * part);
+    memset(grad_c, 0, sizeof(float) * 3 * part);
+    for (int b = 0; b < n; b++) {
+        memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
+        float *gx = grad_x ? grad_x + (size_t)b * d : NULL;
+        if (gx) memset(gx, 0, sizeof(float) * d);
+        for (int h = 0; h < H; h++) {
+            const size_t head = (size_t)h * d * e;
+            const float *wb = weights + ((size_t)b * H + h) * d * d, *gu = grad_u + (size_t)b * d * H * e + (size_t)h * e;
+            tokens(d, e, xp, w + head, c + head, q);
+            tokens(d, e, xp, w + part + head, c + part + head, k);
+            tokens_t(e, dp, xp, wv_t + (size_t)h * e * dp, cv_t + (size_t)h * e * dp, v_t);
+            for (int i = 0; i < d; i++) memcpy(wp + (size_t)i * dp, wb + (size_t)i * d, sizeof(float) * d);
+            /* Into the weights (grad_u v^T), then the softmax's backward, row by row (0 in the pads). */
+            matmul(d, e, dp, gu, H * e, 1, v_t, dp, grad_scores, dp);
+            for (int i = 0; i < d; i++) {
+                float *row = grad_scores + (size_t)i * dp;
+                const float *wi = wp + (size_t)i * dp;
+                float dot = 0.0f;
+                for (int j = 0; j < dp; j++) dot += wi[j] * row[j];
+                for (int j = 0; j < dp; j++) row[j] = wi[j] * (row[j] - dot);
+            }
+            /* grad_q = grad_scores k; grad_k = grad_scores^T q; grad_v = weights^T grad_u (transposes: strides swapped) */
+            matmul(d, d, e, grad_scores, dp, 1, k, e, grads, e);
+            matmul(d, d, e, grad_scores, 1, dp, q, e, grads + (size_t)d * e, e);
+            matmul(d, d, e, wp, 1, dp, gu, H * e, grads + (size_t)2 * d * e, e);
+            /* Into the folds (the tokens are x_i w_i + c_i) and into x. */
+            for (int p = 0; p < 3; p++) {
+                const size_t at = p * part + head;
+                const float *g = grads + (size_t)p * d * e;
+                for (int i = 0; i < d; i++) {
+                    const float *gi = g + (size_t)i * e, *wi = w + at + (size_t)i * e;
+                    float *gwi = grad_w + at + (size_t)i * e, *gci = grad_c + at + (size_t)i * e;
+                    float dot = 0.0f;
+                    for (int s = 0; s < e; s++) {
+                        gwi[s] += xp[i] * gi[s];
+                        gci[s] += gi[s];
+                        dot += gi[s] * wi[s];
+                    }
+                    if (gx) gx[i] += dot;
+                }
+            }
         }
-        /* grad_q = grad_scores k; grad_k = grad_scores^T q; grad_v = weights^T grad_u. */
-        matmul(d, d, e, grad_scores, dp, 1, k + block, e, grad_q + block, e);
-        matmul(d, d, e, grad_scores, 1, dp, q + block, e, grad_k + block, e); /* the transposes: strides swapped */
-        matmul(d, d, e, w, 1, dp, grad_u + block, e, grad_v + block, e);
     }
     free(scratch);
     return 0;
