@@ -142,29 +142,32 @@ class _FlushedSoftmax(th.autograd.Function):
 class _NativeVariantAttention(th.autograd.Function):
     """The variants' attention from the newest frame's features to ``[A_1 V_1 | ... | A_H V_H]``, and its weights, in the C kernel (:mod:`fa_cli.native`).
 
-    For x (B, d) (rows may be a view's, any stride; values contiguous) and the folds
-    ``weight``, ``bias`` (3, heads, d, d_k) of :meth:`_NewestFrameAttention._fold`, float32:
-    the kernel forms each sample's and head's tokens ``x_i w_i + b_i`` in the core's cache,
-    then the scores, softmax and value product, and writes u as (B, d, d_model), the layout
-    the output projection reads; the weights (B, heads, d, d) are those of
-    :class:`_FlushedSoftmax` (values below 1.2e-38 are 0) up to float32 rounding. The
-    backward forms the tokens again (nothing but x, the folds and the weights is saved)
-    and sums the folds' gradients over the batch in the kernel.
+    For x (B, d) (rows may be a view's, any stride; values contiguous), the products of the
+    query and key folds ``pair`` (heads, 2d, 2d) and the value folds ``value_weight``,
+    ``value_bias`` (heads, d, d_k) of :meth:`_NewestFrameAttention._kernel_fold`, float32: the
+    kernel forms each sample's and head's scores from x and ``pair`` (three multiply-adds a
+    score), their softmax, and the values ``x_j w_j + t_j`` in the core's cache, and writes u as
+    (B, d, d_model), the layout the output projection reads. The weights (B, heads, d, d) are
+    those of :class:`_FlushedSoftmax` (values below 1.2e-38 are 0) up to float32 rounding. The
+    backward forms the values again (nothing but the inputs and the weights is saved) and sums
+    the folds' gradients over the batch in the kernel.
     """
 
     @staticmethod
-    def forward(ctx: Any, kernels: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # type: ignore[override]
+    def forward(  # type: ignore[override]
+        ctx: Any, kernels: Any, x: th.Tensor, pair: th.Tensor, value_weight: th.Tensor, value_bias: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
         if x.stride(1) != 1:
             x = x.contiguous()
-        weight, bias = weight.contiguous(), bias.contiguous()
-        _, heads, d, d_k = weight.shape
+        pair, value_weight, value_bias = pair.contiguous(), value_weight.contiguous(), value_bias.contiguous()
+        heads, d, d_k = value_weight.shape
         batch = x.shape[0]
         weights, u = x.new_empty(batch, heads, d, d), x.new_empty(batch, d, heads * d_k)
         with _FlushDenormals():
-            failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(weight), _ptr(bias),
-                                            _ptr(weights), _ptr(u))
+            failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value_weight),
+                                            _ptr(value_bias), _ptr(weights), _ptr(u))
         _check_kernel(failed)
-        ctx.save_for_backward(x, weight, bias, weights)
+        ctx.save_for_backward(x, pair, value_weight, value_bias, weights)
         ctx.kernels = kernels
         ctx.mark_non_differentiable(weights)
         ctx.set_materialize_grads(False)
@@ -172,18 +175,19 @@ class _NativeVariantAttention(th.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_u: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
-        x, weight, bias, weights = ctx.saved_tensors
-        _, heads, d, d_k = weight.shape
+        x, pair, value_weight, value_bias, weights = ctx.saved_tensors
+        heads, d, d_k = value_weight.shape
         grad_u = grad_u.contiguous()
         grad_x = x.new_empty(x.shape[0], d) if ctx.needs_input_grad[1] else None
-        grad_weight, grad_bias = th.empty_like(weight), th.empty_like(bias)
+        grad_pair, grad_weight, grad_bias = th.empty_like(pair), th.empty_like(value_weight), th.empty_like(value_bias)
         with _FlushDenormals():
             failed = ctx.kernels.variant_attend_backward(
-                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(weight), _ptr(bias), _ptr(weights), _ptr(grad_u),
-                None if grad_x is None else _ptr(grad_x), _ptr(grad_weight), _ptr(grad_bias),
+                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value_weight), _ptr(value_bias),
+                _ptr(weights), _ptr(grad_u), None if grad_x is None else _ptr(grad_x), _ptr(grad_pair), _ptr(grad_weight),
+                _ptr(grad_bias),
             )
         _check_kernel(failed)
-        return None, grad_x, grad_weight, grad_bias
+        return None, grad_x, grad_pair, grad_weight, grad_bias
 
 
 def _ptr(tensor: th.Tensor) -> int:
@@ -225,7 +229,7 @@ def _inference_fold(module: nn.Module, weights: tuple[th.Tensor, ...], fold: Any
     forward with autograd on (the extractors drop them there). Weights edited through
     ``.data`` bypass these checks: set ``_inference_fold = None`` after such an edit.
     """
-    key = (_optimizer_steps[0], *((w.data_ptr(), w._version, w.dtype) for w in weights))
+    key = (_optimizer_steps[0], fold.__name__, *((w.data_ptr(), w._version, w.dtype) for w in weights))
     cached = module._inference_fold
     if cached is None or cached[0] != key:
         cached = module._inference_fold = (key, fold())
@@ -669,6 +673,15 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
             folded.append(qkv.view(d, 3, heads, d_k).permute(1, 2, 0, 3).contiguous())  # so Q, K, V come contiguous
         return folded[0], folded[1]
 
+    def _kernel_fold(self) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """What the C kernel reads (:class:`_NativeVariantAttention`): ``pair`` (heads, 2d, 2d), the
+        products of the query folds [W^Q w_i; W^Q b_i] and the key folds [W^K w_j; W^K b_j] (the scores
+        are ``x_i x_j (. , .) + x_i (. , .) + x_j (. , .) + (. , .)`` of them), and the value folds
+        ``W^V w_i`` and ``W^V b_i`` (heads, d, d_k)."""
+        weight, bias = self._fold()
+        queries, keys = th.cat((weight[0], bias[0]), 1), th.cat((weight[1], bias[1]), 1)  # (heads, 2d, d_k)
+        return th.bmm(queries, keys.transpose(1, 2)), weight[2], bias[2]
+
     def attend(self, x: th.Tensor) -> th.Tensor:
         """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights.
 
@@ -676,26 +689,30 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``; without
         autograd, once per change of the weights: :func:`_inference_fold`) and each
         of Q, K and V comes from one multiply-add. Where the C kernel could be built
-        (:class:`_NativeVariantAttention`) it forms them per block and runs the scores,
-        softmax and value product; else Q, K and V are torch tensors (B, heads, d, d_k),
-        as batched matmul reads them, and the softmax runs with subnormals flushed
+        (:class:`_NativeVariantAttention`), the query and key folds are multiplied
+        together once per batch instead, so each score is three multiply-adds of x_i,
+        x_j and those products, and the kernel runs the scores, softmax and value
+        product; else Q, K and V are torch tensors (B, heads, d, d_k), as batched
+        matmul reads them, and the softmax runs with subnormals flushed
         (:class:`_FlushedSoftmax`).
 
         :param x: (B, d) newest-frame features
         """
         batch = x.shape[0]
+        kernels = _native_kernels(x)
+        fold = self._fold if kernels is None else self._kernel_fold
         if th.is_grad_enabled():
             self._inference_fold = None  # training's optimizer steps follow; see _inference_fold
-            weight, bias = self._fold()
+            folded = fold()
         else:
-            weight, bias = _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), self._fold)
-        kernels = _native_kernels(x)
+            folded = _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), fold)
         if kernels is None:
+            weight, bias = folded
             q, k, v = (th.addcmul(bias[part], x.reshape(batch, 1, self.d, 1), weight[part]) for part in range(3))
             weights = _FlushedSoftmax.apply(th.matmul(q, k.transpose(-2, -1)), -1)
             u = th.matmul(weights, v).transpose(1, 2).reshape(batch, self.d, self.d_model)
         else:
-            u, weights = _NativeVariantAttention.apply(kernels, x, weight, bias)
+            u, weights = _NativeVariantAttention.apply(kernels, x, *folded)
         self.last_attention = weights.detach()
         return self.out_proj(u)
 

@@ -14,8 +14,8 @@
    with h (n, d, F), q (n, C, F), weights (n, d, C), att (n, C, F).
 
    variant_attend, the variants' attention block (nets._NewestFrameAttention): per sample and
-   head softmax(q k^T) v, the tokens q, k, v formed in the kernel from the newest frame's
-   features and their folded weights.
+   head softmax(q k^T) v, the scores from the newest frame's features and products of the
+   folded weights, the values formed in the kernel.
 
    Every array is float32, C-contiguous. A block's scores (12.5 kB at 28 tokens) stay in
    the core's cache from the product through the softmax to the value product, where
@@ -65,6 +65,7 @@ typedef float vec8 __attribute__((vector_size(32)));
 static inline int padded(int d) { return (d + 7) & ~7; }
 static inline vec8 load8(const float *p) { vec8 x; memcpy(&x, p, sizeof x); return x; }
 static inline void store8(float *p, vec8 x) { memcpy(p, &x, sizeof x); }
+static inline float sum8(vec8 x) { return ((x[0] + x[4]) + (x[1] + x[5])) + ((x[2] + x[6]) + (x[3] + x[7])); }
 
 /* out (m, n) = a (m, k) times b (k, n); a's element (i, p) is a[i * a_row + p * a_col] (so a transposed
    is the same product with the strides swapped), b's and out's rows `ldb` and `ldo` floats apart */
@@ -228,19 +229,22 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
 }
 
 /* The variants' attention from the newest frame's features (nets._NewestFrameAttention). Per
-   sample b and head h, with d tokens, H heads of e = d_k values, and the folds of the tokens'
-   embedding into the Q, K, V projections, w and c (3, H, d, e), part 0 (the queries) carrying
-   1/sqrt(d_k):
+   sample b and head h, with d tokens and H heads of e = d_k values, the tokens are
+   q_i = x_i a_i + c_i, k_j = x_j p_j + r_j and v_j = x_j w_j + t_j, the vectors (e values each)
+   being the folds of the tokens' embedding into the Q, K and V projections (a and c carry
+   1/sqrt(d_k)). So
 
-     q_i = x_i w[0, h, i] + c[0, h, i]; k_j and v_j likewise from parts 1 and 2
+     q_i . k_j = x_i x_j (a_i . p_j) + x_i (a_i . r_j) + x_j (c_i . p_j) + c_i . r_j
      weights[b, h, i, j] = softmax over j of q_i . k_j
      u[b, i, h e + s] = sum_j weights[b, h, i, j] v_j[s]
 
-   with x (n, d) whose rows are `ldx` floats apart (the newest frame, a view of the stacked
-   observation), weights (n, H, d, d) and u (n, d, H e), the layout the output projection reads.
-   A block's tokens are formed in the cache from x and never stored: the backward forms them
-   again. The keys are formed transposed (e, dp), padded with 0 to whole vectors; their pad
-   scores are then set far below any real one, so the pads' weights come out 0. */
+   The four d x d products of the folds are formed once per batch, as pair (H, 2d, 2d) =
+   [a; c] [p; r]^T (one batched product in nets), and each score costs three multiply-adds
+   instead of e. x is (n, d) with rows `ldx` floats apart (the newest frame, a view of the
+   stacked observation); w and t are (H, d, e); weights (n, H, d, d); u (n, d, H e), the layout
+   the output projection reads. A block's values are formed in the cache from x and never
+   stored. Score rows are padded to whole vectors (dp): the pads' scores are set far below any
+   real one, so their weights come out 0. */
 
 /* out[i, s] = x[i] w[i, s] + c[i, s], for the rows i < rows of `cols` values */
 static inline void tokens(int rows, int cols, const float *restrict x, const float *restrict w, const float *restrict c,
@@ -249,121 +253,139 @@ static inline void tokens(int rows, int cols, const float *restrict x, const flo
         for (int s = 0; s < cols; s++) out[(size_t)i * cols + s] = x[i] * w[(size_t)i * cols + s] + c[(size_t)i * cols + s];
 }
 
-/* out[s, j] = x[j] w_t[s, j] + c_t[s, j]: the tokens transposed, from folds stored transposed */
-static inline void tokens_t(int rows, int cols, const float *restrict x, const float *restrict w_t, const float *restrict c_t,
-                            float *restrict out) {
-    for (int s = 0; s < rows; s++)
-        for (int j = 0; j < cols; j++)
-            out[(size_t)s * cols + j] = x[j] * w_t[(size_t)s * cols + j] + c_t[(size_t)s * cols + j];
-}
-
-/* One part of the folds, (H, d, e), transposed to (H, e, dp), 0 in the pad columns */
-static void folds_t(int H, int d, int e, int dp, const float *restrict part, float *restrict out) {
-    memset(out, 0, sizeof(float) * H * e * dp);
-    for (int h = 0; h < H; h++) transpose_strided(d, e, part + (size_t)h * d * e, e, out + (size_t)h * e * dp, dp);
+/* The pair products of one head, (2d, 2d), as the kernels read them: (d, 4, dp), row i holding
+   row i of a.p, a.r, c.p and c.r, each padded with 0 to dp */
+static void pair_rows(int d, int dp, const float *restrict pair, float *restrict out) {
+    memset(out, 0, sizeof(float) * d * 4 * dp);
+    for (int i = 0; i < d; i++)
+        for (int part = 0; part < 4; part++)
+            memcpy(out + ((size_t)i * 4 + part) * dp, pair + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d,
+                   sizeof(float) * d);
 }
 
 /* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
-int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict w,
-                   const float *restrict c, float *restrict weights, float *restrict u) {
+int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
+                   const float *restrict w, const float *restrict t, float *restrict weights, float *restrict u) {
     const int dp = padded(d);
-    const size_t part = (size_t)H * d * e, folded = (size_t)H * e * dp;
-    float *scratch = malloc(sizeof(float) * (2 * folded + (size_t)2 * d * e + (size_t)e * dp + (size_t)d * dp + dp));
+    float *scratch = malloc(sizeof(float) * ((size_t)4 * d * dp + (size_t)d * e + (size_t)d * dp + dp + d));
     if (!scratch) return 1;
-    float *wk_t = scratch, *ck_t = wk_t + folded, *q = ck_t + folded, *v = q + (size_t)d * e;
-    float *k_t = v + (size_t)d * e, *scores = k_t + (size_t)e * dp, *xp = scores + (size_t)d * dp;
-    folds_t(H, d, e, dp, w + part, wk_t);
-    folds_t(H, d, e, dp, c + part, ck_t);
+    float *m = scratch, *v = m + (size_t)4 * d * dp, *scores = v + (size_t)d * e, *xp = scores + (size_t)d * dp;
+    float *inverse = xp + dp;
     memset(xp, 0, sizeof(float) * dp);
-    for (int b = 0; b < n; b++) {
-        memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
-        for (int h = 0; h < H; h++) {
-            const size_t head = (size_t)h * d * e;
-            tokens(d, e, xp, w + head, c + head, q);
-            tokens(d, e, xp, w + 2 * part + head, c + 2 * part + head, v);
-            tokens_t(e, dp, xp, wk_t + (size_t)h * e * dp, ck_t + (size_t)h * e * dp, k_t);
-            matmul(d, e, dp, q, e, 1, k_t, dp, scores, dp);
+    for (int h = 0; h < H; h++) { /* heads outside, so a head's pair products stay in the core's cache */
+        pair_rows(d, dp, pair + (size_t)h * 4 * d * d, m);
+        for (int b = 0; b < n; b++) {
+            memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
             float *wb = weights + ((size_t)b * H + h) * d * d;
             for (int i = 0; i < d; i++) {
+                const float *ap = m + (size_t)i * 4 * dp, *ar = ap + dp, *cp = ar + dp, *cr = cp + dp;
+                const float xi = xp[i];
                 float *row = scores + (size_t)i * dp;
+                for (int j = 0; j < dp; j += 8) {
+                    const vec8 xj = load8(xp + j);
+                    store8(row + j, xi * (xj * load8(ap + j) + load8(ar + j)) + (xj * load8(cp + j) + load8(cr + j)));
+                }
                 for (int j = d; j < dp; j++) row[j] = PAD_SCORE;
                 const float row_max = row_max8(dp, row);
-                float row_sum = 0.0f;
-                for (int j = 0; j < dp; j++) {
-                    row[j] = exp_nonpositive(row[j] - row_max);
-                    row_sum += row[j];
+                vec8 row_sum = {0};
+                for (int j = 0; j < dp; j += 8) {
+                    vec8 y;
+                    for (int l = 0; l < 8; l++) y[l] = exp_nonpositive(row[j + l] - row_max);
+                    store8(row + j, y);
+                    row_sum += y;
                 }
-                const float inverse = 1.0f / row_sum;
-                for (int j = 0; j < dp; j++) row[j] *= inverse;
-                memcpy(wb + (size_t)i * d, row, sizeof(float) * d);
+                inverse[i] = 1.0f / sum8(row_sum);
             }
-            matmul(d, d, e, scores, dp, 1, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
+            /* the weights, normalized on their way out; the value product reads them there */
+            for (int i = 0; i < d; i++)
+                for (int j = 0; j < d; j++) wb[(size_t)i * d + j] = scores[(size_t)i * dp + j] * inverse[i];
+            tokens(d, e, xp, w + (size_t)h * d * e, t + (size_t)h * d * e, v);
+            matmul(d, d, e, wb, d, 1, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
         }
     }
     free(scratch);
     return 0;
 }
 
-/* The backward of variant_attend: from grad_u (n, d, H e) to the folds' gradients grad_w and
-   grad_c (3, H, d, e), summed over the samples, and to grad_x (n, d), unless it is NULL. */
-int variant_attend_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict w,
-                            const float *restrict c, const float *restrict weights, const float *restrict grad_u,
-                            float *restrict grad_x, float *restrict grad_w, float *restrict grad_c) {
+/* The backward of variant_attend: from grad_u (n, d, H e) to grad_pair (H, 2d, 2d), grad_w and
+   grad_t (H, d, e), summed over the samples, and to grad_x (n, d), unless it is NULL. */
+int variant_attend_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
+                            const float *restrict w, const float *restrict t, const float *restrict weights,
+                            const float *restrict grad_u, float *restrict grad_x, float *restrict grad_pair,
+                            float *restrict grad_w, float *restrict grad_t) {
     const int dp = padded(d);
-    const size_t part = (size_t)H * d * e, folded = (size_t)H * e * dp;
-    float *scratch = malloc(sizeof(float) * (2 * folded + (size_t)5 * d * e + (size_t)e * dp + (size_t)2 * d * dp + dp));
+    const size_t rows = (size_t)d * 4 * dp;
+    float *scratch = malloc(sizeof(float) * (2 * rows + (size_t)3 * e * dp + (size_t)d * e + (size_t)d * dp + 2 * (size_t)dp));
     if (!scratch) return 1;
-    float *wv_t = scratch, *cv_t = wv_t + folded, *q = cv_t + folded, *k = q + (size_t)d * e;
-    float *grads = k + (size_t)d * e; /* grad_q, grad_k, grad_v, (d, e) each */
-    float *v_t = grads + (size_t)3 * d * e, *wp = v_t + (size_t)e * dp, *grad_scores = wp + (size_t)d * dp;
-    float *xp = grad_scores + (size_t)d * dp;
-    folds_t(H, d, e, dp, w + 2 * part, wv_t);
-    folds_t(H, d, e, dp, c + 2 * part, cv_t);
-    memset(wp, 0, sizeof(float) * d * dp); /* the pad columns stay 0 */
+    float *m = scratch, *grad_m = m + rows, *w_t = grad_m + rows, *t_t = w_t + (size_t)e * dp, *v_t = t_t + (size_t)e * dp;
+    float *grad_v = v_t + (size_t)e * dp, *grad_scores = grad_v + (size_t)d * e;
+    float *xp = grad_scores + (size_t)d * dp, *grad_xk = xp + dp;
     memset(xp, 0, sizeof(float) * dp);
-    memset(grad_w, 0, sizeof(float) * 3 * part);
-    memset(grad_c, 0, sizeof(float) * 3 * part);
-    for (int b = 0; b < n; b++) {
-        memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
-        float *gx = grad_x ? grad_x + (size_t)b * d : NULL;
-        if (gx) memset(gx, 0, sizeof(float) * d);
-        for (int h = 0; h < H; h++) {
-            const size_t head = (size_t)h * d * e;
+    memset(w_t, 0, sizeof(float) * 2 * e * dp);
+    memset(grad_w, 0, sizeof(float) * H * d * e);
+    memset(grad_t, 0, sizeof(float) * H * d * e);
+    if (grad_x)
+        for (int b = 0; b < n; b++) memset(grad_x + (size_t)b * d, 0, sizeof(float) * d);
+    for (int h = 0; h < H; h++) {
+        const size_t head = (size_t)h * d * e;
+        pair_rows(d, dp, pair + (size_t)h * 4 * d * d, m);
+        memset(grad_m, 0, sizeof(float) * rows);
+        transpose_strided(d, e, w + head, e, w_t, dp);
+        transpose_strided(d, e, t + head, e, t_t, dp);
+        for (int b = 0; b < n; b++) {
+            memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
             const float *wb = weights + ((size_t)b * H + h) * d * d, *gu = grad_u + (size_t)b * d * H * e + (size_t)h * e;
-            tokens(d, e, xp, w + head, c + head, q);
-            tokens(d, e, xp, w + part + head, c + part + head, k);
-            tokens_t(e, dp, xp, wv_t + (size_t)h * e * dp, cv_t + (size_t)h * e * dp, v_t);
-            for (int i = 0; i < d; i++) memcpy(wp + (size_t)i * dp, wb + (size_t)i * d, sizeof(float) * d);
+            for (int s = 0; s < e; s++)
+                for (int j = 0; j < dp; j++) v_t[(size_t)s * dp + j] = xp[j] * w_t[(size_t)s * dp + j] + t_t[(size_t)s * dp + j];
             /* Into the weights (grad_u v^T), then the softmax's backward, row by row (0 in the pads). */
             matmul(d, e, dp, gu, H * e, 1, v_t, dp, grad_scores, dp);
             for (int i = 0; i < d; i++) {
                 float *row = grad_scores + (size_t)i * dp;
-                const float *wi = wp + (size_t)i * dp;
+                const float *wi = wb + (size_t)i * d;
                 float dot = 0.0f;
-                for (int j = 0; j < dp; j++) dot += wi[j] * row[j];
-                for (int j = 0; j < dp; j++) row[j] = wi[j] * (row[j] - dot);
+                for (int j = 0; j < d; j++) dot += wi[j] * row[j];
+                for (int j = 0; j < d; j++) row[j] = wi[j] * (row[j] - dot);
+                for (int j = d; j < dp; j++) row[j] = 0.0f;
             }
-            /* grad_q = grad_scores k; grad_k = grad_scores^T q; grad_v = weights^T grad_u (transposes: strides swapped) */
-            matmul(d, d, e, grad_scores, dp, 1, k, e, grads, e);
-            matmul(d, d, e, grad_scores, 1, dp, q, e, grads + (size_t)d * e, e);
-            matmul(d, d, e, wp, 1, dp, gu, H * e, grads + (size_t)2 * d * e, e);
-            /* Into the folds (the tokens are x_i w_i + c_i) and into x. */
-            for (int p = 0; p < 3; p++) {
-                const size_t at = p * part + head;
-                const float *g = grads + (size_t)p * d * e;
-                for (int i = 0; i < d; i++) {
-                    const float *gi = g + (size_t)i * e, *wi = w + at + (size_t)i * e;
-                    float *gwi = grad_w + at + (size_t)i * e, *gci = grad_c + at + (size_t)i * e;
-                    float dot = 0.0f;
-                    for (int s = 0; s < e; s++) {
-                        gwi[s] += xp[i] * gi[s];
-                        gci[s] += gi[s];
-                        dot += gi[s] * wi[s];
-                    }
-                    if (gx) gx[i] += dot;
+            /* Into the values (weights^T grad_u, the transpose's strides swapped), their folds and x. */
+            matmul(d, d, e, wb, 1, d, gu, H * e, grad_v, e);
+            for (int i = 0; i < d; i++) {
+                const float *gi = grad_v + (size_t)i * e, *wi = w + head + (size_t)i * e;
+                float *gwi = grad_w + head + (size_t)i * e, *gti = grad_t + head + (size_t)i * e;
+                float dot = 0.0f;
+                for (int s = 0; s < e; s++) {
+                    gwi[s] += xp[i] * gi[s];
+                    gti[s] += gi[s];
+                    dot += gi[s] * wi[s];
                 }
+                if (grad_x) grad_x[(size_t)b * d + i] += dot;
             }
+            /* Into the pair products and x, through the scores' four terms. */
+            memset(grad_xk, 0, sizeof(float) * dp);
+            for (int i = 0; i < d; i++) {
+                const float *ap = m + (size_t)i * 4 * dp, *ar = ap + dp, *cp = ar + dp, *row = grad_scores + (size_t)i * dp;
+                float *g_ap = grad_m + (size_t)i * 4 * dp, *g_ar = g_ap + dp, *g_cp = g_ar + dp, *g_cr = g_cp + dp;
+                const float xi = xp[i];
+                vec8 grad_xq = {0};
+                for (int j = 0; j < dp; j += 8) { /* vector types: the compiler cannot rule out aliasing here */
+                    const vec8 g = load8(row + j), xj = load8(xp + j), gx = g * xj, a = load8(ap + j);
+                    store8(g_ap + j, load8(g_ap + j) + xi * gx);
+                    store8(g_ar + j, load8(g_ar + j) + xi * g);
+                    store8(g_cp + j, load8(g_cp + j) + gx);
+                    store8(g_cr + j, load8(g_cr + j) + g);
+                    grad_xq += g * (xj * a + load8(ar + j));
+                    store8(grad_xk + j, load8(grad_xk + j) + g * (xi * a + load8(cp + j)));
+                }
+                if (grad_x) grad_x[(size_t)b * d + i] += sum8(grad_xq);
+            }
+            if (grad_x)
+                for (int j = 0; j < d; j++) grad_x[(size_t)b * d + j] += grad_xk[j];
         }
+        float *gp = grad_pair + (size_t)h * 4 * d * d;
+        for (int i = 0; i < d; i++)
+            for (int part = 0; part < 4; part++)
+                memcpy(gp + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d, grad_m + ((size_t)i * 4 + part) * dp,
+                       sizeof(float) * d);
     }
     free(scratch);
     return 0;
