@@ -87,8 +87,8 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
         return None, f"torch ops (loading {library} failed: {exc})"
     lib.fa_attend.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P]
     lib.fa_attend_backward.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P]
-    lib.variant_attend.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P]
-    lib.variant_attend_backward.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P, _P, _P, _P, _P]
+    lib.variant_attend.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P]
+    lib.variant_attend_backward.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P, _P, _P]
     for function in (lib.fa_attend, lib.fa_attend_backward, lib.variant_attend, lib.variant_attend_backward):
         function.restype = _I
     return lib, f"C kernel {library.name} ({compiler})"

@@ -142,32 +142,30 @@ class _FlushedSoftmax(th.autograd.Function):
 class _NativeVariantAttention(th.autograd.Function):
     """The variants' attention from the newest frame's features to ``[A_1 V_1 | ... | A_H V_H]``, and its weights, in the C kernel (:mod:`fa_cli.native`).
 
-    For x (B, d) (rows may be a view's, any stride; values contiguous), the products of the
-    query and key folds ``pair`` (heads, 2d, 2d) and the value folds ``value_weight``,
-    ``value_bias`` (heads, d, d_k) of :meth:`_NewestFrameAttention._kernel_fold`, float32: the
-    kernel forms each sample's and head's scores from x and ``pair`` (three multiply-adds a
-    score), their softmax, and the values ``x_j w_j + t_j`` in the core's cache, and writes u as
-    (B, d, d_model), the layout the output projection reads. The weights (B, heads, d, d) are
-    those of :class:`_FlushedSoftmax` (values below 1.2e-38 are 0) up to float32 rounding. The
-    backward forms the values again (nothing but the inputs and the weights is saved) and sums
-    the folds' gradients over the batch in the kernel.
+    For x (B, d) (rows may be a view's, any stride; values contiguous) and the folds of
+    :meth:`_NewestFrameAttention._kernel_fold`, ``pair`` (heads, 2d, 2d) and ``value``
+    (heads, 2d, d_k), float32: the kernel forms each sample's and head's scores from x and
+    ``pair`` (three multiply-adds a score), their softmax, and the values ``x_j w_j + t_j``
+    in the core's cache, and writes u as (B, d, d_model), the layout the output projection
+    reads. The weights (B, heads, d, d) are those of :class:`_FlushedSoftmax` (values below
+    1.2e-38 are 0) up to float32 rounding. The backward forms the values again (nothing but
+    the inputs and the weights is saved) and sums the folds' gradients over the batch in
+    the kernel.
     """
 
     @staticmethod
-    def forward(  # type: ignore[override]
-        ctx: Any, kernels: Any, x: th.Tensor, pair: th.Tensor, value_weight: th.Tensor, value_bias: th.Tensor
-    ) -> tuple[th.Tensor, th.Tensor]:
+    def forward(ctx: Any, kernels: Any, x: th.Tensor, pair: th.Tensor, value: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # type: ignore[override]
         if x.stride(1) != 1:
             x = x.contiguous()
-        pair, value_weight, value_bias = pair.contiguous(), value_weight.contiguous(), value_bias.contiguous()
-        heads, d, d_k = value_weight.shape
+        pair, value = pair.contiguous(), value.contiguous()
+        heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
         batch = x.shape[0]
         weights, u = x.new_empty(batch, heads, d, d), x.new_empty(batch, d, heads * d_k)
         with _FlushDenormals():
-            failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value_weight),
-                                            _ptr(value_bias), _ptr(weights), _ptr(u))
+            failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value),
+                                            _ptr(weights), _ptr(u))
         _check_kernel(failed)
-        ctx.save_for_backward(x, pair, value_weight, value_bias, weights)
+        ctx.save_for_backward(x, pair, value, weights)
         ctx.kernels = kernels
         ctx.mark_non_differentiable(weights)
         ctx.set_materialize_grads(False)
@@ -175,19 +173,18 @@ class _NativeVariantAttention(th.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_u: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
-        x, pair, value_weight, value_bias, weights = ctx.saved_tensors
-        heads, d, d_k = value_weight.shape
+        x, pair, value, weights = ctx.saved_tensors
+        heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
         grad_u = grad_u.contiguous()
         grad_x = x.new_empty(x.shape[0], d) if ctx.needs_input_grad[1] else None
-        grad_pair, grad_weight, grad_bias = th.empty_like(pair), th.empty_like(value_weight), th.empty_like(value_bias)
+        grad_pair, grad_value = th.empty_like(pair), th.empty_like(value)
         with _FlushDenormals():
             failed = ctx.kernels.variant_attend_backward(
-                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value_weight), _ptr(value_bias),
-                _ptr(weights), _ptr(grad_u), None if grad_x is None else _ptr(grad_x), _ptr(grad_pair), _ptr(grad_weight),
-                _ptr(grad_bias),
+                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value), _ptr(weights), _ptr(grad_u),
+                None if grad_x is None else _ptr(grad_x), _ptr(grad_pair), _ptr(grad_value),
             )
         _check_kernel(failed)
-        return None, grad_x, grad_pair, grad_weight, grad_bias
+        return None, grad_x, grad_pair, grad_value
 
 
 def _ptr(tensor: th.Tensor) -> int:
@@ -673,14 +670,17 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
             folded.append(qkv.view(d, 3, heads, d_k).permute(1, 2, 0, 3).contiguous())  # so Q, K, V come contiguous
         return folded[0], folded[1]
 
-    def _kernel_fold(self) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """What the C kernel reads (:class:`_NativeVariantAttention`): ``pair`` (heads, 2d, 2d), the
-        products of the query folds [W^Q w_i; W^Q b_i] and the key folds [W^K w_j; W^K b_j] (the scores
-        are ``x_i x_j (. , .) + x_i (. , .) + x_j (. , .) + (. , .)`` of them), and the value folds
-        ``W^V w_i`` and ``W^V b_i`` (heads, d, d_k)."""
-        weight, bias = self._fold()
-        queries, keys = th.cat((weight[0], bias[0]), 1), th.cat((weight[1], bias[1]), 1)  # (heads, 2d, d_k)
-        return th.bmm(queries, keys.transpose(1, 2)), weight[2], bias[2]
+    def _kernel_fold(self) -> tuple[th.Tensor, th.Tensor]:
+        """What the C kernel reads (:class:`_NativeVariantAttention`), from one product of the
+        tokens' embedding [w; b] (2d, d_model) with W^QKV: ``pair`` (heads, 2d, 2d), the products
+        of the query folds [W^Q w_i; W^Q b_i] with the key folds [W^K w_j; W^K b_j], scaled by
+        1/sqrt(d_k) (each score is ``x_i x_j (. , .) + x_i (. , .) + x_j (. , .) + (. , .)`` of
+        them), and ``value`` (heads, 2d, d_k), the value folds [W^V w_i; W^V b_i]."""
+        d, heads, d_k = self.d, self.heads, self.d_k
+        embedding = th.cat((self.token_weight, self.token_bias))  # (2d, d_model)
+        qkv = (embedding @ self.qkv.weight.T).view(2 * d, 3, heads, d_k).permute(1, 2, 0, 3)  # (3, heads, 2d, d_k)
+        pair = th.baddbmm(qkv.new_empty(()), qkv[0], qkv[1].transpose(1, 2), beta=0.0, alpha=d_k**-0.5)
+        return pair, qkv[2].contiguous()
 
     def attend(self, x: th.Tensor) -> th.Tensor:
         """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights.

@@ -231,20 +231,19 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
 /* The variants' attention from the newest frame's features (nets._NewestFrameAttention). Per
    sample b and head h, with d tokens and H heads of e = d_k values, the tokens are
    q_i = x_i a_i + c_i, k_j = x_j p_j + r_j and v_j = x_j w_j + t_j, the vectors (e values each)
-   being the folds of the tokens' embedding into the Q, K and V projections (a and c carry
-   1/sqrt(d_k)). So
+   being the folds of the tokens' embedding into the Q, K and V projections. So
 
-     q_i . k_j = x_i x_j (a_i . p_j) + x_i (a_i . r_j) + x_j (c_i . p_j) + c_i . r_j
-     weights[b, h, i, j] = softmax over j of q_i . k_j
+     q_i . k_j / sqrt(e) = x_i x_j (a_i . p_j) + x_i (a_i . r_j) + x_j (c_i . p_j) + c_i . r_j  (over sqrt(e))
+     weights[b, h, i, j] = softmax over j of that
      u[b, i, h e + s] = sum_j weights[b, h, i, j] v_j[s]
 
    The four d x d products of the folds are formed once per batch, as pair (H, 2d, 2d) =
-   [a; c] [p; r]^T (one batched product in nets), and each score costs three multiply-adds
-   instead of e. x is (n, d) with rows `ldx` floats apart (the newest frame, a view of the
-   stacked observation); w and t are (H, d, e); weights (n, H, d, d); u (n, d, H e), the layout
-   the output projection reads. A block's values are formed in the cache from x and never
-   stored. Score rows are padded to whole vectors (dp): the pads' scores are set far below any
-   real one, so their weights come out 0. */
+   [a; c] [p; r]^T / sqrt(e) (one batched product in nets), and each score costs three
+   multiply-adds instead of e. x is (n, d) with rows `ldx` floats apart (the newest frame, a view
+   of the stacked observation); value (H, 2d, e) is [w; t] per head; weights (n, H, d, d); u (n, d,
+   H e), the layout the output projection reads. A block's values are formed in the cache from x
+   and never stored. Score rows are padded to whole vectors (dp): the pads' scores are set far
+   below any real one, so their weights come out 0. */
 
 /* out[i, s] = x[i] w[i, s] + c[i, s], for the rows i < rows of `cols` values */
 static inline void tokens(int rows, int cols, const float *restrict x, const float *restrict w, const float *restrict c,
@@ -265,7 +264,7 @@ static void pair_rows(int d, int dp, const float *restrict pair, float *restrict
 
 /* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
 int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
-                   const float *restrict w, const float *restrict t, float *restrict weights, float *restrict u) {
+                   const float *restrict value, float *restrict weights, float *restrict u) {
     const int dp = padded(d);
     float *scratch = malloc(sizeof(float) * ((size_t)4 * d * dp + (size_t)d * e + (size_t)d * dp + dp + d));
     if (!scratch) return 1;
@@ -299,7 +298,8 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
             /* the weights, normalized on their way out; the value product reads them there */
             for (int i = 0; i < d; i++)
                 for (int j = 0; j < d; j++) wb[(size_t)i * d + j] = scores[(size_t)i * dp + j] * inverse[i];
-            tokens(d, e, xp, w + (size_t)h * d * e, t + (size_t)h * d * e, v);
+            const float *w = value + (size_t)h * 2 * d * e;
+            tokens(d, e, xp, w, w + (size_t)d * e, v);
             matmul(d, d, e, wb, d, 1, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
         }
     }
@@ -307,12 +307,11 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
     return 0;
 }
 
-/* The backward of variant_attend: from grad_u (n, d, H e) to grad_pair (H, 2d, 2d), grad_w and
-   grad_t (H, d, e), summed over the samples, and to grad_x (n, d), unless it is NULL. */
+/* The backward of variant_attend: from grad_u (n, d, H e) to grad_pair (H, 2d, 2d) and grad_value
+   (H, 2d, e), summed over the samples, and to grad_x (n, d), unless it is NULL. */
 int variant_attend_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
-                            const float *restrict w, const float *restrict t, const float *restrict weights,
-                            const float *restrict grad_u, float *restrict grad_x, float *restrict grad_pair,
-                            float *restrict grad_w, float *restrict grad_t) {
+                            const float *restrict value, const float *restrict weights, const float *restrict grad_u,
+                            float *restrict grad_x, float *restrict grad_pair, float *restrict grad_value) {
     const int dp = padded(d);
     const size_t rows = (size_t)d * 4 * dp;
     float *scratch = malloc(sizeof(float) * (2 * rows + (size_t)3 * e * dp + (size_t)d * e + (size_t)d * dp + 2 * (size_t)dp));
@@ -322,16 +321,16 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
     float *xp = grad_scores + (size_t)d * dp, *grad_xk = xp + dp;
     memset(xp, 0, sizeof(float) * dp);
     memset(w_t, 0, sizeof(float) * 2 * e * dp);
-    memset(grad_w, 0, sizeof(float) * H * d * e);
-    memset(grad_t, 0, sizeof(float) * H * d * e);
+    memset(grad_value, 0, sizeof(float) * H * 2 * d * e);
     if (grad_x)
         for (int b = 0; b < n; b++) memset(grad_x + (size_t)b * d, 0, sizeof(float) * d);
     for (int h = 0; h < H; h++) {
-        const size_t head = (size_t)h * d * e;
+        const float *w = value + (size_t)h * 2 * d * e, *t = w + (size_t)d * e;
+        float *grad_w = grad_value + (size_t)h * 2 * d * e, *grad_t = grad_w + (size_t)d * e;
         pair_rows(d, dp, pair + (size_t)h * 4 * d * d, m);
         memset(grad_m, 0, sizeof(float) * rows);
-        transpose_strided(d, e, w + head, e, w_t, dp);
-        transpose_strided(d, e, t + head, e, t_t, dp);
+        transpose_strided(d, e, w, e, w_t, dp);
+        transpose_strided(d, e, t, e, t_t, dp);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
             const float *wb = weights + ((size_t)b * H + h) * d * d, *gu = grad_u + (size_t)b * d * H * e + (size_t)h * e;
@@ -350,8 +349,8 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
             /* Into the values (weights^T grad_u, the transpose's strides swapped), their folds and x. */
             matmul(d, d, e, wb, 1, d, gu, H * e, grad_v, e);
             for (int i = 0; i < d; i++) {
-                const float *gi = grad_v + (size_t)i * e, *wi = w + head + (size_t)i * e;
-                float *gwi = grad_w + head + (size_t)i * e, *gti = grad_t + head + (size_t)i * e;
+                const float *gi = grad_v + (size_t)i * e, *wi = w + (size_t)i * e;
+                float *gwi = grad_w + (size_t)i * e, *gti = grad_t + (size_t)i * e;
                 float dot = 0.0f;
                 for (int s = 0; s < e; s++) {
                     gwi[s] += xp[i] * gi[s];
