@@ -201,15 +201,21 @@ def summarize(runs: list[ArchRuns]) -> list[dict[str, Any]]:
             "median_steps_per_s": statistics.median(e.steps_per_s),
             "median_steps_per_cpu_s": statistics.median(e.steps_per_cpu_s),
             "rounds_steps_per_s": [round(v, 1) for v in e.steps_per_s],
+            "rounds_steps_per_cpu_s": [round(v, 1) for v in e.steps_per_cpu_s],
             "median_rollout_s": statistics.median(e.rollout_s),
             "median_update_s": statistics.median(e.update_s),
             "load_1m": e.load_1m,
         }
         for e in runs
     ]
-    base = next((row["median_steps_per_cpu_s"] for row in rows if row["arch"] == "mlp"), None)
+    base = next((row for row in rows if row["arch"] == "mlp"), None)
     for row in rows:
-        row["time_per_step_vs_mlp"] = base / row["median_steps_per_cpu_s"] if base else None
+        row["time_per_step_vs_mlp"] = base["median_steps_per_cpu_s"] / row["median_steps_per_cpu_s"] if base else None
+        # The same ratio round by round: mlp's and this arch's runs of one round are minutes apart, so a
+        # change in the machine's speed between rounds (these VMs' moves by 10-30%) cancels out here.
+        row["rounds_vs_mlp"] = (
+            [round(m / v, 3) for m, v in zip(base["rounds_steps_per_cpu_s"], row["rounds_steps_per_cpu_s"])] if base else None
+        )
     return rows
 
 
@@ -231,15 +237,19 @@ VARIANTS = ("feature_attention", "selective_attention", "hard_gated_attention")
 def table(rows: list[dict[str, Any]]) -> str:
     """The rows as a Markdown table; rollout and update seconds are per round (medians)."""
     lines = [
-        "| arch | steps/s | steps/cpu-s | rollout s | update s | time/step vs mlp | rounds (steps/s) |",
-        "|---|---:|---:|---:|---:|---:|---|",
+        "| arch | steps/s | steps/cpu-s | rollout s | update s | time/step vs mlp | per round vs mlp: median (range) |"
+        " rounds (steps/s) |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for row in rows:
         ratio = "" if row["time_per_step_vs_mlp"] is None else f"{row['time_per_step_vs_mlp']:.2f}x"
+        per_round = row.get("rounds_vs_mlp")
+        paired = (f"{statistics.median(per_round):.2f}x ({min(per_round):.2f}-{max(per_round):.2f})"
+                  if per_round and row["arch"] != "mlp" else "")
         rounds = ", ".join(f"{v:.0f}" for v in row["rounds_steps_per_s"])
         lines.append(
             f"| {row['arch']} | {row['median_steps_per_s']:.0f} | {row['median_steps_per_cpu_s']:.0f} | "
-            f"{row['median_rollout_s']:.2f} | {row['median_update_s']:.2f} | {ratio} | {rounds} |"
+            f"{row['median_rollout_s']:.2f} | {row['median_update_s']:.2f} | {ratio} | {paired} | {rounds} |"
         )
     return "\n".join(lines)
 
