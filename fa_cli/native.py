@@ -4,7 +4,8 @@ The attention's scores, softmax and value product are three torch kernels (batch
 products of small matrices and a softmax) with the attention weights passing through
 memory between them; the C kernels do all three per block (a sample's Frame Attention,
 a sample's head of the variants) while its scores stay in the core's cache, forward and
-backward (BENCHMARKS.md, section 6). It is plain C with no torch headers, so compiling it
+backward; the variants' kernel also forms its scores there, straight from the features
+and products of the folded weights, and its values (BENCHMARKS.md, section 6). It is plain C with no torch headers, so compiling it
 takes a second or two with the system's C compiler (``$CC``, else ``cc``), with
 nothing of torch's to compile against; the shared library is kept in
 ``$FA_NATIVE_CACHE`` (default ``~/.cache/fa/native``) under a name that hashes the
