@@ -86,8 +86,8 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
         lib = ctypes.CDLL(str(library))
     except OSError as exc:
         return None, f"torch ops (loading {library} failed: {exc})"
-    lib.fa_attend.argtypes = [_I, _I, _I, _I, _P, _P, ctypes.c_float, _P, _P]
-    lib.fa_attend_backward.argtypes = [_I, _I, _I, _I, _P, _P, ctypes.c_float, _P, _P, _P, _P]
+    lib.fa_attend.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P]
+    lib.fa_attend_backward.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P]
     lib.variant_attend.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P]
     lib.variant_attend_backward.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P, _P, _P]
     for function in (lib.fa_attend, lib.fa_attend_backward, lib.variant_attend, lib.variant_attend_backward):

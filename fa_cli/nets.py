@@ -339,42 +339,31 @@ def _frame_attention_core(
 
 
 def _native_core(
-    kernels: Any, h_t: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
-) -> tuple[th.Tensor, None, th.Tensor, th.Tensor]:
-    """:func:`_frame_attention_core` with the queries, scores, softmax and value product in the C kernel (:mod:`fa_cli.native`).
+    kernels: Any, h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """:func:`_frame_attention_core` with the scores, softmax and value product in the C kernel (:mod:`fa_cli.native`).
 
-    The kernel reads H~ transposed, as the observations lie, forms each sample's queries
-    from it and the fold ``g_cat`` (the backward forms them again), and writes A_h H~ in
-    the layout the product after it reads, (B*d, heads*F), so nothing is permuted here.
+    The kernel reads the effective queries and writes A_h H~ in the layout the products
+    around it use, (B*d, heads*F), so nothing is permuted here.
 
-    :param h_t: H~^T, (B, F, d) contiguous
-    :return: ``y`` = ReLU(Z^) (B*d, d_model); no queries (None); ``attention`` and ``attended`` as
-        :func:`_frame_attention_core`'s
+    :return: ``y`` = ReLU(Z^) (B*d, d_model); ``q_eff`` (B*d, heads*F), row i, column h*F + f is
+        [(h~_i G_h + r_h)/sqrt(d_k)]_f; ``attention`` and ``attended`` as :func:`_frame_attention_core`'s
     """
-    batch, frames, d = h_t.shape
-    attention = h_t.new_empty(batch, d, d * heads)
-    attended = h_t.new_empty(batch * d, heads * frames)
+    batch, d, frames = h_tilde.shape
+    q_eff = th.addmm(g_cat[frames], h_tilde.view(batch * d, frames), g_cat[:frames], beta=scale, alpha=scale)
+    attention = h_tilde.new_empty(batch, d, d * heads)
+    attended = h_tilde.new_empty(batch * d, heads * frames)
     with _FlushDenormals():
-        failed = kernels.fa_attend(batch, d, frames, heads, _ptr(h_t), _ptr(g_cat), scale, _ptr(attention), _ptr(attended))
+        failed = kernels.fa_attend(batch, d, frames, d * heads, _ptr(h_tilde), _ptr(q_eff), _ptr(attention), _ptr(attended))
     _check_kernel(failed)
     y = th.addmm(value_bias, attended, value_out).relu_()
-    return y, None, attention, attended
-
-
-def _h_tilde(observations: th.Tensor, position: th.Tensor, frames: int, kernels: Any) -> th.Tensor:
-    """H~ = H + P as the core reads it: (B, d, F) contiguous for the torch ops, and for the C kernel
-    its transpose (B, F, d), the observations' own layout (no transposed copy)."""
-    stacked = observations.view(observations.shape[0], frames, position.shape[0])
-    if kernels is None:
-        return (position + stacked.transpose(1, 2)).contiguous()  # P first: the sum takes P's layout
-    return (stacked + position.t()).contiguous()
+    return y, q_eff, attention, attended
 
 
 def _core(
     kernels: Any, h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
-) -> tuple[th.Tensor, th.Tensor | None, th.Tensor, th.Tensor]:
-    """:func:`_native_core` where the C kernels are given, else :func:`_frame_attention_core` (torch ops);
-    ``h_tilde`` as :func:`_h_tilde` gives it for the same kernels."""
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """:func:`_native_core` where the C kernels are given, else :func:`_frame_attention_core` (torch ops)."""
     if kernels is None:
         return _frame_attention_core(h_tilde, g_cat, value_out, value_bias, heads, scale)
     return _native_core(kernels, h_tilde, g_cat, value_out, value_bias, heads, scale)
@@ -425,21 +414,25 @@ def _core_backward(
 
 
 def _native_core_backward(
-    kernels: Any, grad_y: th.Tensor, h_t: th.Tensor, _queries: None, attention: th.Tensor, attended: th.Tensor,
+    kernels: Any, grad_y: th.Tensor, h_tilde: th.Tensor, q_eff: th.Tensor, attention: th.Tensor, attended: th.Tensor,
     y: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, heads: int, scale: float,
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-    """The backward of :func:`_native_core`: :func:`_core_backward`'s gradients, the attention's and the queries' part in the C kernel."""
-    batch, frames, d = h_t.shape
+    """The backward of :func:`_native_core`: :func:`_core_backward`'s gradients, the attention's part in the C kernel."""
+    batch, d, frames = h_tilde.shape
     grad_z = th.ops.aten.threshold_backward(grad_y, y, 0)
     grad_value_out = attended.t() @ grad_z
     grad_value_bias = grad_z.sum(0)
     grad_attended = grad_z @ value_out.t()  # (B*d, heads*F), the kernel's layout
-    grad_h_t = h_t.new_empty(batch, frames, d)
-    grad_g_cat = g_cat.new_empty(g_cat.shape)
+    grad_h_t = h_tilde.new_empty(batch, frames, d)
+    grad_q = h_tilde.new_empty(batch * d, heads * frames)
     with _FlushDenormals():
-        failed = kernels.fa_attend_backward(batch, d, frames, heads, _ptr(h_t), _ptr(g_cat), scale, _ptr(attention),
-                                            _ptr(grad_attended), _ptr(grad_h_t), _ptr(grad_g_cat))
+        failed = kernels.fa_attend_backward(batch, d, frames, d * heads, _ptr(h_tilde), _ptr(q_eff), _ptr(attention),
+                                            _ptr(grad_attended), _ptr(grad_h_t), _ptr(grad_q))
     _check_kernel(failed)
+    # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
+    grad_h_t.baddbmm_(g_cat[:frames].expand(batch, frames, heads * frames), grad_q.view(batch, d, -1).transpose(1, 2),
+                      alpha=scale)
+    grad_g_cat = th.cat((h_tilde.view(batch * d, frames).t() @ grad_q, grad_q.sum(0, keepdim=True)))
     return grad_h_t, grad_g_cat, grad_value_out, grad_value_bias
 
 
@@ -452,8 +445,7 @@ class _FrameAttentionFunction(th.autograd.Function):
     (see :func:`_frame_attention_core`), runs in the forward's groups of samples,
     accumulates the three paths into H~ (values, keys, queries) in place and in the
     observations' own layout (B, F, d), and takes the folds' gradients by hand. With the
-    C kernel (:func:`_native_core`) the queries and the attention's part of both passes
-    are the kernel's, which saves no queries but forms them again.
+    C kernel (:func:`_native_core`) the attention's part of both passes is the kernel's.
     tests/test_nets.py checks the gradients against autograd through the plain equations.
     """
 
@@ -471,14 +463,15 @@ class _FrameAttentionFunction(th.autograd.Function):
     ) -> tuple[th.Tensor, th.Tensor]:
         batch, d = observations.shape[0], position.shape[0]
         scale = (embed_weight.shape[0] // heads) ** -0.5
-        kernels = _native_kernels(observations)
-        h_tilde = _h_tilde(observations, position, frames, kernels)
+        # P first: the sum takes P's contiguous layout, so H~ is (B, d, F) contiguous.
+        h_tilde = (position + observations.view(batch, frames, d).transpose(1, 2)).contiguous()
         embed, proj, g_cat, value_out, value_bias = _frame_attention_fold(
             embed_weight, embed_bias, qkv_weight, out_weight, frames, heads
         )
+        kernels = _native_kernels(h_tilde)
         y, queries, attention, attended = _core(kernels, h_tilde, g_cat, value_out, value_bias, heads, scale)
         ctx.save_for_backward(h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight)
-        ctx.sizes = (batch, d, frames, heads, scale)
+        ctx.sizes = (frames, heads, scale)
         ctx.kernels = kernels
         ctx.mark_non_differentiable(attention)
         ctx.set_materialize_grads(False)  # no zero gradient for the weights output (B*d*d*heads values)
@@ -487,7 +480,8 @@ class _FrameAttentionFunction(th.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad_y: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
         h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight = ctx.saved_tensors
-        batch, d, frames, heads, scale = ctx.sizes
+        frames, heads, scale = ctx.sizes
+        batch, d, _f = h_tilde.shape
         d_model = embed.shape[0]
         d_k = d_model // heads
         grad_y = grad_y.reshape(batch * d, d_model)
@@ -612,9 +606,10 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
         g_cat, value_out, value_bias = _inference_fold(
             self, weights, lambda: _frame_attention_fold(*weights[1:], self.frames, self.heads)[2:]
         )
-        batch, kernels = observations.shape[0], _native_kernels(observations)
-        h_tilde = _h_tilde(observations, self.position, self.frames, kernels)
-        y, _, attention, _ = _core(kernels, h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
+        batch = observations.shape[0]
+        h_tilde = (self.position + observations.view(batch, self.frames, self.d).transpose(1, 2)).contiguous()
+        y, _, attention, _ = _core(_native_kernels(h_tilde), h_tilde, g_cat, value_out, value_bias, self.heads,
+                                   self.d_k**-0.5)
         return y.view(batch, -1), attention
 
 

@@ -7,14 +7,11 @@
    fa_attend, Frame Attention's folded attention (nets.FrameAttentionExtractor). Per sample
    b, with d tokens, F frames, H heads and C = d * H columns c = i * H + h (query i, head h):
 
-     q[c, f] = scale (sum_f' h~[i, f'] g[f', h F + f] + g[F, h F + f])    (h~_i G_h + r_h) / sqrt(d_k)
      scores[j, c] = sum_f h~[j, f] q[c, f]           keys and values are H~ itself
      weights[j, c] = softmax over j of scores[j, c]
      att[c, f] = sum_j weights[j, c] h~[j, f]         row i of A_h H~, head h
 
-   with ht (n, F, d) = H~^T per sample (the stacked observation's own layout, plus P^T), the
-   fold g (F + 1, H F) = [G_h; r_h] by heads, weights (n, d, C) and att (n, C, F). The queries
-   are formed per sample in the kernel and never stored: the backward forms them again.
+   with h (n, d, F), q (n, C, F), weights (n, d, C), att (n, C, F).
 
    variant_attend, the variants' attention block (nets._NewestFrameAttention): per sample and
    head softmax(q k^T) v, the scores from the newest frame's features and products of the
@@ -137,45 +134,16 @@ static inline float row_max8(int n, const float *restrict row) {
     return largest;
 }
 
-/* The query fold spread over the columns, (F + 1, F, C): spread[f', f, i H + h] = scale * g[f', h F + f],
-   so that q_t[f, c] = sum_f' h~^T[f', c / H] spread[f', f, c] + spread[F, f, c] runs along c */
-static void spread_queries(int F, int H, int C, const float *restrict g, float scale, float *restrict spread) {
-    for (int row = 0; row <= F; row++)
-        for (int f = 0; f < F; f++)
-            for (int c = 0; c < C; c++) spread[((size_t)row * F + f) * C + c] = scale * g[(size_t)row * H * F + (size_t)(c % H) * F + f];
-}
-
-/* One sample's h~^T (F, d) repeated H times along the columns, (F, C), and its queries q_t (F, C) */
-static void sample_queries(int d, int F, int H, int C, const float *restrict ht, const float *restrict spread,
-                           float *restrict h_rep, float *restrict q_t) {
-    for (int f = 0; f < F; f++)
-        for (int i = 0; i < d; i++)
-            for (int h = 0; h < H; h++) h_rep[(size_t)f * C + (size_t)i * H + h] = ht[(size_t)f * d + i];
-    for (int f = 0; f < F; f++) {
-        float *q = q_t + (size_t)f * C;
-        const float *bias = spread + ((size_t)F * F + f) * C;
-        for (int c = 0; c < C; c++) q[c] = bias[c];
-        for (int row = 0; row < F; row++) {
-            const float *hr = h_rep + (size_t)row * C, *g = spread + ((size_t)row * F + f) * C;
-            for (int c = 0; c < C; c++) q[c] += hr[c] * g[c];
-        }
-    }
-}
-
 /* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
-int fa_attend(int n, int d, int F, int H, const float *restrict ht, const float *restrict g, float scale,
-              float *restrict weights, float *restrict att) {
-    const int C = d * H;
-    float *scratch = malloc(sizeof(float) * ((size_t)(F + 1) * F * C + (size_t)3 * F * C + 2 * C));
+int fa_attend(int n, int d, int F, int C, const float *restrict h, const float *restrict q, float *restrict weights, float *restrict att) {
+    float *scratch = malloc(sizeof(float) * ((size_t)2 * F * C + 2 * C));
     if (!scratch) return 1;
-    float *spread = scratch, *h_rep = spread + (size_t)(F + 1) * F * C, *q_t = h_rep + (size_t)F * C;
-    float *att_t = q_t + (size_t)F * C, *col_max = att_t + (size_t)F * C, *col_sum = col_max + C;
-    spread_queries(F, H, C, g, scale, spread);
+    float *q_t = scratch, *att_t = q_t + (size_t)F * C, *col_max = att_t + (size_t)F * C, *col_sum = col_max + C;
     for (int b = 0; b < n; b++) {
-        const float *hb = ht + (size_t)b * F * d;
+        const float *hb = h + (size_t)b * d * F;
         float *wb = weights + (size_t)b * d * C;
-        sample_queries(d, F, H, C, hb, spread, h_rep, q_t);
-        matmul(d, F, C, hb, 1, d, q_t, C, wb, C); /* h~ is h~^T with the strides swapped */
+        transpose(C, F, q + (size_t)b * C * F, q_t);
+        matmul(d, F, C, hb, F, 1, q_t, C, wb, C);
         memcpy(col_max, wb, sizeof(float) * C);
         for (int j = 1; j < d; j++) {
             const float *row = wb + (size_t)j * C;
@@ -194,36 +162,29 @@ int fa_attend(int n, int d, int F, int H, const float *restrict ht, const float 
             float *row = wb + (size_t)j * C;
             for (int c = 0; c < C; c++) row[c] *= col_sum[c];
         }
-        matmul(F, d, C, hb, d, 1, wb, C, att_t, C);
+        matmul(F, d, C, hb, 1, F, wb, C, att_t, C); /* h~^T: strides swapped */
         transpose(F, C, att_t, att + (size_t)b * C * F);
     }
     free(scratch);
     return 0;
 }
 
-/* The backward of fa_attend: from grad_att (n, C, F) to grad_ht (n, F, d), the sum of the values',
-   the keys' and the queries' paths, and grad_g (F + 1, H F), summed over the samples and before
-   the scale (the gradient of the fold g times 1/scale). Returns 0, or 1 as fa_attend. */
-int fa_attend_backward(int n, int d, int F, int H, const float *restrict ht, const float *restrict g, float scale,
-                       const float *restrict weights, const float *restrict grad_att, float *restrict grad_ht,
-                       float *restrict grad_g) {
-    const int C = d * H;
-    const size_t spread_size = (size_t)(F + 1) * F * C;
-    float *scratch = malloc(sizeof(float) * (2 * spread_size + (size_t)d * C + (size_t)5 * F * C + C));
+/* The backward of fa_attend: from grad_att (n, C, F) to grad_h (n, F, d), the sum of the
+   values' and the keys' paths, and grad_q (n, C, F). Returns 0, or 1 as fa_attend. */
+int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, const float *restrict q, const float *restrict weights,
+                       const float *restrict grad_att, float *restrict grad_h, float *restrict grad_q) {
+    float *scratch = malloc(sizeof(float) * ((size_t)d * C + (size_t)3 * F * C + C));
     if (!scratch) return 1;
-    float *spread = scratch, *grad_spread = spread + spread_size, *grad_scores = grad_spread + spread_size;
-    float *h_rep = grad_scores + (size_t)d * C, *q_t = h_rep + (size_t)F * C, *g_t = q_t + (size_t)F * C;
-    float *gq_t = g_t + (size_t)F * C, *grad_rep = gq_t + (size_t)F * C, *col_dot = grad_rep + (size_t)F * C;
-    spread_queries(F, H, C, g, scale, spread);
-    memset(grad_spread, 0, sizeof(float) * spread_size);
+    float *grad_scores = scratch, *q_t = grad_scores + (size_t)d * C, *g_t = q_t + (size_t)F * C;
+    float *gq_t = g_t + (size_t)F * C, *col_dot = gq_t + (size_t)F * C;
     for (int b = 0; b < n; b++) {
-        const float *hb = ht + (size_t)b * F * d, *wb = weights + (size_t)b * d * C;
-        float *gh = grad_ht + (size_t)b * F * d;
-        sample_queries(d, F, H, C, hb, spread, h_rep, q_t);
+        const float *hb = h + (size_t)b * d * F, *wb = weights + (size_t)b * d * C;
+        float *gh = grad_h + (size_t)b * F * d;
+        transpose(C, F, q + (size_t)b * C * F, q_t);
         transpose(C, F, grad_att + (size_t)b * C * F, g_t);
         /* Into the weights (h g_t), then the softmax's backward in place:
            grad_scores = weights * (grad_weights - column sum of weights * grad_weights). */
-        matmul(d, F, C, hb, 1, d, g_t, C, grad_scores, C);
+        matmul(d, F, C, hb, F, 1, g_t, C, grad_scores, C);
         memset(col_dot, 0, sizeof(float) * C);
         for (int j = 0; j < d; j++) {
             const float *row = grad_scores + (size_t)j * C, *w = wb + (size_t)j * C;
@@ -236,16 +197,16 @@ int fa_attend_backward(int n, int d, int F, int H, const float *restrict ht, con
         }
         /* Into h~ as values (g_t[f] . weights[j]) and as keys (q_t[f] . grad_scores[j]). */
         for (int f = 0; f < F; f++) {
-            const float *gf = g_t + (size_t)f * C, *qf = q_t + (size_t)f * C;
+            const float *g = g_t + (size_t)f * C, *qf = q_t + (size_t)f * C;
             int j = 0;
             for (; j + 4 <= d; j += 4) { /* four sums at once: four chains of additions, not one */
                 const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
                 float s0 = 0.0f, s1 = 0.0f, s2 = 0.0f, s3 = 0.0f;
                 for (int c = 0; c < C; c++) {
-                    s0 += gf[c] * w[c] + qf[c] * row[c];
-                    s1 += gf[c] * w[C + c] + qf[c] * row[C + c];
-                    s2 += gf[c] * w[2 * C + c] + qf[c] * row[2 * C + c];
-                    s3 += gf[c] * w[3 * C + c] + qf[c] * row[3 * C + c];
+                    s0 += g[c] * w[c] + qf[c] * row[c];
+                    s1 += g[c] * w[C + c] + qf[c] * row[C + c];
+                    s2 += g[c] * w[2 * C + c] + qf[c] * row[2 * C + c];
+                    s3 += g[c] * w[3 * C + c] + qf[c] * row[3 * C + c];
                 }
                 gh[f * d + j] = s0;
                 gh[f * d + j + 1] = s1;
@@ -255,38 +216,14 @@ int fa_attend_backward(int n, int d, int F, int H, const float *restrict ht, con
             for (; j < d; j++) {
                 const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
                 float sum = 0.0f;
-                for (int c = 0; c < C; c++) sum += gf[c] * w[c] + qf[c] * row[c];
+                for (int c = 0; c < C; c++) sum += g[c] * w[c] + qf[c] * row[c];
                 gh[f * d + j] = sum;
             }
         }
-        /* Into the queries (h~^T grad_scores), then through them into h~ and into the fold. */
-        matmul(F, d, C, hb, d, 1, grad_scores, C, gq_t, C);
-        memset(grad_rep, 0, sizeof(float) * F * C);
-        for (int f = 0; f < F; f++) {
-            const float *gq = gq_t + (size_t)f * C;
-            for (int row = 0; row < F; row++) {
-                const float *hr = h_rep + (size_t)row * C, *sp = spread + ((size_t)row * F + f) * C;
-                float *acc = grad_spread + ((size_t)row * F + f) * C, *gr = grad_rep + (size_t)row * C;
-                for (int c = 0; c < C; c++) {
-                    acc[c] += hr[c] * gq[c];
-                    gr[c] += sp[c] * gq[c];
-                }
-            }
-            float *acc = grad_spread + ((size_t)F * F + f) * C;
-            for (int c = 0; c < C; c++) acc[c] += gq[c];
-        }
-        for (int f = 0; f < F; f++)
-            for (int i = 0; i < d; i++) {
-                float sum = 0.0f;
-                for (int h = 0; h < H; h++) sum += grad_rep[(size_t)f * C + (size_t)i * H + h];
-                gh[f * d + i] += sum;
-            }
+        /* Into the queries: h~^T grad_scores. */
+        matmul(F, d, C, hb, 1, F, grad_scores, C, gq_t, C);
+        transpose(F, C, gq_t, grad_q + (size_t)b * C * F);
     }
-    /* grad_g[f', h F + f] = sum over the tokens i of the spread's gradient at column i H + h */
-    memset(grad_g, 0, sizeof(float) * (F + 1) * H * F);
-    for (int row = 0; row <= F; row++)
-        for (int f = 0; f < F; f++)
-            for (int c = 0; c < C; c++) grad_g[(size_t)row * H * F + (size_t)(c % H) * F + f] += grad_spread[((size_t)row * F + f) * C + c];
     free(scratch);
     return 0;
 }
