@@ -86,8 +86,9 @@ def floor_counts(arch: str, batch: int, d: int, frames: int, kw: dict[str, int])
     else:
         d_k = d_model // heads
         macs = (
-            batch * d * d_model * 3  # per-feature tokens' Q, K, V (one multiply-add each, folded)
-            + 2 * batch * heads * d * d * d_k  # scores and A V
+            batch * d * d_model  # the per-feature values (one multiply-add each, folded)
+            + 3 * batch * heads * d * d  # scores from x_i, x_j and the folds' products (three multiply-adds each)
+            + batch * heads * d * d * d_k  # A V
             + batch * d * d_model * d_model  # W^O
         )
         if arch == "selective_attention":

@@ -153,11 +153,13 @@ class Architecture:
 # arch's time per step from each change of the extractors since (the hand-written extractors,
 # 2026-12-15; the attention's C kernel, 2026-12-17: 0.910, 0.920, 0.906, 0.921), each measured
 # side by side per phase (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that
-# run's update/rollout split).
+# run's update/rollout split); then the variants' kernel from the features (2026-12-17 evening:
+# 0.914, 0.877, 0.898 for Feature, Selective and Hard-Gated), measured side by side per PPO step
+# (section 6, the median of 6 rounds' ratios).
 # Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
-# on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), measured 2026-12-17 with the
-# kernel's first version (d4c0213), 4 rounds: Frame Attention at 108 tokens is 5.4x mlp against 1.75x
-# at 28, the variants 8.0-8.6x.
+# on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), 4 rounds each: Frame Attention's
+# measured 2026-12-17 with the kernel's first version (d4c0213; 5.4x mlp at 108 tokens against 1.75x
+# at 28), the variants' with their kernel from the features (c0c4a43; 5.8-6.2x at 108 tokens).
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
@@ -165,16 +167,16 @@ _REGISTRY = (
         _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27),
     ),
     Architecture(
-        "feature_attention", "Feature-Attention", "tab:green", 2.59, "fa_cli.nets:FeatureAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.20, 0.65, 0.15),
+        "feature_attention", "Feature-Attention", "tab:green", 2.37, "fa_cli.nets:FeatureAttentionExtractor",
+        _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.18, 0.70, 0.12),
     ),
     Architecture(
-        "selective_attention", "Selective-Attention", "tab:brown", 2.47, "fa_cli.nets:SelectiveAttentionExtractor",
-        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.24, 0.65, 0.11),
+        "selective_attention", "Selective-Attention", "tab:brown", 2.17, "fa_cli.nets:SelectiveAttentionExtractor",
+        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.28, 0.51, 0.21),
     ),
     Architecture(
-        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.62, "fa_cli.nets:HardGatedAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.42, 0.46, 0.12),
+        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.35, "fa_cli.nets:HardGatedAttentionExtractor",
+        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.37, 0.51, 0.12),
     ),
 )
 
