@@ -17,7 +17,7 @@
    head softmax(q k^T) v, the scores from the newest frame's features and products of the
    folded weights, the values formed in the kernel.
 
-   Every array is float32, C-contiguous. A block's scores (12.5 kB at 28 tokens) stay in
+   Every array is float32 and C-contiguous (the rows of the variants' x may lie further apart). A block's scores (12.5 kB at 28 tokens) stay in
    the core's cache from the product through the softmax to the value product, where
    torch's ops pass them through memory kernel by kernel. The inner loops run over
    contiguous values, and the compiler vectorizes them. */
@@ -233,8 +233,8 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
    q_i = x_i a_i + c_i, k_j = x_j p_j + r_j and v_j = x_j w_j + t_j, the vectors (e values each)
    being the folds of the tokens' embedding into the Q, K and V projections. So
 
-     q_i . k_j / sqrt(e) = x_i x_j (a_i . p_j) + x_i (a_i . r_j) + x_j (c_i . p_j) + c_i . r_j  (over sqrt(e))
-     weights[b, h, i, j] = softmax over j of that
+     q_i . k_j = x_i x_j (a_i . p_j) + x_i (a_i . r_j) + x_j (c_i . p_j) + c_i . r_j
+     weights[b, h, i, j] = softmax over j of q_i . k_j / sqrt(e)
      u[b, i, h e + s] = sum_j weights[b, h, i, j] v_j[s]
 
    The four d x d products of the folds are formed once per batch, as pair (H, 2d, 2d) =
