@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import shutil
 from pathlib import Path
 
@@ -69,6 +70,21 @@ def test_the_c_kernel_is_the_torch_paths_function_at_the_papers_sizes(arch: str,
         # about 0 keeps the absolute rounding of its terms.
         assert (c - t).abs().max() <= 1e-5 * t.abs().max(), (name, (c - t).abs().max(), t.abs().max())
     assert (with_c[1] == 0).any()  # spread scores: some weights are flushed to 0, on both paths alike
+
+
+@needs_compiler
+@pytest.mark.parametrize("arch", ["feature_attention", "selective_attention"])
+def test_the_variants_kernel_is_within_1e_5_of_a_float64_evaluation(arch: str, fresh_native, monkeypatch) -> None:
+    # The kernel sums a score's four terms (x_i x_j M1 + x_i M2 + x_j M3 + M4) where the torch path sums
+    # q . k, so the two round differently; each must stay as close to the exact function. (Hard-Gated
+    # Attention's 0/1 gate can flip on a rounding, so its float64 evaluation is not a reference.)
+    m, x = _paper_sized(0, EXTRACTORS[arch])
+    with_c = _evaluate(m, x)
+    monkeypatch.setenv("FA_NATIVE", "0")  # the float64 evaluation runs the torch path, which gradcheck checks
+    exact = _evaluate(copy.deepcopy(m).double(), x.double())
+    names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
+    for name, c, e in zip(names, with_c, exact):
+        assert (c.double() - e).abs().max() <= 1e-5 * e.abs().max(), (name, (c.double() - e).abs().max(), e.abs().max())
 
 
 @needs_compiler
