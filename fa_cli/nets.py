@@ -657,29 +657,29 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         """The last d values of each stacked observation (a view, no copy)."""
         return observations[:, self.newest :]
 
+    def _projected_embedding(self) -> th.Tensor:
+        """The tokens' embedding [w; b] (2d, d_model) through W^QKV in one product, as (3, heads, 2d, d_k):
+        Q, K, V by head, rows i < d from w_i and rows d + i from b_i (a view of the product)."""
+        embedding = th.cat((self.token_weight, self.token_bias))
+        return (embedding @ self.qkv.weight.T).view(2 * self.d, 3, self.heads, self.d_k).permute(1, 2, 0, 3)
+
     def _fold(self) -> tuple[th.Tensor, th.Tensor]:
         """Per-feature Q, K, V weights and biases, ``W^QKV w_i`` and ``W^QKV b_i``, each (3, heads, d, d_k).
 
         The Q rows carry the scores' 1/sqrt(d_k), so the scores need no scaling pass of their own.
         """
-        d, heads, d_k, d_model = self.d, self.heads, self.d_k, self.d_model
-        folded = []
-        for token in (self.token_weight, self.token_bias):
-            qkv = token @ self.qkv.weight.T  # (d, 3 d_model): Q | K | V
-            qkv = th.cat((qkv[:, :d_model] * d_k**-0.5, qkv[:, d_model:]), dim=1)
-            folded.append(qkv.view(d, 3, heads, d_k).permute(1, 2, 0, 3).contiguous())  # so Q, K, V come contiguous
-        return folded[0], folded[1]
+        qkv = self._projected_embedding()
+        qkv = th.cat((qkv[:1] * self.d_k**-0.5, qkv[1:]))
+        return qkv[:, :, : self.d].contiguous(), qkv[:, :, self.d :].contiguous()  # so Q, K, V come contiguous
 
     def _kernel_fold(self) -> tuple[th.Tensor, th.Tensor]:
-        """What the C kernel reads (:class:`_NativeVariantAttention`), from one product of the
-        tokens' embedding [w; b] (2d, d_model) with W^QKV: ``pair`` (heads, 2d, 2d), the products
-        of the query folds [W^Q w_i; W^Q b_i] with the key folds [W^K w_j; W^K b_j], scaled by
-        1/sqrt(d_k) (each score is ``x_i x_j (. , .) + x_i (. , .) + x_j (. , .) + (. , .)`` of
-        them), and ``value`` (heads, 2d, d_k), the value folds [W^V w_i; W^V b_i]."""
-        d, heads, d_k = self.d, self.heads, self.d_k
-        embedding = th.cat((self.token_weight, self.token_bias))  # (2d, d_model)
-        qkv = (embedding @ self.qkv.weight.T).view(2 * d, 3, heads, d_k).permute(1, 2, 0, 3)  # (3, heads, 2d, d_k)
-        pair = th.baddbmm(qkv.new_empty(()), qkv[0], qkv[1].transpose(1, 2), beta=0.0, alpha=d_k**-0.5)
+        """What the C kernel reads (:class:`_NativeVariantAttention`), from :meth:`_projected_embedding`:
+        ``pair`` (heads, 2d, 2d), the products of the query folds [W^Q w_i; W^Q b_i] with the key
+        folds [W^K w_j; W^K b_j], scaled by 1/sqrt(d_k) (each score is
+        ``x_i x_j (. , .) + x_i (. , .) + x_j (. , .) + (. , .)`` of them), and ``value``
+        (heads, 2d, d_k), the value folds [W^V w_i; W^V b_i]."""
+        qkv = self._projected_embedding()
+        pair = th.baddbmm(qkv.new_empty(()), qkv[0], qkv[1].transpose(1, 2), beta=0.0, alpha=self.d_k**-0.5)
         return pair, qkv[2].contiguous()
 
     def attend(self, x: th.Tensor) -> th.Tensor:
