@@ -89,12 +89,13 @@ def floor_counts(arch: str, batch: int, d: int, frames: int, kw: dict[str, int])
             batch * d * d_model  # the per-feature values (one multiply-add each, folded)
             + 3 * batch * heads * d * d  # scores from x_i, x_j and the folds' products (three multiply-adds each)
             + batch * heads * d * d * d_k  # A V
-            + batch * d * d_model * d_model  # W^O
         )
+        if arch != "hard_gated_attention":
+            macs += batch * d * d_model * d_model  # W^O (Hard-Gated folds it into its read-out, once per batch)
         if arch == "selective_attention":
             macs += batch * d * d_model * kw.get("bottleneck", 8) + batch * kw.get("bottleneck", 8) * out_dim + batch * out_dim * m
         elif arch == "hard_gated_attention":
-            macs += batch * d * d_model * 2 + batch * d * out_dim + batch * out_dim * m
+            macs += d * 2 * d_model * d_model + batch * d * d_model * 2 + batch * d * out_dim + batch * out_dim * m
         else:
             macs += batch * d * d_model * out_dim + batch * out_dim * m
     return {"forward_macs": float(macs), "attention_weights": float(weights)}

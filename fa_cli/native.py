@@ -5,7 +5,9 @@ products of small matrices and a softmax) with the attention weights passing thr
 memory between them; the C kernels do all three per block (a sample's Frame Attention,
 a sample's head of the variants) while its scores stay in the core's cache, forward and
 backward; the variants' kernel also forms its scores there, straight from the features
-and products of the folded weights, and its values (BENCHMARKS.md, section 6). It is plain C with no torch headers, so compiling it
+and products of the folded weights, and its values (BENCHMARKS.md, section 6). A third
+kernel is Hard-Gated Attention's per-feature read-out, two dot products per feature, which
+torch's batched products run far below their speed on wider shapes. It is plain C with no torch headers, so compiling it
 takes a second or two with the system's C compiler (``$CC``, else ``cc``), with
 nothing of torch's to compile against; the shared library is kept in
 ``$FA_NATIVE_CACHE`` (default ``~/.cache/fa/native``) under a name that hashes the
@@ -92,6 +94,9 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
     lib.variant_attend_backward.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P, _P, _P]
     for function in (lib.fa_attend, lib.fa_attend_backward, lib.variant_attend, lib.variant_attend_backward):
         function.restype = _I
+    lib.feature_readout.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P]
+    lib.feature_readout_backward.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P]
+    lib.feature_readout.restype = lib.feature_readout_backward.restype = None
     return lib, f"C kernel {library.name} ({compiler})"
 
 

@@ -187,6 +187,37 @@ class _NativeVariantAttention(th.autograd.Function):
         return None, grad_x, grad_pair, grad_value
 
 
+class _NativeReadout(th.autograd.Function):
+    """Per-feature read-out ``out[b, i, k] = u[b, i] . weight[i, k] + bias[i, k]`` in the C kernel (:mod:`fa_cli.native`).
+
+    For u (B, d, width), weight (d, K, width) and bias (d, K), float32; out is (B, d, K).
+    Hard-Gated Attention's two outputs per feature make this a batched product of d
+    matrices two columns wide, where torch's ``einsum`` (measured here: about 0.85 ms
+    forward and backward at a minibatch of 64) runs far below its speed on wide shapes.
+    The backward sums the weight's and the bias's gradients over the batch in the kernel.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, kernels: Any, u: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:  # type: ignore[override]
+        u, weight, bias = u.contiguous(), weight.contiguous(), bias.contiguous()
+        (batch, d, width), outputs = u.shape, weight.shape[1]
+        out = u.new_empty(batch, d, outputs)
+        kernels.feature_readout(batch, d, outputs, width, _ptr(u), _ptr(weight), _ptr(bias), _ptr(out))
+        ctx.save_for_backward(u, weight)
+        ctx.kernels = kernels
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
+        u, weight = ctx.saved_tensors
+        (batch, d, width), outputs = u.shape, weight.shape[1]
+        grad_out = grad_out.contiguous()
+        grad_u, grad_weight, grad_bias = th.empty_like(u), th.empty_like(weight), u.new_empty(d, outputs)
+        ctx.kernels.feature_readout_backward(batch, d, outputs, width, _ptr(u), _ptr(weight), _ptr(grad_out), _ptr(grad_u),
+                                             _ptr(grad_weight), _ptr(grad_bias))
+        return None, grad_u, grad_weight, grad_bias
+
+
 def _ptr(tensor: th.Tensor) -> int:
     return tensor.data_ptr()
 
@@ -683,7 +714,14 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         return pair, qkv[2].contiguous()
 
     def attend(self, x: th.Tensor) -> th.Tensor:
-        """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights.
+        """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights (:meth:`attend_heads`).
+
+        :param x: (B, d) newest-frame features
+        """
+        return self.out_proj(self.attend_heads(x))
+
+    def attend_heads(self, x: th.Tensor) -> th.Tensor:
+        """The heads' output ``U = [A_1 V_1 | ... | A_H V_H]``, (B, d, d_model), before the output projection; stores the weights.
 
         Embedding and QKV projection are both linear in x_i, so they are folded
         into per-feature vectors once per batch (``W^QKV w_i``, ``W^QKV b_i``; without
@@ -714,7 +752,7 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         else:
             u, weights = _NativeVariantAttention.apply(kernels, x, *folded)
         self.last_attention = weights.detach()
-        return self.out_proj(u)
+        return u
 
 
 class FeatureAttentionExtractor(_NewestFrameAttention):
@@ -832,14 +870,28 @@ class HardGatedAttentionExtractor(_NewestFrameAttention):
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         x = self.newest_frame(observations)
-        z_hat = self.attend(x)  # (B, d, d_model)
-        readout = th.einsum("bim,imk->bik", z_hat, self.readout_weight) + self.readout_bias
-        attended, logit = readout.unbind(-1)
+        attended, logit = self.readout(self.attend_heads(x)).unbind(-1)
         soft = th.sigmoid(logit)
         hard = (soft > 0.5).to(soft.dtype)
         gate = hard + soft - soft.detach()  # value: hard; gradient: sigmoid's
         self.last_gates = hard.detach()
         return self.mlp(gate * attended + (1.0 - gate) * x)
+
+    def readout(self, heads_out: th.Tensor) -> th.Tensor:
+        """``[a_i, l_i]`` for every feature, (B, d, 2), from the heads' output (:meth:`attend_heads`).
+
+        Z^ is read only here, and linearly: with r_i row i of the heads' output,
+        ``z^_i . u_i = (W^O r_i) . u_i = r_i . (W^O^T u_i)``, and the same for v_i. So the
+        output projection is folded into the read-out's weights (d x 2 x d_model, once per
+        batch) and Z^ is never formed: two dot products per feature instead of a
+        d_model x d_model product. Where the C kernel could be built, it runs them
+        (:class:`_NativeReadout`).
+        """
+        folded = th.matmul(self.readout_weight.transpose(1, 2), self.out_proj.weight)  # (d, 2, d_model): W^O^T [u_i, v_i]
+        kernels = _native_kernels(heads_out)
+        if kernels is None:
+            return th.einsum("bin,ikn->bik", heads_out, folded) + self.readout_bias
+        return _NativeReadout.apply(kernels, heads_out, folded, self.readout_bias)
 
 
 def _registered_extractors() -> dict[str, type[BaseFeaturesExtractor]]:

@@ -1,7 +1,7 @@
 /* The attention of fa's extractors, scores, softmax and value product in one pass per block.
 
    fa_cli/native.py compiles this file on first use and fa_cli/nets.py calls it through
-   ctypes; without a C compiler nets.py runs the same functions as torch ops. Two kernels,
+   ctypes; without a C compiler nets.py runs the same functions as torch ops. Three kernels,
    each with its backward:
 
    fa_attend, Frame Attention's folded attention (nets.FrameAttentionExtractor). Per sample
@@ -16,6 +16,9 @@
    variant_attend, the variants' attention block (nets._NewestFrameAttention): per sample and
    head softmax(q k^T) v, the scores from the newest frame's features and products of the
    folded weights, the values formed in the kernel.
+
+   feature_readout, Hard-Gated Attention's per-feature read-out (nets.HardGatedAttentionExtractor):
+   two dot products per sample and feature, where torch's batched products are at their slowest.
 
    Every array is float32 and C-contiguous (the rows of the variants' x may lie further apart). A block's scores (12.5 kB at 28 tokens) stay in
    the core's cache from the product through the softmax to the value product, where
@@ -388,4 +391,49 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
     }
     free(scratch);
     return 0;
+}
+
+/* Hard-Gated Attention's read-out (nets.HardGatedAttentionExtractor): per sample b and feature i,
+
+     out[b, i, k] = bias[i, k] + u[b, i] . w[i, k]     for k < K, vectors of `width` values
+
+   with u (n, d, width), w (d, K, width), bias (d, K) and out (n, d, K). nets folds the output
+   projection into w, so u is the heads' output. K is 2 there (the attended value and the gate's
+   logit): one batched product of d matrices a column or two wide, which torch runs at a few
+   percent of its speed on wide ones. */
+void feature_readout(int n, int d, int K, int width, const float *restrict u, const float *restrict w,
+                     const float *restrict bias, float *restrict out) {
+    for (int b = 0; b < n; b++)
+        for (int i = 0; i < d; i++) {
+            const float *ui = u + ((size_t)b * d + i) * width;
+            for (int k = 0; k < K; k++) {
+                const float *wk = w + ((size_t)i * K + k) * width;
+                float sum = 0.0f;
+                for (int s = 0; s < width; s++) sum += ui[s] * wk[s];
+                out[((size_t)b * d + i) * K + k] = bias[(size_t)i * K + k] + sum;
+            }
+        }
+}
+
+/* The backward of feature_readout: from grad_out (n, d, K) to grad_u (n, d, width), and to grad_w
+   (d, K, width) and grad_bias (d, K), summed over the samples (they stay in the core's cache while
+   the samples stream past). */
+void feature_readout_backward(int n, int d, int K, int width, const float *restrict u, const float *restrict w,
+                              const float *restrict grad_out, float *restrict grad_u, float *restrict grad_w,
+                              float *restrict grad_bias) {
+    memset(grad_w, 0, sizeof(float) * d * K * width);
+    memset(grad_bias, 0, sizeof(float) * d * K);
+    for (int b = 0; b < n; b++)
+        for (int i = 0; i < d; i++) {
+            const float *ui = u + ((size_t)b * d + i) * width, *gi = grad_out + ((size_t)b * d + i) * K;
+            float *gui = grad_u + ((size_t)b * d + i) * width;
+            memset(gui, 0, sizeof(float) * width);
+            for (int k = 0; k < K; k++) {
+                const float g = gi[k], *wk = w + ((size_t)i * K + k) * width;
+                float *gwk = grad_w + ((size_t)i * K + k) * width;
+                grad_bias[(size_t)i * K + k] += g;
+                for (int s = 0; s < width; s++) gwk[s] += g * ui[s];
+                for (int s = 0; s < width; s++) gui[s] += g * wk[s];
+            }
+        }
 }
