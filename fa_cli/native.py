@@ -5,9 +5,11 @@ products of small matrices and a softmax) with the attention weights passing thr
 memory between them; the C kernels do all three per block (a sample's Frame Attention,
 a sample's head of the variants) while its scores stay in the core's cache, forward and
 backward; the variants' kernel also forms its scores there, straight from the features
-and products of the folded weights, and its values (BENCHMARKS.md, section 6). A third
-kernel is Hard-Gated Attention's per-feature read-out, two dot products per feature, which
-torch's batched products run far below their speed on wider shapes. It is plain C with no torch headers, so compiling it
+and products of the folded weights, and its values (BENCHMARKS.md, section 6). Two more
+form the folds those kernels read (products of the weights, once per batch, a dozen small
+torch ops each way otherwise), and one is Hard-Gated Attention's per-feature read-out, two
+dot products per feature, which torch's batched products run far below their speed on
+wider shapes. It is plain C with no torch headers, so compiling it
 takes a second or two with the system's C compiler (``$CC``, else ``cc``), with
 nothing of torch's to compile against; the shared library is kept in
 ``$FA_NATIVE_CACHE`` (default ``~/.cache/fa/native``) under a name that hashes the
@@ -94,6 +96,12 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
     lib.variant_attend_backward.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P, _P, _P]
     for function in (lib.fa_attend, lib.fa_attend_backward, lib.variant_attend, lib.variant_attend_backward):
         function.restype = _I
+    lib.fa_fold.argtypes = [_I, _I, _I, *[_P] * 8]
+    lib.fa_fold_backward.argtypes = [_I, _I, _I, *[_P] * 12]
+    lib.fa_fold.restype = lib.fa_fold_backward.restype = _I
+    lib.variant_fold.argtypes = [_I, _I, _I, ctypes.c_float, *[_P] * 6]
+    lib.variant_fold_backward.argtypes = [_I, _I, _I, ctypes.c_float, *[_P] * 9]
+    lib.variant_fold.restype = lib.variant_fold_backward.restype = _I
     lib.feature_readout.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P]
     lib.feature_readout_backward.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P]
     lib.feature_readout.restype = lib.feature_readout_backward.restype = None

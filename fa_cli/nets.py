@@ -218,6 +218,41 @@ class _NativeReadout(th.autograd.Function):
         return None, grad_u, grad_weight, grad_bias
 
 
+class _NativeVariantFold(th.autograd.Function):
+    """The variants' folds for their kernel, ``pair`` and ``value`` of :meth:`_NewestFrameAttention._kernel_fold`, in the C kernel (``variant_fold``).
+
+    From token_weight and token_bias (d, d_model) and W^QKV (3 d_model, d_model), float32.
+    The torch ops for it are a handful of small products forward and some ten autograd
+    nodes backward, whose fixed costs are most of their time (measured here: about
+    390 us a minibatch, forward and backward); the kernel does the products in one call
+    each way and keeps the tokens' projection for the backward.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, kernels: Any, token_weight: th.Tensor, token_bias: th.Tensor, qkv_weight: th.Tensor,  # type: ignore[override]
+                heads: int) -> tuple[th.Tensor, th.Tensor]:
+        (d, d_model), d_k = token_weight.shape, token_weight.shape[1] // heads
+        token_weight, token_bias, qkv_weight = token_weight.contiguous(), token_bias.contiguous(), qkv_weight.contiguous()
+        proj = token_weight.new_empty(2 * d, 3 * d_model)
+        pair, value = token_weight.new_empty(heads, 2 * d, 2 * d), token_weight.new_empty(heads, 2 * d, d_k)
+        _check_kernel(kernels.variant_fold(d, d_model, heads, d_k**-0.5, _ptr(token_weight), _ptr(token_bias),
+                                           _ptr(qkv_weight), _ptr(proj), _ptr(pair), _ptr(value)))
+        ctx.save_for_backward(token_weight, token_bias, qkv_weight, proj)
+        ctx.kernels, ctx.heads = kernels, heads
+        return pair, value
+
+    @staticmethod
+    def backward(ctx: Any, grad_pair: th.Tensor, grad_value: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
+        token_weight, token_bias, qkv_weight, proj = ctx.saved_tensors
+        (d, d_model), heads = token_weight.shape, ctx.heads
+        grads = th.empty_like(token_weight), th.empty_like(token_bias), th.empty_like(qkv_weight)
+        _check_kernel(ctx.kernels.variant_fold_backward(
+            d, d_model, heads, (d_model // heads) ** -0.5, _ptr(token_weight), _ptr(token_bias), _ptr(qkv_weight),
+            _ptr(proj), _ptr(grad_pair.contiguous()), _ptr(grad_value.contiguous()), *(_ptr(g) for g in grads),
+        ))
+        return None, *grads, None
+
+
 def _ptr(tensor: th.Tensor) -> int:
     return tensor.data_ptr()
 
@@ -269,11 +304,10 @@ def _frame_attention_fold(
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
     """Products of Frame Attention's weights, formed once per batch (see :class:`FrameAttentionExtractor`).
 
-    :return: ``embed`` = [W^T | b] (d_model, F+1); ``proj`` = W^{QKV} [W^T | b] (3 d_model, F+1),
-        whose rows are, per Q/K/V and head, the rows of (W W_h^{Q,K,V})^T and, in column F,
-        b^T W_h^{Q,K,V}; ``g_cat`` (F+1, heads*F), column block h = [G_h; r_h] (before the
-        1/sqrt(d_k) scale); ``value_out`` (heads*F, d_model), stacked W W_h^V W_h^O; and
-        ``value_bias`` (d_model), sum over heads of b^T W_h^V W_h^O
+    :return: ``proj`` = W^{QKV} [W^T | b] (3 d_model, F+1), whose rows are, per Q/K/V and head,
+        the rows of (W W_h^{Q,K,V})^T and, in column F, b^T W_h^{Q,K,V}; ``g_cat`` (F+1, heads*F),
+        column block h = [G_h; r_h] (before the 1/sqrt(d_k) scale); ``value_out`` (heads*F, d_model),
+        stacked W W_h^V W_h^O; and ``value_bias`` (d_model), sum over heads of b^T W_h^V W_h^O
     """
     d_model = embed_weight.shape[0]
     d_k = d_model // heads
@@ -283,7 +317,71 @@ def _frame_attention_fold(
     g_cat = th.bmm(q_proj.transpose(1, 2), k_proj[..., :frames]).transpose(0, 1).reshape(frames + 1, heads * frames)
     # W_h^O is columns h*d_k.. of out_proj.weight: (heads, d_k, d_model) as a view of its transpose.
     value = th.bmm(v_proj.transpose(1, 2), out_weight.t().view(heads, d_k, d_model))  # (heads, F+1, d_model)
-    return embed, proj, g_cat, value[:, :frames].reshape(heads * frames, d_model), value[:, frames].sum(0)
+    return proj, g_cat, value[:, :frames].reshape(heads * frames, d_model), value[:, frames].sum(0)
+
+
+def _frame_attention_fold_backward(
+    grad_g_cat: th.Tensor, grad_value_out: th.Tensor, grad_value_bias: th.Tensor, proj: th.Tensor,
+    embed_weight: th.Tensor, embed_bias: th.Tensor, qkv_weight: th.Tensor, out_weight: th.Tensor, frames: int, heads: int,
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """The backward of :func:`_frame_attention_fold`: from the gradients of ``g_cat`` (scaled as it is
+    used), ``value_out`` and ``value_bias`` to those of the embedding's weight and bias, W^{QKV} and W^O."""
+    d_model = embed_weight.shape[0]
+    d_k = d_model // heads
+    grad_g = grad_g_cat.view(frames + 1, heads, frames).transpose(0, 1)  # (heads, F+1, F)
+    # The folds: g_h = Pq_h^T Pk_h[:, :F]; value_h = Pv_h^T W_h^O^T; proj = W^{QKV} embed.
+    q_proj, k_proj, v_proj = proj.view(3, heads, d_k, frames + 1).unbind(0)
+    grad_proj = th.empty_like(proj)
+    grad_q_proj, grad_k_proj, grad_v_proj = grad_proj.view(3, heads, d_k, frames + 1).unbind(0)
+    th.bmm(k_proj[..., :frames], grad_g.transpose(1, 2), out=grad_q_proj)
+    grad_k_proj[..., :frames] = th.bmm(q_proj, grad_g)
+    grad_k_proj[..., frames] = 0.0
+    grad_value = th.cat((grad_value_out.view(heads, frames, d_model), grad_value_bias.expand(heads, 1, d_model)), dim=1)
+    th.bmm(out_weight.t().view(heads, d_k, d_model), grad_value.transpose(1, 2), out=grad_v_proj)
+    grad_out_weight = th.bmm(v_proj, grad_value).view(d_model, d_model).t()  # rows of W^O^T are (head, d_k)
+    grad_embed = qkv_weight.t() @ grad_proj
+    embed = th.cat((embed_weight, embed_bias.unsqueeze(1)), dim=1)
+    return grad_embed[:, :frames], grad_embed[:, frames], grad_proj @ embed.t(), grad_out_weight
+
+
+def _native_fold(
+    kernels: Any, embed_weight: th.Tensor, embed_bias: th.Tensor, qkv_weight: th.Tensor, out_weight: th.Tensor,
+    frames: int, heads: int,
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """:func:`_frame_attention_fold` in the C kernel (``fa_fold``): one call where the torch ops are a
+    dozen on matrices of a few hundred values, each costing its fixed overhead (measured here:
+    about 145 us a minibatch, and about 200 us for the backward)."""
+    d_model = embed_weight.shape[0]
+    embed_weight, embed_bias = embed_weight.contiguous(), embed_bias.contiguous()
+    qkv_weight, out_weight = qkv_weight.contiguous(), out_weight.contiguous()
+    proj = embed_weight.new_empty(3 * d_model, frames + 1)
+    g_cat = embed_weight.new_empty(frames + 1, heads * frames)
+    value_out, value_bias = embed_weight.new_empty(heads * frames, d_model), embed_weight.new_empty(d_model)
+    _check_kernel(kernels.fa_fold(d_model, heads, frames, _ptr(embed_weight), _ptr(embed_bias), _ptr(qkv_weight),
+                                  _ptr(out_weight), _ptr(proj), _ptr(g_cat), _ptr(value_out), _ptr(value_bias)))
+    return proj, g_cat, value_out, value_bias
+
+
+def _native_fold_backward(
+    kernels: Any, grad_g_cat: th.Tensor, grad_value_out: th.Tensor, grad_value_bias: th.Tensor, proj: th.Tensor,
+    embed_weight: th.Tensor, embed_bias: th.Tensor, qkv_weight: th.Tensor, out_weight: th.Tensor, frames: int, heads: int,
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    """:func:`_frame_attention_fold_backward` in the C kernel (``fa_fold_backward``)."""
+    d_model = embed_weight.shape[0]
+    grads = (th.empty_like(embed_weight), th.empty_like(embed_bias), th.empty_like(qkv_weight), th.empty_like(out_weight))
+    _check_kernel(kernels.fa_fold_backward(
+        d_model, heads, frames, _ptr(embed_weight), _ptr(embed_bias), _ptr(qkv_weight), _ptr(out_weight), _ptr(proj),
+        _ptr(grad_g_cat.contiguous()), _ptr(grad_value_out.contiguous()), _ptr(grad_value_bias.contiguous()),
+        *(_ptr(g) for g in grads),
+    ))
+    return grads
+
+
+def _fold_functions(kernels: Any) -> tuple[Any, Any]:
+    """Frame Attention's fold and its backward: the C kernel's where it is given, else torch ops'."""
+    if kernels is None:
+        return _frame_attention_fold, _frame_attention_fold_backward
+    return functools.partial(_native_fold, kernels), functools.partial(_native_fold_backward, kernels)
 
 
 # The batch's samples are attended in groups of at most about this many attention weights, and at
@@ -496,12 +594,12 @@ class _FrameAttentionFunction(th.autograd.Function):
         scale = (embed_weight.shape[0] // heads) ** -0.5
         # P first: the sum takes P's contiguous layout, so H~ is (B, d, F) contiguous.
         h_tilde = (position + observations.view(batch, frames, d).transpose(1, 2)).contiguous()
-        embed, proj, g_cat, value_out, value_bias = _frame_attention_fold(
-            embed_weight, embed_bias, qkv_weight, out_weight, frames, heads
-        )
         kernels = _native_kernels(h_tilde)
+        fold, _ = _fold_functions(kernels)
+        proj, g_cat, value_out, value_bias = fold(embed_weight, embed_bias, qkv_weight, out_weight, frames, heads)
         y, queries, attention, attended = _core(kernels, h_tilde, g_cat, value_out, value_bias, heads, scale)
-        ctx.save_for_backward(h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight)
+        ctx.save_for_backward(h_tilde, queries, attention, attended, y, proj, g_cat, value_out, embed_weight, embed_bias,
+                              qkv_weight, out_weight)
         ctx.sizes = (frames, heads, scale)
         ctx.kernels = kernels
         ctx.mark_non_differentiable(attention)
@@ -510,39 +608,18 @@ class _FrameAttentionFunction(th.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_y: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
-        h_tilde, queries, attention, attended, y, embed, proj, g_cat, value_out, qkv_weight, out_weight = ctx.saved_tensors
+        h_tilde, queries, attention, attended, y, proj, g_cat, value_out, *weights = ctx.saved_tensors
         frames, heads, scale = ctx.sizes
         batch, d, _f = h_tilde.shape
-        d_model = embed.shape[0]
-        d_k = d_model // heads
-        grad_y = grad_y.reshape(batch * d, d_model)
+        grad_y = grad_y.reshape(batch * d, value_out.shape[1])
         core_backward = _core_backward if ctx.kernels is None else functools.partial(_native_core_backward, ctx.kernels)
         grad_h_t, grad_g_cat, grad_value_out, grad_value_bias = core_backward(
             grad_y, h_tilde, queries, attention, attended, y, g_cat, value_out, heads, scale
         )
-        grad_g = grad_g_cat.mul_(scale).view(frames + 1, heads, frames).transpose(0, 1)  # (heads, F+1, F)
-        # The folds: g_h = Pq_h^T Pk_h[:, :F]; value_h = Pv_h^T W_h^O^T; proj = W^{QKV} embed.
-        q_proj, k_proj, v_proj = proj.view(3, heads, d_k, frames + 1).unbind(0)
-        grad_proj = th.empty_like(proj)
-        grad_q_proj, grad_k_proj, grad_v_proj = grad_proj.view(3, heads, d_k, frames + 1).unbind(0)
-        th.bmm(k_proj[..., :frames], grad_g.transpose(1, 2), out=grad_q_proj)
-        grad_k_proj[..., :frames] = th.bmm(q_proj, grad_g)
-        grad_k_proj[..., frames] = 0.0
-        grad_value = th.cat((grad_value_out.view(heads, frames, d_model), grad_value_bias.expand(heads, 1, d_model)), dim=1)
-        th.bmm(out_weight.t().view(heads, d_k, d_model), grad_value.transpose(1, 2), out=grad_v_proj)
-        grad_out_weight = th.bmm(v_proj, grad_value).view(d_model, d_model).t()  # rows of W^O^T are (head, d_k)
-        grad_embed = qkv_weight.t() @ grad_proj
+        _, fold_backward = _fold_functions(ctx.kernels)
+        grad_weights = fold_backward(grad_g_cat.mul_(scale), grad_value_out, grad_value_bias, proj, *weights, frames, heads)
         grad_obs = grad_h_t.reshape(batch, frames * d) if ctx.needs_input_grad[0] else None
-        return (
-            grad_obs,
-            grad_h_t.sum(0).t(),
-            grad_embed[:, :frames],
-            grad_embed[:, frames],
-            grad_proj @ embed.t(),
-            grad_out_weight,
-            None,
-            None,
-        )
+        return grad_obs, grad_h_t.sum(0).t(), *grad_weights, None, None
 
 
 class FrameAttentionExtractor(BaseFeaturesExtractor):
@@ -634,13 +711,14 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
     def _infer(self, observations: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """The forward without autograd (rollouts, predict, evaluation), reusing the folded weights (:func:`_inference_fold`)."""
         weights = self._weights()
-        g_cat, value_out, value_bias = _inference_fold(
-            self, weights, lambda: _frame_attention_fold(*weights[1:], self.frames, self.heads)[2:]
-        )
         batch = observations.shape[0]
         h_tilde = (self.position + observations.view(batch, self.frames, self.d).transpose(1, 2)).contiguous()
-        y, _, attention, _ = _core(_native_kernels(h_tilde), h_tilde, g_cat, value_out, value_bias, self.heads,
-                                   self.d_k**-0.5)
+        kernels = _native_kernels(h_tilde)
+        fold, _ = _fold_functions(kernels)
+        g_cat, value_out, value_bias = _inference_fold(
+            self, weights, lambda: fold(*weights[1:], self.frames, self.heads)[1:]
+        )
+        y, _, attention, _ = _core(kernels, h_tilde, g_cat, value_out, value_bias, self.heads, self.d_k**-0.5)
         return y.view(batch, -1), attention
 
 
@@ -688,30 +766,24 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         """The last d values of each stacked observation (a view, no copy)."""
         return observations[:, self.newest :]
 
-    def _projected_embedding(self) -> th.Tensor:
-        """The tokens' embedding [w; b] (2d, d_model) through W^QKV in one product, as (3, heads, 2d, d_k):
-        Q, K, V by head, rows i < d from w_i and rows d + i from b_i (a view of the product)."""
-        embedding = th.cat((self.token_weight, self.token_bias))
-        return (embedding @ self.qkv.weight.T).view(2 * self.d, 3, self.heads, self.d_k).permute(1, 2, 0, 3)
-
     def _fold(self) -> tuple[th.Tensor, th.Tensor]:
         """Per-feature Q, K, V weights and biases, ``W^QKV w_i`` and ``W^QKV b_i``, each (3, heads, d, d_k).
 
-        The Q rows carry the scores' 1/sqrt(d_k), so the scores need no scaling pass of their own.
+        One product of the tokens' embedding [w; b] (2d, d_model) with W^QKV; the Q rows
+        carry the scores' 1/sqrt(d_k), so the scores need no scaling pass of their own.
         """
-        qkv = self._projected_embedding()
+        embedding = th.cat((self.token_weight, self.token_bias))
+        qkv = (embedding @ self.qkv.weight.T).view(2 * self.d, 3, self.heads, self.d_k).permute(1, 2, 0, 3)
         qkv = th.cat((qkv[:1] * self.d_k**-0.5, qkv[1:]))
         return qkv[:, :, : self.d].contiguous(), qkv[:, :, self.d :].contiguous()  # so Q, K, V come contiguous
 
     def _kernel_fold(self) -> tuple[th.Tensor, th.Tensor]:
-        """What the C kernel reads (:class:`_NativeVariantAttention`), from :meth:`_projected_embedding`:
-        ``pair`` (heads, 2d, 2d), the products of the query folds [W^Q w_i; W^Q b_i] with the key
-        folds [W^K w_j; W^K b_j], scaled by 1/sqrt(d_k) (each score is
-        ``x_i x_j (. , .) + x_i (. , .) + x_j (. , .) + (. , .)`` of them), and ``value``
+        """What the C kernel reads (:class:`_NativeVariantAttention`), formed in the kernel too
+        (:class:`_NativeVariantFold`): ``pair`` (heads, 2d, 2d), the products of the query folds
+        [W^Q w_i; W^Q b_i] with the key folds [W^K w_j; W^K b_j], scaled by 1/sqrt(d_k) (each
+        score is ``x_i x_j (. , .) + x_i (. , .) + x_j (. , .) + (. , .)`` of them), and ``value``
         (heads, 2d, d_k), the value folds [W^V w_i; W^V b_i]."""
-        qkv = self._projected_embedding()
-        pair = th.baddbmm(qkv.new_empty(()), qkv[0], qkv[1].transpose(1, 2), beta=0.0, alpha=self.d_k**-0.5)
-        return pair, qkv[2].contiguous()
+        return _NativeVariantFold.apply(native.kernels(), self.token_weight, self.token_bias, self.qkv.weight, self.heads)
 
     def attend(self, x: th.Tensor) -> th.Tensor:
         """Attended tokens ``Z^ = [A_1 V_1 | ... | A_H V_H] W^O``, (B, d, d_model); stores the weights (:meth:`attend_heads`).

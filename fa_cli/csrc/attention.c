@@ -1,7 +1,7 @@
 /* The attention of fa's extractors, scores, softmax and value product in one pass per block.
 
    fa_cli/native.py compiles this file on first use and fa_cli/nets.py calls it through
-   ctypes; without a C compiler nets.py runs the same functions as torch ops. Three kernels,
+   ctypes; without a C compiler nets.py runs the same functions as torch ops. Five kernels,
    each with its backward:
 
    fa_attend, Frame Attention's folded attention (nets.FrameAttentionExtractor). Per sample
@@ -16,6 +16,12 @@
    variant_attend, the variants' attention block (nets._NewestFrameAttention): per sample and
    head softmax(q k^T) v, the scores from the newest frame's features and products of the
    folded weights, the values formed in the kernel.
+
+   fa_fold, Frame Attention's folds: the products of its weights that fa_attend's inputs and
+   the value path are formed from, once per batch (a dozen torch ops on matrices of a few
+   hundred values each, forward and backward, where each op's fixed cost is the cost).
+
+   variant_fold, the variants' folds that variant_attend reads, likewise once per batch.
 
    feature_readout, Hard-Gated Attention's per-feature read-out (nets.HardGatedAttentionExtractor):
    two dot products per sample and feature, where torch's batched products are at their slowest.
@@ -436,4 +442,192 @@ void feature_readout_backward(int n, int d, int K, int width, const float *restr
                 for (int s = 0; s < width; s++) gui[s] += g * wk[s];
             }
         }
+}
+
+/* Frame Attention's folds (nets._frame_attention_fold). With m = d_model, e = m / H values a head,
+   E = [W^T | b] (m, F+1: the embedding's weight W (F -> m) and bias b) and P = W^QKV E (3m, F+1),
+   whose row h e + s is head h's query row s, m + h e + s its key row and 2m + h e + s its value row:
+
+     g_cat[a, h F + f] = sum_s P[h e + s, a] P[m + h e + s, f]                 a <= F, f < F
+     value(h, a)[n]    = sum_s P[2m + h e + s, a] W^O[n, h e + s]             n < m
+     value_out[h F + a] = value(h, a) for a < F,  value_bias = sum over h of value(h, F)
+
+   embed_weight (m, F), embed_bias (m), qkv_weight (3m, m), out_weight (m, m); proj (3m, F+1),
+   g_cat (F+1, H F), value_out (H F, m), value_bias (m). Returns 0, or 1 when scratch memory could
+   not be had. */
+int fa_fold(int m, int H, int F, const float *restrict embed_weight, const float *restrict embed_bias,
+            const float *restrict qkv_weight, const float *restrict out_weight, float *restrict proj,
+            float *restrict g_cat, float *restrict value_out, float *restrict value_bias) {
+    const int e = m / H, A = F + 1;
+    float *scratch = malloc(sizeof(float) * ((size_t)A * m + (size_t)m * m + m));
+    if (!scratch) return 1;
+    float *emb_t = scratch, *out_t = emb_t + (size_t)A * m, *row = out_t + (size_t)m * m; /* E^T, W^O^T */
+    transpose(m, F, embed_weight, emb_t);
+    memcpy(emb_t + (size_t)F * m, embed_bias, sizeof(float) * m);
+    transpose(m, m, out_weight, out_t);
+    for (int r = 0; r < 3 * m; r++)
+        for (int a = 0; a < A; a++) {
+            float sum = 0.0f;
+            for (int n = 0; n < m; n++) sum += qkv_weight[(size_t)r * m + n] * emb_t[(size_t)a * m + n];
+            proj[(size_t)r * A + a] = sum;
+        }
+    memset(value_bias, 0, sizeof(float) * m);
+    for (int h = 0; h < H; h++) {
+        const float *pq = proj + (size_t)h * e * A, *pk = pq + (size_t)m * A, *pv = pk + (size_t)m * A;
+        for (int a = 0; a < A; a++) {
+            for (int f = 0; f < F; f++) {
+                float sum = 0.0f;
+                for (int s = 0; s < e; s++) sum += pq[(size_t)s * A + a] * pk[(size_t)s * A + f];
+                g_cat[(size_t)a * H * F + h * F + f] = sum;
+            }
+            float *out = a < F ? value_out + ((size_t)h * F + a) * m : row;
+            memset(out, 0, sizeof(float) * m);
+            for (int s = 0; s < e; s++) {
+                const float p = pv[(size_t)s * A + a], *w = out_t + ((size_t)h * e + s) * m;
+                for (int n = 0; n < m; n++) out[n] += p * w[n];
+            }
+            if (a == F)
+                for (int n = 0; n < m; n++) value_bias[n] += row[n];
+        }
+    }
+    free(scratch);
+    return 0;
+}
+
+/* The backward of fa_fold: from grad_g_cat (F+1, H F), grad_value_out (H F, m) and grad_value_bias (m)
+   to the weights' gradients grad_embed_weight (m, F), grad_embed_bias (m), grad_qkv_weight (3m, m) and
+   grad_out_weight (m, m); proj is fa_fold's. Returns 0, or 1 as fa_fold. */
+int fa_fold_backward(int m, int H, int F, const float *restrict embed_weight, const float *restrict embed_bias,
+                     const float *restrict qkv_weight, const float *restrict out_weight, const float *restrict proj,
+                     const float *restrict grad_g_cat, const float *restrict grad_value_out,
+                     const float *restrict grad_value_bias, float *restrict grad_embed_weight,
+                     float *restrict grad_embed_bias, float *restrict grad_qkv_weight, float *restrict grad_out_weight) {
+    const int e = m / H, A = F + 1;
+    float *scratch = malloc(sizeof(float) * (2 * (size_t)A * m + 2 * (size_t)m * m + 3 * (size_t)m * A));
+    if (!scratch) return 1;
+    float *emb_t = scratch, *out_t = emb_t + (size_t)A * m, *grad_out_t = out_t + (size_t)m * m;
+    float *grad_emb_t = grad_out_t + (size_t)m * m, *grad_proj = grad_emb_t + (size_t)A * m;
+    transpose(m, F, embed_weight, emb_t);
+    memcpy(emb_t + (size_t)F * m, embed_bias, sizeof(float) * m);
+    transpose(m, m, out_weight, out_t);
+    for (int h = 0; h < H; h++) {
+        const float *pq = proj + (size_t)h * e * A, *pk = pq + (size_t)m * A, *pv = pk + (size_t)m * A;
+        float *gq = grad_proj + (size_t)h * e * A, *gk = gq + (size_t)m * A, *gv = gk + (size_t)m * A;
+        for (int s = 0; s < e; s++) {
+            /* into the query and key rows, through g_cat */
+            for (int a = 0; a < A; a++) {
+                float sum = 0.0f;
+                for (int f = 0; f < F; f++) sum += pk[(size_t)s * A + f] * grad_g_cat[(size_t)a * H * F + h * F + f];
+                gq[(size_t)s * A + a] = sum;
+            }
+            for (int f = 0; f < F; f++) {
+                float sum = 0.0f;
+                for (int a = 0; a < A; a++) sum += pq[(size_t)s * A + a] * grad_g_cat[(size_t)a * H * F + h * F + f];
+                gk[(size_t)s * A + f] = sum;
+            }
+            gk[(size_t)s * A + F] = 0.0f; /* the key rows' bias column does not reach the scores */
+            /* into the value rows and W^O, through value(h, a) */
+            const float *w = out_t + ((size_t)h * e + s) * m;
+            float *gw = grad_out_t + ((size_t)h * e + s) * m;
+            memset(gw, 0, sizeof(float) * m);
+            for (int a = 0; a < A; a++) {
+                const float *g = a < F ? grad_value_out + ((size_t)h * F + a) * m : grad_value_bias;
+                const float p = pv[(size_t)s * A + a];
+                float sum = 0.0f;
+                for (int n = 0; n < m; n++) {
+                    sum += w[n] * g[n];
+                    gw[n] += p * g[n];
+                }
+                gv[(size_t)s * A + a] = sum;
+            }
+        }
+    }
+    transpose(m, m, grad_out_t, grad_out_weight);
+    /* P = W^QKV E: into E (as E^T) and into W^QKV */
+    memset(grad_emb_t, 0, sizeof(float) * A * m);
+    for (int r = 0; r < 3 * m; r++) {
+        const float *q = qkv_weight + (size_t)r * m;
+        float *gq = grad_qkv_weight + (size_t)r * m;
+        memset(gq, 0, sizeof(float) * m);
+        for (int a = 0; a < A; a++) {
+            const float g = grad_proj[(size_t)r * A + a], *et = emb_t + (size_t)a * m;
+            float *ge = grad_emb_t + (size_t)a * m;
+            for (int n = 0; n < m; n++) {
+                ge[n] += g * q[n];
+                gq[n] += g * et[n];
+            }
+        }
+    }
+    transpose(F, m, grad_emb_t, grad_embed_weight);
+    memcpy(grad_embed_bias, grad_emb_t + (size_t)F * m, sizeof(float) * m);
+    free(scratch);
+    return 0;
+}
+
+/* The variants' folds (nets._NewestFrameAttention._kernel_fold), what variant_attend reads. With m =
+   d_model, e = m / H, the tokens' embedding E = [w; b] (2d, m: token_weight's rows, then
+   token_bias's) and proj = E W^QKV^T (2d, 3m), whose columns h e + s, m + h e + s and 2m + h e + s
+   are head h's query, key and value columns s:
+
+     pair[h] = scale Q_h K_h^T    (2d, 2d), Q_h and K_h (2d, e) the query's and key's columns
+     value[h] = V_h               (2d, e)
+
+   token_weight and token_bias (d, m), qkv_weight (3m, m); proj (2d, 3m) is kept for the backward;
+   pair (H, 2d, 2d), value (H, 2d, e). Returns 0, or 1 when scratch memory could not be had. */
+int variant_fold(int d, int m, int H, float scale, const float *restrict token_weight, const float *restrict token_bias,
+                 const float *restrict qkv_weight, float *restrict proj, float *restrict pair, float *restrict value) {
+    const int e = m / H, t = 2 * d;
+    float *scratch = malloc(sizeof(float) * ((size_t)t * m + (size_t)3 * m * m + (size_t)e * t));
+    if (!scratch) return 1;
+    float *emb = scratch, *qkv_t = emb + (size_t)t * m, *k_t = qkv_t + (size_t)3 * m * m;
+    memcpy(emb, token_weight, sizeof(float) * d * m);
+    memcpy(emb + (size_t)d * m, token_bias, sizeof(float) * d * m);
+    transpose(3 * m, m, qkv_weight, qkv_t);
+    matmul(t, m, 3 * m, emb, m, 1, qkv_t, 3 * m, proj, 3 * m);
+    for (int h = 0; h < H; h++) {
+        transpose_strided(t, e, proj + (size_t)m + h * e, 3 * m, k_t, t);
+        float *ph = pair + (size_t)h * t * t;
+        matmul(t, e, t, proj + (size_t)h * e, 3 * m, 1, k_t, t, ph, t);
+        for (size_t i = 0; i < (size_t)t * t; i++) ph[i] *= scale;
+        for (int r = 0; r < t; r++)
+            memcpy(value + ((size_t)h * t + r) * e, proj + (size_t)r * 3 * m + 2 * m + h * e, sizeof(float) * e);
+    }
+    free(scratch);
+    return 0;
+}
+
+/* The backward of variant_fold: from grad_pair (H, 2d, 2d) and grad_value (H, 2d, e) to
+   grad_token_weight and grad_token_bias (d, m) and grad_qkv_weight (3m, m); proj is variant_fold's.
+   Returns 0, or 1 as variant_fold. */
+int variant_fold_backward(int d, int m, int H, float scale, const float *restrict token_weight,
+                          const float *restrict token_bias, const float *restrict qkv_weight, const float *restrict proj,
+                          const float *restrict grad_pair, const float *restrict grad_value,
+                          float *restrict grad_token_weight, float *restrict grad_token_bias, float *restrict grad_qkv_weight) {
+    const int e = m / H, t = 2 * d;
+    float *scratch = malloc(sizeof(float) * (2 * (size_t)t * m + (size_t)t * 3 * m));
+    if (!scratch) return 1;
+    float *emb = scratch, *grad_emb = emb + (size_t)t * m, *grad_proj = grad_emb + (size_t)t * m;
+    memcpy(emb, token_weight, sizeof(float) * d * m);
+    memcpy(emb + (size_t)d * m, token_bias, sizeof(float) * d * m);
+    for (int h = 0; h < H; h++) {
+        const float *gp = grad_pair + (size_t)h * t * t;
+        /* pair = scale Q K^T: into Q (grad_pair K) and into K (grad_pair^T Q, the transpose's strides swapped) */
+        matmul(t, t, e, gp, t, 1, proj + (size_t)m + h * e, 3 * m, grad_proj + (size_t)h * e, 3 * m);
+        matmul(t, t, e, gp, 1, t, proj + (size_t)h * e, 3 * m, grad_proj + (size_t)m + h * e, 3 * m);
+        for (int r = 0; r < t; r++) {
+            float *gq = grad_proj + (size_t)r * 3 * m + h * e, *gk = gq + m;
+            for (int s = 0; s < e; s++) {
+                gq[s] *= scale;
+                gk[s] *= scale;
+            }
+            memcpy(gq + 2 * m, grad_value + ((size_t)h * t + r) * e, sizeof(float) * e);
+        }
+    }
+    /* proj = E W^QKV^T: into E (grad_proj W^QKV) and into W^QKV (grad_proj^T E) */
+    matmul(t, 3 * m, m, grad_proj, 3 * m, 1, qkv_weight, m, grad_emb, m);
+    matmul(3 * m, t, m, grad_proj, 1, 3 * m, emb, m, grad_qkv_weight, m);
+    memcpy(grad_token_weight, grad_emb, sizeof(float) * d * m);
+    memcpy(grad_token_bias, grad_emb + (size_t)d * m, sizeof(float) * d * m);
+    free(scratch);
+    return 0;
 }
