@@ -192,9 +192,9 @@ class _NativeReadout(th.autograd.Function):
 
     For u (B, d, width), weight (d, K, width) and bias (d, K), float32; out is (B, d, K).
     Hard-Gated Attention's two outputs per feature make this a batched product of d
-    matrices two columns wide, where torch's ``einsum`` (measured here: about 0.85 ms
-    forward and backward at a minibatch of 64) runs far below its speed on wide shapes.
-    The backward sums the weight's and the bias's gradients over the batch in the kernel.
+    matrices two columns wide, where torch's ``einsum`` runs far below its speed on wide
+    shapes (BENCHMARKS.md, section 6b). The backward sums the weight's and the bias's
+    gradients over the batch in the kernel.
     """
 
     @staticmethod
@@ -223,9 +223,8 @@ class _NativeVariantFold(th.autograd.Function):
 
     From token_weight and token_bias (d, d_model) and W^QKV (3 d_model, d_model), float32.
     The torch ops for it are a handful of small products forward and some ten autograd
-    nodes backward, whose fixed costs are most of their time (measured here: about
-    390 us a minibatch, forward and backward); the kernel does the products in one call
-    each way and keeps the tokens' projection for the backward.
+    nodes backward, whose fixed costs are most of their time; the kernel does the
+    products in one call each way and keeps the tokens' projection for the backward.
     """
 
     @staticmethod
@@ -301,7 +300,7 @@ def _inference_fold(module: nn.Module, weights: tuple[th.Tensor, ...], fold: Any
 
 def _frame_attention_fold(
     embed_weight: th.Tensor, embed_bias: th.Tensor, qkv_weight: th.Tensor, out_weight: th.Tensor, frames: int, heads: int
-) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
     """Products of Frame Attention's weights, formed once per batch (see :class:`FrameAttentionExtractor`).
 
     :return: ``proj`` = W^{QKV} [W^T | b] (3 d_model, F+1), whose rows are, per Q/K/V and head,
@@ -349,8 +348,7 @@ def _native_fold(
     frames: int, heads: int,
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
     """:func:`_frame_attention_fold` in the C kernel (``fa_fold``): one call where the torch ops are a
-    dozen on matrices of a few hundred values, each costing its fixed overhead (measured here:
-    about 145 us a minibatch, and about 200 us for the backward)."""
+    dozen on matrices of a few hundred values, whose fixed costs are most of their time."""
     d_model = embed_weight.shape[0]
     embed_weight, embed_bias = embed_weight.contiguous(), embed_bias.contiguous()
     qkv_weight, out_weight = qkv_weight.contiguous(), out_weight.contiguous()
