@@ -155,11 +155,14 @@ class Architecture:
 # side by side per phase (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that
 # run's update/rollout split); then the variants' kernel from the features (2026-12-17 evening:
 # 0.914, 0.877, 0.898 for Feature, Selective and Hard-Gated), measured side by side per PPO step
-# (section 6, the median of 6 rounds' ratios).
+# (section 6, the median of 6 rounds' ratios); then Hard-Gated's read-out with W^O folded into it
+# (2026-12-17 night: 0.819, the same way). The folds in C that came with it measured within the
+# rounds' spread per PPO step for the other three (section 6), so their costs stay.
 # Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
 # on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), 4 rounds each: Frame Attention's
 # measured 2026-12-17 with the kernel's first version (d4c0213; 5.4x mlp at 108 tokens against 1.75x
-# at 28), the variants' with their kernel from the features (c0c4a43; 5.8-6.2x at 108 tokens).
+# at 28), Feature's and Selective's with their kernel from the features (c0c4a43; 5.8-6.2x at 108
+# tokens), Hard-Gated's with its folded read-out (6.45x at 108 tokens, 1.84x at 28).
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
@@ -175,8 +178,8 @@ _REGISTRY = (
         {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.28, 0.51, 0.21),
     ),
     Architecture(
-        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 2.35, "fa_cli.nets:HardGatedAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.37, 0.51, 0.12),
+        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 1.92, "fa_cli.nets:HardGatedAttentionExtractor",
+        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.57, 0.00, 0.43),
     ),
 )
 
