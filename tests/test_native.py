@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from fa_cli import native
+from fa_cli import native, nets
 from fa_cli.nets import EXTRACTORS, FrameAttentionExtractor
 
 th.set_num_threads(1)
@@ -108,6 +108,57 @@ def test_the_variants_kernel_at_sizes_off_its_vector_width(arch, tokens, d_model
     names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
     for name, c, t in zip(names, with_c, with_torch):
         assert (c - t).abs().max() <= 1e-5 * t.abs().max(), (name, (c - t).abs().max(), t.abs().max())
+
+
+def _close(got: th.Tensor, want: th.Tensor) -> bool:
+    return bool((got - want).abs().max() <= 1e-5 * want.abs().max())
+
+
+@needs_compiler
+@pytest.mark.parametrize(("d_model", "heads", "frames"), [(64, 4, 4), (12, 3, 3)])
+def test_frame_attentions_fold_in_c_is_the_torch_fold(d_model, heads, frames) -> None:
+    # The products of the weights (fa_fold) and their backward, at the paper's sizes and off the vector widths.
+    th.manual_seed(d_model)
+    weights = (th.randn(d_model, frames), th.randn(d_model), th.randn(3 * d_model, d_model), th.randn(d_model, d_model))
+    with_c = nets._native_fold(native.kernels(), *weights, frames, heads)
+    with_torch = nets._frame_attention_fold(*weights, frames, heads)
+    assert all(_close(c, t) for c, t in zip(with_c, with_torch))
+    grads = (th.randn(frames + 1, heads * frames), th.randn(heads * frames, d_model), th.randn(d_model))
+    back_c = nets._native_fold_backward(native.kernels(), *grads, with_c[0], *weights, frames, heads)
+    back_torch = nets._frame_attention_fold_backward(*grads, with_torch[0], *weights, frames, heads)
+    assert all(_close(c, t) for c, t in zip(back_c, back_torch))
+
+
+@needs_compiler
+@pytest.mark.parametrize(("tokens", "d_model", "heads"), [(28, 64, 4), (5, 12, 3), (9, 48, 2)])
+def test_the_variants_fold_and_hard_gated_read_out_in_c_are_the_torch_ops(tokens, d_model, heads) -> None:
+    th.manual_seed(tokens)
+    d_k = d_model // heads
+    token_weight, token_bias = th.randn(tokens, d_model, requires_grad=True), th.randn(tokens, d_model, requires_grad=True)
+    qkv_weight = th.randn(3 * d_model, d_model, requires_grad=True)
+    weights = (token_weight, token_bias, qkv_weight)
+
+    def torch_fold() -> tuple[th.Tensor, th.Tensor]:
+        qkv = (th.cat((token_weight, token_bias)) @ qkv_weight.T).view(2 * tokens, 3, heads, d_k).permute(1, 2, 0, 3)
+        return qkv[0] @ qkv[1].transpose(1, 2) * d_k**-0.5, qkv[2]
+
+    grad_pair, grad_value = th.randn(heads, 2 * tokens, 2 * tokens), th.randn(heads, 2 * tokens, d_k)
+    results = []
+    for fold in (lambda: nets._NativeVariantFold.apply(native.kernels(), *weights, heads), torch_fold):
+        pair, value = fold()
+        grads = th.autograd.grad((pair, value), weights, (grad_pair, grad_value))
+        results.append((pair, value, *grads))
+    assert all(_close(c, t) for c, t in zip(*results))
+    # Hard-Gated Attention's read-out, two dot products per feature.
+    u = th.randn(7, tokens, d_model, requires_grad=True)
+    readout_weight, readout_bias = th.randn(tokens, 2, d_model, requires_grad=True), th.randn(tokens, 2, requires_grad=True)
+    grad_out = th.randn(7, tokens, 2)
+    results = []
+    for readout in (lambda: nets._NativeReadout.apply(native.kernels(), u, readout_weight, readout_bias),
+                    lambda: th.einsum("bin,ikn->bik", u, readout_weight) + readout_bias):
+        out = readout()
+        results.append((out, *th.autograd.grad(out, (u, readout_weight, readout_bias), grad_out)))
+    assert all(_close(c, t) for c, t in zip(*results))
 
 
 @needs_compiler
