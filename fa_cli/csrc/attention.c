@@ -405,8 +405,8 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
 
    with u (n, d, width), w (d, K, width), bias (d, K) and out (n, d, K). nets folds the output
    projection into w, so u is the heads' output. K is 2 there (the attended value and the gate's
-   logit): one batched product of d matrices a column or two wide, which torch runs at a few
-   percent of its speed on wide ones. */
+   logit): one batched product of d matrices a column or two wide, which torch runs far below
+   its speed on wide ones. */
 void feature_readout(int n, int d, int K, int width, const float *restrict u, const float *restrict w,
                      const float *restrict bias, float *restrict out) {
     for (int b = 0; b < n; b++)
