@@ -254,6 +254,18 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def against_baselines(rows: list[dict[str, Any]]) -> str:
+    """Each arch's time per step against its ``(baseline)`` row, round by round (CPU time): median (range); '' without baselines."""
+    by_name = {row["arch"]: row for row in rows}
+    parts = []
+    for row in rows:
+        base = by_name.get(f"{row['arch']} (baseline)")
+        if base:
+            ratios = [b / n for n, b in zip(row["rounds_steps_per_cpu_s"], base["rounds_steps_per_cpu_s"])]
+            parts.append(f"{row['arch']} {statistics.median(ratios):.3f} ({min(ratios):.2f}-{max(ratios):.2f})")
+    return f"Time per step against the baseline, round by round: {'; '.join(parts)}." if parts else ""
+
+
 def target_met(result: dict[str, Any]) -> tuple[float | None, bool | None]:
     """frame_attention's time per step vs mlp's, and whether it is within the target (None: not measured)."""
     ratio = next((row["time_per_step_vs_mlp"] for row in result["rows"] if row["arch"] == "frame_attention"), None)
@@ -298,9 +310,11 @@ def markdown(result: dict[str, Any]) -> str:
     if variants_ok is not None:
         verdict += (f" Variants at most {VARIANT_TARGET}x: slowest measured **{worst:.2f}x**: "
                     f"{'**met**' if variants_ok else '**missed**'}.")
+    paired = against_baselines(result["rows"])
     return "\n".join([
         table(result["rows"]),
         "",
+        *([paired, ""] if paired else []),
         settings(result),
         "",
         f"Target: `frame_attention` at most {result.get('target', TARGET)}x the time per step of `mlp` (CPU time per "
