@@ -444,6 +444,14 @@ void feature_readout_backward(int n, int d, int K, int width, const float *restr
         }
 }
 
+/* E^T = [W^T | b]^T (F+1, m) and W^O^T (m, m), what fa_fold and its backward read row by row */
+static void fa_fold_operands(int m, int F, const float *restrict embed_weight, const float *restrict embed_bias,
+                             const float *restrict out_weight, float *restrict emb_t, float *restrict out_t) {
+    transpose(m, F, embed_weight, emb_t);
+    memcpy(emb_t + (size_t)F * m, embed_bias, sizeof(float) * m);
+    transpose(m, m, out_weight, out_t);
+}
+
 /* Frame Attention's folds (nets._frame_attention_fold). With m = d_model, e = m / H values a head,
    E = [W^T | b] (m, F+1: the embedding's weight W (F -> m) and bias b) and P = W^QKV E (3m, F+1),
    whose row h e + s is head h's query row s, m + h e + s its key row and 2m + h e + s its value row:
@@ -462,9 +470,7 @@ int fa_fold(int m, int H, int F, const float *restrict embed_weight, const float
     float *scratch = malloc(sizeof(float) * ((size_t)A * m + (size_t)m * m + m));
     if (!scratch) return 1;
     float *emb_t = scratch, *out_t = emb_t + (size_t)A * m, *row = out_t + (size_t)m * m; /* E^T, W^O^T */
-    transpose(m, F, embed_weight, emb_t);
-    memcpy(emb_t + (size_t)F * m, embed_bias, sizeof(float) * m);
-    transpose(m, m, out_weight, out_t);
+    fa_fold_operands(m, F, embed_weight, embed_bias, out_weight, emb_t, out_t);
     for (int r = 0; r < 3 * m; r++)
         for (int a = 0; a < A; a++) {
             float sum = 0.0f;
@@ -507,9 +513,7 @@ int fa_fold_backward(int m, int H, int F, const float *restrict embed_weight, co
     if (!scratch) return 1;
     float *emb_t = scratch, *out_t = emb_t + (size_t)A * m, *grad_out_t = out_t + (size_t)m * m;
     float *grad_emb_t = grad_out_t + (size_t)m * m, *grad_proj = grad_emb_t + (size_t)A * m;
-    transpose(m, F, embed_weight, emb_t);
-    memcpy(emb_t + (size_t)F * m, embed_bias, sizeof(float) * m);
-    transpose(m, m, out_weight, out_t);
+    fa_fold_operands(m, F, embed_weight, embed_bias, out_weight, emb_t, out_t);
     for (int h = 0; h < H; h++) {
         const float *pq = proj + (size_t)h * e * A, *pk = pq + (size_t)m * A, *pv = pk + (size_t)m * A;
         float *gq = grad_proj + (size_t)h * e * A, *gk = gq + (size_t)m * A, *gv = gk + (size_t)m * A;
@@ -564,6 +568,12 @@ int fa_fold_backward(int m, int H, int F, const float *restrict embed_weight, co
     return 0;
 }
 
+/* [a; b]: `count` values of a, then `count` of b (the tokens' embedding E = [w; b] of variant_fold) */
+static void stack_rows(int count, const float *restrict a, const float *restrict b, float *restrict out) {
+    memcpy(out, a, sizeof(float) * count);
+    memcpy(out + count, b, sizeof(float) * count);
+}
+
 /* The variants' folds (nets._NewestFrameAttention._kernel_fold), what variant_attend reads. With m =
    d_model, e = m / H, the tokens' embedding E = [w; b] (2d, m: token_weight's rows, then
    token_bias's) and proj = E W^QKV^T (2d, 3m), whose columns h e + s, m + h e + s and 2m + h e + s
@@ -580,8 +590,7 @@ int variant_fold(int d, int m, int H, float scale, const float *restrict token_w
     float *scratch = malloc(sizeof(float) * ((size_t)t * m + (size_t)3 * m * m + (size_t)e * t));
     if (!scratch) return 1;
     float *emb = scratch, *qkv_t = emb + (size_t)t * m, *k_t = qkv_t + (size_t)3 * m * m;
-    memcpy(emb, token_weight, sizeof(float) * d * m);
-    memcpy(emb + (size_t)d * m, token_bias, sizeof(float) * d * m);
+    stack_rows(d * m, token_weight, token_bias, emb);
     transpose(3 * m, m, qkv_weight, qkv_t);
     matmul(t, m, 3 * m, emb, m, 1, qkv_t, 3 * m, proj, 3 * m);
     for (int h = 0; h < H; h++) {
@@ -607,8 +616,7 @@ int variant_fold_backward(int d, int m, int H, float scale, const float *restric
     float *scratch = malloc(sizeof(float) * (2 * (size_t)t * m + (size_t)t * 3 * m));
     if (!scratch) return 1;
     float *emb = scratch, *grad_emb = emb + (size_t)t * m, *grad_proj = grad_emb + (size_t)t * m;
-    memcpy(emb, token_weight, sizeof(float) * d * m);
-    memcpy(emb + (size_t)d * m, token_bias, sizeof(float) * d * m);
+    stack_rows(d * m, token_weight, token_bias, emb);
     for (int h = 0; h < H; h++) {
         const float *gp = grad_pair + (size_t)h * t * t;
         /* pair = scale Q K^T: into Q (grad_pair K) and into K (grad_pair^T Q, the transpose's strides swapped) */
