@@ -9,7 +9,10 @@ the work of one PPO minibatch on a fixed batch of observations from the env:
 - optimizer: ``clip_grad_norm_`` (max_grad_norm) and ``optimizer.step()``, and
   ``zero_grad`` (set to None);
 - rollout: ``policy(obs)`` under ``torch.no_grad()`` on one vectorized step
-  (n_envs observations), what ``collect_rollouts`` calls every step.
+  (n_envs observations), what ``collect_rollouts`` calls every step. The weights
+  stay fixed over a rollout's n_steps calls, so what the extractors keep between
+  no-grad calls (folded weights, transposed copies) is formed once per rollout:
+  each timed call follows an untimed one on the same weights.
 
 Archs (and, with ``--baseline``, the same attention archs built from another copy of
 ``fa_cli/nets.py``, e.g. the last commit's) alternate call by call, so load from other
@@ -186,6 +189,8 @@ def run(archs: list[str], calls: int, baseline: Path | None) -> dict[str, Any]:
     for i in range(warm + calls):
         for name in names[i % len(names):] + names[: i % len(names)]:
             for phase in PHASES:
+                if phase == "rollout":
+                    steps[name][phase]()  # the rollout's first call on these weights, untimed
                 started = time.process_time()
                 steps[name][phase]()
                 if i >= warm:
