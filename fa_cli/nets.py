@@ -148,9 +148,10 @@ class _NativeVariantAttention(th.autograd.Function):
     ``pair`` (three multiply-adds a score), their softmax, and the values ``x_j w_j + t_j``
     in the core's cache, and writes u as (B, d, d_model), the layout the output projection
     reads. The weights (B, heads, d, d) are those of :class:`_FlushedSoftmax` (values below
-    1.2e-38 are 0) up to float32 rounding. The backward forms the values again (nothing but
-    the inputs and the weights is saved) and sums the folds' gradients over the batch in
-    the kernel.
+    1.2e-38 are 0) up to float32 rounding; the kernel writes them keys first, so they come
+    out as the transposed view of a (B, heads, keys, queries) tensor. The backward forms the
+    values again (nothing but the inputs and the weights is saved) and sums the folds'
+    gradients over the batch in the kernel.
     """
 
     @staticmethod
@@ -160,11 +161,12 @@ class _NativeVariantAttention(th.autograd.Function):
         pair, value = pair.contiguous(), value.contiguous()
         heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
         batch = x.shape[0]
-        weights, u = x.new_empty(batch, heads, d, d), x.new_empty(batch, d, heads * d_k)
+        keys_first, u = x.new_empty(batch, heads, d, d), x.new_empty(batch, d, heads * d_k)
         with _FlushDenormals():
             failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value),
-                                            _ptr(weights), _ptr(u))
+                                            _ptr(keys_first), _ptr(u))
         _check_kernel(failed)
+        weights = keys_first.transpose(-1, -2)  # (B, heads, queries, keys)
         ctx.save_for_backward(x, pair, value, weights)
         ctx.kernels = kernels
         ctx.mark_non_differentiable(weights)
@@ -174,13 +176,14 @@ class _NativeVariantAttention(th.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad_u: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
         x, pair, value, weights = ctx.saved_tensors
+        keys_first = weights.transpose(-1, -2)  # the kernel's own layout again, contiguous
         heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
         grad_u = grad_u.contiguous()
         grad_x = x.new_empty(x.shape[0], d) if ctx.needs_input_grad[1] else None
         grad_pair, grad_value = th.empty_like(pair), th.empty_like(value)
         with _FlushDenormals():
             failed = ctx.kernels.variant_attend_backward(
-                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value), _ptr(weights), _ptr(grad_u),
+                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value), _ptr(keys_first), _ptr(grad_u),
                 None if grad_x is None else _ptr(grad_x), _ptr(grad_pair), _ptr(grad_value),
             )
         _check_kernel(failed)

@@ -66,15 +66,24 @@ static void transpose(int rows, int cols, const float *restrict in, float *restr
 /* Both kernels' products are small matrix products (28 x 4 by 4 x 112 for Frame Attention,
    28 x 16 by 16 x 32 for the variants), written as one helper: 4 rows by 16 (or 8) columns of
    the output at a time, held in registers (GCC's and Clang's vector types) while the inner
-   dimension runs. The variants pad their keys to a multiple of 8, dp, so that every score row is
-   whole vectors; the pads' scores are set far below any real one, and their weights come out 0. */
+   dimension runs. The variants pad their queries to a multiple of 8, dp, so that their vectors
+   run over whole blocks of 8 queries; the pads' values are 0 and never leave the kernel. */
 typedef float vec8 __attribute__((vector_size(32)));
-#define PAD_SCORE -1.0e30f
+typedef int32_t vint8 __attribute__((vector_size(32)));
 
 static inline int padded(int d) { return (d + 7) & ~7; }
 static inline vec8 load8(const float *p) { vec8 x; memcpy(&x, p, sizeof x); return x; }
 static inline void store8(float *p, vec8 x) { memcpy(p, &x, sizeof x); }
 static inline float sum8(vec8 x) { return ((x[0] + x[4]) + (x[1] + x[5])) + ((x[2] + x[6]) + (x[3] + x[7])); }
+static inline vec8 max8(vec8 a, vec8 b) {
+    const vint8 take_a = a > b;
+    return (vec8)(((vint8)a & take_a) | ((vint8)b & ~take_a));
+}
+static inline vec8 exp8(vec8 x) { /* exp_nonpositive lane by lane: the compiler vectorizes it */
+    vec8 y;
+    for (int l = 0; l < 8; l++) y[l] = exp_nonpositive(x[l]);
+    return y;
+}
 
 /* out (m, n) = a (m, k) times b (k, n); a's element (i, p) is a[i * a_row + p * a_col] (so a transposed
    is the same product with the strides swapped), b's and out's rows `ldb` and `ldo` floats apart */
@@ -130,17 +139,6 @@ static void matmul(int m, int k, int n, const float *restrict a, int a_row, int 
             for (int p = 0; p < k; p++) sum += a[(size_t)i * a_row + (size_t)p * a_col] * load8(b + (size_t)p * ldb + c);
             store8(out + (size_t)i * ldo + c, sum);
         }
-}
-
-/* The largest of a row of whole vectors (n a multiple of 8), in 8 lanes so the compiler vectorizes it */
-static inline float row_max8(int n, const float *restrict row) {
-    float lanes[8];
-    memcpy(lanes, row, sizeof lanes);
-    for (int j = 8; j < n; j += 8)
-        for (int l = 0; l < 8; l++) lanes[l] = row[j + l] > lanes[l] ? row[j + l] : lanes[l];
-    float largest = lanes[0];
-    for (int l = 1; l < 8; l++) largest = lanes[l] > largest ? lanes[l] : largest;
-    return largest;
 }
 
 /* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
@@ -249,10 +247,12 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
    The four d x d products of the folds are formed once per batch, as pair (H, 2d, 2d) =
    [a; c] [p; r]^T / sqrt(e) (one batched product in nets), and each score costs three
    multiply-adds instead of e. x is (n, d) with rows `ldx` floats apart (the newest frame, a view
-   of the stacked observation); value (H, 2d, e) is [w; t] per head; weights (n, H, d, d); u (n, d,
-   H e), the layout the output projection reads. A block's values are formed in the cache from x
-   and never stored. Score rows are padded to whole vectors (dp): the pads' scores are set far
-   below any real one, so their weights come out 0. */
+   of the stacked observation); value (H, 2d, e) is [w; t] per head; u (n, d, H e), the layout
+   the output projection reads. The weights are written keys first, weights_t[b, h, j, i] =
+   weights[b, h, i, j] (nets hands out the transposed view): the vectors run over 8 queries at
+   a time, so each query's softmax (its maximum, its sum) runs down the lanes of whole vectors
+   instead of across the lanes of one, and no sum ever crosses a vector. A block's values are
+   formed in the cache from x and never stored. */
 
 /* out[i, s] = x[i] w[i, s] + c[i, s], for the rows i < rows of `cols` values */
 static inline void tokens(int rows, int cols, const float *restrict x, const float *restrict w, const float *restrict c,
@@ -261,139 +261,140 @@ static inline void tokens(int rows, int cols, const float *restrict x, const flo
         for (int s = 0; s < cols; s++) out[(size_t)i * cols + s] = x[i] * w[(size_t)i * cols + s] + c[(size_t)i * cols + s];
 }
 
-/* The pair products of one head, (2d, 2d), as the kernels read them: (d, 4, dp), row i holding
-   row i of a.p, a.r, c.p and c.r, each padded with 0 to dp */
-static void pair_rows(int d, int dp, const float *restrict pair, float *restrict out) {
+/* The pair products of one head, (2d, 2d), as the kernels read them: (d, 4, dp), row j holding
+   column j of a.p, a.r, c.p and c.r (over the queries i), each padded with 0 to dp */
+static void pair_columns(int d, int dp, const float *restrict pair, float *restrict out) {
     memset(out, 0, sizeof(float) * d * 4 * dp);
-    for (int i = 0; i < d; i++)
-        for (int part = 0; part < 4; part++)
-            memcpy(out + ((size_t)i * 4 + part) * dp, pair + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d,
-                   sizeof(float) * d);
+    for (int part = 0; part < 4; part++)
+        for (int i = 0; i < d; i++) {
+            const float *row = pair + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d;
+            for (int j = 0; j < d; j++) out[((size_t)j * 4 + part) * dp + i] = row[j];
+        }
 }
 
 /* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
 int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
                    const float *restrict value, float *restrict weights, float *restrict u) {
     const int dp = padded(d);
-    float *scratch = malloc(sizeof(float) * ((size_t)4 * d * dp + (size_t)d * e + (size_t)d * dp + dp + d));
+    float *scratch = malloc(sizeof(float) * ((size_t)4 * d * dp + (size_t)d * e + (size_t)d * dp + dp));
     if (!scratch) return 1;
     float *m = scratch, *v = m + (size_t)4 * d * dp, *scores = v + (size_t)d * e, *xp = scores + (size_t)d * dp;
-    float *inverse = xp + dp;
     memset(xp, 0, sizeof(float) * dp);
-    for (int h = 0; h < H; h++) { /* heads outside, so a head's pair products stay in the core's cache */
-        pair_rows(d, dp, pair + (size_t)h * 4 * d * d, m);
+    for (int h = 0; h < H; h++) {
+        pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
-            float *wb = weights + ((size_t)b * H + h) * d * d;
-            for (int i = 0; i < d; i++) {
-                const float *ap = m + (size_t)i * 4 * dp, *ar = ap + dp, *cp = ar + dp, *cr = cp + dp;
-                const float xi = xp[i];
-                float *row = scores + (size_t)i * dp;
-                for (int j = 0; j < dp; j += 8) {
-                    const vec8 xj = load8(xp + j);
-                    store8(row + j, xi * (xj * load8(ap + j) + load8(ar + j)) + (xj * load8(cp + j) + load8(cr + j)));
+            for (int ib = 0; ib < dp; ib += 8) { /* queries ib .. ib + 7: the scores, their softmax down the keys j */
+                const vec8 xi = load8(xp + ib);
+                vec8 col_max = {0};
+                for (int j = 0; j < d; j++) {
+                    const float *mj = m + (size_t)j * 4 * dp + ib;
+                    const float xj = xp[j];
+                    const vec8 s = xi * (xj * load8(mj) + load8(mj + dp)) + (xj * load8(mj + 2 * dp) + load8(mj + 3 * dp));
+                    store8(scores + (size_t)j * dp + ib, s);
+                    col_max = j ? max8(s, col_max) : s;
                 }
-                for (int j = d; j < dp; j++) row[j] = PAD_SCORE;
-                const float row_max = row_max8(dp, row);
-                vec8 row_sum = {0};
-                for (int j = 0; j < dp; j += 8) {
-                    vec8 y;
-                    for (int l = 0; l < 8; l++) y[l] = exp_nonpositive(row[j + l] - row_max);
-                    store8(row + j, y);
-                    row_sum += y;
+                vec8 col_sum = {0};
+                for (int j = 0; j < d; j++) {
+                    const vec8 y = exp8(load8(scores + (size_t)j * dp + ib) - col_max);
+                    store8(scores + (size_t)j * dp + ib, y);
+                    col_sum += y;
                 }
-                inverse[i] = 1.0f / sum8(row_sum);
+                const vec8 inverse = 1.0f / col_sum;
+                for (int j = 0; j < d; j++) store8(scores + (size_t)j * dp + ib, load8(scores + (size_t)j * dp + ib) * inverse);
             }
-            /* the weights, normalized on their way out; the value product reads them there */
-            for (int i = 0; i < d; i++)
-                for (int j = 0; j < d; j++) wb[(size_t)i * d + j] = scores[(size_t)i * dp + j] * inverse[i];
+            float *wb = weights + ((size_t)b * H + h) * d * d; /* keys first, as the scores */
+            for (int j = 0; j < d; j++) memcpy(wb + (size_t)j * d, scores + (size_t)j * dp, sizeof(float) * d);
             const float *w = value + (size_t)h * 2 * d * e;
             tokens(d, e, xp, w, w + (size_t)d * e, v);
-            matmul(d, d, e, wb, d, 1, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
+            matmul(d, d, e, scores, 1, dp, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
         }
     }
     free(scratch);
     return 0;
 }
 
-/* The backward of variant_attend: from grad_u (n, d, H e) to grad_pair (H, 2d, 2d) and grad_value
-   (H, 2d, e), summed over the samples, and to grad_x (n, d), unless it is NULL. */
+/* The backward of variant_attend: from grad_u (n, d, H e) and the weights as variant_attend wrote
+   them (keys first) to grad_pair (H, 2d, 2d) and grad_value (H, 2d, e), summed over the samples,
+   and to grad_x (n, d), unless it is NULL. */
 int variant_attend_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
                             const float *restrict value, const float *restrict weights, const float *restrict grad_u,
                             float *restrict grad_x, float *restrict grad_pair, float *restrict grad_value) {
     const int dp = padded(d);
-    const size_t rows = (size_t)d * 4 * dp;
-    float *scratch = malloc(sizeof(float) * (2 * rows + (size_t)3 * e * dp + (size_t)d * e + (size_t)d * dp + 2 * (size_t)dp));
+    const size_t cols = (size_t)d * 4 * dp;
+    float *scratch = malloc(sizeof(float) * (2 * cols + (size_t)e * dp + (size_t)2 * d * e + (size_t)2 * d * dp + 2 * (size_t)dp));
     if (!scratch) return 1;
-    float *m = scratch, *grad_m = m + rows, *w_t = grad_m + rows, *t_t = w_t + (size_t)e * dp, *v_t = t_t + (size_t)e * dp;
-    float *grad_v = v_t + (size_t)e * dp, *grad_scores = grad_v + (size_t)d * e;
-    float *xp = grad_scores + (size_t)d * dp, *grad_xk = xp + dp;
+    float *m = scratch, *grad_m = m + cols, *gu_t = grad_m + cols, *v = gu_t + (size_t)e * dp, *grad_v = v + (size_t)d * e;
+    float *wp = grad_v + (size_t)d * e, *grad_scores = wp + (size_t)d * dp, *xp = grad_scores + (size_t)d * dp;
+    float *grad_xq = xp + dp;
     memset(xp, 0, sizeof(float) * dp);
-    memset(w_t, 0, sizeof(float) * 2 * e * dp);
+    memset(gu_t, 0, sizeof(float) * e * dp);
+    memset(wp, 0, sizeof(float) * d * dp);
     memset(grad_value, 0, sizeof(float) * H * 2 * d * e);
     if (grad_x)
         for (int b = 0; b < n; b++) memset(grad_x + (size_t)b * d, 0, sizeof(float) * d);
     for (int h = 0; h < H; h++) {
         const float *w = value + (size_t)h * 2 * d * e, *t = w + (size_t)d * e;
         float *grad_w = grad_value + (size_t)h * 2 * d * e, *grad_t = grad_w + (size_t)d * e;
-        pair_rows(d, dp, pair + (size_t)h * 4 * d * d, m);
-        memset(grad_m, 0, sizeof(float) * rows);
-        transpose_strided(d, e, w, e, w_t, dp);
-        transpose_strided(d, e, t, e, t_t, dp);
+        pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m);
+        memset(grad_m, 0, sizeof(float) * cols);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
             const float *wb = weights + ((size_t)b * H + h) * d * d, *gu = grad_u + (size_t)b * d * H * e + (size_t)h * e;
-            for (int s = 0; s < e; s++)
-                for (int j = 0; j < dp; j++) v_t[(size_t)s * dp + j] = xp[j] * w_t[(size_t)s * dp + j] + t_t[(size_t)s * dp + j];
-            /* Into the weights (grad_u v^T), then the softmax's backward, row by row (0 in the pads). */
-            matmul(d, e, dp, gu, H * e, 1, v_t, dp, grad_scores, dp);
-            for (int i = 0; i < d; i++) {
-                float *row = grad_scores + (size_t)i * dp;
-                const float *wi = wb + (size_t)i * d;
-                float dot = 0.0f;
-                for (int j = 0; j < d; j++) dot += wi[j] * row[j];
-                for (int j = 0; j < d; j++) row[j] = wi[j] * (row[j] - dot);
-                for (int j = d; j < dp; j++) row[j] = 0.0f;
+            for (int j = 0; j < d; j++) memcpy(wp + (size_t)j * dp, wb + (size_t)j * d, sizeof(float) * d);
+            for (int s = 0; s < e; s++) /* grad_u's block transposed, queries along the rows (0 in the pads) */
+                for (int i = 0; i < d; i++) gu_t[(size_t)s * dp + i] = gu[(size_t)i * H * e + s];
+            tokens(d, e, xp, w, t, v);
+            /* Into the weights (v grad_u^T, keys by queries), then the softmax's backward, column by column */
+            matmul(d, e, dp, v, e, 1, gu_t, dp, grad_scores, dp);
+            for (int ib = 0; ib < dp; ib += 8) {
+                vec8 dot = {0};
+                for (int j = 0; j < d; j++) dot += load8(wp + (size_t)j * dp + ib) * load8(grad_scores + (size_t)j * dp + ib);
+                for (int j = 0; j < d; j++) {
+                    float *g = grad_scores + (size_t)j * dp + ib;
+                    store8(g, load8(wp + (size_t)j * dp + ib) * (load8(g) - dot));
+                }
             }
-            /* Into the values (weights^T grad_u, the transpose's strides swapped), their folds and x. */
-            matmul(d, d, e, wb, 1, d, gu, H * e, grad_v, e);
-            for (int i = 0; i < d; i++) {
-                const float *gi = grad_v + (size_t)i * e, *wi = w + (size_t)i * e;
-                float *gwi = grad_w + (size_t)i * e, *gti = grad_t + (size_t)i * e;
+            /* Into the values (weights^T grad_u: the keys' rows of wp), their folds and x. */
+            matmul(d, d, e, wp, dp, 1, gu, H * e, grad_v, e);
+            for (int j = 0; j < d; j++) {
+                const float *gj = grad_v + (size_t)j * e, *wj = w + (size_t)j * e;
+                float *gwj = grad_w + (size_t)j * e, *gtj = grad_t + (size_t)j * e;
                 float dot = 0.0f;
                 for (int s = 0; s < e; s++) {
-                    gwi[s] += xp[i] * gi[s];
-                    gti[s] += gi[s];
-                    dot += gi[s] * wi[s];
+                    gwj[s] += xp[j] * gj[s];
+                    gtj[s] += gj[s];
+                    dot += gj[s] * wj[s];
                 }
-                if (grad_x) grad_x[(size_t)b * d + i] += dot;
+                if (grad_x) grad_x[(size_t)b * d + j] += dot;
             }
             /* Into the pair products and x, through the scores' four terms. */
-            memset(grad_xk, 0, sizeof(float) * dp);
-            for (int i = 0; i < d; i++) {
-                const float *ap = m + (size_t)i * 4 * dp, *ar = ap + dp, *cp = ar + dp, *row = grad_scores + (size_t)i * dp;
-                float *g_ap = grad_m + (size_t)i * 4 * dp, *g_ar = g_ap + dp, *g_cp = g_ar + dp, *g_cr = g_cp + dp;
-                const float xi = xp[i];
-                vec8 grad_xq = {0};
-                for (int j = 0; j < dp; j += 8) { /* vector types: the compiler cannot rule out aliasing here */
-                    const vec8 g = load8(row + j), xj = load8(xp + j), gx = g * xj, a = load8(ap + j);
-                    store8(g_ap + j, load8(g_ap + j) + xi * gx);
-                    store8(g_ar + j, load8(g_ar + j) + xi * g);
-                    store8(g_cp + j, load8(g_cp + j) + gx);
-                    store8(g_cr + j, load8(g_cr + j) + g);
-                    grad_xq += g * (xj * a + load8(ar + j));
-                    store8(grad_xk + j, load8(grad_xk + j) + g * (xi * a + load8(cp + j)));
+            memset(grad_xq, 0, sizeof(float) * dp);
+            for (int j = 0; j < d; j++) {
+                const float *mj = m + (size_t)j * 4 * dp, *row = grad_scores + (size_t)j * dp;
+                float *gm = grad_m + (size_t)j * 4 * dp;
+                const float xj = xp[j];
+                vec8 grad_xk = {0};
+                for (int ib = 0; ib < dp; ib += 8) {
+                    const vec8 g = load8(row + ib), xi = load8(xp + ib), gx = g * xi, a = load8(mj + ib);
+                    store8(gm + ib, load8(gm + ib) + xj * gx);
+                    store8(gm + dp + ib, load8(gm + dp + ib) + gx);
+                    store8(gm + 2 * dp + ib, load8(gm + 2 * dp + ib) + xj * g);
+                    store8(gm + 3 * dp + ib, load8(gm + 3 * dp + ib) + g);
+                    store8(grad_xq + ib, load8(grad_xq + ib) + g * (xj * a + load8(mj + dp + ib)));
+                    grad_xk += g * (xi * a + load8(mj + 2 * dp + ib));
                 }
-                if (grad_x) grad_x[(size_t)b * d + i] += sum8(grad_xq);
+                if (grad_x) grad_x[(size_t)b * d + j] += sum8(grad_xk);
             }
             if (grad_x)
-                for (int j = 0; j < d; j++) grad_x[(size_t)b * d + j] += grad_xk[j];
+                for (int i = 0; i < d; i++) grad_x[(size_t)b * d + i] += grad_xq[i];
         }
         float *gp = grad_pair + (size_t)h * 4 * d * d;
-        for (int i = 0; i < d; i++)
-            for (int part = 0; part < 4; part++)
-                memcpy(gp + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d, grad_m + ((size_t)i * 4 + part) * dp,
-                       sizeof(float) * d);
+        for (int part = 0; part < 4; part++)
+            for (int i = 0; i < d; i++) {
+                float *row = gp + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d;
+                for (int j = 0; j < d; j++) row[j] = grad_m[((size_t)j * 4 + part) * dp + i];
+            }
     }
     free(scratch);
     return 0;
