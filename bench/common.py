@@ -185,8 +185,13 @@ def load_nets_copy(path: Path) -> Any:
     """
     module = _load_module(path, "nets_baseline")
     if (path.parent / "native.py").exists() and hasattr(module, "native"):
-        module.native = _load_module(path.parent / "native.py", "native_baseline")
+        module.native = load_native_copy(path.parent)
     return module
+
+
+def load_native_copy(package: Path) -> Any:
+    """The ``native`` module of another copy of fa_cli: it builds and loads that copy's own C kernel source."""
+    return _load_module(package / "native.py", "native_baseline")
 
 
 def log(message: str) -> None:

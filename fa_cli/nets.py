@@ -148,10 +148,10 @@ class _NativeVariantAttention(th.autograd.Function):
     ``pair`` (three multiply-adds a score), their softmax, and the values ``x_j w_j + t_j``
     in the core's cache, and writes u as (B, d, d_model), the layout the output projection
     reads. The weights (B, heads, d, d) are those of :class:`_FlushedSoftmax` (values below
-    1.2e-38 are 0) up to float32 rounding; the kernel writes them keys first, so they come
-    out as the transposed view of a (B, heads, keys, queries) tensor. The backward forms the
-    values again (nothing but the inputs and the weights is saved) and sums the folds'
-    gradients over the batch in the kernel.
+    1.2e-38 are 0) up to float32 rounding; the kernel writes them keys first with the queries
+    padded to a multiple of 8, so they come out as a view, transposed, of a (B, heads, keys,
+    padded queries) tensor. The backward forms the values again (nothing but the inputs and
+    the weights is saved) and sums the folds' gradients over the batch in the kernel.
     """
 
     @staticmethod
@@ -161,12 +161,13 @@ class _NativeVariantAttention(th.autograd.Function):
         pair, value = pair.contiguous(), value.contiguous()
         heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
         batch = x.shape[0]
-        keys_first, u = x.new_empty(batch, heads, d, d), x.new_empty(batch, d, heads * d_k)
+        padded = (d + 7) // 8 * 8  # the kernel's dp
+        keys_first, u = x.new_empty(batch, heads, d, padded), x.new_empty(batch, d, heads * d_k)
         with _FlushDenormals():
             failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value),
                                             _ptr(keys_first), _ptr(u))
         _check_kernel(failed)
-        weights = keys_first.transpose(-1, -2)  # (B, heads, queries, keys)
+        weights = keys_first[..., :d].transpose(-1, -2)  # (B, heads, queries, keys), a view of the kernel's layout
         ctx.save_for_backward(x, pair, value, weights)
         ctx.kernels = kernels
         ctx.mark_non_differentiable(weights)
@@ -176,7 +177,7 @@ class _NativeVariantAttention(th.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad_u: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
         x, pair, value, weights = ctx.saved_tensors
-        keys_first = weights.transpose(-1, -2)  # the kernel's own layout again, contiguous
+        keys_first = weights.transpose(-1, -2)  # the kernel's layout again; it reads the padded rows from its start
         heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
         grad_u = grad_u.contiguous()
         grad_x = x.new_empty(x.shape[0], d) if ctx.needs_input_grad[1] else None

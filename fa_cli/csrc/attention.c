@@ -34,6 +34,9 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef __AVX__
+#include <immintrin.h>
+#endif
 
 /* exp(x) for x <= 0 (a score minus its column's maximum): Cephes' expf polynomial, within
    2 float32 ulp; 0 below -87.3, where exp(x) is a subnormal float, as the torch path's
@@ -55,6 +58,39 @@ static inline float exp_nonpositive(float x) {
 /* (rows, cols) -> (cols, rows), the input's rows `ld_in` floats apart and the output's `ld_out` */
 static void transpose_strided(int rows, int cols, const float *restrict in, int ld_in, float *restrict out, int ld_out) {
     for (int r = 0; r < rows; r++)
+        for (int c = 0; c < cols; c++) out[(size_t)c * ld_out + r] = in[(size_t)r * ld_in + c];
+}
+
+/* (rows, cols) -> (cols, rows) as transpose_strided, 8 x 8 blocks in registers where AVX has them */
+static void transpose8(int rows, int cols, const float *restrict in, int ld_in, float *restrict out, int ld_out) {
+    int r = 0;
+#ifdef __AVX__
+    if (cols % 8 == 0)
+        for (; r + 8 <= rows; r += 8)
+            for (int c = 0; c < cols; c += 8) {
+                const float *p = in + (size_t)r * ld_in + c;
+                __m256 r0 = _mm256_loadu_ps(p), r1 = _mm256_loadu_ps(p + ld_in), r2 = _mm256_loadu_ps(p + 2 * (size_t)ld_in),
+                       r3 = _mm256_loadu_ps(p + 3 * (size_t)ld_in), r4 = _mm256_loadu_ps(p + 4 * (size_t)ld_in),
+                       r5 = _mm256_loadu_ps(p + 5 * (size_t)ld_in), r6 = _mm256_loadu_ps(p + 6 * (size_t)ld_in),
+                       r7 = _mm256_loadu_ps(p + 7 * (size_t)ld_in);
+                __m256 t0 = _mm256_unpacklo_ps(r0, r1), t1 = _mm256_unpackhi_ps(r0, r1), t2 = _mm256_unpacklo_ps(r2, r3),
+                       t3 = _mm256_unpackhi_ps(r2, r3), t4 = _mm256_unpacklo_ps(r4, r5), t5 = _mm256_unpackhi_ps(r4, r5),
+                       t6 = _mm256_unpacklo_ps(r6, r7), t7 = _mm256_unpackhi_ps(r6, r7);
+                __m256 s0 = _mm256_shuffle_ps(t0, t2, 0x44), s1 = _mm256_shuffle_ps(t0, t2, 0xEE), s2 = _mm256_shuffle_ps(t1, t3, 0x44),
+                       s3 = _mm256_shuffle_ps(t1, t3, 0xEE), s4 = _mm256_shuffle_ps(t4, t6, 0x44), s5 = _mm256_shuffle_ps(t4, t6, 0xEE),
+                       s6 = _mm256_shuffle_ps(t5, t7, 0x44), s7 = _mm256_shuffle_ps(t5, t7, 0xEE);
+                float *o = out + (size_t)c * ld_out + r;
+                _mm256_storeu_ps(o, _mm256_permute2f128_ps(s0, s4, 0x20));
+                _mm256_storeu_ps(o + ld_out, _mm256_permute2f128_ps(s1, s5, 0x20));
+                _mm256_storeu_ps(o + 2 * (size_t)ld_out, _mm256_permute2f128_ps(s2, s6, 0x20));
+                _mm256_storeu_ps(o + 3 * (size_t)ld_out, _mm256_permute2f128_ps(s3, s7, 0x20));
+                _mm256_storeu_ps(o + 4 * (size_t)ld_out, _mm256_permute2f128_ps(s0, s4, 0x31));
+                _mm256_storeu_ps(o + 5 * (size_t)ld_out, _mm256_permute2f128_ps(s1, s5, 0x31));
+                _mm256_storeu_ps(o + 6 * (size_t)ld_out, _mm256_permute2f128_ps(s2, s6, 0x31));
+                _mm256_storeu_ps(o + 7 * (size_t)ld_out, _mm256_permute2f128_ps(s3, s7, 0x31));
+            }
+#endif
+    for (; r < rows; r++)
         for (int c = 0; c < cols; c++) out[(size_t)c * ld_out + r] = in[(size_t)r * ld_in + c];
 }
 
@@ -248,11 +284,14 @@ int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, cons
    [a; c] [p; r]^T / sqrt(e) (one batched product in nets), and each score costs three
    multiply-adds instead of e. x is (n, d) with rows `ldx` floats apart (the newest frame, a view
    of the stacked observation); value (H, 2d, e) is [w; t] per head; u (n, d, H e), the layout
-   the output projection reads. The weights are written keys first, weights_t[b, h, j, i] =
-   weights[b, h, i, j] (nets hands out the transposed view): the vectors run over 8 queries at
-   a time, so each query's softmax (its maximum, its sum) runs down the lanes of whole vectors
-   instead of across the lanes of one, and no sum ever crosses a vector. A block's values are
-   formed in the cache from x and never stored. */
+   the output projection reads. The weights are written keys first and the queries padded to a
+   multiple of 8, dp: weights (n, H, d, dp) with weights[b, h, j, i] the weight of key j for query
+   i (nets hands out the view of the first d queries, transposed). So the vectors run over 8
+   queries at a time, each query's softmax (its maximum, its sum) runs down the lanes of whole
+   vectors instead of across the lanes of one, and no sum crosses a vector; the pads (queries of
+   feature 0 and weights 0, so their scores are 0 and their weights 1/d) never reach u, and their
+   gradients are 0. The scores are formed and normalized in place in the weights, and the
+   backward reads them there. A block's values are formed in the cache from x and never stored. */
 
 /* out[i, s] = x[i] w[i, s] + c[i, s], for the rows i < rows of `cols` values */
 static inline void tokens(int rows, int cols, const float *restrict x, const float *restrict w, const float *restrict c,
@@ -276,14 +315,15 @@ static void pair_columns(int d, int dp, const float *restrict pair, float *restr
 int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
                    const float *restrict value, float *restrict weights, float *restrict u) {
     const int dp = padded(d);
-    float *scratch = malloc(sizeof(float) * ((size_t)4 * d * dp + (size_t)d * e + (size_t)d * dp + dp));
+    float *scratch = malloc(sizeof(float) * ((size_t)4 * d * dp + (size_t)d * e + dp));
     if (!scratch) return 1;
-    float *m = scratch, *v = m + (size_t)4 * d * dp, *scores = v + (size_t)d * e, *xp = scores + (size_t)d * dp;
+    float *m = scratch, *v = m + (size_t)4 * d * dp, *xp = v + (size_t)d * e;
     memset(xp, 0, sizeof(float) * dp);
     for (int h = 0; h < H; h++) {
         pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
+            float *wb = weights + ((size_t)b * H + h) * d * dp; /* keys first, queries padded to dp */
             for (int ib = 0; ib < dp; ib += 8) { /* queries ib .. ib + 7: the scores, their softmax down the keys j */
                 const vec8 xi = load8(xp + ib);
                 vec8 col_max = {0};
@@ -291,23 +331,21 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
                     const float *mj = m + (size_t)j * 4 * dp + ib;
                     const float xj = xp[j];
                     const vec8 s = xi * (xj * load8(mj) + load8(mj + dp)) + (xj * load8(mj + 2 * dp) + load8(mj + 3 * dp));
-                    store8(scores + (size_t)j * dp + ib, s);
+                    store8(wb + (size_t)j * dp + ib, s);
                     col_max = j ? max8(s, col_max) : s;
                 }
                 vec8 col_sum = {0};
                 for (int j = 0; j < d; j++) {
-                    const vec8 y = exp8(load8(scores + (size_t)j * dp + ib) - col_max);
-                    store8(scores + (size_t)j * dp + ib, y);
+                    const vec8 y = exp8(load8(wb + (size_t)j * dp + ib) - col_max);
+                    store8(wb + (size_t)j * dp + ib, y);
                     col_sum += y;
                 }
                 const vec8 inverse = 1.0f / col_sum;
-                for (int j = 0; j < d; j++) store8(scores + (size_t)j * dp + ib, load8(scores + (size_t)j * dp + ib) * inverse);
+                for (int j = 0; j < d; j++) store8(wb + (size_t)j * dp + ib, load8(wb + (size_t)j * dp + ib) * inverse);
             }
-            float *wb = weights + ((size_t)b * H + h) * d * d; /* keys first, as the scores */
-            for (int j = 0; j < d; j++) memcpy(wb + (size_t)j * d, scores + (size_t)j * dp, sizeof(float) * d);
             const float *w = value + (size_t)h * 2 * d * e;
             tokens(d, e, xp, w, w + (size_t)d * e, v);
-            matmul(d, d, e, scores, 1, dp, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
+            matmul(d, d, e, wb, 1, dp, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
         }
     }
     free(scratch);
@@ -315,21 +353,19 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
 }
 
 /* The backward of variant_attend: from grad_u (n, d, H e) and the weights as variant_attend wrote
-   them (keys first) to grad_pair (H, 2d, 2d) and grad_value (H, 2d, e), summed over the samples,
+   them (keys first, queries padded) to grad_pair (H, 2d, 2d) and grad_value (H, 2d, e), summed over the samples,
    and to grad_x (n, d), unless it is NULL. */
 int variant_attend_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
                             const float *restrict value, const float *restrict weights, const float *restrict grad_u,
                             float *restrict grad_x, float *restrict grad_pair, float *restrict grad_value) {
     const int dp = padded(d);
     const size_t cols = (size_t)d * 4 * dp;
-    float *scratch = malloc(sizeof(float) * (2 * cols + (size_t)e * dp + (size_t)2 * d * e + (size_t)2 * d * dp + 2 * (size_t)dp));
+    float *scratch = malloc(sizeof(float) * (2 * cols + (size_t)e * dp + (size_t)2 * d * e + (size_t)d * dp + 2 * (size_t)dp));
     if (!scratch) return 1;
     float *m = scratch, *grad_m = m + cols, *gu_t = grad_m + cols, *v = gu_t + (size_t)e * dp, *grad_v = v + (size_t)d * e;
-    float *wp = grad_v + (size_t)d * e, *grad_scores = wp + (size_t)d * dp, *xp = grad_scores + (size_t)d * dp;
-    float *grad_xq = xp + dp;
+    float *grad_scores = grad_v + (size_t)d * e, *xp = grad_scores + (size_t)d * dp, *grad_xq = xp + dp;
     memset(xp, 0, sizeof(float) * dp);
     memset(gu_t, 0, sizeof(float) * e * dp);
-    memset(wp, 0, sizeof(float) * d * dp);
     memset(grad_value, 0, sizeof(float) * H * 2 * d * e);
     if (grad_x)
         for (int b = 0; b < n; b++) memset(grad_x + (size_t)b * d, 0, sizeof(float) * d);
@@ -340,10 +376,8 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
         memset(grad_m, 0, sizeof(float) * cols);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
-            const float *wb = weights + ((size_t)b * H + h) * d * d, *gu = grad_u + (size_t)b * d * H * e + (size_t)h * e;
-            for (int j = 0; j < d; j++) memcpy(wp + (size_t)j * dp, wb + (size_t)j * d, sizeof(float) * d);
-            for (int s = 0; s < e; s++) /* grad_u's block transposed, queries along the rows (0 in the pads) */
-                for (int i = 0; i < d; i++) gu_t[(size_t)s * dp + i] = gu[(size_t)i * H * e + s];
+            const float *wp = weights + ((size_t)b * H + h) * d * dp, *gu = grad_u + (size_t)b * d * H * e + (size_t)h * e;
+            transpose8(d, e, gu, H * e, gu_t, dp); /* grad_u's block transposed, queries along the rows (0 in the pads) */
             tokens(d, e, xp, w, t, v);
             /* Into the weights (v grad_u^T, keys by queries), then the softmax's backward, column by column */
             matmul(d, e, dp, v, e, 1, gu_t, dp, grad_scores, dp);
