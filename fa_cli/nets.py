@@ -78,14 +78,45 @@ def _check_sizes(d_model: int, heads: int, **others: int) -> None:
         raise ConfigError(f"d_model ({d_model}) must be divisible by heads ({heads})")
 
 
-def shallow_mlp(in_dim: int, out_dim: int, features_dim: int) -> nn.Sequential:
+class CachedTransposeLinear(nn.Linear):
+    """``nn.Linear`` (the same parameters, initialisation and state-dict keys) whose forwards
+    without autograd multiply by a kept copy of W^T laid out in rows.
+
+    ``nn.Linear`` hands W^T to MKL as a transposed view, and MKL can run that product several
+    times slower than the same product with W^T stored in rows: g's first layer at a rollout
+    step's shape (16 x 1792 by 1792 x 64) took 4x as long on the Intel VM of BENCHMARKS.md
+    section 6b's first table. A rollout's weights stay fixed over all of its steps, so the copy
+    is made once per change of the weights (:func:`_inference_fold`). With autograd on, the
+    weights change at every optimizer step, and copying them costs about what it would save,
+    so training's forwards are ``nn.Linear``'s own.
+    """
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True) -> None:
+        super().__init__(in_features, out_features, bias=bias)
+        self._inference_fold: tuple[Any, Any] | None = None
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if th.is_grad_enabled():
+            self._inference_fold = None  # an optimizer step may follow; see _inference_fold
+            return super().forward(x)
+        weight_t = _inference_fold(self, (self.weight,), self._transposed_weight)
+        rows = x.reshape(-1, self.in_features)
+        y = rows @ weight_t if self.bias is None else th.addmm(self.bias, rows, weight_t)
+        return y.view(*x.shape[:-1], self.out_features)
+
+    def _transposed_weight(self) -> th.Tensor:
+        return self.weight.t().contiguous()
+
+
+def shallow_mlp(in_dim: int, out_dim: int, features_dim: int, first_layer: type[nn.Linear] = nn.Linear) -> nn.Sequential:
     """The paper's g: one hidden layer of size ``out_dim``, then the latent of size ``features_dim``.
 
     Both layers are followed by a ReLU: the latent is a feature vector that the
     preset's policy and value MLPs (``net_arch``) read, as SB3's own extractors
-    end in an activation.
+    end in an activation. Where g reads the d x d_model attended tokens, its first
+    layer is a :class:`CachedTransposeLinear`.
     """
-    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, features_dim), nn.ReLU())
+    return nn.Sequential(first_layer(in_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, features_dim), nn.ReLU())
 
 
 _TINY_DOUBLE = 2.2250738585072014e-308  # the smallest normal double; half of it is subnormal
@@ -690,7 +721,7 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
         self.embed = nn.Linear(frames, d_model)
         self.qkv = nn.Linear(d_model, 3 * d_model, bias=False)
         self.out_proj = nn.Linear(d_model, d_model, bias=False)
-        self.mlp = shallow_mlp(d * d_model, out_dim, features_dim)
+        self.mlp = shallow_mlp(d * d_model, out_dim, features_dim, CachedTransposeLinear)
         self.last_attention: th.Tensor | None = None
         self._inference_fold: tuple[Any, Any] | None = None  # see _inference_fold
 
@@ -854,7 +885,7 @@ class FeatureAttentionExtractor(_NewestFrameAttention):
     ) -> None:
         super().__init__(observation_space, frame_stack, d_model, heads, features_dim)
         _check_sizes(d_model, heads, out_dim=out_dim)
-        self.mlp = shallow_mlp(self.d * d_model, out_dim, features_dim)
+        self.mlp = shallow_mlp(self.d * d_model, out_dim, features_dim, CachedTransposeLinear)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         z_hat = self.attend(self.newest_frame(observations))

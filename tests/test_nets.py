@@ -21,6 +21,7 @@ from fa_cli.nets import (
     ARCH_DEFAULTS,
     EXTRACTORS,
     ActorOnlyAttentionPolicy,
+    CachedTransposeLinear,
     FeatureAttentionExtractor,
     FrameAttentionExtractor,
     HardGatedAttentionExtractor,
@@ -286,6 +287,37 @@ def test_forward_without_autograd_follows_the_weights(cls: type) -> None:
         for p in m.parameters():
             p.mul_(0.5)  # an in-place op bumps the version
         assert th.equal(m(x), fresh())
+
+
+@pytest.mark.parametrize("bias", [True, False])
+def test_cached_transpose_linear_is_nn_linear(bias: bool) -> None:
+    """The same parameters and initialisation as nn.Linear, its forward with autograd, and without
+    autograd the same products to rounding, from a copy of W^T that follows the weights."""
+    th.manual_seed(11)
+    ours = CachedTransposeLinear(40, 6, bias=bias)
+    th.manual_seed(11)
+    reference = nn.Linear(40, 6, bias=bias)
+    assert ours.state_dict().keys() == reference.state_dict().keys()
+    assert all(th.equal(ours.state_dict()[k], v) for k, v in reference.state_dict().items())
+    x, tokens = th.randn(7, 40), th.randn(5, 3, 40).transpose(0, 1)  # rows, and a 3-D batch (not contiguous)
+    assert th.equal(ours(x), reference(x))  # with autograd: nn.Linear's own forward
+    optimizer = th.optim.Adam(ours.parameters(), lr=0.05, fused=True)  # in place, versions not bumped
+    for _ in range(2):
+        with th.no_grad():
+            for batch in (x, tokens):
+                assert th.allclose(ours(batch), th.nn.functional.linear(batch, ours.weight, ours.bias), atol=1e-6)
+        optimizer.zero_grad()
+        ours(x).pow(2).sum().backward()
+        optimizer.step()
+    ours.load_state_dict(reference.state_dict())
+    with th.no_grad():
+        assert th.allclose(ours(x), reference(x), atol=1e-6)
+
+
+def test_g_reads_the_tokens_through_a_cached_transpose_linear() -> None:
+    for cls in (FrameAttentionExtractor, FeatureAttentionExtractor):
+        m = cls(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
+        assert type(m.mlp[0]) is CachedTransposeLinear and type(m.mlp[2]) is nn.Linear
 
 
 @pytest.mark.parametrize("cls", ATTENTION_CLASSES)
