@@ -82,13 +82,13 @@ class CachedTransposeLinear(nn.Linear):
     """``nn.Linear`` (the same parameters, initialisation and state-dict keys) whose forwards
     without autograd multiply by a kept copy of W^T laid out in rows.
 
-    ``nn.Linear`` hands W^T to MKL as a transposed view, and MKL can run that product several
-    times slower than the same product with W^T stored in rows: g's first layer at a rollout
-    step's shape (16 x 1792 by 1792 x 64) took 4x as long on the Intel VM of BENCHMARKS.md
-    section 6b's first table. A rollout's weights stay fixed over all of its steps, so the copy
-    is made once per change of the weights (:func:`_inference_fold`). With autograd on, the
-    weights change at every optimizer step, and copying them costs about what it would save,
-    so training's forwards are ``nn.Linear``'s own.
+    ``nn.Linear`` hands W^T to MKL as a transposed view, and MKL can run that product slower
+    than the same product with W^T stored in rows: for g's first layer at a rollout step's shape
+    (16 x 1792 by 1792 x 64) enough to take 6% off Frame Attention's and Feature-Attention's
+    rollout call on the Intel VM of BENCHMARKS.md section 6b. A rollout's weights stay fixed
+    over all of its steps, so the copy is made once per change of the weights
+    (:func:`_inference_fold`). With autograd on, the weights change at every optimizer step
+    and a copy per step would cost what it saves, so training's forwards are ``nn.Linear``'s own.
     """
 
     def __init__(self, in_features: int, out_features: int, bias: bool = True) -> None:

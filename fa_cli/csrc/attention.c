@@ -103,7 +103,8 @@ static void transpose(int rows, int cols, const float *restrict in, float *restr
    28 x 16 by 16 x 32 for the variants), written as one helper: 4 rows by 16 (or 8) columns of
    the output at a time, held in registers (GCC's and Clang's vector types) while the inner
    dimension runs. The variants pad their queries to a multiple of 8, dp, so that their vectors
-   run over whole blocks of 8 queries; the pads' values are 0 and never leave the kernel. */
+   run over whole blocks of 8 queries; the pads are queries of feature 0, whose weights fill the
+   weights' padding and never reach u. */
 typedef float vec8 __attribute__((vector_size(32)));
 typedef int32_t vint8 __attribute__((vector_size(32)));
 
@@ -319,7 +320,7 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
     if (!scratch) return 1;
     float *m = scratch, *v = m + (size_t)4 * d * dp, *xp = v + (size_t)d * e;
     memset(xp, 0, sizeof(float) * dp);
-    for (int h = 0; h < H; h++) {
+    for (int h = 0; h < H; h++) { /* heads outside, so a head's pair products stay in the core's cache */
         pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
@@ -353,8 +354,8 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
 }
 
 /* The backward of variant_attend: from grad_u (n, d, H e) and the weights as variant_attend wrote
-   them (keys first, queries padded) to grad_pair (H, 2d, 2d) and grad_value (H, 2d, e), summed over the samples,
-   and to grad_x (n, d), unless it is NULL. */
+   them (keys first, queries padded) to grad_pair (H, 2d, 2d) and grad_value (H, 2d, e), summed
+   over the samples, and to grad_x (n, d), unless it is NULL. */
 int variant_attend_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
                             const float *restrict value, const float *restrict weights, const float *restrict grad_u,
                             float *restrict grad_x, float *restrict grad_pair, float *restrict grad_value) {
