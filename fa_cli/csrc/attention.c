@@ -90,8 +90,7 @@ static void transpose8(int rows, int cols, const float *restrict in, int ld_in, 
                 _mm256_storeu_ps(o + 7 * (size_t)ld_out, _mm256_permute2f128_ps(s3, s7, 0x31));
             }
 #endif
-    for (; r < rows; r++)
-        for (int c = 0; c < cols; c++) out[(size_t)c * ld_out + r] = in[(size_t)r * ld_in + c];
+    transpose_strided(rows - r, cols, in + (size_t)r * ld_in, ld_in, out + r, ld_out); /* the rows left */
 }
 
 /* (rows, cols) -> (cols, rows) */
