@@ -9,10 +9,14 @@ further by the same number of steps. Reported per arch, as medians over the
 rounds: steps per wall-clock second, steps per CPU second of this process
 (what a job costs; robust to other processes competing for the cores), the
 split of wall time into rollout (env + policy forward) and update (PPO epochs),
-and time per step relative to ``mlp``, from CPU time (the ratio of the medians).
-Each round starts with a different arch (the order rotating). The targets:
-``frame_attention`` at most 1.8x the time per step of ``mlp``, each variant at most
-2.0x (an earlier target was 1.3x).
+and time per step relative to ``mlp``, from CPU time (the ratio of the medians),
+and the same ratio taken round by round: its median with a distribution-free 95%
+confidence interval (order statistics; from 6 rounds on) and its range, which a
+change in the machine's speed between rounds does not move; with ``--baseline``, a
+line under the table gives each arch's time per step against its baseline the
+same way. Each round starts with a different arch (the order rotating). The
+targets: ``frame_attention`` at most 1.8x the time per step of ``mlp``, each variant
+at most 2.0x (issue 15; an earlier target was 1.3x).
 
     .venv/bin/python bench/bench_arch.py                 # 3 rounds x 5 archs x 16384 steps
     .venv/bin/python bench/bench_arch.py --quick         # 2 rounds x 5 archs x 4096 steps
@@ -27,13 +31,16 @@ Jobs (and so this bench) use torch's fused Adam for every arch (``policy_for``);
 ``--adam-unfused`` is the experiment of SB3's default per-tensor Adam instead.
 ``--baseline FILE`` adds, for each attention arch, a model whose extractor class
 comes from another copy of ``fa_cli/nets.py`` (e.g. the previous commit's), trained
-in the same rounds: a before/after ratio measured side by side.
+in the same rounds: a before/after ratio measured side by side. Where that copy
+sits in a copy of the whole package (``git archive REV fa_cli | tar -x -C DIR``), the
+baseline also runs its own revision's C kernel.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -216,7 +223,24 @@ def summarize(runs: list[ArchRuns]) -> list[dict[str, Any]]:
         row["rounds_vs_mlp"] = (
             [round(m / v, 3) for m, v in zip(base["rounds_steps_per_cpu_s"], row["rounds_steps_per_cpu_s"])] if base else None
         )
+        row["rounds_vs_mlp_median_ci95"] = median_interval(row["rounds_vs_mlp"]) if base else None
     return rows
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """A distribution-free confidence interval for the median of ``values``: the order statistics
+    k and n + 1 - k with k the largest for which a Binomial(n, 1/2) falls below k with probability
+    at most (1 - level) / 2 (so it holds at least ``level``; 95.9% for 20 rounds: the 6th and 15th
+    of them). None for fewer values than any such interval needs (6 at 95%)."""
+    n, tail = len(values), (1 - level) / 2
+    k, below = 0, 0.0
+    while k < n and below + math.comb(n, k) / 2**n <= tail:
+        below += math.comb(n, k) / 2**n
+        k += 1
+    if k == 0:
+        return None
+    ordered = sorted(values)
+    return ordered[k - 1], ordered[n - k]
 
 
 def frame_attention_kwargs(arch_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -237,15 +261,16 @@ VARIANTS = ("feature_attention", "selective_attention", "hard_gated_attention")
 def table(rows: list[dict[str, Any]]) -> str:
     """The rows as a Markdown table; rollout and update seconds are per round (medians)."""
     lines = [
-        "| arch | steps/s | steps/cpu-s | rollout s | update s | time/step vs mlp | per round vs mlp: median (range) |"
+        "| arch | steps/s | steps/cpu-s | rollout s | update s | time/step vs mlp | per round vs mlp: median [95% CI] (range) |"
         " rounds (steps/s) |",
         "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for row in rows:
         ratio = "" if row["time_per_step_vs_mlp"] is None else f"{row['time_per_step_vs_mlp']:.2f}x"
         per_round = row.get("rounds_vs_mlp")
-        paired = (f"{statistics.median(per_round):.2f}x ({min(per_round):.2f}-{max(per_round):.2f})"
-                  if per_round and row["arch"] != "mlp" else "")
+        interval = median_interval(per_round) if per_round else None
+        paired = (f"{statistics.median(per_round):.2f}x{f' [{interval[0]:.2f}-{interval[1]:.2f}]' if interval else ''}"
+                  f" ({min(per_round):.2f}-{max(per_round):.2f})" if per_round and row["arch"] != "mlp" else "")
         rounds = ", ".join(f"{v:.0f}" for v in row["rounds_steps_per_s"])
         lines.append(
             f"| {row['arch']} | {row['median_steps_per_s']:.0f} | {row['median_steps_per_cpu_s']:.0f} | "
@@ -260,7 +285,7 @@ def against_baselines(rows: list[dict[str, Any]]) -> str:
     parts = []
     for row in rows:
         base = by_name.get(f"{row['arch']} (baseline)")
-        if base:
+        if base and "rounds_steps_per_cpu_s" in row:  # results from before 2026-12-17 lack the rounds' CPU times
             ratios = [b / n for n, b in zip(row["rounds_steps_per_cpu_s"], base["rounds_steps_per_cpu_s"])]
             parts.append(f"{row['arch']} {statistics.median(ratios):.3f} ({min(ratios):.2f}-{max(ratios):.2f})")
     return f"Time per step against the baseline, round by round: {'; '.join(parts)}." if parts else ""

@@ -2,12 +2,16 @@
 
     .venv/bin/python bench/run_all.py            # the full run (about 30 minutes on a quiet 2-core machine)
     .venv/bin/python bench/run_all.py --quick    # a few minutes: same figures, smaller budgets
-    .venv/bin/python bench/run_all.py --only floor overhead   # some of them (BENCHMARKS.md keeps the others' last results)
+    .venv/bin/python bench/run_all.py --only floor overhead   # some of them: only their sections are rewritten
 
 Each benchmark runs in its own process and leaves its JSON in ``bench/results/``
 (``--out``); BENCHMARKS.md is written from those files, so a partial run keeps
-the sections it did not re-run. Every figure is a median over rounds, and every
-comparison a ratio of two things measured side by side, so load from other
+the sections it did not re-run: only the sections of the benches that ran (and
+their Targets rows) are rewritten. What the file holds that no benchmark writes
+(sections, subsections and Targets rows measured by one bench on its own and
+written by hand) is carried over (``keep_written_by_hand``; ``--drop-hand-written``
+writes the file from the JSON results alone). Every figure is a median over rounds, and
+every comparison a ratio of two things measured side by side, so load from other
 processes on a shared machine hits both alike; the machine, its load average and
 its busiest other processes are recorded at the start of the run.
 """
@@ -69,7 +73,9 @@ def verdict(ok: bool) -> str:
     return "**met**" if ok else "**missed**"
 
 
-def write_markdown(out_dir: Path) -> str:
+def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
+    """BENCHMARKS.md from the JSON results in ``out_dir``: the machine, the Targets rows and the
+    sections of ``benches`` (all by default), the other benches' left out."""
     import bench_arch
     import bench_checkpoint
     import bench_fixes
@@ -82,8 +88,9 @@ def write_markdown(out_dir: Path) -> str:
     meta = load(out_dir, "machine") or {}
     m = meta.get("machine", {})
     command = meta.get("command", ".venv/bin/python bench/run_all.py")
-    r = {name: load(out_dir, name) for name in BENCHES}
-    seen_loads = [x for name in BENCHES if r[name] for x in loads(r[name])]
+    every = {name: load(out_dir, name) for name in BENCHES}
+    r = {name: every[name] if name in benches else None for name in BENCHES}
+    seen_loads = [x for name in BENCHES if every[name] for x in loads(every[name])]  # the full run's, as The machine is
     quietness = ""
     if seen_loads:
         quietness = (f"During this run the 1-minute load average (the benchmarks' own processes included) stayed between "
@@ -164,6 +171,8 @@ def write_markdown(out_dir: Path) -> str:
     ]
     notes = notes_for(r)
     for name, title, module in sections:
+        if name not in benches:
+            continue
         lines += ["", f"## {title}", ""]
         lines += [common.describe(module), ""]
         if r[name] is None:
@@ -307,13 +316,96 @@ def notes_for(r: dict[str, Any]) -> dict[str, list[str]]:
     return notes
 
 
+# The bullets of "The machine" that write_markdown writes; any other bullet there was written by hand.
+GENERATED_BULLETS = ("- CPU:", "- Python ", "- fa at commit", "- Mode:", "- **The machine is shared**", "- Re-run later with")
+
+
+def _blocks(lines: list[str], marker: str) -> list[tuple[str, list[str]]]:
+    """``(heading, lines)`` at each line starting with ``marker`` ("## " or "### "); the first
+    block, heading "", holds what comes before the first heading."""
+    blocks: list[tuple[str, list[str]]] = [("", [])]
+    for line in lines:
+        if line.startswith(marker):
+            blocks.append((line, []))
+        blocks[-1][1].append(line)
+    return blocks
+
+
+def _items(lines: list[str], starts: tuple[str, ...]) -> list[list[str]]:
+    """Lines grouped into items: each line starting with one of ``starts`` opens one, the lines
+    that follow (a bullet's indented continuation) belong to it; lines before the first are dropped."""
+    items: list[list[str]] = []
+    for line in lines:
+        if line.startswith(starts):
+            items.append([line])
+        elif items and line.strip():
+            items[-1].append(line)
+    return items
+
+
+def _first_cell(row: str) -> str:
+    return row.split("|")[1].strip() if row.count("|") >= 2 else row
+
+
+def keep_written_by_hand(old: str, new: str) -> str:
+    """``new`` (what this run writes: :func:`write_markdown` of the benches it ran) in ``old``, the file as it was.
+
+    Sections' tables and readings are often measured by one bench on its own and written by
+    hand (a before/after run with ``--baseline``, on another VM): rewriting the file from the
+    JSON results alone would drop them, and a partial run would put back the text of results
+    older than them. Kept from ``old``: its ``##`` sections that ``new`` lacks, in their place
+    (each after the section it followed); the ``###`` subsections of the sections both have
+    that ``new``'s lack (after the new content); the Targets rows whose first cell no new row
+    has; and the bullets of The machine that the run does not write (those say where the kept
+    sections came from). ``new``'s text replaces the rest: its header, The machine's bullets of
+    its own, its Targets rows, and its sections up to their first ``###`` subsection.
+    """
+    old_sections = _blocks(old.splitlines(), "## ")[1:]
+    merged = _blocks(new.splitlines(), "## ")
+    titles = [title for title, _ in merged]
+    cursor = 0
+    for title, lines in old_sections:
+        if title not in titles:
+            cursor += 1
+            merged.insert(cursor, (title, lines))
+            titles.insert(cursor, title)
+            continue
+        cursor = titles.index(title)
+        body = merged[cursor][1]
+        if title == "## The machine":
+            extra = [item for item in _items(lines, ("- ",)) if not item[0].startswith(GENERATED_BULLETS)]
+            at = max(i for i, line in enumerate(body) if line.strip()) + 1
+            body[at:at] = [line for item in extra for line in item]
+        elif title == "## Targets":  # old's rows in their order, each replaced by the new row of its target
+            fresh = {_first_cell(row): row for row in body if row.startswith("|")}
+            rows = [i for i, line in enumerate(body) if line.startswith("|")]
+            if not rows:  # no target among the benches that ran
+                body[:] = lines
+                continue
+            table = [fresh.pop(_first_cell(row), row) for row in lines if row.startswith("|")]
+            body[rows[0]:rows[-1] + 1] = table + list(fresh.values())
+        new_subsections = {heading for heading, _ in _blocks(body, "### ")[1:]}
+        for heading, sub in _blocks(lines, "### ")[1:]:
+            if heading not in new_subsections:
+                while body and not body[-1].strip():
+                    body.pop()
+                body += ["", *sub]
+    text = "\n".join(line for _, lines in merged for line in lines)
+    return text.rstrip("\n") + "\n"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="smaller budgets (a few minutes)")
-    parser.add_argument("--only", nargs="+", choices=BENCHES, help="run only these (default: all)")
+    parser.add_argument("--only", nargs="+", choices=BENCHES,
+                        help="run only these (default: all); only their sections of BENCHMARKS.md are rewritten")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results", help="folder for the JSON results")
     parser.add_argument("--markdown", type=Path, default=REPO / "BENCHMARKS.md")
-    parser.add_argument("--write-only", action="store_true", help="rewrite BENCHMARKS.md from the JSON results; run nothing")
+    parser.add_argument("--write-only", action="store_true",
+                        help="rewrite BENCHMARKS.md from the JSON results (those of --only, else all); run nothing")
+    parser.add_argument("--drop-hand-written", action="store_true",
+                        help="write BENCHMARKS.md from the JSON results alone, without the sections and rows "
+                             "written by hand that it would otherwise keep")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     command = ".venv/bin/python bench/run_all.py" + (" --quick" if args.quick else "") + (f" --only {' '.join(args.only)}" if args.only else "")
@@ -342,7 +434,10 @@ def main() -> int:
             meta = {**previous, "reruns": [*previous.get("reruns", []), rerun]}
         (args.out / "machine.json").write_text(json.dumps(meta, indent=2) + "\n")
         log(f"all done in {seconds} s")
-    args.markdown.write_text(write_markdown(args.out))
+    markdown = write_markdown(args.out, BENCHES if args.drop_hand_written else tuple(args.only or BENCHES))
+    if args.markdown.exists() and not args.drop_hand_written:
+        markdown = keep_written_by_hand(args.markdown.read_text(), markdown)
+    args.markdown.write_text(markdown)
     log(f"wrote {args.markdown}")
     return 0
 
