@@ -24,6 +24,7 @@ at most 2.0x (issue 15; an earlier target was 1.3x).
     .venv/bin/python bench/bench_arch.py --archs mlp frame_attention --arch-kwargs '{"d_model": 32}'
     .venv/bin/python bench/bench_arch.py --env AntBulletEnv-v0 --rounds 2 --steps 8192   # Ant's preset instead
     .venv/bin/python bench/bench_arch.py --baseline /tmp/nets_before.py   # + each attention arch built from that nets.py
+    .venv/bin/python bench/bench_arch.py --mirror --steps 32768   # each round A B C C B A, 16384 steps a run
 
 ``--quick`` shortens PPO's rollout (n_steps 256 instead of 1024) but keeps the
 batch size and epochs, so the update work per environment step is unchanged.
@@ -168,9 +169,16 @@ def run(
     env_id: str = LUNAR,
     baseline: Path | None = None,
     noise_dims: int = 20,
+    mirror: bool = False,
 ) -> list[ArchRuns]:
     """Interleave the archs: round r trains every arch's model by ``steps`` more steps,
-    starting with a different arch each round (so none always goes first)."""
+    starting with a different arch each round (so none always goes first).
+
+    With ``mirror``, each arch trains twice a round, ``steps / 2`` each time (PPO rounds
+    each up to whole rollouts), in the round's order and then in its reverse (A B C C B A):
+    a change in the machine's speed that runs steadily through a round then reaches every
+    arch's half-rounds alike, which in the plain order it does not (the last arch of a round
+    runs minutes after the first). The round's figures are its two runs' sums."""
     runs = []
     old = load_nets_copy(baseline) if baseline else None
     for arch in archs:
@@ -179,17 +187,24 @@ def run(
         if old is not None and arch != "mlp":
             runs.append(ArchRuns(arch, build_with(old, config, adam_unfused), f"{arch} (baseline)"))
     for r in range(rounds):
-        for entry in runs[r % len(runs):] + runs[: r % len(runs)]:
+        order = runs[r % len(runs):] + runs[: r % len(runs)]
+        sums: dict[int, list[float]] = {id(entry): [0, 0.0, 0.0, 0.0] for entry in runs}  # steps, wall s, cpu s, rollout s
+        for entry in order + order[::-1] if mirror else order:
             timer = RolloutTimer()
             before = entry.model.num_timesteps
             started, cpu_started = time.perf_counter(), time.process_time()
-            entry.model.learn(steps, callback=timer, reset_num_timesteps=False)
-            elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu_started
-            done = entry.model.num_timesteps - before  # PPO rounds up to whole rollouts
+            entry.model.learn(steps // 2 if mirror else steps, callback=timer, reset_num_timesteps=False)
+            total = sums[id(entry)]
+            total[1] += time.perf_counter() - started
+            total[2] += time.process_time() - cpu_started
+            total[0] += entry.model.num_timesteps - before  # PPO rounds up to whole rollouts
+            total[3] += timer.seconds
+        for entry in order:
+            done, elapsed, cpu, rollout = sums[id(entry)]
             entry.steps_per_s.append(done / elapsed)
             entry.steps_per_cpu_s.append(done / cpu)
-            entry.rollout_s.append(timer.seconds)
-            entry.update_s.append(elapsed - timer.seconds)
+            entry.rollout_s.append(rollout)
+            entry.update_s.append(elapsed - rollout)
             entry.load_1m.append(round(os.getloadavg()[0], 2))
             print(
                 f"round {r + 1}/{rounds} {entry.label:33s} {done / elapsed:8.0f} steps/s {done / cpu:8.0f} steps/cpu-s"
@@ -317,7 +332,8 @@ def settings(result: dict[str, Any]) -> str:
         f"{result['env_id']}, uniform noise on {result.get('noise', 'uniform-20').split('-')[1]} appended features, "
         f"frame stack {result['frame_stack']}, Zoo preset"
         f"{' (n_steps 256)' if result.get('quick') else ''}, attention_in={result['attention_in']}, "
-        f"{result['rounds']} rounds x {result['steps_per_round']} steps per arch, torch {result['torch']} on 1 thread, "
+        f"{result['rounds']} rounds x {result['steps_per_round']} steps per arch"
+        f"{' (in two halves, the order mirrored: A B C C B A)' if result.get('mirror') else ''}, torch {result['torch']} on 1 thread, "
         f"{'fused' if result.get('adam_fused', True) else 'unfused (experiment)'} Adam"
         f"{f', arch_kwargs {json.dumps(kwargs)}' if kwargs else ', default arch_kwargs'}"
         f"{f' (Frame Attention: {sizes})' if (sizes := frame_attention_sizes(result)) else ''}."
@@ -362,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
         "--arch-kwargs", type=json.loads, default={}, help='JSON overrides for the attention archs, e.g. \'{"d_model": 32}\''
     )
     parser.add_argument("--adam-unfused", action="store_true", help="experiment: SB3's default (unfused) Adam for every arch")
+    parser.add_argument("--mirror", action="store_true",
+                        help="each round runs the archs twice, half the steps each time, in its order and then in reverse")
     parser.add_argument("--json", "--out", dest="json", type=Path, help="also write the result as JSON (--out: the old name)")
     args = parser.parse_args(argv)
 
@@ -373,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     started, load_start = time.perf_counter(), os.getloadavg()[0]
     runs = run(
         args.archs, rounds, steps, n_steps, args.attention_in, args.seed, args.adam_unfused, args.arch_kwargs,
-        args.env, args.baseline, args.noise_dims,
+        args.env, args.baseline, args.noise_dims, args.mirror,
     )
     result = {
         "env_id": args.env,
@@ -383,6 +401,7 @@ def main(argv: list[str] | None = None) -> int:
         "attention_in": args.attention_in,
         "rounds": rounds,
         "steps_per_round": steps,
+        "mirror": args.mirror,
         "quick": args.quick,
         "adam_fused": not args.adam_unfused,
         "arch_kwargs": args.arch_kwargs,
