@@ -355,10 +355,12 @@ def keep_written_by_hand(old: str, new: str) -> str:
     JSON results alone would drop them, and a partial run would put back the text of results
     older than them. Kept from ``old``: its ``##`` sections that ``new`` lacks, in their place
     (each after the section it followed); the ``###`` subsections of the sections both have
-    that ``new``'s lack (after the new content); the Targets rows whose first cell no new row
-    has; and the bullets of The machine that the run does not write (those say where the kept
-    sections came from). ``new``'s text replaces the rest: its header, The machine's bullets of
-    its own, its Targets rows, and its sections up to their first ``###`` subsection.
+    that ``new``'s lack (after the new content); the Targets rows of the targets that no new
+    row measures (the table keeps ``old``'s order, each new row in place of the old row of its
+    target, the first cell); and the bullets of The machine that the run does not write (those
+    say where the kept sections came from). ``new``'s text replaces the rest: its header, The
+    machine's bullets of its own, its Targets rows, and its sections up to their first ``###``
+    subsection.
     """
     old_sections = _blocks(old.splitlines(), "## ")[1:]
     merged = _blocks(new.splitlines(), "## ")
