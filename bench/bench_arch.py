@@ -34,7 +34,10 @@ Jobs (and so this bench) use torch's fused Adam for every arch (``policy_for``);
 comes from another copy of ``fa_cli/nets.py`` (e.g. the previous commit's), trained
 in the same rounds: a before/after ratio measured side by side. Where that copy
 sits in a copy of the whole package (``git archive REV fa_cli | tar -x -C DIR``), the
-baseline also runs its own revision's C kernel.
+baseline also runs its own revision's C kernel. ``--mirror`` runs each round's archs twice, half the steps each time (PPO rounds
+each run up to whole rollouts), in the round's order and then in its reverse
+(A B C C B A), so that a change in the machine's speed that runs through a round
+reaches every arch alike.
 """
 
 from __future__ import annotations
