@@ -34,10 +34,10 @@ Jobs (and so this bench) use torch's fused Adam for every arch (``policy_for``);
 comes from another copy of ``fa_cli/nets.py`` (e.g. the previous commit's), trained
 in the same rounds: a before/after ratio measured side by side. Where that copy
 sits in a copy of the whole package (``git archive REV fa_cli | tar -x -C DIR``), the
-baseline also runs its own revision's C kernel. ``--mirror`` runs each round's archs twice, half the steps each time (PPO rounds
-each run up to whole rollouts), in the round's order and then in its reverse
-(A B C C B A), so that a change in the machine's speed that runs through a round
-reaches every arch alike.
+baseline also runs its own revision's C kernel. ``--mirror`` runs each round's archs
+twice, half the steps each time (PPO rounds each run up to whole rollouts), in the
+round's order and then in its reverse (A B C C B A), so that a change in the
+machine's speed that runs through a round reaches every arch alike.
 """
 
 from __future__ import annotations
@@ -160,6 +160,16 @@ def build_with(nets_module: Any, config: JobConfig, adam_unfused: bool = False) 
         nets.EXTRACTORS[config.arch] = cls
 
 
+@dataclass
+class _RoundSums:
+    """One arch's runs in one round, summed (two runs with ``--mirror``)."""
+
+    steps: int = 0
+    wall_s: float = 0.0
+    cpu_s: float = 0.0
+    rollout_s: float = 0.0
+
+
 def run(
     archs: list[str],
     rounds: int,
@@ -191,19 +201,20 @@ def run(
             runs.append(ArchRuns(arch, build_with(old, config, adam_unfused), f"{arch} (baseline)"))
     for r in range(rounds):
         order = runs[r % len(runs):] + runs[: r % len(runs)]
-        sums: dict[int, list[float]] = {id(entry): [0, 0.0, 0.0, 0.0] for entry in runs}  # steps, wall s, cpu s, rollout s
+        sums = {id(entry): _RoundSums() for entry in runs}
         for entry in order + order[::-1] if mirror else order:
             timer = RolloutTimer()
             before = entry.model.num_timesteps
             started, cpu_started = time.perf_counter(), time.process_time()
             entry.model.learn(steps // 2 if mirror else steps, callback=timer, reset_num_timesteps=False)
             total = sums[id(entry)]
-            total[1] += time.perf_counter() - started
-            total[2] += time.process_time() - cpu_started
-            total[0] += entry.model.num_timesteps - before  # PPO rounds up to whole rollouts
-            total[3] += timer.seconds
+            total.wall_s += time.perf_counter() - started
+            total.cpu_s += time.process_time() - cpu_started
+            total.steps += entry.model.num_timesteps - before  # PPO rounds up to whole rollouts
+            total.rollout_s += timer.seconds
         for entry in order:
-            done, elapsed, cpu, rollout = sums[id(entry)]
+            total = sums[id(entry)]
+            done, elapsed, cpu, rollout = total.steps, total.wall_s, total.cpu_s, total.rollout_s
             entry.steps_per_s.append(done / elapsed)
             entry.steps_per_cpu_s.append(done / cpu)
             entry.rollout_s.append(rollout)
