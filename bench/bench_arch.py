@@ -252,7 +252,6 @@ def summarize(runs: list[ArchRuns]) -> list[dict[str, Any]]:
         row["rounds_vs_mlp"] = (
             [round(m / v, 3) for m, v in zip(base["rounds_steps_per_cpu_s"], row["rounds_steps_per_cpu_s"])] if base else None
         )
-        row["rounds_vs_mlp_median_ci95"] = median_interval(row["rounds_vs_mlp"]) if base else None
     return rows
 
 
