@@ -3,7 +3,7 @@
 A kernel is a few percent of a PPO step, so a change to one is lost in a PPO
 benchmark's round-to-round spread on these shared machines. Here each kernel of
 ``fa_cli/csrc/attention.c`` that the attention's forward and backward run
-(``fa_attend``, ``variant_attend`` and their backwards) is called on its own, at the
+(``fa_core``, ``variant_attend`` and their backwards) is called on its own, at the
 default sizes (LunarLander with 20 noisy features: d = 28 tokens, F = 4, d_model 64,
 4 heads) and at a minibatch's 64 samples and a rollout step's 16, on the same inputs
 for both revisions, the two alternating call by call. Reported: the median CPU time
@@ -13,7 +13,10 @@ The baseline is a copy of the package (``git archive REV fa_cli | tar -x -C DIR`
 ``native.py`` builds and loads its own revision's ``csrc/attention.c``; its kernels must
 take the same arguments as the current ones (true of every revision since the variants'
 kernel reads x; what a kernel writes may be laid out differently, which does not change
-what a call costs, and the buffers are as large as the largest layout).
+what a call costs, and the buffers are as large as the largest layout). A kernel only one
+of the two revisions has (``fa_core``, before which Frame Attention's kernel was
+``fa_attend``, from the queries to A_h H~) is left out of the comparison, with a line
+saying so; ``bench_minibatch.py --baseline`` compares such revisions whole.
 
     .venv/bin/python bench/bench_kernels.py --baseline /tmp/b0/fa_cli
     .venv/bin/python bench/bench_kernels.py --baseline /tmp/b0/fa_cli --calls 2000 --json bench/results/kernels.json
@@ -46,25 +49,32 @@ def _calls(kernels: Any, batch: int) -> dict[str, Callable[[], int]]:
     def randn(*shape: int, scale: float = 1.0) -> th.Tensor:
         return th.randn(*shape, generator=g) * scale
 
-    h, q = randn(batch, D, FRAMES), randn(batch, columns, FRAMES, scale=0.5)
-    fa_weights, fa_att = th.empty(batch, D, columns), th.empty(batch, columns, FRAMES)
-    grad_att, grad_h, grad_q = randn(batch, columns, FRAMES), th.empty(batch, FRAMES, D), th.empty(batch, columns, FRAMES)
+    h, g_cat = randn(batch, D, FRAMES), randn(FRAMES + 1, HEADS * FRAMES, scale=0.5)
+    value_out, value_bias = randn(HEADS * FRAMES, D_MODEL, scale=0.3), randn(D_MODEL, scale=0.1)
+    fa_weights = th.empty(batch, D, columns)
+    q_eff, fa_att, fa_y = th.empty(batch, D, HEADS * FRAMES), th.empty(batch, D, HEADS * FRAMES), th.empty(batch, D, D_MODEL)
+    grad_y, grad_h = randn(batch, D, D_MODEL), th.empty(batch, FRAMES, D)
+    grad_g_cat, grad_value_out, grad_value_bias = th.empty_like(g_cat), th.empty_like(value_out), th.empty(D_MODEL)
     x, pair, value = randn(batch, D), randn(HEADS, 2 * D, 2 * D, scale=0.3), randn(HEADS, 2 * D, e)
     # The variants' weights at the kernel's padded size (queries to a multiple of 8), which holds
     # the layout of every revision (d x d before the padding).
     weights, u, grad_u = th.zeros(batch, HEADS, D, (D + 7) // 8 * 8), th.empty(batch, D, D_MODEL), randn(batch, D, D_MODEL)
     grad_x, grad_pair, grad_value = th.empty(batch, D), th.empty_like(pair), th.empty_like(value)
     p = th.Tensor.data_ptr
-    kernels.fa_attend(batch, D, FRAMES, columns, p(h), p(q), p(fa_weights), p(fa_att))
+    calls: dict[str, Callable[[], int]] = {}
+    if hasattr(kernels, "fa_core"):
+        fa_inputs = (p(h), p(g_cat), p(value_out), p(value_bias))
+        kernels.fa_core(batch, D, FRAMES, HEADS, D_MODEL, e**-0.5, *fa_inputs, p(q_eff), p(fa_weights), p(fa_att), p(fa_y))
+        calls["fa_core"] = lambda: kernels.fa_core(batch, D, FRAMES, HEADS, D_MODEL, e**-0.5, *fa_inputs, p(q_eff),
+                                                   p(fa_weights), p(fa_att), p(fa_y))
+        calls["fa_core_backward"] = lambda: kernels.fa_core_backward(
+            batch, D, FRAMES, HEADS, D_MODEL, e**-0.5, p(h), p(q_eff), p(fa_weights), p(fa_att), p(fa_y), p(g_cat),
+            p(value_out), p(grad_y), p(grad_h), p(grad_g_cat), p(grad_value_out), p(grad_value_bias))
     kernels.variant_attend(batch, D, HEADS, e, p(x), D, p(pair), p(value), p(weights), p(u))
-    return {
-        "fa_attend": lambda: kernels.fa_attend(batch, D, FRAMES, columns, p(h), p(q), p(fa_weights), p(fa_att)),
-        "fa_attend_backward": lambda: kernels.fa_attend_backward(
-            batch, D, FRAMES, columns, p(h), p(q), p(fa_weights), p(grad_att), p(grad_h), p(grad_q)),
-        "variant_attend": lambda: kernels.variant_attend(batch, D, HEADS, e, p(x), D, p(pair), p(value), p(weights), p(u)),
-        "variant_attend_backward": lambda: kernels.variant_attend_backward(
-            batch, D, HEADS, e, p(x), D, p(pair), p(value), p(weights), p(grad_u), p(grad_x), p(grad_pair), p(grad_value)),
-    }
+    calls["variant_attend"] = lambda: kernels.variant_attend(batch, D, HEADS, e, p(x), D, p(pair), p(value), p(weights), p(u))
+    calls["variant_attend_backward"] = lambda: kernels.variant_attend_backward(
+        batch, D, HEADS, e, p(x), D, p(pair), p(value), p(weights), p(grad_u), p(grad_x), p(grad_pair), p(grad_value))
+    return calls
 
 
 def run(baseline: Path, calls: int) -> dict[str, Any]:
@@ -80,6 +90,9 @@ def run(baseline: Path, calls: int) -> dict[str, Any]:
     for batch in BATCHES:
         contenders = {name: _calls(kernels, batch) for name, kernels in revisions.items()}
         for kernel in contenders["current"]:
+            if kernel not in contenders["baseline"]:
+                log(f"{kernel}: the baseline has no such kernel; left out")
+                continue
             times: dict[str, list[float]] = {name: [] for name in contenders}
             for i in range(20 + calls):
                 for name in (list(contenders) if i % 2 else list(contenders)[::-1]):

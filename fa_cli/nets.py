@@ -280,14 +280,17 @@ class _NativeVariantFold(th.autograd.Function):
         token_weight, token_bias, qkv_weight, proj = ctx.saved_tensors
         (d, d_model), heads = token_weight.shape, ctx.heads
         grads = th.empty_like(token_weight), th.empty_like(token_bias), th.empty_like(qkv_weight)
+        grad_pair, grad_value = grad_pair.contiguous(), grad_value.contiguous()
         _check_kernel(ctx.kernels.variant_fold_backward(
             d, d_model, heads, (d_model // heads) ** -0.5, _ptr(token_weight), _ptr(token_bias), _ptr(qkv_weight),
-            _ptr(proj), _ptr(grad_pair.contiguous()), _ptr(grad_value.contiguous()), *(_ptr(g) for g in grads),
+            _ptr(proj), _ptr(grad_pair), _ptr(grad_value), *(_ptr(g) for g in grads),
         ))
         return None, *grads, None
 
 
 def _ptr(tensor: th.Tensor) -> int:
+    """The address of a tensor's values, for the C kernels. The tensor must stay referenced until the
+    kernel returns: ``_ptr(x.contiguous())`` would hand over a copy that is freed before the call."""
     return tensor.data_ptr()
 
 
@@ -402,9 +405,11 @@ def _native_fold_backward(
     """:func:`_frame_attention_fold_backward` in the C kernel (``fa_fold_backward``)."""
     d_model = embed_weight.shape[0]
     grads = (th.empty_like(embed_weight), th.empty_like(embed_bias), th.empty_like(qkv_weight), th.empty_like(out_weight))
+    grad_g_cat, grad_value_out = grad_g_cat.contiguous(), grad_value_out.contiguous()
+    grad_value_bias = grad_value_bias.contiguous()
     _check_kernel(kernels.fa_fold_backward(
         d_model, heads, frames, _ptr(embed_weight), _ptr(embed_bias), _ptr(qkv_weight), _ptr(out_weight), _ptr(proj),
-        _ptr(grad_g_cat.contiguous()), _ptr(grad_value_out.contiguous()), _ptr(grad_value_bias.contiguous()),
+        _ptr(grad_g_cat), _ptr(grad_value_out), _ptr(grad_value_bias),
         *(_ptr(g) for g in grads),
     ))
     return grads
@@ -503,22 +508,25 @@ def _frame_attention_core(
 def _native_core(
     kernels: Any, h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-    """:func:`_frame_attention_core` with the scores, softmax and value product in the C kernel (:mod:`fa_cli.native`).
+    """:func:`_frame_attention_core` as one call of the C kernel (``fa_core``, :mod:`fa_cli.native`).
 
-    The kernel reads the effective queries and writes A_h H~ in the layout the products
-    around it use, (B*d, heads*F), so nothing is permuted here.
+    The kernel goes sample by sample from H~ to ReLU(Z^) (the effective queries, the scores,
+    their softmax, the value product and the output projection), so each sample's
+    intermediates stay in the core's cache, and writes them in the layout the backward reads.
 
     :return: ``y`` = ReLU(Z^) (B*d, d_model); ``q_eff`` (B*d, heads*F), row i, column h*F + f is
         [(h~_i G_h + r_h)/sqrt(d_k)]_f; ``attention`` and ``attended`` as :func:`_frame_attention_core`'s
     """
     batch, d, frames = h_tilde.shape
-    q_eff = th.addmm(g_cat[frames], h_tilde.view(batch * d, frames), g_cat[:frames], beta=scale, alpha=scale)
+    d_model = value_out.shape[1]
+    q_eff = h_tilde.new_empty(batch * d, heads * frames)
     attention = h_tilde.new_empty(batch, d, d * heads)
     attended = h_tilde.new_empty(batch * d, heads * frames)
+    y = h_tilde.new_empty(batch * d, d_model)
     with _FlushDenormals():
-        failed = kernels.fa_attend(batch, d, frames, d * heads, _ptr(h_tilde), _ptr(q_eff), _ptr(attention), _ptr(attended))
+        failed = kernels.fa_core(batch, d, frames, heads, d_model, scale, _ptr(h_tilde), _ptr(g_cat),
+                                 _ptr(value_out), _ptr(value_bias), _ptr(q_eff), _ptr(attention), _ptr(attended), _ptr(y))
     _check_kernel(failed)
-    y = th.addmm(value_bias, attended, value_out).relu_()
     return y, q_eff, attention, attended
 
 
@@ -579,22 +587,19 @@ def _native_core_backward(
     kernels: Any, grad_y: th.Tensor, h_tilde: th.Tensor, q_eff: th.Tensor, attention: th.Tensor, attended: th.Tensor,
     y: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, heads: int, scale: float,
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-    """The backward of :func:`_native_core`: :func:`_core_backward`'s gradients, the attention's part in the C kernel."""
+    """The backward of :func:`_native_core`: :func:`_core_backward`'s gradients, in one call of the C kernel (``fa_core_backward``)."""
     batch, d, frames = h_tilde.shape
-    grad_z = th.ops.aten.threshold_backward(grad_y, y, 0)
-    grad_value_out = attended.t() @ grad_z
-    grad_value_bias = grad_z.sum(0)
-    grad_attended = grad_z @ value_out.t()  # (B*d, heads*F), the kernel's layout
     grad_h_t = h_tilde.new_empty(batch, frames, d)
-    grad_q = h_tilde.new_empty(batch * d, heads * frames)
+    grad_g_cat, grad_value_out = th.empty_like(g_cat), th.empty_like(value_out)
+    grad_value_bias = value_out.new_empty(value_out.shape[1])
+    grad_y = grad_y.contiguous()
     with _FlushDenormals():
-        failed = kernels.fa_attend_backward(batch, d, frames, d * heads, _ptr(h_tilde), _ptr(q_eff), _ptr(attention),
-                                            _ptr(grad_attended), _ptr(grad_h_t), _ptr(grad_q))
+        failed = kernels.fa_core_backward(
+            batch, d, frames, heads, value_out.shape[1], scale, _ptr(h_tilde), _ptr(q_eff), _ptr(attention),
+            _ptr(attended), _ptr(y), _ptr(g_cat), _ptr(value_out), _ptr(grad_y),
+            _ptr(grad_h_t), _ptr(grad_g_cat), _ptr(grad_value_out), _ptr(grad_value_bias),
+        )
     _check_kernel(failed)
-    # q_eff = scale (H~ G + 1 r): into H~ and into g_cat = [G; r].
-    grad_h_t.baddbmm_(g_cat[:frames].expand(batch, frames, heads * frames), grad_q.view(batch, d, -1).transpose(1, 2),
-                      alpha=scale)
-    grad_g_cat = th.cat((h_tilde.view(batch * d, frames).t() @ grad_q, grad_q.sum(0, keepdim=True)))
     return grad_h_t, grad_g_cat, grad_value_out, grad_value_bias
 
 
@@ -607,7 +612,7 @@ class _FrameAttentionFunction(th.autograd.Function):
     (see :func:`_frame_attention_core`), runs in the forward's groups of samples,
     accumulates the three paths into H~ (values, keys, queries) in place and in the
     observations' own layout (B, F, d), and takes the folds' gradients by hand. With the
-    C kernel (:func:`_native_core`) the attention's part of both passes is the kernel's.
+    C kernel (:func:`_native_core`) both passes of the core, from H~ to ReLU(Z^), are one kernel call each.
     tests/test_nets.py checks the gradients against autograd through the plain equations.
     """
 
@@ -686,9 +691,10 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
     With autograd on, the whole of it up to ReLU(Z^) is one autograd node with a
     hand-written backward (:class:`_FrameAttentionFunction`); without autograd
     (rollouts, ``predict``, evaluation) the folded weights are kept between calls
-    while the weights do not change (:func:`_inference_fold`). The scores, their
-    softmax and the value product run, forward and backward, in the C kernel of
-    :mod:`fa_cli.native` where it could be built, else as torch ops; either way the
+    while the weights do not change (:func:`_inference_fold`). From H~ to ReLU(Z^)
+    (the queries, the scores, their softmax, the value product and W^O's folded
+    product) it runs, forward and backward, in the C kernel of :mod:`fa_cli.native`
+    where it could be built, else as torch ops; either way the
     softmax runs with subnormal floats flushed (:class:`_FlushDenormals`). The result, its gradients
     and the attention weights are those of the plain evaluation up to float rounding
     (tests/test_nets.py computes the plain equations independently and compares).

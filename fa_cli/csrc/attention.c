@@ -4,8 +4,10 @@
    ctypes; without a C compiler nets.py runs the same functions as torch ops. Five kernels,
    each with its backward:
 
-   fa_attend, Frame Attention's folded attention (nets.FrameAttentionExtractor). Per sample
-   b, with d tokens, F frames, H heads and C = d * H columns c = i * H + h (query i, head h):
+   fa_core, Frame Attention from H~ to ReLU(Z^) (nets.FrameAttentionExtractor): the effective
+   queries, the attention below, the output projection and the ReLU, sample by sample. Its
+   attention, per sample b, with d tokens, F frames, H heads and C = d * H columns
+   c = i * H + h (query i, head h):
 
      scores[j, c] = sum_f h~[j, f] q[c, f]           keys and values are H~ itself
      weights[j, c] = softmax over j of scores[j, c]
@@ -17,8 +19,8 @@
    head softmax(q k^T) v, the scores from the newest frame's features and products of the
    folded weights, the values formed in the kernel.
 
-   fa_fold, Frame Attention's folds: the products of its weights that fa_attend's inputs and
-   the value path are formed from, once per batch (a dozen torch ops on matrices of a few
+   fa_fold, Frame Attention's folds: the products of its weights that fa_core's queries and
+   output projection are formed from, once per batch (a dozen torch ops on matrices of a few
    hundred values each, forward and backward, where each op's fixed cost is the cost).
 
    variant_fold, the variants' folds that variant_attend reads, likewise once per batch.
@@ -26,15 +28,15 @@
    feature_readout, Hard-Gated Attention's per-feature read-out (nets.HardGatedAttentionExtractor):
    two dot products per sample and feature, where torch's batched products are at their slowest.
 
-   Every array is float32 and C-contiguous (the rows of the variants' x may lie further apart). A block's scores (12.5 kB at 28 tokens) stay in
-   the core's cache from the product through the softmax to the value product, where
+   Every array is float32 and C-contiguous (the rows of the variants' x may lie further apart).
+   A block's scores (12.5 kB at 28 tokens) stay in the core's cache from the product through the softmax to the value product, where
    torch's ops pass them through memory kernel by kernel. The inner loops run over
    contiguous values, and the compiler vectorizes them. */
 
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
-#ifdef __AVX__
+#if defined(__AVX__) || defined(__SSE__)
 #include <immintrin.h>
 #endif
 
@@ -93,8 +95,27 @@ static void transpose8(int rows, int cols, const float *restrict in, int ld_in, 
     transpose_strided(rows - r, cols, in + (size_t)r * ld_in, ld_in, out + r, ld_out); /* the rows left */
 }
 
-/* (rows, cols) -> (cols, rows) */
+/* (rows, cols) -> (cols, rows); in 4 x 4 blocks in registers where both are multiples of 4 (Frame
+   Attention's (C, F) queries and gradients, F = 4), where the scalar loops' strided stores cost
+   a tenth of the kernels' time */
 static void transpose(int rows, int cols, const float *restrict in, float *restrict out) {
+#ifdef __SSE__
+    if (rows % 4 == 0 && cols % 4 == 0) {
+        for (int r = 0; r < rows; r += 4)
+            for (int c = 0; c < cols; c += 4) {
+                const float *p = in + (size_t)r * cols + c;
+                __m128 r0 = _mm_loadu_ps(p), r1 = _mm_loadu_ps(p + cols), r2 = _mm_loadu_ps(p + 2 * (size_t)cols),
+                       r3 = _mm_loadu_ps(p + 3 * (size_t)cols);
+                _MM_TRANSPOSE4_PS(r0, r1, r2, r3);
+                float *o = out + (size_t)c * rows + r;
+                _mm_storeu_ps(o, r0);
+                _mm_storeu_ps(o + rows, r1);
+                _mm_storeu_ps(o + 2 * (size_t)rows, r2);
+                _mm_storeu_ps(o + 3 * (size_t)rows, r3);
+            }
+        return;
+    }
+#endif
     transpose_strided(rows, cols, in, cols, out, rows);
 }
 
@@ -121,14 +142,15 @@ static inline vec8 exp8(vec8 x) { /* exp_nonpositive lane by lane: the compiler 
     return y;
 }
 
-/* out (m, n) = a (m, k) times b (k, n); a's element (i, p) is a[i * a_row + p * a_col] (so a transposed
-   is the same product with the strides swapped), b's and out's rows `ldb` and `ldo` floats apart */
+/* out (m, n) = a (m, k) times b (k, n), or out += that product where `accumulate` is 1; a's element
+   (i, p) is a[i * a_row + p * a_col] (so a transposed is the same product with the strides swapped),
+   b's and out's rows `ldb` and `ldo` floats apart */
 static void matmul(int m, int k, int n, const float *restrict a, int a_row, int a_col, const float *restrict b,
-                   int ldb, float *restrict out, int ldo) {
+                   int ldb, float *restrict out, int ldo, int accumulate) {
     if (n % 8) { /* not whole vectors: the plain loops */
         for (int i = 0; i < m; i++)
             for (int c = 0; c < n; c++) {
-                float sum = 0.0f;
+                float sum = accumulate ? out[(size_t)i * ldo + c] : 0.0f;
                 for (int p = 0; p < k; p++) sum += a[(size_t)i * a_row + (size_t)p * a_col] * b[(size_t)p * ldb + c];
                 out[(size_t)i * ldo + c] = sum;
             }
@@ -136,12 +158,21 @@ static void matmul(int m, int k, int n, const float *restrict a, int a_row, int 
     }
     /* 4 rows by 16 columns (8 accumulators: enough to keep both FMA units busy), else by 8 */
     const int wide = n % 16 == 0;
+    const vec8 zero = {0};
     int i = 0;
     for (; i + 4 <= m; i += 4) {
         const float *a0 = a + (size_t)i * a_row, *a1 = a0 + a_row, *a2 = a1 + a_row, *a3 = a2 + a_row;
         float *o = out + (size_t)i * ldo;
         for (int c = 0; c < n; c += wide ? 16 : 8) {
-            vec8 s0 = {0}, s1 = {0}, s2 = {0}, s3 = {0}, t0 = {0}, t1 = {0}, t2 = {0}, t3 = {0};
+            vec8 s0 = accumulate ? load8(o + c) : zero, s1 = accumulate ? load8(o + ldo + c) : zero;
+            vec8 s2 = accumulate ? load8(o + 2 * (size_t)ldo + c) : zero, s3 = accumulate ? load8(o + 3 * (size_t)ldo + c) : zero;
+            vec8 t0 = zero, t1 = zero, t2 = zero, t3 = zero;
+            if (wide && accumulate) {
+                t0 = load8(o + c + 8);
+                t1 = load8(o + ldo + c + 8);
+                t2 = load8(o + 2 * (size_t)ldo + c + 8);
+                t3 = load8(o + 3 * (size_t)ldo + c + 8);
+            }
             for (int p = 0; p < k; p++) {
                 const float *bp = b + (size_t)p * ldb + c;
                 const vec8 x = load8(bp);
@@ -171,101 +202,179 @@ static void matmul(int m, int k, int n, const float *restrict a, int a_row, int 
     }
     for (; i < m; i++)
         for (int c = 0; c < n; c += 8) {
-            vec8 sum = {0};
+            vec8 sum = accumulate ? load8(out + (size_t)i * ldo + c) : zero;
             for (int p = 0; p < k; p++) sum += a[(size_t)i * a_row + (size_t)p * a_col] * load8(b + (size_t)p * ldb + c);
             store8(out + (size_t)i * ldo + c, sum);
         }
 }
 
-/* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
-int fa_attend(int n, int d, int F, int C, const float *restrict h, const float *restrict q, float *restrict weights, float *restrict att) {
+/* One sample of Frame Attention's attention: from h~ (d, F) and the effective queries q (C, F)
+   to the weights (d, C) and att (C, F), the layout of the header's comment. q_t and att_t hold
+   F * C values, col_max and col_sum C. */
+static void attend_sample(int d, int F, int C, const float *restrict hb, const float *restrict qb, float *restrict wb,
+                          float *restrict att_b, float *restrict q_t, float *restrict att_t, float *restrict col_max,
+                          float *restrict col_sum) {
+    transpose(C, F, qb, q_t);
+    matmul(d, F, C, hb, F, 1, q_t, C, wb, C, 0);
+    memcpy(col_max, wb, sizeof(float) * C);
+    for (int j = 1; j < d; j++) {
+        const float *row = wb + (size_t)j * C;
+        for (int c = 0; c < C; c++) col_max[c] = row[c] > col_max[c] ? row[c] : col_max[c];
+    }
+    memset(col_sum, 0, sizeof(float) * C);
+    for (int j = 0; j < d; j++) {
+        float *row = wb + (size_t)j * C;
+        for (int c = 0; c < C; c++) {
+            row[c] = exp_nonpositive(row[c] - col_max[c]);
+            col_sum[c] += row[c];
+        }
+    }
+    for (int c = 0; c < C; c++) col_sum[c] = 1.0f / col_sum[c];
+    for (int j = 0; j < d; j++) {
+        float *row = wb + (size_t)j * C;
+        for (int c = 0; c < C; c++) row[c] *= col_sum[c];
+    }
+    matmul(F, d, C, hb, 1, F, wb, C, att_t, C, 0); /* h~^T: strides swapped */
+    transpose(F, C, att_t, att_b);
+}
+
+/* The backward of attend_sample: from g, the gradient of att (C, F), to gh (F, d), the sum of the
+   values' and the keys' paths, and gq (C, F). grad_scores holds d * C values, q_t, g_t and gq_t
+   F * C each, col_dot C. */
+static void attend_sample_backward(int d, int F, int C, const float *restrict hb, const float *restrict qb,
+                                   const float *restrict wb, const float *restrict g_b, float *restrict gh,
+                                   float *restrict gq, float *restrict grad_scores, float *restrict q_t,
+                                   float *restrict g_t, float *restrict gq_t, float *restrict col_dot) {
+    transpose(C, F, qb, q_t);
+    transpose(C, F, g_b, g_t);
+    /* Into the weights (h g_t), then the softmax's backward in place:
+       grad_scores = weights * (grad_weights - column sum of weights * grad_weights). */
+    matmul(d, F, C, hb, F, 1, g_t, C, grad_scores, C, 0);
+    memset(col_dot, 0, sizeof(float) * C);
+    for (int j = 0; j < d; j++) {
+        const float *row = grad_scores + (size_t)j * C, *w = wb + (size_t)j * C;
+        for (int c = 0; c < C; c++) col_dot[c] += row[c] * w[c];
+    }
+    for (int j = 0; j < d; j++) {
+        float *row = grad_scores + (size_t)j * C;
+        const float *w = wb + (size_t)j * C;
+        for (int c = 0; c < C; c++) row[c] = w[c] * (row[c] - col_dot[c]);
+    }
+    /* Into h~ as values (g_t[f] . weights[j]) and as keys (q_t[f] . grad_scores[j]). */
+    for (int f = 0; f < F; f++) {
+        const float *g = g_t + (size_t)f * C, *qf = q_t + (size_t)f * C;
+        int j = 0;
+        for (; j + 4 <= d; j += 4) { /* four sums at once: four chains of additions, not one */
+            const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
+            float s0 = 0.0f, s1 = 0.0f, s2 = 0.0f, s3 = 0.0f;
+            for (int c = 0; c < C; c++) {
+                s0 += g[c] * w[c] + qf[c] * row[c];
+                s1 += g[c] * w[C + c] + qf[c] * row[C + c];
+                s2 += g[c] * w[2 * C + c] + qf[c] * row[2 * C + c];
+                s3 += g[c] * w[3 * C + c] + qf[c] * row[3 * C + c];
+            }
+            gh[f * d + j] = s0;
+            gh[f * d + j + 1] = s1;
+            gh[f * d + j + 2] = s2;
+            gh[f * d + j + 3] = s3;
+        }
+        for (; j < d; j++) {
+            const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
+            float sum = 0.0f;
+            for (int c = 0; c < C; c++) sum += g[c] * w[c] + qf[c] * row[c];
+            gh[f * d + j] = sum;
+        }
+    }
+    /* Into the queries: h~^T grad_scores. */
+    matmul(F, d, C, hb, 1, F, grad_scores, C, gq_t, C, 0);
+    transpose(F, C, gq_t, gq);
+}
+
+/* Frame Attention from H~ to ReLU(Z^) (nets._native_core), sample by sample, so that each
+   sample's queries, weights, A_h H~ and Z^ stay in the core's cache from one step to the next.
+   With K = H F and g_cat = [G; r] (F+1, K), value_out (K, m) and value_bias (m):
+
+     q_eff[b] = scale (h~[b] G + 1 r)                  (d, K), which is (C, F) as attend_sample reads it
+     attended[b] = the attention of q_eff[b] over h~[b]  (d, K), row i = [A_h H~]_i, head after head
+     y[b] = ReLU(attended[b] value_out + 1 value_bias)  (d, m)
+
+   h (n, d, F); q_eff, attended (n, d, K); weights (n, d, C); y (n, d, m). Returns 0, or 1 when
+   scratch memory could not be had (nothing is written then). */
+int fa_core(int n, int d, int F, int H, int m, float scale, const float *restrict h, const float *restrict g_cat,
+            const float *restrict value_out, const float *restrict value_bias, float *restrict q_eff,
+            float *restrict weights, float *restrict attended, float *restrict y) {
+    const int C = d * H, K = H * F;
     float *scratch = malloc(sizeof(float) * ((size_t)2 * F * C + 2 * C));
     if (!scratch) return 1;
     float *q_t = scratch, *att_t = q_t + (size_t)F * C, *col_max = att_t + (size_t)F * C, *col_sum = col_max + C;
+    const float *r = g_cat + (size_t)F * K;
     for (int b = 0; b < n; b++) {
         const float *hb = h + (size_t)b * d * F;
-        float *wb = weights + (size_t)b * d * C;
-        transpose(C, F, q + (size_t)b * C * F, q_t);
-        matmul(d, F, C, hb, F, 1, q_t, C, wb, C);
-        memcpy(col_max, wb, sizeof(float) * C);
-        for (int j = 1; j < d; j++) {
-            const float *row = wb + (size_t)j * C;
-            for (int c = 0; c < C; c++) col_max[c] = row[c] > col_max[c] ? row[c] : col_max[c];
-        }
-        memset(col_sum, 0, sizeof(float) * C);
-        for (int j = 0; j < d; j++) {
-            float *row = wb + (size_t)j * C;
-            for (int c = 0; c < C; c++) {
-                row[c] = exp_nonpositive(row[c] - col_max[c]);
-                col_sum[c] += row[c];
+        float *qb = q_eff + (size_t)b * d * K, *att_b = attended + (size_t)b * d * K, *yb = y + (size_t)b * d * m;
+        matmul(d, F, K, hb, F, 1, g_cat, K, qb, K, 0);
+        for (int i = 0; i < d; i++)
+            for (int k = 0; k < K; k++) qb[i * K + k] = scale * (qb[i * K + k] + r[k]);
+        attend_sample(d, F, C, hb, qb, weights + (size_t)b * d * C, att_b, q_t, att_t, col_max, col_sum);
+        matmul(d, K, m, att_b, K, 1, value_out, m, yb, m, 0);
+        for (int i = 0; i < d; i++)
+            for (int s = 0; s < m; s++) {
+                const float z = yb[i * m + s] + value_bias[s];
+                yb[i * m + s] = z > 0.0f ? z : 0.0f;
             }
-        }
-        for (int c = 0; c < C; c++) col_sum[c] = 1.0f / col_sum[c];
-        for (int j = 0; j < d; j++) {
-            float *row = wb + (size_t)j * C;
-            for (int c = 0; c < C; c++) row[c] *= col_sum[c];
-        }
-        matmul(F, d, C, hb, 1, F, wb, C, att_t, C); /* h~^T: strides swapped */
-        transpose(F, C, att_t, att + (size_t)b * C * F);
     }
     free(scratch);
     return 0;
 }
 
-/* The backward of fa_attend: from grad_att (n, C, F) to grad_h (n, F, d), the sum of the
-   values' and the keys' paths, and grad_q (n, C, F). Returns 0, or 1 as fa_attend. */
-int fa_attend_backward(int n, int d, int F, int C, const float *restrict h, const float *restrict q, const float *restrict weights,
-                       const float *restrict grad_att, float *restrict grad_h, float *restrict grad_q) {
-    float *scratch = malloc(sizeof(float) * ((size_t)d * C + (size_t)3 * F * C + C));
+/* The backward of fa_core: from grad_y (n, d, m) to grad_h (n, F, d), the sum of the values', the
+   keys' and the queries' paths, and to grad_g_cat (F+1, K) (before the scale: h~^T and 1^T times
+   the queries' gradient), grad_value_out (K, m) and grad_value_bias (m), summed over the samples.
+   Returns 0, or 1 as fa_core. */
+int fa_core_backward(int n, int d, int F, int H, int m, float scale, const float *restrict h, const float *restrict q_eff,
+                     const float *restrict weights, const float *restrict attended, const float *restrict y,
+                     const float *restrict g_cat, const float *restrict value_out, const float *restrict grad_y,
+                     float *restrict grad_h, float *restrict grad_g_cat, float *restrict grad_value_out,
+                     float *restrict grad_value_bias) {
+    const int C = d * H, K = H * F;
+    float *scratch = malloc(sizeof(float) * ((size_t)d * C + (size_t)3 * F * C + C + (size_t)m * K + (size_t)d * m +
+                                             (size_t)2 * d * K));
     if (!scratch) return 1;
     float *grad_scores = scratch, *q_t = grad_scores + (size_t)d * C, *g_t = q_t + (size_t)F * C;
-    float *gq_t = g_t + (size_t)F * C, *col_dot = gq_t + (size_t)F * C;
+    float *gq_t = g_t + (size_t)F * C, *col_dot = gq_t + (size_t)F * C, *value_t = col_dot + C;
+    float *grad_z = value_t + (size_t)m * K, *grad_att = grad_z + (size_t)d * m, *grad_q = grad_att + (size_t)d * K;
+    transpose(K, m, value_out, value_t);
+    memset(grad_g_cat, 0, sizeof(float) * (F + 1) * K);
+    memset(grad_value_out, 0, sizeof(float) * K * m);
+    memset(grad_value_bias, 0, sizeof(float) * m);
+    float *grad_r = grad_g_cat + (size_t)F * K;
     for (int b = 0; b < n; b++) {
-        const float *hb = h + (size_t)b * d * F, *wb = weights + (size_t)b * d * C;
+        const float *hb = h + (size_t)b * d * F, *att_b = attended + (size_t)b * d * K;
+        const float *yb = y + (size_t)b * d * m, *gyb = grad_y + (size_t)b * d * m;
         float *gh = grad_h + (size_t)b * F * d;
-        transpose(C, F, q + (size_t)b * C * F, q_t);
-        transpose(C, F, grad_att + (size_t)b * C * F, g_t);
-        /* Into the weights (h g_t), then the softmax's backward in place:
-           grad_scores = weights * (grad_weights - column sum of weights * grad_weights). */
-        matmul(d, F, C, hb, F, 1, g_t, C, grad_scores, C);
-        memset(col_dot, 0, sizeof(float) * C);
-        for (int j = 0; j < d; j++) {
-            const float *row = grad_scores + (size_t)j * C, *w = wb + (size_t)j * C;
-            for (int c = 0; c < C; c++) col_dot[c] += row[c] * w[c];
-        }
-        for (int j = 0; j < d; j++) {
-            float *row = grad_scores + (size_t)j * C;
-            const float *w = wb + (size_t)j * C;
-            for (int c = 0; c < C; c++) row[c] = w[c] * (row[c] - col_dot[c]);
-        }
-        /* Into h~ as values (g_t[f] . weights[j]) and as keys (q_t[f] . grad_scores[j]). */
+        /* Z^ = attended value_out + value_bias, then ReLU: into value_out, value_bias and attended. */
+        for (int i = 0; i < d; i++)
+            for (int s = 0; s < m; s++) {
+                const float g = yb[i * m + s] > 0.0f ? gyb[i * m + s] : 0.0f;
+                grad_z[i * m + s] = g;
+                grad_value_bias[s] += g;
+            }
+        matmul(K, d, m, att_b, 1, K, grad_z, m, grad_value_out, m, 1);
+        matmul(d, m, K, grad_z, m, 1, value_t, K, grad_att, K, 0);
+        attend_sample_backward(d, F, C, hb, q_eff + (size_t)b * d * K, weights + (size_t)b * d * C, grad_att, gh, grad_q,
+                               grad_scores, q_t, g_t, gq_t, col_dot);
+        /* q_eff = scale (h~ G + 1 r): into h~ (grad_h[f, i] += scale G[f] . grad_q[i]) and into g_cat. */
         for (int f = 0; f < F; f++) {
-            const float *g = g_t + (size_t)f * C, *qf = q_t + (size_t)f * C;
-            int j = 0;
-            for (; j + 4 <= d; j += 4) { /* four sums at once: four chains of additions, not one */
-                const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
-                float s0 = 0.0f, s1 = 0.0f, s2 = 0.0f, s3 = 0.0f;
-                for (int c = 0; c < C; c++) {
-                    s0 += g[c] * w[c] + qf[c] * row[c];
-                    s1 += g[c] * w[C + c] + qf[c] * row[C + c];
-                    s2 += g[c] * w[2 * C + c] + qf[c] * row[2 * C + c];
-                    s3 += g[c] * w[3 * C + c] + qf[c] * row[3 * C + c];
-                }
-                gh[f * d + j] = s0;
-                gh[f * d + j + 1] = s1;
-                gh[f * d + j + 2] = s2;
-                gh[f * d + j + 3] = s3;
-            }
-            for (; j < d; j++) {
-                const float *w = wb + (size_t)j * C, *row = grad_scores + (size_t)j * C;
+            const float *gf = g_cat + (size_t)f * K;
+            for (int i = 0; i < d; i++) {
+                const float *gqi = grad_q + (size_t)i * K;
                 float sum = 0.0f;
-                for (int c = 0; c < C; c++) sum += g[c] * w[c] + qf[c] * row[c];
-                gh[f * d + j] = sum;
+                for (int k = 0; k < K; k++) sum += gf[k] * gqi[k];
+                gh[f * d + i] += scale * sum;
             }
         }
-        /* Into the queries: h~^T grad_scores. */
-        matmul(F, d, C, hb, 1, F, grad_scores, C, gq_t, C);
-        transpose(F, C, gq_t, grad_q + (size_t)b * C * F);
+        matmul(F, d, K, hb, 1, F, grad_q, K, grad_g_cat, K, 1);
+        for (int i = 0; i < d; i++)
+            for (int k = 0; k < K; k++) grad_r[k] += grad_q[i * K + k];
     }
     free(scratch);
     return 0;
@@ -345,7 +454,7 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
             }
             const float *w = value + (size_t)h * 2 * d * e;
             tokens(d, e, xp, w, w + (size_t)d * e, v);
-            matmul(d, d, e, wb, 1, dp, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e);
+            matmul(d, d, e, wb, 1, dp, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e, 0);
         }
     }
     free(scratch);
@@ -380,7 +489,7 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
             transpose8(d, e, gu, H * e, gu_t, dp); /* grad_u's block transposed, queries along the rows (0 in the pads) */
             tokens(d, e, xp, w, t, v);
             /* Into the weights (v grad_u^T, keys by queries), then the softmax's backward, column by column */
-            matmul(d, e, dp, v, e, 1, gu_t, dp, grad_scores, dp);
+            matmul(d, e, dp, v, e, 1, gu_t, dp, grad_scores, dp, 0);
             for (int ib = 0; ib < dp; ib += 8) {
                 vec8 dot = {0};
                 for (int j = 0; j < d; j++) dot += load8(wp + (size_t)j * dp + ib) * load8(grad_scores + (size_t)j * dp + ib);
@@ -390,7 +499,7 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
                 }
             }
             /* Into the values (weights^T grad_u: the keys' rows of wp), their folds and x. */
-            matmul(d, d, e, wp, dp, 1, gu, H * e, grad_v, e);
+            matmul(d, d, e, wp, dp, 1, gu, H * e, grad_v, e, 0);
             for (int j = 0; j < d; j++) {
                 const float *gj = grad_v + (size_t)j * e, *wj = w + (size_t)j * e;
                 float *gwj = grad_w + (size_t)j * e, *gtj = grad_t + (size_t)j * e;
@@ -627,11 +736,11 @@ int variant_fold(int d, int m, int H, float scale, const float *restrict token_w
     float *emb = scratch, *qkv_t = emb + (size_t)t * m, *k_t = qkv_t + (size_t)3 * m * m;
     stack_rows(d * m, token_weight, token_bias, emb);
     transpose(3 * m, m, qkv_weight, qkv_t);
-    matmul(t, m, 3 * m, emb, m, 1, qkv_t, 3 * m, proj, 3 * m);
+    matmul(t, m, 3 * m, emb, m, 1, qkv_t, 3 * m, proj, 3 * m, 0);
     for (int h = 0; h < H; h++) {
         transpose_strided(t, e, proj + (size_t)m + h * e, 3 * m, k_t, t);
         float *ph = pair + (size_t)h * t * t;
-        matmul(t, e, t, proj + (size_t)h * e, 3 * m, 1, k_t, t, ph, t);
+        matmul(t, e, t, proj + (size_t)h * e, 3 * m, 1, k_t, t, ph, t, 0);
         for (size_t i = 0; i < (size_t)t * t; i++) ph[i] *= scale;
         for (int r = 0; r < t; r++)
             memcpy(value + ((size_t)h * t + r) * e, proj + (size_t)r * 3 * m + 2 * m + h * e, sizeof(float) * e);
@@ -655,8 +764,8 @@ int variant_fold_backward(int d, int m, int H, float scale, const float *restric
     for (int h = 0; h < H; h++) {
         const float *gp = grad_pair + (size_t)h * t * t;
         /* pair = scale Q K^T: into Q (grad_pair K) and into K (grad_pair^T Q, the transpose's strides swapped) */
-        matmul(t, t, e, gp, t, 1, proj + (size_t)m + h * e, 3 * m, grad_proj + (size_t)h * e, 3 * m);
-        matmul(t, t, e, gp, 1, t, proj + (size_t)h * e, 3 * m, grad_proj + (size_t)m + h * e, 3 * m);
+        matmul(t, t, e, gp, t, 1, proj + (size_t)m + h * e, 3 * m, grad_proj + (size_t)h * e, 3 * m, 0);
+        matmul(t, t, e, gp, 1, t, proj + (size_t)h * e, 3 * m, grad_proj + (size_t)m + h * e, 3 * m, 0);
         for (int r = 0; r < t; r++) {
             float *gq = grad_proj + (size_t)r * 3 * m + h * e, *gk = gq + m;
             for (int s = 0; s < e; s++) {
@@ -667,8 +776,8 @@ int variant_fold_backward(int d, int m, int H, float scale, const float *restric
         }
     }
     /* proj = E W^QKV^T: into E (grad_proj W^QKV) and into W^QKV (grad_proj^T E) */
-    matmul(t, 3 * m, m, grad_proj, 3 * m, 1, qkv_weight, m, grad_emb, m);
-    matmul(3 * m, t, m, grad_proj, 1, 3 * m, emb, m, grad_qkv_weight, m);
+    matmul(t, 3 * m, m, grad_proj, 3 * m, 1, qkv_weight, m, grad_emb, m, 0);
+    matmul(3 * m, t, m, grad_proj, 1, 3 * m, emb, m, grad_qkv_weight, m, 0);
     memcpy(grad_token_weight, grad_emb, sizeof(float) * d * m);
     memcpy(grad_token_bias, grad_emb + (size_t)d * m, sizeof(float) * d * m);
     free(scratch);
