@@ -308,14 +308,17 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 def against_baselines(rows: list[dict[str, Any]]) -> str:
-    """Each arch's time per step against its ``(baseline)`` row, round by round (CPU time): median (range); '' without baselines."""
+    """Each arch's time per step against its ``(baseline)`` row, round by round (CPU time): median [95% interval]
+    (range), the interval from 6 rounds on (:func:`median_interval`); '' without baselines."""
     by_name = {row["arch"]: row for row in rows}
     parts = []
     for row in rows:
         base = by_name.get(f"{row['arch']} (baseline)")
         if base and "rounds_steps_per_cpu_s" in row:  # results from before 2026-12-17 lack the rounds' CPU times
             ratios = [b / n for n, b in zip(row["rounds_steps_per_cpu_s"], base["rounds_steps_per_cpu_s"])]
-            parts.append(f"{row['arch']} {statistics.median(ratios):.3f} ({min(ratios):.2f}-{max(ratios):.2f})")
+            interval = median_interval(ratios)
+            shown = f" [{interval[0]:.3f}-{interval[1]:.3f}]" if interval else ""
+            parts.append(f"{row['arch']} {statistics.median(ratios):.3f}{shown} ({min(ratios):.2f}-{max(ratios):.2f})")
     return f"Time per step against the baseline, round by round: {'; '.join(parts)}." if parts else ""
 
 

@@ -157,7 +157,9 @@ class Architecture:
 # 0.914, 0.877, 0.898 for Feature, Selective and Hard-Gated), measured side by side per PPO step
 # (section 6, the median of 6 rounds' ratios); then Hard-Gated's read-out with W^O folded into it
 # (2026-12-17 night: 0.819, the same way). The folds in C that came with it measured within the
-# rounds' spread per PPO step for the other three (section 6), so their costs stay.
+# rounds' spread per PPO step for the other three (section 6), so their costs stay. Then Frame
+# Attention's kernel from H~ to ReLU(Z^) (fa_core, 2026-12-18: 0.963 per PPO step, the median of 10
+# mirrored rounds' ratios against the code before, section 6).
 # Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
 # on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), 4 rounds each: Frame Attention's
 # measured 2026-12-17 with the kernel's first version (d4c0213; 5.4x mlp at 108 tokens against 1.75x
@@ -166,7 +168,7 @@ class Architecture:
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
-        "frame_attention", "Frame Attention", "tab:purple", 2.06, "fa_cli.nets:FrameAttentionExtractor",
+        "frame_attention", "Frame Attention", "tab:purple", 1.98, "fa_cli.nets:FrameAttentionExtractor",
         _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27),
     ),
     Architecture(

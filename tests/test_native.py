@@ -110,6 +110,29 @@ def test_the_variants_kernel_at_sizes_off_its_vector_width(arch, tokens, d_model
         assert (c - t).abs().max() <= 1e-5 * t.abs().max(), (name, (c - t).abs().max(), t.abs().max())
 
 
+@needs_compiler
+@pytest.mark.parametrize("frames", [1, 2, 3, 5, 6])
+@pytest.mark.parametrize(("tokens", "d_model", "heads"), [(28, 64, 4), (9, 12, 3)])
+def test_frame_attentions_kernel_at_every_frame_stack(frames, tokens, d_model, heads, fresh_native, monkeypatch) -> None:
+    # The paper's stack sweep (F = 1 to 6) at the runs' sizes and at odd ones: the queries' and the
+    # output projection's products at K = heads * F of 3 to 24 columns (the plain loops, 8 at a time
+    # and 16), the 4 x 4 transposes and the scalar ones, and 9 tokens (rows left over from blocks of 4).
+    # Against a float64 evaluation (the torch path, which tests/test_nets.py checks against the plain
+    # equations): the torch path's own float32 rounding reaches 1e-5 of a gradient's scale at F = 5.
+    th.manual_seed(frames)
+    m = FrameAttentionExtractor(gym.spaces.Box(-np.inf, np.inf, (frames * tokens,), np.float32), frame_stack=frames,
+                                d_model=d_model, heads=heads)
+    for p in m.parameters():
+        p.data.normal_(0, 0.3)
+    x = th.randn(7, frames * tokens) * 3.0
+    with_c = _evaluate(m, x)
+    monkeypatch.setenv("FA_NATIVE", "0")
+    exact = _evaluate(copy.deepcopy(m).double(), x.double())
+    names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
+    for name, c, e in zip(names, with_c, exact):
+        assert (c.double() - e).abs().max() <= 1e-5 * e.abs().max(), (name, (c.double() - e).abs().max(), e.abs().max())
+
+
 def _close(got: th.Tensor, want: th.Tensor) -> bool:
     return bool((got - want).abs().max() <= 1e-5 * want.abs().max())
 
