@@ -29,14 +29,14 @@
    two dot products per sample and feature, where torch's batched products are at their slowest.
 
    Every array is float32 and C-contiguous (the rows of the variants' x may lie further apart).
-   A block's scores (12.5 kB at 28 tokens) stay in the core's cache from the product through the softmax to the value product, where
-   torch's ops pass them through memory kernel by kernel. The inner loops run over
-   contiguous values, and the compiler vectorizes them. */
+   A block's scores (12.5 kB at 28 tokens) stay in the core's cache from the product through
+   the softmax to the value product, where torch's ops pass them through memory kernel by
+   kernel. The inner loops run over contiguous values, and the compiler vectorizes them. */
 
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
-#if defined(__AVX__) || defined(__SSE__)
+#ifdef __SSE__ /* every x86-64 CPU; AVX's part is under __AVX__ below */
 #include <immintrin.h>
 #endif
 
