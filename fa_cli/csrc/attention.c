@@ -491,8 +491,18 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
             /* Into the weights (v grad_u^T, keys by queries), then the softmax's backward, column by column */
             matmul(d, e, dp, v, e, 1, gu_t, dp, grad_scores, dp, 0);
             for (int ib = 0; ib < dp; ib += 8) {
-                vec8 dot = {0};
-                for (int j = 0; j < d; j++) dot += load8(wp + (size_t)j * dp + ib) * load8(grad_scores + (size_t)j * dp + ib);
+                /* four sums down the keys, not one chain of additions, each waiting on the last */
+                vec8 dot0 = {0}, dot1 = {0}, dot2 = {0}, dot3 = {0};
+                int j = 0;
+                for (; j + 4 <= d; j += 4) {
+                    const float *w = wp + (size_t)j * dp + ib, *g = grad_scores + (size_t)j * dp + ib;
+                    dot0 += load8(w) * load8(g);
+                    dot1 += load8(w + dp) * load8(g + dp);
+                    dot2 += load8(w + 2 * dp) * load8(g + 2 * dp);
+                    dot3 += load8(w + 3 * dp) * load8(g + 3 * dp);
+                }
+                for (; j < d; j++) dot0 += load8(wp + (size_t)j * dp + ib) * load8(grad_scores + (size_t)j * dp + ib);
+                const vec8 dot = (dot0 + dot1) + (dot2 + dot3);
                 for (int j = 0; j < d; j++) {
                     float *g = grad_scores + (size_t)j * dp + ib;
                     store8(g, load8(wp + (size_t)j * dp + ib) * (load8(g) - dot));
