@@ -132,9 +132,13 @@ static inline int padded(int d) { return (d + 7) & ~7; }
 static inline vec8 load8(const float *p) { vec8 x; memcpy(&x, p, sizeof x); return x; }
 static inline void store8(float *p, vec8 x) { memcpy(p, &x, sizeof x); }
 static inline float sum8(vec8 x) { return ((x[0] + x[4]) + (x[1] + x[5])) + ((x[2] + x[6]) + (x[3] + x[7])); }
-static inline vec8 max8(vec8 a, vec8 b) {
+static inline vec8 max8(vec8 a, vec8 b) { /* a > b ? a : b lane by lane, which is what MAXPS computes */
+#ifdef __AVX__
+    return (vec8)_mm256_max_ps((__m256)a, (__m256)b); /* one instruction: a chain of maxima runs at one a cycle */
+#else
     const vint8 take_a = a > b;
     return (vec8)(((vint8)a & take_a) | ((vint8)b & ~take_a));
+#endif
 }
 static inline vec8 exp8(vec8 x) { /* exp_nonpositive lane by lane: the compiler vectorizes it */
     vec8 y;
@@ -441,7 +445,8 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
                     const float xj = xp[j];
                     const vec8 s = xi * (xj * load8(mj) + load8(mj + dp)) + (xj * load8(mj + 2 * dp) + load8(mj + 3 * dp));
                     store8(wb + (size_t)j * dp + ib, s);
-                    col_max = j ? max8(s, col_max) : s;
+                    if (j == 0) col_max = s;
+                    col_max = max8(s, col_max);
                 }
                 vec8 col_sum = {0};
                 for (int j = 0; j < d; j++) {
