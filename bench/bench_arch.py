@@ -214,14 +214,13 @@ def run(
             total.rollout_s += timer.seconds
         for entry in order:
             total = sums[id(entry)]
-            done, elapsed, cpu, rollout = total.steps, total.wall_s, total.cpu_s, total.rollout_s
-            entry.steps_per_s.append(done / elapsed)
-            entry.steps_per_cpu_s.append(done / cpu)
-            entry.rollout_s.append(rollout)
-            entry.update_s.append(elapsed - rollout)
+            entry.steps_per_s.append(total.steps / total.wall_s)
+            entry.steps_per_cpu_s.append(total.steps / total.cpu_s)
+            entry.rollout_s.append(total.rollout_s)
+            entry.update_s.append(total.wall_s - total.rollout_s)
             entry.load_1m.append(round(os.getloadavg()[0], 2))
             print(
-                f"round {r + 1}/{rounds} {entry.label:33s} {done / elapsed:8.0f} steps/s {done / cpu:8.0f} steps/cpu-s"
+                f"round {r + 1}/{rounds} {entry.label:33s} {entry.steps_per_s[-1]:8.0f} steps/s {entry.steps_per_cpu_s[-1]:8.0f} steps/cpu-s"
                 f" (load {entry.load_1m[-1]:.2f})",
                 file=sys.stderr,
                 flush=True,

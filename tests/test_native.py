@@ -53,6 +53,17 @@ def _evaluate(m: th.nn.Module, x: th.Tensor) -> tuple[th.Tensor, ...]:
     return (out.detach(), attention, no_grad, x.grad, *(p.grad.clone() for p in m.parameters()))
 
 
+def _assert_the_kernel_within_1e_5_of_float64(m: th.nn.Module, x: th.Tensor, monkeypatch) -> None:
+    """Every tensor of :func:`_evaluate` with the C kernel within 1e-5 of its scale of a float64
+    evaluation (the torch path, which gradcheck and tests/test_nets.py check)."""
+    with_c = _evaluate(m, x)
+    monkeypatch.setenv("FA_NATIVE", "0")
+    exact = _evaluate(copy.deepcopy(m).double(), x.double())
+    names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
+    for name, c, e in zip(names, with_c, exact):
+        assert (c.double() - e).abs().max() <= 1e-5 * e.abs().max(), (name, (c.double() - e).abs().max(), e.abs().max())
+
+
 @needs_compiler
 @pytest.mark.parametrize("arch", list(EXTRACTORS))
 def test_the_c_kernel_is_the_torch_paths_function_at_the_papers_sizes(arch: str, fresh_native, monkeypatch) -> None:
@@ -79,12 +90,7 @@ def test_the_variants_kernel_is_within_1e_5_of_a_float64_evaluation(arch: str, f
     # q . k, so the two round differently; each must stay as close to the exact function. (Hard-Gated
     # Attention's 0/1 gate can flip on a rounding, so its float64 evaluation is not a reference.)
     m, x = _paper_sized(0, EXTRACTORS[arch])
-    with_c = _evaluate(m, x)
-    monkeypatch.setenv("FA_NATIVE", "0")  # the float64 evaluation runs the torch path, which gradcheck checks
-    exact = _evaluate(copy.deepcopy(m).double(), x.double())
-    names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
-    for name, c, e in zip(names, with_c, exact):
-        assert (c.double() - e).abs().max() <= 1e-5 * e.abs().max(), (name, (c.double() - e).abs().max(), e.abs().max())
+    _assert_the_kernel_within_1e_5_of_float64(m, x, monkeypatch)
 
 
 @needs_compiler
@@ -124,13 +130,7 @@ def test_frame_attentions_kernel_at_every_frame_stack(frames, tokens, d_model, h
                                 d_model=d_model, heads=heads)
     for p in m.parameters():
         p.data.normal_(0, 0.3)
-    x = th.randn(7, frames * tokens) * 3.0
-    with_c = _evaluate(m, x)
-    monkeypatch.setenv("FA_NATIVE", "0")
-    exact = _evaluate(copy.deepcopy(m).double(), x.double())
-    names = ["output", "attention", "no-grad output", "x", *(name for name, _ in m.named_parameters())]
-    for name, c, e in zip(names, with_c, exact):
-        assert (c.double() - e).abs().max() <= 1e-5 * e.abs().max(), (name, (c.double() - e).abs().max(), e.abs().max())
+    _assert_the_kernel_within_1e_5_of_float64(m, th.randn(7, frames * tokens) * 3.0, monkeypatch)
 
 
 def _close(got: th.Tensor, want: th.Tensor) -> bool:
