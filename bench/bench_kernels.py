@@ -3,7 +3,7 @@
 A kernel is a few percent of a PPO step, so a change to one is lost in a PPO
 benchmark's round-to-round spread on these shared machines. Here each kernel of
 ``fa_cli/csrc/attention.c`` that the attention's forward and backward run
-(``fa_core``, ``variant_attend`` and their backwards) is called on its own, at the
+(``fa_core``, ``variant_attend``, ``feature_core`` and their backwards) is called on its own, at the
 default sizes (LunarLander with 20 noisy features: d = 28 tokens, F = 4, d_model 64,
 4 heads) and at a minibatch's 64 samples and a rollout step's 16, on the same inputs
 for both revisions, the two alternating call by call. Reported: the median CPU time
@@ -15,7 +15,8 @@ take the same arguments as the current ones (true of every revision since the va
 kernel reads x; what a kernel writes may be laid out differently, which does not change
 what a call costs, and the buffers are as large as the largest layout). A kernel only one
 of the two revisions has (``fa_core``, before which Frame Attention's kernel was
-``fa_attend``, from the queries to A_h H~) is left out of the comparison, with a line
+``fa_attend``, from the queries to A_h H~; ``feature_core``, before which Feature- and
+Selective-Attention ran ``variant_attend`` and torch's output projection and ReLU) is left out of the comparison, with a line
 saying so; ``bench_minibatch.py --baseline`` compares such revisions whole.
 
     .venv/bin/python bench/bench_kernels.py --baseline /tmp/b0/fa_cli
@@ -74,6 +75,15 @@ def _calls(kernels: Any, batch: int) -> dict[str, Callable[[], int]]:
     calls["variant_attend"] = lambda: kernels.variant_attend(batch, D, HEADS, e, p(x), D, p(pair), p(value), p(weights), p(u))
     calls["variant_attend_backward"] = lambda: kernels.variant_attend_backward(
         batch, D, HEADS, e, p(x), D, p(pair), p(value), p(weights), p(grad_u), p(grad_x), p(grad_pair), p(grad_value))
+    if hasattr(kernels, "feature_core"):
+        out_weight, f_weights, f_u, f_y = randn(D_MODEL, D_MODEL, scale=0.1), th.zeros_like(weights), th.empty_like(u), th.empty_like(u)
+        grad_out_weight = th.empty_like(out_weight)
+        f_inputs = (p(x), D, p(pair), p(value), p(out_weight))
+        kernels.feature_core(batch, D, HEADS, e, *f_inputs, p(f_weights), p(f_u), p(f_y))
+        calls["feature_core"] = lambda: kernels.feature_core(batch, D, HEADS, e, *f_inputs, p(f_weights), p(f_u), p(f_y))
+        calls["feature_core_backward"] = lambda: kernels.feature_core_backward(
+            batch, D, HEADS, e, *f_inputs, p(f_weights), p(f_u), p(f_y), p(grad_u), p(grad_x), p(grad_pair), p(grad_value),
+            p(grad_out_weight))
     return calls
 
 

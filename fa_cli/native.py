@@ -94,7 +94,10 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
     lib.fa_core_backward.argtypes = [_I, _I, _I, _I, _I, ctypes.c_float, *[_P] * 12]
     lib.variant_attend.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P]
     lib.variant_attend_backward.argtypes = [_I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P, _P, _P]
-    for function in (lib.fa_core, lib.fa_core_backward, lib.variant_attend, lib.variant_attend_backward):
+    lib.feature_core.argtypes = [_I, _I, _I, _I, _P, _I, *[_P] * 6]
+    lib.feature_core_backward.argtypes = [_I, _I, _I, _I, _P, _I, *[_P] * 11]
+    for function in (lib.fa_core, lib.fa_core_backward, lib.variant_attend, lib.variant_attend_backward,
+                     lib.feature_core, lib.feature_core_backward):
         function.restype = _I
     lib.fa_fold.argtypes = [_I, _I, _I, *[_P] * 8]
     lib.fa_fold_backward.argtypes = [_I, _I, _I, *[_P] * 12]

@@ -222,6 +222,58 @@ class _NativeVariantAttention(th.autograd.Function):
         return None, grad_x, grad_pair, grad_value
 
 
+class _NativeFeatureCore(th.autograd.Function):
+    """Feature- and Selective-Attention's ``ReLU(Z^)`` from the newest frame's features, and the attention weights, in the C kernel (``feature_core``).
+
+    For x, ``pair`` and ``value`` as :class:`_NativeVariantAttention` reads them and the output
+    projection's weight W^O (d_model, d_model), float32: the kernel runs the heads' attention
+    sample by sample, multiplies each sample's heads' output U (d, d_model) by W^O^T while it
+    is in the core's cache and applies the ReLU, so y = ReLU(U W^O^T) (B, d, d_model); the
+    output projection, the ReLU and their backwards are no torch ops of their own, and U and Z^
+    pass through memory once instead of four times. U is kept for the backward (W^O's
+    gradient) and y gives the ReLU's mask. The weights come out as those of
+    :class:`_NativeVariantAttention`.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, kernels: Any, x: th.Tensor, pair: th.Tensor, value: th.Tensor,  # type: ignore[override]
+                out_weight: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        if x.stride(1) != 1:
+            x = x.contiguous()
+        pair, value, out_weight = pair.contiguous(), value.contiguous(), out_weight.contiguous()
+        heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
+        batch, padded = x.shape[0], (d + 7) // 8 * 8
+        keys_first = x.new_empty(batch, heads, d, padded)
+        u, y = x.new_empty(batch, d, heads * d_k), x.new_empty(batch, d, heads * d_k)
+        with _FlushDenormals():
+            failed = kernels.feature_core(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value),
+                                          _ptr(out_weight), _ptr(keys_first), _ptr(u), _ptr(y))
+        _check_kernel(failed)
+        weights = keys_first[..., :d].transpose(-1, -2)
+        ctx.save_for_backward(x, pair, value, out_weight, weights, u, y)
+        ctx.kernels = kernels
+        ctx.mark_non_differentiable(weights)
+        ctx.set_materialize_grads(False)
+        return y, weights
+
+    @staticmethod
+    def backward(ctx: Any, grad_y: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
+        x, pair, value, out_weight, weights, u, y = ctx.saved_tensors
+        keys_first = weights.transpose(-1, -2)  # the kernel's layout again (see _NativeVariantAttention.backward)
+        heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
+        grad_y = grad_y.contiguous()
+        grad_x = x.new_empty(x.shape[0], d) if ctx.needs_input_grad[1] else None
+        grad_pair, grad_value, grad_out_weight = th.empty_like(pair), th.empty_like(value), th.empty_like(out_weight)
+        with _FlushDenormals():
+            failed = ctx.kernels.feature_core_backward(
+                x.shape[0], d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value), _ptr(out_weight),
+                _ptr(keys_first), _ptr(u), _ptr(y), _ptr(grad_y),
+                None if grad_x is None else _ptr(grad_x), _ptr(grad_pair), _ptr(grad_value), _ptr(grad_out_weight),
+            )
+        _check_kernel(failed)
+        return None, grad_x, grad_pair, grad_value, grad_out_weight
+
+
 class _NativeReadout(th.autograd.Function):
     """Per-feature read-out ``out[b, i, k] = u[b, i] . weight[i, k] + bias[i, k]`` in the C kernel (:mod:`fa_cli.native`).
 
@@ -831,6 +883,28 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         """
         return self.out_proj(self.attend_heads(x))
 
+    def attend_relu(self, x: th.Tensor) -> th.Tensor:
+        """``ReLU(Z^)``, (B, d, d_model), what Feature- and Selective-Attention read; stores the weights.
+
+        Where the C kernel could be built, one kernel runs the attention, the output projection
+        and the ReLU (:class:`_NativeFeatureCore`); else ``relu(attend(x))``.
+
+        :param x: (B, d) newest-frame features
+        """
+        kernels = _native_kernels(x)
+        if kernels is None:
+            return F.relu(self.attend(x))
+        y, weights = _NativeFeatureCore.apply(kernels, x, *self._folded(self._kernel_fold), self.out_proj.weight)
+        self.last_attention = weights.detach()
+        return y
+
+    def _folded(self, fold: Any) -> Any:
+        """``fold()`` (:meth:`_fold` or :meth:`_kernel_fold`): formed anew with autograd on, else kept while the weights stay (:func:`_inference_fold`)."""
+        if th.is_grad_enabled():
+            self._inference_fold = None  # training's optimizer steps follow; see _inference_fold
+            return fold()
+        return _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), fold)
+
     def attend_heads(self, x: th.Tensor) -> th.Tensor:
         """The heads' output ``U = [A_1 V_1 | ... | A_H V_H]``, (B, d, d_model), before the output projection; stores the weights.
 
@@ -849,19 +923,13 @@ class _NewestFrameAttention(BaseFeaturesExtractor):
         """
         batch = x.shape[0]
         kernels = _native_kernels(x)
-        fold = self._fold if kernels is None else self._kernel_fold
-        if th.is_grad_enabled():
-            self._inference_fold = None  # training's optimizer steps follow; see _inference_fold
-            folded = fold()
-        else:
-            folded = _inference_fold(self, (self.token_weight, self.token_bias, self.qkv.weight), fold)
         if kernels is None:
-            weight, bias = folded
+            weight, bias = self._folded(self._fold)
             q, k, v = (th.addcmul(bias[part], x.reshape(batch, 1, self.d, 1), weight[part]) for part in range(3))
             weights = _FlushedSoftmax.apply(th.matmul(q, k.transpose(-2, -1)), -1)
             u = th.matmul(weights, v).transpose(1, 2).reshape(batch, self.d, self.d_model)
         else:
-            u, weights = _NativeVariantAttention.apply(kernels, x, *folded)
+            u, weights = _NativeVariantAttention.apply(kernels, x, *self._folded(self._kernel_fold))
         self.last_attention = weights.detach()
         return u
 
@@ -894,8 +962,7 @@ class FeatureAttentionExtractor(_NewestFrameAttention):
         self.mlp = shallow_mlp(self.d * d_model, out_dim, features_dim, CachedTransposeLinear)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        z_hat = self.attend(self.newest_frame(observations))
-        return self.mlp(F.relu(z_hat).flatten(1))
+        return self.mlp(self.attend_relu(self.newest_frame(observations)).flatten(1))
 
 
 class SelectiveAttentionExtractor(_NewestFrameAttention):
@@ -931,8 +998,7 @@ class SelectiveAttentionExtractor(_NewestFrameAttention):
         self.mlp = shallow_mlp(bottleneck, out_dim, features_dim)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        z_hat = self.attend(self.newest_frame(observations))
-        return self.mlp(self.bottleneck(F.relu(z_hat).flatten(1)))
+        return self.mlp(self.bottleneck(self.attend_relu(self.newest_frame(observations)).flatten(1)))
 
 
 class HardGatedAttentionExtractor(_NewestFrameAttention):

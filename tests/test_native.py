@@ -104,7 +104,7 @@ def test_the_variants_kernel_at_sizes_off_its_vector_width(arch, tokens, d_model
                          heads=heads)
     for p in m.parameters():
         p.data.normal_(0, 0.3)
-    x = th.randn(7, 3 * tokens) * 3.0
+    x = th.randn(13, 3 * tokens) * 3.0  # 13 samples: one group of feature_core's 8 and a part of one
     with_c = _evaluate(m, x)
     m.zero_grad()
     (m(x) * th.linspace(-1.0, 1.0, with_c[0].numel()).view_as(with_c[0])).sum().backward()  # x without a gradient

@@ -1,7 +1,7 @@
 /* The attention of fa's extractors, scores, softmax and value product in one pass per block.
 
    fa_cli/native.py compiles this file on first use and fa_cli/nets.py calls it through
-   ctypes; without a C compiler nets.py runs the same functions as torch ops. Five kernels,
+   ctypes; without a C compiler nets.py runs the same functions as torch ops. Six kernels,
    each with its backward:
 
    fa_core, Frame Attention from H~ to ReLU(Z^) (nets.FrameAttentionExtractor): the effective
@@ -17,7 +17,11 @@
 
    variant_attend, the variants' attention block (nets._NewestFrameAttention): per sample and
    head softmax(q k^T) v, the scores from the newest frame's features and products of the
-   folded weights, the values formed in the kernel.
+   folded weights, the values formed in the kernel (Hard-Gated Attention reads its output).
+
+   feature_core, Feature- and Selective-Attention from the newest frame's features to ReLU(Z^)
+   (nets._NewestFrameAttention.attend_relu): variant_attend's blocks, the output projection and
+   the ReLU, a group of samples at a time.
 
    fa_fold, Frame Attention's folds: the products of its weights that fa_core's queries and
    output projection are formed from, once per batch (a dozen torch ops on matrices of a few
@@ -146,6 +150,17 @@ static inline vec8 exp8(vec8 x) { /* exp_nonpositive lane by lane: the compiler 
     return y;
 }
 
+/* Keeps a vector in a register: GCC otherwise loads it again from memory into each multiply-add
+   that reads it, and the loads, not the multiply-adds, then bound the products (two vector loads
+   a cycle against two multiply-adds) */
+static inline void in_register(vec8 *x) {
+#if defined(__GNUC__) && defined(__AVX__)
+    __asm__("" : "+x"(*x));
+#else
+    (void)x;
+#endif
+}
+
 /* out (m, n) = a (m, k) times b (k, n), or out += that product where `accumulate` is 1; a's element
    (i, p) is a[i * a_row + p * a_col] (so a transposed is the same product with the strides swapped),
    b's and out's rows `ldb` and `ldo` floats apart */
@@ -179,13 +194,15 @@ static void matmul(int m, int k, int n, const float *restrict a, int a_row, int 
             }
             for (int p = 0; p < k; p++) {
                 const float *bp = b + (size_t)p * ldb + c;
-                const vec8 x = load8(bp);
+                vec8 x = load8(bp);
+                in_register(&x);
                 s0 += a0[(size_t)p * a_col] * x;
                 s1 += a1[(size_t)p * a_col] * x;
                 s2 += a2[(size_t)p * a_col] * x;
                 s3 += a3[(size_t)p * a_col] * x;
                 if (wide) {
-                    const vec8 y = load8(bp + 8);
+                    vec8 y = load8(bp + 8);
+                    in_register(&y);
                     t0 += a0[(size_t)p * a_col] * y;
                     t1 += a1[(size_t)p * a_col] * y;
                     t2 += a2[(size_t)p * a_col] * y;
@@ -424,6 +441,114 @@ static void pair_columns(int d, int dp, const float *restrict pair, float *restr
         }
 }
 
+/* One sample's and head's block: the scores from xp (the sample's x, padded with 0 to dp) and the
+   head's pair columns m, their softmax in place in wb (d, dp: keys first), the values (x_j w_j + t_j)
+   in v (d, e), and u_block = weights v, d rows `ldu` floats apart. */
+static void variant_block(int d, int dp, int e, const float *restrict xp, const float *restrict m,
+                          const float *restrict w, float *restrict v, float *restrict wb, float *restrict u_block, int ldu) {
+    for (int ib = 0; ib < dp; ib += 8) { /* queries ib .. ib + 7: the scores, their softmax down the keys j */
+        const vec8 xi = load8(xp + ib);
+        vec8 col_max = {0};
+        for (int j = 0; j < d; j++) {
+            const float *mj = m + (size_t)j * 4 * dp + ib;
+            const float xj = xp[j];
+            const vec8 s = xi * (xj * load8(mj) + load8(mj + dp)) + (xj * load8(mj + 2 * dp) + load8(mj + 3 * dp));
+            store8(wb + (size_t)j * dp + ib, s);
+            if (j == 0) col_max = s;
+            col_max = max8(s, col_max);
+        }
+        vec8 col_sum = {0};
+        for (int j = 0; j < d; j++) {
+            const vec8 y = exp8(load8(wb + (size_t)j * dp + ib) - col_max);
+            store8(wb + (size_t)j * dp + ib, y);
+            col_sum += y;
+        }
+        const vec8 inverse = 1.0f / col_sum;
+        for (int j = 0; j < d; j++) store8(wb + (size_t)j * dp + ib, load8(wb + (size_t)j * dp + ib) * inverse);
+    }
+    tokens(d, e, xp, w, w + (size_t)d * e, v);
+    matmul(d, d, e, wb, 1, dp, v, e, u_block, ldu, 0);
+}
+
+/* Scratch floats of variant_block_backward */
+static size_t block_backward_scratch(int d, int dp, int e) { return (size_t)e * dp + (size_t)2 * d * e + (size_t)d * dp + dp; }
+
+/* The backward of variant_block, from its block of grad_u (d rows `ldgu` floats apart) and the weights
+   wp it wrote: adds the pair columns' gradient into grad_m, the value folds' into grad_w and grad_t
+   (the head's [w; t] halves) and x's into grad_xb (d values), unless it is NULL. gu_t's pads must be 0
+   on entry (they stay 0). */
+static void variant_block_backward(int d, int dp, int e, const float *restrict xp, const float *restrict m,
+                                   const float *restrict w, const float *restrict wp, const float *restrict gu, int ldgu,
+                                   float *restrict scratch, float *restrict grad_m, float *restrict grad_w,
+                                   float *restrict grad_t, float *restrict grad_xb) {
+    float *gu_t = scratch, *v = gu_t + (size_t)e * dp, *grad_v = v + (size_t)d * e;
+    float *grad_scores = grad_v + (size_t)d * e, *grad_xq = grad_scores + (size_t)d * dp;
+    transpose8(d, e, gu, ldgu, gu_t, dp); /* grad_u's block transposed, queries along the rows (0 in the pads) */
+    tokens(d, e, xp, w, w + (size_t)d * e, v);
+    /* Into the weights (v grad_u^T, keys by queries), then the softmax's backward, column by column */
+    matmul(d, e, dp, v, e, 1, gu_t, dp, grad_scores, dp, 0);
+    for (int ib = 0; ib < dp; ib += 8) {
+        /* four sums down the keys, not one chain of additions, each waiting on the last */
+        vec8 dot0 = {0}, dot1 = {0}, dot2 = {0}, dot3 = {0};
+        int j = 0;
+        for (; j + 4 <= d; j += 4) {
+            const float *wj = wp + (size_t)j * dp + ib, *g = grad_scores + (size_t)j * dp + ib;
+            dot0 += load8(wj) * load8(g);
+            dot1 += load8(wj + dp) * load8(g + dp);
+            dot2 += load8(wj + 2 * dp) * load8(g + 2 * dp);
+            dot3 += load8(wj + 3 * dp) * load8(g + 3 * dp);
+        }
+        for (; j < d; j++) dot0 += load8(wp + (size_t)j * dp + ib) * load8(grad_scores + (size_t)j * dp + ib);
+        const vec8 dot = (dot0 + dot1) + (dot2 + dot3);
+        for (int j = 0; j < d; j++) {
+            float *g = grad_scores + (size_t)j * dp + ib;
+            store8(g, load8(wp + (size_t)j * dp + ib) * (load8(g) - dot));
+        }
+    }
+    /* Into the values (weights^T grad_u: the keys' rows of wp), their folds and x. */
+    matmul(d, d, e, wp, dp, 1, gu, ldgu, grad_v, e, 0);
+    for (int j = 0; j < d; j++) {
+        const float *gj = grad_v + (size_t)j * e, *wj = w + (size_t)j * e;
+        float *gwj = grad_w + (size_t)j * e, *gtj = grad_t + (size_t)j * e;
+        float dot = 0.0f;
+        for (int s = 0; s < e; s++) {
+            gwj[s] += xp[j] * gj[s];
+            gtj[s] += gj[s];
+            dot += gj[s] * wj[s];
+        }
+        if (grad_xb) grad_xb[j] += dot;
+    }
+    /* Into the pair products and x, through the scores' four terms. */
+    memset(grad_xq, 0, sizeof(float) * dp);
+    for (int j = 0; j < d; j++) {
+        const float *mj = m + (size_t)j * 4 * dp, *row = grad_scores + (size_t)j * dp;
+        float *gm = grad_m + (size_t)j * 4 * dp;
+        const float xj = xp[j];
+        vec8 grad_xk = {0};
+        for (int ib = 0; ib < dp; ib += 8) {
+            const vec8 g = load8(row + ib), xi = load8(xp + ib), gx = g * xi, a = load8(mj + ib);
+            store8(gm + ib, load8(gm + ib) + xj * gx);
+            store8(gm + dp + ib, load8(gm + dp + ib) + gx);
+            store8(gm + 2 * dp + ib, load8(gm + 2 * dp + ib) + xj * g);
+            store8(gm + 3 * dp + ib, load8(gm + 3 * dp + ib) + g);
+            store8(grad_xq + ib, load8(grad_xq + ib) + g * (xj * a + load8(mj + dp + ib)));
+            grad_xk += g * (xi * a + load8(mj + 2 * dp + ib));
+        }
+        if (grad_xb) grad_xb[j] += sum8(grad_xk);
+    }
+    if (grad_xb)
+        for (int i = 0; i < d; i++) grad_xb[i] += grad_xq[i];
+}
+
+/* grad_pair's head (2d, 2d) from the gradient of its pair columns (pair_columns' layout) */
+static void pair_from_columns(int d, int dp, const float *restrict grad_m, float *restrict gp) {
+    for (int part = 0; part < 4; part++)
+        for (int i = 0; i < d; i++) {
+            float *row = gp + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d;
+            for (int j = 0; j < d; j++) row[j] = grad_m[((size_t)j * 4 + part) * dp + i];
+        }
+}
+
 /* Returns 0, or 1 when scratch memory could not be had (nothing is written then). */
 int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
                    const float *restrict value, float *restrict weights, float *restrict u) {
@@ -436,30 +561,8 @@ int variant_attend(int n, int d, int H, int e, const float *restrict x, int ldx,
         pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
-            float *wb = weights + ((size_t)b * H + h) * d * dp; /* keys first, queries padded to dp */
-            for (int ib = 0; ib < dp; ib += 8) { /* queries ib .. ib + 7: the scores, their softmax down the keys j */
-                const vec8 xi = load8(xp + ib);
-                vec8 col_max = {0};
-                for (int j = 0; j < d; j++) {
-                    const float *mj = m + (size_t)j * 4 * dp + ib;
-                    const float xj = xp[j];
-                    const vec8 s = xi * (xj * load8(mj) + load8(mj + dp)) + (xj * load8(mj + 2 * dp) + load8(mj + 3 * dp));
-                    store8(wb + (size_t)j * dp + ib, s);
-                    if (j == 0) col_max = s;
-                    col_max = max8(s, col_max);
-                }
-                vec8 col_sum = {0};
-                for (int j = 0; j < d; j++) {
-                    const vec8 y = exp8(load8(wb + (size_t)j * dp + ib) - col_max);
-                    store8(wb + (size_t)j * dp + ib, y);
-                    col_sum += y;
-                }
-                const vec8 inverse = 1.0f / col_sum;
-                for (int j = 0; j < d; j++) store8(wb + (size_t)j * dp + ib, load8(wb + (size_t)j * dp + ib) * inverse);
-            }
-            const float *w = value + (size_t)h * 2 * d * e;
-            tokens(d, e, xp, w, w + (size_t)d * e, v);
-            matmul(d, d, e, wb, 1, dp, v, e, u + (size_t)b * d * H * e + (size_t)h * e, H * e, 0);
+            variant_block(d, dp, e, xp, m, value + (size_t)h * 2 * d * e, v, weights + ((size_t)b * H + h) * d * dp,
+                          u + (size_t)b * d * H * e + (size_t)h * e, H * e);
         }
     }
     free(scratch);
@@ -474,86 +577,108 @@ int variant_attend_backward(int n, int d, int H, int e, const float *restrict x,
                             float *restrict grad_x, float *restrict grad_pair, float *restrict grad_value) {
     const int dp = padded(d);
     const size_t cols = (size_t)d * 4 * dp;
-    float *scratch = malloc(sizeof(float) * (2 * cols + (size_t)e * dp + (size_t)2 * d * e + (size_t)d * dp + 2 * (size_t)dp));
+    float *scratch = malloc(sizeof(float) * (2 * cols + dp + block_backward_scratch(d, dp, e)));
     if (!scratch) return 1;
-    float *m = scratch, *grad_m = m + cols, *gu_t = grad_m + cols, *v = gu_t + (size_t)e * dp, *grad_v = v + (size_t)d * e;
-    float *grad_scores = grad_v + (size_t)d * e, *xp = grad_scores + (size_t)d * dp, *grad_xq = xp + dp;
+    float *m = scratch, *grad_m = m + cols, *xp = grad_m + cols, *block = xp + dp;
     memset(xp, 0, sizeof(float) * dp);
-    memset(gu_t, 0, sizeof(float) * e * dp);
+    memset(block, 0, sizeof(float) * e * dp); /* gu_t's pads */
     memset(grad_value, 0, sizeof(float) * H * 2 * d * e);
-    if (grad_x)
-        for (int b = 0; b < n; b++) memset(grad_x + (size_t)b * d, 0, sizeof(float) * d);
+    if (grad_x) memset(grad_x, 0, sizeof(float) * n * d);
     for (int h = 0; h < H; h++) {
-        const float *w = value + (size_t)h * 2 * d * e, *t = w + (size_t)d * e;
-        float *grad_w = grad_value + (size_t)h * 2 * d * e, *grad_t = grad_w + (size_t)d * e;
+        float *grad_w = grad_value + (size_t)h * 2 * d * e;
         pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m);
         memset(grad_m, 0, sizeof(float) * cols);
         for (int b = 0; b < n; b++) {
             memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
-            const float *wp = weights + ((size_t)b * H + h) * d * dp, *gu = grad_u + (size_t)b * d * H * e + (size_t)h * e;
-            transpose8(d, e, gu, H * e, gu_t, dp); /* grad_u's block transposed, queries along the rows (0 in the pads) */
-            tokens(d, e, xp, w, t, v);
-            /* Into the weights (v grad_u^T, keys by queries), then the softmax's backward, column by column */
-            matmul(d, e, dp, v, e, 1, gu_t, dp, grad_scores, dp, 0);
-            for (int ib = 0; ib < dp; ib += 8) {
-                /* four sums down the keys, not one chain of additions, each waiting on the last */
-                vec8 dot0 = {0}, dot1 = {0}, dot2 = {0}, dot3 = {0};
-                int j = 0;
-                for (; j + 4 <= d; j += 4) {
-                    const float *w = wp + (size_t)j * dp + ib, *g = grad_scores + (size_t)j * dp + ib;
-                    dot0 += load8(w) * load8(g);
-                    dot1 += load8(w + dp) * load8(g + dp);
-                    dot2 += load8(w + 2 * dp) * load8(g + 2 * dp);
-                    dot3 += load8(w + 3 * dp) * load8(g + 3 * dp);
-                }
-                for (; j < d; j++) dot0 += load8(wp + (size_t)j * dp + ib) * load8(grad_scores + (size_t)j * dp + ib);
-                const vec8 dot = (dot0 + dot1) + (dot2 + dot3);
-                for (int j = 0; j < d; j++) {
-                    float *g = grad_scores + (size_t)j * dp + ib;
-                    store8(g, load8(wp + (size_t)j * dp + ib) * (load8(g) - dot));
-                }
-            }
-            /* Into the values (weights^T grad_u: the keys' rows of wp), their folds and x. */
-            matmul(d, d, e, wp, dp, 1, gu, H * e, grad_v, e, 0);
-            for (int j = 0; j < d; j++) {
-                const float *gj = grad_v + (size_t)j * e, *wj = w + (size_t)j * e;
-                float *gwj = grad_w + (size_t)j * e, *gtj = grad_t + (size_t)j * e;
-                float dot = 0.0f;
-                for (int s = 0; s < e; s++) {
-                    gwj[s] += xp[j] * gj[s];
-                    gtj[s] += gj[s];
-                    dot += gj[s] * wj[s];
-                }
-                if (grad_x) grad_x[(size_t)b * d + j] += dot;
-            }
-            /* Into the pair products and x, through the scores' four terms. */
-            memset(grad_xq, 0, sizeof(float) * dp);
-            for (int j = 0; j < d; j++) {
-                const float *mj = m + (size_t)j * 4 * dp, *row = grad_scores + (size_t)j * dp;
-                float *gm = grad_m + (size_t)j * 4 * dp;
-                const float xj = xp[j];
-                vec8 grad_xk = {0};
-                for (int ib = 0; ib < dp; ib += 8) {
-                    const vec8 g = load8(row + ib), xi = load8(xp + ib), gx = g * xi, a = load8(mj + ib);
-                    store8(gm + ib, load8(gm + ib) + xj * gx);
-                    store8(gm + dp + ib, load8(gm + dp + ib) + gx);
-                    store8(gm + 2 * dp + ib, load8(gm + 2 * dp + ib) + xj * g);
-                    store8(gm + 3 * dp + ib, load8(gm + 3 * dp + ib) + g);
-                    store8(grad_xq + ib, load8(grad_xq + ib) + g * (xj * a + load8(mj + dp + ib)));
-                    grad_xk += g * (xi * a + load8(mj + 2 * dp + ib));
-                }
-                if (grad_x) grad_x[(size_t)b * d + j] += sum8(grad_xk);
-            }
-            if (grad_x)
-                for (int i = 0; i < d; i++) grad_x[(size_t)b * d + i] += grad_xq[i];
+            variant_block_backward(d, dp, e, xp, m, value + (size_t)h * 2 * d * e, weights + ((size_t)b * H + h) * d * dp,
+                                   grad_u + (size_t)b * d * H * e + (size_t)h * e, H * e, block, grad_m, grad_w,
+                                   grad_w + (size_t)d * e, grad_x ? grad_x + (size_t)b * d : NULL);
         }
-        float *gp = grad_pair + (size_t)h * 4 * d * d;
-        for (int part = 0; part < 4; part++)
-            for (int i = 0; i < d; i++) {
-                float *row = gp + ((size_t)(part / 2) * d + i) * 2 * d + (size_t)(part % 2) * d;
-                for (int j = 0; j < d; j++) row[j] = grad_m[((size_t)j * 4 + part) * dp + i];
-            }
+        pair_from_columns(d, dp, grad_m, grad_pair + (size_t)h * 4 * d * d);
     }
+    free(scratch);
+    return 0;
+}
+
+/* Feature- and Selective-Attention from the newest frame's features to ReLU(Z^): the heads' blocks
+   of variant_attend into u (n, d, M), M = H e, then
+
+     y[b, i, c] = max(0, sum_p u[b, i, p] out_weight[c, p])       Z^ = U W^O^T, and its ReLU
+
+   with out_weight (M, M) the output projection's weight as torch's Linear holds it, y (n, d, M).
+   In groups of GROUP samples: a group's attention head by head (a head's pair columns stay in the
+   core's cache over the group's samples), then the group's output projection while its U
+   (GROUP d x M, 57 kB at the runs' sizes) is still in the cache; u is written for the backward.
+   The weights as variant_attend writes them. */
+enum { GROUP = 8 };
+
+int feature_core(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
+                 const float *restrict value, const float *restrict out_weight, float *restrict weights,
+                 float *restrict u, float *restrict y) {
+    const int dp = padded(d), M = H * e;
+    const size_t cols = (size_t)d * 4 * dp, sample = (size_t)d * M;
+    float *scratch = malloc(sizeof(float) * (H * cols + (size_t)M * M + (size_t)d * e + dp));
+    if (!scratch) return 1;
+    float *m = scratch, *out_t = m + H * cols, *v = out_t + (size_t)M * M, *xp = v + (size_t)d * e;
+    memset(xp, 0, sizeof(float) * dp);
+    for (int h = 0; h < H; h++) pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m + h * cols);
+    transpose(M, M, out_weight, out_t); /* W^O^T, rows along the product's inner dimension */
+    for (int b0 = 0; b0 < n; b0 += GROUP) {
+        const int count = n - b0 < GROUP ? n - b0 : GROUP;
+        for (int h = 0; h < H; h++)
+            for (int b = b0; b < b0 + count; b++) {
+                memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
+                variant_block(d, dp, e, xp, m + h * cols, value + (size_t)h * 2 * d * e, v,
+                              weights + ((size_t)b * H + h) * d * dp, u + b * sample + (size_t)h * e, M);
+            }
+        float *yg = y + b0 * sample;
+        matmul(count * d, M, M, u + b0 * sample, M, 1, out_t, M, yg, M, 0);
+        for (size_t k = 0; k < count * sample; k++) yg[k] = yg[k] > 0.0f ? yg[k] : 0.0f;
+    }
+    free(scratch);
+    return 0;
+}
+
+/* The backward of feature_core: from grad_y (n, d, M) and what feature_core wrote (the weights, u and
+   y, whose positive entries are the ReLU's mask) to grad_x (n, d, unless NULL), and, summed over the
+   samples, grad_pair (H, 2d, 2d), grad_value (H, 2d, e) and grad_out_weight (M, M). Group by group,
+   as the forward. */
+int feature_core_backward(int n, int d, int H, int e, const float *restrict x, int ldx, const float *restrict pair,
+                          const float *restrict value, const float *restrict out_weight, const float *restrict weights,
+                          const float *restrict u, const float *restrict y, const float *restrict grad_y,
+                          float *restrict grad_x, float *restrict grad_pair, float *restrict grad_value,
+                          float *restrict grad_out_weight) {
+    const int dp = padded(d), M = H * e;
+    const size_t cols = (size_t)d * 4 * dp, sample = (size_t)d * M;
+    float *scratch = malloc(sizeof(float) * (2 * H * cols + 2 * GROUP * sample + dp + block_backward_scratch(d, dp, e)));
+    if (!scratch) return 1;
+    float *m = scratch, *grad_m = m + H * cols, *grad_z = grad_m + H * cols, *grad_ug = grad_z + GROUP * sample;
+    float *xp = grad_ug + GROUP * sample, *block = xp + dp;
+    memset(xp, 0, sizeof(float) * dp);
+    memset(block, 0, sizeof(float) * e * dp); /* gu_t's pads */
+    memset(grad_m, 0, sizeof(float) * H * cols);
+    memset(grad_value, 0, sizeof(float) * H * 2 * d * e);
+    memset(grad_out_weight, 0, sizeof(float) * M * M);
+    if (grad_x) memset(grad_x, 0, sizeof(float) * n * d);
+    for (int h = 0; h < H; h++) pair_columns(d, dp, pair + (size_t)h * 4 * d * d, m + h * cols);
+    for (int b0 = 0; b0 < n; b0 += GROUP) {
+        const int count = n - b0 < GROUP ? n - b0 : GROUP;
+        const float *yg = y + b0 * sample, *gyg = grad_y + b0 * sample;
+        for (size_t k = 0; k < count * sample; k++) grad_z[k] = yg[k] > 0.0f ? gyg[k] : 0.0f;
+        matmul(M, count * d, M, grad_z, 1, M, u + b0 * sample, M, grad_out_weight, M, 1); /* += grad_Z^T U */
+        matmul(count * d, M, M, grad_z, M, 1, out_weight, M, grad_ug, M, 0);               /* grad_U = grad_Z W^O */
+        for (int h = 0; h < H; h++) {
+            float *grad_w = grad_value + (size_t)h * 2 * d * e;
+            for (int b = b0; b < b0 + count; b++) {
+                memcpy(xp, x + (size_t)b * ldx, sizeof(float) * d);
+                variant_block_backward(d, dp, e, xp, m + h * cols, value + (size_t)h * 2 * d * e,
+                                       weights + ((size_t)b * H + h) * d * dp, grad_ug + (b - b0) * sample + (size_t)h * e,
+                                       M, block, grad_m + h * cols, grad_w, grad_w + (size_t)d * e,
+                                       grad_x ? grad_x + (size_t)b * d : NULL);
+            }
+        }
+    }
+    for (int h = 0; h < H; h++) pair_from_columns(d, dp, grad_m + h * cols, grad_pair + (size_t)h * 4 * d * d);
     free(scratch);
     return 0;
 }
