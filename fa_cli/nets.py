@@ -227,12 +227,11 @@ class _NativeFeatureCore(th.autograd.Function):
 
     For x, ``pair`` and ``value`` as :class:`_NativeVariantAttention` reads them and the output
     projection's weight W^O (d_model, d_model), float32: the kernel runs the heads' attention
-    sample by sample, multiplies each sample's heads' output U (d, d_model) by W^O^T while it
-    is in the core's cache and applies the ReLU, so y = ReLU(U W^O^T) (B, d, d_model); the
-    output projection, the ReLU and their backwards are no torch ops of their own, and U and Z^
-    pass through memory once instead of four times. U is kept for the backward (W^O's
-    gradient) and y gives the ReLU's mask. The weights come out as those of
-    :class:`_NativeVariantAttention`.
+    eight samples at a time and multiplies the group's heads' output U (8 d, d_model) by W^O^T
+    while it is in the core's cache, then applies the ReLU, so y = ReLU(U W^O^T) (B, d,
+    d_model): the output projection, the ReLU and their backwards are no torch ops of their own,
+    and Z^ is never stored. U is kept for the backward (W^O's gradient) and y gives the ReLU's
+    mask. The weights come out as those of :class:`_NativeVariantAttention`.
     """
 
     @staticmethod
