@@ -170,6 +170,28 @@ class _FlushedSoftmax(th.autograd.Function):
             return th._softmax_backward_data(grad, weights, ctx.dim, weights.dtype), None
 
 
+def _variant_kernel_inputs(x: th.Tensor, pair: th.Tensor, value: th.Tensor) -> tuple[th.Tensor, ...]:
+    """x (rows of unit stride), ``pair`` and ``value`` as the variants' kernels read them, and the
+    kernel's buffer for the weights: (B, heads, d, dp), keys first, the queries padded to dp, a
+    multiple of 8."""
+    if x.stride(1) != 1:
+        x = x.contiguous()
+    d = x.shape[1]
+    keys_first = x.new_empty(x.shape[0], value.shape[0], d, (d + 7) // 8 * 8)
+    return x, pair.contiguous(), value.contiguous(), keys_first
+
+
+def _save_for_variant_backward(ctx: Any, kernels: Any, keys_first: th.Tensor, *tensors: th.Tensor) -> th.Tensor:
+    """Saves ``tensors`` and the weights for the backward, and hands out the weights (B, heads,
+    queries, keys): a view, transposed, of the kernel's ``keys_first`` layout."""
+    weights = keys_first[..., : keys_first.shape[2]].transpose(-1, -2)
+    ctx.save_for_backward(*tensors, weights)
+    ctx.kernels = kernels
+    ctx.mark_non_differentiable(weights)
+    ctx.set_materialize_grads(False)
+    return weights
+
+
 class _NativeVariantAttention(th.autograd.Function):
     """The variants' attention from the newest frame's features to ``[A_1 V_1 | ... | A_H V_H]``, and its weights, in the C kernel (:mod:`fa_cli.native`).
 
@@ -187,23 +209,14 @@ class _NativeVariantAttention(th.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, kernels: Any, x: th.Tensor, pair: th.Tensor, value: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # type: ignore[override]
-        if x.stride(1) != 1:
-            x = x.contiguous()
-        pair, value = pair.contiguous(), value.contiguous()
-        heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
-        batch = x.shape[0]
-        padded = (d + 7) // 8 * 8  # the kernel's dp
-        keys_first, u = x.new_empty(batch, heads, d, padded), x.new_empty(batch, d, heads * d_k)
+        x, pair, value, keys_first = _variant_kernel_inputs(x, pair, value)
+        (batch, d), (heads, _, d_k) = x.shape, value.shape
+        u = x.new_empty(batch, d, heads * d_k)
         with _FlushDenormals():
             failed = kernels.variant_attend(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value),
                                             _ptr(keys_first), _ptr(u))
         _check_kernel(failed)
-        weights = keys_first[..., :d].transpose(-1, -2)  # (B, heads, queries, keys), a view of the kernel's layout
-        ctx.save_for_backward(x, pair, value, weights)
-        ctx.kernels = kernels
-        ctx.mark_non_differentiable(weights)
-        ctx.set_materialize_grads(False)
-        return u, weights
+        return u, _save_for_variant_backward(ctx, kernels, keys_first, x, pair, value)
 
     @staticmethod
     def backward(ctx: Any, grad_u: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
@@ -237,27 +250,19 @@ class _NativeFeatureCore(th.autograd.Function):
     @staticmethod
     def forward(ctx: Any, kernels: Any, x: th.Tensor, pair: th.Tensor, value: th.Tensor,  # type: ignore[override]
                 out_weight: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        if x.stride(1) != 1:
-            x = x.contiguous()
-        pair, value, out_weight = pair.contiguous(), value.contiguous(), out_weight.contiguous()
-        heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
-        batch, padded = x.shape[0], (d + 7) // 8 * 8
-        keys_first = x.new_empty(batch, heads, d, padded)
+        x, pair, value, keys_first = _variant_kernel_inputs(x, pair, value)
+        (batch, d), (heads, _, d_k) = x.shape, value.shape
+        out_weight = out_weight.contiguous()
         u, y = x.new_empty(batch, d, heads * d_k), x.new_empty(batch, d, heads * d_k)
         with _FlushDenormals():
             failed = kernels.feature_core(batch, d, heads, d_k, _ptr(x), x.stride(0), _ptr(pair), _ptr(value),
                                           _ptr(out_weight), _ptr(keys_first), _ptr(u), _ptr(y))
         _check_kernel(failed)
-        weights = keys_first[..., :d].transpose(-1, -2)
-        ctx.save_for_backward(x, pair, value, out_weight, weights, u, y)
-        ctx.kernels = kernels
-        ctx.mark_non_differentiable(weights)
-        ctx.set_materialize_grads(False)
-        return y, weights
+        return y, _save_for_variant_backward(ctx, kernels, keys_first, x, pair, value, out_weight, u, y)
 
     @staticmethod
     def backward(ctx: Any, grad_y: th.Tensor, _: th.Tensor) -> tuple[th.Tensor | None, ...]:  # type: ignore[override]
-        x, pair, value, out_weight, weights, u, y = ctx.saved_tensors
+        x, pair, value, out_weight, u, y, weights = ctx.saved_tensors
         keys_first = weights.transpose(-1, -2)  # the kernel's layout again (see _NativeVariantAttention.backward)
         heads, d, d_k = value.shape[0], value.shape[1] // 2, value.shape[2]
         grad_y = grad_y.contiguous()
