@@ -71,6 +71,14 @@ UNIFORM_BOUND = 10.0
 _REST_SPEED = 0.05
 _REST_SPIN = 0.05
 
+# A walker's step counts as moving when its torso advances towards the walk target at
+# at least this speed (m/s): a tenth of the 2-3 m/s pybullet's locomotion envs call a
+# typical walking speed, well above the torso's sway in place.
+MOVING_SPEED = 0.25
+
+# How an episode ended, by the env's own rules (BehaviourRecorder).
+OUTCOMES = ("landed", "crashed", "fell", "terminated", "timed_out")
+
 
 @contextlib.contextmanager
 def _quiet_c_output() -> Iterator[None]:
@@ -292,15 +300,26 @@ class NoiseObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 
 class BehaviourRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Puts ``info["behaviour"]`` (a dict of floats) on the step that ends an episode.
+    """Puts ``info["behaviour"]`` (a dict) on the step that ends an episode.
 
-    Read from the simulator (``env.unwrapped``), so noise wrappers inside it do
-    not matter. pybullet walkers (AntBulletEnv-v0): ``forward_distance`` (torso x
-    at the end minus at reset, metres) and ``forward_speed`` (that over the
-    elapsed simulated time, m/s). LunarLander: ``landed`` (1.0 if at the end both
-    legs touch, the body has not crashed, the lander is at rest and between the
-    flags) and ``fuel`` (the sum over steps of main plus side engine power as the
-    env applies it). Any other env: ``{}``.
+    Read from the simulator (``env.unwrapped``) and from how the env itself ended the
+    episode, so noise wrappers inside it do not matter. Every episode gets ``outcome``,
+    the env's own verdict (:data:`OUTCOMES`):
+
+    - pybullet walkers (AntBulletEnv-v0): ``fell`` when the env terminated it (the torso
+      dropped below the robot's alive height, 0.26 m for the Ant), else ``timed_out``;
+      ``forward_distance`` (the torso's displacement from its start along the direction to
+      the walk target the env rewards progress towards, metres), ``forward_speed`` (that
+      over the elapsed simulated time, m/s), ``moving_share`` (the share of steps whose
+      forward speed was at least :data:`MOVING_SPEED`) and ``fell`` (1.0 or 0.0);
+    - LunarLander: ``landed`` when the env terminated it with the lander at rest (the env's
+      +100), ``crashed`` when it terminated it otherwise (body contact or off the screen:
+      the env's -100), ``timed_out`` when the time limit truncated it; ``at_rest_in_pad``
+      (1.0 if at the end both legs touch, the body has not crashed, the lander is at rest
+      and between the flags: a probe of the pose, not the env's verdict) and ``fuel`` (the
+      sum over steps of main plus side engine power as the env applies it).
+
+    Any other env: ``{"outcome": "terminated" | "timed_out"}``.
 
     :param env: the env to wrap
     """
@@ -311,15 +330,24 @@ class BehaviourRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._base = env.unwrapped
         self._probe = _probe_kind(self._base)
         self._steps = 0
-        self._x0 = 0.0
+        self._start = (0.0, 0.0)
+        self._direction = (1.0, 0.0)
+        self._last_progress = 0.0
+        self._moving_steps = 0
         self._fuel = 0.0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._steps = 0
+        self._moving_steps = 0
+        self._last_progress = 0.0
         self._fuel = 0.0
         if self._probe == "walker":
-            self._x0 = float(self.env.unwrapped.robot.body_real_xyz[0])
+            robot = self.env.unwrapped.robot
+            x, y = (float(v) for v in robot.body_real_xyz[:2])
+            dx, dy = float(robot.walk_target_x) - x, float(robot.walk_target_y) - y
+            norm = math.hypot(dx, dy) or 1.0
+            self._start, self._direction = (x, y), (dx / norm, dy / norm)
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict]:
@@ -327,21 +355,43 @@ class BehaviourRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._fuel += _lander_engine_power(self._base, action)
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
+        if self._probe == "walker":
+            progress = self._walker_progress()
+            if (progress - self._last_progress) / float(self._base.scene.dt) >= MOVING_SPEED:
+                self._moving_steps += 1
+            self._last_progress = progress
         if terminated or truncated:
             info = dict(info)
-            info["behaviour"] = self._behaviour()
+            info["behaviour"] = self._behaviour(terminated=bool(terminated))
         return obs, reward, terminated, truncated, info
 
-    def _behaviour(self) -> dict[str, float]:
+    def _walker_progress(self) -> float:
+        """The torso's displacement since reset along the direction to the walk target (m)."""
+        x, y = (float(v) for v in self._base.robot.body_real_xyz[:2])
+        return (x - self._start[0]) * self._direction[0] + (y - self._start[1]) * self._direction[1]
+
+    def _behaviour(self, *, terminated: bool) -> dict[str, Any]:
         base = self.env.unwrapped
         if self._probe == "walker":
             # body_real_xyz is the torso; robot.body_xyz[0] is the mean x of all parts.
-            distance = float(base.robot.body_real_xyz[0]) - self._x0
+            distance = self._walker_progress()
             elapsed = self._steps * float(base.scene.dt)  # dt = timestep * frame_skip
-            return {"forward_distance": distance, "forward_speed": distance / elapsed if elapsed > 0 else 0.0}
+            return {
+                "outcome": "fell" if terminated else "timed_out",
+                "forward_distance": distance,
+                "forward_speed": distance / elapsed if elapsed > 0 else 0.0,
+                "moving_share": self._moving_steps / self._steps if self._steps else 0.0,
+                "fell": float(terminated),
+            }
         if self._probe == "lander":
-            return {"landed": _lander_landed(base), "fuel": float(self._fuel)}
-        return {}
+            if terminated:
+                # LunarLander.step pays +100 when Box2D put the lander to sleep, and that
+                # overrides the -100 of a crash in the same step: follow the env.
+                outcome = "crashed" if base.lander.awake else "landed"
+            else:
+                outcome = "timed_out"
+            return {"outcome": outcome, "at_rest_in_pad": _lander_landed(base), "fuel": float(self._fuel)}
+        return {"outcome": "terminated" if terminated else "timed_out"}
 
 
 def _probe_kind(base: gym.Env) -> str | None:

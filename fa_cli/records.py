@@ -3,8 +3,14 @@
 Three kinds of row, all with the job's step in ``timestep``:
 
 - ``eval``: one per eval point. ``value`` is the mean deterministic return;
-  ``data`` holds ``returns``, ``lengths``, ``behaviour`` and, for attention
-  archs, ``attention`` (see :func:`attention_summary`).
+  ``data`` holds ``returns`` and ``lengths`` (one per episode), ``episodes`` (each
+  episode's behaviour and ``outcome``, the env's own verdict: see
+  :class:`fa_cli.envs.BehaviourRecorder`), ``outcomes`` (episodes per outcome),
+  ``behaviour`` (the numeric behaviour keys' means), ``action_std`` (how much the
+  deterministic actions vary over the eval) and, for attention archs, ``attention``
+  (see :func:`attention_summary`). Rows written before per-episode behaviour have
+  only ``behaviour``, whose LunarLander ``landed`` is the pose probe that
+  ``at_rest_in_pad`` now names.
 - ``episodes``: the training episodes (Monitor's return and length) of one
   stretch of training, ending at ``timestep``, as columns:
   ``{"t": [step at episode end, ...], "r": [return, ...], "l": [length, ...]}``;

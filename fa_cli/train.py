@@ -20,6 +20,7 @@ What a checkpoint holds, how it is stored and which one a job resumes from is
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -125,6 +126,81 @@ class EpisodeRecorder(BaseCallback):
         return episodes
 
 
+# Which module of an SB3 actor-critic policy a parameter belongs to, by its name's first part.
+GRADIENT_MODULES = {
+    "features_extractor": "extractor", "pi_features_extractor": "extractor", "vf_features_extractor": "extractor",
+    "mlp_extractor.value_net": "critic", "value_net": "critic",
+}
+# Per-module gradient norms are measured on every GRADIENT_SAMPLE_EVERY-th minibatch: an update
+# has hundreds (LunarLander 1,024, Ant 1,280), and a sample keeps the cost off the training step.
+GRADIENT_SAMPLE_EVERY = 8
+
+
+def gradient_module(name: str) -> str:
+    """``extractor``, ``actor`` or ``critic`` for a policy parameter's name."""
+    for prefix, module in GRADIENT_MODULES.items():
+        if name == prefix or name.startswith(prefix + "."):
+            return module
+    return "actor"  # mlp_extractor.policy_net, action_net, log_std
+
+
+class GradientNorms:
+    """Per-module gradient norms of PPO's minibatches, before and after SB3's global clip.
+
+    SB3 clips the whole policy's gradient at ``max_grad_norm`` (``clip_grad_norm_``), so a
+    module's clipped norm is its own norm times the one factor min(1, max / (total + 1e-6)):
+    measuring the gradients as backward produces them gives both. A hook on the parameters
+    (``register_multi_grad_hook``) sees each backward's gradients once they are all computed.
+
+    :param policy: the PPO policy whose gradients to measure
+    :param max_grad_norm: PPO's ``max_grad_norm``
+    :param every: measure one minibatch in this many
+    """
+
+    def __init__(self, policy: torch.nn.Module, max_grad_norm: float, every: int = GRADIENT_SAMPLE_EVERY):
+        named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+        self.modules = sorted({gradient_module(n) for n, _ in named})
+        self._module_of = [self.modules.index(gradient_module(n)) for n, _ in named]
+        self.max_grad_norm, self.every = float(max_grad_norm), every
+        self._calls = 0
+        self._sums: list[float] = []  # per module: sum of norms before the clip; then the clipped ones; then the factor
+        self._samples = 0
+        self._handle = torch.autograd.graph.register_multi_grad_hook([p for _, p in named], self._on_gradients)
+
+    def _on_gradients(self, grads: Any) -> None:
+        self._calls += 1
+        if (self._calls - 1) % self.every:
+            return
+        squares = [0.0] * len(self.modules)
+        present = [(i, g) for i, g in enumerate(grads) if g is not None]
+        if not present:
+            return
+        norms = torch._foreach_norm([g.detach() for _, g in present])
+        for (i, _), norm in zip(present, torch.stack(norms).tolist(), strict=True):
+            squares[self._module_of[i]] += norm * norm
+        pre = [math.sqrt(x) for x in squares]
+        factor = min(1.0, self.max_grad_norm / (math.sqrt(sum(squares)) + 1e-6))
+        row = pre + [x * factor for x in pre] + [factor]
+        self._sums = row if not self._sums else [a + b for a, b in zip(self._sums, row, strict=True)]
+        self._samples += 1
+
+    def take(self) -> dict[str, float]:
+        """The means over the minibatches measured since the last call: ``grad/<module>_norm``
+        (before the clip), ``grad/<module>_norm_clipped`` and ``grad/clip_factor``."""
+        if not self._samples:
+            return {}
+        means = [x / self._samples for x in self._sums]
+        k = len(self.modules)
+        out = {f"grad/{m}_norm": means[i] for i, m in enumerate(self.modules)}
+        out.update({f"grad/{m}_norm_clipped": means[k + i] for i, m in enumerate(self.modules)})
+        out["grad/clip_factor"] = means[-1]
+        self._sums, self._samples = [], 0
+        return out
+
+    def close(self) -> None:
+        self._handle.remove()
+
+
 class DiagnosticsRecorder(BaseCallback):
     """Keep what each PPO update recorded in SB3's logger (the ``train/*`` keys), with the
     ``rollout/*`` and ``time/*`` values SB3 would log beside them, for the ``ppo`` rows
@@ -132,7 +208,8 @@ class DiagnosticsRecorder(BaseCallback):
 
     ``learn(log_interval=None)`` never dumps the logger, so the values of the last update
     are still there when the next rollout starts (and when ``learn()`` ends, right after an
-    update); ``train/n_updates`` tells a new update from one taken already.
+    update); ``train/n_updates`` tells a new update from one taken already. Each update also
+    gets its per-module gradient norms (:class:`GradientNorms`).
     """
 
     def __init__(self) -> None:
@@ -140,6 +217,10 @@ class DiagnosticsRecorder(BaseCallback):
         self.updates: list[tuple[int, dict[str, float]]] = []  # (step, PPO's diagnostics of that update)
         self._last_update: float | None = None
         self._started: tuple[float, int] | None = None  # (time, steps) when this process began to train
+        self._gradients: GradientNorms | None = None
+
+    def _on_training_start(self) -> None:
+        self._gradients = GradientNorms(self.model.policy, self.model.max_grad_norm)
 
     def _on_rollout_start(self) -> None:
         self.take_diagnostics()  # the update that just ran trained on the rollout that ended here
@@ -148,6 +229,9 @@ class DiagnosticsRecorder(BaseCallback):
 
     def _on_training_end(self) -> None:
         self.take_diagnostics()  # learn() ends right after an update
+        if self._gradients is not None:
+            self._gradients.close()
+            self._gradients = None
 
     def _on_step(self) -> bool:
         return True
@@ -161,6 +245,8 @@ class DiagnosticsRecorder(BaseCallback):
         self._last_update = n_updates
         # SB3 records numpy scalars (np.float32 for approx_kl) as well as Python numbers.
         record = {k: float(v) for k, v in values.items() if k.startswith("train/") and np.ndim(v) == 0 and np.isreal(v)}
+        if self._gradients is not None:
+            record.update(self._gradients.take())
         buffer = self.model.ep_info_buffer
         if buffer:
             record["rollout/ep_rew_mean"] = float(np.mean([e["r"] for e in buffer]))
@@ -353,6 +439,22 @@ class AttentionMeter:
         )
 
 
+def behaviour_summary(behaviours: list[dict[str, Any]]) -> dict[str, Any]:
+    """An eval row's behaviour from its episodes' ``info["behaviour"]`` (:class:`fa_cli.envs.BehaviourRecorder`):
+    ``episodes`` (each episode's dict, in the order of ``returns``), ``outcomes`` (how many
+    episodes ended each way) and ``behaviour`` (each numeric key's mean over the episodes)."""
+    numbers = sorted({k for b in behaviours for k, v in b.items() if isinstance(v, (int, float))})
+    outcomes: dict[str, int] = {}
+    for b in behaviours:
+        if "outcome" in b:
+            outcomes[b["outcome"]] = outcomes.get(b["outcome"], 0) + 1
+    return {
+        "episodes": behaviours,
+        "outcomes": outcomes,
+        "behaviour": {k: float(np.mean([b[k] for b in behaviours if k in b])) for k in numbers},
+    }
+
+
 def evaluate(
     model: PPO, train_env: VecEnv, eval_env: VecEnv, config: JobConfig, noisy: list[int], *, keep_matrix: bool = True
 ) -> dict[str, Any]:
@@ -364,11 +466,13 @@ def evaluate(
     in ``data``; the mean attention matrix only with ``keep_matrix``.
     """
     sync_envs_normalization(train_env, eval_env)
-    behaviours: list[dict[str, float]] = []
+    behaviours: list[dict[str, Any]] = []
+    actions: list[np.ndarray] = []
     meter = AttentionMeter(noisy)
 
     def collect(local: dict[str, Any], _globals: dict[str, Any]) -> None:
         info, done = local["info"], local["done"]
+        actions.append(np.asarray(local["actions"][local["i"]], dtype=np.float64))  # envs still counting only
         if done and "episode" in info:
             behaviours.append(info.get("behaviour", {}))
         if local["i"] == 0:  # once per vectorized step: the batch's attention
@@ -380,8 +484,11 @@ def evaluate(
         model, eval_env, n_eval_episodes=config.eval_episodes, deterministic=True, return_episode_rewards=True, callback=collect
     )
     data: dict[str, Any] = {"returns": [float(r) for r in returns], "lengths": [int(n) for n in lengths]}
-    keys = sorted({k for b in behaviours for k in b})
-    data["behaviour"] = {k: float(np.mean([b[k] for b in behaviours if k in b])) for k in keys}
+    data.update(behaviour_summary(behaviours))
+    if actions:
+        # How much the deterministic actions vary over the eval steps, averaged over action
+        # dimensions: near 0 for a policy that has collapsed to one action.
+        data["action_std"] = float(np.mean(np.std(np.stack(actions), axis=0)))
     attention = meter.summary(keep_matrix=keep_matrix)
     if attention is not None:
         data["attention"] = attention

@@ -225,7 +225,7 @@ def test_frame_stack_layout_oldest_first_zero_padded() -> None:
             history = [np.zeros(d, np.float32)] * (frames - 1) + [f_obs[0]]
             terminal = s_info[0]["terminal_observation"]
             assert terminal.shape == (frames * d,)
-            assert set(s_info[0]["behaviour"]) == {"landed", "fuel"}  # survives the VecEnv
+            assert set(s_info[0]["behaviour"]) == {"outcome", "at_rest_in_pad", "fuel"}  # survives the VecEnv
         else:
             history = history[1:] + [f_obs[0]]
         np.testing.assert_array_equal(s_obs[0], np.concatenate(history))
@@ -284,13 +284,46 @@ def test_ant_behaviour_forward_distance_and_speed() -> None:
             break
         assert "behaviour" not in info
     b = info["behaviour"]
-    assert set(b) == {"forward_distance", "forward_speed"}
+    assert set(b) == {"outcome", "forward_distance", "forward_speed", "moving_share", "fell"}
+    assert b["outcome"] == ("fell" if term else "timed_out") and b["fell"] == float(term)
     assert np.isfinite(b["forward_distance"]) and np.isfinite(b["forward_speed"])
     assert steps >= 200  # random actions keep the Ant alive for hundreds of steps
-    assert b["forward_distance"] == pytest.approx(float(env.unwrapped.robot.body_real_xyz[0]) - x0)
+    # The walk target lies 1 km ahead along x, so "forward" is x to within a millimetre.
+    assert b["forward_distance"] == pytest.approx(float(env.unwrapped.robot.body_real_xyz[0]) - x0, abs=1e-3)
     assert b["forward_speed"] == pytest.approx(b["forward_distance"] / (steps * 0.0165))
     assert abs(b["forward_distance"]) < 5.0  # a random policy does not walk far
+    assert 0.0 <= b["moving_share"] < 0.5
     assert info["episode"]["l"] == steps  # Monitor still sits outermost
+
+
+def _ant_episode(max_steps: int, action: float, shift: float = 0.0) -> tuple[dict, bool, int]:
+    """One Ant episode of constant actions; after the first step its torso is moved ``shift`` m towards the target."""
+    env = BehaviourRecorder(gym.make(ANT, render_mode=None, max_episode_steps=max_steps))
+    env.reset(seed=0)
+    robot = env.unwrapped.robot
+    steps = 0
+    while True:
+        if steps == 1 and shift:
+            x, y, z = robot.robot_body.get_position()
+            robot.robot_body.reset_position([x + shift, y, z])
+        _, _, term, trunc, info = env.step(np.full(8, action, np.float32))
+        steps += 1
+        if term or trunc:
+            return info["behaviour"], term, steps
+
+
+def test_ant_outcomes_fell_and_timed_out_from_the_env() -> None:
+    # A limp Ant (no torque) sinks below its alive height (0.26 m): the env ends the episode early.
+    b, terminated, steps = _ant_episode(1000, 0.0)
+    assert terminated and steps < 1000 and b["outcome"] == "fell" and b["fell"] == 1.0
+    assert abs(b["forward_distance"]) < 0.05 and b["moving_share"] == 0.0
+    # The time limit ends an episode before that: timed out, not fallen.
+    b, terminated, steps = _ant_episode(10, 0.0)
+    assert not terminated and steps == 10 and b["outcome"] == "timed_out" and b["fell"] == 0.0
+    # A torso carried 2 m towards the target: 2 m forward, and the step that carried it moved.
+    b, _, steps = _ant_episode(5, 0.0, shift=2.0)
+    assert b["forward_distance"] == pytest.approx(2.0, abs=0.05)
+    assert 1 / steps <= b["moving_share"] <= 2 / steps
 
 
 def _lunar_episode(env: gym.Env, policy, seed: int) -> tuple[dict, int]:
@@ -303,32 +336,37 @@ def _lunar_episode(env: gym.Env, policy, seed: int) -> tuple[dict, int]:
             return info["behaviour"], steps
 
 
-def test_lunar_behaviour_landed_and_fuel() -> None:
+def test_lunar_outcomes_from_the_env_and_fuel() -> None:
     env = make_env(LUNAR, NoiseConfig(), seed=0)
-    # Gymnasium's own heuristic pilot lands between the flags.
+    # Gymnasium's own heuristic pilot lands between the flags: the env ends it at rest (+100).
     b, _ = _lunar_episode(env, lambda s: heuristic(env.unwrapped, s), seed=0)
-    assert b["landed"] == 1.0 and b["fuel"] > 0
-    # Engines off: free fall, crash, no fuel.
+    assert b["outcome"] == "landed" and b["at_rest_in_pad"] == 1.0 and b["fuel"] > 0
+    assert env.unwrapped.lander.awake is False
+    # Engines off: free fall, crash (-100), no fuel.
     b, _ = _lunar_episode(env, lambda s: np.zeros(2, np.float32), seed=0)
-    assert b == {"landed": 0.0, "fuel": 0.0}
+    assert b == {"outcome": "crashed", "at_rest_in_pad": 0.0, "fuel": 0.0}
     # Main engine at a0 = 0.6 burns (0.6 + 1) / 2 = 0.8 per step, side at |a1| = 0.7 burns 0.7.
     b, steps = _lunar_episode(env, lambda s: np.array([0.6, -0.7], np.float32), seed=1)
-    assert b["landed"] == 0.0 and b["fuel"] == pytest.approx(1.5 * steps)
-    # Random actions, through the noise wrapper: landed in {0, 1}, fuel positive.
+    assert b["outcome"] == "crashed" and b["fuel"] == pytest.approx(1.5 * steps)
+    # Hovering until the time limit: timed out, whatever the pose (the env pays no landing bonus).
+    hover = BehaviourRecorder(gym.make(LUNAR, render_mode=None, max_episode_steps=40))
+    b, steps = _lunar_episode(hover, lambda s: np.array([0.3, 0.0], np.float32), seed=2)
+    assert steps == 40 and b["outcome"] == "timed_out"
+    # Random actions, through the noise wrapper: one of the env's outcomes, fuel positive.
     noisy = make_env(LUNAR, NoiseConfig("gaussian", 20), seed=0)
     noisy.action_space.seed(0)
     b, _ = _lunar_episode(noisy, lambda s: noisy.action_space.sample(), seed=3)
-    assert b["landed"] in (0.0, 1.0) and b["fuel"] > 0
+    assert b["outcome"] in ("landed", "crashed", "timed_out") and b["fuel"] > 0
 
 
-def test_behaviour_of_other_envs_is_empty() -> None:
+def test_behaviour_of_other_envs_is_their_outcome() -> None:
     env = BehaviourRecorder(gym.make("CartPole-v1"))
     env.reset(seed=0)
     while True:
         _, _, term, trunc, info = env.step(0)
         if term or trunc:
             break
-    assert info["behaviour"] == {}
+    assert info["behaviour"] == {"outcome": "terminated"}
 
 
 # ------------------------------------------------------------------ validation

@@ -139,7 +139,7 @@ def test_event_files_hold_the_database_values_hparams_and_filters(tmp_path: Path
         accumulator = assert_run_matches_database(out, db, job_id)
         tags = accumulator.Tags()["scalars"]
         assert {"eval/mean_return", "episode/return", "train/approx_kl", "train/clip_fraction", "train/entropy_loss",
-                "train/explained_variance", "rollout/ep_rew_mean", "time/fps", "behaviour/landed", "behaviour/fuel"} <= set(tags)
+                "train/explained_variance", "rollout/ep_rew_mean", "time/fps", "behaviour/at_rest_in_pad", "behaviour/fuel"} <= set(tags)
         assert [e.step for e in accumulator.Scalars("eval/mean_return")] == [256, 512]
         assert [e.step for e in accumulator.Scalars("train/approx_kl")] == [256, 512]  # one per update
         attention = {t for t in tags if t.startswith("attention/")}

@@ -70,11 +70,16 @@ def test_eval_points_carry_behaviour_and_noise_positions(trained: str) -> None:
         assert [e.timestep for e in evals] == [256, 512]
         for e in evals:
             assert len(e.data["returns"]) == 1 and np.isfinite(e.value)
-            behaviour = e.data["behaviour"]
+            behaviour, (episode,) = e.data["behaviour"], e.data["episodes"]
+            assert sum(e.data["outcomes"].values()) == 1 and e.data["outcomes"].get(episode["outcome"]) == 1
+            assert e.data["action_std"] >= 0.0
             if env_id == "AntBulletEnv-v0":
                 assert np.isfinite(behaviour["forward_distance"]) and np.isfinite(behaviour["forward_speed"])
+                assert 0.0 <= behaviour["moving_share"] <= 1.0 and episode["outcome"] in ("fell", "timed_out")
+                assert behaviour["fell"] == float(episode["outcome"] == "fell")
             else:
-                assert behaviour["landed"] in (0.0, 1.0) and behaviour["fuel"] >= 0
+                assert behaviour["at_rest_in_pad"] in (0.0, 1.0) and behaviour["fuel"] >= 0
+                assert episode["outcome"] in ("landed", "crashed", "timed_out")
             if arch == "mlp":
                 assert "attention" not in e.data
             else:
@@ -103,12 +108,60 @@ def test_eval_points_carry_behaviour_and_noise_positions(trained: str) -> None:
                         "train/policy_gradient_loss", "train/value_loss", "train/learning_rate", "train/std",
                         "time/fps", "time/total_timesteps"):
                 assert key in values and np.isfinite(values[key]), key
+            modules = ["actor", "critic"] + (["extractor"] if arch != "mlp" else [])  # mlp's Flatten has no weights
+            assert sorted(k for k in values if k.startswith("grad/") and k.endswith("_norm")) == sorted(
+                f"grad/{m}_norm" for m in modules)
+            assert 0.0 < values["grad/clip_factor"] <= 1.0
+            for m in modules:
+                assert values[f"grad/{m}_norm_clipped"] <= values[f"grad/{m}_norm"] + 1e-12
         assert [v["train/n_updates"] for _, v in updates] == [u * ppo_epochs(trained, job_id) for u in (1, 2)]
 
 
 def ppo_epochs(url: str, job_id: int) -> int:
     (config,) = rows(url, select(Job.config).where(Job.id == job_id))[0]
     return int(config["ppo"].get("n_epochs", 10))
+
+
+@pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
+def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
+    from fa_cli.checkpoints import build_model
+    from fa_cli.train import GradientNorms, gradient_module
+
+    cfg = JobConfig(env_id="LunarLanderContinuous-v3", arch=arch, frame_stack=2, n_envs=1, seed=0)
+    policy = build_model(cfg, build_vec_env(cfg)).policy
+    obs = torch.randn(16, *policy.observation_space.shape)
+
+    def backward(scale: float) -> dict[str, torch.Tensor]:
+        policy.optimizer.zero_grad()
+        _, values, log_prob = policy(obs)
+        (scale * (values.sum() + log_prob.sum())).backward()
+        return {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+
+    def module_norms(grads: dict[str, torch.Tensor]) -> dict[str, float]:
+        squares: dict[str, float] = {}
+        for name, grad in grads.items():
+            squares[gradient_module(name)] = squares.get(gradient_module(name), 0.0) + float(grad.double().pow(2).sum())
+        return {m: x ** 0.5 for m, x in squares.items()}
+
+    meter = GradientNorms(policy, max_grad_norm=0.5, every=1)
+    before = module_norms(backward(3.0))
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), 0.5)  # what SB3's PPO.train does next
+    after = module_norms({n: p.grad for n, p in policy.named_parameters() if p.grad is not None})
+    taken = meter.take()
+    meter.close()
+    assert ("extractor" in before) == (arch != "mlp") and set(before) >= {"actor", "critic"}
+    assert set(taken) == {f"grad/{m}_norm" for m in before} | {f"grad/{m}_norm_clipped" for m in before} | {"grad/clip_factor"}
+    assert taken["grad/clip_factor"] < 1.0  # this backward was clipped
+    for module in before:
+        assert taken[f"grad/{module}_norm"] == pytest.approx(before[module], rel=1e-4)
+        assert taken[f"grad/{module}_norm_clipped"] == pytest.approx(after[module], rel=1e-4)
+    assert meter.take() == {}  # taken means reset
+
+    # One backward in `every` is measured, and take() gives the measured ones' mean.
+    meter = GradientNorms(policy, max_grad_norm=0.5, every=2)
+    norms = [module_norms(backward(scale))["actor"] for scale in (1.0, 5.0, 2.0)]
+    assert meter.take()["grad/actor_norm"] == pytest.approx((norms[0] + norms[2]) / 2, rel=1e-4)
+    meter.close()
 
 
 def test_attention_meter_matches_a_direct_computation() -> None:
