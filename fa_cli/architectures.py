@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+from fa_cli.errors import ConfigError
+
 # --- what an extractor's keyword arguments mean -------------------------------------------------
 # Every one is a size, an integer >= 1; d_model must also be divisible by heads (d_k = d_model / heads).
 ARCH_PARAMETERS: Mapping[str, str] = MappingProxyType({
@@ -206,10 +208,9 @@ def check_arch_kwargs(name: str, arch_kwargs: Mapping[str, Any]) -> dict[str, in
 
     :param name: an arch of :data:`ARCHS`
     :param arch_kwargs: overrides of its defaults
-    :raises ~fa_cli.config.ConfigError: unknown arch or key, a size that is not a positive
+    :raises ~fa_cli.errors.ConfigError: unknown arch or key, a size that is not a positive
         integer, or ``d_model`` not divisible by ``heads``
     """
-    from fa_cli.config import ConfigError  # config reads ARCHS from here: import it only when needed
 
     if name not in ARCHITECTURES:
         raise ConfigError(f"unknown arch {name!r}; allowed: {', '.join(ARCHS)}")

@@ -50,7 +50,8 @@ from typing import TYPE_CHECKING, Any
 from sqlalchemy import Connection, LargeBinary, cast, column, delete, func, insert, literal, select, update
 from sqlalchemy import table as sa_table
 
-from fa_cli.config import FaError, JobConfig
+from fa_cli.errors import CheckpointError, CheckpointMissing, LegacyCheckpointError
+from fa_cli.config import JobConfig
 from fa_cli.store import Checkpoint, Store
 
 if TYPE_CHECKING:
@@ -63,18 +64,6 @@ UPGRADE_HINT = "`fa upgrade` converts such checkpoints (and names any it cannot)
 # PPO's attributes that a resume carries over (SB3's load restores them from its data section).
 PPO_COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_num_timesteps_at_start", "_total_timesteps",
                 "_current_progress_remaining")
-
-
-class CheckpointError(FaError, RuntimeError):
-    """A checkpoint cannot be read; the message names the job and step."""
-
-
-class CheckpointMissing(CheckpointError):
-    """No checkpoint at that step (pruned by a running worker, say)."""
-
-
-class LegacyCheckpointError(CheckpointError):
-    """A format-1 checkpoint (pickles): not read; the message says how to convert it."""
 
 
 def _where(job_id: int, step: int) -> str:

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import scipy.stats
 
-from fa_cli.config import FaError
+from fa_cli.errors import FaError
 
 TESTS = ("better", "not_worse", "at_least", "attention_below_uniform")
 VERDICTS = ("supported", "contradicted", "inconclusive")

@@ -1,6 +1,6 @@
 """The ``fa`` command line: parse, call the library, print.
 
-Library errors (:class:`~fa_cli.config.FaError`: a bad spec, URL, job,
+Library errors (:class:`~fa_cli.errors.FaError`: a bad spec, URL, job,
 checkpoint or output path) become one line on stderr here with exit status 2;
 ``--debug`` shows the traceback instead. So do Typer's own usage errors (a bad
 value, an unknown option or command: one line, exit 2) and, with exit status 1,
@@ -92,7 +92,7 @@ def guarded(func: Any) -> Any:
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from fa_cli.config import FaError
+        from fa_cli.errors import FaError
 
         try:
             return func(*args, **kwargs)
@@ -140,7 +140,8 @@ def plan(
     from fa_cli.progress import group_text, measured_rates
     from fa_cli.queue import add_jobs
     from fa_cli.spec import expand_spec
-    from fa_cli.store import NoDatabase, open_store
+    from fa_cli.errors import NoDatabase
+    from fa_cli.store import open_store
 
     # The trial build of each policy imports torch (~2 s): a dry run checks everything else.
     planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds, build=not dry_run)
@@ -207,7 +208,7 @@ def work(
     ] = None,
 ) -> None:
     """Train queued jobs with N worker processes; Ctrl-C checkpoints and releases them."""
-    from fa_cli.config import FaError
+    from fa_cli.errors import FaError
     from fa_cli.progress import parse_duration
     from fa_cli.store import open_store
     from fa_cli.worker import WorkOptions, run_workers

@@ -15,6 +15,7 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from fa_cli.errors import ConfigError
 from fa_cli.architectures import ARCHS  # the architectures' one registry (torch-free)
 
 NOISE_TYPES = ("none", "ramp", "uniform", "gaussian")
@@ -81,14 +82,6 @@ MAX_ATTEMPTS = 1_000
 MAX_WORKERS = 1_024
 # Integers inside the ppo and arch_kwargs tables, which are stored as JSON: exact in a double.
 MAX_JSON_INT = 2**53
-
-
-class FaError(Exception):
-    """Base of every error fa reports as one line: bad input or an unusable resource."""
-
-
-class ConfigError(FaError, ValueError):
-    """A configuration value is invalid; the message says which and what is allowed."""
 
 
 def appended_dims(dims: int | None, mode: str | None) -> int:

@@ -40,7 +40,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from fa_cli.config import ConfigError, JobConfig, NoiseConfig
+from fa_cli.config import JobConfig, NoiseConfig
+from fa_cli.errors import ConfigError
 from fa_cli.presets import ANT, LUNAR, OBS_DIMS
 
 if TYPE_CHECKING:  # SB3 imports torch; planning reads this module (validate_env), training builds envs

@@ -24,7 +24,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-from fa_cli.store import StoreError
+from fa_cli.errors import DatabaseReplaced, WorkerStop
+
 
 T = TypeVar("T")
 
@@ -37,18 +38,6 @@ INFRA_SQLSTATE_CLASSES = ("08", "53", "57", "58")
 INFRA_SQLSTATES = {"25006"}
 BACKOFF_SECONDS = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)
 DEFAULT_PATIENCE_SECONDS = 600.0
-
-
-class DatabaseReplaced(StoreError):
-    """The SQLite file a worker opened was deleted or replaced while it ran."""
-
-    exit_code = 1
-
-
-class WorkerStop(StoreError):
-    """A worker gives up: the database stayed unusable; the message says what became of its job."""
-
-    exit_code = 1
 
 
 def _chain(exc: BaseException) -> list[BaseException]:

@@ -15,15 +15,12 @@ from dataclasses import dataclass
 
 from sqlalchemy import ColumnElement, and_, or_, true
 
-from fa_cli.config import NOISE_MODES, NOISE_TYPES, FaError, JobConfig
+from fa_cli.errors import FilterError
+from fa_cli.config import NOISE_MODES, NOISE_TYPES, JobConfig
 from fa_cli.store import Job
 
 FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "noise_mode", "dims", "seed")
 _INTEGER_KEYS = ("frame_stack", "dims", "seed")
-
-
-class FilterError(FaError, ValueError):
-    """A filter is malformed; the message names it and the option it came from."""
 
 
 @dataclass(frozen=True)

@@ -46,17 +46,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, FaError
+from fa_cli.errors import LaunchError
+from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
+from fa_cli.provenance import slurm_environment, worker_owner
 
 SIGNAL_NAME = "USR2"  # submitit's convention for "the time limit is near"
 DEFAULT_SIGNAL_SECONDS = 180  # one Ant rollout and a checkpoint take well under a minute
 STALE_HEARTBEATS = 3  # heartbeats missed before a running job's holder looks dead (an eval pause: a harmless wait)
 IDLE_POLL_SECONDS = 5.0
 MAX_ARRAY_TASKS = 100_000  # far above a curriculum's jobs; Slurm's MaxArraySize is usually lower
-
-
-class LaunchError(FaError, RuntimeError):
-    """A launch cannot be made; the message says why and what to do (nothing was submitted)."""
 
 
 @dataclass(frozen=True)
@@ -402,46 +400,6 @@ def scancel(*args: str) -> None:
 # --- the owner string and provenance of a worker under Slurm ------------------------------
 
 
-def slurm_environment() -> dict[str, Any] | None:
-    """This process's Slurm job, array task, node and log file; None outside Slurm."""
-    env = os.environ
-    if "SLURM_JOB_ID" not in env:
-        return None
-    return {
-        "job_id": env.get("SLURM_JOB_ID"),
-        "array_job_id": env.get("SLURM_ARRAY_JOB_ID"),
-        "array_task_id": env.get("SLURM_ARRAY_TASK_ID"),
-        "node": env.get("SLURMD_NODENAME") or socket.gethostname(),
-        "partition": env.get("SLURM_JOB_PARTITION"),
-        "cluster": env.get("SLURM_CLUSTER_NAME"),
-        "restart_count": int(env.get("SLURM_RESTART_COUNT", "0") or 0),
-        "log": env.get("FA_SLURM_LOG"),
-    }
-
-
-def slurm_owner_suffix() -> str:
-    """`` slurm=ARRAY_TASK`` (or ``slurm=JOB``) for the lease holder; empty outside Slurm."""
-    slurm = slurm_environment()
-    if slurm is None:
-        return ""
-    if slurm["array_job_id"] and slurm["array_task_id"] is not None:
-        return f" slurm={slurm['array_job_id']}_{slurm['array_task_id']}"
-    return f" slurm={slurm['job_id']}"
-
-
-OWNER_PATTERN = re.compile(r"^(?P<host>[^/\s]+)/(?P<pid>\d+)(?: slurm=(?P<job>\d+)(?:_(?P<task>\d+))?)?")
-
-
-def parse_owner(owner: str | None) -> dict[str, Any] | None:
-    """``node42/1234 slurm=5001_7`` -> host, pid, Slurm job and array task (None where absent)."""
-    if not owner:
-        return None
-    match = OWNER_PATTERN.match(owner)
-    if match is None:
-        return None
-    return {"host": match["host"], "pid": int(match["pid"]), "slurm_job": match["job"], "array_task": match["task"]}
-
-
 # --- one array task -----------------------------------------------------------------------
 
 
@@ -520,7 +478,7 @@ def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkp
 
     slurm = slurm_environment() or {}
     task = f"{slurm.get('array_job_id')}_{slurm.get('array_task_id')}" if slurm.get("array_job_id") else slurm.get("job_id")
-    _say(f"fa worker {worker.worker_owner()} (Slurm {task}, restart {slurm.get('restart_count', 0)}) on "
+    _say(f"fa worker {worker_owner()} (Slurm {task}, restart {slurm.get('restart_count', 0)}) on "
          f"{slurm.get('node', socket.gethostname())}")
     settings: dict[str, Any] = {
         "db_url": url, "max_jobs": None, "exit_when_empty": True, "lease_seconds": lease_seconds,

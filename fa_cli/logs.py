@@ -16,12 +16,8 @@ from rich.console import Console
 from rich.markup import escape
 from sqlalchemy import select
 
-from fa_cli.config import FaError
+from fa_cli.errors import LogsError
 from fa_cli.store import Attempt, Job, Store
-
-
-class LogsError(FaError, LookupError):
-    """No such job or attempt; the message says what exists."""
 
 
 def collect_logs(store: Store, job_id: int, *, attempt: int | None = None) -> dict[str, Any]:

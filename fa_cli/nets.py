@@ -43,7 +43,8 @@ from torch.optim.optimizer import register_optimizer_step_post_hook
 from fa_cli import native
 from fa_cli.architectures import ACTIVATIONS as ACTIVATION_PATHS
 from fa_cli.architectures import ARCHITECTURES, EXTRACTOR_POLICY_KWARGS, check_arch_kwargs, import_path
-from fa_cli.config import ATTENTION_IN, ConfigError
+from fa_cli.config import ATTENTION_IN
+from fa_cli.errors import ConfigError
 
 # --------------------------------------------------------------------------- helpers
 

@@ -14,7 +14,7 @@ an observation space of the job's width, with SB3's own ``PPO.__init__`` on a
 stand-in env (so SB3's own assertions run) and one forward pass: that needs
 torch, and runs when ``fa plan`` writes.
 
-Every error is a :class:`~fa_cli.config.ConfigError` whose message starts with the
+Every error is a :class:`~fa_cli.errors.ConfigError` whose message starts with the
 key (``key 'ppo.n_steps' ...``); :mod:`fa_cli.spec` adds the file and phase.
 """
 

@@ -45,7 +45,8 @@ from rich.table import Table
 from rich.text import Text
 from sqlalchemy import func, select
 
-from fa_cli.config import FaError, appended_dims
+from fa_cli.config import appended_dims
+from fa_cli.errors import FaError
 from fa_cli.states import JobStatus
 from fa_cli.store import Attempt, Job, Store, db_epoch
 

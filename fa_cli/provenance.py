@@ -10,13 +10,13 @@ from __future__ import annotations
 import functools
 import os
 import platform
+import re
 import socket
 import subprocess
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from fa_cli.launch import slurm_environment
 
 # The packages whose versions can change a result (the distribution names).
 PACKAGES = ("fa-cli", "torch", "stable-baselines3", "gymnasium", "pybullet", "pybullet_envs_gymnasium", "numpy")
@@ -63,9 +63,12 @@ def _git_commit() -> tuple[str | None, bool | None]:
 
 
 @functools.cache
-def collect() -> dict[str, Any]:
-    """This process's provenance (computed once: it does not change while it runs)."""
-    from fa_cli import native  # it reads cpu_model from here
+def collect(attention_core: str) -> dict[str, Any]:
+    """This process's provenance (computed once: it does not change while it runs).
+
+    :param attention_core: what runs the attention (:func:`fa_cli.native.describe`: the C kernel,
+        or torch ops and why); the caller, which has torch, passes it in
+    """
 
     commit, dirty = _git_commit()
     return {
@@ -79,7 +82,7 @@ def collect() -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "platform": platform.platform(),
         "slurm": slurm_environment(),  # job, array task, node and log file under Slurm; None elsewhere
-        "attention_core": native.describe(),  # the attention's C kernel, or torch ops and why
+        "attention_core": attention_core,
     }
 
 
@@ -87,3 +90,49 @@ def result_versions(provenance: dict[str, Any]) -> tuple[tuple[str, str | None],
     """The versions that must agree across a condition's seeds (Python included)."""
     packages = provenance.get("packages", {})
     return (("python", provenance.get("python")),) + tuple((p, packages.get(p)) for p in RESULT_PACKAGES)
+
+
+def slurm_environment() -> dict[str, Any] | None:
+    """This process's Slurm job, array task, node and log file; None outside Slurm."""
+    env = os.environ
+    if "SLURM_JOB_ID" not in env:
+        return None
+    return {
+        "job_id": env.get("SLURM_JOB_ID"),
+        "array_job_id": env.get("SLURM_ARRAY_JOB_ID"),
+        "array_task_id": env.get("SLURM_ARRAY_TASK_ID"),
+        "node": env.get("SLURMD_NODENAME") or socket.gethostname(),
+        "partition": env.get("SLURM_JOB_PARTITION"),
+        "cluster": env.get("SLURM_CLUSTER_NAME"),
+        "restart_count": int(env.get("SLURM_RESTART_COUNT", "0") or 0),
+        "log": env.get("FA_SLURM_LOG"),
+    }
+
+
+def slurm_owner_suffix() -> str:
+    """`` slurm=ARRAY_TASK`` (or ``slurm=JOB``) for the lease holder; empty outside Slurm."""
+    slurm = slurm_environment()
+    if slurm is None:
+        return ""
+    if slurm["array_job_id"] and slurm["array_task_id"] is not None:
+        return f" slurm={slurm['array_job_id']}_{slurm['array_task_id']}"
+    return f" slurm={slurm['job_id']}"
+
+
+OWNER_PATTERN = re.compile(r"^(?P<host>[^/\s]+)/(?P<pid>\d+)(?: slurm=(?P<job>\d+)(?:_(?P<task>\d+))?)?")
+
+
+def parse_owner(owner: str | None) -> dict[str, Any] | None:
+    """``node42/1234 slurm=5001_7`` -> host, pid, Slurm job and array task (None where absent)."""
+    if not owner:
+        return None
+    match = OWNER_PATTERN.match(owner)
+    if match is None:
+        return None
+    return {"host": match["host"], "pid": int(match["pid"]), "slurm_job": match["job"], "array_task": match["task"]}
+
+
+def worker_owner() -> str:
+    """Lease holder name: host and pid, so ``fa status`` says where a job runs; under Slurm
+    also its job and array task (``node42/1234 slurm=5001_7``, :func:`parse_owner`)."""
+    return f"{socket.gethostname()}/{os.getpid()}{slurm_owner_suffix()}"

@@ -25,8 +25,9 @@ from typing import TYPE_CHECKING, Any
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
 from fa_cli import checkpoints
-from fa_cli.config import DEFAULT_LEASE_SECONDS, FaError, JobConfig
-from fa_cli.filters import FilterError, parse_filters
+from fa_cli.errors import FilterError, QueueError
+from fa_cli.config import DEFAULT_LEASE_SECONDS, JobConfig
+from fa_cli.filters import parse_filters
 from fa_cli.states import JobStatus, Outcome
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
 
@@ -35,10 +36,6 @@ if TYPE_CHECKING:
 
 
 PLAN_LOCK_KEY = 0x6670  # "fp": the PostgreSQL advisory lock planners insert jobs under
-
-class QueueError(FaError, RuntimeError):
-    """A queue operation cannot be done; the message says why and what to do."""
-
 
 @dataclass
 class PlanResult:

@@ -44,16 +44,13 @@ from sqlalchemy import select
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from fa_cli import checkpoints
-from fa_cli.config import FaError, JobConfig
+from fa_cli.errors import CheckpointError, CheckpointMissing, LegacyCheckpointError, RenderError
+from fa_cli.config import JobConfig
 from fa_cli.store import Job, Store
 
 DEFAULT_FPS = 30
 # imageio-ffmpeg's 0-10 scale; 6 is libx264 CRF 20: crisp edges on flat-colour scenes.
 VIDEO_QUALITY = 6
-
-
-class RenderError(FaError, RuntimeError):
-    """A video cannot be made; the message says why and what to do. Nothing was written."""
 
 
 @dataclass
@@ -370,13 +367,13 @@ def _load_side(store: Store, job: _JobInfo, config: JobConfig, step: int) -> _Si
     try:
         blob, sha = checkpoints.load_checkpoint(store, job.id, step)
         loaded = checkpoints.unpack_checkpoint(blob, sha, job_id=job.id, step=step)
-    except checkpoints.CheckpointMissing:  # pruned by a running worker since we listed it
+    except CheckpointMissing:  # pruned by a running worker since we listed it
         raise RenderError(
             f"job {job.id}'s checkpoint at step {step} was just replaced by a newer one; run render-policy again"
         ) from None
-    except checkpoints.LegacyCheckpointError as exc:
+    except LegacyCheckpointError as exc:
         raise RenderError(str(exc)) from None
-    except checkpoints.CheckpointError as exc:
+    except CheckpointError as exc:
         others = [s for s in checkpoints.checkpoint_steps(store, job.id) if s != step]
         hint = f"; try --checkpoint {others[0]}" if others else ""
         raise RenderError(f"{exc}{hint}") from None

@@ -18,18 +18,17 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli import config as limits
+from fa_cli.errors import ConfigError, SpecError, FilterError
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.config import (
     ARCHS,
     DEFAULT_EVAL_EPISODES,
     DEFAULT_EVAL_POINTS,
     DEFAULT_MAX_ATTEMPTS,
-    ConfigError,
-    FaError,
     JobConfig,
     NoiseConfig,
 )
-from fa_cli.filters import FilterError, parse_filters
+from fa_cli.filters import parse_filters
 from fa_cli.presets import frame_tokens, planned_steps_per_second, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
@@ -52,10 +51,6 @@ PHASE_KEYS = {
     "max_attempts": "claims before a job is failed",
 }
 NOISE_KEYS = {"type", "dims", "mode"}
-
-
-class SpecError(FaError, ValueError):
-    """A spec is invalid; the message names the file, phase and key."""
 
 
 @dataclass(frozen=True)

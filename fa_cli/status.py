@@ -69,7 +69,7 @@ def collect_status(store: Store) -> dict[str, Any]:
 
 def _slurm_holder(owner: str | None) -> dict[str, Any] | None:
     """The Slurm job, array task and node of a lease holder started by ``fa launch slurm``; None otherwise."""
-    from fa_cli.launch import parse_owner
+    from fa_cli.provenance import parse_owner
 
     parsed = parse_owner(owner)
     if parsed is None or parsed["slurm_job"] is None:

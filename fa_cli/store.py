@@ -48,7 +48,8 @@ from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.sql.expression import FunctionElement
 
-from fa_cli.config import DEFAULT_MAX_ATTEMPTS, FaError
+from fa_cli.errors import StoreError, NoDatabase, DatabaseUnavailable
+from fa_cli.config import DEFAULT_MAX_ATTEMPTS
 from fa_cli.states import JobStatus
 
 # The Alembic revision this fa writes; tests check it is the scripts' head.
@@ -57,20 +58,6 @@ SCHEMA_REVISION = "0003"
 # pre-Alembic ``schema_version`` table (version 1) is.
 KNOWN_REVISIONS = ("0001", "0002", "0003")
 DEFAULT_DB = "runs.sqlite"
-
-
-class StoreError(FaError, RuntimeError):
-    """The database cannot be used; the message says why and what to do."""
-
-
-class NoDatabase(StoreError):
-    """There is no database yet where one was named (no file, or an empty one)."""
-
-
-class DatabaseUnavailable(StoreError):
-    """The database is there but cannot be used now: unreachable, read-only, full. Exit status 1."""
-
-    exit_code = 1
 
 
 # --- the database's clock -------------------------------------------------------------

@@ -49,8 +49,9 @@ from typing import Any
 from sqlalchemy import func, select
 
 from fa_cli import records
-from fa_cli.config import FaError, JobConfig
-from fa_cli.filters import FilterError, Filters, parse_filters
+from fa_cli.errors import FilterError, ExportError
+from fa_cli.config import JobConfig
+from fa_cli.filters import Filters, parse_filters
 from fa_cli.store import Job, Metric, Store
 
 STATE_FILE = ".fa-tensorboard.json"
@@ -61,10 +62,6 @@ FOLLOW_SECONDS = 5.0
 # Attention summary entries written as one scalar each; ``<key>_by_head`` lists become one per head.
 ATTENTION_KEYS = ("real_to_noisy", "noisy_to_noisy", "uniform_share", "noise_share", "entropy", "max_entropy")
 ATTENTION_HEAD_KEYS = ("real_to_noisy_by_head", "noisy_to_noisy_by_head", "entropy_by_head")
-
-
-class ExportError(FaError):
-    """The export cannot be written; the message says why and what to do."""
 
 
 Point = tuple[str, int, float]  # (tag, step, value)

@@ -62,14 +62,6 @@ class WorkOptions:
     wait_for_leases: bool = True  # --exit-when-empty waits for jobs whose leases may still expire
 
 
-def worker_owner() -> str:
-    """Lease holder name: host and pid, so ``fa status`` says where a job runs; under Slurm
-    also its job and array task (``node42/1234 slurm=5001_7``, :func:`fa_cli.launch.parse_owner`)."""
-    from fa_cli.launch import slurm_owner_suffix
-
-    return f"{socket.gethostname()}/{os.getpid()}{slurm_owner_suffix()}"
-
-
 def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> None:
     """Body of one worker process."""
     import torch
@@ -87,7 +79,8 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         signal.signal(stop_signal, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    from fa_cli import faults, provenance, queue
+    from fa_cli import faults, native, provenance, queue
+    from fa_cli.errors import StoreError
     from fa_cli.store import open_store
     from fa_cli.train import run_job
 
@@ -100,7 +93,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         send("fatal", message=f"cannot open the database: {faults.first_line(exc)}")
         send("exit")
         sys.exit(1)
-    owner = worker_owner()
+    owner = provenance.worker_owner()
     guard = faults.FaultGuard(options.fault_patience, lambda m: send("fault", message=m), lambda: stopping["count"] > 0,
                               hint=lambda: faults.read_only_hint(options.db_url))
     reserve = faults.Reserve(options.db_url)  # room to give a job back on a full disk
@@ -121,7 +114,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
     try:
         _work_loop(index, options, store, owner, guard, check_database, progress, send, stopping, claims,
                    faults=faults, provenance=provenance, queue=queue, run_job=run_job, reserve=reserve)
-    except faults.StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
+    except StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
         send("fatal", message=str(exc))
         reserve.drop()
         if hasattr(events, "join_thread"):  # a multiprocessing queue: make sure the line reached fa work,
@@ -211,7 +204,7 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
 
         backoff = 0.0
         try:
-            attempt_id = queue.start_attempt(store, job, provenance.collect())
+            attempt_id = queue.start_attempt(store, job, provenance.collect(native.describe()))
             outcome = run_job(
                 store,
                 job,

@@ -15,7 +15,8 @@ from fa_cli import config as limits
 from fa_cli.cli import app
 from fa_cli.progress import duration, parse_duration
 from fa_cli.queue import queue_counts
-from fa_cli.spec import SpecError, expand_spec
+from fa_cli.errors import SpecError
+from fa_cli.spec import expand_spec
 from fa_cli.store import open_store
 
 runner = CliRunner()

@@ -262,7 +262,8 @@ def test_a_hostile_pickle_is_refused_by_convert_legacy_and_never_runs(legacy_blo
 
 
 def test_a_legacy_checkpoint_is_refused_at_resume_and_render(legacy_blob: bytes, tmp_path: Path, sqlite_url: str) -> None:
-    from fa_cli.render import RenderError, render_policy
+    from fa_cli.errors import RenderError
+    from fa_cli.render import render_policy
 
     marker = tmp_path / "pwned"
     store = open_store(sqlite_url)

@@ -13,7 +13,8 @@ from gymnasium.envs.box2d.lunar_lander import heuristic
 from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
 
-from fa_cli.config import ConfigError, JobConfig, NoiseConfig
+from fa_cli.config import JobConfig, NoiseConfig
+from fa_cli.errors import ConfigError
 from fa_cli.envs import (
     BehaviourRecorder,
     NoiseObservation,

@@ -12,7 +12,8 @@ from typer.testing import CliRunner
 from fa_cli import queue
 from fa_cli.cli import app
 from fa_cli.config import JobConfig
-from fa_cli.filters import FilterError, parse_filters
+from fa_cli.errors import FilterError
+from fa_cli.filters import parse_filters
 from fa_cli.spec import expand_spec
 from fa_cli.store import Job, open_store
 

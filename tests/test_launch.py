@@ -22,10 +22,10 @@ from fa_cli.launch import (
     LaunchError,
     SlurmOptions,
     check_reachable,
-    parse_owner,
     parse_slurm_time,
     render_script,
 )
+from fa_cli.provenance import parse_owner
 from fa_cli.store import Attempt, Job, Metric, open_store
 
 from conftest import run_fa, wait_for, write_spec
@@ -48,7 +48,7 @@ def test_slurm_time_formats() -> None:
 
 
 def test_owner_string_round_trip(monkeypatch: pytest.MonkeyPatch) -> None:
-    from fa_cli.worker import worker_owner
+    from fa_cli.provenance import worker_owner
 
     for name in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID"):
         monkeypatch.delenv(name, raising=False)

@@ -225,9 +225,9 @@ def test_every_attempt_says_which_attention_ran_it_and_fa_logs_shows_it(tmp_path
 
     plan(tmp_path, sqlite_url, arch='"frame_attention"')
     store = open_store(sqlite_url)
-    start_attempt(store, claim(store, "here/1"), provenance=provenance.collect())
+    start_attempt(store, claim(store, "here/1"), provenance=provenance.collect(native.describe()))
     store.dispose()
-    assert provenance.collect()["attention_core"] == native.describe()
+    assert provenance.collect(native.describe())["attention_core"] == native.describe()
     shown = run_fa("logs", "1", "--db", sqlite_url)
     assert shown.returncode == 0, shown.stderr
     assert f"worker here/1; attention: {native.describe()}" in shown.stdout

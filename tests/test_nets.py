@@ -16,7 +16,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 from torch import nn
 
 from fa_cli import native
-from fa_cli.config import ARCHS, ConfigError
+from fa_cli.config import ARCHS
+from fa_cli.errors import ConfigError
 from fa_cli.nets import (
     ARCH_DEFAULTS,
     EXTRACTORS,

@@ -21,7 +21,8 @@ from rich.console import Console
 from sqlalchemy import select, update
 
 from conftest import run_fa
-from fa_cli.render import RenderError, RenderResult, render_policy
+from fa_cli.errors import RenderError
+from fa_cli.render import RenderResult, render_policy
 from fa_cli.store import Checkpoint, Job, Store, open_store
 
 pytestmark = pytest.mark.slow  # trained jobs rendered to videos

@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 from fa_cli.cli import app
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.queue import add_jobs, queue_counts
-from fa_cli.spec import SpecError, expand_spec
+from fa_cli.errors import SpecError
+from fa_cli.spec import expand_spec
 from fa_cli.store import open_store
 
 REPO = Path(__file__).resolve().parent.parent

@@ -14,7 +14,8 @@ from fa_cli import checkpoints, records
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, find_vecnormalize
 from fa_cli.store import Job, Metric, open_store
-from fa_cli.checkpoints import CheckpointError, load_model, unpack_checkpoint
+from fa_cli.checkpoints import load_model, unpack_checkpoint
+from fa_cli.errors import CheckpointError
 
 from conftest import run_fa
 

@@ -23,7 +23,8 @@ from sqlalchemy import func, select
 
 from fa_cli import provenance, records
 from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, then the attention variants
-from fa_cli.config import FaError, NoiseConfig
+from fa_cli.config import NoiseConfig
+from fa_cli.errors import FaError
 from fa_cli.states import Outcome
 from fa_cli.store import Attempt, Job, Metric, Store
 
