@@ -64,7 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import load_nets_copy  # noqa: E402
 from fa_cli.config import ARCHS, JobConfig, NoiseConfig  # noqa: E402
 from fa_cli.envs import build_vec_env  # noqa: E402
-from fa_cli.nets import policy_for  # noqa: E402
+from fa_cli.nets.frame_attention import policy_for  # noqa: E402
 from fa_cli.presets import ANT, LUNAR, preset_for  # noqa: E402
 
 
@@ -150,7 +150,7 @@ def build(config: JobConfig, adam_unfused: bool = False) -> PPO:
 
 def build_with(nets_module: Any, config: JobConfig, adam_unfused: bool = False) -> PPO:
     """``build``, with the job's extractor class taken from ``nets_module`` (same class name)."""
-    import fa_cli.nets as nets
+    import fa_cli.nets.frame_attention as nets
 
     cls = nets.EXTRACTORS[config.arch]
     nets.EXTRACTORS[config.arch] = getattr(nets_module, cls.__name__)
@@ -274,7 +274,7 @@ def frame_attention_kwargs(arch_kwargs: dict[str, Any]) -> dict[str, Any]:
     """Frame Attention's d_model and heads as run: the extractor's defaults under the overrides."""
     import inspect
 
-    from fa_cli.nets import FrameAttentionExtractor
+    from fa_cli.nets.frame_attention import FrameAttentionExtractor
 
     params = inspect.signature(FrameAttentionExtractor.__init__).parameters
     return {k: arch_kwargs.get(k, params[k].default) for k in ("d_model", "heads") if k in params}

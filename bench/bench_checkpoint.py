@@ -39,7 +39,7 @@ EPISODES_PER_CHECKPOINT = {"AntBulletEnv-v0": 400, "LunarLanderContinuous-v3": 5
 
 def job_config(env_id: str, arch: str) -> Any:
     from fa_cli.config import JobConfig, NoiseConfig
-    from fa_cli.nets import ARCH_DEFAULTS
+    from fa_cli.nets.frame_attention import ARCH_DEFAULTS
     from fa_cli.presets import preset_for
 
     preset = preset_for(env_id)
@@ -56,9 +56,9 @@ class Subject:
 
         from fa_cli import queue
         from fa_cli.envs import build_vec_env
-        from fa_cli.spec import PlannedJob
-        from fa_cli.store import open_store
-        from fa_cli.train import build_model
+        from fa_cli.planning.spec import PlannedJob
+        from fa_cli.db.engine import open_store
+        from fa_cli.training.run import build_model
 
         self.env_id, self.arch = env_id, arch
         config = job_config(env_id, arch)
@@ -84,7 +84,7 @@ class Subject:
 
     def checkpoint(self, db: str) -> dict[str, Any]:
         from fa_cli import queue
-        from fa_cli.checkpoints import pack_checkpoint
+        from fa_cli.checkpoints.format import pack_checkpoint
 
         self.step += 100_000
         job = self.jobs[db]

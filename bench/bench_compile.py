@@ -28,11 +28,11 @@ from common import log  # noqa: E402
 
 
 class _AfterAttention(nn.Module):
-    """Feature-Attention after its kernel: Z^ = U W^O, ReLU, g (fa_cli.nets.FeatureAttentionExtractor)."""
+    """Feature-Attention after its kernel: Z^ = U W^O, ReLU, g (fa_cli.nets.frame_attention.FeatureAttentionExtractor)."""
 
     def __init__(self, tokens: int, d_model: int, out_dim: int, features_dim: int) -> None:
         super().__init__()
-        from fa_cli.nets import shallow_mlp
+        from fa_cli.nets.frame_attention import shallow_mlp
 
         self.out_proj = nn.Linear(d_model, d_model, bias=False)
         self.mlp = shallow_mlp(tokens * d_model, out_dim, features_dim)

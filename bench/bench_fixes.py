@@ -67,11 +67,11 @@ def measure(kind: str, quick: bool) -> dict[str, Any]:
         import time
 
         import fa_cli.envs  # noqa: F401  (warm imports)
-        import fa_cli.nets  # noqa: F401
+        import fa_cli.nets.frame_attention  # noqa: F401
         from bench_queue import PLAN_SPEC
         from fa_cli.queue import add_jobs
-        from fa_cli.spec import expand_spec
-        from fa_cli.store import open_store
+        from fa_cli.planning.spec import expand_spec
+        from fa_cli.db.engine import open_store
 
         with tempfile.TemporaryDirectory() as tmp:
             spec = Path(tmp) / "plan.toml"

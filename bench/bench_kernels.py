@@ -88,7 +88,7 @@ def _calls(kernels: Any, batch: int) -> dict[str, Callable[[], int]]:
 
 
 def run(baseline: Path, calls: int) -> dict[str, Any]:
-    from fa_cli import native
+    from fa_cli.nets import native
 
     th.set_num_threads(1)
     revisions = {"current": native.kernels(), "baseline": load_native_copy(baseline).kernels()}

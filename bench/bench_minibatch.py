@@ -114,7 +114,7 @@ def _contenders(archs: list[str], baseline: Path | None) -> dict[str, Any]:
         config = bench_arch.job_config(arch, "actor", 256, 0)
         models[arch] = (arch, bench_arch.build(config))
         if old is not None and arch != "mlp":
-            import fa_cli.nets as nets
+            import fa_cli.nets.frame_attention as nets
 
             cls = nets.EXTRACTORS[arch]
             nets.EXTRACTORS[arch] = getattr(old, cls.__name__)
@@ -177,7 +177,7 @@ def _steps(model: Any, batch_size: int) -> dict[str, Callable[[], None]]:
 
 def run(archs: list[str], calls: int, baseline: Path | None) -> dict[str, Any]:
     th.set_num_threads(1)
-    from fa_cli.nets import ARCH_DEFAULTS
+    from fa_cli.nets.frame_attention import ARCH_DEFAULTS
 
     models = _contenders(archs, baseline)
     batch_size = models[archs[0]][1].batch_size

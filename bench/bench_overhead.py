@@ -77,8 +77,8 @@ def preset_ppo(env_id: str, overrides: dict[str, Any]) -> tuple[dict[str, Any], 
 
 
 def job_optimizer_kwargs(env_id: str) -> dict[str, Any] | None:
-    """The ``optimizer_kwargs`` an fa job of this env gives SB3 (``fa_cli.nets.policy_for``; fused Adam)."""
-    from fa_cli.nets import policy_for
+    """The ``optimizer_kwargs`` an fa job of this env gives SB3 (``fa_cli.nets.frame_attention.policy_for``; fused Adam)."""
+    from fa_cli.nets.frame_attention import policy_for
     from fa_cli.presets import preset_for
 
     _, kwargs = policy_for("mlp", preset_for(env_id)["ppo"].get("policy_kwargs", {}), {}, "actor", 1)
@@ -180,9 +180,10 @@ class Wrapped:
 
 def fa_run(env_id: str, steps: int, overrides: dict[str, Any], eval_points: int, seed: int, workdir: Path) -> dict[str, Any]:
     """The fa job: plan on a fresh SQLite file, then claim + run_job as a worker does."""
-    from fa_cli import queue, train
-    from fa_cli.spec import expand_spec
-    from fa_cli.store import Job, open_store
+    from fa_cli import queue
+    from fa_cli.training import run as train
+    from fa_cli.planning.spec import expand_spec
+    from fa_cli.db.engine import Job, open_store
 
     spec = workdir / f"{env_id}-{seed}.toml"
     ppo = "ppo = { " + ", ".join(f"{k} = {v}" for k, v in overrides.items()) + " }" if overrides else ""
@@ -248,7 +249,7 @@ def warm_up(env_id: str) -> None:
     from fa_cli.config import JobConfig
     from fa_cli.envs import build_vec_env
     from fa_cli.presets import preset_for
-    from fa_cli.train import build_model
+    from fa_cli.training.run import build_model
 
     preset = preset_for(env_id)
     config = JobConfig(env_id=env_id, n_envs=2, normalize=preset["normalize"], ppo={**preset["ppo"], "n_steps": 64}, phase="warm-up")

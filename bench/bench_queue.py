@@ -97,8 +97,8 @@ class PgDatabases:
 
 def plan_round(url: str, spec: Path) -> dict[str, Any]:
     from fa_cli.queue import add_jobs
-    from fa_cli.spec import expand_spec
-    from fa_cli.store import open_store
+    from fa_cli.planning.spec import expand_spec
+    from fa_cli.db.engine import open_store
 
     store = open_store(url)
     started, cpu = time.perf_counter(), time.process_time()
@@ -126,8 +126,8 @@ def plan_cli_round(db: Path, spec: Path) -> dict[str, Any]:
 def plan_small_jobs(url: str, n: int) -> None:
     from fa_cli import queue
     from fa_cli.config import JobConfig
-    from fa_cli.spec import PlannedJob
-    from fa_cli.store import open_store
+    from fa_cli.planning.spec import PlannedJob
+    from fa_cli.db.engine import open_store
 
     store = open_store(url)
     queue.add_jobs(store, [PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", seed=i, timesteps=1024, phase="q"))
@@ -144,7 +144,7 @@ def drain(url: str, index: int, ready: Any, go: Any, results: Any, async_commit:
     from sqlalchemy import event
 
     from fa_cli import queue
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     store = open_store(url)
     if async_commit:
@@ -177,7 +177,7 @@ def drain(url: str, index: int, ready: Any, go: Any, results: Any, async_commit:
 def claims_round(url: str, processes: int, jobs: int, async_commit: bool = False) -> dict[str, Any]:
     from sqlalchemy import func, select
 
-    from fa_cli.store import Job, open_store
+    from fa_cli.db.engine import Job, open_store
 
     plan_small_jobs(url, jobs)
     context = mp.get_context("spawn")
@@ -216,8 +216,8 @@ def command_round(*args: str) -> dict[str, Any]:
 
 
 def library_status_round(db: Path) -> dict[str, Any]:
-    from fa_cli.status import collect_status
-    from fa_cli.store import open_store
+    from fa_cli.watch.status import collect_status
+    from fa_cli.db.engine import open_store
 
     store = open_store(str(db), create=False)
     started = time.perf_counter()
@@ -245,9 +245,9 @@ def summarize(rows: list[dict[str, Any]], key: str = "seconds") -> dict[str, Any
 def run(quick: bool) -> dict[str, Any]:
     from bench_report import build_database
 
-    # Warm imports, so that no round pays for them: expand_spec's trial builds (fa_cli.preflight)
+    # Warm imports, so that no round pays for them: expand_spec's trial builds (fa_cli.planning.preflight)
     # import torch and SB3, and build_report the report's modules.
-    for module in ("fa_cli.nets", "fa_cli.report"):
+    for module in ("fa_cli.nets.frame_attention", "fa_cli.report"):
         importlib.import_module(module)
 
     rounds = 3

@@ -77,7 +77,7 @@ def _drop(url: str) -> None:
 def _times(url: str) -> tuple[float, float, int]:
     from sqlalchemy import func, select
 
-    from fa_cli.store import Job, open_store
+    from fa_cli.db.engine import Job, open_store
 
     store = open_store(url, create=False)
     with store.read() as conn:

@@ -57,7 +57,7 @@ def timed() -> Iterator[dict[str, float]]:
 
 
 def cpu_model() -> str:
-    from fa_cli.provenance import cpu_model as model  # the one reader of /proc/cpuinfo
+    from fa_cli.host import cpu_model as model  # the one reader of /proc/cpuinfo
 
     return model()
 

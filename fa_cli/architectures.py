@@ -2,7 +2,7 @@
 
 Each :class:`Architecture` holds what every layer needs to know about one arch
 without building it: its name and order (``fa plan``, filters, the report's
-rows), where its SB3 features extractor lives (``fa_cli.nets`` defines it), the
+rows), where its SB3 features extractor lives (``fa_cli.nets.frame_attention`` defines it), the
 documented defaults of that extractor's keyword arguments (a spec's
 ``arch_kwargs`` override them), its cost per step relative to vanilla PPO
 (CPU-hour estimates), its number of weights (plan-time size limits), and its
@@ -10,7 +10,7 @@ label and colours in figures and tables.
 
 This module imports nothing heavy, so that the commands that never train (``fa
 plan`` but for its trial builds, ``fa status``, ``fa cancel``, ``fa retry``, ``fa
-report``) never pay for torch. :mod:`fa_cli.nets` holds the classes and builds its tables from here;
+report``) never pay for torch. :mod:`fa_cli.nets.frame_attention` holds the classes and builds its tables from here;
 ``tests/test_architectures.py`` checks that the two agree (signatures, defaults, weights).
 """
 
@@ -37,11 +37,11 @@ ARCH_PARAMETERS: Mapping[str, str] = MappingProxyType({
 # LunarLander preset's hidden layers (64), with d_k = 16.
 _ATTENTION_DEFAULTS = {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64}
 
-# policy_kwargs that fa_cli.nets.policy_for sets for an attention arch: a spec setting them too
+# policy_kwargs that fa_cli.nets.frame_attention.policy_for sets for an attention arch: a spec setting them too
 # would be silently overridden, so plan refuses them (torch-free, from here).
 EXTRACTOR_POLICY_KWARGS = ("features_extractor_class", "features_extractor_kwargs", "share_features_extractor")
 
-# policy_kwargs.activation_fn by name, as "module:Class" (fa_cli.nets imports them).
+# policy_kwargs.activation_fn by name, as "module:Class" (fa_cli.nets.frame_attention imports them).
 ACTIVATIONS: Mapping[str, str] = MappingProxyType({
     "relu": "torch.nn:ReLU",
     "tanh": "torch.nn:Tanh",
@@ -51,7 +51,7 @@ ACTIVATIONS: Mapping[str, str] = MappingProxyType({
 
 
 # --- weights, counted without building anything --------------------------------------------------
-# Exactly the parameters of fa_cli.nets' extractors (tests/test_architectures.py compares them
+# Exactly the parameters of fa_cli.nets.frame_attention' extractors (tests/test_architectures.py compares them
 # with numel()), so a spec's sizes meet MAX_PARAMETERS at plan time without torch or a meta device.
 
 
@@ -170,19 +170,19 @@ class Architecture:
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
-        "frame_attention", "Frame Attention", "tab:purple", 1.98, "fa_cli.nets:FrameAttentionExtractor",
+        "frame_attention", "Frame Attention", "tab:purple", 1.98, "fa_cli.nets.frame_attention:FrameAttentionExtractor",
         _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27),
     ),
     Architecture(
-        "feature_attention", "Feature-Attention", "tab:green", 2.37, "fa_cli.nets:FeatureAttentionExtractor",
+        "feature_attention", "Feature-Attention", "tab:green", 2.37, "fa_cli.nets.frame_attention:FeatureAttentionExtractor",
         _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.18, 0.70, 0.12),
     ),
     Architecture(
-        "selective_attention", "Selective-Attention", "tab:brown", 2.17, "fa_cli.nets:SelectiveAttentionExtractor",
+        "selective_attention", "Selective-Attention", "tab:brown", 2.17, "fa_cli.nets.frame_attention:SelectiveAttentionExtractor",
         {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.28, 0.51, 0.21),
     ),
     Architecture(
-        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 1.92, "fa_cli.nets:HardGatedAttentionExtractor",
+        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 1.92, "fa_cli.nets.frame_attention:HardGatedAttentionExtractor",
         _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.57, 0.00, 0.43),
     ),
 )
@@ -204,7 +204,7 @@ def check_arch_kwargs(name: str, arch_kwargs: Mapping[str, Any]) -> dict[str, in
 
     Every key must be one of the arch's documented parameters and every value an
     integer >= 1, with ``d_model`` divisible by ``heads``: what the extractors in
-    :mod:`fa_cli.nets` check when they are built, checked here without torch.
+    :mod:`fa_cli.nets.frame_attention` check when they are built, checked here without torch.
 
     :param name: an arch of :data:`ARCHS`
     :param arch_kwargs: overrides of its defaults

@@ -39,7 +39,7 @@ DEFAULT_EVAL_EPISODES = 5
 # Every size a spec (or a command) can ask for is bounded here, once, far above anything a
 # real run needs (the paper's largest value is in brackets), so that a typo such as a few
 # extra zeros gets one line at plan time instead of a hang, a MemoryError, an overflow in
-# the database, or a job that fails every attempt. fa_cli.spec checks them; the messages
+# the database, or a job that fails every attempt. fa_cli.planning.spec checks them; the messages
 # name the limit.
 
 # PostgreSQL's INTEGER, the type of fa's id, seed, budget, priority and attempt columns

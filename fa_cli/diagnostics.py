@@ -22,7 +22,7 @@ from sqlalchemy import select
 
 from fa_cli import plots, records
 from fa_cli.plots import ARCH_LABELS, CurveSeries
-from fa_cli.store import Metric, Store
+from fa_cli.db.engine import Metric, Store
 
 # SB3 logger key -> panel title
 DIAGNOSTIC_KEYS = {

@@ -24,15 +24,15 @@ from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
-from fa_cli import checkpoints
+from fa_cli.checkpoints import format as checkpoints
 from fa_cli.errors import FilterError, QueueError
 from fa_cli.config import DEFAULT_LEASE_SECONDS, JobConfig
-from fa_cli.filters import parse_filters
+from fa_cli.planning.filters import parse_filters
 from fa_cli.states import JobStatus, Outcome
-from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
+from fa_cli.db.engine import Attempt, Checkpoint, Job, Metric, Store, db_epoch
 
 if TYPE_CHECKING:
-    from fa_cli.spec import PlannedJob
+    from fa_cli.planning.spec import PlannedJob
 
 
 PLAN_LOCK_KEY = 0x6670  # "fp": the PostgreSQL advisory lock planners insert jobs under
@@ -74,11 +74,11 @@ def add_jobs(
 
     :param store: the database; None (with ``dry_run``) counts against an empty one
     :param dry_run: count only, write nothing
-    :param rates: rate group -> measured steps/s of one worker (:func:`fa_cli.progress.measured_rates`);
+    :param rates: rate group -> measured steps/s of one worker (:func:`fa_cli.watch.progress.measured_rates`);
         the CPU-hours of those groups come from them, and the other groups' plan-time estimates are
-        scaled by how fast the measured ones ran against theirs (:class:`fa_cli.progress.RateModel`)
+        scaled by how fast the measured ones ran against theirs (:class:`fa_cli.watch.progress.RateModel`)
     """
-    from fa_cli.progress import MEASURED, RateModel, rate_group
+    from fa_cli.watch.progress import MEASURED, RateModel, rate_group
 
     model = RateModel(rates) if rates else None
     result = PlanResult()
@@ -249,7 +249,7 @@ def record_progress(
 
     So progress and checkpoint can never disagree: either all of it lands or none.
     With ``final`` the job is marked ``done`` in the same transaction.
-    Older checkpoints are pruned (:func:`fa_cli.checkpoints.insert_checkpoint`).
+    Older checkpoints are pruned (:func:`fa_cli.checkpoints.format.insert_checkpoint`).
     """
     now = db_epoch()
     rows = [{**m, "job_id": job.id, "attempt": job.attempt} for m in metrics]
@@ -370,7 +370,7 @@ def _chosen_jobs(conn: Any, ids: Sequence[int], where: Sequence[str], statuses: 
 def cancel(store: Store, ids: Sequence[int] = (), *, where: Sequence[str] = ()) -> tuple[int, int]:
     """Cancel jobs: queued ones at once, running ones at their next heartbeat or checkpoint.
 
-    :param where: ``KEY=VALUE`` filters on job fields (:data:`fa_cli.filters.FILTER_KEYS`)
+    :param where: ``KEY=VALUE`` filters on job fields (:data:`fa_cli.planning.filters.FILTER_KEYS`)
     :returns: (cancelled now, running asked to stop)
     """
     if not ids and not where:
@@ -396,7 +396,7 @@ def prioritize(store: Store, priority: int, ids: Sequence[int] = (), *, where: S
     the priority counts if it is released. Done, failed and cancelled jobs are
     left as they are.
 
-    :param where: ``KEY=VALUE`` filters on job fields (:data:`fa_cli.filters.FILTER_KEYS`)
+    :param where: ``KEY=VALUE`` filters on job fields (:data:`fa_cli.planning.filters.FILTER_KEYS`)
     :returns: how many jobs got the priority
     """
     if not ids and not where:
@@ -491,7 +491,7 @@ def prune_checkpoints(
     condition is enough for videos and shrinks a database to what git can carry.
     On SQLite the file is then compacted (VACUUM), so the space is really returned.
 
-    :param keep_where: ``KEY=VALUE`` filters (:data:`fa_cli.filters.FILTER_KEYS`): if given, a kept seed's
+    :param keep_where: ``KEY=VALUE`` filters (:data:`fa_cli.planning.filters.FILTER_KEYS`): if given, a kept seed's
         checkpoint stays only where its job also matches them (e.g. the conditions a video shows)
     """
     keep = tuple(sorted(set(keep_seeds)))

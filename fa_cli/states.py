@@ -27,7 +27,7 @@ class JobStatus(StrEnum):
 
 
 class Outcome(StrEnum):
-    """How one attempt ended (``attempts.outcome``); :func:`fa_cli.train.run_job` returns all but ``FAILED``."""
+    """How one attempt ended (``attempts.outcome``); :func:`fa_cli.training.run.run_job` returns all but ``FAILED``."""
 
     DONE = "done"  # trained to its budget; the job is done
     RELEASED = "released"  # stopped by a signal (or a database fault): checkpointed, back in the queue

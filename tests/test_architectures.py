@@ -1,7 +1,7 @@
 """The architecture registry (fa_cli/architectures.py) and a core that does not import torch.
 
 The registry is torch-free and names nets' classes by import path: these tests check that it and
-fa_cli.nets agree (classes, defaults, weight counts), that the tables figures and reports still
+fa_cli.nets.frame_attention agree (classes, defaults, weight counts), that the tables figures and reports still
 hold are the registry's values, that the plan-time signatures read from SB3's and torch's sources
 equal the imported ones, and that ``fa plan --dry-run`` and ``fa status`` never import torch.
 """
@@ -20,10 +20,11 @@ import pytest
 from sqlalchemy import text
 from typer.testing import CliRunner
 
-from fa_cli import architectures, preflight
+from fa_cli import architectures
+from fa_cli.planning import preflight
 from fa_cli.cli import app
 from fa_cli.queue import queue_counts
-from fa_cli.store import open_store
+from fa_cli.db.engine import open_store
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -32,7 +33,7 @@ ATTENTION = [a for a in architectures.ARCHITECTURES.values() if a.has_extractor]
 
 
 def test_nets_registers_exactly_the_registry_s_extractors_with_its_defaults() -> None:
-    from fa_cli import nets
+    from fa_cli.nets import frame_attention as nets
 
     assert set(nets.EXTRACTORS) == {a.name for a in ATTENTION}
     assert nets.ARCH_DEFAULTS == {name: dict(a.defaults) for name, a in architectures.ARCHITECTURES.items()}
@@ -51,7 +52,7 @@ def test_nets_registers_exactly_the_registry_s_extractors_with_its_defaults() ->
 @pytest.mark.parametrize(("d", "frames", "overrides"), [(8, 4, {}), (5, 3, {"d_model": 8, "heads": 2, "out_dim": 6}),
                                                         (28, 1, {"features_dim": 16, "bottleneck": 3})])
 def test_the_registry_counts_each_extractor_s_weights_exactly(arch, d: int, frames: int, overrides: dict) -> None:
-    from fa_cli import nets
+    from fa_cli.nets import frame_attention as nets
 
     kwargs = architectures.check_arch_kwargs(arch.name, {k: v for k, v in overrides.items() if k in arch.defaults})
     space = gym.spaces.Box(-np.inf, np.inf, (d * frames,), np.float32)

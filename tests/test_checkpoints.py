@@ -19,8 +19,9 @@ import pytest
 import torch
 from sqlalchemy import create_engine, select, text
 
-from fa_cli import checkpoints, queue
-from fa_cli.checkpoints import (
+from fa_cli import queue
+from fa_cli.checkpoints import format as checkpoints
+from fa_cli.checkpoints.format import (
     CheckpointError,
     LegacyCheckpointError,
     build_model,
@@ -33,8 +34,8 @@ from fa_cli.checkpoints import (
 )
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, env_seed, find_vecnormalize
-from fa_cli.spec import PlannedJob
-from fa_cli.store import Checkpoint, Job, Metric, open_store
+from fa_cli.planning.spec import PlannedJob
+from fa_cli.db.engine import Checkpoint, Job, Metric, open_store
 
 from conftest import REPO
 
@@ -263,7 +264,7 @@ def test_a_hostile_pickle_is_refused_by_convert_legacy_and_never_runs(legacy_blo
 
 def test_a_legacy_checkpoint_is_refused_at_resume_and_render(legacy_blob: bytes, tmp_path: Path, sqlite_url: str) -> None:
     from fa_cli.errors import RenderError
-    from fa_cli.render import render_policy
+    from fa_cli.watch.render import render_policy
 
     marker = tmp_path / "pwned"
     store = open_store(sqlite_url)
@@ -391,7 +392,7 @@ def test_fa_upgrade_leaves_a_hostile_checkpoint_unconverted_and_never_runs_it(le
 
 
 def test_a_blob_stored_as_text_is_corrupt_and_the_resume_falls_back(sqlite_url: str) -> None:
-    from fa_cli.train import run_job
+    from fa_cli.training.run import run_job
 
     config = small(normalize=False)  # evals and checkpoints at 128, 256, 384, 512
     store = open_store(sqlite_url)

@@ -7,8 +7,8 @@ import shutil
 from pathlib import Path
 
 from fa_cli.report import build_report
-from fa_cli.spec import expand_spec
-from fa_cli.store import open_store
+from fa_cli.planning.spec import expand_spec
+from fa_cli.db.engine import open_store
 
 from conftest import REPO, run_fa
 

@@ -13,9 +13,9 @@ from fa_cli import queue
 from fa_cli.cli import app
 from fa_cli.config import JobConfig
 from fa_cli.errors import FilterError
-from fa_cli.filters import parse_filters
-from fa_cli.spec import expand_spec
-from fa_cli.store import Job, open_store
+from fa_cli.planning.filters import parse_filters
+from fa_cli.planning.spec import expand_spec
+from fa_cli.db.engine import Job, open_store
 
 runner = CliRunner()
 
@@ -141,7 +141,7 @@ def test_prioritize_bad_input_is_one_line_and_changes_nothing(sqlite_url: str, t
 
 
 def test_every_filter_key_has_a_case() -> None:
-    from fa_cli.filters import FILTER_KEYS
+    from fa_cli.planning.filters import FILTER_KEYS
 
     used = {item.partition("=")[0] for item in itertools.chain.from_iterable(CASES)}
     assert used == set(FILTER_KEYS)

@@ -9,7 +9,7 @@ import pytest
 
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.envs import build_vec_env
-from fa_cli.spec import expand_spec
+from fa_cli.planning.spec import expand_spec
 
 from conftest import REPO
 

@@ -18,15 +18,15 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select, update
 
-from fa_cli.launch import (
+from fa_cli.workers.slurm import (
     LaunchError,
     SlurmOptions,
     check_reachable,
     parse_slurm_time,
     render_script,
 )
-from fa_cli.provenance import parse_owner
-from fa_cli.store import Attempt, Job, Metric, open_store
+from fa_cli.host import parse_owner
+from fa_cli.db.engine import Attempt, Job, Metric, open_store
 
 from conftest import run_fa, wait_for, write_spec
 from slurm_cluster import LocalSlurm, SlurmUnavailable
@@ -48,7 +48,7 @@ def test_slurm_time_formats() -> None:
 
 
 def test_owner_string_round_trip(monkeypatch: pytest.MonkeyPatch) -> None:
-    from fa_cli.provenance import worker_owner
+    from fa_cli.host import worker_owner
 
     for name in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID"):
         monkeypatch.delenv(name, raising=False)
@@ -69,7 +69,7 @@ def test_script_asks_for_the_signal_requeue_and_appending_logs(tmp_path: Path) -
                  "#SBATCH --partition=cpu", "#SBATCH --time=04:00:00", "#SBATCH --mem=4G", "#SBATCH --account=lab",
                  "#SBATCH --qos=normal", f"#SBATCH --output={tmp_path}/logs/fa-%A_%a.out"):
         assert line in text.splitlines()
-    assert text.splitlines()[-1].startswith("exec /venv/bin/python -m fa_cli.launch task") and "--requeue" in text
+    assert text.splitlines()[-1].startswith("exec /venv/bin/python -m fa_cli.workers.slurm task") and "--requeue" in text
     secret = render_script(options, "postgresql+psycopg://fa:hunter2@db/fa", directory=tmp_path, python="p", name="n",
                            secret_url=True)
     assert "hunter2" not in secret and "FA_DB:?" in secret
@@ -260,7 +260,7 @@ def test_cancelling_a_job_that_just_left_the_queue_is_not_an_error(
 ) -> None:
     # A task can end between fa launch cancel's squeue and its scancel (CI saw it): the job is gone,
     # which is what was asked, so no error; any other scancel failure still is one.
-    from fa_cli.launch import scancel
+    from fa_cli.workers.slurm import scancel
 
     monkeypatch.setenv("SLURM_CONF", str(slurm.conf))
     ended = subprocess.run(["sbatch", "--parsable", f"--output={tmp_path / 'job.out'}", "--wrap", "true"],

@@ -14,9 +14,9 @@ from sqlalchemy import create_engine, text
 from typer.testing import CliRunner
 
 from fa_cli.cli import app
-from fa_cli.migrations import SCRIPTS, _config, backup_path
+from fa_cli.db.migrations import SCRIPTS, _config, backup_path
 from fa_cli.errors import StoreError
-from fa_cli.store import SCHEMA_REVISION, Store, open_store, schema_revision
+from fa_cli.db.engine import SCHEMA_REVISION, Store, open_store, schema_revision
 
 runner = CliRunner()
 

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import torch as th
 
-from fa_cli import native, nets
-from fa_cli.nets import EXTRACTORS, FrameAttentionExtractor
+from fa_cli.nets import native
+from fa_cli.nets import frame_attention as nets
+from fa_cli.nets.frame_attention import EXTRACTORS, FrameAttentionExtractor
 
 th.set_num_threads(1)
 
@@ -21,7 +22,7 @@ needs_compiler = pytest.mark.skipif(shutil.which("cc") is None, reason="no C com
 
 @pytest.fixture
 def fresh_native(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
-    """:mod:`fa_cli.native` building into an empty cache of its own, loaded anew (and again after the test)."""
+    """:mod:`fa_cli.nets.native` building into an empty cache of its own, loaded anew (and again after the test)."""
     monkeypatch.setenv("FA_NATIVE_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("FA_NATIVE", raising=False)
     monkeypatch.delenv("CC", raising=False)
@@ -219,9 +220,9 @@ def test_every_attempt_says_which_attention_ran_it_and_fa_logs_shows_it(tmp_path
     from conftest import run_fa
     from test_tensorboard import plan
 
-    from fa_cli import provenance
+    from fa_cli import host as provenance
     from fa_cli.queue import claim, start_attempt
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     plan(tmp_path, sqlite_url, arch='"frame_attention"')
     store = open_store(sqlite_url)

@@ -15,10 +15,10 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
 from torch import nn
 
-from fa_cli import native
+from fa_cli.nets import native
 from fa_cli.config import ARCHS
 from fa_cli.errors import ConfigError
-from fa_cli.nets import (
+from fa_cli.nets.frame_attention import (
     ARCH_DEFAULTS,
     EXTRACTORS,
     ActorOnlyAttentionPolicy,
@@ -41,7 +41,7 @@ ATTENTION_CLASSES = tuple(EXTRACTORS.values())
 
 @pytest.fixture(params=["c", "torch"])
 def core(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
-    """Frame Attention's core evaluated by the C kernel (fa_cli.native) and by torch ops: each test runs with both."""
+    """Frame Attention's core evaluated by the C kernel (fa_cli.nets.native) and by torch ops: each test runs with both."""
     if request.param == "c":
         monkeypatch.delenv("FA_NATIVE", raising=False)
         if native.kernels() is None:
@@ -186,7 +186,7 @@ def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5(co
     # The C kernel runs sample by sample; the torch path runs the batch in groups of samples (cache-sized
     # attention weights): in one group, in groups of 3 of 16 samples (the last one short) and of 1. Either
     # way, outputs, weights and gradients are the plain equations'.
-    from fa_cli import nets
+    from fa_cli.nets import frame_attention as nets
 
     per_sample = D * D * SMALL["heads"]
     if group is not None:
@@ -215,7 +215,7 @@ def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5(co
 
 
 def test_sample_groups_cover_the_batch_in_equal_groups() -> None:
-    from fa_cli.nets import _sample_groups
+    from fa_cli.nets.frame_attention import _sample_groups
 
     def sizes(batch: int, tokens: int) -> list[int]:
         groups = _sample_groups(batch, tokens * tokens * 4)

@@ -13,10 +13,10 @@ from sqlalchemy import select, update
 
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.presets import TRAIN_STEPS_PER_SECOND
-from fa_cli.progress import ESTIMATED, MEASURED, RUNNING, eta_text, planned_rate, summarize
+from fa_cli.watch.progress import ESTIMATED, MEASURED, RUNNING, eta_text, planned_rate, summarize
 from fa_cli.queue import claim, heartbeat, start_attempt
-from fa_cli.store import Attempt, open_store
-from fa_cli.worker import LiveDisplay
+from fa_cli.db.engine import Attempt, open_store
+from fa_cli.workers.pool import LiveDisplay
 
 from conftest import run_fa
 from test_tensorboard import LUNAR, plan

@@ -10,10 +10,11 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select, update
 
-from fa_cli import checkpoints, queue
+from fa_cli import queue
+from fa_cli.checkpoints import format as checkpoints
 from fa_cli.config import JobConfig
-from fa_cli.spec import PlannedJob
-from fa_cli.store import Attempt, Checkpoint, Job, open_store
+from fa_cli.planning.spec import PlannedJob
+from fa_cli.db.engine import Attempt, Checkpoint, Job, open_store
 
 from conftest import run_fa, run_fa_process
 
@@ -70,7 +71,7 @@ def test_eight_workers_drain_100_jobs_exactly_once(db_url: str, tmp_path: Path) 
 
 def expire_leases(store) -> None:
     """Every running job's lease lapsed a second ago, by the database's clock."""
-    from fa_cli.store import db_epoch
+    from fa_cli.db.engine import db_epoch
 
     with store.write() as conn:
         conn.execute(update(Job).where(Job.status == "running").values(lease_expires_at=db_epoch() - 1))
@@ -136,7 +137,7 @@ def test_progress_and_checkpoint_are_one_transaction_and_pruned(db_url: str) -> 
     queue.prepare_resume(store, job, 512)  # a resume from 512 discards what came after
     with store.read() as conn:
         row = conn.execute(select(Job)).one()
-        from fa_cli.store import Metric
+        from fa_cli.db.engine import Metric
 
         steps = conn.execute(select(Metric.timestep).order_by(Metric.timestep)).scalars().all()
     assert row.checkpoint_step == 512 and steps == [256, 512] and checkpoints.checkpoint_steps(store, job.id) == [512]
@@ -174,7 +175,7 @@ def test_missing_driver_names_the_pip_command() -> None:
 
 
 def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str) -> None:
-    from fa_cli.progress import measured_rates
+    from fa_cli.watch.progress import measured_rates
 
     store = open_store(db_url)
     plan_jobs(db_url, 2)

@@ -22,8 +22,8 @@ from sqlalchemy import select, update
 
 from conftest import run_fa
 from fa_cli.errors import RenderError
-from fa_cli.render import RenderResult, render_policy
-from fa_cli.store import Checkpoint, Job, Store, open_store
+from fa_cli.watch.render import RenderResult, render_policy
+from fa_cli.db.engine import Checkpoint, Job, Store, open_store
 
 pytestmark = pytest.mark.slow  # trained jobs rendered to videos
 
@@ -247,8 +247,9 @@ def test_frame_attention_policy(store: Store, trained: Trained, tmp_path: Path) 
 def test_chosen_checkpoint(store: Store, trained: Trained, tmp_path: Path) -> None:
     # A done job keeps only its final checkpoint; a job stopped part-way keeps its latest two.
     # Train the "partial" job in-process and stop it in its third rollout (after 512 steps).
-    from fa_cli import checkpoints, queue
-    from fa_cli.train import run_job
+    from fa_cli import queue
+    from fa_cli.checkpoints import format as checkpoints
+    from fa_cli.training.run import run_job
 
     job = queue.claim(store, "test")
     assert job is not None and job.config.phase == "partial"
@@ -343,7 +344,7 @@ def test_a_failure_mid_video_leaves_nothing(
     store: Store, trained: Trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """An error (or Ctrl-C) after frames were encoded removes the temporary file; the old video stays."""
-    import fa_cli.render as render
+    import fa_cli.watch.render as render
 
     out = tmp_path / "v.mp4"
     out.write_bytes(b"old")

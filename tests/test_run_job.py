@@ -14,14 +14,15 @@ from rich.console import Console
 from sqlalchemy import select
 from typer.testing import CliRunner
 
-from fa_cli import checkpoints, queue, records
+from fa_cli import queue, records
+from fa_cli.checkpoints import format as checkpoints
 from fa_cli.cli import app
 from fa_cli.config import JobConfig
-from fa_cli.spec import PlannedJob
+from fa_cli.planning.spec import PlannedJob
 from fa_cli.states import JobStatus, Outcome
-from fa_cli.store import Metric, open_store
-from fa_cli.train import Progress, TrailingRate, run_job
-from fa_cli.worker import LiveDisplay, progress_fields
+from fa_cli.db.engine import Metric, open_store
+from fa_cli.training.run import Progress, TrailingRate, run_job
+from fa_cli.workers.pool import LiveDisplay, progress_fields
 
 from conftest import job_row
 
@@ -166,7 +167,7 @@ def test_the_live_display_gets_each_jobs_progress_from_heartbeats_and_checkpoint
     assert reports[-1].last_eval_return == evals[512] == job_row(sqlite_url, job.id).last_eval_return
     store.dispose()
 
-    # fa work's table shows them as the worker forwards them (fa_cli.worker.progress_fields).
+    # fa work's table shows them as the worker forwards them (fa_cli.workers.pool.progress_fields).
     out = io.StringIO()
     display = LiveDisplay(1, Console(file=out, width=200))
     display.apply({"worker": 0, "kind": "claimed", "job": job.id, "label": "LunarLander mlp", "attempt": 1,

@@ -12,8 +12,8 @@ from fa_cli.cli import app
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.queue import add_jobs, queue_counts
 from fa_cli.errors import SpecError
-from fa_cli.spec import expand_spec
-from fa_cli.store import open_store
+from fa_cli.planning.spec import expand_spec
+from fa_cli.db.engine import open_store
 
 REPO = Path(__file__).resolve().parent.parent
 runner = CliRunner()

@@ -10,11 +10,12 @@ import pytest
 import torch
 from sqlalchemy import select
 
-from fa_cli import checkpoints, records
+from fa_cli import records
+from fa_cli.checkpoints import format as checkpoints
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, find_vecnormalize
-from fa_cli.store import Job, Metric, open_store
-from fa_cli.checkpoints import load_model, unpack_checkpoint
+from fa_cli.db.engine import Job, Metric, open_store
+from fa_cli.checkpoints.format import load_model, unpack_checkpoint
 from fa_cli.errors import CheckpointError
 
 from conftest import run_fa
@@ -125,8 +126,8 @@ def ppo_epochs(url: str, job_id: int) -> int:
 
 @pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
 def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
-    from fa_cli.checkpoints import build_model
-    from fa_cli.train import GradientNorms, gradient_module
+    from fa_cli.checkpoints.format import build_model
+    from fa_cli.training.run import GradientNorms, gradient_module
 
     cfg = JobConfig(env_id="LunarLanderContinuous-v3", arch=arch, frame_stack=2, n_envs=1, seed=0)
     policy = build_model(cfg, build_vec_env(cfg)).policy
@@ -166,7 +167,7 @@ def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
 
 
 def test_attention_meter_matches_a_direct_computation() -> None:
-    from fa_cli.train import AttentionMeter
+    from fa_cli.training.run import AttentionMeter
 
     rng = np.random.default_rng(0)
     logits = rng.normal(size=(2, 5, 3, 6, 6))  # two eval steps of (batch 5, heads 3, d 6, d 6)

@@ -44,7 +44,7 @@ from fa_cli.report.stats import ConditionSummary, summarize
 from fa_cli.report.tables import (
     print_claims, print_summary, write_index, write_ranking, write_tables, write_versus,
 )
-from fa_cli.store import Store, open_store
+from fa_cli.db.engine import Store, open_store
 
 __all__ = [
     "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report", "print_claims",
@@ -108,7 +108,7 @@ def build_report(
     Everything is read and checked before anything is written, so an unusable
     database or a bad ``attention_job`` leaves no output folder behind.
 
-    :param store: an open :class:`~fa_cli.store.Store`, or a URL / path to open read-only
+    :param store: an open :class:`~fa_cli.db.engine.Store`, or a URL / path to open read-only
     :param out_dir: output folder (created)
     :param metric: ``eval`` (deterministic eval returns) or ``train`` (training episode
         returns, binned into :data:`~fa_cli.report.data.TRAIN_BINS` bins per run) for the

@@ -22,7 +22,7 @@ from fa_cli.config import NOISE_MODES
 from fa_cli.plots import ARCH_LABELS, CurveSeries, PointSeries
 from fa_cli.report.data import ARCH_ORDER, ENV_ORDER, NOISE_ORDER, ReportError, Run, load_attention_matrix, order_index
 from fa_cli.report.stats import ConditionSummary, align_curves, curve_band, moving_average
-from fa_cli.store import Store
+from fa_cli.db.engine import Store
 
 PREFERRED_STACK = 4  # the paper's stack for every noise run
 CLEAN_ARCHS = ("mlp", "frame_attention")  # paper Figs 2-3

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fa_cli.errors import StoreError
-from fa_cli.store import Store, resolve_url
+from fa_cli.db.engine import Store, resolve_url
 
 
 @dataclass(frozen=True)

@@ -36,12 +36,12 @@ from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.states import Outcome
 
 if TYPE_CHECKING:  # the parent process of fa work never imports torch
-    from fa_cli.train import Progress
+    from fa_cli.training.run import Progress
 
 IDLE_POLL_SECONDS = 5.0
 # SIGUSR2: Slurm's warning before a time limit (`fa launch slurm` asks for it; submitit's convention).
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)
-received_signals: list[int] = []  # in a worker process: the stop signals it got, in order (fa_cli.launch reads it)
+received_signals: list[int] = []  # in a worker process: the stop signals it got, in order (fa_cli.workers.slurm reads it)
 PROGRESS_SECONDS = 2.0  # how often the live display reads the whole queue's progress
 
 
@@ -55,7 +55,7 @@ class WorkOptions:
     lease_seconds: float = DEFAULT_LEASE_SECONDS
     heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS
     checkpoint_seconds: float | None = None
-    # Infrastructure faults (fa_cli.faults): how long to retry an unusable database before stopping,
+    # Infrastructure faults (fa_cli.workers.faults): how long to retry an unusable database before stopping,
     # and the SQLite file's (device, inode) when fa work opened it, to notice it deleted or replaced.
     fault_patience: float = 600.0
     db_identity: tuple[int, int] | None = None
@@ -79,10 +79,13 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         signal.signal(stop_signal, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    from fa_cli import faults, native, provenance, queue
+    from fa_cli import queue
+    from fa_cli.workers import faults
+    from fa_cli.nets import native
+    from fa_cli import host as provenance
     from fa_cli.errors import StoreError
-    from fa_cli.store import open_store
-    from fa_cli.train import run_job
+    from fa_cli.db.engine import open_store
+    from fa_cli.training.run import run_job
 
     def send(kind: str, **fields: Any) -> None:
         events.put({"kind": kind, "worker": index, **fields})
@@ -132,7 +135,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
 
 def progress_fields(p: Progress) -> dict[str, Any]:
     """A ``progress`` event's fields for :meth:`LiveDisplay.apply`: one job's steps, budget, steps/s
-    and last eval return, as :class:`fa_cli.train.ProgressReporter` reports them."""
+    and last eval return, as :class:`fa_cli.training.run.ProgressReporter` reports them."""
     return {"job": p.job_id, "steps": p.steps, "budget": p.budget, "rate": p.steps_per_second, "last_eval": p.last_eval_return}
 
 
@@ -141,9 +144,9 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
                queue: Any, run_job: Any, reserve: Any) -> None:
     """Claim, train and record jobs until stopped, out of jobs or out of ``max_jobs``.
 
-    Infrastructure faults are retried (:class:`fa_cli.faults.FaultGuard`): a job they interrupt goes
-    back to the queue without counting the attempt. :raises fa_cli.faults.WorkerStop: the database
-    stayed unusable; :raises fa_cli.faults.DatabaseReplaced: its file was deleted or replaced.
+    Infrastructure faults are retried (:class:`fa_cli.workers.faults.FaultGuard`): a job they interrupt goes
+    back to the queue without counting the attempt. :raises fa_cli.workers.faults.WorkerStop: the database
+    stayed unusable; :raises fa_cli.workers.faults.DatabaseReplaced: its file was deleted or replaced.
     """
     said_waiting: set[tuple[int, str]] = set()
     while not stopping["count"]:
@@ -344,7 +347,7 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
             while any(p.is_alive() for p in processes):
                 display.drain(events, timeout=0.5)
                 if deadline is not None and time.monotonic() >= deadline and not display.stopping:
-                    from fa_cli.progress import duration
+                    from fa_cli.watch.progress import duration
 
                     stop(f" (--stop-after {duration(stop_after)} reached)")
             display.drain(events, timeout=0)
@@ -354,7 +357,7 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     crashed = [p for p in processes if p.exitcode not in (0, None)]
-    if display.fatal:  # a worker stopped on a fault (fa_cli.faults): its one line, on stderr
+    if display.fatal:  # a worker stopped on a fault (fa_cli.workers.faults): its one line, on stderr
         for message in dict.fromkeys(display.fatal):
             print(f"error: {message}", file=sys.stderr, flush=True)
         return 1
@@ -379,7 +382,7 @@ class LiveDisplay:
         self.rows: dict[int, dict[str, Any]] = {i: {"state": "starting"} for i in range(workers)}
         self.interactive = console.is_terminal
         self._live: Live | None = None
-        self.db_url = db_url  # where the whole queue's progress is read (fa_cli.progress)
+        self.db_url = db_url  # where the whole queue's progress is read (fa_cli.watch.progress)
         self._store: Any = None
         self._progress: Any = None
         self._progress_at = -math.inf
@@ -387,15 +390,15 @@ class LiveDisplay:
         self.stopping = False  # set on the first stop signal: no worker will claim again
 
     def queue_progress(self, *, refresh: bool = False) -> Any:
-        """The whole queue's progress (fa_cli.progress), read at most every PROGRESS_SECONDS;
+        """The whole queue's progress (fa_cli.watch.progress), read at most every PROGRESS_SECONDS;
         running jobs' steps from the workers' events, fresher than their heartbeats."""
         if self.db_url is None:
             return None
         now = time.monotonic()
         if refresh or now - self._progress_at >= PROGRESS_SECONDS:
             self._progress_at = now
-            from fa_cli.progress import queue_progress
-            from fa_cli.store import open_store
+            from fa_cli.watch.progress import queue_progress
+            from fa_cli.db.engine import open_store
 
             try:
                 if self._store is None:
@@ -413,7 +416,7 @@ class LiveDisplay:
             return self.table()
         from rich.console import Group
 
-        from fa_cli.progress import progress_renderable
+        from fa_cli.watch.progress import progress_renderable
 
         return Group(self.table(), progress_renderable(progress))
 
@@ -452,7 +455,7 @@ class LiveDisplay:
             self.say(f"worker {event['worker']}: job {event['job']} {event['outcome']}{extra}")
             progress = self.queue_progress(refresh=True) if self._live is None else None
             if progress is not None:  # a log, not a terminal: the queue's progress after each job
-                from fa_cli.progress import progress_line
+                from fa_cli.watch.progress import progress_line
 
                 self.say(progress_line(progress))
         elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used

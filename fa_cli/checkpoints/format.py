@@ -52,7 +52,7 @@ from sqlalchemy import table as sa_table
 
 from fa_cli.errors import CheckpointError, CheckpointMissing, LegacyCheckpointError
 from fa_cli.config import JobConfig
-from fa_cli.store import Checkpoint, Store
+from fa_cli.db.engine import Checkpoint, Store
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
@@ -80,7 +80,7 @@ def build_model(config: JobConfig, venv: VecEnv) -> PPO:
     """
     from stable_baselines3 import PPO
 
-    from fa_cli.nets import policy_for
+    from fa_cli.nets.frame_attention import policy_for
 
     ppo_kwargs = dict(config.ppo)
     policy, policy_kwargs = policy_for(

@@ -4,7 +4,7 @@ The old format (fa until revision 0002) held SB3's ``model.zip``, whose data
 section carries cloudpickled objects, and two pickles (``vecnormalize.pkl``,
 ``rng.pkl``): reading one could run code from the database. Each such blob is
 rewritten in format 2 (tensors read with ``weights_only=True`` and JSON; see
-:mod:`fa_cli.checkpoints`) by :func:`fa_cli.checkpoints.convert_legacy`, which
+:mod:`fa_cli.checkpoints.format`) by :func:`fa_cli.checkpoints.format.convert_legacy`, which
 runs nothing from it, and its ``size`` and ``sha256`` are updated. Rows are read
 a few at a time, so memory holds a few blobs, not the table. A blob that cannot
 be converted safely (a pickle naming anything outside the short list the
@@ -28,7 +28,7 @@ depends_on = None
 
 
 def upgrade() -> None:
-    from fa_cli.checkpoints import convert_legacy_checkpoints
+    from fa_cli.checkpoints.format import convert_legacy_checkpoints
 
     result = convert_legacy_checkpoints(op.get_bind(), batch=8)
     if result.converted:

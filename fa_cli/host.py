@@ -66,7 +66,7 @@ def _git_commit() -> tuple[str | None, bool | None]:
 def collect(attention_core: str) -> dict[str, Any]:
     """This process's provenance (computed once: it does not change while it runs).
 
-    :param attention_core: what runs the attention (:func:`fa_cli.native.describe`: the C kernel,
+    :param attention_core: what runs the attention (:func:`fa_cli.nets.native.describe`: the C kernel,
         or torch ops and why); the caller, which has torch, passes it in
     """
 

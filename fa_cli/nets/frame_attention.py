@@ -40,7 +40,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
-from fa_cli import native
+from fa_cli.nets import native
 from fa_cli.architectures import ACTIVATIONS as ACTIVATION_PATHS
 from fa_cli.architectures import ARCHITECTURES, EXTRACTOR_POLICY_KWARGS, check_arch_kwargs, import_path
 from fa_cli.config import ATTENTION_IN
@@ -194,7 +194,7 @@ def _save_for_variant_backward(ctx: Any, kernels: Any, keys_first: th.Tensor, *t
 
 
 class _NativeVariantAttention(th.autograd.Function):
-    """The variants' attention from the newest frame's features to ``[A_1 V_1 | ... | A_H V_H]``, and its weights, in the C kernel (:mod:`fa_cli.native`).
+    """The variants' attention from the newest frame's features to ``[A_1 V_1 | ... | A_H V_H]``, and its weights, in the C kernel (:mod:`fa_cli.nets.native`).
 
     For x (B, d) (rows may be a view's, any stride; values contiguous) and the folds of
     :meth:`_NewestFrameAttention._kernel_fold`, ``pair`` (heads, 2d, 2d) and ``value``
@@ -280,7 +280,7 @@ class _NativeFeatureCore(th.autograd.Function):
 
 
 class _NativeReadout(th.autograd.Function):
-    """Per-feature read-out ``out[b, i, k] = u[b, i] . weight[i, k] + bias[i, k]`` in the C kernel (:mod:`fa_cli.native`).
+    """Per-feature read-out ``out[b, i, k] = u[b, i] . weight[i, k] + bias[i, k]`` in the C kernel (:mod:`fa_cli.nets.native`).
 
     For u (B, d, width), weight (d, K, width) and bias (d, K), float32; out is (B, d, K).
     Hard-Gated Attention's two outputs per feature make this a batched product of d
@@ -565,7 +565,7 @@ def _frame_attention_core(
 def _native_core(
     kernels: Any, h_tilde: th.Tensor, g_cat: th.Tensor, value_out: th.Tensor, value_bias: th.Tensor, heads: int, scale: float
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-    """:func:`_frame_attention_core` as one call of the C kernel (``fa_core``, :mod:`fa_cli.native`).
+    """:func:`_frame_attention_core` as one call of the C kernel (``fa_core``, :mod:`fa_cli.nets.native`).
 
     The kernel goes sample by sample from H~ to ReLU(Z^) (the effective queries, the scores,
     their softmax, the value product and the output projection), so each sample's
@@ -750,7 +750,7 @@ class FrameAttentionExtractor(BaseFeaturesExtractor):
     (rollouts, ``predict``, evaluation) the folded weights are kept between calls
     while the weights do not change (:func:`_inference_fold`). From H~ to ReLU(Z^)
     (the queries, the scores, their softmax, the value product and W^O's folded
-    product) it runs, forward and backward, in the C kernel of :mod:`fa_cli.native`
+    product) it runs, forward and backward, in the C kernel of :mod:`fa_cli.nets.native`
     where it could be built, else as torch ops; either way the
     softmax runs with subnormal floats flushed (:class:`_FlushDenormals`). The result, its gradients
     and the attention weights are those of the plain evaluation up to float rounding
@@ -1088,9 +1088,9 @@ def _registered_extractors() -> dict[str, type[BaseFeaturesExtractor]]:
             continue
         module, _, name = arch.extractor.partition(":")
         cls = globals().get(name)
-        if module != "fa_cli.nets" or not (isinstance(cls, type) and issubclass(cls, BaseFeaturesExtractor)):
+        if module != "fa_cli.nets.frame_attention" or not (isinstance(cls, type) and issubclass(cls, BaseFeaturesExtractor)):
             raise ImportError(
-                f"fa_cli.architectures names {arch.extractor} for {arch.name!r}, not an extractor of fa_cli.nets"
+                f"fa_cli.architectures names {arch.extractor} for {arch.name!r}, not an extractor of fa_cli.nets.frame_attention"
             )
         extractors[arch.name] = cls
     return extractors

@@ -9,7 +9,7 @@ from rich.table import Table
 from sqlalchemy import func, select
 
 from fa_cli.states import JOB_STATES, JobStatus
-from fa_cli.store import Job, Store, db_epoch
+from fa_cli.db.engine import Job, Store, db_epoch
 
 
 def collect_status(store: Store) -> dict[str, Any]:
@@ -33,7 +33,7 @@ def collect_status(store: Store) -> dict[str, Any]:
     for phase, state, count in counts:
         phases.setdefault(phase, {s: 0 for s in JOB_STATES})[state] = count
     totals = {s: sum(p[s] for p in phases.values()) for s in JOB_STATES}
-    from fa_cli.progress import queue_progress
+    from fa_cli.watch.progress import queue_progress
 
     return {
         "totals": totals,
@@ -69,7 +69,7 @@ def collect_status(store: Store) -> dict[str, Any]:
 
 def _slurm_holder(owner: str | None) -> dict[str, Any] | None:
     """The Slurm job, array task and node of a lease holder started by ``fa launch slurm``; None otherwise."""
-    from fa_cli.provenance import parse_owner
+    from fa_cli.host import parse_owner
 
     parsed = parse_owner(owner)
     if parsed is None or parsed["slurm_job"] is None:
@@ -89,7 +89,7 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
     if not snapshot["phases"]:
         console.print("no jobs yet: `fa plan SPEC` adds some")
         return
-    from fa_cli.progress import QueueProgress, progress_renderable
+    from fa_cli.watch.progress import QueueProgress, progress_renderable
 
     console.print(progress_renderable(QueueProgress.from_dict(snapshot["progress"])))
     table = Table(title="jobs by phase")

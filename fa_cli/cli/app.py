@@ -105,7 +105,7 @@ def guarded(func: Any) -> Any:
         except Exception as exc:  # a failure fa did not foresee: still one line, exit 1
             if STATE["debug"]:
                 raise
-            from fa_cli.faults import infrastructure_fault
+            from fa_cli.workers.faults import infrastructure_fault
 
             fault = infrastructure_fault(exc)
             if fault is not None:  # the disk or the database server, not the input; the transaction rolled back
@@ -137,11 +137,11 @@ def plan(
     ] = None,
 ) -> None:
     """Expand a curriculum spec into the job table (idempotent)."""
-    from fa_cli.progress import group_text, measured_rates
+    from fa_cli.watch.progress import group_text, measured_rates
     from fa_cli.queue import add_jobs
-    from fa_cli.spec import expand_spec
+    from fa_cli.planning.spec import expand_spec
     from fa_cli.errors import NoDatabase
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     # The trial build of each policy imports torch (~2 s): a dry run checks everything else.
     planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds, build=not dry_run)
@@ -209,9 +209,9 @@ def work(
 ) -> None:
     """Train queued jobs with N worker processes; Ctrl-C checkpoints and releases them."""
     from fa_cli.errors import FaError
-    from fa_cli.progress import parse_duration
-    from fa_cli.store import open_store
-    from fa_cli.worker import WorkOptions, run_workers
+    from fa_cli.watch.progress import parse_duration
+    from fa_cli.db.engine import open_store
+    from fa_cli.workers.pool import WorkOptions, run_workers
 
     if heartbeat_seconds >= lease_seconds:
         fail(f"--heartbeat-seconds ({heartbeat_seconds}) must be shorter than --lease-seconds ({lease_seconds})")
@@ -219,7 +219,7 @@ def work(
         stop_seconds = None if stop_after is None else parse_duration(stop_after)
     except FaError as exc:
         fail(f"--stop-after: {exc}")
-    from fa_cli.faults import file_identity
+    from fa_cli.workers.faults import file_identity
 
     store = open_store(db)  # fail fast, here, on a bad URL or schema
     url = store.engine.url.render_as_string(hide_password=False)
@@ -237,8 +237,8 @@ def status(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """Counts by status and phase, and each running job with its progress."""
-    from fa_cli.status import collect_status, print_status
-    from fa_cli.store import open_store
+    from fa_cli.watch.status import collect_status, print_status
+    from fa_cli.db.engine import open_store
 
     snapshot = collect_status(open_store(db, create=False))
     if as_json:
@@ -257,8 +257,8 @@ def tensorboard_command(
     interval: Annotated[float, typer.Option(min=0.1, help="Seconds between --follow passes.")] = 5.0,
 ) -> None:
     """Write TensorBoard event files from the database: one run per job (incremental; only reads the database)."""
-    from fa_cli.store import open_store
-    from fa_cli.tensorboard_export import export, follow as follow_export
+    from fa_cli.db.engine import open_store
+    from fa_cli.watch.tensorboard import export, follow as follow_export
 
     store = open_store(db, create=False)
     if not follow:
@@ -302,7 +302,7 @@ def retry(
 ) -> None:
     """Queue failed or cancelled jobs again, with fresh attempts (they resume from their checkpoints)."""
     from fa_cli.queue import retry as retry_jobs
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed)
     console.print(f"queued {count} job(s) again", soft_wrap=True)
@@ -317,7 +317,7 @@ def cancel(
 ) -> None:
     """Cancel jobs: queued ones now, running ones at their next heartbeat (after a checkpoint)."""
     from fa_cli.queue import cancel as cancel_jobs
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     now, asked = cancel_jobs(open_store(db, create=False, upgrade=True), jobs or [], where=where or [])
     console.print(f"cancelled {now} queued job(s); asked {asked} running job(s) to stop", soft_wrap=True)
@@ -335,7 +335,7 @@ def prioritize(
 ) -> None:
     """Reorder the queue: give unfinished jobs a new priority (higher runs first) without planning again."""
     from fa_cli.queue import prioritize as prioritize_jobs
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     count = prioritize_jobs(open_store(db, create=False, upgrade=True), priority, jobs or [], where=where or [])
     console.print(f"set priority {priority} on {count} unfinished job(s)", soft_wrap=True)
@@ -345,7 +345,7 @@ def prioritize(
 @guarded
 def upgrade(db: DbOption = None) -> None:
     """Upgrade the database's schema to this fa's (after a backup copy on SQLite); writing commands do it too."""
-    from fa_cli.store import SCHEMA_REVISION, open_store, schema_revision
+    from fa_cli.db.engine import SCHEMA_REVISION, open_store, schema_revision
 
     store = open_store(db, create=False, upgrade=True)
     console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})", soft_wrap=True)
@@ -358,8 +358,8 @@ def backup(
     db: DbOption = None,
 ) -> None:
     """A consistent copy of a SQLite database, live or not, its WAL included (VACUUM INTO); `cp` is not safe while it is in use."""
-    from fa_cli.backup import backup_sqlite, check_target
-    from fa_cli.store import open_store
+    from fa_cli.db.backup import backup_sqlite, check_target
+    from fa_cli.db.engine import open_store
 
     url = check_target(db, dest)  # PostgreSQL: the pg_dump line; an existing DEST is never overwritten
     store = open_store(url, create=False)  # only reads: works on a read-only database too
@@ -385,7 +385,7 @@ def prune(
 ) -> None:
     """Drop the final checkpoints of done jobs except the seeds kept for videos, and compact the file."""
     from fa_cli.queue import prune_checkpoints
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     store = open_store(db, create=False, upgrade=not dry_run)
     result = prune_checkpoints(
@@ -453,8 +453,8 @@ def render_policy(
     """Record a job's policy acting in its own env stack (noise, stacking, frozen normalization) to an H.264 MP4."""
     import torch
 
-    from fa_cli.render import render_policy as render
-    from fa_cli.store import open_store
+    from fa_cli.watch.render import render_policy as render
+    from fa_cli.db.engine import open_store
 
     torch.set_num_threads(1)
     store = open_store(db, create=False)
@@ -474,8 +474,8 @@ def logs(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """Every attempt at a job: outcome, host (Slurm job, node, log file), the worker's log and any traceback."""
-    from fa_cli.logs import collect_logs, print_logs
-    from fa_cli.store import open_store
+    from fa_cli.watch.logs import collect_logs, print_logs
+    from fa_cli.db.engine import open_store
 
     report = collect_logs(open_store(db, create=False), job, attempt=attempt)
     if as_json:
@@ -514,7 +514,7 @@ def launch_slurm_command(
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the sbatch script; submit nothing.")] = False,
 ) -> None:
     """Submit a Slurm job array whose tasks drain the queue (PostgreSQL; SQLite on one node only)."""
-    from fa_cli.launch import SlurmOptions, launch_slurm
+    from fa_cli.workers.slurm import SlurmOptions, launch_slurm
 
     options = SlurmOptions(
         workers=workers, cpus_per_worker=cpus_per_worker, partition=partition, time=time_limit, mem=mem,
@@ -545,7 +545,7 @@ def launch_cancel_command(
     now: Annotated[bool, typer.Option("--now", help="Let Slurm end them outright (scancel) instead of a checkpoint first.")] = False,
 ) -> None:
     """End this database's Slurm tasks: pending ones removed, running ones checkpoint and release their jobs."""
-    from fa_cli.launch import cancel_launch
+    from fa_cli.workers.slurm import cancel_launch
 
     result = cancel_launch(db, job=job, now=now)
     if not result.array_jobs:

@@ -15,7 +15,7 @@ stand-in env (so SB3's own assertions run) and one forward pass: that needs
 torch, and runs when ``fa plan`` writes.
 
 Every error is a :class:`~fa_cli.errors.ConfigError` whose message starts with the
-key (``key 'ppo.n_steps' ...``); :mod:`fa_cli.spec` adds the file and phase.
+key (``key 'ppo.n_steps' ...``); :mod:`fa_cli.planning.spec` adds the file and phase.
 """
 
 from __future__ import annotations
@@ -542,7 +542,7 @@ def _build(config: JobConfig, width: int, actions: Any, ppo: dict[str, Any], pol
     import torch
     from stable_baselines3 import PPO
 
-    from fa_cli.nets import policy_for
+    from fa_cli.nets.frame_attention import policy_for
 
     policy, kwargs = policy_for(config.arch, policy_kwargs, arch_kwargs, config.attention_in, config.frame_stack)
     optimizer_kwargs = kwargs.pop("optimizer_kwargs", {})

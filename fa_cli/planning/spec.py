@@ -28,7 +28,7 @@ from fa_cli.config import (
     JobConfig,
     NoiseConfig,
 )
-from fa_cli.filters import parse_filters
+from fa_cli.planning.filters import parse_filters
 from fa_cli.presets import frame_tokens, planned_steps_per_second, preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
@@ -122,11 +122,11 @@ def expand_spec(
 ) -> list[PlannedJob]:
     """Read, validate and expand a spec into planned jobs, in spec order.
 
-    :param only: ``KEY=VALUE`` filters (keys: see :data:`fa_cli.filters.FILTER_KEYS`); a job must match all
+    :param only: ``KEY=VALUE`` filters (keys: see :data:`fa_cli.planning.filters.FILTER_KEYS`); a job must match all
     :param timesteps: override every phase's budget
     :param seeds: override every phase's seeds with ``0..seeds-1``
     :param build: also build each distinct policy once, with torch and SB3
-        (:func:`fa_cli.preflight.check_build`, about 2 s); without it every other check
+        (:func:`fa_cli.planning.preflight.check_build`, about 2 s); without it every other check
         still runs, torch-free (``fa plan --dry-run``)
     :raises SpecError: one line naming the file, phase and key
     """
@@ -295,10 +295,10 @@ def _rollout_size(ppo: dict[str, Any], n_envs: int) -> int:
 
 @functools.cache
 def _column_limits() -> tuple[dict[str, int], set[str]]:
-    """Lengths of the job table's string columns and the names of its integer ones (fa_cli.store)."""
+    """Lengths of the job table's string columns and the names of its integer ones (fa_cli.db.engine)."""
     from sqlalchemy import Integer, String
 
-    from fa_cli.store import Job
+    from fa_cli.db.engine import Job
 
     lengths = {c.name: c.type.length for c in Job.__table__.columns if isinstance(c.type, String) and c.type.length}
     integers = {c.name for c in Job.__table__.columns if isinstance(c.type, Integer)}
@@ -332,7 +332,7 @@ def _check_columns(job: PlannedJob) -> None:
 def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[PlannedJob]:
     from fa_cli.envs import validate_env
 
-    from fa_cli.preflight import check_build, check_ppo, check_sizes
+    from fa_cli.planning.preflight import check_build, check_ppo, check_sizes
 
     unknown = set(merged) - set(PHASE_KEYS)
     if unknown:

@@ -18,7 +18,7 @@ of them changes. Several processes may build it at once: each writes its own fil
 renames it into place.
 
 Where there is no compiler, the build fails, or ``FA_NATIVE=0`` is set, :func:`kernels`
-gives ``None`` and ``fa_cli.nets`` evaluates the same functions with torch ops (the
+gives ``None`` and ``fa_cli.nets.frame_attention`` evaluates the same functions with torch ops (the
 results agree to float32 rounding; tests/test_nets.py checks both against the plain
 equations). :func:`describe` says which one this process uses; every attempt stores
 it in its provenance.
@@ -36,9 +36,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-from fa_cli.provenance import cpu_model
+from fa_cli.host import cpu_model
 
-SOURCE = Path(__file__).resolve().parent / "csrc" / "attention.c"
+SOURCE = Path(__file__).resolve().parent.parent / "csrc" / "attention.c"
 # Reassociation lets the compiler vectorize the sums; each flag is named on its own, not
 # -ffast-math, which would also link code that flushes subnormals for the whole process.
 FLAGS = ("-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno", "-fno-trapping-math",

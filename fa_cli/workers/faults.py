@@ -126,7 +126,7 @@ def check_identity(url: str, identity: tuple[int, int] | None) -> None:
 
 def read_only_hint(url: str) -> str | None:
     """Why a SQLite database cannot be written (a read-only mount, an immutable file), if it cannot."""
-    from fa_cli.store import read_only_reason
+    from fa_cli.db.engine import read_only_reason
 
     path = sqlite_path(url)
     return read_only_reason(path) if path is not None else None

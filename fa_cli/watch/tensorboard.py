@@ -51,8 +51,8 @@ from sqlalchemy import func, select
 from fa_cli import records
 from fa_cli.errors import FilterError, ExportError
 from fa_cli.config import JobConfig
-from fa_cli.filters import Filters, parse_filters
-from fa_cli.store import Job, Metric, Store
+from fa_cli.planning.filters import Filters, parse_filters
+from fa_cli.db.engine import Job, Metric, Store
 
 STATE_FILE = ".fa-tensorboard.json"
 LOCK_FILE = ".fa-tensorboard.lock"
@@ -126,7 +126,7 @@ def row_points(kind: str, timestep: int, value: float, data: dict[str, Any] | No
 def run_name(phase: str, condition: str, seed: int, job_id: int) -> str:
     """``tiny/LunarLander_mlp_F2_uniform-4_s0_job1``: the TensorBoard run (folder) of a job."""
     from fa_cli.plots import safe_name
-    from fa_cli.status import short_condition
+    from fa_cli.watch.status import short_condition
 
     return f"{safe_name(phase)}/{safe_name(short_condition(condition).replace(' ', '_'))}_s{seed}_job{job_id}"
 

@@ -17,7 +17,7 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy import Connection, inspect
 
-from fa_cli.store import SCHEMA_REVISION, Base, Store
+from fa_cli.db.engine import SCHEMA_REVISION, Base, Store
 
 SCRIPTS = Path(__file__).parent
 _LOCK_KEY = 0x6661  # "fa": the PostgreSQL advisory lock for schema changes

@@ -3,7 +3,7 @@
 Each attempt (``attempts`` table, written by the worker) carries its outcome, the
 worker's lines about it, the traceback when it failed, the host and software it
 ran on (``provenance``) and, under Slurm, the job, array task, node and the Slurm
-log file's path (``provenance["slurm"]``, :func:`fa_cli.launch.slurm_environment`).
+log file's path (``provenance["slurm"]``, :func:`fa_cli.workers.slurm.slurm_environment`).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from rich.markup import escape
 from sqlalchemy import select
 
 from fa_cli.errors import LogsError
-from fa_cli.store import Attempt, Job, Store
+from fa_cli.db.engine import Attempt, Job, Store
 
 
 def collect_logs(store: Store, job_id: int, *, attempt: int | None = None) -> dict[str, Any]:
@@ -46,7 +46,7 @@ def collect_logs(store: Store, job_id: int, *, attempt: int | None = None) -> di
             "end_step": row.end_step,
             "outcome": row.outcome or ("running" if row.ended_at is None else None),
             "git_commit": provenance.get("git_commit"),
-            "attention_core": provenance.get("attention_core"),  # the C kernel or torch ops (fa_cli.native)
+            "attention_core": provenance.get("attention_core"),  # the C kernel or torch ops (fa_cli.nets.native)
             "log": row.log,
         })
     if attempt is not None:
@@ -80,7 +80,7 @@ def _span(start: float | None, end: float | None) -> str:
 
 def print_logs(report: dict[str, Any], console: Console) -> None:
     """Render :func:`collect_logs`' account: a header, then each attempt and its log."""
-    from fa_cli.status import short_condition
+    from fa_cli.watch.status import short_condition
 
     job = report["job"]
     console.print(

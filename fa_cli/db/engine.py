@@ -132,7 +132,7 @@ class Attempt(Base):
     although it does not count against ``max_attempts``.
 
     ``provenance`` holds fa's version and git commit, the versions of Python and the
-    libraries that decide a result, the host and its CPU (:mod:`fa_cli.provenance`);
+    libraries that decide a result, the host and its CPU (:mod:`fa_cli.host`);
     ``log`` the worker's lines about this attempt and, when it failed, the traceback.
     """
 
@@ -447,7 +447,7 @@ def _check_schema(store: Store, *, create: bool, upgrade: bool) -> None:
     if revision is None:
         if not create:
             raise NoDatabase(f"database {store.url} is empty: run `fa plan SPEC` first")
-        from fa_cli.migrations import create_schema
+        from fa_cli.db.migrations import create_schema
 
         create_schema(store)
         return
@@ -461,6 +461,6 @@ def _check_schema(store: Store, *, create: bool, upgrade: bool) -> None:
             f"database {store.url} has the older schema revision {revision} (this fa writes {SCHEMA_REVISION}); "
             f"upgrade it with `fa upgrade --db {store.url}` (a backup copy is made first)"
         )
-    from fa_cli.migrations import upgrade_schema
+    from fa_cli.db.migrations import upgrade_schema
 
     upgrade_schema(store, revision)

@@ -7,7 +7,7 @@ nothing but ``sbatch``, ``squeue``, ``scontrol`` and ``scancel``: not slurmdbd
 which submitit reads job states through.
 
 Each array task runs ONE worker process, :func:`run_task` (``python -m
-fa_cli.launch task``), in the batch step itself (the script ``exec``s it), so a
+fa_cli.workers.slurm task``), in the batch step itself (the script ``exec``s it), so a
 signal sent to the batch step reaches exactly the process that holds the lease,
 once. The contract with Slurm:
 
@@ -48,7 +48,7 @@ from typing import Any
 
 from fa_cli.errors import LaunchError
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
-from fa_cli.provenance import slurm_environment, worker_owner
+from fa_cli.host import slurm_environment, worker_owner
 
 SIGNAL_NAME = "USR2"  # submitit's convention for "the time limit is near"
 DEFAULT_SIGNAL_SECONDS = 180  # one Ant rollout and a checkpoint take well under a minute
@@ -110,7 +110,7 @@ def parse_slurm_time(value: str) -> int:
 
 def launch_url(db: str | None) -> str:
     """The database URL every task opens: a SQLite path made absolute (tasks may start elsewhere)."""
-    from fa_cli.store import resolve_url
+    from fa_cli.db.engine import resolve_url
 
     url = resolve_url(db)
     if url.startswith("sqlite:///"):
@@ -265,7 +265,7 @@ def render_script(options: SlurmOptions, url: str, *, directory: Path, python: s
 
 
 def _task_command(options: SlurmOptions, python: str) -> list[str]:
-    command = [python, "-m", "fa_cli.launch", "task", "--lease-seconds", f"{options.lease_seconds:g}",
+    command = [python, "-m", "fa_cli.workers.slurm", "task", "--lease-seconds", f"{options.lease_seconds:g}",
                "--heartbeat-seconds", f"{options.heartbeat_seconds:g}"]
     if options.checkpoint_minutes is not None:
         command += ["--checkpoint-minutes", f"{options.checkpoint_minutes:g}"]
@@ -296,7 +296,7 @@ def launch_slurm(db: str | None, options: SlurmOptions, *, directory: Path = Pat
     from sqlalchemy.engine import make_url
 
     from fa_cli.queue import queue_counts
-    from fa_cli.store import open_store
+    from fa_cli.db.engine import open_store
 
     if not 1 <= options.workers <= MAX_ARRAY_TASKS:
         raise LaunchError(f"--workers {options.workers}: between 1 and {MAX_ARRAY_TASKS}")
@@ -432,7 +432,7 @@ def _waiting_reason(url: str, heartbeat_seconds: float) -> str | None:
     """Why a task with nothing to claim should stay: a queued job, or a running one whose holder looks dead."""
     from sqlalchemy import func, select
 
-    from fa_cli.store import Job, db_epoch, open_store
+    from fa_cli.db.engine import Job, db_epoch, open_store
 
     store = open_store(url, create=False)
     try:
@@ -473,8 +473,8 @@ def _requeue_self() -> None:
 def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkpoint_minutes: float | None,
              requeue: bool) -> int:
     """Body of one array task: fa's worker loop in this very process, until nothing is left to do here."""
-    from fa_cli import worker
-    from fa_cli.worker import WorkOptions
+    from fa_cli.workers import pool as worker
+    from fa_cli.workers.pool import WorkOptions
 
     slurm = slurm_environment() or {}
     task = f"{slurm.get('array_job_id')}_{slurm.get('array_task_id')}" if slurm.get("array_job_id") else slurm.get("job_id")
@@ -513,7 +513,7 @@ def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkp
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fa_cli.launch", description="Internal: the body of one Slurm array task.")
+    parser = argparse.ArgumentParser(prog="python -m fa_cli.workers.slurm", description="Internal: the body of one Slurm array task.")
     sub = parser.add_subparsers(dest="command", required=True)
     task = sub.add_parser("task", help="run one fa worker against $FA_DB (what fa's sbatch scripts exec)")
     task.add_argument("--db", default=None)

@@ -1,0 +1,1 @@
+"""The database: its tables, opening a store, backups and the Alembic migrations."""
