@@ -183,7 +183,8 @@ def fa_run(env_id: str, steps: int, overrides: dict[str, Any], eval_points: int,
     from fa_cli import queue
     from fa_cli.training import run as train
     from fa_cli.planning.spec import expand_spec
-    from fa_cli.db.engine import Job, open_store
+    from fa_cli.db.engine import open_store
+    from fa_cli.db.models import Job
 
     spec = workdir / f"{env_id}-{seed}.toml"
     ppo = "ppo = { " + ", ".join(f"{k} = {v}" for k, v in overrides.items()) + " }" if overrides else ""

@@ -177,7 +177,8 @@ def drain(url: str, index: int, ready: Any, go: Any, results: Any, async_commit:
 def claims_round(url: str, processes: int, jobs: int, async_commit: bool = False) -> dict[str, Any]:
     from sqlalchemy import func, select
 
-    from fa_cli.db.engine import Job, open_store
+    from fa_cli.db.engine import open_store
+    from fa_cli.db.models import Job
 
     plan_small_jobs(url, jobs)
     context = mp.get_context("spawn")

@@ -26,7 +26,8 @@ from sqlalchemy import insert
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.presets import ANT, LUNAR
 from fa_cli.report import build_report
-from fa_cli.db.engine import Job, Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Job, Metric
 
 OBS_DIM = {ANT: 28, LUNAR: 8}
 BUDGET = {ANT: 4_000_000, LUNAR: 1_000_000}

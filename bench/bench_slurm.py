@@ -77,7 +77,8 @@ def _drop(url: str) -> None:
 def _times(url: str) -> tuple[float, float, int]:
     from sqlalchemy import func, select
 
-    from fa_cli.db.engine import Job, open_store
+    from fa_cli.db.engine import open_store
+    from fa_cli.db.models import Job
 
     store = open_store(url, create=False)
     with store.read() as conn:

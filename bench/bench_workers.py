@@ -60,7 +60,8 @@ def fa(*args: str, timeout: float = 1800) -> subprocess.CompletedProcess[str]:
 def work_round(workers: int, steps: int, ppo: str, eval_points: int, workdir: Path, tag: str) -> dict[str, Any]:
     from sqlalchemy import func, select
 
-    from fa_cli.db.engine import Job, open_store
+    from fa_cli.db.engine import open_store
+    from fa_cli.db.models import Job
 
     spec = workdir / f"{tag}.toml"
     spec.write_text(SPEC.format(seeds=list(range(workers)), steps=steps, eval_points=eval_points, ppo=ppo))

@@ -22,7 +22,8 @@ from sqlalchemy import select
 
 from fa_cli import plots, records
 from fa_cli.plots import ARCH_LABELS, CurveSeries
-from fa_cli.db.engine import Metric, Store
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Metric
 
 # SB3 logger key -> panel title
 DIAGNOSTIC_KEYS = {

@@ -29,7 +29,8 @@ from fa_cli.errors import FilterError, QueueError
 from fa_cli.config import DEFAULT_LEASE_SECONDS, JobConfig
 from fa_cli.planning.filters import parse_filters
 from fa_cli.states import JobStatus, Outcome
-from fa_cli.db.engine import Attempt, Checkpoint, Job, Metric, Store, db_epoch
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Attempt, Checkpoint, Job, Metric, db_epoch
 
 if TYPE_CHECKING:
     from fa_cli.planning.spec import PlannedJob

@@ -122,7 +122,8 @@ def job_row(db: str, job_id: int = 1):
     """One job's row, read through a store that is closed again (workers may be writing)."""
     from sqlalchemy import select
 
-    from fa_cli.db.engine import Job, open_store
+    from fa_cli.db.engine import open_store
+    from fa_cli.db.models import Job
 
     store = open_store(db, create=False)
     try:

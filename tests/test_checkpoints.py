@@ -35,7 +35,8 @@ from fa_cli.checkpoints.format import (
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, env_seed, find_vecnormalize
 from fa_cli.planning.spec import PlannedJob
-from fa_cli.db.engine import Checkpoint, Job, Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Checkpoint, Job, Metric
 
 from conftest import REPO
 

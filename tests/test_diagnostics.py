@@ -10,7 +10,8 @@ from sqlalchemy import select
 
 from fa_cli.diagnostics import DIAGNOSTIC_KEYS, condition_curve, load_diagnostics
 from fa_cli.report import build_report
-from fa_cli.db.engine import Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Metric
 
 from conftest import run_fa
 from test_tensorboard import LUNAR, plan

@@ -25,7 +25,8 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select, update
 
-from fa_cli.db.engine import Attempt, Job, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Attempt, Job
 
 from conftest import FA, REPO, job_row, run_fa, write_spec
 from conftest import wait_for as _wait_for
@@ -361,7 +362,7 @@ def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path:
 
 
 def set_lease_expiry(db: str, *, seconds_from_now: float) -> None:
-    from fa_cli.db.engine import db_epoch
+    from fa_cli.db.models import db_epoch
 
     with open_store(db).write() as conn:
         conn.execute(update(Job).where(Job.id == 1).values(lease_expires_at=db_epoch() + seconds_from_now))

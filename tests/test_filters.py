@@ -15,7 +15,8 @@ from fa_cli.config import JobConfig
 from fa_cli.errors import FilterError
 from fa_cli.planning.filters import parse_filters
 from fa_cli.planning.spec import expand_spec
-from fa_cli.db.engine import Job, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Job
 
 runner = CliRunner()
 

@@ -26,7 +26,8 @@ from fa_cli.workers.slurm import (
     render_script,
 )
 from fa_cli.host import parse_owner
-from fa_cli.db.engine import Attempt, Job, Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Attempt, Job, Metric
 
 from conftest import run_fa, wait_for, write_spec
 from slurm_cluster import LocalSlurm, SlurmUnavailable

@@ -16,7 +16,8 @@ from typer.testing import CliRunner
 from fa_cli.cli import app
 from fa_cli.db.migrations import SCRIPTS, _config, backup_path
 from fa_cli.errors import StoreError
-from fa_cli.db.engine import SCHEMA_REVISION, Store, open_store, schema_revision
+from fa_cli.db.engine import Store, open_store, schema_revision
+from fa_cli.db.models import SCHEMA_REVISION
 
 runner = CliRunner()
 

@@ -15,7 +15,8 @@ from fa_cli.architectures import ARCHITECTURES
 from fa_cli.presets import TRAIN_STEPS_PER_SECOND
 from fa_cli.watch.progress import ESTIMATED, MEASURED, RUNNING, eta_text, planned_rate, summarize
 from fa_cli.queue import claim, heartbeat, start_attempt
-from fa_cli.db.engine import Attempt, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Attempt
 from fa_cli.workers.pool import LiveDisplay
 
 from conftest import run_fa

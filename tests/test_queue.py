@@ -14,7 +14,8 @@ from fa_cli import queue
 from fa_cli.checkpoints import format as checkpoints
 from fa_cli.config import JobConfig
 from fa_cli.planning.spec import PlannedJob
-from fa_cli.db.engine import Attempt, Checkpoint, Job, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Attempt, Checkpoint, Job
 
 from conftest import run_fa, run_fa_process
 
@@ -71,7 +72,7 @@ def test_eight_workers_drain_100_jobs_exactly_once(db_url: str, tmp_path: Path) 
 
 def expire_leases(store) -> None:
     """Every running job's lease lapsed a second ago, by the database's clock."""
-    from fa_cli.db.engine import db_epoch
+    from fa_cli.db.models import db_epoch
 
     with store.write() as conn:
         conn.execute(update(Job).where(Job.status == "running").values(lease_expires_at=db_epoch() - 1))
@@ -137,7 +138,7 @@ def test_progress_and_checkpoint_are_one_transaction_and_pruned(db_url: str) -> 
     queue.prepare_resume(store, job, 512)  # a resume from 512 discards what came after
     with store.read() as conn:
         row = conn.execute(select(Job)).one()
-        from fa_cli.db.engine import Metric
+        from fa_cli.db.models import Metric
 
         steps = conn.execute(select(Metric.timestep).order_by(Metric.timestep)).scalars().all()
     assert row.checkpoint_step == 512 and steps == [256, 512] and checkpoints.checkpoint_steps(store, job.id) == [512]

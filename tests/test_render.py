@@ -23,7 +23,8 @@ from sqlalchemy import select, update
 from conftest import run_fa
 from fa_cli.errors import RenderError
 from fa_cli.watch.render import RenderResult, render_policy
-from fa_cli.db.engine import Checkpoint, Job, Store, open_store
+from fa_cli.db.engine import Store, open_store
+from fa_cli.db.models import Checkpoint, Job
 
 pytestmark = pytest.mark.slow  # trained jobs rendered to videos
 

@@ -32,7 +32,8 @@ from fa_cli.report.stats import (
     probability_of_improvement,
     reward_without_locomotion,
 )
-from fa_cli.db.engine import Job, Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Job, Metric
 
 BUDGET = 10_000
 EVAL_POINTS = 5
@@ -533,7 +534,7 @@ def test_jobs_without_metrics_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def test_attention_split_and_software_versions_per_condition(tmp_path: Path) -> None:
-    from fa_cli.db.engine import Attempt
+    from fa_cli.db.models import Attempt
 
     store = open_store(str(tmp_path / "attn.sqlite"))
     noise = NoiseConfig("uniform", 20)
@@ -563,7 +564,7 @@ def test_attention_split_and_software_versions_per_condition(tmp_path: Path) -> 
 
 def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
     from fa_cli.presets import planned_steps_per_second
-    from fa_cli.db.engine import Attempt
+    from fa_cli.db.models import Attempt
 
     store = open_store(str(tmp_path / "cost.sqlite"))
     with store.write() as conn:
@@ -607,7 +608,7 @@ def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
 
 def test_sittings_are_the_stretches_between_stops_with_what_each_stop_released(tmp_path: Path) -> None:
     from fa_cli.report.data import SITTING_GAP_SECONDS
-    from fa_cli.db.engine import Attempt
+    from fa_cli.db.models import Attempt
 
     store = open_store(str(tmp_path / "sittings.sqlite"))
     first = {"git_commit": "aaaaaaa1234", "host": "laptop"}

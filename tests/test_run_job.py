@@ -20,7 +20,8 @@ from fa_cli.cli import app
 from fa_cli.config import JobConfig
 from fa_cli.planning.spec import PlannedJob
 from fa_cli.states import JobStatus, Outcome
-from fa_cli.db.engine import Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Metric
 from fa_cli.training.run import Progress, TrailingRate, run_job
 from fa_cli.workers.pool import LiveDisplay, progress_fields
 

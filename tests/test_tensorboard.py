@@ -17,7 +17,8 @@ from sqlalchemy import select, update
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-from fa_cli.db.engine import Checkpoint, Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Checkpoint, Metric
 
 from conftest import FA, REPO, job_row, run_fa, wait_for, write_spec
 

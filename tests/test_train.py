@@ -14,7 +14,8 @@ from fa_cli import records
 from fa_cli.checkpoints import format as checkpoints
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, find_vecnormalize
-from fa_cli.db.engine import Job, Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Job, Metric
 from fa_cli.checkpoints.format import load_model, unpack_checkpoint
 from fa_cli.errors import CheckpointError
 

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select, update
 
-from fa_cli.db.engine import Attempt, Checkpoint, Job, Metric, open_store
+from fa_cli.db.engine import open_store
+from fa_cli.db.models import Attempt, Checkpoint, Job, Metric
 
 from conftest import FA, REPO, job_row, run_fa, wait_for, write_spec
 

@@ -52,7 +52,8 @@ from sqlalchemy import table as sa_table
 
 from fa_cli.errors import CheckpointError, CheckpointMissing, LegacyCheckpointError
 from fa_cli.config import JobConfig
-from fa_cli.db.engine import Checkpoint, Store
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Checkpoint
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO

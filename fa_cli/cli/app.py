@@ -345,7 +345,8 @@ def prioritize(
 @guarded
 def upgrade(db: DbOption = None) -> None:
     """Upgrade the database's schema to this fa's (after a backup copy on SQLite); writing commands do it too."""
-    from fa_cli.db.engine import SCHEMA_REVISION, open_store, schema_revision
+    from fa_cli.db.engine import open_store, schema_revision
+    from fa_cli.db.models import SCHEMA_REVISION
 
     store = open_store(db, create=False, upgrade=True)
     console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})", soft_wrap=True)

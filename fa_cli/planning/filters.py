@@ -17,7 +17,7 @@ from sqlalchemy import ColumnElement, and_, or_, true
 
 from fa_cli.errors import FilterError
 from fa_cli.config import NOISE_MODES, NOISE_TYPES, JobConfig
-from fa_cli.db.engine import Job
+from fa_cli.db.models import Job
 
 FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "noise_mode", "dims", "seed")
 _INTEGER_KEYS = ("frame_stack", "dims", "seed")

@@ -298,7 +298,7 @@ def _column_limits() -> tuple[dict[str, int], set[str]]:
     """Lengths of the job table's string columns and the names of its integer ones (fa_cli.db.engine)."""
     from sqlalchemy import Integer, String
 
-    from fa_cli.db.engine import Job
+    from fa_cli.db.models import Job
 
     lengths = {c.name: c.type.length for c in Job.__table__.columns if isinstance(c.type, String) and c.type.length}
     integers = {c.name for c in Job.__table__.columns if isinstance(c.type, Integer)}

@@ -27,7 +27,8 @@ from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, 
 from fa_cli.config import NoiseConfig
 from fa_cli.errors import FaError
 from fa_cli.states import Outcome
-from fa_cli.db.engine import Attempt, Job, Metric, Store
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Attempt, Job, Metric
 
 METRICS = ("eval", "train")
 # Training episodes are binned per run into this many equal bins of the budget.

@@ -17,7 +17,8 @@ from rich.markup import escape
 from sqlalchemy import select
 
 from fa_cli.errors import LogsError
-from fa_cli.db.engine import Attempt, Job, Store
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Attempt, Job
 
 
 def collect_logs(store: Store, job_id: int, *, attempt: int | None = None) -> dict[str, Any]:

@@ -48,7 +48,8 @@ from sqlalchemy import func, select
 from fa_cli.config import appended_dims
 from fa_cli.errors import FaError
 from fa_cli.states import JobStatus
-from fa_cli.db.engine import Attempt, Job, Store, db_epoch
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Attempt, Job, db_epoch
 
 MEASURED, RUNNING, ESTIMATED = "finished attempts", "running jobs", "plan-time estimate"
 

@@ -46,7 +46,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from fa_cli.checkpoints import format as checkpoints
 from fa_cli.errors import CheckpointError, CheckpointMissing, LegacyCheckpointError, RenderError
 from fa_cli.config import JobConfig
-from fa_cli.db.engine import Job, Store
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Job
 
 DEFAULT_FPS = 30
 # imageio-ffmpeg's 0-10 scale; 6 is libx264 CRF 20: crisp edges on flat-colour scenes.

@@ -9,7 +9,8 @@ from rich.table import Table
 from sqlalchemy import func, select
 
 from fa_cli.states import JOB_STATES, JobStatus
-from fa_cli.db.engine import Job, Store, db_epoch
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Job, db_epoch
 
 
 def collect_status(store: Store) -> dict[str, Any]:

@@ -52,7 +52,8 @@ from fa_cli import records
 from fa_cli.errors import FilterError, ExportError
 from fa_cli.config import JobConfig
 from fa_cli.planning.filters import Filters, parse_filters
-from fa_cli.db.engine import Job, Metric, Store
+from fa_cli.db.engine import Store
+from fa_cli.db.models import Job, Metric
 
 STATE_FILE = ".fa-tensorboard.json"
 LOCK_FILE = ".fa-tensorboard.lock"

@@ -432,7 +432,8 @@ def _waiting_reason(url: str, heartbeat_seconds: float) -> str | None:
     """Why a task with nothing to claim should stay: a queued job, or a running one whose holder looks dead."""
     from sqlalchemy import func, select
 
-    from fa_cli.db.engine import Job, db_epoch, open_store
+    from fa_cli.db.engine import open_store
+    from fa_cli.db.models import Job, db_epoch
 
     store = open_store(url, create=False)
     try:

@@ -15,9 +15,14 @@ from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
+from typing import TYPE_CHECKING
+
 from sqlalchemy import Connection, inspect
 
-from fa_cli.db.engine import SCHEMA_REVISION, Base, Store
+from fa_cli.db.models import SCHEMA_REVISION, Base
+
+if TYPE_CHECKING:
+    from fa_cli.db.engine import Store
 
 SCRIPTS = Path(__file__).parent
 _LOCK_KEY = 0x6661  # "fa": the PostgreSQL advisory lock for schema changes
