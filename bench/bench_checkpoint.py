@@ -58,7 +58,7 @@ class Subject:
         from fa_cli.envs import build_vec_env
         from fa_cli.planning.spec import PlannedJob
         from fa_cli.db.engine import open_store
-        from fa_cli.training.run import build_model
+        from fa_cli.training.agent import build_model
 
         self.env_id, self.arch = env_id, arch
         config = job_config(env_id, arch)

@@ -66,7 +66,7 @@ def run(quick: bool) -> dict[str, Any]:
     from fa_cli.config import NoiseConfig
     from fa_cli.envs import _ensure_registered, _quiet_c_output, build_vec_env, make_env
     from fa_cli.presets import ANT, LUNAR
-    from fa_cli.training.run import build_model
+    from fa_cli.training.agent import build_model
 
     torch.set_num_threads(1)
     rounds = 3 if quick else 5

@@ -250,7 +250,7 @@ def warm_up(env_id: str) -> None:
     from fa_cli.config import JobConfig
     from fa_cli.envs import build_vec_env
     from fa_cli.presets import preset_for
-    from fa_cli.training.run import build_model
+    from fa_cli.training.agent import build_model
 
     preset = preset_for(env_id)
     config = JobConfig(env_id=env_id, n_envs=2, normalize=preset["normalize"], ppo={**preset["ppo"], "n_steps": 64}, phase="warm-up")

@@ -24,13 +24,13 @@ from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 
-from fa_cli.checkpoints import format as checkpoints
-from fa_cli.errors import FilterError, QueueError
+from fa_cli.checkpoints import storage as checkpoints
 from fa_cli.config import DEFAULT_LEASE_SECONDS, JobConfig
-from fa_cli.planning.filters import parse_filters
-from fa_cli.states import JobStatus, Outcome
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Attempt, Checkpoint, Job, Metric, db_epoch
+from fa_cli.errors import FilterError, QueueError
+from fa_cli.planning.filters import parse_filters
+from fa_cli.states import JobStatus, Outcome
 
 if TYPE_CHECKING:
     from fa_cli.planning.spec import PlannedJob

@@ -249,7 +249,7 @@ def test_every_shipped_spec_and_edge_values_still_plan(tmp_path: Path) -> None:
 def test_what_plans_builds_the_same_model_at_work_time(tmp_path: Path) -> None:
     """The plan-time check and the worker agree: a spec that plans builds its real PPO."""
     from fa_cli.envs import build_vec_env
-    from fa_cli.training.run import build_model
+    from fa_cli.training.agent import build_model
 
     path = write(tmp_path, phase(
         'n_envs = 2', 'frame_stack = 2', 'noise = { type = "gaussian", dims = [3] }',

@@ -20,18 +20,12 @@ import torch
 from sqlalchemy import create_engine, select, text
 
 from fa_cli import queue
-from fa_cli.checkpoints import format as checkpoints
-from fa_cli.checkpoints.format import (
-    CheckpointError,
-    LegacyCheckpointError,
-    build_model,
-    convert_legacy,
-    convert_legacy_checkpoints,
-    load_model,
-    pack_checkpoint,
-    restore_rng,
-    unpack_checkpoint,
-)
+from fa_cli.checkpoints import format as codec
+from fa_cli.checkpoints import storage
+from fa_cli.checkpoints.format import pack_checkpoint, unpack_checkpoint
+from fa_cli.errors import CheckpointError, LegacyCheckpointError
+from fa_cli.checkpoints.legacy import convert_legacy, convert_legacy_checkpoints
+from fa_cli.training.agent import build_model, load_model, restore_rng
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, env_seed, find_vecnormalize
 from fa_cli.planning.spec import PlannedJob
@@ -140,7 +134,7 @@ def test_a_restored_model_trains_exactly_like_the_one_it_was_saved_from(arch: st
     assert_same_rng(current_rng(), saved_rng)  # the resumed run's RNG state is the saved one
     # PPO's counters survive: steps, updates (n_epochs per rollout) and the rest of what SB3's load restores
     assert loaded.state["ppo"]["_n_updates"] == model._n_updates == 2
-    for name in checkpoints.PPO_COUNTERS:
+    for name in codec.PPO_COUNTERS:
         assert getattr(model2, name) == getattr(model, name), name
     assert loaded.state["step"] == 128 and loaded.state["job_id"] == 7 and loaded.state["attempt"] == 2
     assert list(model2.ep_info_buffer) == list(model.ep_info_buffer)  # SB3's rollout/ep_rew_mean window
@@ -168,7 +162,7 @@ def test_a_checkpoint_holds_tensors_and_json_only() -> None:
     with zipfile.ZipFile(io.BytesIO(blob)) as archive:
         assert sorted(archive.namelist()) == ["policy.pt", "rng.pt", "state.json", "vecnormalize.pt"]
         state = json.loads(archive.read("state.json"))
-        assert state["format"] == checkpoints.FORMAT and state["ppo"]["num_timesteps"] == 128
+        assert state["format"] == codec.FORMAT and state["ppo"]["num_timesteps"] == 128
         for name in ("policy.pt", "rng.pt", "vecnormalize.pt"):
             data = archive.read(name)
             torch.load(io.BytesIO(data), weights_only=True)
@@ -274,9 +268,9 @@ def test_a_legacy_checkpoint_is_refused_at_resume_and_render(legacy_blob: bytes,
     hostile = hostile_variants(legacy_blob, marker)["rng.pkl"]
     assert queue.record_progress(store, job, step=128, metrics=[], checkpoint=hostile).held
     with pytest.raises(LegacyCheckpointError, match="`fa upgrade`") as info:
-        checkpoints.resume_point(store, job.id, 128)
+        storage.resume_point(store, job.id, 128)
     assert "\n" not in str(info.value)
-    assert checkpoints.checkpoint_steps(store, job.id) == [128]  # refused, not dropped: the upgrade converts it
+    assert storage.checkpoint_steps(store, job.id) == [128]  # refused, not dropped: the upgrade converts it
     with pytest.raises(RenderError, match="old format that holds pickles.*`fa upgrade`"):
         render_policy(store, job.id, tmp_path / "v.mp4", progress=False)
     assert not marker.exists() and not (tmp_path / "v.mp4").exists()
@@ -295,10 +289,10 @@ def test_conversion_in_the_database_on_both_databases(legacy_blob: bytes, db_url
     assert result.converted == 1 and not result.failed and result.bytes_after <= result.bytes_before
     with store.read() as conn:
         rows = {r.job_id: r for r in conn.execute(select(Checkpoint.job_id, Checkpoint.size, Checkpoint.sha256))}
-    blob, digest = checkpoints.load_checkpoint(store, first.id, 128)
+    blob, digest = storage.load_checkpoint(store, first.id, 128)
     assert rows[first.id].size == len(blob) and digest == sha(blob)
     assert unpack_checkpoint(blob, digest, job_id=first.id, step=128).step == 128
-    assert checkpoints.load_checkpoint(store, second.id, 128)[0] == fresh  # format 2 is left alone
+    assert storage.load_checkpoint(store, second.id, 128)[0] == fresh  # format 2 is left alone
     store.dispose()
 
 
@@ -334,7 +328,7 @@ def test_the_shipped_example_holds_checkpoints_without_pickle() -> None:
         rows = conn.execute(select(Checkpoint.job_id, Checkpoint.timestep, Checkpoint.size)).all()
     assert len(rows) == 12
     for job_id, step, size in rows:
-        blob, digest = checkpoints.load_checkpoint(store, job_id, step)
+        blob, digest = storage.load_checkpoint(store, job_id, step)
         assert size == len(blob) and unpack_checkpoint(blob, digest, job_id=job_id, step=step).step == step
     store.dispose()
 
@@ -354,8 +348,8 @@ def test_fa_upgrade_converts_old_checkpoints_and_render_policy_works(tmp_path: P
     assert "converted 2 checkpoint(s) to the format without pickle" in upgraded.output
     store = open_store(str(old), create=False, upgrade=False)
     for job_id, blob in legacy.items():
-        new, digest = checkpoints.load_checkpoint(store, job_id, 262144)
-        assert not checkpoints.is_legacy(new) and len(new) <= len(blob)
+        new, digest = storage.load_checkpoint(store, job_id, 262144)
+        assert not codec.is_legacy(new) and len(new) <= len(blob)
         with store.read() as conn:
             assert conn.execute(select(Checkpoint.size).where(Checkpoint.job_id == job_id)).scalar_one() == len(new)
         unpack_checkpoint(new, digest, job_id=job_id, step=262144)
@@ -407,7 +401,7 @@ def test_a_blob_stored_as_text_is_corrupt_and_the_resume_falls_back(sqlite_url: 
     with store.write() as conn:  # a manual update turned the newest blob into TEXT
         conn.execute(text("UPDATE checkpoints SET blob = CAST(blob AS TEXT) WHERE timestep = 256"))
     with pytest.raises(CheckpointError, match="at step 256 is corrupt \\(stored as text, not as a blob\\)"):
-        checkpoints.load_checkpoint(store, job.id, 256)
+        storage.load_checkpoint(store, job.id, 256)
 
     again = queue.claim(store, "test")
     assert again.checkpoint_step == 256
@@ -427,10 +421,10 @@ def test_a_resume_with_every_checkpoint_unreadable_starts_over(sqlite_url: str) 
     queue.add_jobs(store, [PlannedJob.of(small())])
     job = queue.claim(store, "test")
     queue.record_progress(store, job, step=128, metrics=[], checkpoint=b"not a zip")
-    point = checkpoints.resume_point(store, job.id, 128)
+    point = storage.resume_point(store, job.id, 128)
     assert point.checkpoint is None and point.step == 0
     notice = point.notice()
     assert notice.startswith(f"checkpoint of job {job.id} at step 128 is unreadable: BadZipFile")
     assert notice.endswith("(dropped); no readable checkpoint left: starting from scratch") and "\n" not in notice
-    assert checkpoints.checkpoint_steps(store, job.id) == []
+    assert storage.checkpoint_steps(store, job.id) == []
     store.dispose()

@@ -11,7 +11,7 @@ import pytest
 from sqlalchemy import func, select, update
 
 from fa_cli import queue
-from fa_cli.checkpoints import format as checkpoints
+from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
 from fa_cli.planning.spec import PlannedJob
 from fa_cli.db.engine import open_store
@@ -134,14 +134,14 @@ def test_progress_and_checkpoint_are_one_transaction_and_pruned(db_url: str) -> 
     for step in (256, 512, 768):
         queue.record_progress(store, job, step=step, metrics=[{"kind": "eval", "timestep": step, "value": 0.0, "data": {}}],
                               checkpoint=f"c{step}".encode())
-    assert checkpoints.checkpoint_steps(store, job.id) == [768, 512]  # the latest and one to fall back on
+    assert storage.checkpoint_steps(store, job.id) == [768, 512]  # the latest and one to fall back on
     queue.prepare_resume(store, job, 512)  # a resume from 512 discards what came after
     with store.read() as conn:
         row = conn.execute(select(Job)).one()
         from fa_cli.db.models import Metric
 
         steps = conn.execute(select(Metric.timestep).order_by(Metric.timestep)).scalars().all()
-    assert row.checkpoint_step == 512 and steps == [256, 512] and checkpoints.checkpoint_steps(store, job.id) == [512]
+    assert row.checkpoint_step == 512 and steps == [256, 512] and storage.checkpoint_steps(store, job.id) == [512]
 
 
 def test_cli_retry_cancel_and_their_errors(db_url: str) -> None:

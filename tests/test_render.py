@@ -249,17 +249,17 @@ def test_chosen_checkpoint(store: Store, trained: Trained, tmp_path: Path) -> No
     # A done job keeps only its final checkpoint; a job stopped part-way keeps its latest two.
     # Train the "partial" job in-process and stop it in its third rollout (after 512 steps).
     from fa_cli import queue
-    from fa_cli.checkpoints import format as checkpoints
+    from fa_cli.checkpoints import storage
     from fa_cli.training.run import run_job
 
     job = queue.claim(store, "test")
     assert job is not None and job.config.phase == "partial"
     calls = iter(range(10**6))
     assert run_job(store, job, should_stop=lambda: next(calls) >= 300) == "released"
-    assert checkpoints.checkpoint_steps(store, job.id) == [512, 256]
+    assert storage.checkpoint_steps(store, job.id) == [512, 256]
     result = render_policy(store, job.id, tmp_path / "early.mp4", checkpoint=256, max_steps=20, progress=False)
     assert result.checkpoint_step == 256
-    assert checkpoints.checkpoint_steps(store, trained.lunar) == [512]
+    assert storage.checkpoint_steps(store, trained.lunar) == [512]
 
 
 def test_unfinished_job_renders_with_a_notice(store: Store, trained: Trained, tmp_path: Path) -> None:

@@ -15,7 +15,8 @@ from sqlalchemy import select
 from typer.testing import CliRunner
 
 from fa_cli import queue, records
-from fa_cli.checkpoints import format as checkpoints
+from fa_cli.checkpoints import format as codec
+from fa_cli.checkpoints import storage
 from fa_cli.cli import app
 from fa_cli.config import JobConfig
 from fa_cli.planning.spec import PlannedJob
@@ -46,9 +47,9 @@ def assert_same_rng(a: dict, b: dict) -> None:
     assert torch.equal(a["torch"], b["torch"])
 
 
-def stored_checkpoint(store, job_id: int, step: int) -> checkpoints.LoadedCheckpoint:
-    blob, sha256 = checkpoints.load_checkpoint(store, job_id, step)
-    return checkpoints.unpack_checkpoint(blob, sha256, job_id=job_id, step=step)
+def stored_checkpoint(store, job_id: int, step: int) -> codec.LoadedCheckpoint:
+    blob, sha256 = storage.load_checkpoint(store, job_id, step)
+    return codec.unpack_checkpoint(blob, sha256, job_id=job_id, step=step)
 
 
 def same_tensors(a, b) -> bool:
@@ -81,7 +82,7 @@ def test_a_resumed_job_goes_on_with_the_rng_state_of_an_uninterrupted_one(tmp_pa
         queue.add_jobs(each, [PlannedJob.of(tiny("rng"))])
 
     straight = queue.claim(straight_store, "test")
-    at_256: list[checkpoints.LoadedCheckpoint] = []  # a done job keeps its final checkpoint only: read it on the way
+    at_256: list[codec.LoadedCheckpoint] = []  # a done job keeps its final checkpoint only: read it on the way
 
     def keep(step: int) -> None:
         if step == 256:
@@ -92,7 +93,7 @@ def test_a_resumed_job_goes_on_with_the_rng_state_of_an_uninterrupted_one(tmp_pa
     first = queue.claim(store, "test")
     assert queue.cancel(store, [first.id]) == (0, 1)  # running: seen at its first checkpoint
     assert run_job(store, first, **NO_HEARTBEAT) is Outcome.CANCELLED
-    assert checkpoints.checkpoint_steps(store, first.id) == [256]
+    assert storage.checkpoint_steps(store, first.id) == [256]
     stopped = stored_checkpoint(store, first.id, 256)
     # Up to the checkpoint the two are the same run: weights, Adam's state, counters, RNG states.
     assert_same_rng(stopped.rng, at_256[0].rng)
@@ -134,7 +135,7 @@ def test_a_signal_stops_at_the_step_it_is_seen_and_checkpoints_that_rollouts_sta
 
     assert run_job(store, job, should_stop=should_stop, **NO_HEARTBEAT) is Outcome.RELEASED
     assert len(asked) == 100
-    assert checkpoints.checkpoint_steps(store, job.id) == [128]
+    assert storage.checkpoint_steps(store, job.id) == [128]
     row = job_row(sqlite_url, job.id)
     assert (row.status, row.steps_done, row.checkpoint_step, row.attempts, row.lease_owner) == (JobStatus.QUEUED, 128, 128, 0, None)
     # Only what happened by the checkpoint is stored: the first rollout's episodes and its update.

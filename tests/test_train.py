@@ -11,12 +11,13 @@ import torch
 from sqlalchemy import select
 
 from fa_cli import records
-from fa_cli.checkpoints import format as checkpoints
+from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
 from fa_cli.envs import build_vec_env, find_vecnormalize
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Job, Metric
-from fa_cli.checkpoints.format import load_model, unpack_checkpoint
+from fa_cli.checkpoints.format import unpack_checkpoint
+from fa_cli.training.agent import load_model
 from fa_cli.errors import CheckpointError
 
 from conftest import run_fa
@@ -127,7 +128,7 @@ def ppo_epochs(url: str, job_id: int) -> int:
 
 @pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
 def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
-    from fa_cli.checkpoints.format import build_model
+    from fa_cli.training.agent import build_model
     from fa_cli.training.run import GradientNorms, gradient_module
 
     cfg = JobConfig(env_id="LunarLanderContinuous-v3", arch=arch, frame_stack=2, n_envs=1, seed=0)
@@ -194,8 +195,8 @@ def test_final_checkpoint_restores_model_and_normalization(trained: str) -> None
     (job_id, config) = rows(trained, select(Job.id, Job.config).where(Job.env_id == "AntBulletEnv-v0", Job.arch == "frame_attention"))[0]
     config = JobConfig.from_dict(config)
     assert config.normalize  # the Ant preset normalizes observations
-    step = checkpoints.checkpoint_steps(store, job_id)[0]
-    blob, sha = checkpoints.load_checkpoint(store, job_id, step)
+    step = storage.checkpoint_steps(store, job_id)[0]
+    blob, sha = storage.load_checkpoint(store, job_id, step)
     checkpoint = unpack_checkpoint(blob, sha, job_id=job_id, step=step)
     assert checkpoint.step == 512 and checkpoint.vecnormalize.obs_rms.count > 512
     venv = build_vec_env(config, training=False)
@@ -209,8 +210,8 @@ def test_final_checkpoint_restores_model_and_normalization(trained: str) -> None
 
 def test_bad_checksum_is_a_clear_error(trained: str) -> None:
     store = open_store(trained)
-    step = checkpoints.checkpoint_steps(store, 1)[0]
-    blob, sha = checkpoints.load_checkpoint(store, 1, step)
+    step = storage.checkpoint_steps(store, 1)[0]
+    blob, sha = storage.load_checkpoint(store, 1, step)
     with pytest.raises(CheckpointError, match="corrupt"):
         unpack_checkpoint(blob[:-10], sha, job_id=1, step=step)
     with pytest.raises(CheckpointError, match="unreadable"):

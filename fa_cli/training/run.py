@@ -35,12 +35,14 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
 from fa_cli import queue, records
-from fa_cli.checkpoints.format import build_model, load_model, pack_checkpoint, resume_point, restore_rng
+from fa_cli.checkpoints.format import pack_checkpoint
+from fa_cli.checkpoints.storage import resume_point
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, JobConfig
+from fa_cli.db.engine import Store
 from fa_cli.envs import build_vec_env, env_seed
 from fa_cli.nets.frame_attention import actor_attention
 from fa_cli.states import Outcome
-from fa_cli.db.engine import Store
+from fa_cli.training.agent import build_model, load_model, restore_rng
 
 DISPLAY_SECONDS = 2.0
 MAX_EVAL_ENVS = 5

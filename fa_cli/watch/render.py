@@ -39,15 +39,28 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+)
 from sqlalchemy import select
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from fa_cli.checkpoints import format as checkpoints
-from fa_cli.errors import CheckpointError, CheckpointMissing, LegacyCheckpointError, RenderError
+from fa_cli.checkpoints import format as codec
+from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Job
+from fa_cli.errors import (
+    CheckpointError,
+    CheckpointMissing,
+    LegacyCheckpointError,
+    RenderError,
+)
+from fa_cli.training import agent
 
 DEFAULT_FPS = 30
 # imageio-ffmpeg's 0-10 scale; 6 is libx264 CRF 20: crisp edges on flat-colour scenes.
@@ -240,7 +253,7 @@ def _find_job(store: Store, job_id: int) -> _JobInfo:
 
 def _choose_step(store: Store, job: _JobInfo, checkpoint: int | None) -> int:
     """The newest stored checkpoint step, or ``checkpoint`` if it was saved."""
-    saved = checkpoints.checkpoint_steps(store, job.id)
+    saved = storage.checkpoint_steps(store, job.id)
     if not saved:
         raise RenderError(f"job {job.id} has no checkpoint yet: run fa work first")
     if checkpoint is None:
@@ -366,8 +379,8 @@ def _load_side(store: Store, job: _JobInfo, config: JobConfig, step: int) -> _Si
     from fa_cli.envs import build_vec_env
 
     try:
-        blob, sha = checkpoints.load_checkpoint(store, job.id, step)
-        loaded = checkpoints.unpack_checkpoint(blob, sha, job_id=job.id, step=step)
+        blob, sha = storage.load_checkpoint(store, job.id, step)
+        loaded = codec.unpack_checkpoint(blob, sha, job_id=job.id, step=step)
     except CheckpointMissing:  # pruned by a running worker since we listed it
         raise RenderError(
             f"job {job.id}'s checkpoint at step {step} was just replaced by a newer one; run render-policy again"
@@ -375,7 +388,7 @@ def _load_side(store: Store, job: _JobInfo, config: JobConfig, step: int) -> _Si
     except LegacyCheckpointError as exc:
         raise RenderError(str(exc)) from None
     except CheckpointError as exc:
-        others = [s for s in checkpoints.checkpoint_steps(store, job.id) if s != step]
+        others = [s for s in storage.checkpoint_steps(store, job.id) if s != step]
         hint = f"; try --checkpoint {others[0]}" if others else ""
         raise RenderError(f"{exc}{hint}") from None
 
@@ -387,7 +400,7 @@ def _load_side(store: Store, job: _JobInfo, config: JobConfig, step: int) -> _Si
         camera = _Camera(dummy.envs[0])
         dummy.envs[0] = camera
         try:
-            model = checkpoints.load_model(loaded, venv, config)  # restores the VecNormalize statistics, frozen
+            model = agent.load_model(loaded, venv, config)  # restores the VecNormalize statistics, frozen
         except Exception as exc:  # weights that do not fit the arch the config builds, spaces that differ...
             msg = " ".join(str(exc).split())
             raise RenderError(

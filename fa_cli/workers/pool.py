@@ -33,6 +33,7 @@ from rich.live import Live
 from rich.table import Table
 
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
+from fa_cli.nets import native
 from fa_cli.states import Outcome
 
 if TYPE_CHECKING:  # the parent process of fa work never imports torch
@@ -81,7 +82,6 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
 
     from fa_cli import queue
     from fa_cli.workers import faults
-    from fa_cli.nets import native
     from fa_cli import host as provenance
     from fa_cli.errors import StoreError
     from fa_cli.db.engine import open_store

@@ -28,7 +28,7 @@ depends_on = None
 
 
 def upgrade() -> None:
-    from fa_cli.checkpoints.format import convert_legacy_checkpoints
+    from fa_cli.checkpoints.legacy import convert_legacy_checkpoints
 
     result = convert_legacy_checkpoints(op.get_bind(), batch=8)
     if result.converted:
