@@ -17,7 +17,7 @@ from fa_cli.watch.progress import ESTIMATED, MEASURED, RUNNING, eta_text, planne
 from fa_cli.queue import claim, heartbeat, start_attempt
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Attempt
-from fa_cli.workers.pool import LiveDisplay
+from fa_cli.cli.display import LiveDisplay
 
 from conftest import run_fa
 from test_tensorboard import LUNAR, plan

@@ -227,7 +227,10 @@ def work(
     checkpoint_seconds = None if checkpoint_minutes is None else checkpoint_minutes * 60.0
     options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds, checkpoint_seconds,
                           fault_patience=fault_patience, db_identity=file_identity(url), wait_for_leases=not no_wait)
-    raise typer.Exit(run_workers(options, workers, console, stop_after=stop_seconds))
+    from fa_cli.cli.display import LiveDisplay
+
+    display = LiveDisplay(workers, console, db_url=options.db_url)
+    raise typer.Exit(run_workers(options, workers, display=display, stop_after=stop_seconds))
 
 
 @app.command()
@@ -237,7 +240,8 @@ def status(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """Counts by status and phase, and each running job with its progress."""
-    from fa_cli.watch.status import collect_status, print_status
+    from fa_cli.cli.display import print_status
+    from fa_cli.watch.status import collect_status
     from fa_cli.db.engine import open_store
 
     snapshot = collect_status(open_store(db, create=False))
@@ -475,7 +479,8 @@ def logs(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """Every attempt at a job: outcome, host (Slurm job, node, log file), the worker's log and any traceback."""
-    from fa_cli.watch.logs import collect_logs, print_logs
+    from fa_cli.cli.display import print_logs
+    from fa_cli.watch.logs import collect_logs
     from fa_cli.db.engine import open_store
 
     report = collect_logs(open_store(db, create=False), job, attempt=attempt)

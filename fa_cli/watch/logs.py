@@ -8,12 +8,8 @@ log file's path (``provenance["slurm"]``, :func:`fa_cli.workers.slurm.slurm_envi
 
 from __future__ import annotations
 
-import time
-from pathlib import Path
 from typing import Any
 
-from rich.console import Console
-from rich.markup import escape
 from sqlalchemy import select
 
 from fa_cli.errors import LogsError
@@ -64,57 +60,3 @@ def collect_logs(store: Store, job_id: int, *, attempt: int | None = None) -> di
         },
         "attempts": attempts,
     }
-
-
-def _when(epoch: float | None) -> str:
-    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(epoch)) if epoch is not None else "-"
-
-
-def _span(start: float | None, end: float | None) -> str:
-    if start is None or end is None:
-        return ""
-    seconds = int(end - start)
-    hours, rest = divmod(seconds, 3600)
-    minutes, secs = divmod(rest, 60)
-    return f" ({hours}h{minutes:02d}m)" if hours else f" ({minutes}m{secs:02d}s)"
-
-
-def print_logs(report: dict[str, Any], console: Console) -> None:
-    """Render :func:`collect_logs`' account: a header, then each attempt and its log."""
-    from fa_cli.watch.status import short_condition
-
-    job = report["job"]
-    console.print(
-        f"[bold]job {job['id']}[/] ({escape(short_condition(job['condition']))} seed {job['seed']}, phase {escape(job['phase'])}): "
-        f"{job['status']}, {job['steps']:,}/{job['budget']:,} steps, attempt {job['attempts']} of {job['max_attempts']}",
-        highlight=False,
-    )
-    if not report["attempts"]:
-        console.print("no attempt yet" + (f"; held by {job['lease_owner']}" if job["lease_owner"] else ""), highlight=False)
-    for a in report["attempts"]:
-        where = a["host"] or a["owner"].split("/")[0]
-        slurm = a.get("slurm") or None
-        if slurm:
-            task = (f"{slurm['array_job_id']}_{slurm['array_task_id']}" if slurm.get("array_job_id") else slurm.get("job_id"))
-            where += f", Slurm job {task}" + (f" (restart {slurm['restart_count']})" if slurm.get("restart_count") else "")
-        steps = f"steps {a['start_step']:,} -> {a['end_step']:,}" if a["end_step"] is not None else f"from step {a['start_step']:,}"
-        console.print(
-            f"\n[bold]── attempt {a['attempt']}: {a['outcome'] or '?'}[/] on {escape(where)}, {_when(a['started_at'])}"
-            f"{_span(a['started_at'], a['ended_at'])}, {steps}",
-            highlight=False, soft_wrap=True,
-        )
-        core = f"; attention: {a['attention_core']}" if a.get("attention_core") else ""
-        console.print(f"worker {escape(a['owner'])}{escape(core)}", highlight=False)
-        if slurm and slurm.get("log"):
-            here = "" if Path(slurm["log"]).exists() else " (not on this machine)"
-            console.print(f"Slurm log: {escape(slurm['log'])}{here}", highlight=False)
-        if a["log"]:
-            console.print(escape(a["log"]), highlight=False, soft_wrap=True)
-        elif a["outcome"] == "lost":
-            console.print("no log: the worker was killed or lost its lease before it could write one"
-                          + (" (see the Slurm log)" if slurm and slurm.get("log") else ""), highlight=False)
-        elif a["ended_at"] is None:
-            console.print("still running: the log is written when the attempt ends", highlight=False)
-    if job["status"] == "failed" and job["error"] and not any("Traceback" in (a["log"] or "") for a in report["attempts"]):
-        console.print("\n[bold]── the job's last error[/]", highlight=False)
-        console.print(escape(job["error"]), highlight=False, soft_wrap=True)

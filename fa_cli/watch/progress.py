@@ -39,10 +39,6 @@ import statistics
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from rich.console import Group
-from rich.progress_bar import ProgressBar
-from rich.table import Table
-from rich.text import Text
 from sqlalchemy import func, select
 
 from fa_cli.config import appended_dims
@@ -309,7 +305,8 @@ def parse_duration(text: str) -> float:
     return total
 
 
-def _steps(n: int) -> str:
+def steps_text(n: int) -> str:
+    """``1234567`` -> ``1.2M``: a step count, short."""
     for unit, size in (("M", 1_000_000), ("k", 1_000)):
         if n >= size:
             return f"{n / size:.1f}{unit}"
@@ -332,20 +329,5 @@ def progress_line(p: QueueProgress) -> str:
     cancelled = f", {p.cancelled} cancelled not counted" if p.cancelled else ""
     return (
         f"queue: {p.done}/{p.total} done, {p.running} running, {p.queued} queued, {p.failed} failed{cancelled}; "
-        f"steps {_steps(p.steps_done)}/{_steps(p.steps_total)} ({100 * p.fraction:.1f}%); {eta_text(p)}"
+        f"steps {steps_text(p.steps_done)}/{steps_text(p.steps_total)} ({100 * p.fraction:.1f}%); {eta_text(p)}"
     )
-
-
-def progress_renderable(p: QueueProgress, width: int = 40) -> Group:
-    """A rich progress bar of the steps, with the job counts and the ETA beside it."""
-    grid = Table.grid(padding=(0, 1))
-    grid.add_row(
-        Text("queue", style="bold"),
-        ProgressBar(total=max(p.steps_total, 1), completed=p.steps_done, width=width),
-        Text(f"{100 * p.fraction:5.1f}% of {_steps(p.steps_total)} steps"),
-    )
-    counts = Text(f"jobs: {p.done} done, {p.running} running, {p.queued} queued, ")
-    counts.append(f"{p.failed} failed", style="red" if p.failed else "")
-    counts.append(f" of {p.total}" + (f" ({p.cancelled} cancelled)" if p.cancelled else "") + "; ")
-    counts.append(eta_text(p), style="cyan")
-    return Group(grid, counts)

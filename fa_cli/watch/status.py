@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from rich.console import Console
-from rich.table import Table
 from sqlalchemy import func, select
 
 from fa_cli.states import JOB_STATES, JobStatus
@@ -83,56 +81,3 @@ def short_condition(condition: str) -> str:
     env, _, rest = condition.partition("|")
     name = env.split("-")[0].replace("BulletEnv", "").replace("Continuous", "")
     return " ".join([name, *rest.split("|")])
-
-
-def print_status(snapshot: dict[str, Any], console: Console) -> None:
-    """Render a snapshot as rich tables."""
-    if not snapshot["phases"]:
-        console.print("no jobs yet: `fa plan SPEC` adds some")
-        return
-    from fa_cli.watch.progress import QueueProgress, progress_renderable
-
-    console.print(progress_renderable(QueueProgress.from_dict(snapshot["progress"])))
-    table = Table(title="jobs by phase")
-    table.add_column("phase")
-    for state in JOB_STATES:
-        table.add_column(state, justify="right")
-    for phase, states in snapshot["phases"].items():
-        table.add_row(phase, *(str(states[s]) for s in JOB_STATES))
-    table.add_row("[bold]total", *(str(snapshot["totals"][s]) for s in JOB_STATES))
-    console.print(table)
-    if snapshot["running"]:
-        running = Table(title="running")
-        slurm = any(r.get("slurm") for r in snapshot["running"])
-        for column in ("job", "run", "seed", "progress", "steps/s", "last eval", "attempt", "lease holder", "heartbeat",
-                       *(("slurm job_task @ node",) if slurm else ())):
-            running.add_column(column)
-        for r in snapshot["running"]:
-            beat = f"{r['heartbeat_age_s']:.0f}s ago" if r["heartbeat_age_s"] is not None else "-"
-            if r["lease_expired"]:
-                beat += " (lease expired: worker lost)"
-            if r["cancel_requested"]:
-                beat += " (cancelling)"
-            running.add_row(
-                str(r["id"]), short_condition(r["condition"]), str(r["seed"]),
-                f"{r['steps']:,}/{r['budget']:,} ({100 * r['steps'] / r['budget']:.0f}%)",
-                f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
-                f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
-                f"{r['attempts']}/{r['max_attempts']}", r["lease_owner"] or "-", beat,
-                *((_slurm_cell(r.get("slurm")),) if slurm else ()),
-            )
-        console.print(running)
-    if snapshot["failed"]:
-        failed = Table(title="failed (fa retry --failed queues them again)")
-        for column in ("job", "run", "seed", "attempts", "error"):
-            failed.add_column(column)
-        for r in snapshot["failed"]:
-            failed.add_row(str(r["id"]), short_condition(r["condition"]), str(r["seed"]), str(r["attempts"]), r["error"])
-        console.print(failed)
-
-
-def _slurm_cell(slurm: dict[str, Any] | None) -> str:
-    if not slurm:
-        return "-"
-    task = f"{slurm['job']}_{slurm['array_task']}" if slurm["array_task"] is not None else slurm["job"]
-    return f"{task} @ {slurm['node']}"

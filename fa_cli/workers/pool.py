@@ -24,17 +24,16 @@ import socket
 import sys
 import time
 import traceback
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rich.console import Console
-from rich.live import Live
-from rich.table import Table
-
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.nets import native
 from fa_cli.states import Outcome
+from fa_cli.db.engine import open_store
+from fa_cli.watch.progress import duration, progress_line, queue_progress
 
 if TYPE_CHECKING:  # the parent process of fa work never imports torch
     from fa_cli.training.run import Progress
@@ -134,7 +133,7 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
 
 
 def progress_fields(p: Progress) -> dict[str, Any]:
-    """A ``progress`` event's fields for :meth:`LiveDisplay.apply`: one job's steps, budget, steps/s
+    """A ``progress`` event's fields for :meth:`WorkerEvents.apply`: one job's steps, budget, steps/s
     and last eval return, as :class:`fa_cli.training.run.ProgressReporter` reports them."""
     return {"job": p.job_id, "steps": p.steps, "budget": p.budget, "rate": p.steps_per_second, "last_eval": p.last_eval_return}
 
@@ -304,11 +303,17 @@ def _waiting_line(held: Any, *, wait: bool = True) -> str:
     return f"waiting: job {held.id} is held by {who}; {when} (--no-wait exits instead)"
 
 
-def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_after: float | None = None) -> int:
-    """Start ``workers`` processes, show their progress, and wait for them.
+def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | None = None,
+                stop_after: float | None = None, handle_signals: bool = True) -> int:
+    """Start ``workers`` processes, report their events, and wait for them.
 
+    :param options: what every worker process gets
+    :param workers: worker processes (one core each)
+    :param display: where the events go (default: :class:`WorkerEvents`, one line each on stdout)
     :param stop_after: seconds after which to stop as the first Ctrl-C does (``fa work --stop-after``)
-    :returns: the exit status for ``fa work`` (0 unless a worker process crashed)
+    :param handle_signals: turn SIGINT, SIGTERM and SIGUSR2 into a clean stop (a second one kills
+        the workers); without, a KeyboardInterrupt (a notebook's interrupt) stops them as cleanly
+    :returns: the exit status for ``fa work`` (0 unless a worker process crashed or stopped on a fault)
     """
     context = mp.get_context("spawn")
     events = context.Queue()
@@ -318,11 +323,11 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
         for i in range(workers)
     ]
     signals_seen = {"count": 0}
-    display = LiveDisplay(workers, console, db_url=options.db_url)
+    display = display if display is not None else WorkerEvents(workers, db_url=options.db_url)
 
     def stop(why: str) -> None:
         display.stopping = True  # the workers are leaving: the ETA counts none of them
-        display.say(f"[yellow]stopping{why}: checkpointing running jobs (signal again to exit at once)[/]")
+        display.warn(f"stopping{why}: checkpointing running jobs (signal again to exit at once)")
         for process in processes:
             if process.pid and process.is_alive():
                 os.kill(process.pid, signal.SIGTERM)
@@ -338,30 +343,45 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
                     process.kill()
             os._exit(130)
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, *STOP_SIGNALS)}
+    stop_signals = (signal.SIGINT, *STOP_SIGNALS) if handle_signals else ()
+    previous = {s: signal.signal(s, on_signal) for s in stop_signals}
     for process in processes:
         process.start()
-    deadline = None if stop_after is None else time.monotonic() + stop_after
     try:
         with display.live():
-            while any(p.is_alive() for p in processes):
-                display.drain(events, timeout=0.5)
-                if deadline is not None and time.monotonic() >= deadline and not display.stopping:
-                    from fa_cli.watch.progress import duration
-
-                    stop(f" (--stop-after {duration(stop_after)} reached)")
-            display.drain(events, timeout=0)
+            _wait(processes, events, display, stop, stop_after, handle_signals)
     finally:
         for process in processes:
             process.join()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    return _exit_status(processes, display, signalled=signals_seen["count"] > 0)
+
+
+def _wait(processes: list[Any], events: Any, display: WorkerEvents, stop: Any, stop_after: float | None,
+          handle_signals: bool) -> None:
+    """Pass the workers' events to ``display`` until every worker has exited."""
+    deadline = None if stop_after is None else time.monotonic() + stop_after
+    while any(p.is_alive() for p in processes):
+        try:
+            display.drain(events, timeout=0.5)
+        except KeyboardInterrupt:
+            if handle_signals or display.stopping:
+                raise
+            stop("")
+        if deadline is not None and time.monotonic() >= deadline and not display.stopping:
+            stop(f" (--stop-after {duration(stop_after)} reached)")
+    display.drain(events, timeout=0)
+
+
+def _exit_status(processes: list[Any], display: WorkerEvents, *, signalled: bool) -> int:
+    """0, or 1 with one line on stderr for each worker that stopped on a fault or crashed."""
     crashed = [p for p in processes if p.exitcode not in (0, None)]
     if display.fatal:  # a worker stopped on a fault (fa_cli.workers.faults): its one line, on stderr
         for message in dict.fromkeys(display.fatal):
             print(f"error: {message}", file=sys.stderr, flush=True)
         return 1
-    if crashed and not signals_seen["count"]:  # died without its fatal line: say how, on stderr
+    if crashed and not signalled:  # died without its fatal line: say how, on stderr
         for index, process in enumerate(processes):
             if process in crashed:
                 code = process.exitcode or 0
@@ -374,14 +394,18 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
     return 0
 
 
-class LiveDisplay:
-    """Per-worker state rendered as a rich table when stdout is a terminal, as lines otherwise."""
+class WorkerEvents:
+    """What the worker processes of one :func:`run_workers` report: per-worker state, and one
+    timestamped line per event on stdout (the queue's progress after each job). No rich: the
+    CLI's live table (:class:`fa_cli.cli.display.LiveDisplay`) builds on this.
 
-    def __init__(self, workers: int, console: Console, db_url: str | None = None):
-        self.console = console
+    :param workers: worker processes
+    :param db_url: where the whole queue's progress is read (None: not read)
+    """
+
+    def __init__(self, workers: int, db_url: str | None = None):
         self.rows: dict[int, dict[str, Any]] = {i: {"state": "starting"} for i in range(workers)}
-        self.interactive = console.is_terminal
-        self._live: Live | None = None
+        self._live: Any = None  # a live view that shows the progress instead of lines (none here)
         self.db_url = db_url  # where the whole queue's progress is read (fa_cli.watch.progress)
         self._store: Any = None
         self._progress: Any = None
@@ -397,9 +421,6 @@ class LiveDisplay:
         now = time.monotonic()
         if refresh or now - self._progress_at >= PROGRESS_SECONDS:
             self._progress_at = now
-            from fa_cli.watch.progress import queue_progress
-            from fa_cli.db.engine import open_store
-
             try:
                 if self._store is None:
                     self._store = open_store(self.db_url, create=False)
@@ -410,23 +431,16 @@ class LiveDisplay:
                 pass
         return self._progress
 
-    def renderable(self) -> Any:
-        progress = self.queue_progress()
-        if progress is None:
-            return self.table()
-        from rich.console import Group
-
-        from fa_cli.watch.progress import progress_renderable
-
-        return Group(self.table(), progress_renderable(progress))
-
     def live(self) -> Any:
-        if self.interactive:
-            self._live = Live(self.renderable(), console=self.console, refresh_per_second=2)
-            return self._live
-        from contextlib import nullcontext
-
+        """A context manager the pool holds while the workers run (a live view's; none here)."""
         return nullcontext()
+
+    def refresh(self) -> None:
+        """Called after each batch of events (a live view redraws)."""
+
+    def warn(self, line: str) -> None:
+        """A line about the pool itself (stopping)."""
+        self.say(line)
 
     def drain(self, events: Any, timeout: float) -> None:
         try:
@@ -436,8 +450,7 @@ class LiveDisplay:
                 event = events.get_nowait()
         except stdlib_queue.Empty:
             pass
-        if self._live is not None:
-            self._live.update(self.renderable())
+        self.refresh()
 
     def apply(self, event: dict[str, Any]) -> None:
         row = self.rows[event["worker"]]
@@ -455,8 +468,6 @@ class LiveDisplay:
             self.say(f"worker {event['worker']}: job {event['job']} {event['outcome']}{extra}")
             progress = self.queue_progress(refresh=True) if self._live is None else None
             if progress is not None:  # a log, not a terminal: the queue's progress after each job
-                from fa_cli.watch.progress import progress_line
-
                 self.say(progress_line(progress))
         elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used
             self.say(f"worker {event['worker']}: job {event['job']}: {event['message']}")
@@ -471,40 +482,4 @@ class LiveDisplay:
 
     def say(self, line: str) -> None:
         """One event, one line, stamped with the local time (so a long run's log says when)."""
-        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}"
-        if self._live is not None:
-            self._live.console.print(line, highlight=False)
-        else:
-            # soft_wrap: never wrapped, whatever the width (rich assumes 80 columns for a log file).
-            self.console.print(line, highlight=False, soft_wrap=True)
-            sys.stdout.flush()
-
-    def table(self) -> Table:
-        table = Table(title="fa work", expand=False)
-        for column in ("worker", "job", "run", "steps", "steps/s", "ETA", "last eval"):
-            table.add_column(column, justify="right" if column not in ("run",) else "left")
-        for index, row in self.rows.items():
-            if row.get("state") != "running":
-                table.add_row(str(index), "-", row.get("state", ""), "", "", "", "")
-                continue
-            rate = row.get("rate")
-            remaining = row["budget"] - row["steps"]
-            eta = _duration(remaining / rate) if rate else "?"
-            last = row.get("last_eval")
-            table.add_row(
-                str(index),
-                str(row["job"]),
-                row["label"],
-                f"{row['steps']:,}/{row['budget']:,}",
-                f"{rate:,.0f}" if rate else "?",
-                eta,
-                f"{last:.1f}" if last is not None else "-",
-            )
-        return table
-
-
-def _duration(seconds: float) -> str:
-    seconds = int(seconds)
-    hours, rest = divmod(seconds, 3600)
-    minutes, secs = divmod(rest, 60)
-    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
+        print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}", flush=True)
