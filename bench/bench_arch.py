@@ -64,7 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import load_nets_copy  # noqa: E402
 from fa_cli.config import ARCHS, JobConfig, NoiseConfig  # noqa: E402
 from fa_cli.envs import build_vec_env  # noqa: E402
-from fa_cli.nets.frame_attention import policy_for  # noqa: E402
+from fa_cli.nets.registry import policy_for  # noqa: E402
 from fa_cli.presets import ANT, LUNAR, preset_for  # noqa: E402
 
 
@@ -131,9 +131,10 @@ def job_config(
     )
 
 
-def build(config: JobConfig, adam_unfused: bool = False) -> PPO:
+def build(config: JobConfig, adam_unfused: bool = False, extractor: type | None = None) -> PPO:
     """PPO for the job, built the way a worker builds it (policy_for + the preset).
 
+    :param extractor: build the arch with this class instead of fa's (a side-by-side run)
     :param adam_unfused: an experiment, not what jobs do: SB3's default Adam (a loop of
         ops per parameter tensor, whose cost grows with the tensors an extractor adds)
         instead of the fused one ``policy_for`` asks for; same algorithm, eps=1e-5
@@ -144,20 +145,17 @@ def build(config: JobConfig, adam_unfused: bool = False) -> PPO:
     )
     if adam_unfused:
         policy_kwargs["optimizer_kwargs"] = {"eps": 1e-5}
+    if extractor is not None:
+        policy_kwargs["features_extractor_class"] = extractor
     venv = build_vec_env(config, render_mode=None)
     return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
 
 
 def build_with(nets_module: Any, config: JobConfig, adam_unfused: bool = False) -> PPO:
     """``build``, with the job's extractor class taken from ``nets_module`` (same class name)."""
-    import fa_cli.nets.frame_attention as nets
+    from fa_cli.nets.registry import EXTRACTORS
 
-    cls = nets.EXTRACTORS[config.arch]
-    nets.EXTRACTORS[config.arch] = getattr(nets_module, cls.__name__)
-    try:
-        return build(config, adam_unfused)
-    finally:
-        nets.EXTRACTORS[config.arch] = cls
+    return build(config, adam_unfused, extractor=getattr(nets_module, EXTRACTORS[config.arch].__name__))
 
 
 @dataclass

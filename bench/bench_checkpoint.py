@@ -39,7 +39,7 @@ EPISODES_PER_CHECKPOINT = {"AntBulletEnv-v0": 400, "LunarLanderContinuous-v3": 5
 
 def job_config(env_id: str, arch: str) -> Any:
     from fa_cli.config import JobConfig, NoiseConfig
-    from fa_cli.nets.frame_attention import ARCH_DEFAULTS
+    from fa_cli.nets.registry import ARCH_DEFAULTS
     from fa_cli.presets import preset_for
 
     preset = preset_for(env_id)

@@ -32,7 +32,7 @@ from common import interleave, log, median, spread  # noqa: E402
 def run(quick: bool) -> dict[str, Any]:
     import torch
 
-    from fa_cli.training.run import DiagnosticsRecorder
+    from fa_cli.training.callbacks import DiagnosticsRecorder
 
     torch.set_num_threads(1)
     rounds = 3 if quick else 5

@@ -114,14 +114,9 @@ def _contenders(archs: list[str], baseline: Path | None) -> dict[str, Any]:
         config = bench_arch.job_config(arch, "actor", 256, 0)
         models[arch] = (arch, bench_arch.build(config))
         if old is not None and arch != "mlp":
-            import fa_cli.nets.frame_attention as nets
+            from fa_cli.nets.registry import EXTRACTORS
 
-            cls = nets.EXTRACTORS[arch]
-            nets.EXTRACTORS[arch] = getattr(old, cls.__name__)
-            try:
-                models[f"{arch} (baseline)"] = (arch, bench_arch.build(config))
-            finally:
-                nets.EXTRACTORS[arch] = cls
+            models[f"{arch} (baseline)"] = (arch, bench_arch.build(config, extractor=getattr(old, EXTRACTORS[arch].__name__)))
     return models
 
 
@@ -177,7 +172,7 @@ def _steps(model: Any, batch_size: int) -> dict[str, Callable[[], None]]:
 
 def run(archs: list[str], calls: int, baseline: Path | None) -> dict[str, Any]:
     th.set_num_threads(1)
-    from fa_cli.nets.frame_attention import ARCH_DEFAULTS
+    from fa_cli.nets.registry import ARCH_DEFAULTS
 
     models = _contenders(archs, baseline)
     batch_size = models[archs[0]][1].batch_size

@@ -78,7 +78,7 @@ def preset_ppo(env_id: str, overrides: dict[str, Any]) -> tuple[dict[str, Any], 
 
 def job_optimizer_kwargs(env_id: str) -> dict[str, Any] | None:
     """The ``optimizer_kwargs`` an fa job of this env gives SB3 (``fa_cli.nets.frame_attention.policy_for``; fused Adam)."""
-    from fa_cli.nets.frame_attention import policy_for
+    from fa_cli.nets.registry import policy_for
     from fa_cli.presets import preset_for
 
     _, kwargs = policy_for("mlp", preset_for(env_id)["ppo"].get("policy_kwargs", {}), {}, "actor", 1)

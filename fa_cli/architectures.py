@@ -2,7 +2,7 @@
 
 Each :class:`Architecture` holds what every layer needs to know about one arch
 without building it: its name and order (``fa plan``, filters, the report's
-rows), where its SB3 features extractor lives (``fa_cli.nets.frame_attention`` defines it), the
+rows), where its SB3 features extractor lives (a class of :mod:`fa_cli.nets`), the
 documented defaults of that extractor's keyword arguments (a spec's
 ``arch_kwargs`` override them), its cost per step relative to vanilla PPO
 (CPU-hour estimates), its number of weights (plan-time size limits), and its
@@ -10,7 +10,7 @@ label and colours in figures and tables.
 
 This module imports nothing heavy, so that the commands that never train (``fa
 plan`` but for its trial builds, ``fa status``, ``fa cancel``, ``fa retry``, ``fa
-report``) never pay for torch. :mod:`fa_cli.nets.frame_attention` holds the classes and builds its tables from here;
+report``) never pay for torch. :mod:`fa_cli.nets` holds the classes (:mod:`fa_cli.nets.registry` builds its tables from here);
 ``tests/test_architectures.py`` checks that the two agree (signatures, defaults, weights).
 """
 
@@ -37,11 +37,11 @@ ARCH_PARAMETERS: Mapping[str, str] = MappingProxyType({
 # LunarLander preset's hidden layers (64), with d_k = 16.
 _ATTENTION_DEFAULTS = {"d_model": 64, "heads": 4, "out_dim": 64, "features_dim": 64}
 
-# policy_kwargs that fa_cli.nets.frame_attention.policy_for sets for an attention arch: a spec setting them too
+# policy_kwargs that fa_cli.nets.registry.policy_for sets for an attention arch: a spec setting them too
 # would be silently overridden, so plan refuses them (torch-free, from here).
 EXTRACTOR_POLICY_KWARGS = ("features_extractor_class", "features_extractor_kwargs", "share_features_extractor")
 
-# policy_kwargs.activation_fn by name, as "module:Class" (fa_cli.nets.frame_attention imports them).
+# policy_kwargs.activation_fn by name, as "module:Class" (fa_cli.nets.registry imports them).
 ACTIVATIONS: Mapping[str, str] = MappingProxyType({
     "relu": "torch.nn:ReLU",
     "tanh": "torch.nn:Tanh",
@@ -51,7 +51,7 @@ ACTIVATIONS: Mapping[str, str] = MappingProxyType({
 
 
 # --- weights, counted without building anything --------------------------------------------------
-# Exactly the parameters of fa_cli.nets.frame_attention' extractors (tests/test_architectures.py compares them
+# Exactly the parameters of fa_cli.nets' extractors (tests/test_architectures.py compares them
 # with numel()), so a spec's sizes meet MAX_PARAMETERS at plan time without torch or a meta device.
 
 
@@ -150,23 +150,11 @@ class Architecture:
 
 # In the order reports, tables and error messages list them: vanilla PPO, the paper's Frame
 # Attention, then the variants of section III.D. Colours follow the paper (clean: PPO red, Frame
-# Attention blue; noise: orange and purple). Costs: the LunarLander ratios measured at
-# low load (2026-12-14 19:30, load 1.1-2.9: 2.30, 2.83, 2.69, 2.84), times the change of each
-# arch's time per step from each change of the extractors since (the hand-written extractors,
-# 2026-12-15; the attention's C kernel, 2026-12-17: 0.910, 0.920, 0.906, 0.921), each measured
-# side by side per phase (BENCHMARKS.md, section 6b: minibatch and rollout call, weighted by that
-# run's update/rollout split); then the variants' kernel from the features (2026-12-17 evening:
-# 0.914, 0.877, 0.898 for Feature, Selective and Hard-Gated), measured side by side per PPO step
-# (section 6, the median of 6 rounds' ratios); then Hard-Gated's read-out with W^O folded into it
-# (2026-12-17 night: 0.819, the same way). The folds in C that came with it measured within the
-# rounds' spread per PPO step for the other three (section 6), so their costs stay. Then Frame
-# Attention's kernel from H~ to ReLU(Z^) (fa_core, 2026-12-18: 0.963 per PPO step, the median of 10
-# mirrored rounds' ratios against the code before, section 6).
-# Scalings (constant, with d, with d^2): bench/bench_tokens.py's fit over 8, 28, 48 and 108 tokens
-# on quiet cores (BENCHMARKS.md, section 6c; rounded to sum to 1), 4 rounds each: Frame Attention's
-# measured 2026-12-17 with the kernel's first version (d4c0213; 5.4x mlp at 108 tokens against 1.75x
-# at 28), Feature's and Selective's with their kernel from the features (c0c4a43; 5.8-6.2x at 108
-# tokens), Hard-Gated's with its folded read-out (6.45x at 108 tokens, 1.84x at 28).
+# Attention blue; noise: orange and purple).
+# Costs: each arch's time per PPO step over vanilla PPO's on LunarLander at 28 tokens, measured side
+# by side on quiet cores (bench/bench_arch.py; BENCHMARKS.md keeps the current table and its command).
+# Scalings (constant, with d, with d^2): how that cost grows with the tokens of a frame, fitted over
+# 8, 28, 48 and 108 tokens by bench/bench_tokens.py (rounded to sum to 1).
 _REGISTRY = (
     Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
     Architecture(
@@ -174,15 +162,15 @@ _REGISTRY = (
         _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27),
     ),
     Architecture(
-        "feature_attention", "Feature-Attention", "tab:green", 2.37, "fa_cli.nets.frame_attention:FeatureAttentionExtractor",
+        "feature_attention", "Feature-Attention", "tab:green", 2.37, "fa_cli.nets.variants:FeatureAttentionExtractor",
         _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.18, 0.70, 0.12),
     ),
     Architecture(
-        "selective_attention", "Selective-Attention", "tab:brown", 2.17, "fa_cli.nets.frame_attention:SelectiveAttentionExtractor",
+        "selective_attention", "Selective-Attention", "tab:brown", 2.17, "fa_cli.nets.variants:SelectiveAttentionExtractor",
         {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.28, 0.51, 0.21),
     ),
     Architecture(
-        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 1.92, "fa_cli.nets.frame_attention:HardGatedAttentionExtractor",
+        "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 1.92, "fa_cli.nets.variants:HardGatedAttentionExtractor",
         _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.57, 0.00, 0.43),
     ),
 )

@@ -34,6 +34,18 @@ DEFAULT_MAX_ATTEMPTS = 3
 # Deterministic evaluations over a run, and episodes per evaluation (reading 8).
 DEFAULT_EVAL_POINTS = 10
 DEFAULT_EVAL_EPISODES = 5
+# PPO's rollout steps per env when a spec's ppo table sets no n_steps: SB3's own default for PPO.
+SB3_N_STEPS = 2048
+# How long a worker keeps retrying a full, read-only or unreachable database before it stops
+# (``fa work --fault-patience``; fa_cli.workers.faults).
+DEFAULT_FAULT_PATIENCE_SECONDS = 600.0
+# Seconds before a Slurm time limit that Slurm sends SIGUSR2 (``fa launch slurm --signal-seconds``):
+# one Ant rollout and a checkpoint take well under a minute.
+DEFAULT_SIGNAL_SECONDS = 180
+# A resume at step s reseeds the training envs with their seed + RESUME_RESEED_STRIDE * s: fresh
+# episodes that no earlier attempt of the job played (the simulator state is not checkpointed).
+# A prime, so resumes at different steps never land on another env's seed of the stack.
+RESUME_RESEED_STRIDE = 7919
 
 # --- Limits ------------------------------------------------------------------------------
 # Every size a spec (or a command) can ask for is bounded here, once, far above anything a
@@ -210,7 +222,7 @@ class JobConfig:
     @property
     def rollout_steps(self) -> int:
         """Steps in one PPO rollout (n_steps x n_envs): learning happens in whole rollouts."""
-        return int(self.ppo.get("n_steps", 2048)) * self.n_envs
+        return int(self.ppo.get("n_steps", SB3_N_STEPS)) * self.n_envs
 
     def eval_steps(self) -> list[int]:
         """Timesteps at which the run evaluates and checkpoints: ``eval_points`` roughly even

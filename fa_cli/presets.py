@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-from fa_cli.architectures import ARCH_COST, ARCHITECTURES  # ARCH_COST re-exported: the tests read it here
+from fa_cli.architectures import ARCH_COST  # ARCH_COST re-exported: the tests read it here
 
 ANT = "AntBulletEnv-v0"
 LUNAR = "LunarLanderContinuous-v3"
@@ -87,19 +87,10 @@ def frame_tokens(env_id: str, appended: int) -> int | None:
     return None if own is None else own + appended
 
 
-def planned_steps_per_second(env_id: str, arch: str, tokens: int | None = None) -> float:
-    """The plan-time estimate of one worker's training rate: the env's mlp rate over the arch's relative
-    cost with ``tokens`` features a frame (:meth:`fa_cli.architectures.Architecture.relative_cost`;
-    None: the cost as measured, at 28 tokens)."""
-    arch_ = ARCHITECTURES.get(arch)
-    cost = arch_.relative_cost(tokens) if arch_ is not None else 1.0
-    return TRAIN_STEPS_PER_SECOND.get(env_id, DEFAULT_STEPS_PER_SECOND) / cost
-
-
 def preset_for(env_id: str) -> dict[str, Any]:
     """A deep copy of the env's preset (so callers may modify it)."""
     return copy.deepcopy(PRESETS.get(env_id, DEFAULT_PRESET))
 
 
 __all__ = ["ANT", "ARCH_COST", "DEFAULT_PRESET", "DEFAULT_STEPS_PER_SECOND", "LUNAR", "OBS_DIMS", "PRESETS",
-           "TRAIN_STEPS_PER_SECOND", "frame_tokens", "planned_steps_per_second", "preset_for"]
+           "TRAIN_STEPS_PER_SECOND", "frame_tokens", "preset_for"]

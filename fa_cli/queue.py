@@ -29,6 +29,7 @@ from fa_cli.config import DEFAULT_LEASE_SECONDS, JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Attempt, Checkpoint, Job, Metric, db_epoch
 from fa_cli.errors import FilterError, QueueError
+from fa_cli.planning.estimate import cpu_hours_by_phase
 from fa_cli.planning.filters import parse_filters
 from fa_cli.states import JobStatus, Outcome
 
@@ -75,13 +76,10 @@ def add_jobs(
 
     :param store: the database; None (with ``dry_run``) counts against an empty one
     :param dry_run: count only, write nothing
-    :param rates: rate group -> measured steps/s of one worker (:func:`fa_cli.watch.progress.measured_rates`);
+    :param rates: rate group -> measured steps/s of one worker (:func:`fa_cli.planning.estimate.measured_rates`);
         the CPU-hours of those groups come from them, and the other groups' plan-time estimates are
-        scaled by how fast the measured ones ran against theirs (:class:`fa_cli.watch.progress.RateModel`)
+        scaled by how fast the measured ones ran against theirs (:class:`fa_cli.planning.estimate.RateModel`)
     """
-    from fa_cli.watch.progress import MEASURED, RateModel, rate_group
-
-    model = RateModel(rates) if rates else None
     result = PlanResult()
     # A key hashes the whole config (dataclasses.asdict + JSON, ~0.1 ms): once per job, not per use.
     by_key: dict[str, PlannedJob] = {}
@@ -94,17 +92,10 @@ def add_jobs(
             for start in range(0, len(keys), 500):
                 chunk = keys[start : start + 500]
                 existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
+    result.cpu_hours, result.measured = cpu_hours_by_phase(by_key.values(), rates)
     rows = []
     for key, job in by_key.items():
         config = job.config
-        if model is None:
-            result.cpu_hours[config.phase] += job.cpu_hours
-        else:
-            group = rate_group(config.env_id, config.arch, config.noise.dims, config.noise.mode)
-            rate, source = model.rate(group)
-            result.cpu_hours[config.phase] += config.timesteps / rate / 3600.0
-            if source == MEASURED:
-                result.measured.add(group)
         if key in existing:
             result.existing[config.phase] += 1
             continue

@@ -33,17 +33,17 @@ ATTENTION = [a for a in architectures.ARCHITECTURES.values() if a.has_extractor]
 
 
 def test_nets_registers_exactly_the_registry_s_extractors_with_its_defaults() -> None:
-    from fa_cli.nets import frame_attention as nets
+    from fa_cli.nets import registry
 
-    assert set(nets.EXTRACTORS) == {a.name for a in ATTENTION}
-    assert nets.ARCH_DEFAULTS == {name: dict(a.defaults) for name, a in architectures.ARCHITECTURES.items()}
+    assert set(registry.EXTRACTORS) == {a.name for a in ATTENTION}
+    assert registry.ARCH_DEFAULTS == {name: dict(a.defaults) for name, a in architectures.ARCHITECTURES.items()}
     for arch in ATTENTION:
         cls = architectures.import_path(arch.extractor)
-        assert nets.EXTRACTORS[arch.name] is cls
+        assert registry.EXTRACTORS[arch.name] is cls
         params = list(inspect.signature(cls.__init__).parameters.values())[3:]  # self, observation_space, frame_stack
         assert {p.name: p.default for p in params} == dict(arch.defaults), arch.name
         assert set(arch.defaults) <= set(architectures.ARCH_PARAMETERS)
-    assert {name: cls.__name__ for name, cls in nets.ACTIVATIONS.items()} == {
+    assert {name: cls.__name__ for name, cls in registry.ACTIVATIONS.items()} == {
         name: path.partition(":")[2] for name, path in architectures.ACTIVATIONS.items()
     }
 
@@ -52,11 +52,11 @@ def test_nets_registers_exactly_the_registry_s_extractors_with_its_defaults() ->
 @pytest.mark.parametrize(("d", "frames", "overrides"), [(8, 4, {}), (5, 3, {"d_model": 8, "heads": 2, "out_dim": 6}),
                                                         (28, 1, {"features_dim": 16, "bottleneck": 3})])
 def test_the_registry_counts_each_extractor_s_weights_exactly(arch, d: int, frames: int, overrides: dict) -> None:
-    from fa_cli.nets import frame_attention as nets
+    from fa_cli.nets import registry
 
     kwargs = architectures.check_arch_kwargs(arch.name, {k: v for k, v in overrides.items() if k in arch.defaults})
     space = gym.spaces.Box(-np.inf, np.inf, (d * frames,), np.float32)
-    module = nets.EXTRACTORS[arch.name](space, frame_stack=frames, **kwargs)
+    module = registry.EXTRACTORS[arch.name](space, frame_stack=frames, **kwargs)
     assert arch.extractor_weights(d, frames, kwargs) == sum(p.numel() for p in module.parameters())
 
 
@@ -74,7 +74,8 @@ def test_the_registry_holds_the_labels_colours_order_and_costs_the_other_tables_
 
 
 def test_an_attention_archs_cost_grows_with_the_tokens_of_a_frame() -> None:
-    from fa_cli.presets import LUNAR, TRAIN_STEPS_PER_SECOND, frame_tokens, planned_steps_per_second
+    from fa_cli.presets import LUNAR, TRAIN_STEPS_PER_SECOND, frame_tokens
+    from fa_cli.planning.estimate import planned_steps_per_second
 
     ref = architectures.REFERENCE_TOKENS
     mlp = architectures.ARCHITECTURES["mlp"]

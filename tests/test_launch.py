@@ -70,7 +70,7 @@ def test_script_asks_for_the_signal_requeue_and_appending_logs(tmp_path: Path) -
                  "#SBATCH --partition=cpu", "#SBATCH --time=04:00:00", "#SBATCH --mem=4G", "#SBATCH --account=lab",
                  "#SBATCH --qos=normal", f"#SBATCH --output={tmp_path}/logs/fa-%A_%a.out"):
         assert line in text.splitlines()
-    assert text.splitlines()[-1].startswith("exec /venv/bin/python -m fa_cli.workers.slurm task") and "--requeue" in text
+    assert text.splitlines()[-1].startswith("exec /venv/bin/python -m fa_cli.cli slurm-task") and "--requeue" in text
     secret = render_script(options, "postgresql+psycopg://fa:hunter2@db/fa", directory=tmp_path, python="p", name="n",
                            secret_url=True)
     assert "hunter2" not in secret and "FA_DB:?" in secret

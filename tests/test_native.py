@@ -12,8 +12,9 @@ import pytest
 import torch as th
 
 from fa_cli.nets import native
-from fa_cli.nets import frame_attention as nets
-from fa_cli.nets.frame_attention import EXTRACTORS, FrameAttentionExtractor
+from fa_cli.nets import kernels
+from fa_cli.nets.frame_attention import FrameAttentionExtractor
+from fa_cli.nets.registry import EXTRACTORS
 
 th.set_num_threads(1)
 
@@ -144,12 +145,12 @@ def test_frame_attentions_fold_in_c_is_the_torch_fold(d_model, heads, frames) ->
     # The products of the weights (fa_fold) and their backward, at the paper's sizes and off the vector widths.
     th.manual_seed(d_model)
     weights = (th.randn(d_model, frames), th.randn(d_model), th.randn(3 * d_model, d_model), th.randn(d_model, d_model))
-    with_c = nets._native_fold(native.kernels(), *weights, frames, heads)
-    with_torch = nets._frame_attention_fold(*weights, frames, heads)
+    with_c = kernels._native_fold(native.kernels(), *weights, frames, heads)
+    with_torch = kernels._frame_attention_fold(*weights, frames, heads)
     assert all(_close(c, t) for c, t in zip(with_c, with_torch))
     grads = (th.randn(frames + 1, heads * frames), th.randn(heads * frames, d_model), th.randn(d_model))
-    back_c = nets._native_fold_backward(native.kernels(), *grads, with_c[0], *weights, frames, heads)
-    back_torch = nets._frame_attention_fold_backward(*grads, with_torch[0], *weights, frames, heads)
+    back_c = kernels._native_fold_backward(native.kernels(), *grads, with_c[0], *weights, frames, heads)
+    back_torch = kernels._frame_attention_fold_backward(*grads, with_torch[0], *weights, frames, heads)
     assert all(_close(c, t) for c, t in zip(back_c, back_torch))
 
 
@@ -168,7 +169,7 @@ def test_the_variants_fold_and_hard_gated_read_out_in_c_are_the_torch_ops(tokens
 
     grad_pair, grad_value = th.randn(heads, 2 * tokens, 2 * tokens), th.randn(heads, 2 * tokens, d_k)
     results = []
-    for fold in (lambda: nets._NativeVariantFold.apply(native.kernels(), *weights, heads), torch_fold):
+    for fold in (lambda: kernels.NativeVariantFold.apply(native.kernels(), *weights, heads), torch_fold):
         pair, value = fold()
         grads = th.autograd.grad((pair, value), weights, (grad_pair, grad_value))
         results.append((pair, value, *grads))
@@ -178,7 +179,7 @@ def test_the_variants_fold_and_hard_gated_read_out_in_c_are_the_torch_ops(tokens
     readout_weight, readout_bias = th.randn(tokens, 2, d_model, requires_grad=True), th.randn(tokens, 2, requires_grad=True)
     grad_out = th.randn(7, tokens, 2)
     results = []
-    for readout in (lambda: nets._NativeReadout.apply(native.kernels(), u, readout_weight, readout_bias),
+    for readout in (lambda: kernels.NativeReadout.apply(native.kernels(), u, readout_weight, readout_bias),
                     lambda: th.einsum("bin,ikn->bik", u, readout_weight) + readout_bias):
         out = readout()
         results.append((out, *th.autograd.grad(out, (u, readout_weight, readout_bias), grad_out)))

@@ -18,19 +18,10 @@ from torch import nn
 from fa_cli.nets import native
 from fa_cli.config import ARCHS
 from fa_cli.errors import ConfigError
-from fa_cli.nets.frame_attention import (
-    ARCH_DEFAULTS,
-    EXTRACTORS,
-    ActorOnlyAttentionPolicy,
-    CachedTransposeLinear,
-    FeatureAttentionExtractor,
-    FrameAttentionExtractor,
-    HardGatedAttentionExtractor,
-    SelectiveAttentionExtractor,
-    actor_attention,
-    policy_for,
-    validate_arch_kwargs,
-)
+from fa_cli.nets.frame_attention import CachedTransposeLinear, FrameAttentionExtractor
+from fa_cli.nets.variants import FeatureAttentionExtractor, HardGatedAttentionExtractor, SelectiveAttentionExtractor
+from fa_cli.nets.policies import ActorOnlyAttentionPolicy
+from fa_cli.nets.registry import ARCH_DEFAULTS, EXTRACTORS, actor_attention, policy_for, validate_arch_kwargs
 
 th.set_num_threads(1)
 
@@ -186,13 +177,13 @@ def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5(co
     # The C kernel runs sample by sample; the torch path runs the batch in groups of samples (cache-sized
     # attention weights): in one group, in groups of 3 of 16 samples (the last one short) and of 1. Either
     # way, outputs, weights and gradients are the plain equations'.
-    from fa_cli.nets import frame_attention as nets
+    from fa_cli.nets import kernels
 
     per_sample = D * D * SMALL["heads"]
     if group is not None:
-        monkeypatch.setattr(nets, "_ATTENTION_GROUP_VALUES", group[0] * per_sample)
-        monkeypatch.setattr(nets, "_ATTENTION_GROUP_SAMPLES", group[1])
-    assert len(nets._sample_groups(16, per_sample)) == {None: 1, (3, 1): 6, (1, 1): 16}[group]
+        monkeypatch.setattr(kernels, "_ATTENTION_GROUP_VALUES", group[0] * per_sample)
+        monkeypatch.setattr(kernels, "_ATTENTION_GROUP_SAMPLES", group[1])
+    assert len(kernels._sample_groups(16, per_sample)) == {None: 1, (3, 1): 6, (1, 1): 16}[group]
     th.manual_seed(11)
     m = FrameAttentionExtractor(box(FRAMES * D), frame_stack=FRAMES, **SMALL)
     for p in m.parameters():
@@ -215,7 +206,7 @@ def test_frame_attention_float32_gradients_match_the_papers_equations_to_1e_5(co
 
 
 def test_sample_groups_cover_the_batch_in_equal_groups() -> None:
-    from fa_cli.nets.frame_attention import _sample_groups
+    from fa_cli.nets.kernels import _sample_groups
 
     def sizes(batch: int, tokens: int) -> list[int]:
         groups = _sample_groups(batch, tokens * tokens * 4)

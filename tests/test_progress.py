@@ -13,7 +13,8 @@ from sqlalchemy import select, update
 
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.presets import TRAIN_STEPS_PER_SECOND
-from fa_cli.watch.progress import ESTIMATED, MEASURED, RUNNING, eta_text, planned_rate, summarize
+from fa_cli.watch.progress import eta_text, summarize
+from fa_cli.planning.estimate import ESTIMATED, MEASURED, RUNNING, planned_rate
 from fa_cli.queue import claim, heartbeat, start_attempt
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Attempt

@@ -176,7 +176,7 @@ def test_missing_driver_names_the_pip_command() -> None:
 
 
 def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str) -> None:
-    from fa_cli.watch.progress import measured_rates
+    from fa_cli.planning.estimate import measured_rates
 
     store = open_store(db_url)
     plan_jobs(db_url, 2)

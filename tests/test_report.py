@@ -563,7 +563,7 @@ def test_attention_split_and_software_versions_per_condition(tmp_path: Path) -> 
 
 
 def test_what_it_cost_sums_attempts_against_the_plan(tmp_path: Path) -> None:
-    from fa_cli.presets import planned_steps_per_second
+    from fa_cli.planning.estimate import planned_steps_per_second
     from fa_cli.db.models import Attempt
 
     store = open_store(str(tmp_path / "cost.sqlite"))

@@ -23,8 +23,9 @@ from fa_cli.planning.spec import PlannedJob
 from fa_cli.states import JobStatus, Outcome
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Metric
-from fa_cli.training.run import Progress, TrailingRate, run_job
-from fa_cli.workers.pool import progress_fields
+from fa_cli.training.run import run_job
+from fa_cli.training.callbacks import Progress, TrailingRate
+from fa_cli.workers.loop import progress_fields
 from fa_cli.cli.display import LiveDisplay
 
 from conftest import job_row

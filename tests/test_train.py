@@ -129,7 +129,7 @@ def ppo_epochs(url: str, job_id: int) -> int:
 @pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
 def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
     from fa_cli.training.agent import build_model
-    from fa_cli.training.run import GradientNorms, gradient_module
+    from fa_cli.training.callbacks import GradientNorms, gradient_module
 
     cfg = JobConfig(env_id="LunarLanderContinuous-v3", arch=arch, frame_stack=2, n_envs=1, seed=0)
     policy = build_model(cfg, build_vec_env(cfg)).policy
@@ -169,7 +169,7 @@ def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
 
 
 def test_attention_meter_matches_a_direct_computation() -> None:
-    from fa_cli.training.run import AttentionMeter
+    from fa_cli.training.evaluation import AttentionMeter
 
     rng = np.random.default_rng(0)
     logits = rng.normal(size=(2, 5, 3, 6, 6))  # two eval steps of (batch 5, heads 3, d 6, d 6)

@@ -20,7 +20,36 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, MAX_DB_INT, MAX_WORKERS
+import fa_cli
+from fa_cli.cli.display import LiveDisplay, print_logs, print_status
+from fa_cli.config import (
+    DEFAULT_FAULT_PATIENCE_SECONDS,
+    DEFAULT_HEARTBEAT_SECONDS,
+    DEFAULT_LEASE_SECONDS,
+    DEFAULT_SIGNAL_SECONDS,
+    MAX_DB_INT,
+    MAX_WORKERS,
+)
+from fa_cli.db.backup import backup_sqlite, check_target
+from fa_cli.db.engine import open_store, schema_revision
+from fa_cli.db.models import SCHEMA_REVISION
+from fa_cli.errors import FaError
+from fa_cli.planning.estimate import group_text
+from fa_cli.queue import cancel as cancel_jobs
+from fa_cli.queue import prioritize as prioritize_jobs
+from fa_cli.queue import prune_checkpoints
+from fa_cli.queue import retry as retry_jobs
+from fa_cli.watch.logs import collect_logs
+from fa_cli.watch.progress import parse_duration
+from fa_cli.watch.status import collect_status
+from fa_cli.workers.faults import infrastructure_fault
+from fa_cli.workers.slurm import (
+    SlurmOptions,
+    cancel_launch,
+    launch_slurm,
+    launch_url,
+    run_task,
+)
 
 
 class OneLineUsageErrors(typer.core.TyperGroup):
@@ -92,8 +121,6 @@ def guarded(func: Any) -> Any:
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from fa_cli.errors import FaError
-
         try:
             return func(*args, **kwargs)
         except FaError as exc:
@@ -105,8 +132,6 @@ def guarded(func: Any) -> Any:
         except Exception as exc:  # a failure fa did not foresee: still one line, exit 1
             if STATE["debug"]:
                 raise
-            from fa_cli.workers.faults import infrastructure_fault
-
             fault = infrastructure_fault(exc)
             if fault is not None:  # the disk or the database server, not the input; the transaction rolled back
                 fail(f"database error: {fault}; nothing was changed: fix the database (space, mount, server), then run it again", 1)
@@ -137,37 +162,15 @@ def plan(
     ] = None,
 ) -> None:
     """Expand a curriculum spec into the job table (idempotent)."""
-    from fa_cli.watch.progress import group_text, measured_rates
-    from fa_cli.queue import add_jobs
-    from fa_cli.planning.spec import expand_spec
-    from fa_cli.errors import NoDatabase
-    from fa_cli.db.engine import open_store
-
     # The trial build of each policy imports torch (~2 s): a dry run checks everything else.
-    planned = expand_spec(spec, only=only, timesteps=timesteps, seeds=seeds, build=not dry_run)
-    if not planned:
-        fail(f"{spec}: no job matches --only {' '.join(only or [])}; nothing was planned")
-    if dry_run:  # compare with the database if there is one; write nothing
-        try:
-            store = open_store(db, create=False)
-            target = f"dry run against {store.url}, nothing written"
-        except NoDatabase as exc:  # no database yet: count against none; an unreachable one is an error
-            store, target = None, f"dry run, nothing written; {str(exc).split(':')[0]}"
-    else:
-        store = open_store(db)
-        target = store.url
-    # Measured rates beat the plan-time estimate: this database's own finished attempts, or --rates-from's.
-    rates = measured_rates(open_store(rates_from, create=False)) if rates_from else {}
-    if store is not None:
-        rates = {**rates, **measured_rates(store)}
-    result = add_jobs(store, planned, dry_run=dry_run, rates=rates)
+    planned = fa_cli.plan(spec, db, dry_run=dry_run, only=only or (), timesteps=timesteps, seeds=seeds, rates_from=rates_from)
+    result, target = planned.result, planned.target
     table = Table(title=f"fa plan {spec} ({target})")
     table.add_column("phase")
     table.add_column("would add" if dry_run else "added", justify="right")
     table.add_column("already planned", justify="right")
     table.add_column("CPU-hours", justify="right")
-    phases = list(dict.fromkeys(job.config.phase for job in planned))
-    for phase in phases:
+    for phase in planned.phases:
         table.add_row(phase, str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.1f}")
     table.add_row(
         "[bold]total", str(sum(result.added.values())), str(sum(result.existing.values())),
@@ -202,35 +205,24 @@ def work(
     ] = False,
     fault_patience: Annotated[
         float, typer.Option(min=0.0, help="Seconds to keep retrying a full, read-only or unreachable database before stopping.")
-    ] = 600.0,
+    ] = DEFAULT_FAULT_PATIENCE_SECONDS,
     stop_after: Annotated[
         str | None, typer.Option(help="Stop by itself after this long (2h30m, 90m, 45s), as Ctrl-C does: checkpoint and release.")
     ] = None,
 ) -> None:
     """Train queued jobs with N worker processes; Ctrl-C checkpoints and releases them."""
-    from fa_cli.errors import FaError
-    from fa_cli.watch.progress import parse_duration
-    from fa_cli.db.engine import open_store
-    from fa_cli.workers.pool import WorkOptions, run_workers
-
     if heartbeat_seconds >= lease_seconds:
         fail(f"--heartbeat-seconds ({heartbeat_seconds}) must be shorter than --lease-seconds ({lease_seconds})")
     try:
         stop_seconds = None if stop_after is None else parse_duration(stop_after)
     except FaError as exc:
         fail(f"--stop-after: {exc}")
-    from fa_cli.workers.faults import file_identity
-
-    store = open_store(db)  # fail fast, here, on a bad URL or schema
-    url = store.engine.url.render_as_string(hide_password=False)
-    store.dispose()
-    checkpoint_seconds = None if checkpoint_minutes is None else checkpoint_minutes * 60.0
-    options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds, checkpoint_seconds,
-                          fault_patience=fault_patience, db_identity=file_identity(url), wait_for_leases=not no_wait)
-    from fa_cli.cli.display import LiveDisplay
-
-    display = LiveDisplay(workers, console, db_url=options.db_url)
-    raise typer.Exit(run_workers(options, workers, display=display, stop_after=stop_seconds))
+    raise typer.Exit(fa_cli.work(
+        db, workers=workers, max_jobs=max_jobs, exit_when_empty=exit_when_empty, wait_for_leases=not no_wait,
+        lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds, checkpoint_minutes=checkpoint_minutes,
+        fault_patience=fault_patience, stop_after=stop_seconds, handle_signals=True,
+        display=LiveDisplay(workers, console),
+    ))
 
 
 @app.command()
@@ -240,10 +232,6 @@ def status(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """Counts by status and phase, and each running job with its progress."""
-    from fa_cli.cli.display import print_status
-    from fa_cli.watch.status import collect_status
-    from fa_cli.db.engine import open_store
-
     snapshot = collect_status(open_store(db, create=False))
     if as_json:
         print(json.dumps(snapshot, indent=2))
@@ -261,8 +249,8 @@ def tensorboard_command(
     interval: Annotated[float, typer.Option(min=0.1, help="Seconds between --follow passes.")] = 5.0,
 ) -> None:
     """Write TensorBoard event files from the database: one run per job (incremental; only reads the database)."""
-    from fa_cli.db.engine import open_store
-    from fa_cli.watch.tensorboard import export, follow as follow_export
+    from fa_cli.watch.tensorboard import export
+    from fa_cli.watch.tensorboard import follow as follow_export
 
     store = open_store(db, create=False)
     if not follow:
@@ -305,9 +293,6 @@ def retry(
     db: DbOption = None,
 ) -> None:
     """Queue failed or cancelled jobs again, with fresh attempts (they resume from their checkpoints)."""
-    from fa_cli.queue import retry as retry_jobs
-    from fa_cli.db.engine import open_store
-
     count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed)
     console.print(f"queued {count} job(s) again", soft_wrap=True)
 
@@ -320,9 +305,6 @@ def cancel(
     db: DbOption = None,
 ) -> None:
     """Cancel jobs: queued ones now, running ones at their next heartbeat (after a checkpoint)."""
-    from fa_cli.queue import cancel as cancel_jobs
-    from fa_cli.db.engine import open_store
-
     now, asked = cancel_jobs(open_store(db, create=False, upgrade=True), jobs or [], where=where or [])
     console.print(f"cancelled {now} queued job(s); asked {asked} running job(s) to stop", soft_wrap=True)
 
@@ -338,9 +320,6 @@ def prioritize(
     db: DbOption = None,
 ) -> None:
     """Reorder the queue: give unfinished jobs a new priority (higher runs first) without planning again."""
-    from fa_cli.queue import prioritize as prioritize_jobs
-    from fa_cli.db.engine import open_store
-
     count = prioritize_jobs(open_store(db, create=False, upgrade=True), priority, jobs or [], where=where or [])
     console.print(f"set priority {priority} on {count} unfinished job(s)", soft_wrap=True)
 
@@ -349,9 +328,6 @@ def prioritize(
 @guarded
 def upgrade(db: DbOption = None) -> None:
     """Upgrade the database's schema to this fa's (after a backup copy on SQLite); writing commands do it too."""
-    from fa_cli.db.engine import open_store, schema_revision
-    from fa_cli.db.models import SCHEMA_REVISION
-
     store = open_store(db, create=False, upgrade=True)
     console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})", soft_wrap=True)
 
@@ -363,9 +339,6 @@ def backup(
     db: DbOption = None,
 ) -> None:
     """A consistent copy of a SQLite database, live or not, its WAL included (VACUUM INTO); `cp` is not safe while it is in use."""
-    from fa_cli.db.backup import backup_sqlite, check_target
-    from fa_cli.db.engine import open_store
-
     url = check_target(db, dest)  # PostgreSQL: the pg_dump line; an existing DEST is never overwritten
     store = open_store(url, create=False)  # only reads: works on a read-only database too
     result = backup_sqlite(store, dest)
@@ -389,9 +362,6 @@ def prune(
     db: DbOption = None,
 ) -> None:
     """Drop the final checkpoints of done jobs except the seeds kept for videos, and compact the file."""
-    from fa_cli.queue import prune_checkpoints
-    from fa_cli.db.engine import open_store
-
     store = open_store(db, create=False, upgrade=not dry_run)
     result = prune_checkpoints(
         store, keep_seeds=keep_seeds if keep_seeds else [0], keep_where=keep_where or [], dry_run=dry_run
@@ -426,10 +396,10 @@ def report(
     ] = None,
 ) -> None:
     """Learning curves, the paper's figures, robust statistics, behaviour, attention and claims."""
-    from fa_cli.report import build_report, print_claims, print_summary
+    from fa_cli.report import print_claims, print_summary
     from fa_cli.report.tables import cost_line
 
-    result = build_report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
+    result = fa_cli.report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
     print_summary(result, console)
     if result.claims:
         print_claims(result, console)
@@ -459,8 +429,6 @@ def render_policy(
     import torch
 
     from fa_cli.watch.render import render_policy as render
-    from fa_cli.db.engine import open_store
-
     torch.set_num_threads(1)
     store = open_store(db, create=False)
     result = render(
@@ -479,10 +447,6 @@ def logs(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """Every attempt at a job: outcome, host (Slurm job, node, log file), the worker's log and any traceback."""
-    from fa_cli.cli.display import print_logs
-    from fa_cli.watch.logs import collect_logs
-    from fa_cli.db.engine import open_store
-
     report = collect_logs(open_store(db, create=False), job, attempt=attempt)
     if as_json:
         print(json.dumps(report, indent=2))
@@ -510,7 +474,7 @@ def launch_slurm_command(
     max_parallel: Annotated[int | None, typer.Option(min=1, help="Run at most K tasks at once (--array=...%K).")] = None,
     nodelist: Annotated[str | None, typer.Option(help="Only these nodes (one node allows a SQLite database).")] = None,
     requeue: Annotated[bool, typer.Option("--requeue/--no-requeue", help="Requeue a task at its time limit or on preemption while jobs remain.")] = True,
-    signal_seconds: Annotated[int, typer.Option(min=10, max=86_400, help="Seconds before the time limit that Slurm sends SIGUSR2.")] = 180,
+    signal_seconds: Annotated[int, typer.Option(min=10, max=86_400, help="Seconds before the time limit that Slurm sends SIGUSR2.")] = DEFAULT_SIGNAL_SECONDS,
     lease_seconds: Annotated[float, typer.Option(min=1.0, help="Lease length; a killed task's job is resumed after it.")] = DEFAULT_LEASE_SECONDS,
     heartbeat_seconds: Annotated[float, typer.Option(min=0.1, help="Seconds between lease renewals.")] = DEFAULT_HEARTBEAT_SECONDS,
     checkpoint_minutes: Annotated[
@@ -520,8 +484,6 @@ def launch_slurm_command(
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the sbatch script; submit nothing.")] = False,
 ) -> None:
     """Submit a Slurm job array whose tasks drain the queue (PostgreSQL; SQLite on one node only)."""
-    from fa_cli.workers.slurm import SlurmOptions, launch_slurm
-
     options = SlurmOptions(
         workers=workers, cpus_per_worker=cpus_per_worker, partition=partition, time=time_limit, mem=mem,
         account=account, qos=qos, max_parallel=max_parallel, nodelist=nodelist, requeue=requeue,
@@ -551,8 +513,6 @@ def launch_cancel_command(
     now: Annotated[bool, typer.Option("--now", help="Let Slurm end them outright (scancel) instead of a checkpoint first.")] = False,
 ) -> None:
     """End this database's Slurm tasks: pending ones removed, running ones checkpoint and release their jobs."""
-    from fa_cli.workers.slurm import cancel_launch
-
     result = cancel_launch(db, job=job, now=now)
     if not result.array_jobs:
         console.print("no Slurm task of this database's launches is queued or running", highlight=False, soft_wrap=True)
@@ -560,6 +520,20 @@ def launch_cancel_command(
     how = "ended by scancel" if now else "asked to checkpoint, release their jobs and exit (SIGTERM)"
     console.print(f"Slurm job(s) {', '.join(result.array_jobs)}: removed {result.pending} pending task(s); "
                   f"{result.running} running task(s) {how}", highlight=False, soft_wrap=True)
+
+
+@app.command("slurm-task", hidden=True)
+@guarded
+def slurm_task_command(
+    db: DbOption = None,
+    lease_seconds: Annotated[float, typer.Option(min=1.0)] = DEFAULT_LEASE_SECONDS,
+    heartbeat_seconds: Annotated[float, typer.Option(min=0.1)] = DEFAULT_HEARTBEAT_SECONDS,
+    checkpoint_minutes: Annotated[float | None, typer.Option(min=0.0)] = None,
+    requeue: Annotated[bool, typer.Option("--requeue")] = False,
+) -> None:
+    """Internal: the body of one Slurm array task (what the scripts of `fa launch slurm` exec)."""
+    raise typer.Exit(run_task(launch_url(db), lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
+                              checkpoint_minutes=checkpoint_minutes, requeue=requeue))
 
 
 def main() -> None:

@@ -15,8 +15,8 @@ import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
-from fa_cli.errors import StoreError
 from fa_cli.db.engine import Store, resolve_url
+from fa_cli.errors import StoreError
 
 
 @dataclass(frozen=True)

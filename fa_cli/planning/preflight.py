@@ -40,9 +40,10 @@ from fa_cli.config import (
     MAX_PARAMETERS,
     MAX_ROLLOUT_STEPS,
     MAX_ROLLOUT_VALUES,
-    ConfigError,
+    SB3_N_STEPS,
     JobConfig,
 )
+from fa_cli.errors import ConfigError
 
 # Keys of PPO.__init__ that fa sets itself for every job, with what to do instead.
 FA_SETS_PPO = {
@@ -342,10 +343,10 @@ def check_ppo(ppo: dict[str, Any], n_envs: int) -> None:
     :raises ConfigError: an unknown key, one fa sets itself, a wrong type or a value out of range
     """
     _check_kwargs("ppo", ppo, signature("PPO"), FA_SETS_PPO, PPO_RANGES, {"policy_kwargs": _check_policy_kwargs})
-    rollout = ppo.get("n_steps", 2048) * n_envs
+    rollout = ppo.get("n_steps", SB3_N_STEPS) * n_envs
     if rollout > MAX_ROLLOUT_STEPS:
         raise ConfigError(
-            f"key 'ppo.n_steps' gives rollouts of {ppo.get('n_steps', 2048):,} x {n_envs} envs = {rollout:,} steps; "
+            f"key 'ppo.n_steps' gives rollouts of {ppo.get('n_steps', SB3_N_STEPS):,} x {n_envs} envs = {rollout:,} steps; "
             f"fa's limit is {MAX_ROLLOUT_STEPS:,} (MAX_ROLLOUT_STEPS in fa_cli/config.py)"
         )
 
@@ -542,7 +543,7 @@ def _build(config: JobConfig, width: int, actions: Any, ppo: dict[str, Any], pol
     import torch
     from stable_baselines3 import PPO
 
-    from fa_cli.nets.frame_attention import policy_for
+    from fa_cli.nets.registry import policy_for
 
     policy, kwargs = policy_for(config.arch, policy_kwargs, arch_kwargs, config.attention_in, config.frame_stack)
     optimizer_kwargs = kwargs.pop("optimizer_kwargs", {})

@@ -18,18 +18,22 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli import config as limits
-from fa_cli.errors import ConfigError, SpecError, FilterError
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.config import (
     ARCHS,
     DEFAULT_EVAL_EPISODES,
     DEFAULT_EVAL_POINTS,
     DEFAULT_MAX_ATTEMPTS,
+    SB3_N_STEPS,
     JobConfig,
     NoiseConfig,
 )
+from fa_cli.db.models import Job
+from fa_cli.errors import ConfigError, FilterError, SpecError
+from fa_cli.planning.estimate import planned_cpu_hours
 from fa_cli.planning.filters import parse_filters
-from fa_cli.presets import frame_tokens, planned_steps_per_second, preset_for
+from fa_cli.planning.preflight import check_build, check_ppo, check_sizes
+from fa_cli.presets import preset_for
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
 PHASE_KEYS = {
@@ -74,11 +78,8 @@ class PlannedJob:
 
     @property
     def cpu_hours(self) -> float:
-        """Estimated single-core hours at the plan-time rate for its env, arch and tokens a frame (attention
-        costs measured on LunarLander: an upper bound for Ant, whose simulator dominates its step time)."""
-        c = self.config
-        tokens = frame_tokens(c.env_id, c.noise.appended)
-        return c.timesteps / planned_steps_per_second(c.env_id, c.arch, tokens) / 3600.0
+        """Estimated single-core hours at the plan-time rate (:func:`fa_cli.planning.estimate.planned_cpu_hours`)."""
+        return planned_cpu_hours(self.config)
 
 
 def load_spec(path: Path) -> dict[str, Any]:
@@ -290,15 +291,13 @@ def _arch_kwargs_for(arch: str, given: dict[str, Any], phase_archs: list[str]) -
 
 
 def _rollout_size(ppo: dict[str, Any], n_envs: int) -> int:
-    return ppo.get("n_steps", 2048) * n_envs  # an int >= 1: preflight.check_ppo ran
+    return ppo.get("n_steps", SB3_N_STEPS) * n_envs  # an int >= 1: preflight.check_ppo ran
 
 
 @functools.cache
 def _column_limits() -> tuple[dict[str, int], set[str]]:
     """Lengths of the job table's string columns and the names of its integer ones (fa_cli.db.engine)."""
     from sqlalchemy import Integer, String
-
-    from fa_cli.db.models import Job
 
     lengths = {c.name: c.type.length for c in Job.__table__.columns if isinstance(c.type, String) and c.type.length}
     integers = {c.name for c in Job.__table__.columns if isinstance(c.type, Integer)}
@@ -331,8 +330,6 @@ def _check_columns(job: PlannedJob) -> None:
 
 def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[PlannedJob]:
     from fa_cli.envs import validate_env
-
-    from fa_cli.planning.preflight import check_build, check_ppo, check_sizes
 
     unknown = set(merged) - set(PHASE_KEYS)
     if unknown:

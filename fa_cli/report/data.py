@@ -281,11 +281,11 @@ class ComputeGroup:
     :param budget_steps: the jobs' budgets, summed
     :param steps_left: the unfinished jobs' budgets less their steps done (failed ones included)
     :param planned_seconds: the jobs' budgets at the plan-time rates ``fa plan`` assumes, each at its
-        frame's tokens (:func:`fa_cli.watch.progress.planned_rate`), in seconds of one worker
+        frame's tokens (:func:`fa_cli.planning.estimate.planned_rate`), in seconds of one worker
     :param left_seconds: the steps left, each job's at its rate group's rate as the ETA takes it
-        (:class:`fa_cli.watch.progress.RateModel`), in seconds of one worker
+        (:class:`fa_cli.planning.estimate.RateModel`), in seconds of one worker
     :param measured_rate: steps/s of one worker over the group's finished attempts, all widths together
-        (:func:`fa_cli.watch.progress.measured_totals`); None before any attempt of the group ended
+        (:func:`fa_cli.planning.estimate.measured_totals`); None before any attempt of the group ended
     :param estimated: some job left has no rate measured for its rate group: a scaled plan-time rate
     """
 
@@ -336,7 +336,7 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
     The busy wall time is the union of the ended attempts' intervals: the seconds during which at least
     one attempt was running, so stops between sittings do not count.
     """
-    from fa_cli.watch.progress import ESTIMATED, RateModel, measured_totals, planned_rate, rate_group
+    from fa_cli.planning.estimate import ESTIMATED, RateModel, measured_totals, planned_rate, rate_group
 
     with store.read() as conn:
         jobs = conn.execute(
@@ -426,7 +426,7 @@ class Sitting:
     :param worker_seconds: the ended attempts' time from claim to end, summed
     :param pace: how fast the sitting trained against the whole run: the time its ended attempts
         would have taken at the run's rates (each attempt's steps at its rate group's steps/s over all
-        finished attempts, :func:`fa_cli.watch.progress.measured_rates`) over the time they took; above 1 is
+        finished attempts, :func:`fa_cli.planning.estimate.measured_rates`) over the time they took; above 1 is
         faster. None where none of them trained. Machines, and their load, differ between sittings.
     :param outcomes: attempts by outcome (``running`` for an open one)
     :param resumed: (job id, step) of each attempt that began from a checkpoint
@@ -459,7 +459,7 @@ class Sitting:
 
 def load_sittings(store: Store) -> list[Sitting]:
     """The run's sittings (:class:`Sitting`), in order of time, from the attempts alone."""
-    from fa_cli.watch.progress import measured_rates, rate_group
+    from fa_cli.planning.estimate import measured_rates, rate_group
 
     with store.read() as conn:
         attempts = conn.execute(

@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from fa_cli.checkpoints.format import PPO_COUNTERS, LoadedCheckpoint
 from fa_cli.config import JobConfig
 from fa_cli.envs import find_vecnormalize
-from fa_cli.nets.frame_attention import policy_for
+from fa_cli.nets.registry import policy_for
 
 
 def build_model(config: JobConfig, venv: VecEnv) -> PPO:

@@ -12,9 +12,9 @@ from typing import Any
 
 from sqlalchemy import select
 
-from fa_cli.errors import LogsError
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Attempt, Job
+from fa_cli.errors import LogsError
 
 
 def collect_logs(store: Store, job_id: int, *, attempt: int | None = None) -> dict[str, Any]:

@@ -2,10 +2,10 @@
 
 ``fa status`` and ``fa work``'s live display show it. The ETA is the work left
 (each queued or running job's remaining steps at its rate group's rate: env,
-arch and appended noise width, :func:`rate_group`), spread over the live
+arch and appended noise width, :func:`~fa_cli.planning.estimate.rate_group`), spread over the live
 workers, but never shorter than the longest single job left (one job runs on
 one worker). A rate, in steps per second of one worker, comes from the first of
-(:class:`RateModel`):
+(:class:`~fa_cli.planning.estimate.RateModel`):
 
 1. finished attempts of the group's jobs: their steps over their time from
    claim to end (so evaluation, checkpoints and start-up count), scaled by the
@@ -13,7 +13,7 @@ one worker). A rate, in steps per second of one worker, comes from the first of
 2. the group's running jobs: their open attempts' steps over their time so far
    (else the steps/s they report at their heartbeats);
 3. the plan-time estimate at the group's tokens
-   (:func:`fa_cli.presets.planned_steps_per_second`), scaled by how fast the
+   (:func:`fa_cli.planning.estimate.planned_steps_per_second`), scaled by how fast the
    arch's other groups (else the running groups, else all finished ones) ran
    against their own plan-time estimates (the median ratio; so a slower or
    busier machine slows the guess too), and marked as an estimate.
@@ -39,15 +39,19 @@ import statistics
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 
-from fa_cli.config import appended_dims
-from fa_cli.errors import FaError
-from fa_cli.states import JobStatus
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Attempt, Job, db_epoch
-
-MEASURED, RUNNING, ESTIMATED = "finished attempts", "running jobs", "plan-time estimate"
+from fa_cli.errors import FaError
+from fa_cli.planning.estimate import (
+    ESTIMATED,
+    RateModel,
+    measured_rates,
+    planned_rate,
+    rate_group,
+)
+from fa_cli.states import JobStatus
 
 # A running attempt's rate counts towards the pace once it has run this long: its start-up
 # (imports, envs, the checkpoint read; 10-30 s) is then a small part of its time.
@@ -130,91 +134,6 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
         if a.job_id in steps_now and now - a.started_at >= PACE_MIN_SECONDS and steps_now[a.job_id] > a.start_step
     }
     return summarize(jobs, attempt_rates, workers, live_steps, attempt_paces)
-
-
-def rate_group(env_id: str, arch: str, noise_dims: int | None, noise_mode: str | None) -> str:
-    """The group whose rate a job trains at: ``env|arch|k``, k the noisy features it appends to a frame.
-
-    Appended noise widens every frame, and an attention arch's tokens are a frame's features: its
-    time per step grows with them (4-5x from 28 to 108 tokens for Frame Attention), so each
-    width has a rate of its own. Noise added onto real features (``corrupt``) appends nothing.
-    """
-    return f"{env_id}|{arch}|{appended_dims(noise_dims, noise_mode)}"
-
-
-def group_text(group: str) -> str:
-    """``LunarLanderContinuous-v3 frame_attention +20 noisy`` for ``LunarLanderContinuous-v3|frame_attention|20``."""
-    env, arch, appended = group.split("|")
-    return f"{env} {arch}" + (f" +{appended} noisy" if appended != "0" else "")
-
-
-def planned_rate(group: str) -> float:
-    """The plan-time rate of a rate group (:func:`fa_cli.presets.planned_steps_per_second` at its tokens)."""
-    from fa_cli.presets import frame_tokens, planned_steps_per_second
-
-    env, arch, appended = group.split("|")
-    return planned_steps_per_second(env, arch, frame_tokens(env, int(appended)))
-
-
-def measured_rates(store: Store) -> dict[str, float]:
-    """Rate group (:func:`rate_group`) -> steps/s of one worker over the finished attempts of its jobs
-    (their steps over their time from claim to end: evaluation, checkpoints and start-up count)."""
-    return {group: steps / seconds for group, (steps, seconds) in measured_totals(store).items()}
-
-
-def measured_totals(store: Store) -> dict[str, tuple[float, float]]:
-    """Rate group -> (steps, seconds) of the finished attempts of its jobs that trained (see :func:`measured_rates`)."""
-    with store.read() as conn:
-        measured = conn.execute(
-            select(Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, func.sum(Attempt.end_step - Attempt.start_step),
-                   func.sum(Attempt.ended_at - Attempt.started_at))
-            .join(Job, Job.id == Attempt.job_id)
-            .where(Attempt.ended_at.is_not(None), Attempt.end_step > Attempt.start_step, Attempt.ended_at > Attempt.started_at)
-            .group_by(Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode)
-        ).all()
-    steps: dict[str, float] = {}
-    seconds: dict[str, float] = {}
-    for env, arch, dims, mode, n, t in measured:  # corrupt noise of any width and clean runs share a group
-        group = rate_group(env, arch, dims, mode)
-        steps[group] = steps.get(group, 0.0) + float(n)
-        seconds[group] = seconds.get(group, 0.0) + float(t)
-    return {g: (steps[g], seconds[g]) for g in steps if seconds[g]}
-
-
-class RateModel:
-    """Steps/s of one worker for any rate group (:func:`rate_group`), from the first of: finished
-    attempts of its jobs (times ``pace``); the rates of its running jobs; its plan-time rate, scaled by how
-    fast the groups of the same arch that have a rate ran against their own plan-time rates (the median
-    ratio, running groups first), else by how fast all running groups do, else all finished ones: the
-    machine as it runs now says more about a new arch than finished attempts that may have run elsewhere.
-
-    :param measured: group -> steps/s over finished attempts (:func:`measured_rates`)
-    :param running: group -> steps/s of the running jobs
-    :param pace: the running workers' speed against the finished attempts' (module docstring)
-    """
-
-    def __init__(self, measured: dict[str, float], running: dict[str, float] | None = None, pace: float = 1.0) -> None:
-        self.measured = {group: rate * pace for group, rate in measured.items()}
-        self.running = running or {}
-
-        def ratios(rates: dict[str, float]) -> dict[str, list[float]]:
-            by_arch: dict[str, list[float]] = {}
-            for group, rate in rates.items():
-                by_arch.setdefault(group.split("|")[1], []).append(rate / planned_rate(group))
-            return by_arch
-
-        now, then = ratios(self.running), ratios(self.measured)
-        self.arch_speed = {arch: statistics.median(r) for arch, r in {**then, **now}.items()}
-        pooled = [x for r in now.values() for x in r] or [x for r in then.values() for x in r]
-        self.speed = statistics.median(pooled) if pooled else 1.0  # this machine against the plan-time rates
-
-    def rate(self, group: str) -> tuple[float, str]:
-        """(steps/s, where it came from: MEASURED, RUNNING or ESTIMATED)."""
-        if group in self.measured:
-            return self.measured[group], MEASURED
-        if group in self.running:
-            return self.running[group], RUNNING
-        return planned_rate(group) * self.arch_speed.get(group.split("|")[1], self.speed), ESTIMATED
 
 
 def summarize(

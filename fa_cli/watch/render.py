@@ -54,6 +54,7 @@ from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Job
+from fa_cli.envs import build_vec_env, env_seed
 from fa_cli.errors import (
     CheckpointError,
     CheckpointMissing,
@@ -272,8 +273,6 @@ def _unfinished_notice(job: _JobInfo, step: int) -> str:
 
 
 def _default_seed(config: JobConfig) -> int:
-    from fa_cli.envs import env_seed
-
     return env_seed(config.seed, 0, "eval")
 
 
@@ -376,8 +375,6 @@ class _Side:
 
 def _load_side(store: Store, job: _JobInfo, config: JobConfig, step: int) -> _Side:
     """Build the job's eval env stack with rgb_array rendering and load its policy into it."""
-    from fa_cli.envs import build_vec_env
-
     try:
         blob, sha = storage.load_checkpoint(store, job.id, step)
         loaded = codec.unpack_checkpoint(blob, sha, job_id=job.id, step=step)

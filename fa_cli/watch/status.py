@@ -6,9 +6,11 @@ from typing import Any
 
 from sqlalchemy import func, select
 
-from fa_cli.states import JOB_STATES, JobStatus
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Job, db_epoch
+from fa_cli.host import parse_owner
+from fa_cli.states import JOB_STATES, JobStatus
+from fa_cli.watch.progress import queue_progress
 
 
 def collect_status(store: Store) -> dict[str, Any]:
@@ -32,8 +34,6 @@ def collect_status(store: Store) -> dict[str, Any]:
     for phase, state, count in counts:
         phases.setdefault(phase, {s: 0 for s in JOB_STATES})[state] = count
     totals = {s: sum(p[s] for p in phases.values()) for s in JOB_STATES}
-    from fa_cli.watch.progress import queue_progress
-
     return {
         "totals": totals,
         "progress": queue_progress(store).to_dict(),
@@ -68,8 +68,6 @@ def collect_status(store: Store) -> dict[str, Any]:
 
 def _slurm_holder(owner: str | None) -> dict[str, Any] | None:
     """The Slurm job, array task and node of a lease holder started by ``fa launch slurm``; None otherwise."""
-    from fa_cli.host import parse_owner
-
     parsed = parse_owner(owner)
     if parsed is None or parsed["slurm_job"] is None:
         return None

@@ -49,11 +49,12 @@ from typing import Any
 from sqlalchemy import func, select
 
 from fa_cli import records
-from fa_cli.errors import FilterError, ExportError
 from fa_cli.config import JobConfig
-from fa_cli.planning.filters import Filters, parse_filters
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Job, Metric
+from fa_cli.errors import ExportError, FilterError
+from fa_cli.planning.filters import Filters, parse_filters
+from fa_cli.watch.status import short_condition
 
 STATE_FILE = ".fa-tensorboard.json"
 LOCK_FILE = ".fa-tensorboard.lock"
@@ -127,8 +128,6 @@ def row_points(kind: str, timestep: int, value: float, data: dict[str, Any] | No
 def run_name(phase: str, condition: str, seed: int, job_id: int) -> str:
     """``tiny/LunarLander_mlp_F2_uniform-4_s0_job1``: the TensorBoard run (folder) of a job."""
     from fa_cli.plots import safe_name
-    from fa_cli.watch.status import short_condition
-
     return f"{safe_name(phase)}/{safe_name(short_condition(condition).replace(' ', '_'))}_s{seed}_job{job_id}"
 
 

@@ -24,8 +24,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from fa_cli.db.engine import read_only_reason
 from fa_cli.errors import DatabaseReplaced, WorkerStop
-
 
 T = TypeVar("T")
 
@@ -37,7 +37,6 @@ INFRA_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO}
 INFRA_SQLSTATE_CLASSES = ("08", "53", "57", "58")
 INFRA_SQLSTATES = {"25006"}
 BACKOFF_SECONDS = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)
-DEFAULT_PATIENCE_SECONDS = 600.0
 
 
 def _chain(exc: BaseException) -> list[BaseException]:
@@ -56,7 +55,12 @@ def first_line(exc: BaseException) -> str:
 
 def infrastructure_fault(exc: BaseException) -> str | None:
     """The fault in one line when ``exc`` comes from the database or the disk, not the job; else None."""
-    from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, OperationalError
+    from sqlalchemy.exc import (
+        DBAPIError,
+        DisconnectionError,
+        InterfaceError,
+        OperationalError,
+    )
 
     for e in _chain(exc):
         if isinstance(e, DatabaseReplaced):
@@ -126,8 +130,6 @@ def check_identity(url: str, identity: tuple[int, int] | None) -> None:
 
 def read_only_hint(url: str) -> str | None:
     """Why a SQLite database cannot be written (a read-only mount, an immutable file), if it cannot."""
-    from fa_cli.db.engine import read_only_reason
-
     path = sqlite_path(url)
     return read_only_reason(path) if path is not None else None
 

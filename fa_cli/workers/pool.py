@@ -1,4 +1,4 @@
-"""Worker processes, signals and the live display of ``fa work``.
+"""Worker processes and signals of ``fa work``; their events as plain lines (:class:`WorkerEvents`).
 
 ``fa work --workers N`` starts N processes (spawned, so each has its own clean
 torch with one thread). Each loops: claim a job, train it, record the outcome.
@@ -14,293 +14,25 @@ their last checkpoints.
 
 from __future__ import annotations
 
-import itertools
 import math
 import multiprocessing as mp
 import os
 import queue as stdlib_queue
 import signal
-import socket
 import sys
 import time
-import traceback
 from contextlib import nullcontext
-from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
-from fa_cli.nets import native
-from fa_cli.states import Outcome
 from fa_cli.db.engine import open_store
 from fa_cli.watch.progress import duration, progress_line, queue_progress
+from fa_cli.workers.loop import (  # torch-free: the workers import torch
+    STOP_SIGNALS,
+    WorkOptions,
+    worker_main,
+)
 
-if TYPE_CHECKING:  # the parent process of fa work never imports torch
-    from fa_cli.training.run import Progress
-
-IDLE_POLL_SECONDS = 5.0
-# SIGUSR2: Slurm's warning before a time limit (`fa launch slurm` asks for it; submitit's convention).
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)
-received_signals: list[int] = []  # in a worker process: the stop signals it got, in order (fa_cli.workers.slurm reads it)
 PROGRESS_SECONDS = 2.0  # how often the live display reads the whole queue's progress
-
-
-@dataclass(frozen=True)
-class WorkOptions:
-    """Options shared by every worker process of one ``fa work``."""
-
-    db_url: str
-    max_jobs: int | None = None
-    exit_when_empty: bool = False
-    lease_seconds: float = DEFAULT_LEASE_SECONDS
-    heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS
-    checkpoint_seconds: float | None = None
-    # Infrastructure faults (fa_cli.workers.faults): how long to retry an unusable database before stopping,
-    # and the SQLite file's (device, inode) when fa work opened it, to notice it deleted or replaced.
-    fault_patience: float = 600.0
-    db_identity: tuple[int, int] | None = None
-    wait_for_leases: bool = True  # --exit-when-empty waits for jobs whose leases may still expire
-
-
-def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> None:
-    """Body of one worker process."""
-    import torch
-
-    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
-    stopping = {"count": 0}
-
-    def on_term(signum: int, _frame: Any) -> None:
-        received_signals.append(signum)
-        stopping["count"] += 1
-        if stopping["count"] > 1:
-            os._exit(1)  # second signal: at once; the lease expires and the job is resumed elsewhere
-
-    for stop_signal in STOP_SIGNALS:
-        signal.signal(stop_signal, on_term)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    from fa_cli import queue
-    from fa_cli.workers import faults
-    from fa_cli import host as provenance
-    from fa_cli.errors import StoreError
-    from fa_cli.db.engine import open_store
-    from fa_cli.training.run import run_job
-
-    def send(kind: str, **fields: Any) -> None:
-        events.put({"kind": kind, "worker": index, **fields})
-
-    try:
-        store = open_store(options.db_url)
-    except Exception as exc:  # e.g. the database went away between fa work's check and this process
-        send("fatal", message=f"cannot open the database: {faults.first_line(exc)}")
-        send("exit")
-        sys.exit(1)
-    owner = provenance.worker_owner()
-    guard = faults.FaultGuard(options.fault_patience, lambda m: send("fault", message=m), lambda: stopping["count"] > 0,
-                              hint=lambda: faults.read_only_hint(options.db_url))
-    reserve = faults.Reserve(options.db_url)  # room to give a job back on a full disk
-    reserve.clean_stale()
-    checked = {"at": -math.inf}
-
-    def check_database(force: bool = False) -> None:
-        """Stop if the SQLite file is no longer the one fa work opened (deleted or replaced)."""
-        now = time.monotonic()
-        if force or now - checked["at"] >= 1.0:
-            checked["at"] = now
-            faults.check_identity(options.db_url, options.db_identity)
-
-    def progress(p: Progress) -> None:
-        check_database()
-        send("progress", **progress_fields(p))
-
-    try:
-        _work_loop(index, options, store, owner, guard, check_database, progress, send, stopping, claims,
-                   faults=faults, provenance=provenance, queue=queue, run_job=run_job, reserve=reserve)
-    except StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
-        send("fatal", message=str(exc))
-        reserve.drop()
-        if hasattr(events, "join_thread"):  # a multiprocessing queue: make sure the line reached fa work,
-            events.close()  # then exit without closing SQLite on a file that may be gone or immutable
-            events.join_thread()  # (closing it there has crashed the process before the line was sent)
-            os._exit(1)
-        store.dispose()
-        send("exit")
-        sys.exit(1)
-    finally:
-        reserve.drop()
-    store.dispose()
-    send("exit")
-
-
-def progress_fields(p: Progress) -> dict[str, Any]:
-    """A ``progress`` event's fields for :meth:`WorkerEvents.apply`: one job's steps, budget, steps/s
-    and last eval return, as :class:`fa_cli.training.run.ProgressReporter` reports them."""
-    return {"job": p.job_id, "steps": p.steps, "budget": p.budget, "rate": p.steps_per_second, "last_eval": p.last_eval_return}
-
-
-def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: Any, check_database: Any,
-               progress: Any, send: Any, stopping: dict[str, int], claims: Any, *, faults: Any, provenance: Any,
-               queue: Any, run_job: Any, reserve: Any) -> None:
-    """Claim, train and record jobs until stopped, out of jobs or out of ``max_jobs``.
-
-    Infrastructure faults are retried (:class:`fa_cli.workers.faults.FaultGuard`): a job they interrupt goes
-    back to the queue without counting the attempt. :raises fa_cli.workers.faults.WorkerStop: the database
-    stayed unusable; :raises fa_cli.workers.faults.DatabaseReplaced: its file was deleted or replaced.
-    """
-    said_waiting: set[tuple[int, str]] = set()
-    while not stopping["count"]:
-        with claims.get_lock():
-            if options.max_jobs is not None and claims.value >= options.max_jobs:
-                break
-            claims.value += 1
-        try:
-            check_database(force=True)
-            reserve.ensure()  # a full disk waits here, before a claim, not in the middle of a job
-            job = queue.claim(store, owner, lease_seconds=options.lease_seconds)
-        except Exception as exc:
-            with claims.get_lock():
-                claims.value -= 1
-            reason = faults.infrastructure_fault(exc)
-            if reason is None:
-                raise
-            if guard.exhausted():
-                raise faults.WorkerStop(
-                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({guard.explain(reason)}); stopping "
-                    "(no job of this worker is left running): fix the database, then run fa work again"
-                ) from None
-            guard.wait(guard.note(reason, doing="claiming a job"))
-            continue
-        if job is None:
-            with claims.get_lock():
-                claims.value -= 1
-            if options.exit_when_empty:
-                held = guard.retry(lambda: queue.held_jobs(store), doing="looking for leased jobs")
-                held = [h for h in held if not _sibling(h.owner)]
-                for h in held:
-                    if (h.id, h.owner) not in said_waiting:
-                        said_waiting.add((h.id, h.owner))
-                        send("waiting", message=_waiting_line(h, wait=options.wait_for_leases))
-                if not held or not options.wait_for_leases:
-                    break
-                pause = max(0.5, min(IDLE_POLL_SECONDS, min(h.expires_in for h in held) + 0.5))
-                deadline = time.monotonic() + pause
-                while time.monotonic() < deadline and not stopping["count"]:
-                    time.sleep(0.2)
-                continue
-            send("idle")
-            deadline = time.monotonic() + IDLE_POLL_SECONDS
-            while time.monotonic() < deadline and not stopping["count"]:
-                time.sleep(0.2)
-            continue
-        config = job.config
-        label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
-        send("claimed", job=job.id, label=label, attempt=job.attempt, budget=config.timesteps, resume=job.checkpoint_step)
-        attempt_id: int | None = None
-        log = [f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: attempt {job.attempt} of job {job.id} ({label})"
-               + (f", resuming from step {job.checkpoint_step}" if job.checkpoint_step else "")]
-
-        def notice(message: str, job_id: int = job.id, lines: list[str] = log) -> None:
-            """A line about this attempt (e.g. the checkpoint a resume used instead): the log and the display."""
-            lines.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {message}")
-            send("notice", job=job_id, message=message)
-
-        backoff = 0.0
-        try:
-            attempt_id = queue.start_attempt(store, job, provenance.collect(native.describe()))
-            outcome = run_job(
-                store,
-                job,
-                should_stop=lambda: stopping["count"] > 0,
-                lease_seconds=options.lease_seconds,
-                heartbeat_seconds=options.heartbeat_seconds,
-                checkpoint_seconds=options.checkpoint_seconds,
-                on_progress=progress,
-                on_notice=notice,
-                on_checkpoint=lambda _step: guard.ok(),
-            )
-            check_database(force=True)  # "done" only if it went into the database fa work opened
-            send("finished", job=job.id, outcome=outcome)
-        except Exception as exc:  # a failed job must not take the worker down
-            kind, error = faults.describe(exc)
-            if kind == "replaced":
-                raise faults.replaced(exc) from None
-            log.append(traceback.format_exc())
-            if kind == "infra":  # not the job's fault: back in the queue, the attempt not counted
-                backoff = guard.note(error, doing=f"running job {job.id}")
-                try:
-                    guard.retry(faults.with_reserve(reserve, lambda: queue.release(store, job)),
-                                doing=f"giving job {job.id} back to the queue")
-                except faults.WorkerStop as stop:
-                    raise faults.WorkerStop(
-                        f"database {store.url}: {stop}; job {job.id} stays `running` until its lease expires "
-                        f"({options.lease_seconds:.0f}s after its last heartbeat), then a worker resumes it from its "
-                        "last checkpoint (that attempt counts): fix the database, then run fa work again"
-                    ) from None
-                outcome = Outcome.RELEASED
-                send("finished", job=job.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
-            else:
-                detail = traceback.format_exc(limit=-3)
-                status = guard.retry(faults.with_reserve(reserve, lambda: queue.fail(store, job, f"{error}\n{detail}")),
-                                     doing=f"recording job {job.id}'s failure")
-                send("finished", job=job.id, outcome=f"error ({status})", error=error)
-                outcome = Outcome.FAILED
-        log.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
-        if attempt_id is not None:
-            guard.retry(faults.with_reserve(reserve, lambda: queue.end_attempt(store, attempt_id, outcome=outcome,
-                                                                               log="\n".join(log))),
-                        doing=f"closing job {job.id}'s attempt record")
-        if backoff:
-            if guard.exhausted():
-                raise faults.WorkerStop(
-                    f"database {store.url} stayed unusable for {guard.elapsed():.0f}s ({guard.explain(error)}); stopping: job {job.id} "
-                    "is back in the queue (its attempt not counted): fix the database, then run fa work again"
-                )
-            guard.wait(backoff)
-        elif outcome == Outcome.DONE:
-            guard.ok()
-
-
-def _sibling(owner: str | None) -> bool:
-    """Whether a lease holder is another worker process of this same fa work (same host and parent)."""
-    host, _, rest = (owner or "").partition("/")
-    pid = "".join(itertools.takewhile(str.isdigit, rest))
-    if host != socket.gethostname() or not pid:
-        return False
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return int(fields[1]) == os.getppid()
-    except (OSError, IndexError, ValueError):
-        return False
-
-
-def _alive_here(owner: str | None) -> bool | None:
-    """Whether a lease holder on this host still runs (None: another host, cannot tell)."""
-    host, _, rest = (owner or "").partition("/")
-    pid = "".join(itertools.takewhile(str.isdigit, rest))
-    if host != socket.gethostname() or not pid:
-        return None
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return True
-    try:  # a killed worker whose parent died too lingers as a zombie until something reaps it
-        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
-def _waiting_line(held: Any, *, wait: bool = True) -> str:
-    """What ``--exit-when-empty`` waits for: a job under another worker's lease, and when it can be claimed."""
-    at = time.strftime("%H:%M:%S", time.localtime(time.time() + max(held.expires_in, 0)))
-    alive = _alive_here(held.owner)
-    who = f"{held.owner}, a worker that is gone" if alive is False else f"{held.owner}"
-    when = (f"claimable in {max(held.expires_in, 0):.0f}s (at {at}) if its lease is not renewed"
-            if alive is not False else f"claimable in {max(held.expires_in, 0):.0f}s (at {at}), when its lease expires")
-    if not wait:
-        return f"not waiting (--no-wait): job {held.id} is held by {who}; {when}"
-    return f"waiting: job {held.id} is held by {who}; {when} (--no-wait exits instead)"
 
 
 def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | None = None,
@@ -309,7 +41,8 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
 
     :param options: what every worker process gets
     :param workers: worker processes (one core each)
-    :param display: where the events go (default: :class:`WorkerEvents`, one line each on stdout)
+    :param display: where the events go (default: :class:`WorkerEvents`, one line each on stdout); one
+        without a ``db_url`` reads the queue's progress from the workers' database
     :param stop_after: seconds after which to stop as the first Ctrl-C does (``fa work --stop-after``)
     :param handle_signals: turn SIGINT, SIGTERM and SIGUSR2 into a clean stop (a second one kills
         the workers); without, a KeyboardInterrupt (a notebook's interrupt) stops them as cleanly
@@ -319,11 +52,13 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
     events = context.Queue()
     claims = context.Value("i", 0)
     processes = [
-        context.Process(target=_worker_main, args=(i, options, events, claims), name=f"fa-worker-{i}", daemon=False)
+        context.Process(target=worker_main, args=(i, options, events, claims), name=f"fa-worker-{i}", daemon=False)
         for i in range(workers)
     ]
     signals_seen = {"count": 0}
-    display = display if display is not None else WorkerEvents(workers, db_url=options.db_url)
+    display = display if display is not None else WorkerEvents(workers)
+    if display.db_url is None:  # where the queue's progress is read: the workers' database
+        display.db_url = options.db_url
 
     def stop(why: str) -> None:
         display.stopping = True  # the workers are leaving: the ETA counts none of them

@@ -29,7 +29,6 @@ allocations, and a task killed outright still has its job resumed by a live one.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import multiprocessing as mp
@@ -46,12 +45,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fa_cli.config import (
+    DEFAULT_HEARTBEAT_SECONDS,
+    DEFAULT_LEASE_SECONDS,
+    DEFAULT_SIGNAL_SECONDS,
+)
+from fa_cli.db.engine import open_store, resolve_url
+from fa_cli.db.models import Job, db_epoch
 from fa_cli.errors import LaunchError
-from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.host import slurm_environment, worker_owner
+from fa_cli.queue import queue_counts
+from fa_cli.workers import loop
+from fa_cli.workers.loop import WorkOptions
 
 SIGNAL_NAME = "USR2"  # submitit's convention for "the time limit is near"
-DEFAULT_SIGNAL_SECONDS = 180  # one Ant rollout and a checkpoint take well under a minute
 STALE_HEARTBEATS = 3  # heartbeats missed before a running job's holder looks dead (an eval pause: a harmless wait)
 IDLE_POLL_SECONDS = 5.0
 MAX_ARRAY_TASKS = 100_000  # far above a curriculum's jobs; Slurm's MaxArraySize is usually lower
@@ -110,8 +117,6 @@ def parse_slurm_time(value: str) -> int:
 
 def launch_url(db: str | None) -> str:
     """The database URL every task opens: a SQLite path made absolute (tasks may start elsewhere)."""
-    from fa_cli.db.engine import resolve_url
-
     url = resolve_url(db)
     if url.startswith("sqlite:///"):
         path = Path(url.removeprefix("sqlite:///")).expanduser().resolve()
@@ -265,7 +270,7 @@ def render_script(options: SlurmOptions, url: str, *, directory: Path, python: s
 
 
 def _task_command(options: SlurmOptions, python: str) -> list[str]:
-    command = [python, "-m", "fa_cli.workers.slurm", "task", "--lease-seconds", f"{options.lease_seconds:g}",
+    command = [python, "-m", "fa_cli.cli", "slurm-task", "--lease-seconds", f"{options.lease_seconds:g}",
                "--heartbeat-seconds", f"{options.heartbeat_seconds:g}"]
     if options.checkpoint_minutes is not None:
         command += ["--checkpoint-minutes", f"{options.checkpoint_minutes:g}"]
@@ -294,9 +299,6 @@ def launch_slurm(db: str | None, options: SlurmOptions, *, directory: Path = Pat
         signal's lead, nothing to run, or sbatch's refusal (its own message)
     """
     from sqlalchemy.engine import make_url
-
-    from fa_cli.queue import queue_counts
-    from fa_cli.db.engine import open_store
 
     if not 1 <= options.workers <= MAX_ARRAY_TASKS:
         raise LaunchError(f"--workers {options.workers}: between 1 and {MAX_ARRAY_TASKS}")
@@ -432,9 +434,6 @@ def _waiting_reason(url: str, heartbeat_seconds: float) -> str | None:
     """Why a task with nothing to claim should stay: a queued job, or a running one whose holder looks dead."""
     from sqlalchemy import func, select
 
-    from fa_cli.db.engine import open_store
-    from fa_cli.db.models import Job, db_epoch
-
     store = open_store(url, create=False)
     try:
         with store.read() as conn:
@@ -474,9 +473,6 @@ def _requeue_self() -> None:
 def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkpoint_minutes: float | None,
              requeue: bool) -> int:
     """Body of one array task: fa's worker loop in this very process, until nothing is left to do here."""
-    from fa_cli.workers import pool as worker
-    from fa_cli.workers.pool import WorkOptions
-
     slurm = slurm_environment() or {}
     task = f"{slurm.get('array_job_id')}_{slurm.get('array_task_id')}" if slurm.get("array_job_id") else slurm.get("job_id")
     _say(f"fa worker {worker_owner()} (Slurm {task}, restart {slurm.get('restart_count', 0)}) on "
@@ -492,8 +488,8 @@ def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkp
     claims = mp.Value("i", 0)  # the worker loop's claim counter (for --max-jobs, unused here)
     events = _LinePrinter()
     while True:
-        worker._worker_main(0, options, events, claims)  # returns when nothing is claimable, or after a signal
-        if worker.received_signals:
+        loop.worker_main(0, options, events, claims)  # returns when nothing is claimable, or after a signal
+        if loop.received_signals:
             break
         reason = _waiting_reason(url, heartbeat_seconds)
         if reason is None:
@@ -501,31 +497,13 @@ def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkp
             return 0
         _say(f"nothing to claim yet ({reason}): waiting")
         deadline = time.monotonic() + IDLE_POLL_SECONDS
-        while time.monotonic() < deadline and not worker.received_signals:
+        while time.monotonic() < deadline and not loop.received_signals:
             time.sleep(0.2)
-        if worker.received_signals:
+        if loop.received_signals:
             break
-    names = ", ".join(signal.Signals(s).name for s in worker.received_signals)
+    names = ", ".join(signal.Signals(s).name for s in loop.received_signals)
     _say(f"stopped by {names}")
-    if requeue and signal.SIGUSR2 in worker.received_signals and _waiting_reason(url, heartbeat_seconds) is not None:
+    if requeue and signal.SIGUSR2 in loop.received_signals and _waiting_reason(url, heartbeat_seconds) is not None:
         signal.signal(signal.SIGTERM, lambda *_: os._exit(0))  # requeueing ends this process: that is expected
         _requeue_self()
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fa_cli.workers.slurm", description="Internal: the body of one Slurm array task.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    task = sub.add_parser("task", help="run one fa worker against $FA_DB (what fa's sbatch scripts exec)")
-    task.add_argument("--db", default=None)
-    task.add_argument("--lease-seconds", type=float, default=DEFAULT_LEASE_SECONDS)
-    task.add_argument("--heartbeat-seconds", type=float, default=DEFAULT_HEARTBEAT_SECONDS)
-    task.add_argument("--checkpoint-minutes", type=float, default=None)
-    task.add_argument("--requeue", action="store_true")
-    args = parser.parse_args(argv)
-    return run_task(launch_url(args.db), lease_seconds=args.lease_seconds, heartbeat_seconds=args.heartbeat_seconds,
-                    checkpoint_minutes=args.checkpoint_minutes, requeue=args.requeue)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from alembic import command
 from alembic.config import Config
-from typing import TYPE_CHECKING
-
 from sqlalchemy import Connection, inspect
 
 from fa_cli.db.models import SCHEMA_REVISION, Base

@@ -21,6 +21,8 @@ import sys
 
 from alembic import op
 
+from fa_cli.checkpoints.legacy import convert_legacy_checkpoints
+
 revision = "0003"
 down_revision = "0002"
 branch_labels = None
@@ -28,8 +30,6 @@ depends_on = None
 
 
 def upgrade() -> None:
-    from fa_cli.checkpoints.legacy import convert_legacy_checkpoints
-
     result = convert_legacy_checkpoints(op.get_bind(), batch=8)
     if result.converted:
         print(
