@@ -100,26 +100,7 @@ def add_jobs(
             result.existing[config.phase] += 1
             continue
         result.added[config.phase] += 1
-        rows.append(
-            {
-                "key": key,
-                "phase": config.phase,
-                "env_id": config.env_id,
-                "arch": config.arch,
-                "condition": config.condition,
-                "seed": config.seed,
-                "frame_stack": config.frame_stack,
-                "noise_type": config.noise.type,
-                "noise_dims": config.noise.dims,
-                "noise_mode": config.noise.mode,
-                "config": config.to_dict(),
-                "status": JobStatus.QUEUED,
-                "priority": job.priority,
-                "timesteps": config.timesteps,
-                "max_attempts": job.max_attempts,
-                "noisy_positions": list(job.noisy_positions),
-            }
-        )
+        rows.append(_job_row(key, job))
     if rows and not dry_run:
         assert store is not None, "only a dry run may go without a database"
         with store.write() as conn:
@@ -137,6 +118,18 @@ def add_jobs(
             for start in range(0, len(fresh), 1000):
                 conn.execute(insert(Job), fresh[start : start + 1000])
     return result
+
+
+def _job_row(key: str, job: PlannedJob) -> dict[str, Any]:
+    """The ``jobs`` row of a planned job, queued."""
+    config = job.config
+    return {
+        "key": key, "phase": config.phase, "env_id": config.env_id, "arch": config.arch, "condition": config.condition,
+        "seed": config.seed, "frame_stack": config.frame_stack, "noise_type": config.noise.type,
+        "noise_dims": config.noise.dims, "noise_mode": config.noise.mode, "config": config.to_dict(),
+        "status": JobStatus.QUEUED, "priority": job.priority, "timesteps": config.timesteps,
+        "max_attempts": job.max_attempts, "noisy_positions": list(job.noisy_positions),
+    }
 
 
 def _claimable(now: Any) -> Any:

@@ -328,9 +328,8 @@ def _check_columns(job: PlannedJob) -> None:
             )
 
 
-def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[PlannedJob]:
-    from fa_cli.envs import validate_env
-
+def _grid(merged: dict[str, Any]) -> tuple[list[str], list[str], list[int], list[NoiseConfig], list[int]]:
+    """A phase's keys checked, and its grid: envs, archs, frame stacks, noises and seeds."""
     unknown = set(merged) - set(PHASE_KEYS)
     if unknown:
         raise SpecError(f"unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(PHASE_KEYS)}")
@@ -356,6 +355,13 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
     count = len(envs) * len(archs) * len(stacks) * len(noises) * len(seeds)
     _within("seeds", count, "MAX_PLANNED_JOBS", f" jobs ({len(envs)} envs x {len(archs)} archs x {len(stacks)} "
             f"frame stacks x {len(noises)} noises x {len(seeds)} seeds)")
+    return envs, archs, stacks, noises, seeds
+
+
+def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[PlannedJob]:
+    from fa_cli.envs import validate_env
+
+    envs, archs, stacks, noises, seeds = _grid(merged)
     for key in ("ppo", "arch_kwargs"):
         if not isinstance(merged.get(key, {}), dict):
             raise SpecError(f"key {key!r} must be a table ({PHASE_KEYS[key]})")

@@ -80,13 +80,9 @@ def run_job(
     try:
         model, start = _start(store, job, train_env, on_notice)
         chunks = _Chunks(store, job, model, train_env, eval_env, lease_seconds, on_checkpoint)
-        callback = JobCallbacks(chunks.run, [
-            chunks.episodes,
-            chunks.diagnostics,
-            StopOnSignal(chunks.run, should_stop),
-            LeaseKeeper(store, job, chunks.run, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds),
-            chunks.reporter(on_progress),
-        ])
+        keeper = LeaseKeeper(store, job, chunks.run, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds)
+        callback = JobCallbacks(chunks.run, [chunks.episodes, chunks.diagnostics, StopOnSignal(chunks.run, should_stop),
+                                             keeper, chunks.reporter(on_progress)])
         eval_steps = config.eval_steps()
         last_checkpoint = time.monotonic()
         for target in _targets(config, start, checkpoint_seconds):

@@ -320,9 +320,6 @@ class Exporter:
 
     def run_pass(self) -> PassResult:
         """Write everything new since the last pass; returns what was written."""
-        from tensorboard.plugins.hparams import summary_v2 as hp
-        from torch.utils.tensorboard.summary import scalar
-
         result = PassResult()
         with self.store.read() as conn:
             jobs = _selected_jobs(conn, self.filters)
@@ -336,61 +333,71 @@ class Exporter:
                 )
             } if ids else {}
             for job in jobs:
-                state = self.state.get(job.id)
-                if state is not None and state.key != job.key:
-                    raise ExportError(
-                        f"{self.out} holds job {job.id} of another database (job key {state.key}, here {job.key}); "
-                        "pass another --out for this database"
-                    )
-                if counts.get(job.id, (0, 0)) == (state.fingerprint if state else (0, 0)):
-                    continue  # nothing added, nothing removed
-                present = conn.execute(
-                    select(Metric.id, Metric.attempt).where(Metric.job_id == job.id).order_by(Metric.id)
-                ).all()
-                present_pairs = {(int(i), int(a)) for i, a in present}
-                written = {tuple(p) for p in state.rows} if state else set()
-                rebuild = state is not None and not written <= present_pairs
-                run = run_name(job.phase, job.condition, job.seed, job.id)
-                if state is None or rebuild:
-                    if state is not None:
-                        self.writers.discard(state.run)
-                        result.rebuilt.append(state.run)
-                    self.writers.discard(run)  # event files left by an export whose state was lost
-                    state = self.state[job.id] = RunState(key=job.key, run=run)
-                    written = set()
-                    new_pairs = sorted(present_pairs)
-                    writer = self.writers.get(run)
-                    writer.add_summary(
-                        hp.hparams_pb(hparams_of(job.id, job.config), trial_id=run, start_time_secs=job.created_at)
-                    )
-                else:
-                    new_pairs = sorted(present_pairs - written)
-                if not new_pairs:
-                    state.rows = sorted([list(p) for p in present_pairs])
-                    continue
-                wanted = [i for i, _ in new_pairs]
-                rows = conn.execute(
-                    select(Metric.id, Metric.attempt, Metric.kind, Metric.timestep, Metric.value, Metric.data)
-                    .where(Metric.job_id == job.id, Metric.id.in_(wanted))
-                    .order_by(Metric.timestep, Metric.id)
-                ).all()
-                points = [p for r in rows for p in row_points(r.kind, r.timestep, r.value, r.data)]
-                points.sort(key=lambda p: (p[0], p[1]))
-                writer = self.writers.get(state.run)
-                count = 0
-                for tag, step, value in points:
-                    if step <= state.steps.get(tag, -1):
-                        continue  # never a duplicate or a step going backwards
-                    writer.add_summary(scalar(tag, value), global_step=step)
-                    state.steps[tag] = step
-                    count += 1
-                state.rows = sorted([list(p) for p in written | {(int(r.id), int(r.attempt)) for r in rows}])
-                if count:
-                    result.points += count
-                    result.runs.append(state.run)
+                self._export_job(conn, job, counts.get(job.id, (0, 0)), result)
         self.writers.flush()  # the events first, then the state that says they were written
         _save_state(self.out, self.store.url, self.state)
         return result
+
+    def _export_job(self, conn: Any, job: Any, fingerprint: tuple[int, int], result: PassResult) -> None:
+        """Write one job's new metric rows (all of them again after a resume rewrote some).
+
+        :param fingerprint: the job's (rows, sum of their attempts) now: unchanged means nothing to do
+        """
+        from tensorboard.plugins.hparams import summary_v2 as hp
+        from torch.utils.tensorboard.summary import scalar
+
+        state = self.state.get(job.id)
+        if state is not None and state.key != job.key:
+            raise ExportError(
+                f"{self.out} holds job {job.id} of another database (job key {state.key}, here {job.key}); "
+                "pass another --out for this database"
+            )
+        if fingerprint == (state.fingerprint if state else (0, 0)):
+            return  # nothing added, nothing removed
+        present = conn.execute(
+            select(Metric.id, Metric.attempt).where(Metric.job_id == job.id).order_by(Metric.id)
+        ).all()
+        present_pairs = {(int(i), int(a)) for i, a in present}
+        written = {tuple(p) for p in state.rows} if state else set()
+        rebuild = state is not None and not written <= present_pairs
+        run = run_name(job.phase, job.condition, job.seed, job.id)
+        if state is None or rebuild:
+            if state is not None:
+                self.writers.discard(state.run)
+                result.rebuilt.append(state.run)
+            self.writers.discard(run)  # event files left by an export whose state was lost
+            state = self.state[job.id] = RunState(key=job.key, run=run)
+            written = set()
+            new_pairs = sorted(present_pairs)
+            writer = self.writers.get(run)
+            writer.add_summary(
+                hp.hparams_pb(hparams_of(job.id, job.config), trial_id=run, start_time_secs=job.created_at)
+            )
+        else:
+            new_pairs = sorted(present_pairs - written)
+        if not new_pairs:
+            state.rows = sorted([list(p) for p in present_pairs])
+            return
+        wanted = [i for i, _ in new_pairs]
+        rows = conn.execute(
+            select(Metric.id, Metric.attempt, Metric.kind, Metric.timestep, Metric.value, Metric.data)
+            .where(Metric.job_id == job.id, Metric.id.in_(wanted))
+            .order_by(Metric.timestep, Metric.id)
+        ).all()
+        points = [p for r in rows for p in row_points(r.kind, r.timestep, r.value, r.data)]
+        points.sort(key=lambda p: (p[0], p[1]))
+        writer = self.writers.get(state.run)
+        count = 0
+        for tag, step, value in points:
+            if step <= state.steps.get(tag, -1):
+                continue  # never a duplicate or a step going backwards
+            writer.add_summary(scalar(tag, value), global_step=step)
+            state.steps[tag] = step
+            count += 1
+        state.rows = sorted([list(p) for p in written | {(int(r.id), int(r.attempt)) for r in rows}])
+        if count:
+            result.points += count
+            result.runs.append(state.run)
 
 
 def export(store: Store, out: Path, *, only: Sequence[str] = ()) -> PassResult:
