@@ -19,6 +19,8 @@ for: torch (2 s) for ``fa plan`` and ``fa status``, which never train.
 
 from __future__ import annotations
 
+import sys
+import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -281,3 +283,17 @@ def results(db: str | None = None, *, metric: str = "eval") -> pandas.DataFrame:
         points = list(zip(xs.tolist(), ys.tolist(), strict=True)) or [(float("nan"), float("nan"))]
         rows.extend({**base, "timestep": t, "value": y} for t, y in points)
     return pd.DataFrame(rows)
+
+
+class _Library(types.ModuleType):
+    """This package's module type: an API name stays the function when a subpackage of the same
+    name is imported (Python sets each submodule on its package: ``import fa_cli.report`` would
+    otherwise replace :func:`report`). The subpackage itself stays ``sys.modules["fa_cli.report"]``."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in __all__ and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Library

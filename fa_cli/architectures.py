@@ -98,7 +98,7 @@ class Architecture:
     :param label: its name in figures and tables
     :param colour: its matplotlib colour in figures that compare architectures (paper Fig 4)
     :param cost: time per training step relative to ``mlp``, for CPU-hour estimates
-        (measured on LunarLander, BENCHMARKS.md sections 6 and 6b)
+        (measured on LunarLander by bench/bench_arch.py)
     :param extractor: ``"module:Class"`` of its SB3 ``BaseFeaturesExtractor``; None for vanilla PPO
     :param defaults: the documented defaults of the extractor's keyword arguments (beside
         ``observation_space`` and ``frame_stack``); a spec's ``arch_kwargs`` override them

@@ -385,8 +385,8 @@ def fold_functions(kernels: Any) -> tuple[Any, Any]:
 # on tensors that stay in the core's cache between them instead of passing through memory each
 # time, and groups are not so small that each op's fixed cost dominates. Frame Attention's weights
 # are B*d*d*heads values: a minibatch of 64 at 28 tokens holds 200,704, one group (two groups of 32
-# measured 3-6% slower per minibatch on quiet cores); at 108 tokens 3.0 M, 12 MB, in groups of 8
-# (12% less time per PPO step, BENCHMARKS.md section 6).
+# are slower); at 108 tokens 3.0 M, 12 MB, in groups of 8, which is faster per PPO step than one
+# group (bench/bench_minibatch.py measures it).
 _ATTENTION_GROUP_VALUES = 400_000
 
 
