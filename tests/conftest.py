@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from pg_server import start_private_server
+
 REPO = Path(__file__).resolve().parent.parent
 os.environ.setdefault("COLUMNS", "200")  # rich tables of in-process commands as wide as a subprocess's
 FA = [sys.executable, "-m", "fa_cli.cli"]
@@ -23,19 +25,28 @@ def sqlite_url(tmp_path: Path) -> str:
     return f"sqlite:///{tmp_path / 'runs.sqlite'}"
 
 
-def _pg_admin_url() -> str | None:
-    return os.environ.get("FA_TEST_PG_URL")
+@pytest.fixture(scope="session")
+def pg_admin_url() -> Iterator[str]:
+    """A PostgreSQL server's admin database: ``FA_TEST_PG_URL`` when set (``.ci/run`` sets it),
+    else a private server started for this test session from the installed PostgreSQL."""
+    if os.environ.get("FA_TEST_PG_URL"):
+        yield os.environ["FA_TEST_PG_URL"]
+        return
+    try:
+        server = start_private_server()
+    except RuntimeError as exc:
+        pytest.skip(f"PostgreSQL tests: {exc}; or set FA_TEST_PG_URL, e.g. "
+                    "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+    try:
+        yield server.url
+    finally:
+        server.remove()
 
 
 @pytest.fixture
-def pg_url() -> Iterator[str]:
-    """A fresh, empty PostgreSQL database for one test, dropped afterwards.
-
-    Runs when FA_TEST_PG_URL names a server's admin database (``.ci/run`` sets it).
-    """
-    admin = _pg_admin_url()
-    if not admin:
-        pytest.skip("PostgreSQL tests need FA_TEST_PG_URL, e.g. postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+def pg_url(pg_admin_url: str) -> Iterator[str]:
+    """A fresh, empty PostgreSQL database for one test, dropped afterwards."""
+    admin = pg_admin_url
     from sqlalchemy import create_engine, text
 
     name = f"fa_test_{uuid.uuid4().hex[:10]}"
@@ -76,7 +87,7 @@ def run_fa(*args: str, cwd: Path | None = None, timeout: float = 600, env: dict[
 def run_fa_process(*args: str, cwd: Path | None = None, timeout: float = 600, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     """Run the real ``fa`` in a subprocess (workers are real processes)."""
     full_env = {**os.environ, "COLUMNS": "200", **(env or {})}
-    return subprocess.run([*FA, *args], cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout, env=full_env)
+    return subprocess.run([*FA, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env)
 
 
 def run_fa_in_process(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -149,6 +160,34 @@ def wait_for(predicate, timeout: float = 300, what: str = "condition", *, tolera
 # --------------------------------------------------------------------------- the two tiers
 
 _LEFT_OUT = pytest.StashKey[int]()  # how many slow tests this run leaves out
+_USER_FILES = pytest.StashKey[dict[str, tuple[int, int]]]()
+
+
+@pytest.fixture(autouse=True)
+def _in_a_scratch_folder(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every test runs in a folder of its own, without the user's FA_DB: a command that falls
+    back to ./runs.sqlite opens a scratch file, never the checkout's database."""
+    monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))
+    monkeypatch.delenv("FA_DB", raising=False)
+
+
+def _user_databases() -> dict[str, tuple[int, int]]:
+    """The default database a user's `fa` commands in the checkout write (the quick start's), with its WAL files."""
+    paths = (REPO / name for name in ("runs.sqlite", "runs.sqlite-wal", "runs.sqlite-shm"))
+    return {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in paths if p.is_file()}
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    session.config.stash[_USER_FILES] = _user_databases()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Fail the run if any test touched the checkout's own databases (the quick start's runs.sqlite)."""
+    before = session.config.stash.get(_USER_FILES, None)
+    if before is not None and _user_databases() != before:
+        session.config.stash[_USER_FILES] = _user_databases()
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+        print(f"\nerror: the tests changed the checkout's own runs.sqlite (in {REPO}): a test opened the user's database")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

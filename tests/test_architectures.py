@@ -135,7 +135,7 @@ def _imports_after(*args: str) -> dict:
 def test_plan_dry_run_and_status_do_not_import_torch(tmp_path: Path) -> None:
     db = str(tmp_path / "runs.sqlite")
     assert _imports_after("plan", "jobs/paper.toml", "--dry-run", "--db", db) == {"code": 0, "heavy": []}
-    assert runner.invoke(app, ["plan", "jobs/smoke.toml", "--db", db]).exit_code == 0
+    assert runner.invoke(app, ["plan", str(REPO / "jobs/smoke.toml"), "--db", db]).exit_code == 0
     assert _imports_after("status", "--db", db) == {"code": 0, "heavy": []}
     assert _imports_after("plan", "jobs/paper.toml", "--dry-run", "--db", db) == {"code": 0, "heavy": []}
 
@@ -158,7 +158,7 @@ def test_plan_dry_run_against_a_newer_database_is_one_line(tmp_path: Path) -> No
     with store.write() as conn:
         conn.execute(text("UPDATE alembic_version SET version_num = '9999'"))
     store.dispose()
-    result = runner.invoke(app, ["plan", "jobs/smoke.toml", "--dry-run", "--db", db])
+    result = runner.invoke(app, ["plan", str(REPO / "jobs/smoke.toml"), "--dry-run", "--db", db])
     assert result.exit_code == 2, result.output
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "newer than this fa" in lines[0], result.output

@@ -12,12 +12,9 @@ import contextlib
 import functools
 import os
 import re
-import shutil
 import signal
-import socket
 import sqlite3
 import subprocess
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,6 +26,7 @@ from fa_cli.store import Attempt, Job, open_store
 
 from conftest import FA, REPO, job_row, run_fa, write_spec
 from conftest import wait_for as _wait_for
+from pg_server import PrivateServer, free_port, start_private_server
 
 pytestmark = pytest.mark.slow  # real faults: a private PostgreSQL stopped and made read-only, full disks, immutable files
 
@@ -208,57 +206,12 @@ def test_sqlite_made_immutable_mid_run_costs_no_attempt_and_the_worker_stops_in_
 # --- PostgreSQL stopped under a worker ------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class PrivateServer:
-    """A PostgreSQL server of our own (so stopping it disturbs nobody), run as the postgres user."""
-
-    def __init__(self) -> None:
-        self.bin = Path(subprocess.run(["pg_config", "--bindir"], capture_output=True, text=True).stdout.strip() or "/usr/lib/postgresql/15/bin")
-        self.dir = Path(tempfile.mkdtemp(prefix="fa_pg_"))
-        self.port = _free_port()
-        shutil.chown(self.dir, "postgres", "postgres")
-        self._as_postgres(str(self.bin / "initdb"), "-D", str(self.dir / "data"), "--auth=trust", "-U", "postgres")
-
-    def _as_postgres(self, *cmd: str) -> None:
-        subprocess.run(["runuser", "-u", "postgres", "--", *cmd], check=True, capture_output=True, timeout=120)
-
-    def start(self) -> None:
-        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w",
-                          "-o", f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1", "start")
-
-    def stop(self) -> None:
-        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-m", "fast", "-w", "stop")
-
-    def sql(self, *statements: str) -> None:
-        """Each statement in its own transaction, all in one session."""
-        args = [a for st in statements for a in ("-c", st)]
-        subprocess.run(["psql", "-X", "-q", "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres", "-d", "postgres", *args],
-                       check=True, capture_output=True, timeout=60)
-
-    @property
-    def url(self) -> str:
-        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
-
-    def remove(self) -> None:
-        with contextlib.suppress(Exception):
-            self.stop()
-        shutil.rmtree(self.dir, ignore_errors=True)
-
-
 @pytest.fixture
 def private_pg() -> Iterator[PrivateServer]:
-    if not ROOT or shutil.which("runuser") is None:
-        pytest.skip("a private PostgreSQL server needs root (to run it as the postgres user)")
     try:
-        server = PrivateServer()
-        server.start()
-    except (subprocess.CalledProcessError, FileNotFoundError, KeyError, LookupError) as exc:
-        pytest.skip(f"cannot start a private PostgreSQL server: {exc}")
+        server = start_private_server()
+    except RuntimeError as exc:
+        pytest.skip(str(exc))
     try:
         yield server
     finally:
@@ -437,7 +390,7 @@ def test_reading_commands_leave_a_zero_byte_file_alone(tmp_path: Path) -> None:
 
 def test_dry_run_against_an_unreachable_database_fails_instead_of_counting_against_none(tmp_path: Path) -> None:
     spec = write_spec(tmp_path / "spec.toml")
-    gone = run_fa("plan", str(spec), "--dry-run", "--db", f"postgresql+psycopg://postgres@127.0.0.1:{_free_port()}/nothing")
+    gone = run_fa("plan", str(spec), "--dry-run", "--db", f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/nothing")
     assert gone.returncode == 1 and "cannot open database" in one_error_line(gone.stderr), gone.stdout + gone.stderr
     missing = tmp_path / "not-yet.sqlite"
     fresh = run_fa("plan", str(spec), "--dry-run", "--db", str(missing))
