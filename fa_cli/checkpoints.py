@@ -91,13 +91,16 @@ def build_model(config: JobConfig, venv: VecEnv) -> PPO:
     """
     from stable_baselines3 import PPO
 
-    from fa_cli.nets import policy_for
+    from fa_cli.nets import clip_each_module, policy_for
 
     ppo_kwargs = dict(config.ppo)
     policy, policy_kwargs = policy_for(
         config.arch, ppo_kwargs.pop("policy_kwargs", {}), config.arch_kwargs, config.attention_in, config.frame_stack
     )
-    return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
+    model = PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
+    if config.grad_clip == "per_module":
+        clip_each_module(model)
+    return model
 
 
 # --- the codec ------------------------------------------------------------------------------

@@ -16,10 +16,14 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from fa_cli.architectures import ARCHS  # the architectures' one registry (torch-free)
+from fa_cli.presets import preset_for
 
 NOISE_TYPES = ("none", "ramp", "uniform", "gaussian")
 NOISE_MODES = ("append", "corrupt")
 ATTENTION_IN = ("actor", "both")
+# How PPO's gradient is clipped at max_grad_norm: SB3's one clip of the whole policy, or (a
+# labelled control, not SB3's PPO) each of the extractor, actor and critic on its own.
+GRAD_CLIPS = ("global", "per_module")
 
 # --- Defaults ----------------------------------------------------------------------------
 # Each written once here; the commands, the spec reader, the worker and the store read them.
@@ -103,11 +107,15 @@ class NoiseConfig:
     :param type: ``none``, ``ramp``, ``uniform`` or ``gaussian``
     :param dims: number of noisy dimensions k (0 when ``type`` is ``none``)
     :param mode: ``append`` inserts k noisy features; ``corrupt`` adds noise onto k real ones
+    :param scale: multiplies every noise value (the uniform bound, the Gaussian's standard
+        deviation, the ramp's slope): 1 is the paper's noise; other values are the input-scale
+        control and show in the run's :attr:`JobConfig.variant`
     """
 
     type: str = "none"
     dims: int = 0
     mode: str = "append"
+    scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.type not in NOISE_TYPES:
@@ -119,6 +127,8 @@ class NoiseConfig:
                 raise ConfigError(f"noise dims must be 0 when noise type is 'none' (got {self.dims})")
         elif self.dims < 1:
             raise ConfigError(f"noise dims must be >= 1 for noise type {self.type!r} (got {self.dims})")
+        if isinstance(self.scale, bool) or not isinstance(self.scale, int | float) or not 0 < self.scale < 1e6:
+            raise ConfigError(f"noise scale must be a number above 0 and below 1e6 (got {self.scale!r})")
 
     @property
     def appended(self) -> int:
@@ -132,6 +142,10 @@ class NoiseConfig:
             return "clean"
         suffix = "" if self.mode == "append" else "-corrupt"
         return f"{self.type}-{self.dims}{suffix}"
+
+
+# JobConfig fields added after runs were stored, with the default their stored configs mean.
+_LATER_FIELDS = {"grad_clip": "global"}
 
 
 @dataclass(frozen=True)
@@ -150,6 +164,7 @@ class JobConfig:
         ``policy_kwargs.activation_fn`` is a name such as ``"relu"``
     :param arch_kwargs: hyperparameters of the attention extractor (d_model, heads, ...)
     :param attention_in: ``actor`` (critic reads the flat observation) or ``both``
+    :param grad_clip: :data:`GRAD_CLIPS`: ``global`` is SB3's; ``per_module`` is a control
     :param eval_points: number of evaluations over the run (README, reading 8)
     :param eval_episodes: deterministic episodes per evaluation
     """
@@ -165,6 +180,7 @@ class JobConfig:
     ppo: dict[str, Any] = field(default_factory=dict)
     arch_kwargs: dict[str, Any] = field(default_factory=dict)
     attention_in: str = "actor"
+    grad_clip: str = "global"
     eval_points: int = DEFAULT_EVAL_POINTS
     eval_episodes: int = DEFAULT_EVAL_EPISODES
     phase: str = field(default="default", compare=False)
@@ -174,6 +190,8 @@ class JobConfig:
             raise ConfigError(f"unknown arch {self.arch!r}; allowed: {', '.join(ARCHS)}")
         if self.attention_in not in ATTENTION_IN:
             raise ConfigError(f"unknown attention_in {self.attention_in!r}; allowed: {', '.join(ATTENTION_IN)}")
+        if self.grad_clip not in GRAD_CLIPS:
+            raise ConfigError(f"unknown grad_clip {self.grad_clip!r}; allowed: {', '.join(GRAD_CLIPS)}")
         for name in ("frame_stack", "timesteps", "n_envs", "eval_points", "eval_episodes"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -199,9 +217,18 @@ class JobConfig:
         return cls(**data)
 
     def canonical_json(self) -> str:
-        """The identity of the run: every field but ``phase``, keys sorted."""
-        data = self._shallow_dict()  # json.dumps only reads it: no copy needed
+        """The identity of the run: every field but ``phase``, keys sorted.
+
+        Fields added after runs were stored (:data:`_LATER_FIELDS`) enter it only when they
+        depart from their default, so every stored job keeps its key.
+        """
+        data = self._shallow_dict()
         del data["phase"]
+        for name, default in _LATER_FIELDS.items():
+            if data[name] == default:
+                del data[name]
+        if data["noise"]["scale"] == 1.0:
+            data["noise"] = {k: v for k, v in data["noise"].items() if k != "scale"}
         return json.dumps(data, sort_keys=True, separators=(",", ":"))
 
     @property
@@ -210,9 +237,27 @@ class JobConfig:
         return hashlib.sha256(self.canonical_json().encode()).hexdigest()[:16]
 
     @property
+    def variant(self) -> str:
+        """How the run departs from the paper's setup, as ``+``-joined tags (``""`` for none):
+        ``normalize`` / ``no-normalize`` (VecNormalize other than the env's preset),
+        ``attention-both`` (an attention arch's extractor in the critic too), ``clip-per-module``,
+        ``noise-x<scale>``. Runs of different variants are different conditions."""
+        tags = []
+        if self.normalize != preset_for(self.env_id)["normalize"]:
+            tags.append("normalize" if self.normalize else "no-normalize")
+        if self.attention_in == "both" and self.arch != "mlp":
+            tags.append("attention-both")
+        if self.grad_clip == "per_module":
+            tags.append("clip-per-module")
+        if self.noise.scale != 1.0:
+            tags.append(f"noise-x{self.noise.scale:g}")
+        return "+".join(tags)
+
+    @property
     def condition(self) -> str:
-        """What a report groups seeds by: env, arch, stack and noise."""
-        return f"{self.env_id}|{self.arch}|F{self.frame_stack}|{self.noise.label}"
+        """What a report groups seeds by: env, arch, stack, noise, and the variant if any."""
+        label = f"{self.env_id}|{self.arch}|F{self.frame_stack}|{self.noise.label}"
+        return f"{label}|{self.variant}" if self.variant else label
 
     @property
     def rollout_steps(self) -> int:

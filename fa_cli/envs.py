@@ -202,12 +202,12 @@ def noisy_positions(d: int, noise: NoiseConfig, seed: int) -> list[int]:
     return sorted(int(i) for i in rng.choice(size, size=k, replace=False))
 
 
-def _noise_bounds(noise_type: str) -> tuple[float, float]:
+def _noise_bounds(noise: NoiseConfig) -> tuple[float, float]:
     """The range of one noise value, for an honest observation space."""
-    if noise_type == "ramp":
-        return 0.0, RAMP_SLOPE * RAMP_STEPS
-    if noise_type == "uniform":
-        return -UNIFORM_BOUND, UNIFORM_BOUND
+    if noise.type == "ramp":
+        return 0.0, RAMP_SLOPE * RAMP_STEPS * noise.scale
+    if noise.type == "uniform":
+        return -UNIFORM_BOUND * noise.scale, UNIFORM_BOUND * noise.scale
     return -math.inf, math.inf
 
 
@@ -238,7 +238,7 @@ class NoiseObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._k = len(self.positions)
         self._pos = np.asarray(self.positions, dtype=np.intp)
 
-        lo_n, hi_n = _noise_bounds(noise.type)
+        lo_n, hi_n = _noise_bounds(noise)
         low = base.low.astype(np.float64)
         high = base.high.astype(np.float64)
         if noise.type == "none":
@@ -278,11 +278,13 @@ class NoiseObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return super().step(action)
 
     def _values(self) -> np.ndarray:
+        scale = self.noise.scale
         if self.noise.type == "ramp":
-            return np.full(self._k, RAMP_SLOPE * min(self._t, RAMP_STEPS))
+            return np.full(self._k, RAMP_SLOPE * min(self._t, RAMP_STEPS) * scale)
         if self.noise.type == "uniform":
-            return self._rng.uniform(-UNIFORM_BOUND, UNIFORM_BOUND, size=self._k)
-        return self._rng.standard_normal(self._k)
+            return self._rng.uniform(-UNIFORM_BOUND * scale, UNIFORM_BOUND * scale, size=self._k)
+        values = self._rng.standard_normal(self._k)
+        return values * scale if scale != 1.0 else values
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
         obs = np.asarray(observation, dtype=np.float32)

@@ -10,6 +10,7 @@ different keys must all match.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -18,8 +19,9 @@ from sqlalchemy import ColumnElement, and_, or_, true
 from fa_cli.config import NOISE_MODES, NOISE_TYPES, FaError, JobConfig
 from fa_cli.store import Job
 
-FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "noise_mode", "dims", "seed")
+FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "noise_mode", "dims", "seed", "variant")
 _INTEGER_KEYS = ("frame_stack", "dims", "seed")
+_VARIANT = re.compile(r"[a-z0-9.+-]+")  # JobConfig.variant's tags, or "none"
 
 
 class FilterError(FaError, ValueError):
@@ -63,6 +65,10 @@ def parse_filters(items: Sequence[str], option: str = "--only") -> Filters:
             raise FilterError(
                 f"{option} {item!r}: a noise label is 'clean' or TYPE-DIMS[-corrupt], e.g. {option} noise=uniform-20"
             )
+        if key == "variant" and not _VARIANT.fullmatch(value):
+            raise FilterError(
+                f"{option} {item!r}: a variant is 'none' or tags joined by '+', e.g. {option} variant=normalize"
+            )
         values.setdefault(key, set()).add(value)
     return Filters({key: frozenset(v) for key, v in values.items()})
 
@@ -78,6 +84,7 @@ def job_fields(config: JobConfig) -> dict[str, str]:
         "noise_type": config.noise.type,
         "noise_mode": config.noise.mode,
         "dims": str(config.noise.dims),
+        "variant": config.variant or "none",
         "seed": str(config.seed),
     }
 
@@ -96,6 +103,11 @@ def _noise_parts(label: str) -> tuple[str, int, str] | None:
 
 
 def _column_test(key: str, value: str) -> ColumnElement[bool]:
+    if key == "variant":
+        # The variant is the condition's fifth part (JobConfig.condition): none, or "...|<tags>".
+        if value == "none":
+            return ~Job.condition.like("%|%|%|%|%")
+        return Job.condition.like(f"%|%|%|%|{value}")  # tags hold no LIKE wildcard (parse_filters)
     if key == "noise":
         noise_type, dims, mode = _noise_parts(value)  # type: ignore[misc]  # validated by parse_filters
         if noise_type == "none":

@@ -1269,6 +1269,47 @@ def policy_for(
     return ActorCriticPolicy, kwargs
 
 
+# Which module of an SB3 actor-critic policy a parameter belongs to, by its name's first part.
+GRADIENT_MODULES = {
+    "features_extractor": "extractor", "pi_features_extractor": "extractor", "vf_features_extractor": "extractor",
+    "mlp_extractor.value_net": "critic", "value_net": "critic",
+}
+
+
+def gradient_module(name: str) -> str:
+    """``extractor``, ``actor`` or ``critic`` for a policy parameter's name."""
+    for prefix, module in GRADIENT_MODULES.items():
+        if name == prefix or name.startswith(prefix + "."):
+            return module
+    return "actor"  # mlp_extractor.policy_net, action_net, log_std
+
+
+def clip_each_module(model: Any) -> None:
+    """Clip the extractor's, the actor's and the critic's gradient each at ``max_grad_norm``
+    on its own, instead of SB3's one clip of the whole policy (``grad_clip = "per_module"``).
+
+    A control, not SB3's PPO: under the global clip a large critic gradient scales every
+    module's step down together. SB3's own clip is disabled (``max_grad_norm`` = inf, where
+    ``clip_grad_norm_`` changes nothing) and a step pre-hook of the policy's optimizer clips
+    the modules just before each Adam step. ``model.fa_per_module_clip`` keeps the norm.
+
+    :param model: a freshly built ``PPO``
+    """
+    max_norm = float(model.max_grad_norm)
+    groups: dict[str, list[th.Tensor]] = {}
+    for name, parameter in model.policy.named_parameters():
+        if parameter.requires_grad:
+            groups.setdefault(gradient_module(name), []).append(parameter)
+
+    def clip(optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        for parameters in groups.values():
+            th.nn.utils.clip_grad_norm_(parameters, max_norm)
+
+    model.policy.optimizer.register_step_pre_hook(clip)
+    model.max_grad_norm = math.inf
+    model.fa_per_module_clip = max_norm
+
+
 def actor_attention(policy: Any) -> th.Tensor | None:
     """The actor extractor's last attention weights (B x heads x T x T), or None.
 
@@ -1292,6 +1333,8 @@ __all__ = [
     "SelectiveAttentionExtractor",
     "SplitMlpExtractor",
     "actor_attention",
+    "clip_each_module",
+    "gradient_module",
     "policy_for",
     "resolve_activation",
     "shallow_mlp",

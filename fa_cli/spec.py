@@ -38,7 +38,7 @@ PHASE_KEYS = {
     "env": "gymnasium id or list of ids",
     "arch": f"architecture or list of: {', '.join(ARCHS)}",
     "frame_stack": f"int or list of ints, 1 to {limits.MAX_FRAME_STACK}",
-    "noise": "'none', or a table {type = [...], dims = [...], mode = 'append'|'corrupt'}",
+    "noise": "'none', or a table {type = [...], dims = [...], mode = 'append'|'corrupt', scale = 1.0}",
     "seeds": "list of seeds (or an int n meaning 0..n-1)",
     "timesteps": "training budget in steps (rounded up to whole rollouts)",
     "n_envs": "parallel training envs",
@@ -46,12 +46,13 @@ PHASE_KEYS = {
     "ppo": "table of SB3 PPO keyword overrides",
     "arch_kwargs": "table of attention hyperparameters",
     "attention_in": "'actor' or 'both'",
+    "grad_clip": "'global' (SB3's) or 'per_module' (a control)",
     "eval_points": "evaluations per run",
     "eval_episodes": "episodes per evaluation",
     "priority": "higher runs first",
     "max_attempts": "claims before a job is failed",
 }
-NOISE_KEYS = {"type", "dims", "mode"}
+NOISE_KEYS = {"type", "dims", "mode", "scale"}
 
 
 class SpecError(FaError, ValueError):
@@ -253,6 +254,9 @@ def _noise_grid(value: Any) -> list[NoiseConfig]:
     dims = value.get("dims", [])
     dims = dims if isinstance(dims, list) else [dims]
     mode = value.get("mode", "append")
+    scale = value.get("scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, int | float):
+        raise SpecError(f"key 'noise.scale' has {scale!r}; expected a number above 0 (1 is the paper's noise)")
     if not types:
         raise SpecError("key 'noise.type' is an empty list; give at least one noise type")
     grid = []
@@ -266,7 +270,7 @@ def _noise_grid(value: Any) -> list[NoiseConfig]:
             if not isinstance(k, int) or isinstance(k, bool):
                 raise SpecError(f"key 'noise.dims' has {k!r}; expected integers >= 1")
             _within("noise.dims", k, "MAX_NOISE_DIMS", " noisy dims")
-            grid.append(NoiseConfig(type=noise_type, dims=k, mode=mode))
+            grid.append(NoiseConfig(type=noise_type, dims=k, mode=mode, scale=float(scale)))
     return grid
 
 
@@ -401,7 +405,9 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
                 normalize=normalize,
                 ppo=ppo,
                 arch_kwargs=_arch_kwargs_for(arch, merged.get("arch_kwargs", {}), archs),
-                attention_in=merged.get("attention_in", "actor"),
+                # An MLP has no attention to place: one key and one condition whatever the phase says.
+                attention_in=merged.get("attention_in", "actor") if arch != "mlp" else "actor",
+                grad_clip=merged.get("grad_clip", "global"),
                 eval_points=eval_points,
                 eval_episodes=eval_episodes,
                 phase=merged["name"],

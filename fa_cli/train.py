@@ -38,7 +38,7 @@ from fa_cli import queue, records
 from fa_cli.checkpoints import build_model, load_model, pack_checkpoint, resume_point, restore_rng
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, JobConfig
 from fa_cli.envs import build_vec_env, env_seed
-from fa_cli.nets import actor_attention
+from fa_cli.nets import actor_attention, gradient_module
 from fa_cli.states import Outcome
 from fa_cli.store import Store
 
@@ -126,42 +126,33 @@ class EpisodeRecorder(BaseCallback):
         return episodes
 
 
-# Which module of an SB3 actor-critic policy a parameter belongs to, by its name's first part.
-GRADIENT_MODULES = {
-    "features_extractor": "extractor", "pi_features_extractor": "extractor", "vf_features_extractor": "extractor",
-    "mlp_extractor.value_net": "critic", "value_net": "critic",
-}
 # Per-module gradient norms are measured on every GRADIENT_SAMPLE_EVERY-th minibatch: an update
 # has hundreds (LunarLander 1,024, Ant 1,280), and a sample keeps the cost off the training step.
 GRADIENT_SAMPLE_EVERY = 8
 
 
-def gradient_module(name: str) -> str:
-    """``extractor``, ``actor`` or ``critic`` for a policy parameter's name."""
-    for prefix, module in GRADIENT_MODULES.items():
-        if name == prefix or name.startswith(prefix + "."):
-            return module
-    return "actor"  # mlp_extractor.policy_net, action_net, log_std
-
-
 class GradientNorms:
-    """Per-module gradient norms of PPO's minibatches, before and after SB3's global clip.
+    """Per-module gradient norms of PPO's minibatches, before and after the clip.
 
     SB3 clips the whole policy's gradient at ``max_grad_norm`` (``clip_grad_norm_``), so a
     module's clipped norm is its own norm times the one factor min(1, max / (total + 1e-6)):
-    measuring the gradients as backward produces them gives both. A hook on the parameters
+    measuring the gradients as backward produces them gives both. Under the per-module clip
+    (``grad_clip = "per_module"``, :func:`fa_cli.nets.clip_each_module`) each module has its
+    own factor min(1, max / (norm + 1e-6)), and ``grad/clip_factor`` is left out. A hook on the parameters
     (``register_multi_grad_hook``) sees each backward's gradients once they are all computed.
 
     :param policy: the PPO policy whose gradients to measure
     :param max_grad_norm: PPO's ``max_grad_norm``
+    :param per_module: whether each module is clipped on its own
     :param every: measure one minibatch in this many
     """
 
-    def __init__(self, policy: torch.nn.Module, max_grad_norm: float, every: int = GRADIENT_SAMPLE_EVERY):
+    def __init__(self, policy: torch.nn.Module, max_grad_norm: float, every: int = GRADIENT_SAMPLE_EVERY,
+                 per_module: bool = False):
         named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
         self.modules = sorted({gradient_module(n) for n, _ in named})
         self._module_of = [self.modules.index(gradient_module(n)) for n, _ in named]
-        self.max_grad_norm, self.every = float(max_grad_norm), every
+        self.max_grad_norm, self.every, self.per_module = float(max_grad_norm), every, per_module
         self._calls = 0
         self._sums: list[float] = []  # per module: sum of norms before the clip; then the clipped ones; then the factor
         self._samples = 0
@@ -179,8 +170,11 @@ class GradientNorms:
         for (i, _), norm in zip(present, torch.stack(norms).tolist(), strict=True):
             squares[self._module_of[i]] += norm * norm
         pre = [math.sqrt(x) for x in squares]
-        factor = min(1.0, self.max_grad_norm / (math.sqrt(sum(squares)) + 1e-6))
-        row = pre + [x * factor for x in pre] + [factor]
+        if self.per_module:
+            row = pre + [x * min(1.0, self.max_grad_norm / (x + 1e-6)) for x in pre] + [math.nan]
+        else:
+            factor = min(1.0, self.max_grad_norm / (math.sqrt(sum(squares)) + 1e-6))
+            row = pre + [x * factor for x in pre] + [factor]
         self._sums = row if not self._sums else [a + b for a, b in zip(self._sums, row, strict=True)]
         self._samples += 1
 
@@ -193,7 +187,8 @@ class GradientNorms:
         k = len(self.modules)
         out = {f"grad/{m}_norm": means[i] for i, m in enumerate(self.modules)}
         out.update({f"grad/{m}_norm_clipped": means[k + i] for i, m in enumerate(self.modules)})
-        out["grad/clip_factor"] = means[-1]
+        if not self.per_module:
+            out["grad/clip_factor"] = means[-1]
         self._sums, self._samples = [], 0
         return out
 
@@ -220,7 +215,9 @@ class DiagnosticsRecorder(BaseCallback):
         self._gradients: GradientNorms | None = None
 
     def _on_training_start(self) -> None:
-        self._gradients = GradientNorms(self.model.policy, self.model.max_grad_norm)
+        clip = getattr(self.model, "fa_per_module_clip", None)  # set by build_model for grad_clip = "per_module"
+        self._gradients = GradientNorms(self.model.policy, clip if clip is not None else self.model.max_grad_norm,
+                                        per_module=clip is not None)
 
     def _on_rollout_start(self) -> None:
         self.take_diagnostics()  # the update that just ran trained on the rollout that ended here

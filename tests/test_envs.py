@@ -104,6 +104,19 @@ def test_uniform_and_gaussian_statistics() -> None:
     assert np.all(env.observation_space.low[env.positions] == -np.inf)
 
 
+def test_noise_scale_multiplies_every_kind_and_the_space_says_so() -> None:
+    for kind, scale in (("uniform", 0.05), ("gaussian", 0.5), ("ramp", 2.0)):
+        plain = NoiseObservation(Endless(), NoiseConfig(kind, 4), seed=3)
+        scaled = NoiseObservation(Endless(), NoiseConfig(kind, 4, scale=scale), seed=3)
+        a = _rollout(plain, 200, seed=0)[:, plain.positions]
+        b = _rollout(scaled, 200, seed=0)[:, scaled.positions]
+        np.testing.assert_allclose(b, a * scale, rtol=1e-5, atol=1e-7)  # the same stream, scaled
+        np.testing.assert_allclose(scaled.observation_space.high[scaled.positions],
+                                   plain.observation_space.high[plain.positions] * scale, rtol=1e-6)
+    with pytest.raises(ConfigError, match="noise scale"):
+        NoiseConfig("uniform", 4, scale=0.0)
+
+
 # ------------------------------------------------------------ positions, seeds
 
 

@@ -46,6 +46,18 @@ frame_stack = 4
 noise = { type = "ramp", dims = 8, mode = "corrupt" }
 """
 
+# A control: the same noise label as the noise phase's uniform-20, a condition of its own.
+CONTROL_PHASE = """
+[[phase]]
+name = "control"
+env = "LunarLanderContinuous-v3"
+arch = "frame_attention"
+frame_stack = 4
+noise = { type = "uniform", dims = 20, scale = 0.1 }
+normalize = true
+grad_clip = "per_module"
+"""
+
 CASES = [
     [],
     ["arch=mlp"],
@@ -59,12 +71,15 @@ CASES = [
     ["frame_stack=1"],
     ["seed=1", "phase=noise"],
     ["env=LunarLanderContinuous-v3", "phase=clean", "phase=ramp-additive"],
+    ["variant=none", "noise=uniform-20"],
+    ["variant=normalize+clip-per-module+noise-x0.1"],
+    ["variant=normalize"],  # not a variant that was planned: nothing
 ]
 
 
-def planned_db(url: str, tmp_path: Path) -> list[tuple[int, JobConfig]]:
+def planned_db(url: str, tmp_path: Path, spec_text: str = GRID_SPEC) -> list[tuple[int, JobConfig]]:
     spec = tmp_path / "grid.toml"
-    spec.write_text(GRID_SPEC)
+    spec.write_text(spec_text)
     store = open_store(url)
     queue.add_jobs(store, expand_spec(spec))
     with store.read() as conn:
@@ -72,8 +87,8 @@ def planned_db(url: str, tmp_path: Path) -> list[tuple[int, JobConfig]]:
 
 
 def test_sql_clause_selects_exactly_what_the_config_test_selects(db_url: str, tmp_path: Path) -> None:
-    jobs = planned_db(db_url, tmp_path)
-    assert len(jobs) == 8 + 16 + 2
+    jobs = planned_db(db_url, tmp_path, GRID_SPEC + CONTROL_PHASE)
+    assert len(jobs) == 8 + 16 + 2 + 2
     store = open_store(db_url)
     for items in CASES:
         filters = parse_filters(items)
@@ -81,8 +96,10 @@ def test_sql_clause_selects_exactly_what_the_config_test_selects(db_url: str, tm
         with store.read() as conn:
             selected = set(conn.execute(select(Job.id).where(filters.clause())).scalars())
         assert selected == expected, items
-    assert len({job_id for job_id, c in jobs if parse_filters(["noise=uniform-20"]).matches(c)}) == 4
+    assert len({job_id for job_id, c in jobs if parse_filters(["noise=uniform-20"]).matches(c)}) == 4 + 2  # controls too
     assert not any(parse_filters(["noise=ramp-8"]).matches(c) for _, c in jobs)
+    controls = {job_id for job_id, c in jobs if parse_filters(["variant=normalize+clip-per-module+noise-x0.1"]).matches(c)}
+    assert len(controls) == 2 and len({job_id for job_id, c in jobs if parse_filters(["noise=uniform-20"]).matches(c)} - controls) == 4
 
 
 @pytest.mark.parametrize(
@@ -94,6 +111,7 @@ def test_sql_clause_selects_exactly_what_the_config_test_selects(db_url: str, tm
         ("noise=uniform", "TYPE-DIMS[-corrupt]"),
         ("noise=none-3", "TYPE-DIMS[-corrupt]"),
         ("noise=uniform-20-sideways", "TYPE-DIMS[-corrupt]"),
+        ("variant=50%", "tags joined by '+'"),
     ],
 )
 def test_malformed_filters_name_the_option_and_the_fix(item: str, words: str) -> None:

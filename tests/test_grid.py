@@ -32,9 +32,14 @@ def test_every_noise_width_and_stack_size_builds_and_steps(env_id: str) -> None:
 
 
 def test_paper_spec_covers_the_whole_curriculum() -> None:
-    jobs = [j.config for j in expand_spec(REPO / "jobs" / "paper.toml")]
+    planned = [j.config for j in expand_spec(REPO / "jobs" / "paper.toml")]
+    controls = [j for j in planned if j.phase.startswith("control-")]
+    assert {j.env_id for j in controls} == {"LunarLanderContinuous-v3"} and all(j.variant for j in controls)
+    assert len({j.key for j in controls}) == 54
+    jobs = [j for j in planned if not j.phase.startswith("control-")]
     keys = {j.key for j in jobs}
     assert len(keys) == 240 + 6 + 12  # plus ramp as additive noise: 8 of 8 Lunar features, 10 and 20 of Ant's 28
+    assert all(not j.variant for j in jobs)
     additive = {(j.env_id, j.arch, j.noise.dims) for j in jobs if j.noise.mode == "corrupt"}
     assert additive == {(e, a, k) for a in ("mlp", "frame_attention")
                         for e, k in (("LunarLanderContinuous-v3", 8), ("AntBulletEnv-v0", 10), ("AntBulletEnv-v0", 20))}

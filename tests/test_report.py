@@ -18,7 +18,7 @@ from sqlalchemy import insert
 
 from fa_cli import plots, records
 from fa_cli.config import JobConfig, NoiseConfig
-from fa_cli.presets import ANT, LUNAR
+from fa_cli.presets import ANT, LUNAR, preset_for
 from fa_cli.report import ReportError, build_report, print_summary
 from fa_cli.report.data import Condition, load_runs
 from fa_cli.report.tables import cost_line
@@ -127,7 +127,7 @@ def _add_job(conn, cfg: JobConfig, status: str, finals_steps: int = len(STEPS), 
 
 def _cfg(env: str, arch: str, seed: int, stack: int = 4, noise: NoiseConfig | None = None) -> JobConfig:
     return JobConfig(env_id=env, arch=arch, frame_stack=stack, noise=noise or NoiseConfig(), seed=seed,
-                     timesteps=BUDGET, eval_points=EVAL_POINTS, phase="test")
+                     normalize=preset_for(env)["normalize"], timesteps=BUDGET, eval_points=EVAL_POINTS, phase="test")
 
 
 LANDED = {"landed": 0.8, "fuel": 30.0}

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -57,6 +59,49 @@ def test_key_is_stable_and_ignores_phase() -> None:
     b = JobConfig.from_dict({**a.to_dict(), "phase": "two"})
     assert a.key == b.key and len(a.key) == 16
     assert JobConfig(env_id="LunarLanderContinuous-v3", seed=2).key != a.key
+
+
+def test_fields_added_later_keep_every_stored_jobs_key_and_condition() -> None:
+    """grad_clip and noise.scale enter the key only when they depart from their defaults, so the
+    jobs stored before they existed (the shipped example, the LunarLander run) keep their keys."""
+    import sqlite3
+
+    for path in (REPO / "runs.sqlite.example", REPO / "results" / "lunarlander.sqlite"):
+        rows = sqlite3.connect(f"file:{path}?mode=ro&immutable=1", uri=True).execute(
+            "SELECT key, condition, config FROM jobs").fetchall()
+        assert rows, path
+        for key, condition, config in rows:
+            job = JobConfig.from_dict(json.loads(config))
+            assert (job.key, job.condition, job.variant) == (key, condition, ""), path
+    base = JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention")
+    scaled = JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", noise=NoiseConfig("uniform", 20, scale=0.5))
+    assert len({base.key, replace(base, grad_clip="per_module").key, scaled.key,
+                replace(scaled, noise=NoiseConfig("uniform", 20)).key}) == 4
+
+
+def test_a_control_is_a_condition_of_its_own(tmp_path: Path) -> None:
+    spec = tmp_path / "controls.toml"
+    spec.write_text(
+        '[defaults]\nenv = "LunarLanderContinuous-v3"\nframe_stack = 4\nseeds = [0]\n'
+        '[[phase]]\nname = "paper"\narch = ["mlp", "frame_attention"]\nnoise = { type = "uniform", dims = 20 }\n'
+        '[[phase]]\nname = "control-scale"\narch = ["mlp", "frame_attention"]\nnoise = { type = "uniform", dims = 20, scale = 0.1 }\n'
+        '[[phase]]\nname = "control-critic"\narch = ["mlp", "frame_attention"]\nattention_in = "both"\nnormalize = true\n'
+        '[[phase]]\nname = "control-clip"\narch = "frame_attention"\ngrad_clip = "per_module"\n'
+    )
+    conditions = {(j.config.phase, j.config.arch): j.config.condition for j in expand_spec(spec)}
+    f4 = "LunarLanderContinuous-v3|{}|F4|"
+    assert conditions == {
+        ("paper", "mlp"): f4.format("mlp") + "uniform-20",
+        ("paper", "frame_attention"): f4.format("frame_attention") + "uniform-20",
+        ("control-scale", "mlp"): f4.format("mlp") + "uniform-20|noise-x0.1",
+        ("control-scale", "frame_attention"): f4.format("frame_attention") + "uniform-20|noise-x0.1",
+        ("control-critic", "mlp"): f4.format("mlp") + "clean|normalize",  # mlp has no attention to move
+        ("control-critic", "frame_attention"): f4.format("frame_attention") + "clean|normalize+attention-both",
+        ("control-clip", "frame_attention"): f4.format("frame_attention") + "clean|clip-per-module",
+    }
+    # Ant's preset normalizes: turning it off is the departure there.
+    assert JobConfig(env_id="AntBulletEnv-v0", normalize=False).variant == "no-normalize"
+    assert JobConfig(env_id="AntBulletEnv-v0", normalize=True).variant == ""
 
 
 def test_only_filters_and_overrides(tmp_path: Path) -> None:
@@ -143,7 +188,10 @@ def test_unreachable_database_is_one_line(tmp_path: Path) -> None:
 SHIPPED_PHASES = {  # jobs per phase of each shipped spec
     "example.toml": {"example-clean": 6, "example-uniform-20": 6},
     "grid.toml": {"grid-clean": 12, "grid-noise": 144},
-    "paper.toml": {"clean": 12, "stack-sweep": 36, "noise": 144, "ablation": 90, "ramp-additive": 6, "ramp-additive-ant": 12},
+    "paper.toml": {"clean": 12, "stack-sweep": 36, "noise": 144, "ablation": 90, "ramp-additive": 6, "ramp-additive-ant": 12,
+                   "control-normalize": 12, "control-normalize-gaussian": 6, "control-scale-uniform": 12,
+                   "control-scale-gaussian": 6, "control-attention-both": 6, "control-attention-both-ramp": 3,
+                   "control-clip": 9},
     "smoke.toml": {"smoke-clean": 4, "smoke-noise": 6, "smoke-stack": 4, "smoke-attention": 2},
 }
 

@@ -125,7 +125,8 @@ def ppo_epochs(url: str, job_id: int) -> int:
 @pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
 def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
     from fa_cli.checkpoints import build_model
-    from fa_cli.train import GradientNorms, gradient_module
+    from fa_cli.nets import gradient_module
+    from fa_cli.train import GradientNorms
 
     cfg = JobConfig(env_id="LunarLanderContinuous-v3", arch=arch, frame_stack=2, n_envs=1, seed=0)
     policy = build_model(cfg, build_vec_env(cfg)).policy
@@ -162,6 +163,39 @@ def test_gradient_norms_per_module_before_and_after_the_clip(arch: str) -> None:
     norms = [module_norms(backward(scale))["actor"] for scale in (1.0, 5.0, 2.0)]
     assert meter.take()["grad/actor_norm"] == pytest.approx((norms[0] + norms[2]) / 2, rel=1e-4)
     meter.close()
+
+
+def test_per_module_clip_clips_each_module_in_real_ppo_updates() -> None:
+    """grad_clip = "per_module": every Adam step sees each module's gradient at most max_grad_norm,
+    SB3's global clip is off, and the diagnostics say what each module got."""
+    from fa_cli.checkpoints import build_model
+    from fa_cli.nets import gradient_module
+    from fa_cli.train import DiagnosticsRecorder
+
+    cfg = JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", frame_stack=2, n_envs=2, seed=0,
+                    grad_clip="per_module", ppo={"n_steps": 64, "batch_size": 32, "n_epochs": 2, "max_grad_norm": 0.1})
+    model = build_model(cfg, build_vec_env(cfg))
+    assert model.max_grad_norm == float("inf") and model.fa_per_module_clip == 0.1
+    seen: list[dict[str, float]] = []
+
+    def record(optimizer, args, kwargs) -> None:  # runs after the clip's own pre-hook
+        squares: dict[str, float] = {}
+        for name, p in model.policy.named_parameters():
+            if p.grad is not None:
+                squares[gradient_module(name)] = squares.get(gradient_module(name), 0.0) + float(p.grad.double().pow(2).sum())
+        seen.append({m: x ** 0.5 for m, x in squares.items()})
+
+    model.policy.optimizer.register_step_pre_hook(record)
+    diagnostics = DiagnosticsRecorder()
+    model.learn(256, callback=diagnostics)
+    assert len(seen) == 2 * 2 * 4  # 256 steps: 2 rollouts of 2 x 64, each an update of 2 epochs x 4 minibatches
+    assert set(seen[0]) == {"extractor", "actor", "critic"}
+    assert all(norm <= 0.1 * (1 + 1e-4) for step in seen for norm in step.values())
+    assert any(norm > 0.099 for step in seen for norm in step.values())  # the clip did bite
+    (_, update), *_ = diagnostics.updates
+    assert "grad/clip_factor" not in update
+    for module in ("extractor", "actor", "critic"):
+        assert update[f"grad/{module}_norm_clipped"] <= min(0.1 * (1 + 1e-4), update[f"grad/{module}_norm"] + 1e-9)
 
 
 def test_attention_meter_matches_a_direct_computation() -> None:

@@ -55,6 +55,8 @@ class Condition:
     :param noise_type: ``none``, ``ramp``, ``uniform`` or ``gaussian``
     :param noise_dims: noisy dimensions k (0 for ``none``)
     :param noise_mode: ``append`` or ``corrupt``
+    :param variant: how the runs depart from the paper's setup (:attr:`fa_cli.config.JobConfig.variant`;
+        ``""`` for none): a control is a condition of its own
     """
 
     env_id: str
@@ -63,6 +65,7 @@ class Condition:
     noise_type: str = "none"
     noise_dims: int = 0
     noise_mode: str = "append"
+    variant: str = ""
 
     @property
     def clean(self) -> bool:
@@ -75,16 +78,17 @@ class Condition:
 
     @property
     def label(self) -> str:
-        """``env|arch|F<stack>|<noise label>``, as :attr:`fa_cli.config.JobConfig.condition` writes it."""
-        return f"{self.env_id}|{self.arch}|F{self.frame_stack}|{self.noise_label}"
+        """``env|arch|F<stack>|<noise label>[|<variant>]``, as :attr:`fa_cli.config.JobConfig.condition` writes it."""
+        label = f"{self.env_id}|{self.arch}|F{self.frame_stack}|{self.noise_label}"
+        return f"{label}|{self.variant}" if self.variant else label
 
     def __str__(self) -> str:
         return self.label
 
     def sort_key(self) -> tuple:
-        """Report order: env (Ant first), noise type, dims, mode, stack, then arch (MLP first)."""
+        """Report order: env (Ant first), noise type, dims, mode, stack, variant, then arch (MLP first)."""
         return (order_index(self.env_id, ENV_ORDER), self.env_id, order_index(self.noise_type, NOISE_ORDER),
-                self.noise_dims, self.noise_mode, self.frame_stack, order_index(self.arch, ARCH_ORDER), self.arch)
+                self.noise_dims, self.noise_mode, self.frame_stack, self.variant, order_index(self.arch, ARCH_ORDER), self.arch)
 
 
 @dataclass(frozen=True)
@@ -140,7 +144,7 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             select(
                 Job.id, Job.phase, Job.env_id, Job.arch, Job.seed, Job.status, Job.timesteps,
                 Job.steps_done, Job.noisy_positions, Job.error,
-                Job.frame_stack, Job.noise_type, Job.noise_dims, Job.noise_mode,
+                Job.frame_stack, Job.noise_type, Job.noise_dims, Job.noise_mode, Job.condition,
             ).order_by(Job.id)
         ).all()
         if not job_rows:
@@ -185,6 +189,7 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
         condition = Condition(
             env_id=r.env_id, arch=r.arch, frame_stack=int(r.frame_stack or 1), noise_type=r.noise_type or "none",
             noise_dims=int(r.noise_dims or 0), noise_mode=r.noise_mode or "append",
+            variant=(r.condition or "").split("|", 4)[4] if (r.condition or "").count("|") >= 4 else "",
         )
         runs[r.id] = Run(
             job_id=r.id, condition=condition, phase=r.phase, seed=r.seed, status=r.status, budget=int(r.timesteps),
