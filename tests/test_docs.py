@@ -103,13 +103,15 @@ def test_paths_named_in_the_docs_exist() -> None:
 
 
 def test_quick_start_commands_agree() -> None:
-    """docs/index.md shows the README's two set-up commands character for character."""
+    """docs/index.md shows the README's two set-up commands character for character, and
+    ``.ci/run`` runs the second, the test command, exactly as the README gives it."""
     readme = (REPO / "README.md").read_text()
     commands = [line.strip() for line in readme.splitlines() if line.startswith("    python3 -m venv .venv")]
     assert len(commands) == 2
     index = (REPO / "docs" / "index.md").read_text()
     for command in commands:
         assert f"    {command}\n" in index
+    assert (REPO / ".ci" / "run").read_text().splitlines()[-1] == commands[1]
 
 
 def test_plan_figures_in_the_docs_match_the_command(tmp_path: Path) -> None:
