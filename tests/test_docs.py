@@ -114,6 +114,16 @@ def test_quick_start_commands_agree() -> None:
     assert (REPO / ".ci" / "run").read_text().splitlines()[-1] == commands[1]
 
 
+def test_shipped_specs_sizes_match_the_command(tmp_path: Path) -> None:
+    """The table of shipped specs in docs/specs.md gives each spec's job count as its dry run prints it."""
+    text = (REPO / "docs" / "specs.md").read_text()
+    sizes = re.findall(r"^\| `(jobs/\w+\.toml)` \|.*\| (\d+) jobs \|$", text, flags=re.M)
+    assert {spec for spec, _ in sizes} == {str(p.relative_to(REPO)) for p in (REPO / "jobs").glob("*.toml")}
+    for spec, jobs in sizes:
+        total_jobs, _, _ = _plan_rows(f"fa plan {spec} --dry-run", str(tmp_path / "no-such.sqlite"))["total"]
+        assert int(jobs) == total_jobs, f"docs/specs.md: {spec} is {jobs} jobs; its dry run plans {total_jobs}"
+
+
 def test_plan_figures_in_the_docs_match_the_command(tmp_path: Path) -> None:
     markers = _markers()
     # The figures the README and the curriculum and cluster pages quote must all be checked.
