@@ -114,6 +114,19 @@ def test_quick_start_commands_agree() -> None:
     assert (REPO / ".ci" / "run").read_text().splitlines()[-1] == commands[1]
 
 
+def test_every_quoted_cpu_hour_figure_is_checked() -> None:
+    """A CPU-hour figure in README.md or docs/ stands under a marker naming its command."""
+    governed: dict[Path, list[str]] = {}
+    for page, _, _, body in _markers():
+        governed.setdefault(page, []).append(body)
+    unchecked = []
+    for page in PAGES:
+        for paragraph in re.split(r"\n\s*\n", page.read_text()):
+            if re.search(r"\d\.\d CPU-hours", paragraph) and paragraph.strip() not in governed.get(page, []):
+                unchecked.append(f"{page.relative_to(REPO)}: {paragraph.strip()[:80]}")
+    assert not unchecked, "CPU-hours quoted without a marker naming the command:\n" + "\n".join(unchecked)
+
+
 def test_shipped_specs_sizes_match_the_command(tmp_path: Path) -> None:
     """The table of shipped specs in docs/specs.md gives each spec's job count as its dry run prints it."""
     text = (REPO / "docs" / "specs.md").read_text()
