@@ -108,10 +108,12 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
     lines = [
         "# Benchmarks",
         "",
-        f"Written by `{command}` on {meta.get('finished', '?')}. Every figure is a median over several rounds; every "
+        f"Written by `{command}`. Every figure is a median over several rounds; every "
         "comparison is a ratio of two things measured side by side in the same rounds (interleaved, the order "
         "rotating), so that load from other processes hits both alike. Where the tables give CPU-time figures "
-        "too, those are this process's CPU seconds: less sensitive to waiting for a core than wall time.",
+        "too, those are this process's CPU seconds: less sensitive to waiting for a core than wall time. A "
+        "section that one bench measured on its own names the command and the machine that gave it. Each "
+        "section holds its current table; the JSON of every run, with its date, is in `bench/results/`.",
         "",
         "## The machine",
         "",
@@ -129,7 +131,7 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
     ]
     lines += [f"  - `{p}`" for p in meta.get("busy", [])] or ["  - (none above 5% CPU)"]
     for rerun in meta.get("reruns", []):
-        lines.append(f"- Re-run later with `{rerun['command']}` on {rerun['finished']} (load average at its start: "
+        lines.append(f"- Re-run later with `{rerun['command']}` (load average at its start: "
                      f"{', '.join(str(x) for x in rerun['load_average'])}); those sections are from that run.")
     lines += ["", "## Targets", ""]
     targets = []
@@ -240,9 +242,7 @@ def notes_for(r: dict[str, Any]) -> dict[str, list[str]]:
                      f"trained {w['efficiency_cpu']:.2f}x as many steps per CPU second as one worker. So the workers "
                      f"themselves scale (they share nothing but the database: a write per heartbeat or checkpoint, "
                      f"seconds apart); what bounds the speed-up is the cores the machine can give them. ")
-        text += ("On this machine that depends on the other agents: an earlier quick run in this session (2026-12-14 "
-                 "18:51 UTC, 1-minute load average 3.9-4.2 from other agents' training and tests) measured 1.20x for "
-                 "the workers with the control at 1.17x, i.e. about one free core. The command's figure also pays the "
+        text += ("On a machine shared with other work that depends on the others' load. The command's figure also pays the "
                  "workers' start-up (spawned processes importing torch and SB3, 2-4 s), in parallel for two workers.")
         notes["workers"] = [text]
     if r["checkpoint"]:
