@@ -47,7 +47,7 @@ def _markers() -> list[tuple[Path, str, str, str]]:
 @cache
 def _plan_rows(command: str, db: str) -> dict[str, tuple[int, int, float]]:
     """Run ``fa plan ... --dry-run`` against ``db`` and read its table: phase -> (add, planned, hours)."""
-    args = shlex.split(command)[1:]
+    args = [str(REPO / a) if a.startswith("jobs/") else a for a in shlex.split(command)[1:]]  # as run in the checkout
     result = run_fa(*args, "--db", db)
     assert result.returncode == 0, result.stderr
     rows = {}
