@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, FaError
+from fa_cli.holders import parse_holder
 
 SIGNAL_NAME = "USR2"  # submitit's convention for "the time limit is near"
 DEFAULT_SIGNAL_SECONDS = 180  # one Ant rollout and a checkpoint take well under a minute
@@ -429,17 +430,12 @@ def slurm_owner_suffix() -> str:
     return f" slurm={slurm['job_id']}"
 
 
-OWNER_PATTERN = re.compile(r"^(?P<host>[^/\s]+)/(?P<pid>\d+)(?: slurm=(?P<job>\d+)(?:_(?P<task>\d+))?)?")
-
-
 def parse_owner(owner: str | None) -> dict[str, Any] | None:
-    """``node42/1234 slurm=5001_7`` -> host, pid, Slurm job and array task (None where absent)."""
-    if not owner:
+    """``node42/1234:98765 slurm=5001_7`` -> host, pid, Slurm job and array task (None where absent)."""
+    holder = parse_holder(owner)
+    if holder is None:
         return None
-    match = OWNER_PATTERN.match(owner)
-    if match is None:
-        return None
-    return {"host": match["host"], "pid": int(match["pid"]), "slurm_job": match["job"], "array_task": match["task"]}
+    return {"host": holder.host, "pid": holder.pid, "slurm_job": holder.slurm_job, "array_task": holder.array_task}
 
 
 # --- one array task -----------------------------------------------------------------------

@@ -29,7 +29,8 @@ the finished groups' median). Every finished rate is scaled by it (the ETA is
 about these workers); ``pace`` is None where no running job can say.
 
 Live workers are the distinct lease holders of running jobs whose lease has not
-expired (``fa status``), or the worker processes of this ``fa work``.
+expired and who are not provably dead (:mod:`fa_cli.holders`; ``fa status``), or the
+worker processes of this ``fa work``.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from rich.text import Text
 from sqlalchemy import func, select
 
 from fa_cli.config import FaError, appended_dims
+from fa_cli.holders import dead_holders
 from fa_cli.states import JobStatus
 from fa_cli.store import Attempt, Job, Store, db_epoch
 
@@ -122,9 +124,10 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
         ).all()
     attempt_rates = measured_rates(store)
     live_steps = live_steps or {}
-    if workers is None:
-        workers = len({j.lease_owner for j in jobs if j.status == JobStatus.RUNNING and j.lease_owner
-                       and j.lease_expires_at is not None and j.lease_expires_at >= now})
+    if workers is None:  # live holders: leases not expired, holders not provably dead
+        holders = {j.lease_owner for j in jobs if j.status == JobStatus.RUNNING and j.lease_owner
+                   and j.lease_expires_at is not None and j.lease_expires_at >= now}
+        workers = len(holders - set(dead_holders(holders)))
     steps_now = {j.id: max(int(j.steps_done or 0), live_steps.get(j.id, 0)) for j in jobs if j.status == JobStatus.RUNNING}
     attempt_paces = {
         a.job_id: (steps_now[a.job_id] - a.start_step) / (now - a.started_at)

@@ -27,6 +27,7 @@ from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 from fa_cli import checkpoints
 from fa_cli.config import DEFAULT_LEASE_SECONDS, FaError, JobConfig
 from fa_cli.filters import FilterError, parse_filters
+from fa_cli.holders import dead_holders
 from fa_cli.states import JobStatus, Outcome
 from fa_cli.store import Attempt, Checkpoint, Job, Metric, Store, db_epoch
 
@@ -161,6 +162,7 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
     one that has used up its attempts is failed instead.
     """
     now = db_epoch()
+    _expire_dead_holders(store)
     with store.write() as conn:
         # A dead worker's job with no attempts left is failed, not retried forever.
         conn.execute(
@@ -204,6 +206,30 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
         checkpoint_step=row.checkpoint_step,
         noisy_positions=tuple(row.noisy_positions or ()),
     )
+
+
+def _expire_dead_holders(store: Store) -> dict[int, str]:
+    """End the leases of running jobs whose holders are provably dead (:mod:`fa_cli.holders`), so
+    that they are claimable at once instead of when their leases run out; job id -> why.
+
+    The check runs outside the write lock; the update is conditional on the same holder
+    still holding the lease, so a job claimed meanwhile is left alone.
+    """
+    with store.read() as conn:
+        held = conn.execute(
+            select(Job.id, Job.lease_owner).where(Job.status == JobStatus.RUNNING, Job.lease_owner.is_not(None),
+                                                  Job.lease_expires_at >= db_epoch())
+        ).all()
+    if not held:
+        return {}
+    dead = dead_holders(owner for _, owner in held)
+    expired = {job_id: dead[owner] for job_id, owner in held if owner in dead}
+    if expired:
+        with store.write() as conn:
+            for job_id, owner in held:
+                if owner in dead:
+                    conn.execute(update(Job).where(_owned(job_id, owner)).values(lease_expires_at=db_epoch() - 1.0))
+    return expired
 
 
 def _owned(job_id: int, owner: str) -> Any:

@@ -8,6 +8,7 @@ from rich.console import Console
 from rich.table import Table
 from sqlalchemy import func, select
 
+from fa_cli.holders import dead_holders
 from fa_cli.states import JOB_STATES, JobStatus
 from fa_cli.store import Job, Store, db_epoch
 
@@ -35,6 +36,8 @@ def collect_status(store: Store) -> dict[str, Any]:
     totals = {s: sum(p[s] for p in phases.values()) for s in JOB_STATES}
     from fa_cli.progress import queue_progress
 
+    dead = dead_holders(r.lease_owner for r in running if r.lease_owner)
+
     return {
         "totals": totals,
         "progress": queue_progress(store).to_dict(),
@@ -53,6 +56,7 @@ def collect_status(store: Store) -> dict[str, Any]:
                 "slurm": _slurm_holder(r.lease_owner),
                 "heartbeat_age_s": round(now - r.heartbeat_at, 1) if r.heartbeat_at else None,
                 "lease_expired": bool(r.lease_expires_at is not None and r.lease_expires_at < now),
+                "holder_dead": dead.get(r.lease_owner or ""),
                 "steps_per_second": r.steps_per_second,
                 "last_eval_return": r.last_eval_return,
                 "cancel_requested": bool(r.cancel_requested),
@@ -110,6 +114,8 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
             beat = f"{r['heartbeat_age_s']:.0f}s ago" if r["heartbeat_age_s"] is not None else "-"
             if r["lease_expired"]:
                 beat += " (lease expired: worker lost)"
+            elif r.get("holder_dead"):
+                beat += f" (presumed dead: {r['holder_dead']}; the next claim resumes it)"
             if r["cancel_requested"]:
                 beat += " (cancelling)"
             running.add_row(

@@ -33,6 +33,7 @@ from rich.live import Live
 from rich.table import Table
 
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
+from fa_cli.holders import holder_name, parse_holder, why_dead
 from fa_cli.states import Outcome
 
 if TYPE_CHECKING:  # the parent process of fa work never imports torch
@@ -63,11 +64,12 @@ class WorkOptions:
 
 
 def worker_owner() -> str:
-    """Lease holder name: host and pid, so ``fa status`` says where a job runs; under Slurm
-    also its job and array task (``node42/1234 slurm=5001_7``, :func:`fa_cli.launch.parse_owner`)."""
+    """Lease holder name: host, pid and the process's start time, so ``fa status`` says where a
+    job runs and a dead holder is recognised (:mod:`fa_cli.holders`); under Slurm also its job
+    and array task (``node42/1234:98765 slurm=5001_7``)."""
     from fa_cli.launch import slurm_owner_suffix
 
-    return f"{socket.gethostname()}/{os.getpid()}{slurm_owner_suffix()}"
+    return holder_name(slurm_owner_suffix())
 
 
 def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> None:
@@ -278,31 +280,14 @@ def _sibling(owner: str | None) -> bool:
         return False
 
 
-def _alive_here(owner: str | None) -> bool | None:
-    """Whether a lease holder on this host still runs (None: another host, cannot tell)."""
-    host, _, rest = (owner or "").partition("/")
-    pid = "".join(itertools.takewhile(str.isdigit, rest))
-    if host != socket.gethostname() or not pid:
-        return None
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return True
-    try:  # a killed worker whose parent died too lingers as a zombie until something reaps it
-        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
 def _waiting_line(held: Any, *, wait: bool = True) -> str:
     """What ``--exit-when-empty`` waits for: a job under another worker's lease, and when it can be claimed."""
     at = time.strftime("%H:%M:%S", time.localtime(time.time() + max(held.expires_in, 0)))
-    alive = _alive_here(held.owner)
-    who = f"{held.owner}, a worker that is gone" if alive is False else f"{held.owner}"
+    holder = parse_holder(held.owner)
+    dead = why_dead(holder) if holder else None  # a dead holder on another host without Slurm: fa cannot tell
+    who = f"{held.owner} ({dead})" if dead else f"{held.owner}"
     when = (f"claimable in {max(held.expires_in, 0):.0f}s (at {at}) if its lease is not renewed"
-            if alive is not False else f"claimable in {max(held.expires_in, 0):.0f}s (at {at}), when its lease expires")
+            if not dead else f"claimable in {max(held.expires_in, 0):.0f}s (at {at}), when its lease expires")
     if not wait:
         return f"not waiting (--no-wait): job {held.id} is held by {who}; {when}"
     return f"waiting: job {held.id} is held by {who}; {when} (--no-wait exits instead)"

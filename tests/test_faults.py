@@ -49,7 +49,7 @@ class Worker:
         with open(log, "w") as out, open(self.err, "w") as err:
             self.proc = subprocess.Popen(
                 [*FA, "work", "--db", db, "--workers", "1", *extra],
-                cwd=REPO, stdout=out, stderr=err, text=True, start_new_session=True,
+                cwd=log.parent, stdout=out, stderr=err, text=True, start_new_session=True,
                 env={**os.environ, "COLUMNS": "200"},
             )
 
@@ -288,7 +288,31 @@ def test_database_deleted_mid_run_stops_the_worker_with_an_error(tmp_path: Path,
 # --- a lease left behind by a kill -----------------------------------------------------------------
 
 
-def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path: Path, workers) -> None:
+def test_a_killed_workers_job_is_resumed_at_once_by_the_next_worker(tmp_path: Path, workers) -> None:
+    """kill -9, then `fa work --max-jobs 1` at once: the holder's PID is gone, so its lease (an hour
+    long) is not waited out, and the job resumes from its checkpoint as attempt 2."""
+    db = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    plan(tmp_path, db)
+    lease = ["--lease-seconds", "3600", "--heartbeat-seconds", "0.5"]
+    first = Worker(db, *lease, log=tmp_path / "first.log")
+    workers.append(first)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) > 0, what="the first checkpoint")
+    holder = job_row(db).lease_owner
+    first.kill()
+    status = run_fa("status", "--db", db)
+    assert "presumed dead" in status.stdout and "is gone" in status.stdout, status.stdout
+    again = run_fa("work", "--db", db, "--workers", "1", *lease, "--max-jobs", "1", "--exit-when-empty", timeout=300)
+    assert again.returncode == 0, again.stderr
+    row = job_row(db)
+    assert (row.status, row.attempts, row.steps_done) == ("done", 2, 2048), again.stdout
+    with open_store(db).read() as conn:
+        attempts = conn.execute(select(Attempt.owner, Attempt.outcome, Attempt.start_step).order_by(Attempt.id)).all()
+    assert [(a.owner, a.outcome) for a in attempts] == [(holder, "lost"), (attempts[1].owner, "done")]
+    assert attempts[1].start_step > 0  # resumed, not started over
+
+
+def test_exit_when_empty_waits_for_a_holder_it_cannot_judge(tmp_path: Path, workers) -> None:
+    """A holder on another host, outside Slurm: fa cannot prove it dead, so it waits for the lease."""
     db = f"sqlite:///{tmp_path / 'runs.sqlite'}"
     plan(tmp_path, db)
     lease = ["--lease-seconds", "40", "--heartbeat-seconds", "0.5"]
@@ -296,11 +320,13 @@ def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path:
     workers.append(first)
     wait_for(lambda: job_row(db).status == "running" and job_row(db).steps_done > 0, what="the job to run")
     first.kill()
-    # The dead worker's lease is moved by hand, not waited out: no timing in the test depends on the machine's load.
+    # The lease is moved to a holder elsewhere by hand, not waited out: no timing depends on the load.
+    with open_store(db).write() as conn:
+        conn.execute(update(Job).where(Job.id == 1).values(lease_owner="elsewhere/4242:17"))
     set_lease_expiry(db, seconds_from_now=3600)
     quick = run_fa("work", "--db", db, "--workers", "1", *lease, "--exit-when-empty", "--no-wait", timeout=120)
     assert quick.returncode == 0, quick.stderr
-    assert "job 1 is held by" in quick.stdout and "a worker that is gone" in quick.stdout, quick.stdout
+    assert "job 1 is held by elsewhere/4242:17;" in quick.stdout, quick.stdout
     left = re.search(r"claimable in (\d+)s", quick.stdout)
     assert left and 3000 < int(left.group(1)) <= 3600, quick.stdout  # the lease as moved, less the start-up
     assert job_row(db).status == "running"  # --no-wait took nothing
