@@ -9,6 +9,8 @@ an exception fa did not foresee. ``fa work`` exits 1 when a worker process crash
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import sys
 from enum import Enum
@@ -226,7 +228,13 @@ def work(
     checkpoint_seconds = None if checkpoint_minutes is None else checkpoint_minutes * 60.0
     options = WorkOptions(url, max_jobs, exit_when_empty, lease_seconds, heartbeat_seconds, checkpoint_seconds,
                           fault_patience=fault_patience, db_identity=file_identity(url), wait_for_leases=not no_wait)
-    raise typer.Exit(run_workers(options, workers, console, stop_after=stop_seconds))
+    code = run_workers(options, workers, console, stop_after=stop_seconds)
+    if url.startswith("sqlite") and code == 0:
+        # The last connection to close, if it is a writing one, checkpoints the WAL and removes
+        # it; the live display's was read-only, so close one writing connection last.
+        with contextlib.suppress(FaError):
+            open_store(url, create=False, upgrade=True).dispose()
+    raise typer.Exit(code)
 
 
 @app.command()

@@ -328,8 +328,15 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
             os._exit(130)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, *STOP_SIGNALS)}
-    for process in processes:
-        process.start()
+    # A terminal's Ctrl-C goes to the whole process group: the workers start with SIGINT ignored
+    # (inherited through exec) so one arriving during their start-up does not print a traceback;
+    # this process handles it and stops them with SIGTERM.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        for process in processes:
+            process.start()
+    finally:
+        signal.signal(signal.SIGINT, on_signal)
     deadline = None if stop_after is None else time.monotonic() + stop_after
     try:
         with display.live():
@@ -343,6 +350,7 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
     finally:
         for process in processes:
             process.join()
+        display.close()  # the last connection closed cleanly: SQLite checkpoints and removes its WAL
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     crashed = [p for p in processes if p.exitcode not in (0, None)]
@@ -398,6 +406,12 @@ class LiveDisplay:
             except Exception:  # the display must never stop the work; keep the last one
                 pass
         return self._progress
+
+    def close(self) -> None:
+        """Close the display's own database connection."""
+        if self._store is not None:
+            self._store.dispose()
+            self._store = None
 
     def renderable(self) -> Any:
         progress = self.queue_progress()

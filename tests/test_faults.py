@@ -339,6 +339,39 @@ def test_exit_when_empty_waits_for_a_holder_it_cannot_judge(tmp_path: Path, work
     assert (row.status, row.attempts, row.steps_done) == ("done", 2, 2048), patient.output()
 
 
+def test_a_clean_exit_leaves_no_wal_behind(tmp_path: Path) -> None:
+    path = tmp_path / "runs.sqlite"
+    plan(tmp_path, f"sqlite:///{path}", timesteps=512)
+    done = run_fa("work", "--db", f"sqlite:///{path}", "--workers", "1", "--exit-when-empty", timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert not Path(f"{path}-wal").exists(), "a clean fa work leaves its WAL checkpointed and removed"
+    assert job_row(f"sqlite:///{path}").status == "done"
+
+
+def _worker_processes(pid: int) -> list[int]:
+    """fa work's worker processes (multiprocessing's spawned children, not its resource tracker)."""
+    children = [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    found = []
+    for child in children:
+        with contextlib.suppress(OSError):
+            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                found.append(child)
+    return found
+
+
+def test_ctrl_c_while_the_workers_start_stops_quietly(tmp_path: Path, workers) -> None:
+    """A terminal's Ctrl-C reaches the whole process group, workers still importing torch included."""
+    db = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    plan(tmp_path, db)
+    worker = Worker(db, log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: _worker_processes(worker.proc.pid), timeout=60, what="the worker process to start")
+    os.killpg(worker.proc.pid, signal.SIGINT)
+    assert worker.wait(timeout=120) == 0, worker.stderr()
+    assert "Traceback" not in worker.stderr() and "Process fa-worker" not in worker.stderr(), worker.stderr()
+    assert job_row(db).status == "queued"
+
+
 def set_lease_expiry(db: str, *, seconds_from_now: float) -> None:
     from fa_cli.store import db_epoch
 
