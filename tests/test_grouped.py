@@ -1,0 +1,128 @@
+"""The grouped engine's exactness proofs, on real envs and real PPO updates (tiny budgets).
+
+1. With K = 1, the weights after 3 updates equal SB3's own ``PPO.learn`` (same seed, same config,
+   every arch), which holds only with the same minibatch order and the same action samples.
+2. Seed s trained in a group of K = 4 ends where seed s trained alone ends.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fa_cli.architectures import ARCHS
+from fa_cli.checkpoints import build_model
+from fa_cli.config import JobConfig, NoiseConfig
+from fa_cli.envs import build_vec_env, env_seed
+from fa_cli.grouped import GroupedPPO, GroupError, Seed, StackedPolicies
+
+N_ENVS, N_STEPS = 2, 16
+UPDATES = 3
+BUDGET = UPDATES * N_ENVS * N_STEPS
+
+
+def config(arch: str, seed: int = 0, *, env_id: str = "LunarLander-v3", attention_in: str = "actor", **ppo: object) -> JobConfig:
+    return JobConfig(
+        env_id=env_id, arch=arch, frame_stack=1 if arch == "mlp" else 2, noise=NoiseConfig("uniform", 2), seed=seed,
+        n_envs=N_ENVS, normalize=True, attention_in=attention_in,
+        ppo={"n_steps": N_STEPS, "batch_size": 8, "n_epochs": 2, **ppo},
+    )
+
+
+def model(cfg: JobConfig):
+    """A fresh job model as fa's run_job builds it (seeded build, then the stack's own env seeds)."""
+    env = build_vec_env(cfg, training=True)
+    ppo = build_model(cfg, env)
+    env.seed(env_seed(cfg.seed, 0, "train"))
+    return ppo
+
+
+def weights(ppo) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in ppo.policy.parameters()])
+
+
+def relative(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).norm() / b.norm())
+
+
+def grouped(cfgs: list[JobConfig], budget: int = BUDGET) -> list:
+    """Each config's model trained to ``budget`` in one group (each Seed takes its RNG states right after its build)."""
+    seeds = []
+    for cfg in cfgs:
+        seeds.append(Seed(model(cfg)))
+    GroupedPPO(seeds).learn([budget] * len(seeds))
+    return [s.model for s in seeds]
+
+
+GSDE = {"use_sde": True, "sde_sample_freq": 4}  # as Ant's preset explores
+CASES = [pytest.param(arch, "LunarLander-v3", "actor", {}, id=arch) for arch in ARCHS] + [
+    pytest.param("frame_attention", "LunarLander-v3", "both", {}, id="frame_attention-both"),
+    pytest.param("mlp", "LunarLanderContinuous-v3", "actor", {}, id="mlp-continuous"),
+    pytest.param("mlp", "LunarLanderContinuous-v3", "actor", GSDE, id="mlp-continuous-gsde"),
+    pytest.param("frame_attention", "LunarLanderContinuous-v3", "actor", GSDE, id="frame_attention-continuous-gsde"),
+]
+
+
+@pytest.mark.parametrize(("arch", "env_id", "attention_in", "ppo"), CASES)
+def test_one_seed_equals_sb3(arch: str, env_id: str, attention_in: str, ppo: dict) -> None:
+    cfg = config(arch, 3, env_id=env_id, attention_in=attention_in, **ppo)
+    reference = model(cfg)
+    reference.learn(BUDGET, reset_num_timesteps=False, log_interval=None)
+    (mine,) = grouped([cfg])
+    assert mine.num_timesteps == reference.num_timesteps == BUDGET
+    assert mine._n_updates == reference._n_updates
+    assert relative(weights(mine), weights(reference)) < 1e-5
+    # The Adam states, which a checkpoint stores, agree too.
+    for p, q in zip(mine.policy.parameters(), reference.policy.parameters(), strict=True):
+        a, b = mine.policy.optimizer.state[p], reference.policy.optimizer.state[q]
+        assert float(a["step"]) == float(b["step"])
+        assert relative(a["exp_avg_sq"].flatten(), b["exp_avg_sq"].flatten()) < 1e-4
+    # What fa's diagnostics read from SB3's logger.
+    for key in ("train/value_loss", "train/approx_kl", "train/n_updates", "train/clip_range", "train/explained_variance"):
+        assert mine.logger.name_to_value[key] == pytest.approx(reference.logger.name_to_value[key], rel=1e-4, abs=1e-7)
+
+
+@pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
+def test_a_seed_in_a_group_of_four_equals_it_alone(arch: str) -> None:
+    cfgs = [config(arch, seed) for seed in range(4)]
+    together = grouped(cfgs)
+    for s in (0, 2):
+        (alone,) = grouped([cfgs[s]])
+        assert relative(weights(together[s]), weights(alone)) < 1e-6
+    assert relative(weights(together[0]), weights(together[1])) > 1e-2  # the seeds did differ
+
+
+def test_seeds_at_different_steps_end_each_at_its_budget() -> None:
+    """A group whose seeds stand at different steps (a resumed job) trains each to its own target,
+    with its own learning-rate progress and Adam step counts, and each equals its solo run."""
+    cfgs = [config("mlp", seed) for seed in (0, 1)]
+    ahead = model(cfgs[0])
+    ahead.learn(N_ENVS * N_STEPS, reset_num_timesteps=False, log_interval=None)  # one update by SB3 itself
+    seeds = [Seed(ahead)]  # its RNG streams as that learn left them
+    behind = model(cfgs[1])
+    seeds.append(Seed(behind))
+    GroupedPPO(seeds).learn([BUDGET, 2 * N_ENVS * N_STEPS])
+    assert (ahead.num_timesteps, behind.num_timesteps) == (BUDGET, 2 * N_ENVS * N_STEPS)
+    alone = model(cfgs[0])
+    alone.learn(BUDGET, reset_num_timesteps=False, log_interval=None)
+    assert relative(weights(ahead), weights(alone)) < 1e-5
+    (behind_alone,) = grouped([cfgs[1]], 2 * N_ENVS * N_STEPS)
+    assert relative(weights(behind), weights(behind_alone)) < 1e-6
+
+
+def test_models_of_different_conditions_are_refused() -> None:
+    with pytest.raises(GroupError, match="n_steps"):
+        GroupedPPO([Seed(model(config("mlp"))), Seed(model(config("mlp", 1, n_steps=32)))])
+
+
+def test_the_stack_leaves_the_policies_as_they_were() -> None:
+    """A forward through the stacked tensors puts every policy's own parameters back (a shared
+    extractor is registered under two names)."""
+    ppo = model(config("frame_attention"))
+    before = [p for p in ppo.policy.parameters()]
+    stacked = StackedPolicies([ppo])
+    obs = torch.zeros(1, 4, *ppo.observation_space.shape)
+    values, log_prob, _ = stacked.evaluate_actions(obs, torch.zeros(1, 4, dtype=torch.long))
+    (values.sum() + log_prob.sum()).backward()
+    assert all(p is q and p.is_leaf for p, q in zip(ppo.policy.parameters(), before, strict=True))
+    assert all(p.grad is not None for p in stacked.params)
