@@ -126,3 +126,94 @@ def test_the_stack_leaves_the_policies_as_they_were() -> None:
     (values.sum() + log_prob.sum()).backward()
     assert all(p is q and p.is_leaf for p, q in zip(ppo.policy.parameters(), before, strict=True))
     assert all(p.grad is not None for p in stacked.params)
+
+
+# --- jobs trained as a group (fa_cli.group_run), on real SQLite queues ------------------------
+
+NO_HEARTBEAT = {"lease_seconds": 600.0, "heartbeat_seconds": 599.0}  # no heartbeat within these short runs
+
+
+def tiny_job(seed: int) -> JobConfig:
+    """Rollouts of 2 envs x 64 steps; evals and checkpoints at 256 and 512."""
+    return JobConfig(env_id="LunarLanderContinuous-v3", n_envs=2, normalize=True, timesteps=512, eval_points=2,
+                     eval_episodes=1, seed=seed, phase="group", ppo={"n_steps": 64, "batch_size": 64, "n_epochs": 2})
+
+
+def queued(url: str, seeds: list[int]):
+    from fa_cli import queue
+    from fa_cli.spec import PlannedJob
+    from fa_cli.store import open_store
+
+    store = open_store(url)
+    queue.add_jobs(store, [PlannedJob.of(tiny_job(s)) for s in seeds])
+    return store
+
+
+def final(store, job_id: int, step: int = 512):
+    from fa_cli import checkpoints
+
+    blob, sha256 = checkpoints.load_checkpoint(store, job_id, step)
+    return checkpoints.unpack_checkpoint(blob, sha256, job_id=job_id, step=step)
+
+
+def policy_weights(checkpoint) -> torch.Tensor:
+    return torch.cat([t.flatten() for t in checkpoint.parameters["policy"].values()])
+
+
+def assert_same_run(a, b) -> None:
+    """Two final checkpoints of one job: the same RNG states (so the same draws), counters and weights."""
+    assert torch.equal(a.rng["torch"], b.rng["torch"])
+    assert a.rng["numpy"][1].tolist() == b.rng["numpy"][1].tolist() and a.rng["python"] == b.rng["python"]
+    assert a.state["ppo"] == b.state["ppo"]
+    assert relative(policy_weights(a), policy_weights(b)) < 1e-5
+
+
+def test_a_group_of_jobs_ends_as_each_job_alone(tmp_path) -> None:
+    from fa_cli import queue
+    from fa_cli.group_run import run_group
+    from fa_cli.states import Outcome
+    from fa_cli.train import run_job
+
+    grouped_store = queued(f"sqlite:///{tmp_path / 'grouped.sqlite'}", [3, 4])
+    jobs = [queue.claim(grouped_store, "test") for _ in range(2)]
+    assert run_group(grouped_store, jobs, **NO_HEARTBEAT) == [Outcome.DONE, Outcome.DONE]
+    alone_store = queued(f"sqlite:///{tmp_path / 'alone.sqlite'}", [3, 4])
+    for _ in range(2):
+        assert run_job(alone_store, queue.claim(alone_store, "test"), **NO_HEARTBEAT) is Outcome.DONE
+    for job in jobs:
+        assert_same_run(final(grouped_store, job.id), final(alone_store, job.id))
+
+
+def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path) -> None:
+    """Of a group of two, one is cancelled at its first checkpoint and the other finishes; retried, the
+    cancelled one resumes from its checkpoint in a group with a fresh job, and ends at exactly its
+    budget as it ends trained straight through alone."""
+    from fa_cli import checkpoints, queue
+    from fa_cli.group_run import run_group
+    from fa_cli.states import Outcome
+    from fa_cli.train import run_job
+
+    store = queued(f"sqlite:///{tmp_path / 'runs.sqlite'}", [3, 4])
+    first, second = (queue.claim(store, "test") for _ in range(2))
+    assert queue.cancel(store, [first.id]) == (0, 1)  # running: seen at its first checkpoint
+    assert run_group(store, [first, second], **NO_HEARTBEAT) == [Outcome.CANCELLED, Outcome.DONE]
+    assert checkpoints.checkpoint_steps(store, first.id) == [256]
+    assert queue.retry(store, [first.id]) == 1
+    queue.add_jobs(store, [planned(tiny_job(5))])
+    resumed, fresh = (queue.claim(store, "test") for _ in range(2))
+    assert resumed.id == first.id and resumed.checkpoint_step == 256 and fresh.checkpoint_step is None
+    assert run_group(store, [resumed, fresh], **NO_HEARTBEAT) == [Outcome.DONE, Outcome.DONE]
+    assert checkpoints.checkpoint_steps(store, resumed.id) == [512]
+
+    straight_store = queued(f"sqlite:///{tmp_path / 'straight.sqlite'}", [3])
+    assert run_job(straight_store, queue.claim(straight_store, "test"), **NO_HEARTBEAT) is Outcome.DONE
+    resumed_end, straight_end = final(store, resumed.id), final(straight_store, 1)
+    # A resume starts fresh episodes, so the weights differ from then on; the RNG draws do not.
+    assert torch.equal(resumed_end.rng["torch"], straight_end.rng["torch"])
+    assert resumed_end.state["ppo"] == straight_end.state["ppo"]
+
+
+def planned(cfg: JobConfig):
+    from fa_cli.spec import PlannedJob
+
+    return PlannedJob.of(cfg)

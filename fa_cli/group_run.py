@@ -1,0 +1,168 @@
+"""Claimed jobs that differ only in their seed, trained together by the grouped engine.
+
+:func:`run_group` is :func:`fa_cli.train.run_job` for K jobs at once: each job keeps what it
+has there (its resume point, lease and heartbeats through its own :class:`~fa_cli.train.LeaseKeeper`,
+its callbacks, episodes and PPO rows, its eval points, evaluations and checkpoints, its exact
+budget, its outcome), and only the training between its eval points runs in one
+:class:`~fa_cli.grouped.GroupedPPO` with the others. Each job's RNG streams are its own
+(:class:`~fa_cli.grouped.SeedStreams`): its checkpoints store them, and a resume restores them,
+so a job may resume alone or in another group.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from fa_cli import queue, records
+from fa_cli.checkpoints import build_model, load_model, pack_checkpoint, restore_rng, resume_point
+from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
+from fa_cli.envs import build_vec_env, env_seed
+from fa_cli.grouped import GroupedPPO, Seed
+from fa_cli.states import Outcome
+from fa_cli.store import Store
+from fa_cli.train import (
+    MAX_EVAL_ENVS,
+    DiagnosticsRecorder,
+    EpisodeRecorder,
+    JobCallbacks,
+    JobRun,
+    LeaseKeeper,
+    ProgressHook,
+    ProgressReporter,
+    StopOnSignal,
+    _stop,
+    evaluate,
+)
+
+
+@dataclass
+class _Member:
+    """One job of a group and what its run holds."""
+
+    job: queue.ClaimedJob
+    train_env: Any
+    eval_env: Any
+    seed: Seed | None = None
+    run: JobRun | None = None
+    episodes: EpisodeRecorder | None = None
+    diagnostics: DiagnosticsRecorder | None = None
+    reporter: ProgressReporter | None = None
+    targets: list[int] | None = None
+    outcome: Outcome | None = None
+
+    def take_records(self, up_to: int) -> list[dict[str, Any]]:
+        """The ``episodes`` and ``ppo`` rows up to ``up_to`` (as run_job's)."""
+        assert self.episodes is not None and self.diagnostics is not None
+        rows = (records.episodes_row(self.episodes.take(up_to), up_to), records.ppo_row(self.diagnostics.take(up_to), up_to))
+        return [r for r in rows if r is not None]
+
+
+def run_group(
+    store: Store,
+    jobs: Sequence[queue.ClaimedJob],
+    *,
+    should_stop: Callable[[], bool] = lambda: False,
+    lease_seconds: float = DEFAULT_LEASE_SECONDS,
+    heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS,
+    on_progress: ProgressHook | None = None,
+    on_notice: Callable[[str, int], None] | None = None,
+) -> list[Outcome]:
+    """Train claimed jobs whose configs differ only in the seed together, each until its budget, a stop or a lost lease.
+
+    Each job checkpoints at each of its eval points, as :func:`~fa_cli.train.run_job` does without
+    ``checkpoint_seconds``. A job that stops (cancelled, lease lost, a signal) leaves the group and
+    the others go on.
+
+    :param jobs: the claimed jobs (their configs equal but for the seed)
+    :param on_notice: gets one line and the job's id when a resume skipped an unreadable checkpoint
+    :returns: each job's outcome, in the order of ``jobs``
+    :raises Exception: whatever setting up or training raised; every job of the group is then
+        the caller's to record as a failed attempt
+    """
+    members = [_Member(job, build_vec_env(job.config, training=True),
+                       build_vec_env(job.config, training=False, n_envs=min(job.config.eval_episodes, MAX_EVAL_ENVS)))
+               for job in jobs]
+    try:
+        for member in members:
+            _set_up(store, member, should_stop, lease_seconds, heartbeat_seconds, on_progress, on_notice)
+        while True:
+            running = [m for m in members if m.outcome is None]
+            if not running:
+                break
+            for member in running:
+                assert member.targets is not None and member.seed is not None
+                while member.targets and member.targets[0] <= member.seed.model.num_timesteps:
+                    member.targets.pop(0)
+                if not member.targets:
+                    member.outcome = Outcome.DONE
+            running = [m for m in running if m.outcome is None]
+            if not running:
+                break
+            GroupedPPO([m.seed for m in running]).learn([m.targets[0] for m in running])
+            for member in running:
+                member.outcome = _after_chunk(store, member, lease_seconds)
+        return [m.outcome for m in members]
+    finally:
+        for member in members:
+            member.train_env.close()
+            member.eval_env.close()
+
+
+def _set_up(store: Store, member: _Member, should_stop: Callable[[], bool], lease_seconds: float, heartbeat_seconds: float,
+            on_progress: ProgressHook | None, on_notice: Callable[[str, int], None] | None) -> None:
+    """The job's model (fresh or resumed), callbacks and RNG streams, as run_job sets them up."""
+    job, config = member.job, member.job.config
+    resume = resume_point(store, job.id, job.checkpoint_step)
+    if resume.notice() is not None and on_notice is not None:
+        on_notice(resume.notice(), job.id)
+    checkpoint, start = resume.checkpoint, resume.step
+    queue.prepare_resume(store, job, start)
+    if checkpoint is None:
+        model = build_model(config, member.train_env)
+        member.train_env.seed(env_seed(config.seed, 0, "train"))
+    else:
+        model = load_model(checkpoint, member.train_env, config)
+        member.train_env.seed(env_seed(config.seed, 0, "train") + 7919 * start)
+        restore_rng(checkpoint)
+    run = JobRun(job.id, config.timesteps, boundary=model.num_timesteps)
+    member.run, member.episodes, member.diagnostics = run, EpisodeRecorder(), DiagnosticsRecorder()
+    member.reporter = ProgressReporter(run, on_progress)
+    callback = JobCallbacks(run, [
+        member.episodes,
+        member.diagnostics,
+        StopOnSignal(run, should_stop),
+        LeaseKeeper(store, job, run, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds),
+        member.reporter,
+    ])
+    member.seed = Seed(model, callback)  # the RNG states the build (or the restore) left: this job's own
+    member.targets = [s for s in config.eval_steps() if s > start]
+
+
+def _after_chunk(store: Store, member: _Member, lease_seconds: float) -> Outcome | None:
+    """Evaluate and checkpoint a job at the eval point it trained to (or checkpoint where a stop
+    left it); its outcome once it has one, else None."""
+    assert member.seed is not None and member.run is not None and member.targets and member.reporter is not None
+    job, config, run, model = member.job, member.job.config, member.run, member.seed.model
+    with member.seed.streams.active():  # the checkpoint stores the global RNG states: this job's
+        if run.stop is not None:
+            return _stop(store, job, model, member.train_env, run, member.take_records(run.boundary))
+        target = member.targets.pop(0)
+        metrics = member.take_records(target)
+        row = evaluate(model, member.train_env, member.eval_env, config, list(job.noisy_positions),
+                       keep_matrix=target == config.timesteps)
+        row["timestep"] = target
+        run.last_eval_return = row["value"]
+        metrics.append(row)
+        blob = pack_checkpoint(model, member.train_env, step=target, job_id=job.id, attempt=job.attempt)
+    lease = queue.record_progress(store, job, step=target, metrics=metrics, checkpoint=blob,
+                                  last_eval_return=run.last_eval_return, final=target == config.timesteps,
+                                  lease_seconds=lease_seconds)
+    member.reporter.report()
+    if not lease.held:
+        return Outcome.LOST
+    if lease.cancel_requested and target < config.timesteps:
+        queue.release(store, job, cancelled=True)
+        return Outcome.CANCELLED
+    return Outcome.DONE if target == config.timesteps else None
