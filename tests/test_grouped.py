@@ -55,11 +55,15 @@ def grouped(cfgs: list[JobConfig], budget: int = BUDGET) -> list:
 
 
 GSDE = {"use_sde": True, "sde_sample_freq": 4}  # as Ant's preset explores
-CASES = [pytest.param(arch, "LunarLander-v3", "actor", {}, id=arch) for arch in ARCHS] + [
-    pytest.param("frame_attention", "LunarLander-v3", "both", {}, id="frame_attention-both"),
-    pytest.param("mlp", "LunarLanderContinuous-v3", "actor", {}, id="mlp-continuous"),
+# The fast tier proves it for vanilla PPO (torch.func.vmap over the stack) and Frame Attention (a
+# call per seed into the stack); the slow tier for every arch and variant.
+SLOW = pytest.mark.slow
+CASES = [pytest.param(arch, "LunarLander-v3", "actor", {}, id=arch, marks=() if arch in ("mlp", "frame_attention") else SLOW)
+         for arch in ARCHS] + [
+    pytest.param("frame_attention", "LunarLander-v3", "both", {}, id="frame_attention-both", marks=SLOW),
+    pytest.param("mlp", "LunarLanderContinuous-v3", "actor", {}, id="mlp-continuous", marks=SLOW),
     pytest.param("mlp", "LunarLanderContinuous-v3", "actor", GSDE, id="mlp-continuous-gsde"),
-    pytest.param("frame_attention", "LunarLanderContinuous-v3", "actor", GSDE, id="frame_attention-continuous-gsde"),
+    pytest.param("frame_attention", "LunarLanderContinuous-v3", "actor", GSDE, id="frame_attention-continuous-gsde", marks=SLOW),
 ]
 
 
@@ -82,7 +86,7 @@ def test_one_seed_equals_sb3(arch: str, env_id: str, attention_in: str, ppo: dic
         assert mine.logger.name_to_value[key] == pytest.approx(reference.logger.name_to_value[key], rel=1e-4, abs=1e-7)
 
 
-@pytest.mark.parametrize("arch", ["mlp", "frame_attention"])
+@pytest.mark.parametrize("arch", ["mlp", pytest.param("frame_attention", marks=SLOW)])
 def test_a_seed_in_a_group_of_four_equals_it_alone(arch: str) -> None:
     cfgs = [config(arch, seed) for seed in range(4)]
     together = grouped(cfgs)
@@ -184,6 +188,7 @@ def test_a_group_of_jobs_ends_as_each_job_alone(tmp_path) -> None:
         assert_same_run(final(grouped_store, job.id), final(alone_store, job.id))
 
 
+@pytest.mark.slow
 def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path) -> None:
     """Of a group of two, one is cancelled at its first checkpoint and the other finishes; retried, the
     cancelled one resumes from its checkpoint in a group with a fresh job, and ends at exactly its
