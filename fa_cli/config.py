@@ -20,6 +20,9 @@ from fa_cli.architectures import ARCHS  # the architectures' one registry (torch
 NOISE_TYPES = ("none", "ramp", "uniform", "gaussian")
 NOISE_MODES = ("append", "corrupt")
 ATTENTION_IN = ("actor", "both")
+# How a worker trains a job: SB3's PPO.learn, or with the other queued seeds of its condition in one
+# process (fa_cli.grouped). Not part of a job's identity: either trains the same run.
+ENGINES = ("sb3", "grouped")
 
 # --- Defaults ----------------------------------------------------------------------------
 # Each written once here; the commands, the spec reader, the worker and the store read them.
@@ -152,6 +155,7 @@ class JobConfig:
     :param attention_in: ``actor`` (critic reads the flat observation) or ``both``
     :param eval_points: number of evaluations over the run (README, reading 8)
     :param eval_episodes: deterministic episodes per evaluation
+    :param engine: ``sb3`` or ``grouped`` (:data:`ENGINES`); like ``phase``, not part of the key
     """
 
     env_id: str
@@ -168,10 +172,13 @@ class JobConfig:
     eval_points: int = DEFAULT_EVAL_POINTS
     eval_episodes: int = DEFAULT_EVAL_EPISODES
     phase: str = field(default="default", compare=False)
+    engine: str = field(default="sb3", compare=False)
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
             raise ConfigError(f"unknown arch {self.arch!r}; allowed: {', '.join(ARCHS)}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"unknown engine {self.engine!r}; allowed: {', '.join(ENGINES)}")
         if self.attention_in not in ATTENTION_IN:
             raise ConfigError(f"unknown attention_in {self.attention_in!r}; allowed: {', '.join(ATTENTION_IN)}")
         for name in ("frame_stack", "timesteps", "n_envs", "eval_points", "eval_episodes"):
@@ -199,9 +206,9 @@ class JobConfig:
         return cls(**data)
 
     def canonical_json(self) -> str:
-        """The identity of the run: every field but ``phase``, keys sorted."""
+        """The identity of the run: every field but ``phase`` and ``engine``, keys sorted."""
         data = self._shallow_dict()  # json.dumps only reads it: no copy needed
-        del data["phase"]
+        del data["phase"], data["engine"]
         return json.dumps(data, sort_keys=True, separators=(",", ":"))
 
     @property

@@ -166,3 +166,82 @@ def _after_chunk(store: Store, member: _Member, lease_seconds: float) -> Outcome
         queue.release(store, job, cancelled=True)
         return Outcome.CANCELLED
     return Outcome.DONE if target == config.timesteps else None
+
+
+# Most jobs one grouped worker trains at once: the issue's largest measured group.
+MAX_GROUP = 5
+
+
+def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, guard: Any, check_database: Any,
+               progress: Any, send: Any, stopping: dict[str, int], claims: Any, *, faults: Any, provenance: Any,
+               queue: Any, reserve: Any) -> None:
+    """A worker's turn with a claimed job whose engine is ``grouped``: claim up to :data:`MAX_GROUP`
+    - 1 more jobs that differ from it only in the seed, train them together (:func:`run_group`)
+    and record each job's attempt and outcome, as :func:`fa_cli.worker._work_loop` does for one.
+
+    Each job has its own attempt row, whose provenance names the engine and the group's job ids.
+    An exception while training fails (or, for an infrastructure fault, gives back) every job of
+    the group: they were one process.
+    """
+    import time
+    import traceback
+
+    with claims.get_lock():  # the siblings count against --max-jobs: room for them is taken first
+        room = MAX_GROUP - 1 if options.max_jobs is None else min(MAX_GROUP - 1, max(0, options.max_jobs - claims.value))
+        claims.value += room
+    siblings = guard.retry(lambda: queue.claim_siblings(store, owner, job, room, lease_seconds=options.lease_seconds),
+                           doing="claiming a group")
+    with claims.get_lock():
+        claims.value -= room - len(siblings)
+    jobs = [job, *siblings]
+    ids = [j.id for j in jobs]
+    logs: dict[int, list[str]] = {}
+    attempts: dict[int, int] = {}
+    for member in jobs:
+        config = member.config
+        label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
+        send("claimed", job=member.id, label=label, attempt=member.attempt, budget=config.timesteps,
+             resume=member.checkpoint_step)
+        logs[member.id] = [f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: attempt {member.attempt} of job {member.id} "
+                           f"({label}) in a group of {len(jobs)} (jobs {', '.join(map(str, ids))})"
+                           + (f", resuming from step {member.checkpoint_step}" if member.checkpoint_step else "")]
+
+    def notice(message: str, job_id: int) -> None:
+        logs[job_id].append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {message}")
+        send("notice", job=job_id, message=message)
+
+    outcomes: dict[int, Any] = {}
+    try:
+        for member in jobs:
+            attempts[member.id] = queue.start_attempt(store, member, {**provenance.collect(), "engine": "grouped", "group": ids})
+        results = run_group(store, jobs, should_stop=lambda: stopping["count"] > 0, lease_seconds=options.lease_seconds,
+                            heartbeat_seconds=options.heartbeat_seconds, on_progress=progress, on_notice=notice)
+        check_database(force=True)
+        for member, outcome in zip(jobs, results, strict=True):
+            outcomes[member.id] = outcome
+            send("finished", job=member.id, outcome=outcome)
+    except Exception as exc:  # a failed group must not take the worker down
+        kind, error = faults.describe(exc)
+        if kind == "replaced":
+            raise faults.replaced(exc) from None
+        detail = traceback.format_exc(limit=-3)
+        for member in jobs:
+            logs[member.id].append(traceback.format_exc())
+            if kind == "infra":
+                guard.retry(faults.with_reserve(reserve, lambda m=member: queue.release(store, m)),
+                            doing=f"giving job {member.id} back to the queue")
+                outcomes[member.id] = Outcome.RELEASED
+                send("finished", job=member.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
+            else:
+                status = guard.retry(faults.with_reserve(reserve, lambda m=member: queue.fail(store, m, f"{error}\n{detail}")),
+                                     doing=f"recording job {member.id}'s failure")
+                outcomes[member.id] = Outcome.FAILED
+                send("finished", job=member.id, outcome=f"error ({status})", error=error)
+    for member in jobs:
+        outcome = outcomes.get(member.id, Outcome.FAILED)
+        logs[member.id].append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
+        if member.id in attempts:
+            guard.retry(faults.with_reserve(reserve, lambda m=member, o=outcome: queue.end_attempt(
+                store, attempts[m.id], outcome=o, log="\n".join(logs[m.id]))), doing=f"closing job {member.id}'s attempt record")
+    if all(o == Outcome.DONE for o in outcomes.values()):
+        guard.ok()

@@ -206,6 +206,48 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
     )
 
 
+def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
+                   lease_seconds: float = DEFAULT_LEASE_SECONDS) -> list[ClaimedJob]:
+    """Also take up to ``limit`` claimable jobs whose configs equal ``job``'s but for the seed
+    (the grouped engine trains them with it), in claim order; each is claimed as :func:`claim`
+    claims one (its own lease and attempt)."""
+    if limit < 1:
+        return []
+    mine = {k: v for k, v in job.config.to_dict().items() if k not in ("seed", "phase")}
+    now = db_epoch()
+    taken: list[ClaimedJob] = []
+    with store.write() as conn:
+        candidates = conn.execute(
+            select(Job.id, Job.config)
+            .where(_claimable(now), Job.condition == job.config.condition, Job.id != job.id,
+                   Job.attempts < Job.max_attempts)
+            .order_by(Job.priority.desc(), Job.id)
+        ).all()
+        for candidate in candidates:
+            if len(taken) == limit:
+                break
+            theirs = {k: v for k, v in JobConfig.from_dict(candidate.config).to_dict().items() if k not in ("seed", "phase")}
+            if theirs != mine:
+                continue
+            row = conn.execute(
+                update(Job)
+                .where(Job.id == candidate.id, _claimable(now))
+                .values(
+                    status=JobStatus.RUNNING,
+                    attempts=Job.attempts + 1,
+                    lease_owner=owner,
+                    lease_expires_at=now + lease_seconds,
+                    heartbeat_at=now,
+                    started_at=func.coalesce(Job.started_at, now),
+                )
+                .returning(Job.id, Job.config, Job.attempts, Job.checkpoint_step, Job.noisy_positions)
+            ).first()
+            if row is not None:
+                taken.append(ClaimedJob(id=row.id, config=JobConfig.from_dict(row.config), attempt=row.attempts, owner=owner,
+                                        checkpoint_step=row.checkpoint_step, noisy_positions=tuple(row.noisy_positions or ())))
+    return taken
+
+
 def _owned(job_id: int, owner: str) -> Any:
     return and_(Job.id == job_id, Job.lease_owner == owner, Job.status == JobStatus.RUNNING)
 

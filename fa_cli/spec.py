@@ -24,6 +24,7 @@ from fa_cli.config import (
     DEFAULT_EVAL_EPISODES,
     DEFAULT_EVAL_POINTS,
     DEFAULT_MAX_ATTEMPTS,
+    ENGINES,
     ConfigError,
     FaError,
     JobConfig,
@@ -50,6 +51,7 @@ PHASE_KEYS = {
     "eval_episodes": "episodes per evaluation",
     "priority": "higher runs first",
     "max_attempts": "claims before a job is failed",
+    "engine": "'sb3' (SB3's PPO.learn) or 'grouped' (a worker trains queued seeds of one condition together)",
 }
 NOISE_KEYS = {"type", "dims", "mode"}
 
@@ -373,6 +375,9 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
     max_attempts = _positive_int(merged, "max_attempts", DEFAULT_MAX_ATTEMPTS, "MAX_ATTEMPTS")
     eval_points = _positive_int(merged, "eval_points", DEFAULT_EVAL_POINTS, "MAX_EVAL_POINTS")
     eval_episodes = _positive_int(merged, "eval_episodes", DEFAULT_EVAL_EPISODES, "MAX_EVAL_EPISODES")
+    engine = merged.get("engine", "sb3")
+    if engine not in ENGINES:
+        raise SpecError(f"key 'engine' must be one of {', '.join(ENGINES)} (got {engine!r})")
     jobs = []
     for env_id in envs:
         widths = {noise: validate_env(env_id, noise) + noise.appended for noise in noises}
@@ -405,6 +410,7 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
                 eval_points=eval_points,
                 eval_episodes=eval_episodes,
                 phase=merged["name"],
+                engine=engine,
             )
             job = PlannedJob.of(config, priority=priority, max_attempts=max_attempts)
             _check_columns(job)

@@ -197,6 +197,12 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             while time.monotonic() < deadline and not stopping["count"]:
                 time.sleep(0.2)
             continue
+        if job.config.engine == "grouped":  # with the other queued seeds of its condition (fa_cli.group_run)
+            from fa_cli.group_run import work_group
+
+            work_group(job, options, store, owner, guard, check_database, progress, send, stopping, claims,
+                       faults=faults, provenance=provenance, queue=queue, reserve=reserve)
+            continue
         config = job.config
         label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
         send("claimed", job=job.id, label=label, attempt=job.attempt, budget=config.timesteps, resume=job.checkpoint_step)
@@ -211,7 +217,7 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
 
         backoff = 0.0
         try:
-            attempt_id = queue.start_attempt(store, job, provenance.collect())
+            attempt_id = queue.start_attempt(store, job, {**provenance.collect(), "engine": "sb3"})
             outcome = run_job(
                 store,
                 job,

@@ -205,6 +205,7 @@ WORK_TIME = [
     (['max_attempts = 2147483648'], "max_attempts"),
     (['timesteps = 2147483648'], "timesteps"),
     (['attention_in = "critic"'], "attention_in"),
+    (['engine = "jax"'], "engine"),
 ]
 ARCH_TIME = [
     (['arch_kwargs = { heads = 0 }'], "heads"),

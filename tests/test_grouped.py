@@ -222,3 +222,112 @@ def planned(cfg: JobConfig):
     from fa_cli.spec import PlannedJob
 
     return PlannedJob.of(cfg)
+
+
+# --- fa work with engine = "grouped": real worker processes ----------------------------------
+
+GROUPED_SPEC = """
+[defaults]
+eval_points = 4
+eval_episodes = 1
+n_envs = 2
+ppo = {{ n_steps = 128, batch_size = 64, n_epochs = 2 }}
+
+[[phase]]
+name = "grouped"
+engine = "grouped"
+env = "LunarLanderContinuous-v3"
+arch = ["mlp", "frame_attention"]
+frame_stack = 2
+seeds = [0, 1, 2]
+timesteps = {timesteps}
+"""
+FAST_LEASE = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
+
+
+def plan_grouped(tmp_path, db: str, timesteps: int) -> None:
+    from conftest import run_fa
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(GROUPED_SPEC.format(timesteps=timesteps))
+    result = run_fa("plan", str(spec), "--db", db)
+    assert result.returncode == 0, result.stderr
+
+
+def job_table(db: str) -> list:
+    from sqlalchemy import select
+
+    from fa_cli.store import Job, open_store
+
+    with open_store(db).read() as conn:
+        return conn.execute(select(Job.id, Job.arch, Job.status, Job.steps_done, Job.timesteps, Job.attempts).order_by(Job.id)).all()
+
+
+def attempt_rows(db: str) -> list:
+    from sqlalchemy import select
+
+    from fa_cli.store import Attempt, open_store
+
+    with open_store(db).read() as conn:
+        return conn.execute(select(Attempt.job_id, Attempt.outcome, Attempt.provenance).order_by(Attempt.id)).all()
+
+
+@pytest.mark.slow
+def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_after_kill_9(tmp_path, sqlite_url) -> None:
+    """A worker claims the three seeds of a condition together (the other arch's seeds are a group of
+    their own); killed with -9 after a checkpoint, the next worker resumes every job from its own
+    checkpoint, and each ends at exactly its budget with each eval point once."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from sqlalchemy import select
+
+    from conftest import FA, REPO, run_fa, wait_for
+    from fa_cli.store import Metric, open_store
+
+    db = sqlite_url
+    plan_grouped(tmp_path, db, timesteps=2048)  # rollouts of 256, evals at 512, 1024, 1536, 2048
+    worker = subprocess.Popen([*FA, "work", "--db", db, "--workers", "1", *FAST_LEASE], cwd=REPO,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    wait_for(lambda: any(r.steps_done >= 512 for r in job_table(db)), what="a first checkpoint")
+    os.killpg(worker.pid, signal.SIGKILL)
+    worker.wait()
+    killed = job_table(db)
+    assert [r.status for r in killed[:3]] == ["running"] * 3  # the first condition's three seeds, claimed together
+    time.sleep(3.5)  # the dead worker's leases expire
+    finished = run_fa("work", "--db", db, "--workers", "1", "--exit-when-empty", *FAST_LEASE)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    rows = job_table(db)
+    assert all(r.status == "done" and r.steps_done == r.timesteps == 2048 for r in rows), rows
+    assert [r.attempts for r in rows] == [2, 2, 2, 1, 1, 1]
+    with open_store(db).read() as conn:
+        for r in rows:
+            steps = conn.execute(select(Metric.timestep).where(Metric.job_id == r.id, Metric.kind == "eval")
+                                 .order_by(Metric.id)).scalars().all()
+            assert steps == [512, 1024, 1536, 2048]  # each once, none missing
+    groups = [(a.job_id, a.provenance["engine"], a.provenance["group"]) for a in attempt_rows(db)]
+    assert {tuple(g) for _, _, g in groups} == {(1, 2, 3), (4, 5, 6)}
+    assert {e for _, e, _ in groups} == {"grouped"}
+
+
+def test_siblings_are_the_claimable_jobs_that_differ_only_in_the_seed(tmp_path) -> None:
+    from dataclasses import replace
+
+    from fa_cli import queue
+    from fa_cli.spec import PlannedJob
+    from fa_cli.store import open_store
+
+    store = open_store(f"sqlite:///{tmp_path / 'runs.sqlite'}")
+    base = replace(tiny_job(0), engine="grouped")
+    others = [replace(base, seed=1), replace(base, arch="frame_attention", seed=2), replace(base, seed=3, timesteps=1024),
+              replace(base, seed=4, phase="elsewhere"), replace(base, seed=5), replace(base, seed=6)]
+    queue.add_jobs(store, [PlannedJob.of(c) for c in [base, *others]])
+    first = queue.claim(store, "test")
+    siblings = queue.claim_siblings(store, "test", first, 3)
+    # Another arch or budget is another run; another phase label is not.
+    assert [j.config.seed for j in siblings] == [1, 4, 5]
+    assert all(j.attempt == 1 and j.owner == "test" for j in siblings)
+    assert [j.config.seed for j in queue.claim_siblings(store, "test", first, 3)] == [6]  # the rest, once
+    assert first.config.engine == "grouped" and first.config.key == replace(base, engine="sb3").key
