@@ -136,7 +136,16 @@ def _set_up(store: Store, member: _Member, should_stop: Callable[[], bool], leas
         LeaseKeeper(store, job, run, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds),
         member.reporter,
     ])
-    member.seed = Seed(model, callback)  # the RNG states the build (or the restore) left: this job's own
+    diagnostics = member.diagnostics
+
+    def gradients(grads: list[Any]) -> None:
+        # The per-module gradient norms of the ppo rows: DiagnosticsRecorder's GradientNorms hooks the
+        # policy's own parameters, which a grouped update leaves untouched, so it is fed here.
+        if diagnostics._gradients is not None:
+            diagnostics._gradients._on_gradients(grads)
+
+    # The RNG states the build (or the restore) left: this job's own.
+    member.seed = Seed(model, callback, on_gradients=gradients)
     member.targets = [s for s in config.eval_steps() if s > start]
 
 

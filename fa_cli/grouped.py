@@ -30,7 +30,7 @@ step for step:
 from __future__ import annotations
 
 import random
-from collections.abc import Generator, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -90,11 +90,14 @@ class Seed:
     :param model: an SB3 ``PPO`` bound to this seed's vec env
     :param callback: its callback (SB3's ``learn`` callback), or None
     :param streams: its RNG streams; taken from the global states when not given
+    :param on_gradients: gets its gradients after each backward, before the clip, in the order of
+        ``policy.named_parameters()`` (what a hook on its own parameters would see training alone)
     """
 
     model: PPO
     callback: BaseCallback | None = None
     streams: SeedStreams = field(default_factory=SeedStreams)
+    on_gradients: Callable[[list[torch.Tensor | None]], None] | None = None
     target: int = 0  # num_timesteps this seed trains to in the current learn()
     _callback: BaseCallback | None = None  # SB3's wrapped callback (_setup_learn)
 
@@ -522,6 +525,9 @@ class GroupedPPO:
                     loss.sum().backward()
                 else:
                     (loss * torch.tensor(stepping, dtype=loss.dtype)).sum().backward()
+                for i, seed in enumerate(seeds):
+                    if seed.on_gradients is not None and stepping[i]:
+                        seed.on_gradients([None if p.grad is None else p.grad[i] for p in stacked.params])
                 stacked.clip_grad_norm(first.max_grad_norm)
                 stacked.adam_step(lrs, stepping)
                 active = stepping

@@ -186,6 +186,27 @@ def test_a_group_of_jobs_ends_as_each_job_alone(tmp_path) -> None:
         assert run_job(alone_store, queue.claim(alone_store, "test"), **NO_HEARTBEAT) is Outcome.DONE
     for job in jobs:
         assert_same_run(final(grouped_store, job.id), final(alone_store, job.id))
+        # The ppo rows, per-module gradient norms included, and the evals are the solo run's.
+        for kind in ("ppo", "eval"):
+            mine, theirs = metric_rows(grouped_store, job.id, kind), metric_rows(alone_store, job.id, kind)
+            assert [r[0] for r in mine] == [r[0] for r in theirs] and mine
+            assert [r[1] for r in mine] == pytest.approx([r[1] for r in theirs], rel=1e-4)
+        ours, solo = metric_rows(grouped_store, job.id, "ppo")[-1][2]["keys"], metric_rows(alone_store, job.id, "ppo")[-1][2]["keys"]
+        assert ours.keys() == solo.keys() and "grad/critic_norm" in ours
+        for key in ("train/value_loss", "train/approx_kl", "grad/critic_norm", "grad/actor_norm_clipped", "grad/clip_factor"):
+            # (None where an update had no sampled minibatch: every 8th is measured)
+            assert [v is None for v in ours[key]] == [v is None for v in solo[key]], key
+            assert [v for v in ours[key] if v is not None] == pytest.approx([v for v in solo[key] if v is not None], rel=1e-3), key
+
+
+def metric_rows(store, job_id: int, kind: str) -> list:
+    from sqlalchemy import select
+
+    from fa_cli.store import Metric
+
+    with store.read() as conn:
+        return [tuple(r) for r in conn.execute(select(Metric.timestep, Metric.value, Metric.data)
+                                               .where(Metric.job_id == job_id, Metric.kind == kind).order_by(Metric.id))]
 
 
 @pytest.mark.slow
