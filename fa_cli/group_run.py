@@ -11,6 +11,7 @@ so a job may resume alone or in another group.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -50,6 +51,8 @@ class _Member:
     diagnostics: DiagnosticsRecorder | None = None
     reporter: ProgressReporter | None = None
     targets: list[int] | None = None
+    eval_steps: frozenset[int] = frozenset()
+    last_checkpoint: float = 0.0  # time.monotonic() of its last checkpoint
     outcome: Outcome | None = None
 
     def take_records(self, up_to: int) -> list[dict[str, Any]]:
@@ -66,17 +69,20 @@ def run_group(
     should_stop: Callable[[], bool] = lambda: False,
     lease_seconds: float = DEFAULT_LEASE_SECONDS,
     heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS,
+    checkpoint_seconds: float | None = None,
     on_progress: ProgressHook | None = None,
     on_notice: Callable[[str, int], None] | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
 ) -> list[Outcome]:
     """Train claimed jobs whose configs differ only in the seed together, each until its budget, a stop or a lost lease.
 
-    Each job checkpoints at each of its eval points, as :func:`~fa_cli.train.run_job` does without
-    ``checkpoint_seconds``. A job that stops (cancelled, lease lost, a signal) leaves the group and
+    Each job checkpoints at each of its eval points and, with ``checkpoint_seconds``, also at the
+    first rollout boundary after that much time without one, as :func:`~fa_cli.train.run_job` does. A job that stops (cancelled, lease lost, a signal) leaves the group and
     the others go on.
 
     :param jobs: the claimed jobs (their configs equal but for the seed)
     :param on_notice: gets one line and the job's id when a resume skipped an unreadable checkpoint
+    :param on_checkpoint: gets the step of each checkpoint the database took
     :returns: each job's outcome, in the order of ``jobs``
     :raises Exception: whatever setting up or training raised; every job of the group is then
         the caller's to record as a failed attempt
@@ -86,7 +92,7 @@ def run_group(
                for job in jobs]
     try:
         for member in members:
-            _set_up(store, member, should_stop, lease_seconds, heartbeat_seconds, on_progress, on_notice)
+            _set_up(store, member, should_stop, lease_seconds, heartbeat_seconds, checkpoint_seconds, on_progress, on_notice)
         while True:
             running = [m for m in members if m.outcome is None]
             if not running:
@@ -102,7 +108,7 @@ def run_group(
                 break
             GroupedPPO([m.seed for m in running]).learn([m.targets[0] for m in running])
             for member in running:
-                member.outcome = _after_chunk(store, member, lease_seconds)
+                member.outcome = _after_chunk(store, member, lease_seconds, checkpoint_seconds, on_checkpoint)
         return [m.outcome for m in members]
     finally:
         for member in members:
@@ -111,7 +117,8 @@ def run_group(
 
 
 def _set_up(store: Store, member: _Member, should_stop: Callable[[], bool], lease_seconds: float, heartbeat_seconds: float,
-            on_progress: ProgressHook | None, on_notice: Callable[[str, int], None] | None) -> None:
+            checkpoint_seconds: float | None, on_progress: ProgressHook | None,
+            on_notice: Callable[[str, int], None] | None) -> None:
     """The job's model (fresh or resumed), callbacks and RNG streams, as run_job sets them up."""
     job, config = member.job, member.job.config
     resume = resume_point(store, job.id, job.checkpoint_step)
@@ -146,28 +153,41 @@ def _set_up(store: Store, member: _Member, should_stop: Callable[[], bool], leas
 
     # The RNG states the build (or the restore) left: this job's own.
     member.seed = Seed(model, callback, on_gradients=gradients)
-    member.targets = [s for s in config.eval_steps() if s > start]
+    member.eval_steps = frozenset(config.eval_steps())
+    if checkpoint_seconds is None:  # learn straight from one eval point to the next
+        member.targets = [s for s in config.eval_steps() if s > start]
+    else:  # stop at every rollout boundary to see whether a checkpoint is due
+        member.targets = list(range(start + config.rollout_steps, config.timesteps + 1, config.rollout_steps))
+    member.last_checkpoint = time.monotonic()
 
 
-def _after_chunk(store: Store, member: _Member, lease_seconds: float) -> Outcome | None:
-    """Evaluate and checkpoint a job at the eval point it trained to (or checkpoint where a stop
-    left it); its outcome once it has one, else None."""
+def _after_chunk(store: Store, member: _Member, lease_seconds: float, checkpoint_seconds: float | None,
+                 on_checkpoint: Callable[[int], None] | None) -> Outcome | None:
+    """At the step a job trained to: evaluate at an eval point, checkpoint there or where one is
+    due (or where a stop left it); its outcome once it has one, else None."""
     assert member.seed is not None and member.run is not None and member.targets and member.reporter is not None
     job, config, run, model = member.job, member.job.config, member.run, member.seed.model
     with member.seed.streams.active():  # the checkpoint stores the global RNG states: this job's
         if run.stop is not None:
             return _stop(store, job, model, member.train_env, run, member.take_records(run.boundary))
         target = member.targets.pop(0)
+        is_eval = target in member.eval_steps
+        if not is_eval and time.monotonic() - member.last_checkpoint < (checkpoint_seconds or 0.0):
+            return None
         metrics = member.take_records(target)
-        row = evaluate(model, member.train_env, member.eval_env, config, list(job.noisy_positions),
-                       keep_matrix=target == config.timesteps)
-        row["timestep"] = target
-        run.last_eval_return = row["value"]
-        metrics.append(row)
+        if is_eval:
+            row = evaluate(model, member.train_env, member.eval_env, config, list(job.noisy_positions),
+                           keep_matrix=target == config.timesteps)
+            row["timestep"] = target
+            run.last_eval_return = row["value"]
+            metrics.append(row)
         blob = pack_checkpoint(model, member.train_env, step=target, job_id=job.id, attempt=job.attempt)
     lease = queue.record_progress(store, job, step=target, metrics=metrics, checkpoint=blob,
-                                  last_eval_return=run.last_eval_return, final=target == config.timesteps,
-                                  lease_seconds=lease_seconds)
+                                  last_eval_return=run.last_eval_return if is_eval else None,
+                                  final=target == config.timesteps, lease_seconds=lease_seconds)
+    member.last_checkpoint = time.monotonic()
+    if lease.held and on_checkpoint is not None:
+        on_checkpoint(target)
     member.reporter.report()
     if not lease.held:
         return Outcome.LOST
@@ -192,7 +212,6 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
     An exception while training fails (or, for an infrastructure fault, gives back) every job of
     the group: they were one process.
     """
-    import time
     import traceback
 
     with claims.get_lock():  # the siblings count against --max-jobs: room for them is taken first
@@ -224,7 +243,8 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
         for member in jobs:
             attempts[member.id] = queue.start_attempt(store, member, {**provenance.collect(), "engine": "grouped", "group": ids})
         results = run_group(store, jobs, should_stop=lambda: stopping["count"] > 0, lease_seconds=options.lease_seconds,
-                            heartbeat_seconds=options.heartbeat_seconds, on_progress=progress, on_notice=notice)
+                            heartbeat_seconds=options.heartbeat_seconds, checkpoint_seconds=options.checkpoint_seconds,
+                            on_progress=progress, on_notice=notice, on_checkpoint=lambda _step: guard.ok())
         check_database(force=True)
         for member, outcome in zip(jobs, results, strict=True):
             outcomes[member.id] = outcome

@@ -352,3 +352,25 @@ def test_siblings_are_the_claimable_jobs_that_differ_only_in_the_seed(tmp_path) 
     assert all(j.attempt == 1 and j.owner == "test" for j in siblings)
     assert [j.config.seed for j in queue.claim_siblings(store, "test", first, 3)] == [6]  # the rest, once
     assert first.config.engine == "grouped" and first.config.key == replace(base, engine="sb3").key
+
+
+def test_a_group_checkpoints_between_eval_points_when_checkpoints_are_due(tmp_path) -> None:
+    """With checkpoint_seconds, each job also checkpoints at the rollout boundaries between its eval
+    points (0 s: at every one), without evaluating there, as run_job does."""
+    from dataclasses import replace
+
+    from fa_cli import queue
+    from fa_cli.group_run import run_group
+    from fa_cli.spec import PlannedJob
+    from fa_cli.states import Outcome
+    from fa_cli.store import open_store
+
+    store = open_store(f"sqlite:///{tmp_path / 'runs.sqlite'}")
+    queue.add_jobs(store, [PlannedJob.of(replace(tiny_job(s), timesteps=512, eval_points=1)) for s in (3, 4)])
+    jobs = [queue.claim(store, "test") for _ in range(2)]
+    taken: list[int] = []
+    outcomes = run_group(store, jobs, checkpoint_seconds=0.0, on_checkpoint=taken.append, **NO_HEARTBEAT)
+    assert outcomes == [Outcome.DONE, Outcome.DONE]
+    assert sorted(taken) == sorted([128, 256, 384, 512] * 2)
+    for job in jobs:
+        assert [r[0] for r in metric_rows(store, job.id, "eval")] == [512]
