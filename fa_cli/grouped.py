@@ -10,8 +10,9 @@ step for step:
   callbacks, buffer and bootstrapping are SB3's own code paths.
 - **Updates.** At each update the K policies' parameters and fused-Adam states are stacked
   into tensors with a leading seed dimension (:class:`StackedPolicies`). Each minibatch is one
-  forward for all K (``torch.func.vmap`` over ``functional_call`` where the policy's ops allow
-  it, else one ``functional_call`` per seed into the same stacked tensors), one backward of the
+  forward for all K (``torch.func.vmap`` over the policy with the stacked tensors in its
+  parameters' places where its ops allow it, else one call per seed with its slices of the
+  stacked tensors in their places), one backward of the
   sum of the K losses (the seeds' graphs are disjoint, so each seed gets exactly its own
   gradient), each seed's own global gradient-norm clip (``clip_grad_norm_``'s formula per seed),
   and one call of torch's fused Adam kernel over the stacked tensors (Adam is elementwise, so
@@ -163,7 +164,7 @@ def vmappable(policy: nn.Module) -> bool:
     """Whether ``torch.func.vmap`` can run the policy's training forward.
 
     SB3's own layers can; fa's attention extractors are hand-written autograd functions and C
-    kernels, which it cannot, so those policies run one ``functional_call`` per seed.
+    kernels, which it cannot, so those policies run one call per seed.
     """
     extractors = [getattr(policy, n, None) for n in ("features_extractor", "pi_features_extractor", "vf_features_extractor")]
     return all(e is None or type(e) is FlattenExtractor for e in extractors)
