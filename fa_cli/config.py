@@ -24,6 +24,9 @@ ATTENTION_IN = ("actor", "both")
 # How PPO's gradient is clipped at max_grad_norm: SB3's one clip of the whole policy, or (a
 # labelled control, not SB3's PPO) each of the extractor, actor and critic on its own.
 GRAD_CLIPS = ("global", "per_module")
+# How a worker trains a job: SB3's PPO.learn, or with the other queued seeds of its condition in one
+# process (fa_cli.grouped). Not part of a job's identity: either trains the same run.
+ENGINES = ("sb3", "grouped")
 
 # --- Defaults ----------------------------------------------------------------------------
 # Each written once here; the commands, the spec reader, the worker and the store read them.
@@ -167,6 +170,7 @@ class JobConfig:
     :param grad_clip: :data:`GRAD_CLIPS`: ``global`` is SB3's; ``per_module`` is a control
     :param eval_points: number of evaluations over the run (README, reading 8)
     :param eval_episodes: deterministic episodes per evaluation
+    :param engine: ``sb3`` or ``grouped`` (:data:`ENGINES`); like ``phase``, not part of the key
     """
 
     env_id: str
@@ -184,14 +188,20 @@ class JobConfig:
     eval_points: int = DEFAULT_EVAL_POINTS
     eval_episodes: int = DEFAULT_EVAL_EPISODES
     phase: str = field(default="default", compare=False)
+    engine: str = field(default="sb3", compare=False)
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
             raise ConfigError(f"unknown arch {self.arch!r}; allowed: {', '.join(ARCHS)}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"unknown engine {self.engine!r}; allowed: {', '.join(ENGINES)}")
         if self.attention_in not in ATTENTION_IN:
             raise ConfigError(f"unknown attention_in {self.attention_in!r}; allowed: {', '.join(ATTENTION_IN)}")
         if self.grad_clip not in GRAD_CLIPS:
             raise ConfigError(f"unknown grad_clip {self.grad_clip!r}; allowed: {', '.join(GRAD_CLIPS)}")
+        if self.grad_clip == "per_module" and self.engine == "grouped":
+            raise ConfigError("grad_clip = 'per_module' runs on engine 'sb3' only (the grouped engine clips "
+                              "each seed's whole policy, as SB3 does); drop engine = 'grouped' from that phase")
         for name in ("frame_stack", "timesteps", "n_envs", "eval_points", "eval_episodes"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -217,13 +227,13 @@ class JobConfig:
         return cls(**data)
 
     def canonical_json(self) -> str:
-        """The identity of the run: every field but ``phase``, keys sorted.
+        """The identity of the run: every field but ``phase`` and ``engine``, keys sorted.
 
         Fields added after runs were stored (:data:`_LATER_FIELDS`) enter it only when they
         depart from their default, so every stored job keeps its key.
         """
         data = self._shallow_dict()
-        del data["phase"]
+        del data["phase"], data["engine"]
         for name, default in _LATER_FIELDS.items():
             if data[name] == default:
                 del data[name]

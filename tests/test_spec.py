@@ -99,6 +99,11 @@ def test_a_control_is_a_condition_of_its_own(tmp_path: Path) -> None:
         ("control-critic", "frame_attention"): f4.format("frame_attention") + "clean|normalize+attention-both",
         ("control-clip", "frame_attention"): f4.format("frame_attention") + "clean|clip-per-module",
     }
+    # The grouped engine clips as SB3 does: the per-module control is refused there, in one line.
+    spec.write_text('[[phase]]\nname = "p"\nenv = "LunarLanderContinuous-v3"\narch = "frame_attention"\n'
+                    'grad_clip = "per_module"\nengine = "grouped"\n')
+    with pytest.raises(SpecError, match="per_module.*engine 'sb3' only"):
+        expand_spec(spec)
     # Ant's preset normalizes: turning it off is the departure there.
     assert JobConfig(env_id="AntBulletEnv-v0", normalize=False).variant == "no-normalize"
     assert JobConfig(env_id="AntBulletEnv-v0", normalize=True).variant == ""
