@@ -3,8 +3,8 @@
 A row of panels per diagnostic (approximate KL, clip fraction, entropy loss,
 explained variance) against steps, a column per observation setting (clean,
 each noise of the noise grid), one line per condition: the mean over the condition's seeds at
-each PPO update, with a 95% bootstrap band, the same seeds and the same
-bootstrap as the learning curves (:mod:`fa_cli.report.figures`). The values are the
+each PPO update, with a t 95% band, the same seeds and the same
+interval as the learning curves (:mod:`fa_cli.report.figures`). The values are the
 ``ppo`` metrics rows the worker stores (:mod:`fa_cli.records`).
 """
 
@@ -75,16 +75,14 @@ def _thin(grid: np.ndarray, matrix: np.ndarray, limit: int = MAX_POINTS) -> tupl
 
 def condition_curve(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, ...] | None:
     """Seeds' curves of one key -> (steps, mean, low, high), as :class:`fa_cli.report.figures.CurveMaker` does."""
-    from fa_cli.report.stats import align_curves, bootstrap_interval, mean_statistic
+    from fa_cli.report.stats import align_curves, curve_band
 
     aligned = align_curves(curves)
     if aligned is None:
         return None
     grid, matrix = _thin(*aligned)
-    mean = matrix.mean(axis=0)
-    low, high = bootstrap_interval((matrix,), mean_statistic, axis=0)
-    # One seed has no interval: no band rather than a made-up one.
-    return grid, mean, np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
+    # The t interval of the mean over seeds at each update; one seed has no interval: no band.
+    return (grid, *curve_band(matrix))
 
 
 def _chosen(conditions: Sequence[Any]) -> dict[Any, Any]:

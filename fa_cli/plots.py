@@ -488,5 +488,5 @@ def plot_diagnostics(
         handles.append(Line2D([], [], color="gray", linewidth=1.1, alpha=0.6, label="thin: unfinished seeds (partial)"))
     if handles:
         fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 2 * len(cols)), fontsize="small")
-    fig.suptitle(f"{env_title(env_id)}: PPO diagnostics (mean over seeds, 95% bootstrap band)")
+    fig.suptitle(f"{env_title(env_id)}: PPO diagnostics (mean over seeds, t 95% band)")
     return save(fig, out_dir, name)

@@ -31,6 +31,7 @@ from fa_cli.report.stats import (
     moving_average,
     probability_of_improvement,
     reward_without_locomotion,
+    t_interval,
 )
 from fa_cli.store import Job, Metric, open_store
 
@@ -81,6 +82,28 @@ def test_reward_without_locomotion_flag() -> None:
     assert not reward_without_locomotion(ANT, ANT_HIGH_RETURN - 100, 0.1)
     assert not reward_without_locomotion(LUNAR, 2000.0, 0.0)
     assert not reward_without_locomotion(ANT, 2000.0, None)
+
+
+@pytest.mark.parametrize("n", [3, 5, 10])
+def test_the_reports_95_percent_interval_covers_the_mean_at_least_93_percent_of_the_time(n: int) -> None:
+    # The very function the report labels "95% CI" with, on 2,000 simulated sets of n normal seeds.
+    rng = np.random.default_rng(31)
+    true_mean = 150.0
+    seeds = rng.normal(true_mean, 60.0, size=(2000, n))
+    _, low, high = t_interval(seeds, axis=1)
+    coverage = float(np.mean((low <= true_mean) & (true_mean <= high)))
+    assert coverage >= 0.93, coverage
+    # A percentile bootstrap over 3 seeds is their min-max: far below 95% (the label it used to carry).
+    if n == 3:
+        assert float(np.mean((seeds.min(axis=1) <= true_mean) & (true_mean <= seeds.max(axis=1)))) < 0.8
+
+
+def test_t_interval_of_known_values_and_one_seed() -> None:
+    mean, low, high = t_interval([1.0, 2.0, 3.0])
+    half = 4.302652729911275 / np.sqrt(3)  # t_{0.975, 2} * s / sqrt(n), s = 1
+    assert (mean, low, high) == pytest.approx((2.0, 2.0 - half, 2.0 + half))
+    mean, low, high = t_interval([5.0])
+    assert mean == 5.0 and math.isnan(low) and math.isnan(high)
 
 
 def test_curve_helpers() -> None:

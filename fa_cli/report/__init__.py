@@ -18,7 +18,7 @@ jobs by condition (env, arch, frame stack, noise: a typed
 One module per concern, in the order a report runs them:
 
 - :mod:`fa_cli.report.data`: loading; jobs and metrics as typed records (rows read by column name);
-- :mod:`fa_cli.report.stats`: bootstrap intervals, IQM, P(improvement), AUC and the
+- :mod:`fa_cli.report.stats`: t intervals, IQM, P(improvement), AUC and the
   per-condition summaries (the statistics' rules are in its docstring);
 - :mod:`fa_cli.report.figures`: which figures exist for which conditions, drawn by :mod:`fa_cli.plots`;
 - :mod:`fa_cli.report.tables`: Markdown, CSV and JSON tables, ``index.md`` and the terminal summary.

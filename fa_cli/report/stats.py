@@ -1,4 +1,4 @@
-"""The report's statistics: bootstrap intervals, IQM, probability of improvement, AUC, and the
+"""The report's statistics: t intervals, IQM, probability of improvement, AUC, and the
 per-condition summaries built from them (:func:`summarize`).
 
 Nothing here reads the database or writes a file; every number a table or a figure shows
@@ -8,17 +8,15 @@ comes from here. The rules (see also the README):
   finished, the latest eval of each unfinished seed is used and the condition is
   marked ``partial``. Running, queued, failed and cancelled jobs are always
   counted in the table, never dropped silently.
-- **Intervals** are 95% percentile bootstrap intervals with
-  :data:`BOOTSTRAP_RESAMPLES` resamples from ``scipy.stats.bootstrap``, with a
-  fixed seed so a report is reproducible. This is rliable's stratified
-  bootstrap: within one condition (one task) stratifying by task is resampling
-  runs, and for two conditions each is resampled independently, as rliable's
-  ``StratifiedBootstrap`` does. (``rliable.library`` itself imports the
-  ``arch`` package, whose 7.x release fails to import under pandas 3, so only
-  ``rliable.metrics`` is used here, for the point estimates.)
+- **Intervals** for a mean over seeds are Student t 95% intervals
+  (:func:`t_interval`: mean +/- t_{0.975, n-1} s / sqrt(n), ``scipy.stats.t``). A
+  percentile bootstrap over 3 seeds is the seeds' min-max and covers the mean far
+  less than 95% of the time; the t interval holds its level at any n for normal
+  seeds (tests/test_report.py simulates it at n = 3, 5, 10). One seed has no interval.
 - **IQM** is ``rliable.metrics.aggregate_iqm`` over the seeds' final returns
   (a 25% trimmed mean: with fewer than 4 seeds nothing is trimmed and it equals
-  the mean).
+  the mean), shown without an interval: no interval for it holds its level at a
+  handful of seeds.
 - **AUC** is the trapezoid area under a seed's eval curve divided by the span
   of its eval points, i.e. the mean eval return over training, averaged over
   seeds. The worker's first eval is at ``budget / eval_points``, not 0, so
@@ -37,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, defaultdict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,9 +46,7 @@ from rliable import metrics as rly
 from fa_cli import claims
 from fa_cli.report.data import Condition, Run
 
-BOOTSTRAP_RESAMPLES = 2000
 CONFIDENCE = 0.95
-BOOTSTRAP_SEED = 0
 # The Ant "scores well and stands still" flag. PyBullet's Ant earns +1 per step for
 # staying up (z > 0.26) plus progress, so an ant that only stands can approach ~1000
 # over a 1000-step episode, while a walking PPO policy scores ~2000-2900. 500 is well
@@ -64,39 +60,33 @@ BEHAVIOUR_KEYS = ("forward_distance", "forward_speed", "landed", "fuel")
 # --- estimators ---------------------------------------------------------------------------
 
 
-def mean_statistic(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    """The mean, vectorized over resamples (a statistic for :func:`bootstrap_interval`)."""
-    return np.mean(x, axis=axis)
+def t_interval(values: Sequence[float] | np.ndarray, *, axis: int = 0, confidence: float = CONFIDENCE
+               ) -> tuple[np.ndarray | float, np.ndarray | float, np.ndarray | float]:
+    """The mean over seeds with its Student t interval: (mean, low, high), vectorized along ``axis``.
 
+    mean +/- t_{(1+confidence)/2, n-1} * s / sqrt(n), s the sample std (ddof=1). Every interval
+    the report labels 95% for a mean over seeds comes from here.
 
-def iqm_statistic(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    """rliable.metrics.aggregate_iqm for a single task, vectorized over resamples."""
-    return scipy.stats.trim_mean(x, proportiontocut=0.25, axis=axis)
-
-
-def bootstrap_interval(
-    samples: Sequence[np.ndarray], statistic: Callable[..., np.ndarray], *, axis: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
-    """95% percentile bootstrap interval of ``statistic`` (``scipy.stats.bootstrap``).
-
-    Each sample is resampled independently along ``axis`` (runs), which is
-    rliable's stratified bootstrap for one task.
-
-    :param samples: one array per group; runs along ``axis``
-    :param statistic: vectorized statistic taking one array per group and ``axis``
-    :param axis: the runs axis
-    :returns: (low, high); NaN when a group has fewer than 2 runs (no interval exists)
+    :param values: seeds along ``axis`` (e.g. seeds x eval points)
+    :param axis: the seeds axis
+    :param confidence: the interval's level
+    :returns: floats for a 1-D input, else arrays; low and high NaN when there are fewer than 2 seeds
     """
-    data = tuple(np.asarray(s, dtype=float) for s in samples)
-    if any(s.shape[axis] < 2 for s in data):
-        shape = np.delete(np.array(data[0].shape), axis) if data[0].ndim > 1 else ()
-        nan = np.full(tuple(shape), np.nan)
-        return nan, nan.copy()
-    result = scipy.stats.bootstrap(
-        data, statistic, n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=CONFIDENCE,
-        method="percentile", vectorized=True, axis=axis, rng=np.random.default_rng(BOOTSTRAP_SEED),
-    )
-    return np.asarray(result.confidence_interval.low), np.asarray(result.confidence_interval.high)
+    x = np.asarray(values, dtype=float)
+    n = x.shape[axis]
+    if n == 0:
+        mean = np.full(np.delete(np.array(x.shape), axis), np.nan) if x.ndim > 1 else np.float64(np.nan)
+    else:
+        mean = x.mean(axis=axis)
+    if n < 2:
+        nan = np.full(np.shape(mean), np.nan)
+        low, high = nan, nan.copy()
+    else:
+        half = float(scipy.stats.t.ppf(0.5 + confidence / 2, n - 1)) * x.std(axis=axis, ddof=1) / math.sqrt(n)
+        low, high = mean - half, mean + half
+    if x.ndim <= 1:
+        return float(mean), float(low), float(high)
+    return np.asarray(mean), np.asarray(low), np.asarray(high)
 
 
 def iqm(values: Sequence[float]) -> float:
@@ -190,9 +180,9 @@ def align_curves(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.nd
 
 
 def curve_band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Seeds x points -> (mean, low, high) per point; one seed has no interval, so its band is its line."""
-    low, high = bootstrap_interval((matrix,), mean_statistic, axis=0)
-    mean = matrix.mean(axis=0)
+    """Seeds x points -> (mean, low, high) per point, the t interval of :func:`t_interval` at each point;
+    one seed has no interval, so its band is its line."""
+    mean, low, high = t_interval(np.atleast_2d(matrix), axis=0)
     return mean, np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
 
 
@@ -207,7 +197,7 @@ class ConditionSummary:
     :param planned: jobs planned (all but cancelled), or ``seeds_required`` if larger
     :param n_used: seeds the statistics come from
     :param partial: statistics come from unfinished seeds' latest evals
-    :param final_mean: mean over seeds of the final eval return
+    :param final_mean: mean over seeds of the final eval return (``final_low``, ``final_high``: its t 95% interval)
     :param auc_mean: mean over seeds of the normalized area under the eval curve
     :param p_beats_mlp: P(this arch beats PPO-MLP) in the same env, stack, noise and budget
     :param behaviour: mean over seeds of each behaviour metric at the final eval
@@ -230,8 +220,6 @@ class ConditionSummary:
     final_low: float = math.nan
     final_high: float = math.nan
     iqm: float = math.nan
-    iqm_low: float = math.nan
-    iqm_high: float = math.nan
     auc_mean: float = math.nan
     p_beats_mlp: float = math.nan
     p_low: float = math.nan
@@ -243,7 +231,7 @@ class ConditionSummary:
     mlp: ConditionSummary | None = field(default=None, repr=False)  # that PPO-MLP condition
     behaviour: dict[str, float] = field(default_factory=dict)
     reward_without_locomotion: bool = False
-    # Attention at the final eval, mean over seeds with a 95% bootstrap CI (attention archs only).
+    # Attention at the final eval, mean over seeds with a t 95% interval (attention archs only).
     real_to_noisy: float = math.nan
     real_to_noisy_low: float = math.nan
     real_to_noisy_high: float = math.nan
@@ -324,7 +312,7 @@ class ConditionSummary:
             "final_timestep": self.final_timestep,
             "final_mean": self.final_mean, "final_std": self.final_std,
             "final_ci_low": self.final_low, "final_ci_high": self.final_high,
-            "iqm": self.iqm, "iqm_ci_low": self.iqm_low, "iqm_ci_high": self.iqm_high,
+            "iqm": self.iqm,
             "auc": self.auc_mean,
             "p_beats_mlp": self.p_beats_mlp, "p_ci_low": self.p_low, "p_ci_high": self.p_high,
             "minus_mlp": self.diff_mlp, "minus_mlp_ci_low": self.diff_mlp_low, "minus_mlp_ci_high": self.diff_mlp_high,
@@ -384,11 +372,8 @@ def _fill_statistics(s: ConditionSummary) -> None:
     finals = s.finals
     s.final_timestep = int(min(r.eval_t[-1] for r in s.used))
     s.final_mean, s.final_std = mean_and_std(finals)
-    low, high = bootstrap_interval((finals,), mean_statistic)
-    s.final_low, s.final_high = float(low), float(high)
+    _, s.final_low, s.final_high = t_interval(finals)
     s.iqm = iqm(finals)
-    low, high = bootstrap_interval((finals,), iqm_statistic)
-    s.iqm_low, s.iqm_high = float(low), float(high)
     s.auc_mean = float(np.mean([curve_auc(r.eval_t, r.eval_y) for r in s.used]))
     keys = sorted({k for r in s.used for k in r.final_behaviour})
     for key in keys:
@@ -401,10 +386,10 @@ def _fill_statistics(s: ConditionSummary) -> None:
     for name in ("real_to_noisy", "noisy_to_noisy"):
         values = np.array([getattr(a, name) for a in finals_attention if getattr(a, name) is not None], dtype=float)
         if len(values):
-            low, high = bootstrap_interval((values,), mean_statistic)
-            setattr(s, name, float(values.mean()))
-            setattr(s, f"{name}_low", float(low))
-            setattr(s, f"{name}_high", float(high))
+            mean, low, high = t_interval(values)
+            setattr(s, name, mean)
+            setattr(s, f"{name}_low", low)
+            setattr(s, f"{name}_high", high)
     entropies = [a.entropy for a in finals_attention if a.entropy is not None]
     if entropies:
         s.attention_entropy = float(np.mean(entropies))

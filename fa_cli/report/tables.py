@@ -21,7 +21,7 @@ from rich.text import Text
 
 from fa_cli import claims
 from fa_cli.report.data import SITTING_GAP_SECONDS, TRAIN_BINS
-from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, BOOTSTRAP_RESAMPLES, CONFIDENCE, ConditionSummary
+from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, CONFIDENCE, ConditionSummary
 
 if TYPE_CHECKING:
     from fa_cli.report import ReportResult
@@ -131,8 +131,10 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "",
         "Final = eval return at each seed's last evaluation, mean ± sample std over the seeds used; "
         "Final per seed = seed:final of each seed used. "
-        "IQM = rliable interquartile mean with a 95% stratified-bootstrap interval "
-        f"({BOOTSTRAP_RESAMPLES} resamples). AUC = mean eval return over training (trapezoid area / span "
+        "Mean [95% CI] = the mean final over the seeds with its Student t 95% interval (n - 1 degrees of "
+        "freedom; it holds its level at any n for normal seeds, where a bootstrap over 3 seeds is their min-max). "
+        "IQM = rliable interquartile mean (no interval: none holds its level at a handful of seeds; at 3 seeds "
+        "it is the mean). AUC = mean eval return over training (trapezoid area / span "
         "of eval points). P(>mlp) = rliable probability that a seed of this arch beats a PPO-MLP seed "
         "in the same env, stack, noise and budget. Seeds = finished / planned; statistics use finished "
         "seeds only, or, marked partial, the latest eval of unfinished ones when none has finished. "
@@ -143,16 +145,16 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "in nats. Mixed versions = the seeds used ran on different Python/torch/SB3/gymnasium/pybullet/numpy "
         "versions (see index.md).",
         "",
-        "| Condition | Budget | Seeds | Final (mean ± std) | Final per seed | IQM [95% CI] | AUC | P(>mlp) [95% CI] "
+        "| Condition | Budget | Seeds | Final (mean ± std) | Final per seed | Mean [95% CI] | IQM | AUC | P(>mlp) [95% CI] "
         "| Behaviour | Attention real→noisy / noisy→noisy (k/d) | Flags |",
-        "|---|---:|---|---:|---|---|---:|---|---|---|---|",
+        "|---|---:|---|---:|---|---|---:|---:|---|---|---|---|",
     ]
     for c in result.conditions:
         final = f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a"
-        iqm_text = f"{_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)}" if c.has_data else "n/a"
+        mean_text = f"{_fmt(c.final_mean)} {_fmt_ci(c.final_low, c.final_high)}" if c.has_data else "n/a"
         lines.append(
             f"| `{_md_cell(c.condition.label)}` | {c.budget:,} | {_seeds_text(c)} | {final} | {c.finals_by_seed()} "
-            f"| {iqm_text} | {_fmt(c.auc_mean)} "
+            f"| {mean_text} | {_fmt(c.iqm)} | {_fmt(c.auc_mean)} "
             f"| {_p_text(c)} | {_behaviour_text(c)} | {_attention_text(c)} | {_flags_text(c)} |"
         )
     if result.failed_jobs:
@@ -243,12 +245,12 @@ def write_ranking(result: ReportResult) -> Path | None:
     for ranked in settings:
         steps = [claims.welch_interval(above.finals, below.finals) for above, below in zip(ranked, ranked[1:])]
         lines += ["", f"## `{_md_cell(ranked[0].setting_label)}` at {ranked[0].budget:,} steps", "", f"Order: {_order_text(ranked, steps)}", "",
-                  "| Rank | Arch | Seeds | Final (mean ± std) | Final per seed | IQM [95% CI] | Minus the next [95% CI] |",
+                  "| Rank | Arch | Seeds | Final (mean ± std) | Final per seed | Mean [95% CI] | Minus the next [95% CI] |",
                   "|---:|---|---|---:|---|---|---|"]
         for rank, c in enumerate(ranked, 1):
             step = f"{_fmt(steps[rank - 1][0])} {_fmt_ci(*steps[rank - 1][1:])}" if rank < len(ranked) else ""
             lines.append(f"| {rank} | {c.arch} | {_seeds_text(c)} | {_fmt(c.final_mean)} ± {_fmt(c.final_std)} "
-                         f"| {c.finals_by_seed()} | {_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)} | {step} |")
+                         f"| {c.finals_by_seed()} | {_fmt(c.final_mean)} {_fmt_ci(c.final_low, c.final_high)} | {step} |")
         groups.setdefault((ranked[0].env_id, ranked[0].budget), []).append(ranked)
     lines += ["", "## Mean rank", "",
               "Per env and budget, each architecture's rank in every ranked setting (of how many), and its mean "
@@ -358,9 +360,8 @@ def _sitting_lines(result: ReportResult) -> list[str]:
 def settings() -> dict[str, Any]:
     """The statistics' settings, as ``summary.json`` records them."""
     return {
-        "bootstrap_resamples": BOOTSTRAP_RESAMPLES,
         "confidence": CONFIDENCE,
-        "bootstrap": "scipy.stats.bootstrap, percentile, runs resampled within each group",
+        "interval": "Student t for the mean over seeds (scipy.stats.t, n - 1 df); differences: Welch",
         "ant_high_return": ANT_HIGH_RETURN,
         "ant_still_distance_m": ANT_STILL_DISTANCE,
         "train_bins": TRAIN_BINS,
@@ -372,17 +373,17 @@ def settings() -> dict[str, Any]:
 _FIGURE_NOTES = {
     "diagnostics": "PPO's approximate KL, clip fraction, entropy loss and explained variance at every update "
                    "(rows) per observation setting (columns: clean, other stacks, each noise of the noise grid), one line "
-                   "per condition, mean over seeds with a 95% bootstrap band (fa_cli/diagnostics.py)",
+                   "per condition, mean over seeds with a t 95% band (fa_cli/diagnostics.py)",
     "clean": "learning curves on clean observations, PPO-MLP (red) against Frame Attention (blue), "
-             "mean over seeds with a 95% bootstrap band (paper Figs 2-3)",
+             "mean over seeds with a t 95% band (paper Figs 2-3)",
     "noise_grid": "learning curves under observation noise: rows ramp / uniform / gaussian on appended dims, "
                   "each followed, where such runs exist, by the same noise added to the real features (corrupt mode, "
                   "e.g. the additive ramp), columns env, "
                   "orange PPO-MLP, purple Frame Attention, line style = number of noisy dims (paper Fig 4)",
-    "stack_sweep": "final eval return against frame stack on clean observations, mean with 95% bootstrap CI",
-    "ablation": "final eval return per architecture and noise condition, mean with 95% bootstrap CI",
+    "stack_sweep": "final eval return against frame stack on clean observations, mean with t 95% CI",
+    "ablation": "final eval return per architecture and noise condition, mean with t 95% CI",
     "robustness": "final eval return against the number of noisy dims, a panel per env and noise (appended, or "
-                  "added to real features), a line per architecture with 95% bootstrap CIs, dashed: each "
+                  "added to real features), a line per architecture with t 95% CIs, dashed: each "
                   "architecture's final return on clean observations at the same stack",
     "attention": "the job's mean attention matrix at its last eval (noisy features marked red on both axes), "
                  "the attention mass real-feature queries and noisy queries put on noisy keys over training "
@@ -466,7 +467,7 @@ def print_summary(result: ReportResult, console: Console | None = None) -> Table
     console = console or Console()
     table = Table(title=f"fa report: {result.db}", caption=f"written to {result.out_dir}/ (index.md)")
     for name, justify in (("Condition", "left"), ("Seeds", "left"), ("Final mean ± std", "right"),
-                          ("IQM [95% CI]", "right"), ("AUC", "right"), ("P(>mlp)", "right"),
+                          ("Mean [95% CI]", "right"), ("AUC", "right"), ("P(>mlp)", "right"),
                           ("Behaviour", "left"), ("Flags", "left")):
         table.add_column(name, justify=justify)
     # Show the budget next to a condition only where one condition has several budgets.
@@ -478,7 +479,7 @@ def print_summary(result: ReportResult, console: Console | None = None) -> Table
             f"{c.condition.label} @{c.budget:,}" if several[c.condition] else c.condition.label,
             _seeds_text(c),
             f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a",
-            f"{_fmt(c.iqm)} {_fmt_ci(c.iqm_low, c.iqm_high)}" if c.has_data else "n/a",
+            f"{_fmt(c.final_mean)} {_fmt_ci(c.final_low, c.final_high)}" if c.has_data else "n/a",
             _fmt(c.auc_mean),
             _p_text(c),
             _behaviour_text(c),
