@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from fa_cli.claims import (
+from fa_cli.report.claims import (
     ClaimsError, ConditionRef, load_claims, pooled_interval, pooled_probability_better, probability_better, welch_interval,
 )
 from fa_cli.report import build_report
@@ -165,12 +165,13 @@ pool = ["noise"]
     result = build_report(str(copy), tmp_path / "report", claims_file=claims_file)
     verdicts = {r.claim.id: r for r in result.claims}
     fa = verdicts["fa-beats-ppo-uniform-20"]
-    # The example: Frame Attention -53.9 against PPO -109.1 over 3 seeds each, every pair won.
+    # The example: Frame Attention above PPO over 3 seeds each on the primary endpoint, every pair won.
+    assert fa.primary == "eval_last25" and set(fa.endpoints) == {"eval_last25", "eval_final", "train_last10", "eval_auc"}
     assert fa.p_better == 1.0 and fa.p_low < 0.6 and fa.effect > 0
     assert fa.verdict in ("supported", "inconclusive") and fa.seeds_a == (3, 3)
     assert (fa.low > 0) == (fa.verdict == "supported")
     assert verdicts["ppo-beats-fa-uniform-20"].verdict == ("contradicted" if fa.verdict == "supported" else "inconclusive")
-    assert verdicts["gaussian"].verdict == "inconclusive" and "not planned" in verdicts["gaussian"].why
+    assert verdicts["gaussian"].verdict == "not testable" and "not run" in verdicts["gaussian"].why
     mechanism = verdicts["mechanism"]
     assert mechanism.mean_b == pytest.approx(20 / 28) and mechanism.verdict in ("supported", "contradicted", "inconclusive")
     # Pooled: the mean of the two conditions' effects and P(a>b), their seeds summed, one wider-based interval.
@@ -181,8 +182,150 @@ pool = ["noise"]
     half = (pooled.high - pooled.low) / 2
     assert 0 < half < max((r.high - r.low) / 2 for r in parts)
     unplanned = verdicts["pooled-with-an-unplanned-stratum"]
-    assert unplanned.verdict == "inconclusive" and "not planned" in unplanned.why and "gaussian-20" in unplanned.why
+    assert unplanned.verdict == "not testable" and "not run" in unplanned.why and "gaussian-20" in unplanned.why
     table = (tmp_path / "report" / "claims.md").read_text()
     assert "better, pooled over 2" in table and "frame_attention\\|F4\\|{clean,uniform-20}" in table
     assert "Welch" in table and "fa-beats-ppo-uniform-20" in table and (tmp_path / "report" / "claims.json").exists()
     assert "claims.md" in (tmp_path / "report" / "index.md").read_text()
+
+
+# --- endpoints, tests, families and power, on summaries built from runs ---------------------
+
+from fa_cli.report.claims import ClaimsFile, evaluate, seeds_for_power, tally  # noqa: E402
+from fa_cli.report.data import Condition, Run  # noqa: E402
+from fa_cli.report.stats import summarize  # noqa: E402
+
+ENV = "LunarLanderContinuous-v3"
+
+
+def _run(job: int, arch: str, dims: int, seed: int, curve: list[float], *, train: float = np.nan,
+         steps_per_second: float = 0.0) -> Run:
+    condition = Condition(ENV, arch, 4, "uniform" if dims else "none", dims, "append")
+    n = len(curve)
+    run = Run(job, condition, "p", seed, "done", 1000 * n, 1000 * n, [], None,
+              eval_t=np.arange(1, n + 1) * 1000.0, eval_y=np.asarray(curve, dtype=float))
+    run.train_last = train
+    if steps_per_second:
+        run.attempt_steps, run.attempt_seconds = 1000 * n, 1000 * n / steps_per_second
+    return run
+
+
+def _claims(text: str, tmp_path: Path) -> ClaimsFile:
+    path = tmp_path / "c.toml"
+    path.write_text('[defaults]\nenv = "LunarLanderContinuous-v3"\nframe_stack = 4\n' + text)
+    return load_claims(path)
+
+
+def test_each_endpoint_is_its_own_verdict_and_a_changing_one_is_marked(tmp_path: Path) -> None:
+    # a wins on its last 25% of points but loses at the very last eval: endpoint-sensitive.
+    runs = [_run(i, "frame_attention", 20, i, [0, 0, 0, 100 + i, 100 - i, 100 + 2 * i, 150 + i, 40 + i]) for i in range(3)]
+    runs += [_run(10 + i, "mlp", 20, i, [0, 0, 0, 0, 1 + i, -1 - i, i, 60 + i]) for i in range(3)]
+    claims = _claims('[[claim]]\nid="x"\npaper="p"\ntest="better"\na={arch="frame_attention", noise="uniform-20"}\n'
+                     'b={arch="mlp", noise="uniform-20"}\n', tmp_path)
+    (r,) = evaluate(claims, summarize(runs))
+    # 8 points: the last 25% is the last 2.
+    assert r.primary == "eval_last25" and r.effect == pytest.approx(65.0)
+    assert r.endpoints["eval_final"].effect == pytest.approx(-20.0)
+    assert r.verdict == "supported" and r.endpoints["eval_final"].verdict == "contradicted" and r.sensitive
+    assert r.endpoints["train_last10"].verdict == "inconclusive"  # no training episodes stored
+    assert tally([r])["endpoint_sensitive"] == 1 and tally([r])["headline"] == {"supported": 0, "contradicted": 0, "inconclusive": 0}
+
+
+def test_holm_within_a_family_matches_statsmodels(tmp_path: Path) -> None:
+    from statsmodels.stats.multitest import multipletests
+
+    rng = np.random.default_rng(3)
+    runs, text = [], ""
+    for k, shift in enumerate([40.0, 12.0, 9.0, 0.0]):
+        dims = 10 * (k + 1)
+        for s in range(3):
+            runs.append(_run(100 * k + s, "frame_attention", dims, s, [0.0] * 3 + list(100 + shift + rng.normal(0, 5, 1))))
+            runs.append(_run(100 * k + 50 + s, "mlp", dims, s, [0.0] * 3 + list(100 + rng.normal(0, 5, 1))))
+    text = ('[[claim]]\nid="fa"\npaper="p"\ntest="better"\nfamily="noise"\na={arch="frame_attention", noise="uniform-{d}"}\n'
+            'b={arch="mlp", noise="uniform-{d}"}\nfor={d=[10, 20, 30, 40]}\n')
+    results = evaluate(_claims(text, tmp_path), summarize(runs))
+    ps = [r.endpoints["eval_last25"].p for r in results]
+    expected = multipletests(ps, alpha=0.05, method="holm")[1]
+    assert [r.p_adjusted for r in results] == pytest.approx(list(expected))
+    for r, p in zip(results, expected):
+        assert r.adjusted == (r.verdict if p < 0.05 else "inconclusive")
+        assert (r.verdict == "supported") == (r.low > 0)  # raw p < 0.05 exactly when the interval clears 0
+    assert sum(r.adjusted == "supported" for r in results) <= sum(r.verdict == "supported" for r in results)
+
+
+def test_comparable_slight_trend_and_overhead(tmp_path: Path) -> None:
+    runs = []
+    for s in range(4):
+        for k, dims in enumerate([10, 20, 40, 100]):
+            runs.append(_run(100 * k + s, "mlp", dims, s, [200 - 30 * k + s] * 4, steps_per_second=3000 + 10 * s))
+            runs.append(_run(100 * k + 50 + s, "frame_attention", dims, s, [200 - 30 * k + 2 * s] * 4,
+                             steps_per_second=900 + 10 * s))
+    text = """
+[[claim]]
+id = "same"
+paper = "comparable"
+test = "comparable"
+margin = 20
+a = { arch = "frame_attention", noise = "uniform-10" }
+b = { arch = "mlp", noise = "uniform-10" }
+
+[[claim]]
+id = "slight"
+paper = "slightly above"
+test = "slightly_better"
+margin = 20
+a = { arch = "frame_attention", noise = "uniform-10" }
+b = { arch = "mlp", noise = "uniform-10" }
+
+[[claim]]
+id = "drops"
+paper = "drops with width"
+test = "trend"
+x = "dims"
+a = { arch = "mlp", noise = "uniform-{dims}" }
+for = { dims = [10, 20, 40, 100] }
+pool = ["dims"]
+
+[[claim]]
+id = "rises"
+paper = "rises with width"
+test = "trend"
+x = "dims"
+direction = "increasing"
+a = { arch = "mlp", noise = "uniform-{dims}" }
+for = { dims = [10, 20, 40, 100] }
+pool = ["dims"]
+
+[[claim]]
+id = "cheap"
+paper = "minimal overhead"
+test = "overhead"
+margin = 0.25
+a = { arch = "frame_attention", noise = "uniform-{dims}" }
+b = { arch = "mlp", noise = "uniform-{dims}" }
+for = { dims = [10, 20, 40, 100] }
+pool = ["dims"]
+"""
+    r = {x.claim.id: x for x in evaluate(_claims(text, tmp_path), summarize(runs))}
+    assert r["same"].effect == pytest.approx(1.5) and r["same"].verdict == "supported"  # inside (-20, 20)
+    assert r["slight"].verdict == "inconclusive" and r["slight"].low < 0 < r["slight"].high < 20
+    slope = scipy.stats.linregress(np.log2(np.repeat([10, 20, 40, 100], 4)), [200 - 30 * k + s for k in range(4) for s in range(4)])
+    assert r["drops"].effect == pytest.approx(slope.slope) and r["drops"].verdict == "supported"
+    assert r["rises"].verdict == "contradicted" and not r["drops"].claim.pooled
+    assert r["cheap"].effect > 2.0 and r["cheap"].verdict == "contradicted"  # ~3.3x the time per step
+    assert r["cheap"].mean_a < r["cheap"].mean_b  # steps/s
+
+
+def test_seeds_for_power_matches_the_noncentral_t() -> None:
+    from fa_cli.report.claims import EndpointResult
+
+    # An observed difference of one standard error at 3 seeds a side: about 3 * (2.8 / 1)^2 ~ 24 seeds.
+    e = EndpointResult(effect=10.0, se=10.0, df=4.0)
+    n = seeds_for_power(e, 10.0, 3)
+    assert n is not None and 20 <= n <= 30
+    se = 10.0 * np.sqrt(3 / n)
+    df = 4.0 * (n - 1) / 2
+    crit = scipy.stats.t.ppf(0.975, df)
+    assert scipy.stats.nct.sf(crit, df, 10 / se) >= 0.8
+    assert seeds_for_power(EndpointResult(effect=0.0, se=1.0, df=4.0), 0.0, 3) is None
+    assert seeds_for_power(EndpointResult(effect=1.0, se=100.0, df=4.0), 1.0, 3) is None  # beyond 100

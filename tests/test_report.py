@@ -424,7 +424,7 @@ def test_versus_table_sets_each_arch_beside_ppo_in_the_same_setting(report) -> N
     # Clean LunarLander: PPO 200/210/220, Frame Attention 180/190/200; Welch: se^2 = 2 x 100/3, df 4, t 2.776.
     clean = [line for line in text.splitlines() if line.startswith(f"| `{LUNAR}\\|F4\\|clean`")]
     assert clean == [f"| `{LUNAR}\\|F4\\|clean` | 10,000 | frame_attention | 3 / 3 | 210.0 ± 10.0 | 190.0 ± 10.0 "
-                     "| -20.0 [-42.7, 2.7] | 0.06 [0.00, 0.55] | landed 80%, fuel 30.0 / landed 80%, fuel 30.0 |  |"]
+                     "| -20.0 [-42.7, 2.7] | 0.06 [0.00, 0.55] | ended (landed or crashed) 100% (derived from lengths), fuel 30.0 / ended (landed or crashed) 100% (derived from lengths), fuel 30.0 |  |"]
     ramp = [line for line in text.splitlines() if f"{LUNAR}\\|F4\\|ramp-10" in line]
     assert len(ramp) == 1 and "| 100.0 [" in ramp[0] and "1.00 [0.50, 1.00]" in ramp[0]
     # One PPO seed against two: no interval, said so; a setting whose PPO seeds are all unfinished has no row.

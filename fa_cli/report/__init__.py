@@ -34,13 +34,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fa_cli import claims
+from fa_cli.report import claims
 from fa_cli.diagnostics import write_late_table
 from fa_cli.report.data import (
     METRICS, ComputeGroup, Condition, ReportError, Run, Sitting, load_compute, load_provenance, load_runs, load_sittings,
 )
 from fa_cli.report.figures import choose_attention, draw_figures
-from fa_cli.report.stats import ConditionSummary, summarize
+from fa_cli.report.stats import ConditionSummary, mark_collapsed, summarize
 from fa_cli.report.tables import (
     print_claims, print_summary, write_index, write_ranking, write_tables, write_versus,
 )
@@ -117,7 +117,7 @@ def build_report(
     :param attention_job: job for the attention figure; None picks the finished noisy
         frame_attention job with the most eval points
     :param seeds_required: seeds a condition should have (the "planned" count); None: as planned
-    :param claims_file: a claims file (:mod:`fa_cli.claims`) to evaluate into ``claims.md``
+    :param claims_file: a claims file (:mod:`fa_cli.report.claims`) to evaluate into ``claims.md``
     :raises ReportError: no jobs, no metrics yet, bad arguments or an unusable attention job
     :raises StoreError: the database cannot be opened
     """
@@ -135,6 +135,10 @@ def build_report(
     claim_list = claims.load_claims(Path(claims_file)) if claims_file is not None else None
     runs = load_runs(store, metric)
     conditions = summarize(runs, seeds_required)
+    from fa_cli.diagnostics import load_diagnostics
+
+    explained = load_diagnostics(store, [r.job_id for c in conditions for r in c.used], ("train/explained_variance",))
+    mark_collapsed(conditions, explained)
     attention = choose_attention(store, runs, attention_job)
     compute, busy_seconds = load_compute(store)
     claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
@@ -172,7 +176,7 @@ def build_report(
     if late is not None:
         result.tables.append(late)
     if claim_list is not None:
-        result.tables += claims.write(claim_results, Path(claims_file), out_dir)
+        result.tables += claims.write(claim_results, Path(claims_file), out_dir, claim_list)
     write_index(result, smoothing)
     result.seconds = time.perf_counter() - started
     return result

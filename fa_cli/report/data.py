@@ -120,6 +120,24 @@ class Run:
     # Training episodes binned: bin centres and mean return per non-empty bin.
     train_t: np.ndarray = field(default_factory=lambda: np.empty(0))
     train_y: np.ndarray = field(default_factory=lambda: np.empty(0))
+    # Per eval point: each episode's return and length, the env's outcome counts (rows that store
+    # them; {} for older rows), the spread of the deterministic actions (None where not stored)
+    # and the behaviour means (LunarLander's ``fuel``, Ant's ``forward_distance``, ...).
+    eval_returns: list[list[float]] = field(default_factory=list)
+    eval_lengths: list[list[int]] = field(default_factory=list)
+    eval_outcomes: list[dict[str, int]] = field(default_factory=list)
+    eval_action_std: list[float | None] = field(default_factory=list)
+    eval_behaviour: list[dict[str, float]] = field(default_factory=list)
+    # The mean return of the training episodes that ended in the last 10% of the budget (the
+    # paper's metric); NaN when none is stored there.
+    train_last: float = math.nan
+    # Its ended attempts' steps and worker seconds (claim to end): its measured steps/s.
+    attempt_steps: int = 0
+    attempt_seconds: float = 0.0
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.attempt_steps / self.attempt_seconds if self.attempt_seconds > 0 else math.nan
 
     @property
     def final_return(self) -> float:
@@ -149,6 +167,10 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             select(
                 Metric.job_id, Metric.timestep, Metric.value,
                 Metric.data["behaviour"].label("behaviour"),
+                Metric.data["returns"].label("returns"),
+                Metric.data["lengths"].label("lengths"),
+                Metric.data["outcomes"].label("outcomes"),
+                Metric.data["action_std"].as_float().label("action_std"),
                 Metric.data[("attention", "noise_share")].as_float().label("all_to_noisy"),
                 Metric.data[("attention", "real_to_noisy")].as_float().label("real_to_noisy"),
                 Metric.data[("attention", "noisy_to_noisy")].as_float().label("noisy_to_noisy"),
@@ -158,14 +180,13 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             .where(Metric.kind == records.EVAL)
             .order_by(Metric.job_id, Metric.timestep)
         ).all()
-        train_rows: list[Any] = []
-        if metric == "train":
-            # One row per stretch of training, its episodes as columns (fa_cli.records).
-            train_rows = conn.execute(
-                select(Metric.job_id, Metric.data)
-                .where(Metric.kind == records.EPISODES)
-                .order_by(Metric.job_id, Metric.timestep)
-            ).all()
+        # One row per stretch of training, its episodes as columns (fa_cli.records): the train
+        # curves' data, and the training-return endpoint of every claim.
+        train_rows = conn.execute(
+            select(Metric.job_id, Metric.data)
+            .where(Metric.kind == records.EPISODES)
+            .order_by(Metric.job_id, Metric.timestep)
+        ).all()
         wanted = eval_rows if metric == "eval" else train_rows
         if not wanted:
             kinds = dict(conn.execute(select(Metric.kind, func.count()).group_by(Metric.kind)).all())
@@ -205,11 +226,24 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
         behaviour = rows[-1].behaviour or {}
         run.final_behaviour = {k: float(v) for k, v in behaviour.items() if isinstance(v, (int, float))}
         run.attention = [point for point in map(_attention_point, rows) if point is not None]
+        run.eval_returns = [[float(v) for v in _json(row.returns) or []] for row in rows]
+        run.eval_lengths = [[int(v) for v in _json(row.lengths) or []] for row in rows]
+        run.eval_outcomes = [{str(k): int(v) for k, v in (_json(row.outcomes) or {}).items()} for row in rows]
+        run.eval_action_std = [None if row.action_std is None else float(row.action_std) for row in rows]
+        run.eval_behaviour = [
+            {k: float(v) for k, v in (_json(row.behaviour) or {}).items() if isinstance(v, (int, float))} for row in rows
+        ]
 
     with store.read() as conn:
         for row in conn.execute(select(Attempt.job_id, Attempt.provenance)):
             if row.job_id in runs and row.provenance:
                 runs[row.job_id].versions.add(provenance.result_versions(row.provenance))
+        for job_id, seconds, steps in conn.execute(
+            select(Attempt.job_id, func.sum(Attempt.ended_at - Attempt.started_at), func.sum(Attempt.end_step - Attempt.start_step))
+            .where(Attempt.ended_at.is_not(None)).group_by(Attempt.job_id)
+        ):
+            if job_id in runs:
+                runs[job_id].attempt_seconds, runs[job_id].attempt_steps = float(seconds or 0.0), int(steps or 0)
 
     episodes: dict[int, list[tuple[int, float, int]]] = defaultdict(list)
     for row in train_rows:
@@ -218,8 +252,30 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
         run = runs.get(job_id)
         if run is None or not triples:
             continue
-        run.train_t, run.train_y = _bin_episodes(triples, run.budget)
+        if metric == "train":
+            run.train_t, run.train_y = _bin_episodes(triples, run.budget)
+        run.train_last = train_last_share(triples, run.budget)
     return list(runs.values())
+
+
+TRAIN_LAST_SHARE = 0.10  # the training-return endpoint: episodes ending in the last 10% of the budget
+
+
+def train_last_share(triples: list[tuple[int, float, int]], budget: int, share: float = TRAIN_LAST_SHARE) -> float:
+    """Mean return of the training episodes ``(step, return, length)`` that ended after ``(1 - share) * budget``."""
+    start = (1.0 - share) * budget
+    returns = [r for t, r, _ in triples if t > start]
+    return float(np.mean(returns)) if returns else math.nan
+
+
+def _json(value: Any) -> Any:
+    """A JSON field as extracted: already decoded (PostgreSQL, SQLite's JSON type) or a string."""
+    if isinstance(value, str):
+        try:
+            return json.loads(value)
+        except ValueError:
+            return None
+    return value
 
 
 def _attention_point(row: Any) -> AttentionPoint | None:

@@ -24,7 +24,7 @@ comes from here. The rules (see also the README):
 - **P(beats MLP)** is ``rliable.metrics.probability_of_improvement``: the
   probability that a random seed of the arch has a higher final return than a
   random seed of PPO (MLP) in the same env, stack, noise and budget (ties count
-  half), with a score interval (:func:`fa_cli.claims.probability_better`) that,
+  half), with a score interval (:func:`fa_cli.report.claims.probability_better`) that,
   unlike a percentile bootstrap, does not collapse to [1, 1] when every pair agrees.
 - **Reward without locomotion**: an Ant condition whose mean final return is
   above :data:`ANT_HIGH_RETURN` while its mean forward distance is below
@@ -43,7 +43,7 @@ import numpy as np
 import scipy.stats
 from rliable import metrics as rly
 
-from fa_cli import claims
+from fa_cli.report import behaviour, claims
 from fa_cli.report.data import Condition, Run
 
 CONFIDENCE = 0.95
@@ -119,7 +119,7 @@ def curve_auc(timesteps: np.ndarray, values: np.ndarray) -> float:
 def probability_of_improvement(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
     """P(a random run of X beats a random run of Y), rliable's estimator, with a 95% interval.
 
-    The interval is the score interval of :func:`fa_cli.claims.probability_better`, not a
+    The interval is the score interval of :func:`fa_cli.report.claims.probability_better`, not a
     percentile bootstrap: over 3 x 3 seed pairs a bootstrap collapses to [1, 1] whenever
     every pair agrees, while three seeds a side cannot rule out a coin flip.
 
@@ -242,6 +242,11 @@ class ConditionSummary:
     attention_entropy: float = math.nan
     # Software that trained the seeds used: distinct (python, torch, SB3, ...) version sets.
     version_sets: int = 0
+    # Eval episodes' outcomes over the primary window (fa_cli.report.behaviour.episode_outcomes),
+    # whether any were derived from stored lengths, and each collapsed seed's reasons.
+    outcomes: dict[str, int] = field(default_factory=dict)
+    outcomes_derived: bool = False
+    collapsed: dict[int, list[str]] = field(default_factory=dict)
     runs: list[Run] = field(default_factory=list, repr=False)
     used: list[Run] = field(default_factory=list, repr=False)
 
@@ -296,9 +301,18 @@ class ConditionSummary:
         c = self.condition
         return f"{c.env_id}|F{c.frame_stack}|{c.noise_label}"
 
+    def endpoint(self, name: str) -> np.ndarray:
+        """Each used seed's value of endpoint ``name`` (:data:`fa_cli.report.behaviour.ENDPOINTS`), NaNs dropped."""
+        values = np.array([behaviour.endpoint_value(r, name) for r in self.used], dtype=float)
+        return values[~np.isnan(values)]
+
     def finals_by_seed(self) -> str:
-        """Each used seed's final eval return, ``seed:return`` in seed order (three seeds are best shown, not summarized)."""
-        return " ".join(f"{r.seed}:{r.final_return:.1f}" for r in sorted(self.used, key=lambda r: r.seed))
+        """Each used seed's final eval return, ``seed:return`` in seed order (three seeds are best shown, not
+        summarized), a collapsed seed marked ``(collapsed: why)``."""
+        return " ".join(
+            f"{r.seed}:{r.final_return:.1f}" + (f" (collapsed: {'; '.join(self.collapsed[r.seed])})" if r.seed in self.collapsed else "")
+            for r in sorted(self.used, key=lambda r: r.seed)
+        )
 
     def row(self) -> dict[str, Any]:
         """A flat, JSON-able row (NaN becomes None)."""
@@ -329,6 +343,9 @@ class ConditionSummary:
             attn_uniform_share=self.uniform_share, attn_entropy=self.attention_entropy,
             mixed_versions=self.version_sets > 1,
         )
+        out["outcomes"] = dict(self.outcomes)
+        out["outcomes_derived_from_lengths"] = self.outcomes_derived
+        out["collapsed_seeds"] = {str(seed): why for seed, why in self.collapsed.items()}
         out["job_ids"] = " ".join(map(str, self.job_ids))
         out["finals_by_seed"] = self.finals_by_seed()
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
@@ -397,6 +414,22 @@ def _fill_statistics(s: ConditionSummary) -> None:
     if shares:
         s.uniform_share = float(np.mean(shares))
     s.version_sets = len(set().union(*(r.versions for r in s.used)))
+    counts: Counter[str] = Counter()
+    for r in s.used:
+        seed_counts, derived = behaviour.episode_outcomes(r)
+        counts.update(seed_counts)
+        s.outcomes_derived |= derived
+    s.outcomes = dict(counts)
+
+
+def mark_collapsed(summaries: Sequence[ConditionSummary], explained: dict[int, dict[str, Any]]) -> None:
+    """Flag each summary's collapsed seeds (:func:`fa_cli.report.behaviour.collapse_reasons`).
+
+    :param explained: per job id, PPO diagnostics as :func:`fa_cli.diagnostics.load_diagnostics` gives them
+    """
+    for s in summaries:
+        by_job = behaviour.attach(s.used, explained)
+        s.collapsed = {r.seed: by_job[r.job_id] for r in s.used if r.job_id in by_job}
 
 
 def _fill_improvement(summaries: list[ConditionSummary]) -> None:

@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from fa_cli import claims
+from fa_cli.report import behaviour, claims
 from fa_cli.report.data import SITTING_GAP_SECONDS, TRAIN_BINS
 from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, CONFIDENCE, ConditionSummary
 
@@ -49,8 +49,9 @@ def _behaviour_text(c: ConditionSummary) -> str:
     parts = []
     if "forward_distance" in c.behaviour:
         parts.append(f"dist {c.behaviour['forward_distance']:.2f} m")
-    if "landed" in c.behaviour:
-        parts.append(f"landed {100 * c.behaviour['landed']:.0f}%")
+    outcome = behaviour.outcome_text(c.outcomes, c.outcomes_derived)
+    if outcome:
+        parts.append(outcome)
     if "fuel" in c.behaviour:
         parts.append(f"fuel {c.behaviour['fuel']:.1f}")
     return ", ".join(parts)
@@ -66,6 +67,8 @@ def _flags_text(c: ConditionSummary) -> str:
         flags.append("reward without locomotion")
     if c.version_sets > 1:
         flags.append(f"mixed versions ({c.version_sets} sets)")
+    if c.collapsed:
+        flags.append("collapsed seed " + ", ".join(str(seed) for seed in sorted(c.collapsed)))
     return "; ".join(flags)
 
 
@@ -216,7 +219,7 @@ def ranking(result: ReportResult) -> list[tuple[ConditionSummary, ...]]:
 
 
 def _order_text(ranked: tuple[ConditionSummary, ...], steps: list[tuple[float, float, float]]) -> str:
-    """``a > b ≈ c``: ">" where the Welch interval of a step (:func:`fa_cli.claims.welch_interval` of two
+    """``a > b ≈ c``: ">" where the Welch interval of a step (:func:`fa_cli.report.claims.welch_interval` of two
     neighbours) lies above 0, "≈" where it reaches 0 or cannot be formed (a single seed)."""
     text = ranked[0].arch
     for (_, low, _), below in zip(steps, ranked[1:]):
@@ -434,9 +437,11 @@ def write_index(result: ReportResult, smoothing: int) -> None:
         lines.append("- [diagnostics.md](diagnostics.md): per condition, PPO's approximate KL, clip fraction, entropy "
                      "loss and explained variance late in training (medians over the updates of the last 20% of the budget).")
     if result.claims:
-        counts = Counter(r.verdict for r in result.claims)
-        lines.append("- [claims.md](claims.md): the paper's claims evaluated on this database ("
-                     + ", ".join(f"{counts[v]} {v}" for v in claims.VERDICTS) + "); claims.json for programs.")
+        t = claims.tally(result.claims)
+        lines.append("- [claims.md](claims.md): the paper's claims evaluated on this database (headline, Holm-adjusted, "
+                     "endpoint-sensitive claims left out: " + ", ".join(f"{n} {v}" for v, n in t["headline"].items())
+                     + f"; {t['endpoint_sensitive']} endpoint-sensitive, {t['not_testable']} not testable, pooled claims "
+                     "apart); claims.json for programs.")
     if result.provenance:
         lines += ["", "## What trained these jobs", "",
                   "| Attempts | fa (commit) | Python | torch | SB3 | gymnasium | pybullet | numpy | Host | CPU |",
@@ -495,22 +500,27 @@ def print_summary(result: ReportResult, console: Console | None = None) -> Table
 
 def print_claims(result: ReportResult, console: Console) -> None:
     """The claims and their verdicts, one line each."""
-    colours = {"supported": "green", "contradicted": "red", "inconclusive": "yellow"}
-    table = Table(title="claims (rule: claims.md)")
-    for name in ("claim", "effect [95% CI]", "P(a>b) [95% CI]", "verdict"):
+    colours = {"supported": "green", "contradicted": "red", "inconclusive": "yellow", "not testable": "dim"}
+    table = Table(title="claims, primary endpoint (rule: claims.md)")
+    for name in ("claim", "effect [95% CI]", "P(a>b) [95% CI]", "raw", "Holm", "seeds needed"):
         table.add_column(name)
-    unplanned = [r for r in result.claims if r.why.startswith("not planned")]
+    untestable = [r for r in result.claims if r.verdict == "not testable"]
     for r in result.claims:
-        if r in unplanned:
+        if r in untestable:
             continue
-        digits = 3 if r.claim.test == "attention_below_uniform" else 1
+        digits = 3 if r.claim.test in ("attention_below_uniform", "overhead") else 1
         effect = f"{_fmt(r.effect, digits)} {_fmt_ci(r.low, r.high, digits)}"
         p = "" if math.isnan(r.p_better) else f"{r.p_better:.2f} {_fmt_ci(r.p_low, r.p_high, 2)}"
-        verdict = Text(r.verdict + (f" ({r.why})" if r.verdict == "inconclusive" else ""), style=colours[r.verdict])
-        table.add_row(Text(r.claim.id), Text(effect), Text(p), verdict)
+        raw = Text(r.verdict + (" (endpoint-sensitive)" if r.sensitive else ""), style=colours[r.verdict])
+        needed = str(r.seeds_needed or "") if r.verdict == "inconclusive" else ""
+        table.add_row(Text(r.claim.id), Text(effect), Text(p), raw, Text(r.adjusted, style=colours[r.adjusted]), Text(needed))
     console.print(table)
-    if unplanned:
-        console.print(Text(f"{len(unplanned)} claim(s) compare conditions this database does not plan (see claims.md)"))
+    t = claims.tally(result.claims)
+    console.print(Text("headline (Holm, endpoint-sensitive left out): "
+                       + ", ".join(f"{n} {v}" for v, n in t["headline"].items())
+                       + f"; {t['endpoint_sensitive']} endpoint-sensitive; pooled apart"))
+    if untestable:
+        console.print(Text(f"{len(untestable)} claim(s) compare conditions this database never ran: not testable (see claims.md)"))
 
 
 def cost_line(result: ReportResult) -> str:

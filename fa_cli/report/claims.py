@@ -1,0 +1,794 @@
+"""The paper's claims as comparisons between conditions, each with an effect and a verdict.
+
+A claims file (TOML) names each claim in the paper's words and says which
+conditions it compares and how. ``fa report --claims FILE`` evaluates every
+claim on the database's finished seeds, on the endpoints the file declares
+(``[endpoints]``: a primary and sensitivity endpoints, :data:`fa_cli.report.behaviour.ENDPOINTS`).
+The tests:
+
+- ``better``: condition ``a`` scores higher than ``b`` on the endpoint;
+- ``not_worse``: ``a`` is at most ``margin`` below ``b`` ("higher or comparable");
+- ``comparable``: ``a`` and ``b`` differ by less than ``margin`` either way (equivalence);
+- ``slightly_better``: ``a`` is above ``b`` by less than ``margin`` (a lead that is "slight");
+- ``at_least``: ``a``'s mean reaches ``value`` (a published score);
+- ``trend``: ``a``'s endpoint falls (``direction = "decreasing"``) or rises with log2 of the
+  pooled grid key ``x`` (e.g. the noise width), a least-squares slope over every seed;
+- ``overhead``: ``a``'s measured time per step is at most ``margin`` (a fraction) above ``b``'s,
+  from each job's ended attempts (steps over worker seconds), compared on the log scale;
+- ``attention_below_uniform``: in ``a``, real-feature queries put less attention
+  on noisy keys than the uniform share k/d (the paper's mechanism).
+
+A claim may pin its own ``endpoint`` (learning speed is the area under the curve); ``overhead`` and
+the attention test do not depend on the return endpoint. Every claim belongs to a ``family`` (its
+id's stem unless named); Holm's step-down adjustment is applied within each family
+(``statsmodels.stats.multitest.multipletests``), and the headline tally counts the adjusted
+verdicts of the per-condition claims whose verdict does not change with the endpoint. Pooled
+claims, which reuse the per-condition seeds, are counted apart.
+
+``for`` expands a claim over a grid, one comparison per combination; ``pool``
+names grid keys to pool instead of expand ("under every noise width", read as
+one statement): the claim's effect is then the mean over the pooled conditions
+(strata) of each stratum's effect, every stratum's seeds counting in one
+interval.
+
+**The rule, and what three seeds can show.** The effect of a comparison is the
+difference of the two conditions' mean final returns (at three seeds the IQM
+*is* the mean: rliable trims 25% from each end, nothing of three) with a
+Welch t 95% interval, which widens as it should when seeds are few and
+disagree; pooled, the mean of the strata's differences with the variance of
+that mean and Satterthwaite's degrees of freedom (Welch's interval at one
+stratum). A claim is **supported** when the interval lies on the claimed side
+(above 0; above ``-margin`` for ``not_worse``; above ``value`` for
+``at_least``; below 0 for the attention claim), **contradicted** when it lies
+entirely on the other side, and **inconclusive** otherwise, or when a condition
+has fewer finished seeds than planned (it is shown, never dropped). Beside it,
+P(a > b), the probability that a random seed of ``a`` beats one of ``b``
+(ties half), with a score interval (Hanley and McNeil's variance, inverted as
+Newcombe does) that does not collapse when all pairs agree: at 3 against 3 a
+clean sweep, P = 1, still has a lower bound near 0.5, and an exact
+Mann-Whitney test cannot go below p = 0.05 one-sided. Three seeds can
+establish a difference only when it is large against the seed-to-seed spread;
+they cannot establish that two conditions are equal.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.stats
+
+from fa_cli.config import FaError
+
+TESTS = ("better", "not_worse", "comparable", "slightly_better", "at_least", "trend", "overhead",
+         "attention_below_uniform")
+VERDICTS = ("supported", "contradicted", "inconclusive", "not testable")
+CONFIDENCE = 0.95
+ALPHA = 1 - CONFIDENCE
+POWER = 0.80
+_CONDITION_KEYS = {"env", "arch", "frame_stack", "noise"}
+DEFAULT_ENDPOINTS = ("eval_last25", ("eval_final", "train_last10", "eval_auc"))
+_ENDPOINT_FREE = ("overhead", "attention_below_uniform")  # tests that do not read a return endpoint
+
+
+class ClaimsError(FaError, ValueError):
+    """A claims file is invalid; the message names the claim and what to fix."""
+
+
+@dataclass(frozen=True)
+class ConditionRef:
+    """Which condition a claim means: env, arch, frame stack and noise label (``clean``, ``uniform-20``)."""
+
+    env: str
+    arch: str
+    frame_stack: int
+    noise: str
+
+    @property
+    def condition(self) -> str:
+        return condition_label(self.env, self.arch, self.frame_stack, self.noise)
+
+
+def condition_label(env: str, arch: str, frame_stack: Any, noise: str) -> str:
+    """A condition's label, ``env|arch|F4|noise`` (a pooled claim's may hold braces, ``F{1,2}``)."""
+    return f"{env}|{arch}|F{frame_stack}|{noise}"
+
+
+Stratum = tuple[ConditionRef, ConditionRef | None]  # (a, b) of one comparison; b None for one-condition tests
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One comparison of one claim (a claim with a ``for`` grid is several), over one or more strata.
+
+    :param strata: the (a, b) pairs compared: one, or one per combination of the pooled grid keys
+    :param a_label: a's condition label; pooled values shown in braces, e.g. ``...|uniform-{10,20,40,100}``
+    :param b_label: b's, or None for a test of one condition
+    :param family: the multiplicity family (Holm within it)
+    :param endpoint: the endpoint this claim is pinned to, or None for the file's primary and sensitivity ones
+    :param xs: for ``trend``, the pooled grid key's value of each stratum
+    """
+
+    id: str
+    paper: str
+    test: str
+    strata: tuple[Stratum, ...]
+    a_label: str
+    b_label: str | None = None
+    margin: float = 0.0
+    value: float | None = None
+    where: str = ""
+    family: str = ""
+    endpoint: str | None = None
+    direction: str = "decreasing"
+    xs: tuple[float, ...] = ()
+
+    @property
+    def pooled(self) -> bool:
+        return len(self.strata) > 1 and self.test != "trend"
+
+
+@dataclass(frozen=True)
+class ClaimsFile:
+    """A claims file read: its endpoints (declared before any tally) and its expanded claims."""
+
+    primary: str
+    sensitivity: tuple[str, ...]
+    claims: tuple[Claim, ...]
+
+    def __iter__(self):
+        return iter(self.claims)
+
+    def __len__(self) -> int:
+        return len(self.claims)
+
+
+@dataclass
+class EndpointResult:
+    """One claim on one endpoint: effect, its 95% interval, the test's p and the raw and Holm verdicts.
+
+    :param p: the smaller of the claimed side's and the other side's p (each < 0.05 exactly when the
+        95% interval lies on that side), the p Holm adjusts
+    :param side: which side that p is for, ``supported`` or ``contradicted``
+    """
+
+    effect: float = math.nan
+    low: float = math.nan
+    high: float = math.nan
+    se: float = math.nan
+    df: float = math.nan
+    p: float = math.nan
+    side: str = ""
+    p_adjusted: float = math.nan
+    verdict: str = "inconclusive"
+    adjusted: str = "inconclusive"
+    why: str = ""
+
+
+@dataclass
+class ClaimResult:
+    """A claim evaluated on a database.
+
+    The flat fields are the primary endpoint's; ``endpoints`` holds every endpoint's.
+
+    :param effect: mean(a) - mean(b) (or mean(a) - value, a slope, a time ratio - 1, or real->noisy share - k/d)
+    :param low: lower end of its 95% interval
+    :param high: upper end
+    :param p_better: P(a seed of a beats a seed of b), ties half; NaN when not a comparison
+    :param adjusted: the Holm-adjusted verdict within the claim's family
+    :param sensitive: the raw verdict changes with the endpoint
+    :param seeds_needed: seeds per side (per condition) an effect of the observed size would need at 80% power
+    """
+
+    claim: Claim
+    seeds_a: tuple[int, int] = (0, 0)  # (finished, planned), summed over the strata
+    seeds_b: tuple[int, int] | None = None
+    mean_a: float = math.nan
+    mean_b: float = math.nan
+    effect: float = math.nan
+    low: float = math.nan
+    high: float = math.nan
+    p_better: float = math.nan
+    p_low: float = math.nan
+    p_high: float = math.nan
+    hedges_g: float = math.nan
+    verdict: str = "inconclusive"
+    adjusted: str = "inconclusive"
+    p_adjusted: float = math.nan
+    why: str = ""
+    endpoints: dict[str, EndpointResult] = field(default_factory=dict)
+    primary: str = ""
+    sensitive: bool = False
+    seeds_needed: int | None = None
+    seeds_now: int = 0  # finished seeds per condition now (the smallest of its conditions)
+
+    def row(self) -> dict[str, Any]:
+        c = self.claim
+        out = {
+            "id": c.id, "paper": c.paper, "test": c.test, "family": c.family, "a": c.a_label, "b": c.b_label,
+            "strata": [[a.condition, b.condition if b else None] for a, b in c.strata], "pooled": c.pooled,
+            "margin": c.margin, "value": c.value, "seeds_a": f"{self.seeds_a[0]}/{self.seeds_a[1]}",
+            "seeds_b": f"{self.seeds_b[0]}/{self.seeds_b[1]}" if self.seeds_b else None,
+            "primary_endpoint": self.primary,
+            "mean_a": self.mean_a, "mean_b": self.mean_b, "effect": self.effect, "ci_low": self.low,
+            "ci_high": self.high, "hedges_g": self.hedges_g,
+            "p_better": self.p_better, "p_ci_low": self.p_low, "p_ci_high": self.p_high,
+            "verdict": self.verdict, "verdict_holm": self.adjusted, "p_holm": self.p_adjusted,
+            "endpoint_sensitive": self.sensitive, "seeds_needed_per_side": self.seeds_needed, "why": self.why,
+            "endpoints": {name: {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in vars(e).items()}
+                          for name, e in self.endpoints.items()},
+        }
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+
+
+# --- reading a claims file ----------------------------------------------------------------
+
+
+def load_claims(path: Path) -> ClaimsFile:
+    """Read and expand a claims file (iterates as its claims). :raises ClaimsError: unreadable or invalid"""
+    from fa_cli.report.behaviour import ENDPOINTS
+
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ClaimsError(f"cannot read claims file {path}: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ClaimsError(f"claims file {path} is not valid TOML: {exc}") from None
+    defaults = data.get("defaults", {})
+    entries = data.get("claim", [])
+    if not isinstance(entries, list) or not entries:
+        raise ClaimsError(f"claims file {path} has no [[claim]] tables")
+    claims: list[Claim] = []
+    for index, entry in enumerate(entries):
+        claims.extend(_expand(entry, defaults, f"{path}: claim {entry.get('id', index + 1)!r}"))
+    ids = [c.id for c in claims]
+    if len(ids) != len(set(ids)):
+        raise ClaimsError(f"claims file {path}: ids must be unique after expansion ({sorted(i for i in ids if ids.count(i) > 1)[0]!r} repeats)")
+    endpoints = data.get("endpoints", {})
+    primary = endpoints.get("primary", DEFAULT_ENDPOINTS[0])
+    sensitivity = tuple(endpoints.get("sensitivity", DEFAULT_ENDPOINTS[1]))
+    for name in (primary, *sensitivity, *(c.endpoint for c in claims if c.endpoint)):
+        if name not in ENDPOINTS:
+            raise ClaimsError(f"claims file {path}: unknown endpoint {name!r}; use one of {', '.join(ENDPOINTS)}")
+    return ClaimsFile(primary, tuple(e for e in sensitivity if e != primary), tuple(claims))
+
+
+def _expand(entry: dict[str, Any], defaults: dict[str, Any], where: str) -> list[Claim]:
+    unknown = set(entry) - {"id", "paper", "source", "test", "a", "b", "margin", "value", "for", "pool", "family",
+                            "endpoint", "direction", "x"}
+    if unknown:
+        raise ClaimsError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+    for key in ("id", "paper", "test", "a"):
+        if key not in entry:
+            raise ClaimsError(f"{where}: missing {key!r}")
+    test = entry["test"]
+    if test not in TESTS:
+        raise ClaimsError(f"{where}: unknown test {test!r}; use one of {', '.join(TESTS)}")
+    needs_b = test in ("better", "not_worse", "comparable", "slightly_better", "overhead")
+    if needs_b != ("b" in entry):
+        raise ClaimsError(f"{where}: test {test!r} {'needs' if needs_b else 'takes no'} condition 'b'")
+    if test == "at_least" and not isinstance(entry.get("value"), (int, float)):
+        raise ClaimsError(f"{where}: test 'at_least' needs a numeric 'value'")
+    grid = entry.get("for", {})
+    if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
+        raise ClaimsError(f"{where}: 'for' must map names to non-empty lists, e.g. for = {{ dims = [10, 20] }}")
+    pool = entry.get("pool", [])
+    if not isinstance(pool, list) or not all(name in grid for name in pool):
+        raise ClaimsError(f"{where}: 'pool' must list names of its 'for' grid, e.g. pool = [\"dims\"] with for = {{ dims = [10, 20] }}")
+    if test in ("comparable", "slightly_better", "overhead") and not entry.get("margin", 0) > 0:
+        raise ClaimsError(f"{where}: test {test!r} needs a positive 'margin'")
+    if test == "trend" and (entry.get("x") not in pool or entry.get("direction", "decreasing") not in ("decreasing", "increasing")):
+        raise ClaimsError(f"{where}: test 'trend' needs x = a pooled grid name (e.g. x = \"dims\", pool = [\"dims\"]) "
+                          "and direction = \"decreasing\" or \"increasing\"")
+    # In the order written: ids read like the grid, e.g. fa-beats-ppo-uniform-20.
+    expanded = [n for n in grid if n not in pool]
+    shown = {n: "{" + ",".join(str(v) for v in grid[n]) + "}" for n in pool}  # a pooled key in a label
+    claims = []
+    for values in itertools.product(*(grid[n] for n in expanded)):
+        fill = dict(zip(expanded, values))
+        cells = [fill | dict(zip(pool, pooled)) for pooled in itertools.product(*(grid[n] for n in pool))]
+        strata = tuple(
+            (_condition(entry["a"], defaults, cell, where), _condition(entry["b"], defaults, cell, where) if needs_b else None)
+            for cell in cells
+        )
+        claims.append(
+            Claim(
+                id=entry["id"] + "".join(f"-{v}" for v in values),
+                paper=str(entry["paper"]),
+                test=test,
+                strata=strata,
+                a_label=_label(entry["a"], defaults, fill | shown, where),
+                b_label=_label(entry["b"], defaults, fill | shown, where) if needs_b else None,
+                margin=float(entry.get("margin", 0.0)),
+                value=float(entry["value"]) if "value" in entry else None,
+                where=str(entry.get("source", "")),
+                family=str(entry.get("family", entry["id"])),
+                endpoint=entry.get("endpoint"),
+                direction=str(entry.get("direction", "decreasing")),
+                xs=tuple(float(cell[entry["x"]]) for cell in cells) if test == "trend" else (),
+            )
+        )
+    return claims
+
+
+def _filled(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> dict[str, str]:
+    """The condition table ``raw`` over the defaults, each value with its placeholders filled."""
+    if not isinstance(raw, dict):
+        raise ClaimsError(f"{where}: a condition is a table such as {{ arch = \"mlp\", noise = \"clean\" }}")
+    merged = {k: v for k, v in defaults.items() if k in _CONDITION_KEYS} | raw
+    unknown = set(merged) - _CONDITION_KEYS
+    if unknown:
+        raise ClaimsError(f"{where}: unknown condition key(s) {', '.join(sorted(unknown))}")
+    missing = _CONDITION_KEYS - set(merged)
+    if missing:
+        raise ClaimsError(f"{where}: condition lacks {', '.join(sorted(missing))} (set it there or in [defaults])")
+    try:
+        return {k: str(v).format(**fill) for k, v in merged.items()}
+    except (KeyError, ValueError) as exc:
+        raise ClaimsError(f"{where}: cannot fill the condition {raw}: {exc}") from None
+
+
+def _condition(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> ConditionRef:
+    text = _filled(raw, defaults, fill, where)
+    try:
+        stack = int(text["frame_stack"])
+    except ValueError:
+        raise ClaimsError(f"{where}: frame_stack must be a whole number, not {text['frame_stack']!r}") from None
+    return ConditionRef(env=text["env"], arch=text["arch"], frame_stack=stack, noise=text["noise"])
+
+
+def _label(raw: Any, defaults: dict[str, Any], fill: dict[str, Any], where: str) -> str:
+    """A condition's label as :attr:`ConditionRef.condition` writes it; pooled values may stand in braces."""
+    text = _filled(raw, defaults, fill, where)
+    return condition_label(text["env"], text["arch"], text["frame_stack"], text["noise"])
+
+
+# --- statistics ---------------------------------------------------------------------------
+
+
+def welch_interval(a: Sequence[float], b: Sequence[float] | None = None, *, confidence: float = CONFIDENCE
+                   ) -> tuple[float, float, float]:
+    """mean(a) - mean(b) (or mean(a) alone) with its Welch t interval: (effect, low, high)."""
+    return pooled_interval([(a, b)], confidence=confidence)
+
+
+def pooled_interval(strata: Sequence[tuple[Sequence[float], Sequence[float] | None]], *,
+                    confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """The mean over strata of mean(a) - mean(b) (or of mean(a)), with a t interval: (effect, low, high).
+
+    Its variance is that of the mean of independent differences, (1/W^2) sum of
+    var(a)/n_a + var(b)/n_b over the W strata, and its degrees of freedom
+    Satterthwaite's over all 2W variance terms: Welch's interval at one stratum.
+    """
+    effect, se, df = pooled_test(strata)
+    if not math.isfinite(se):
+        return effect, math.nan, math.nan
+    if se == 0:
+        return effect, effect, effect
+    half = float(scipy.stats.t.ppf(0.5 + confidence / 2, df)) * se
+    return effect, effect - half, effect + half
+
+
+def pooled_test(strata: Sequence[tuple[Sequence[float], Sequence[float] | None]]) -> tuple[float, float, float]:
+    """The effect of :func:`pooled_interval` with its standard error and degrees of freedom: (effect, se, df)."""
+    effects, parts = [], []  # parts: (variance of a mean, sample size) for every sample of every stratum
+    for a, b in strata:
+        a = np.asarray(a, dtype=float)
+        effects.append(float(a.mean()) - (float(np.mean(b)) if b is not None else 0.0))
+        for sample in (a,) if b is None else (a, np.asarray(b, dtype=float)):
+            parts.append((sample.var(ddof=1) / len(sample) if len(sample) > 1 else math.nan, len(sample)))
+    effect = float(np.mean(effects))
+    se2 = sum(v for v, _ in parts) / len(strata) ** 2
+    if not math.isfinite(se2):
+        return effect, math.nan, math.nan
+    if se2 == 0:
+        return effect, 0.0, math.inf
+    df = sum(v for v, _ in parts) ** 2 / sum(v**2 / (n - 1) for v, n in parts if v > 0)
+    return effect, math.sqrt(se2), df
+
+
+def probability_better(a: Sequence[float], b: Sequence[float], *, confidence: float = CONFIDENCE
+                       ) -> tuple[float, float, float]:
+    """P(a random seed of ``a`` beats one of ``b``), ties half, with a score interval.
+
+    The interval inverts Hanley and McNeil's variance of the Mann-Whitney estimate,
+    V(A) = [A(1-A) + (m-1)(A/(2-A) - A^2) + (n-1)(2A^2/(1+A) - A^2)] / (mn),
+    evaluated at the candidate A rather than the estimate (Newcombe's score
+    method), so it stays honest when every pair agrees.
+    """
+    return pooled_probability_better([(a, b)], confidence=confidence)
+
+
+def pooled_probability_better(strata: Sequence[tuple[Sequence[float], Sequence[float]]], *,
+                              confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """The mean over strata of P(a seed of ``a`` beats one of ``b`` in the same stratum), with a score interval.
+
+    As :func:`probability_better` (its one-stratum case), with the variance of the mean
+    over W strata, (1/W^2) sum of each stratum's V(A) at its own m and n, evaluated at
+    the candidate A.
+    """
+    estimates = []
+    p = np.linspace(0.0, 1.0, 20001)
+    q1, q2 = p / (2 - p), 2 * p * p / (1 + p)
+    variance = np.zeros_like(p)
+    for a, b in strata:
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        m, n = len(a), len(b)
+        wins = (a[:, None] > b[None, :]).sum() + 0.5 * (a[:, None] == b[None, :]).sum()
+        estimates.append(float(wins / (m * n)))
+        variance += np.maximum((p * (1 - p) + (m - 1) * (q1 - p * p) + (n - 1) * (q2 - p * p)) / (m * n), 0.0)
+    estimate = float(np.mean(estimates))
+    variance /= len(strata) ** 2
+    z = float(scipy.stats.norm.ppf(0.5 + confidence / 2))
+    # The interval is every A whose distance from the estimate is within z standard deviations
+    # at A itself; found on a fine grid (the set is an interval around the estimate).
+    inside = p[(p - estimate) ** 2 <= z * z * variance]
+    low, high = (float(inside.min()), float(inside.max())) if len(inside) else (estimate, estimate)
+    return estimate, min(low, estimate), max(high, estimate)
+
+
+# --- evaluation ---------------------------------------------------------------------------
+
+
+def evaluate(claims: ClaimsFile | Sequence[Claim], conditions: Sequence[Any]) -> list[ClaimResult]:
+    """Evaluate claims on a report's condition summaries (:class:`fa_cli.report.stats.ConditionSummary`).
+
+    Every claim is evaluated on the primary and each sensitivity endpoint (or on its pinned one);
+    Holm's adjustment then runs within each family and endpoint. A claim names its conditions as
+    they are labelled (``env|arch|F4|uniform-20``); a condition with several budgets is taken at its largest.
+    """
+    if not isinstance(claims, ClaimsFile):
+        claims = ClaimsFile(DEFAULT_ENDPOINTS[0], DEFAULT_ENDPOINTS[1], tuple(claims))
+    by_condition: dict[str, Any] = {}
+    for c in conditions:
+        label = c.condition.label
+        if label not in by_condition or c.budget > by_condition[label].budget:
+            by_condition[label] = c
+    results = []
+    for claim in claims:
+        result = ClaimResult(claim)
+        if claim.test in _ENDPOINT_FREE:
+            names = ["-"]
+        elif claim.endpoint:
+            names = [claim.endpoint]
+        else:
+            names = [claims.primary, *claims.sensitivity]
+        result.primary = names[0]
+        for name in names:
+            result.endpoints[name] = _evaluate_one(claim, by_condition, name, result)
+        results.append(result)
+    _holm(results)
+    for r in results:
+        first = r.endpoints[r.primary]
+        r.effect, r.low, r.high, r.verdict, r.adjusted, r.p_adjusted, r.why = (
+            first.effect, first.low, first.high, first.verdict, first.adjusted, first.p_adjusted, first.why)
+        r.sensitive = len({e.verdict for e in r.endpoints.values()}) > 1
+        if r.verdict == "inconclusive" and math.isfinite(first.se) and r.seeds_now >= 2:
+            r.seeds_needed = seeds_for_power(first, _threshold_distance(r.claim, first), r.seeds_now)
+    return results
+
+
+def _holm(results: Sequence[ClaimResult]) -> None:
+    """Holm-adjust each family's p's, endpoint by endpoint; an adjusted p < 0.05 keeps its side's verdict."""
+    from statsmodels.stats.multitest import multipletests
+
+    groups: dict[tuple[str, str], list[EndpointResult]] = {}
+    for r in results:
+        for name, e in r.endpoints.items():
+            groups.setdefault((r.claim.family, name), []).append(e)
+            e.adjusted = e.verdict if e.verdict == "not testable" else "inconclusive"
+    for members in groups.values():
+        tested = [e for e in members if math.isfinite(e.p)]
+        if not tested:
+            continue
+        _, adjusted, _, _ = multipletests([e.p for e in tested], alpha=ALPHA, method="holm")
+        for e, p in zip(tested, adjusted):
+            e.p_adjusted = float(p)
+            if e.verdict in ("supported", "contradicted") and p < ALPHA:
+                e.adjusted = e.verdict
+
+
+def _threshold_distance(claim: Claim, e: EndpointResult) -> float:
+    """How far the effect lies from the bound a decisive verdict needs to clear (the nearer one)."""
+    if claim.test == "not_worse":
+        return abs(e.effect + claim.margin)
+    if claim.test == "comparable":
+        return abs(claim.margin - abs(e.effect))
+    if claim.test == "slightly_better":
+        return min(abs(e.effect), abs(claim.margin - e.effect))
+    if claim.test == "overhead":
+        return abs(math.log1p(claim.margin) - math.log1p(e.effect))
+    return abs(e.effect)
+
+
+def seeds_for_power(e: EndpointResult, distance: float, n_now: int, *, power: float = POWER, limit: int = 100) -> int | None:
+    """Seeds per condition at which an effect ``distance`` from its bound is decided with ``power``.
+
+    The standard error is scaled as 1/sqrt(n) from the one observed at ``n_now`` seeds (and the
+    degrees of freedom in proportion to n - 1); power is that of the two-sided 95% t test against the
+    bound, from the noncentral t (``scipy.stats.nct``). None: more than ``limit``, or no effect at all.
+    """
+    if not (math.isfinite(distance) and distance > 0 and math.isfinite(e.se) and e.se > 0):
+        return None
+    for n in range(max(2, n_now), limit + 1):
+        se = e.se * math.sqrt(n_now / n)
+        df = max(1.0, e.df * (n - 1) / max(1, n_now - 1))
+        crit = float(scipy.stats.t.ppf(1 - ALPHA / 2, df))
+        achieved = float(scipy.stats.nct.sf(crit, df, distance / se) + scipy.stats.nct.cdf(-crit, df, distance / se))
+        if achieved >= power:
+            return n
+    return None
+
+
+def _values(summary: Any, endpoint: str) -> np.ndarray:
+    """The finished seeds' values of ``endpoint`` (a partial summary's unfinished seeds do not count)."""
+    return np.empty(0) if summary.partial else summary.endpoint(endpoint)
+
+
+def _attention_gaps(summary: Any) -> list[tuple[float, float]]:
+    """(real->noisy share, k/d) at the last eval point of each finished seed that has them."""
+    last = [r.attention[-1] for r in summary.runs if r.status == "done" and r.attention]
+    return [(p.real_to_noisy, p.uniform_share) for p in last if p.real_to_noisy is not None and p.uniform_share is not None]
+
+
+def _log_time_per_step(summary: Any) -> np.ndarray:
+    rates = np.array([r.steps_per_second for r in summary.runs if r.status == "done"], dtype=float)
+    rates = rates[np.isfinite(rates) & (rates > 0)]
+    return -np.log(rates)
+
+
+def _t_sides(effect: float, se: float, df: float, below: float = -math.inf, above: float = math.inf) -> tuple[float, float]:
+    """(p that the mean is above ``below``... ) helper: one-sided p's of mean > bound, doubled (< 0.05 iff the 95% CI clears it)."""
+    if se == 0:
+        return (0.0 if effect > below else 1.0), (0.0 if effect < above else 1.0)
+    p_above = 2 * float(scipy.stats.t.sf((effect - below) / se, df)) if math.isfinite(below) else 1.0
+    p_below = 2 * float(scipy.stats.t.cdf((effect - above) / se, df)) if math.isfinite(above) else 1.0
+    return min(1.0, p_above), min(1.0, p_below)
+
+
+def _evaluate_one(claim: Claim, by_condition: dict[str, Any], endpoint: str, result: ClaimResult) -> EndpointResult:
+    out = EndpointResult()
+    if endpoint != result.primary:  # the means, seeds and P(a>b) shown are the primary endpoint's
+        result = ClaimResult(claim, primary=result.primary)
+    pairs = []
+    for ref_a, ref_b in claim.strata:
+        a = by_condition.get(ref_a.condition)
+        b = by_condition.get(ref_b.condition) if ref_b else None
+        if a is None or (ref_b is not None and b is None):
+            out.verdict = "not testable"
+            out.why = f"not run: {ref_a.condition if a is None else ref_b.condition} is not in this database"
+            return out
+        pairs.append((a, b))
+    summaries = [s for pair in pairs for s in pair if s is not None]
+    result.seeds_a = (sum(a.done for a, _ in pairs), sum(a.planned for a, _ in pairs))
+    if claim.strata[0][1] is not None:
+        result.seeds_b = (sum(b.done for _, b in pairs), sum(b.planned for _, b in pairs))
+    result.seeds_now = min(s.done for s in summaries)
+    short = [s for s in summaries if s.done < s.planned]
+    unstarted = [s for s in summaries if s.done == 0]
+    if unstarted:
+        out.why = "no finished seed yet: " + ", ".join(f"{s.condition.label} 0/{s.planned}" for s in unstarted)
+        return out
+
+    test = claim.test
+    if test == "attention_below_uniform":
+        shares = [_attention_gaps(a) for a, _ in pairs]
+        if not all(shares):
+            out.why = "no attention summary with noise in this condition"
+            return out
+        result.mean_a = float(np.mean([np.mean([s for s, _ in stratum]) for stratum in shares]))
+        result.mean_b = float(np.mean([np.mean([u for _, u in stratum]) for stratum in shares]))
+        samples = [([s - u for s, u in stratum], None) for stratum in shares]
+        out.effect, out.se, out.df = pooled_test(samples)
+        claimed, other = _t_sides(-out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, below=0.0)[0]
+    elif test == "overhead":
+        logs = [(_log_time_per_step(a), _log_time_per_step(b)) for a, b in pairs]
+        if any(len(x) < 1 or len(y) < 1 for x, y in logs):
+            out.why = "no measured attempt yet"
+            return out
+        result.mean_a = float(np.mean([np.exp(-x).mean() for x, _ in logs]))  # steps/s
+        result.mean_b = float(np.mean([np.exp(-y).mean() for _, y in logs]))
+        log_effect, out.se, out.df = pooled_test(logs)
+        out.effect = math.expm1(log_effect)
+        bound = math.log1p(claim.margin)
+        claimed, other = _t_sides(log_effect, out.se, out.df, above=bound)[1], _t_sides(log_effect, out.se, out.df, below=bound)[0]
+        _fill_interval(out, log_effect, transform=math.expm1)
+    else:
+        values = [(_values(a, endpoint), _values(b, endpoint) if b is not None else None) for a, b in pairs]
+        if any(len(va) == 0 or (vb is not None and len(vb) == 0) for va, vb in values):
+            out.why = f"no finished seed with endpoint {endpoint}"
+            return out
+        result.mean_a = float(np.mean([va.mean() for va, _ in values]))
+        if test == "trend" and len(set(claim.xs)) < 2:
+            out.why = "a trend needs two widths or more"
+            return out
+        if test == "trend":
+            x = np.concatenate([np.full(len(va), math.log2(xv)) for (va, _), xv in zip(values, claim.xs)])
+            y = np.concatenate([va for va, _ in values])
+            fit = scipy.stats.linregress(x, y)
+            out.effect, out.se, out.df = float(fit.slope), float(fit.stderr), float(len(y) - 2)
+            sign = -1.0 if claim.direction == "decreasing" else 1.0
+            claimed = _t_sides(sign * out.effect, out.se, out.df, below=0.0)[0]
+            other = _t_sides(-sign * out.effect, out.se, out.df, below=0.0)[0]
+        elif test == "at_least":
+            assert claim.value is not None
+            result.mean_b = claim.value
+            out.effect, out.se, out.df = pooled_test([(va - claim.value, None) for va, _ in values])
+            claimed, other = _t_sides(out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, above=0.0)[1]
+        else:
+            result.mean_b = float(np.mean([vb.mean() for _, vb in values]))
+            out.effect, out.se, out.df = pooled_test(values)
+            result.p_better, result.p_low, result.p_high = pooled_probability_better(values)
+            result.hedges_g = hedges_g(values)
+            m = claim.margin
+            e, se, df = out.effect, out.se, out.df
+            if test == "better":
+                claimed, other = _t_sides(e, se, df, below=0.0)[0], _t_sides(e, se, df, above=0.0)[1]
+            elif test == "not_worse":
+                claimed, other = _t_sides(e, se, df, below=-m)[0], _t_sides(e, se, df, above=-m)[1]
+            elif test == "comparable":  # inside (-m, m): both one-sided tests (TOST); outside: either
+                claimed = max(_t_sides(e, se, df, below=-m)[0], _t_sides(e, se, df, above=m)[1])
+                other = min(_t_sides(e, se, df, below=m)[0], _t_sides(e, se, df, above=-m)[1])
+            else:  # slightly_better: inside (0, m)
+                claimed = max(_t_sides(e, se, df, below=0.0)[0], _t_sides(e, se, df, above=m)[1])
+                other = min(_t_sides(e, se, df, below=m)[0], _t_sides(e, se, df, above=0.0)[1])
+    if test != "overhead":
+        _fill_interval(out, out.effect)
+    out.p, out.side = (claimed, "supported") if claimed <= other else (other, "contradicted")
+    if not math.isfinite(out.se):
+        out.p = math.nan
+    if short:
+        out.why = "short of seeds: " + ", ".join(f"{s.condition.label} {s.done}/{s.planned}" for s in short)
+        out.p = math.nan
+    elif not math.isfinite(out.se):
+        out.why = "one seed: no interval"
+    elif out.p < ALPHA:
+        out.verdict = out.side
+        out.why = "95% interval on the claimed side" if out.side == "supported" else "95% interval on the other side"
+    else:
+        out.why = "95% interval spans the bound"
+    return out
+
+
+def _fill_interval(out: EndpointResult, centre: float, transform: Any = None) -> None:
+    if not math.isfinite(out.se):
+        return
+    half = float(scipy.stats.t.ppf(0.5 + CONFIDENCE / 2, out.df)) * out.se if out.se > 0 else 0.0
+    low, high = centre - half, centre + half
+    out.low, out.high = (transform(low), transform(high)) if transform else (low, high)
+
+
+def hedges_g(strata: Sequence[tuple[np.ndarray, np.ndarray]]) -> float:
+    """The standardized difference, mean over strata of (mean a - mean b) / pooled sd, small-sample corrected."""
+    values = []
+    for a, b in strata:
+        na, nb = len(a), len(b)
+        if na < 2 or nb < 2:
+            return math.nan
+        sd = math.sqrt(((na - 1) * np.var(a, ddof=1) + (nb - 1) * np.var(b, ddof=1)) / (na + nb - 2))
+        if sd == 0:
+            return math.nan
+        values.append((np.mean(a) - np.mean(b)) / sd * (1 - 3 / (4 * (na + nb) - 9)))
+    return float(np.mean(values))
+
+
+# --- writing ------------------------------------------------------------------------------
+
+RULE = (
+    "Each claim is judged on the endpoint the claims file names before the tally is read (the primary), and "
+    "shown under each sensitivity endpoint beside it. Effect = a minus b on that endpoint, mean over seeds, with a "
+    "Welch t 95% interval; for `at_least`, a's mean minus the published value; for `trend`, the least-squares slope "
+    "of the endpoint per doubling of the width over every seed (t interval, N - 2 df); for `overhead`, a's time per "
+    "step over b's minus 1 (Welch on log time per step); for `attention_below_uniform`, the share of attention "
+    "real-feature queries put on noisy keys minus k/d. A claim pooled over several conditions (strata) takes the mean "
+    "of the strata's effects with the variance of that mean and Satterthwaite's degrees of freedom. Raw verdict: "
+    "supported when the interval lies on the claimed side of its bound (> 0; > -margin for `not_worse`; inside "
+    "(-margin, margin) for `comparable`; inside (0, margin) for `slightly_better`; < margin for `overhead`; < 0 for "
+    "attention), contradicted when it lies entirely on the other side, else inconclusive; a condition short of its "
+    "planned seeds is inconclusive, and a condition the database never ran makes the claim not testable. Holm: "
+    "within each family, each claim's p (< 0.05 exactly when its interval clears the bound on that side) is "
+    "Holm-adjusted; the adjusted verdict keeps a decisive raw verdict only where the adjusted p stays below 0.05. "
+    "Endpoint-sensitive: the raw verdict differs between endpoints; such claims are left out of the headline tally. "
+    "Pooled claims reuse the per-condition seeds and are counted apart. P(a>b) = probability a random seed of a beats "
+    "one of b, with a score interval that stays honest at 3 vs 3. g = Hedges' standardized difference. Seeds needed: "
+    "for an inconclusive claim, the seeds per condition at which an effect of the observed size, with the observed "
+    "seed-to-seed spread, would be decided at 80% power (two-sided 95% t test against the bound); the target is "
+    "fixed now, from this table, and runs are never stopped by watching results come in, which would void the "
+    "intervals' 95%."
+)
+
+
+def _num(value: float, digits: int = 1) -> str:
+    return "n/a" if value is None or math.isnan(value) else f"{value:,.{digits}f}"
+
+
+def tally(results: Sequence[ClaimResult]) -> dict[str, Any]:
+    """The headline counts: Holm-adjusted primary verdicts of the per-condition claims not endpoint-sensitive;
+    the endpoint-sensitive, pooled and not-testable claims counted apart; and the raw primary counts."""
+    single = [r for r in results if not r.claim.pooled]
+    headline = [r for r in single if not r.sensitive and r.verdict != "not testable"]
+    return {
+        "headline": {v: sum(r.adjusted == v for r in headline) for v in VERDICTS[:3]},
+        "endpoint_sensitive": sum(r.sensitive for r in single),
+        "not_testable": sum(r.verdict == "not testable" for r in results),
+        "pooled": {v: sum(r.adjusted == v for r in results if r.claim.pooled) for v in VERDICTS},
+        "raw_primary": {v: sum(r.verdict == v for r in results) for v in VERDICTS},
+    }
+
+
+def _endpoint_cell(r: ClaimResult, name: str) -> str:
+    e = r.endpoints.get(name)
+    if e is None:
+        return ""
+    digits = 3 if r.claim.test in ("attention_below_uniform", "overhead") else 1
+    return f"{_num(e.effect, digits)} [{_num(e.low, digits)}, {_num(e.high, digits)}] {e.verdict}"
+
+
+def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAULT_ENDPOINTS[0],
+             sensitivity: Sequence[str] = DEFAULT_ENDPOINTS[1]) -> str:
+    from fa_cli.report.behaviour import ENDPOINTS
+
+    t = tally(results)
+    head = ", ".join(f"{n} {v}" for v, n in t["headline"].items())
+    pooled = ", ".join(f"{n} {v}" for v, n in t["pooled"].items() if n)
+    lines = [
+        "# Claims",
+        "",
+        f"From `{source}`. **Headline** (per-condition claims, Holm-adjusted within their families, on the primary "
+        f"endpoint, endpoint-sensitive claims left out): {head}. Endpoint-sensitive: {t['endpoint_sensitive']}. "
+        f"Not testable (the runs do not exist): {t['not_testable']}. Pooled claims, counted apart: {pooled or 'none'}.",
+        "",
+        f"Primary endpoint: `{primary}`, {ENDPOINTS[primary]}. Sensitivity endpoints: "
+        + "; ".join(f"`{n}`, {ENDPOINTS[n]}" for n in sensitivity) + ".",
+        "",
+        RULE,
+        "",
+        "| Claim (paper's words) | Family | Test | a | b / value | Seeds a, b | Mean a | Mean b | Effect [95% CI] (primary) "
+        "| g | P(a>b) [95% CI] | Verdict raw / Holm | " + " | ".join(f"`{n}`" for n in sensitivity)
+        + " | Seeds needed (80% power) |",
+        "|" + "---|" * (13 + len(sensitivity)),
+    ]
+    last_paper = None
+    for r in results:
+        c = r.claim
+        paper = f"**{c.id}**" + (f": {c.paper}" if c.paper != last_paper else "")
+        last_paper = c.paper
+        other = c.b_label or (f"{c.value:g}" if c.value is not None else "k/d" if c.test == "attention_below_uniform" else "-")
+        test = c.test + (f" (margin {c.margin:g})" if c.margin else "") + (f" ({c.direction} in log2 {c.xs and 'width'})" if c.test == "trend" else "")
+        if c.pooled:
+            test += f", pooled over {len(c.strata)}"
+        if c.endpoint:
+            test += f", on `{c.endpoint}`"
+        seeds = f"{r.seeds_a[0]}/{r.seeds_a[1]}" + (f", {r.seeds_b[0]}/{r.seeds_b[1]}" if r.seeds_b else "")
+        digits = 3 if c.test in ("attention_below_uniform", "overhead") else 1
+        effect = f"{_num(r.effect, digits)} [{_num(r.low, digits)}, {_num(r.high, digits)}]"
+        p = "" if math.isnan(r.p_better) else f"{r.p_better:.2f} [{r.p_low:.2f}, {r.p_high:.2f}]"
+        verdict = f"{r.verdict} / **{r.adjusted}**" + (" (endpoint-sensitive)" if r.sensitive else "")
+        if r.verdict in ("inconclusive", "not testable") and r.why:
+            verdict += f" ({r.why})"
+        needed = ("" if r.verdict != "inconclusive" else
+                  f"{r.seeds_needed}" if r.seeds_needed else "> 100 or no effect")
+        cells = [paper, c.family, test, f"`{c.a_label}`", f"`{other}`", seeds, _num(r.mean_a, digits),
+                 _num(r.mean_b, digits), effect, _num(r.hedges_g, 2), p, verdict,
+                 *(_endpoint_cell(r, n) for n in sensitivity), needed]
+        lines.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write(results: Sequence[ClaimResult], source: Path, out_dir: Path, claims_file: ClaimsFile | None = None) -> list[Path]:
+    """Write ``claims.md`` and ``claims.json`` into ``out_dir``."""
+    import json
+
+    primary, sensitivity = (claims_file.primary, claims_file.sensitivity) if claims_file else DEFAULT_ENDPOINTS
+    md, js = out_dir / "claims.md", out_dir / "claims.json"
+    md.write_text(markdown(results, source, primary, sensitivity))
+    js.write_text(json.dumps({"source": str(source), "rule": RULE, "primary_endpoint": primary,
+                              "sensitivity_endpoints": list(sensitivity), "tally": tally(results),
+                              "claims": [r.row() for r in results]}, indent=2) + "\n")
+    return [md, js]
