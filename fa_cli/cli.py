@@ -126,7 +126,7 @@ def main_options(
 @app.command()
 @guarded
 def plan(
-    spec: Annotated[Path, typer.Argument(help="Curriculum spec (TOML), e.g. jobs/smoke.toml.")],
+    spec: Annotated[Path | None, typer.Argument(help="Curriculum spec (TOML), e.g. jobs/smoke.toml.")] = None,
     db: DbOption = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Count and estimate only; write nothing.")] = False,
     only: Annotated[list[str] | None, typer.Option("--only", help="Keep jobs with KEY=VALUE (repeatable).")] = None,
@@ -135,8 +135,19 @@ def plan(
     rates_from: Annotated[
         str | None, typer.Option("--rates-from", help="Estimate CPU-hours from this database's finished attempts.")
     ] = None,
+    resolve: Annotated[
+        Path | None, typer.Option("--resolve", help="Instead of a spec: add the seeds each inconclusive claim of this claims file needs at 80% power.")
+    ] = None,
+    max_seeds: Annotated[int, typer.Option("--max-seeds", min=2, help="With --resolve: the most seeds a condition may get.")] = 10,
 ) -> None:
-    """Expand a curriculum spec into the job table (idempotent)."""
+    """Expand a curriculum spec into the job table (idempotent), or with --resolve the seeds claims need."""
+    if resolve is not None:
+        from fa_cli.report.resolve import plan_command
+
+        plan_command(resolve, db, max_seeds=max_seeds, dry_run=dry_run, console=console)
+        return
+    if spec is None:
+        fail("give a curriculum spec (e.g. jobs/smoke.toml), or --resolve CLAIMS")
     from fa_cli.progress import group_text, measured_rates
     from fa_cli.queue import add_jobs
     from fa_cli.spec import expand_spec

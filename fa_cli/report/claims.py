@@ -469,7 +469,7 @@ def evaluate(claims: ClaimsFile | Sequence[Claim], conditions: Sequence[Any]) ->
         r.effect, r.low, r.high, r.verdict, r.adjusted, r.p_adjusted, r.why = (
             first.effect, first.low, first.high, first.verdict, first.adjusted, first.p_adjusted, first.why)
         r.sensitive = len({e.verdict for e in r.endpoints.values()}) > 1
-        if r.verdict == "inconclusive" and math.isfinite(first.se) and r.seeds_now >= 2:
+        if r.verdict == "inconclusive" and math.isfinite(first.p) and r.seeds_now >= 2:
             r.seeds_needed = seeds_for_power(first, _threshold_distance(r.claim, first), r.seeds_now)
     return results
 
