@@ -35,7 +35,22 @@ ENDPOINTS = {
     "eval_final": "the final eval alone",
     "train_last10": f"training-episode return over the last {TRAIN_LAST_SHARE:.0%} of steps",
     "eval_auc": "area under the eval curve over its span (the mean eval return over training)",
+    "distance_last25": "Ant: mean forward distance of the eval episodes over the last 25% of eval points (metres)",
 }
+# ``eval_at_<step>``: the eval return at the last eval point at or before that step (a published
+# score taken at its own budget, e.g. eval_at_2000000).
+EVAL_AT = "eval_at_"
+
+
+def known_endpoint(name: str) -> bool:
+    """Whether ``name`` is an endpoint :func:`endpoint_value` computes."""
+    return name in ENDPOINTS or (name.startswith(EVAL_AT) and name[len(EVAL_AT):].isdigit())
+
+
+def endpoint_text(name: str) -> str:
+    if name in ENDPOINTS:
+        return ENDPOINTS[name]
+    return f"the eval return at the last eval point at or before step {int(name[len(EVAL_AT):]):,}"
 ACTION_STD_FLOOR = 1e-3
 EV_FLOOR = 1e-3
 DERIVED = "ended"  # an older row's terminated episode: landed or crashed, not told apart
@@ -61,6 +76,14 @@ def endpoint_value(run: Run, name: str) -> float:
         return float(y[-1])
     if name == "eval_auc":
         return curve_auc(run.eval_t, y)
+    if name == "distance_last25":
+        window = run.eval_behaviour[-last_points(len(y)):]
+        values = [b["forward_distance"] for b in window if "forward_distance" in b]
+        return float(np.mean(values)) if values else math.nan
+    if known_endpoint(name) and name.startswith(EVAL_AT):
+        at = int(name[len(EVAL_AT):])
+        before = np.flatnonzero(run.eval_t <= at)
+        return float(y[before[-1]]) if len(before) else math.nan
     raise ValueError(f"unknown endpoint {name!r}: use one of {', '.join(ENDPOINTS)}")
 
 

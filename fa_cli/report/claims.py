@@ -10,7 +10,7 @@ The tests:
 - ``not_worse``: ``a`` is at most ``margin`` below ``b`` ("higher or comparable");
 - ``comparable``: ``a`` and ``b`` differ by less than ``margin`` either way (equivalence);
 - ``slightly_better``: ``a`` is above ``b`` by less than ``margin`` (a lead that is "slight");
-- ``at_least``: ``a``'s mean reaches ``value`` (a published score);
+- ``at_least``: ``a``'s mean reaches ``value`` (a published score); ``at_most``: stays below it;
 - ``trend``: ``a``'s endpoint falls (``direction = "decreasing"``) or rises with log2 of the
   pooled grid key ``x`` (e.g. the noise width), a least-squares slope over every seed;
 - ``overhead``: ``a``'s measured time per step is at most ``margin`` (a fraction) above ``b``'s,
@@ -66,7 +66,7 @@ import scipy.stats
 
 from fa_cli.config import FaError
 
-TESTS = ("better", "not_worse", "comparable", "slightly_better", "at_least", "trend", "overhead",
+TESTS = ("better", "not_worse", "comparable", "slightly_better", "at_least", "at_most", "trend", "overhead",
          "attention_below_uniform")
 VERDICTS = ("supported", "contradicted", "inconclusive", "not testable")
 CONFIDENCE = 0.95
@@ -232,7 +232,7 @@ class ClaimResult:
 
 def load_claims(path: Path) -> ClaimsFile:
     """Read and expand a claims file (iterates as its claims). :raises ClaimsError: unreadable or invalid"""
-    from fa_cli.report.behaviour import ENDPOINTS
+    from fa_cli.report.behaviour import known_endpoint
 
     try:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
@@ -254,7 +254,7 @@ def load_claims(path: Path) -> ClaimsFile:
     primary = endpoints.get("primary", DEFAULT_ENDPOINTS[0])
     sensitivity = tuple(endpoints.get("sensitivity", DEFAULT_ENDPOINTS[1]))
     for name in (primary, *sensitivity, *(c.endpoint for c in claims if c.endpoint)):
-        if name not in ENDPOINTS:
+        if not known_endpoint(name):
             raise ClaimsError(f"claims file {path}: unknown endpoint {name!r}; use one of {', '.join(ENDPOINTS)}")
     return ClaimsFile(primary, tuple(e for e in sensitivity if e != primary), tuple(claims))
 
@@ -273,8 +273,8 @@ def _expand(entry: dict[str, Any], defaults: dict[str, Any], where: str) -> list
     needs_b = test in ("better", "not_worse", "comparable", "slightly_better", "overhead")
     if needs_b != ("b" in entry):
         raise ClaimsError(f"{where}: test {test!r} {'needs' if needs_b else 'takes no'} condition 'b'")
-    if test == "at_least" and not isinstance(entry.get("value"), (int, float)):
-        raise ClaimsError(f"{where}: test 'at_least' needs a numeric 'value'")
+    if test in ("at_least", "at_most") and not isinstance(entry.get("value"), (int, float)):
+        raise ClaimsError(f"{where}: test {test!r} needs a numeric 'value'")
     grid = entry.get("for", {})
     if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
         raise ClaimsError(f"{where}: 'for' must map names to non-empty lists, e.g. for = {{ dims = [10, 20] }}")
@@ -616,11 +616,12 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any], endpoint: str, res
             sign = -1.0 if claim.direction == "decreasing" else 1.0
             claimed = _t_sides(sign * out.effect, out.se, out.df, below=0.0)[0]
             other = _t_sides(-sign * out.effect, out.se, out.df, below=0.0)[0]
-        elif test == "at_least":
+        elif test in ("at_least", "at_most"):
             assert claim.value is not None
             result.mean_b = claim.value
             out.effect, out.se, out.df = pooled_test([(va - claim.value, None) for va, _ in values])
-            claimed, other = _t_sides(out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, above=0.0)[1]
+            above, below = _t_sides(out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, above=0.0)[1]
+            claimed, other = (above, below) if test == "at_least" else (below, above)
         else:
             result.mean_b = float(np.mean([vb.mean() for _, vb in values]))
             out.effect, out.se, out.df = pooled_test(values)
@@ -683,12 +684,12 @@ def hedges_g(strata: Sequence[tuple[np.ndarray, np.ndarray]]) -> float:
 RULE = (
     "Each claim is judged on the endpoint the claims file names before the tally is read (the primary), and "
     "shown under each sensitivity endpoint beside it. Effect = a minus b on that endpoint, mean over seeds, with a "
-    "Welch t 95% interval; for `at_least`, a's mean minus the published value; for `trend`, the least-squares slope "
+    "Welch t 95% interval; for `at_least` and `at_most`, a's mean minus the value; for `trend`, the least-squares slope "
     "of the endpoint per doubling of the width over every seed (t interval, N - 2 df); for `overhead`, a's time per "
     "step over b's minus 1 (Welch on log time per step); for `attention_below_uniform`, the share of attention "
     "real-feature queries put on noisy keys minus k/d. A claim pooled over several conditions (strata) takes the mean "
     "of the strata's effects with the variance of that mean and Satterthwaite's degrees of freedom. Raw verdict: "
-    "supported when the interval lies on the claimed side of its bound (> 0; > -margin for `not_worse`; inside "
+    "supported when the interval lies on the claimed side of its bound (> 0; > -margin for `not_worse`; < 0 for `at_most`; inside "
     "(-margin, margin) for `comparable`; inside (0, margin) for `slightly_better`; < margin for `overhead`; < 0 for "
     "attention), contradicted when it lies entirely on the other side, else inconclusive; a condition short of its "
     "planned seeds is inconclusive, and a condition the database never ran makes the claim not testable. Holm: "
@@ -732,7 +733,7 @@ def _endpoint_cell(r: ClaimResult, name: str) -> str:
 
 def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAULT_ENDPOINTS[0],
              sensitivity: Sequence[str] = DEFAULT_ENDPOINTS[1]) -> str:
-    from fa_cli.report.behaviour import ENDPOINTS
+    from fa_cli.report.behaviour import endpoint_text
 
     t = tally(results)
     head = ", ".join(f"{n} {v}" for v, n in t["headline"].items())
@@ -744,8 +745,10 @@ def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAUL
         f"endpoint, endpoint-sensitive claims left out): {head}. Endpoint-sensitive: {t['endpoint_sensitive']}. "
         f"Not testable (the runs do not exist): {t['not_testable']}. Pooled claims, counted apart: {pooled or 'none'}.",
         "",
-        f"Primary endpoint: `{primary}`, {ENDPOINTS[primary]}. Sensitivity endpoints: "
-        + "; ".join(f"`{n}`, {ENDPOINTS[n]}" for n in sensitivity) + ".",
+        f"Primary endpoint: `{primary}`, {endpoint_text(primary)}. Sensitivity endpoints: "
+        + "; ".join(f"`{n}`, {endpoint_text(n)}" for n in sensitivity) + ". A claim pinned to its own endpoint says so "
+        "in its Test cell" + "".join(sorted({f"; `{r.claim.endpoint}`: {endpoint_text(r.claim.endpoint)}" for r in results
+                                             if r.claim.endpoint and r.claim.endpoint not in (primary, *sensitivity)})) + ".",
         "",
         RULE,
         "",
