@@ -34,8 +34,11 @@ from matplotlib.ticker import MaxNLocator
 # for legends and labels.
 from fa_cli.architectures import ARCH_COLOURS, ARCH_LABELS, CLEAN_COLOURS
 
-# Fig 4: dotted and dashed lines for 10, 20, 40, 100 noisy dimensions.
-WIDTH_STYLES: dict[int, str | tuple[int, tuple[int, ...]]] = {10: ":", 20: "-.", 40: "--", 100: "-"}
+# Fig 4: a line style and a marker per width (10, 20, 40, 100 noisy dimensions), so that two
+# widths never differ by dash pattern alone: dotted with circles, long dashes with squares,
+# dash-dot with triangles, solid without markers.
+WIDTH_STYLES: dict[int, str | tuple[int, tuple[int, ...]]] = {10: ":", 20: (0, (7, 3)), 40: (0, (4, 2, 1, 2)), 100: "-"}
+WIDTH_MARKERS: dict[int, str] = {10: "o", 20: "s", 40: "^", 100: ""}
 _EXTRA_STYLES: list[tuple[int, tuple[int, ...]]] = [
     (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2)), (0, (1, 3)), (0, (3, 1, 3, 3)),
 ]
@@ -108,6 +111,26 @@ def width_style(dims: int) -> str | tuple[int, tuple[int, ...]]:
     return WIDTH_STYLES.get(dims, _EXTRA_STYLES[dims % len(_EXTRA_STYLES)])
 
 
+def width_marker(dims: int) -> str:
+    """The marker for ``dims`` noisy dimensions (none for a width without one)."""
+    return WIDTH_MARKERS.get(dims, "D" if dims not in WIDTH_STYLES else "")
+
+
+def _mean_limits(axes_series: Sequence[Sequence[CurveSeries]], pad: float = 0.08) -> tuple[float, float] | None:
+    """Y limits that hold every curve's mean with a margin: bands wider than that are clipped at the
+    axes, so that one wide band (3 seeds that disagree) does not squeeze every line into a strip."""
+    means = [np.asarray(s.mean, dtype=float) for group in axes_series for s in group if len(s.mean)]
+    if not means:
+        return None
+    values = np.concatenate(means)
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return None
+    low, high = float(values.min()), float(values.max())
+    span = (high - low) or 1.0
+    return low - pad * span, high + pad * span
+
+
 def env_title(env_id: str) -> str:
     return ENV_TITLES.get(env_id, env_id)
 
@@ -133,11 +156,11 @@ def save(fig: Figure, out_dir: Path, name: str) -> list[Path]:
     return [png, svg]
 
 
-def _draw_curve(ax, series: CurveSeries, colour: str, linestyle="-", band_alpha: float = 0.2) -> None:
+def _draw_curve(ax, series: CurveSeries, colour: str, linestyle="-", band_alpha: float = 0.2, marker: str = "") -> None:
     # Curves of unfinished seeds are thinner and fainter, so they do not read as results.
     width, alpha = (1.1, 0.6) if series.partial else (1.8, 1.0)
     ax.plot(series.timesteps, series.mean, color=colour, linestyle=linestyle, linewidth=width, alpha=alpha,
-            label=series.label)
+            label=series.label, marker=marker or None, markersize=4, markevery=max(1, len(series.mean) // 6))
     if np.any(series.high > series.low):
         ax.fill_between(series.timesteps, series.low, series.high, color=colour, alpha=band_alpha, linewidth=0)
 
@@ -186,7 +209,7 @@ def plot_noise_grid(
     :param row_titles: row -> how panel titles name it (default: "<row> noise")
     """
     rows, cols = len(noise_types), len(envs)
-    fig = Figure(figsize=(5.2 * cols, 3.0 * rows + 0.9), layout="constrained")
+    fig = Figure(figsize=(5.6 * cols, 3.2 * rows + 1.2), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False, sharex="col", sharey="col")
     archs: dict[str, None] = {}
     widths: set[int] = set()
@@ -195,23 +218,29 @@ def plot_noise_grid(
         for j, env in enumerate(envs):
             ax = axes[i][j]
             for s in panels.get((noise, env), ()):
-                _draw_curve(ax, s, arch_colour(s.arch), width_style(s.dims), band_alpha=0.12)
+                _draw_curve(ax, s, arch_colour(s.arch), width_style(s.dims), band_alpha=0.12, marker=width_marker(s.dims))
                 archs[s.arch] = None
                 widths.add(s.dims)
                 any_partial |= s.partial
             if not panels.get((noise, env)):
                 ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, color="gray")
             title = (row_titles or {}).get(noise, f"{noise} noise")
-            ax.set_title(f"{env_title(env)}, {title} (F={stacks.get(env, '?')})", fontsize="medium")
+            # Two lines: the env, then the noise; one line is clipped at a column's width.
+            ax.set_title(f"{env_title(env)} (F={stacks.get(env, '?')})\n{title}", fontsize="medium")
             ax.grid(alpha=0.3)
             if i == rows - 1:
                 ax.set_xlabel("timesteps")
             if j == 0:
                 ax.set_ylabel(ylabel)
-    # One legend for the whole grid: colours name the archs, line styles the widths.
+    for j, env in enumerate(envs):  # each column's y range from its means (bands clipped at the axes)
+        limits = _mean_limits([panels.get((noise, env), ()) for noise in noise_types])
+        if limits is not None:
+            axes[0][j].set_ylim(*limits)
+    # One legend for the whole grid: colours name the archs, line styles and markers the widths.
     handles = [Patch(color=arch_colour(a), label=ARCH_LABELS.get(a, a)) for a in archs]
-    handles += [Line2D([], [], color="black", linestyle=width_style(w), label=f"{w} noisy dims")
-                for w in sorted(widths)]
+    handles += [Line2D([], [], color="black", linestyle=width_style(w), marker=width_marker(w) or None, markersize=4,
+                       label=f"{w} noisy dims") for w in sorted(widths)]
+    handles.append(Patch(color="gray", alpha=0.25, label="band: t 95% CI of the mean (clipped)"))
     if any_partial:
         handles.append(Line2D([], [], color="gray", linewidth=1.1, alpha=0.6, label="thin: unfinished seeds (partial)"))
     if handles:
@@ -257,7 +286,7 @@ def plot_stack_sweep(
         ax.set_xticks(sorted(stacks))
         ax.set_title(f"{env_title(env)}: clean observations")
         ax.set_xlabel("frame stack F")
-        ax.set_ylabel("final eval return (mean, 95% CI)")
+        ax.set_ylabel("final eval return (mean, t 95% CI)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
     return save(fig, out_dir, name)
@@ -292,7 +321,7 @@ def plot_ablation(
         ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right")
         ax.set_xlim(-0.6, len(labels) - 0.4)
         ax.set_title(f"{env_title(env)}: final return by noise condition (F={stacks.get(env, '?')})")
-        ax.set_ylabel("final eval return\n(mean, 95% CI)")
+        ax.set_ylabel("final eval return\n(mean, t 95% CI)")
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize="small", ncols=min(len(series), 3))
     return save(fig, out_dir, name)
@@ -345,7 +374,7 @@ def plot_robustness(
             ax.set_title(f"{columns[column]} (F={stacks.get(env, '?')})", fontsize="medium")
             ax.set_xlabel("noisy dims")
             if j == 0:
-                ax.set_ylabel(f"{env_title(env)}\nfinal eval return (mean, 95% CI)")
+                ax.set_ylabel(f"{env_title(env)}\nfinal eval return (mean, t 95% CI)")
             ax.grid(alpha=0.3)
     handles = [Line2D([], [], color=arch_colour(a), marker="o", label=ARCH_LABELS.get(a, a)) for a in archs]
     handles.append(Line2D([], [], color="gray", linestyle="--", label="dashed: the arch's clean final return"))
@@ -399,7 +428,8 @@ def plot_attention(
     ax_m.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax_m.set_xlabel("key token (feature index)")
     ax_m.set_ylabel("query token (feature index)")
-    ax_m.set_title(f"mean attention at step {matrix_step:,}", pad=10)
+    # Above the red strips that mark noisy keys along the top edge.
+    ax_m.set_title(f"mean attention at step {matrix_step:,}", pad=18)
     if noisy:
         ax_m.legend(handles=[Patch(color="red", label=f"noisy feature ({len(noisy)} of {d})")],
                     loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize="small")
@@ -423,7 +453,7 @@ def plot_attention(
     else:
         ax_h.text(0.5, 0.5, "not recorded for this job", transform=ax_h.transAxes, ha="center", color="gray")
     ax_h.axhline(float(np.log(d)), color="gray", linestyle="--", label=f"uniform rows: ln {d} = {np.log(d):.2f}")
-    ax_h.set_ylim(bottom=0.0)
+    ax_h.set_ylim(0.0, 1.08 * float(np.log(d)))  # the uniform line inside the axes, not on its edge
     ax_h.set_xlabel("timesteps")
     ax_h.set_ylabel("entropy (nats)")
     ax_h.set_title("how peaked attention rows are")
@@ -464,7 +494,7 @@ def plot_diagnostics(
             ax = axes[i][j]
             for s in panels.get((key, column), ()):
                 _draw_curve(ax, s, s.colour or arch_colour(s.arch), width_style(s.dims) if s.dims else "-",
-                            band_alpha=0.15)
+                            band_alpha=0.15, marker=width_marker(s.dims) if s.dims else "")
                 if s.colour:
                     own.setdefault(s.label, s.colour)
                 else:
@@ -482,7 +512,8 @@ def plot_diagnostics(
                 ax.set_xlabel("timesteps")
             ax.grid(alpha=0.3)
     handles = [Patch(color=arch_colour(a), label=ARCH_LABELS.get(a, a)) for a in archs]
-    handles += [Line2D([], [], color="black", linestyle=width_style(w), label=f"{w} noisy dims") for w in sorted(widths)]
+    handles += [Line2D([], [], color="black", linestyle=width_style(w), marker=width_marker(w) or None, markersize=4,
+                       label=f"{w} noisy dims") for w in sorted(widths)]
     handles += [Line2D([], [], color=c, label=label) for label, c in own.items()]
     if any_partial:
         handles.append(Line2D([], [], color="gray", linewidth=1.1, alpha=0.6, label="thin: unfinished seeds (partial)"))
