@@ -147,7 +147,7 @@ def plan(
         plan_command(resolve, db, max_seeds=max_seeds, dry_run=dry_run, console=console)
         return
     if spec is None:
-        fail("give a curriculum spec (e.g. jobs/smoke.toml), or --resolve CLAIMS")
+        fail("missing argument SPEC: give a curriculum spec (e.g. jobs/smoke.toml), or --resolve CLAIMS (see fa plan --help)")
     from fa_cli.progress import group_text, measured_rates
     from fa_cli.queue import add_jobs
     from fa_cli.spec import expand_spec
