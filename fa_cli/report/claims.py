@@ -544,7 +544,9 @@ def _log_time_per_step(summary: Any) -> np.ndarray:
 
 
 def _t_sides(effect: float, se: float, df: float, below: float = -math.inf, above: float = math.inf) -> tuple[float, float]:
-    """(p that the mean is above ``below``... ) helper: one-sided p's of mean > bound, doubled (< 0.05 iff the 95% CI clears it)."""
+    """One-sided p's, doubled so that each is < 0.05 exactly when the 95% interval clears its bound:
+    (p against "the mean is above ``below``", p against "the mean is below ``above``"); a bound left at
+    infinity gives 1."""
     if se == 0:
         return (0.0 if effect > below else 1.0), (0.0 if effect < above else 1.0)
     p_above = 2 * float(scipy.stats.t.sf((effect - below) / se, df)) if math.isfinite(below) else 1.0
@@ -763,7 +765,7 @@ def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAUL
         paper = f"**{c.id}**" + (f": {c.paper}" if c.paper != last_paper else "")
         last_paper = c.paper
         other = c.b_label or (f"{c.value:g}" if c.value is not None else "k/d" if c.test == "attention_below_uniform" else "-")
-        test = c.test + (f" (margin {c.margin:g})" if c.margin else "") + (f" ({c.direction} in log2 {c.xs and 'width'})" if c.test == "trend" else "")
+        test = c.test + (f" (margin {c.margin:g})" if c.margin else "") + (f" ({c.direction} in log2 of the width)" if c.test == "trend" else "")
         if c.pooled:
             test += f", pooled over {len(c.strata)}"
         if c.endpoint:
