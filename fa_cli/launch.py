@@ -216,8 +216,21 @@ def launch_nodes(options: SlurmOptions) -> int | None:
 # --- the script ---------------------------------------------------------------------------
 
 
-def _sbatch_line(option: str, value: Any) -> str:
-    return f"#SBATCH --{option}={value}"
+# What a value on an ``#SBATCH`` line may hold: Slurm's own option syntax (names, sizes, times,
+# node lists, paths), nothing that ends the line or that sbatch's option parser reads as quoting.
+_SBATCH_VALUE = re.compile(r"[A-Za-z0-9_.,:/@%=+\-\[\]]+")
+
+
+def _sbatch_line(option: str, value: Any, *, given_as: str | None = None) -> str:
+    text = str(value)
+    if not _SBATCH_VALUE.fullmatch(text):
+        raise LaunchError(f"{given_as or '--' + option} {_cut(text)!r} is not a Slurm value: use letters, digits and . , : / @ % = + - [ ] "
+                          "only (no spaces, quotes, newlines or shell characters; nothing written)")
+    return f"#SBATCH --{option}={text}"
+
+
+def _cut(text: str, limit: int = 80) -> str:
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def render_script(options: SlurmOptions, url: str, *, directory: Path, python: str, name: str, secret_url: bool) -> str:
@@ -247,8 +260,8 @@ def render_script(options: SlurmOptions, url: str, *, directory: Path, python: s
         _sbatch_line("signal", f"B:{SIGNAL_NAME}@{options.signal_seconds}"),
         "#SBATCH --requeue" if options.requeue else "#SBATCH --no-requeue",
         _sbatch_line("open-mode", "append"),
-        _sbatch_line("output", logs / "fa-%A_%a.out"),
-        *(f"#SBATCH {extra}" for extra in options.extra),
+        _sbatch_line("output", logs / "fa-%A_%a.out", given_as="--dir"),
+        *(_extra_line(extra) for extra in options.extra),
         "",
         "set -u",
     ]
@@ -256,14 +269,25 @@ def render_script(options: SlurmOptions, url: str, *, directory: Path, python: s
         lines.append('# FA_DB comes from the submitting environment: the URL has a password, which is not written here.')
         lines.append(': "${FA_DB:?set FA_DB to the database URL}"')
     else:
-        lines.append(f"export FA_DB=\"${{FA_DB:-{url}}}\"")
+        # The URL is quoted for the shell and reaches FA_DB through a variable: a default word in
+        # ${FA_DB:-...} would itself be expanded, and run any $(...) in a path.
+        lines.append(f"FA_DB_WRITTEN={shlex.quote(url)}")
+        lines.append('export FA_DB="${FA_DB:-$FA_DB_WRITTEN}"')
     lines += [
-        f'export FA_SLURM_LOG="{logs}/fa-${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}.out"',
+        f'export FA_SLURM_LOG={shlex.quote(str(logs))}"/fa-${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}.out"',
         "export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1  # fa trains on one thread per worker",
         "exec " + " ".join(shlex.quote(p) for p in _task_command(options, python)),
         "",
     ]
     return "\n".join(lines)
+
+
+def _extra_line(extra: str) -> str:
+    """A further ``#SBATCH`` option given verbatim: one line, so nothing after it becomes a script line."""
+    if any(ord(c) < 32 or ord(c) == 127 for c in extra):
+        raise LaunchError(f"#SBATCH option {_cut(extra)!r} holds a newline or control character: one option per line "
+                          "(nothing written)")
+    return f"#SBATCH {extra}"
 
 
 def _task_command(options: SlurmOptions, python: str) -> list[str]:

@@ -75,6 +75,44 @@ def test_script_asks_for_the_signal_requeue_and_appending_logs(tmp_path: Path) -
     assert "hunter2" not in secret and "FA_DB:?" in secret
 
 
+def test_hostile_values_never_run_from_the_script(tmp_path: Path) -> None:
+    """A database path or directory holding shell syntax stays data; a newline in a value is refused."""
+    hostile = tmp_path / "$(touch PWNED)`touch PWNED2`\"'x"
+    url = f"sqlite:///{hostile}/runs.sqlite"
+    text = render_script(SlurmOptions(workers=2), url, directory=tmp_path / "d", python="/venv/bin/python",
+                         name="fa-x", secret_url=False)
+    script = tmp_path / "s.sbatch"
+    script.write_text(text)
+    assert subprocess.run(["bash", "-n", str(script)]).returncode == 0
+    # Source every line but the exec, as the task's shell would, from an empty directory.
+    env_lines = tmp_path / "env.sh"
+    env_lines.write_text("\n".join(line for line in text.splitlines() if not line.startswith("exec ")) + "\n")
+    work = tmp_path / "cwd"
+    work.mkdir()
+    shown = subprocess.run(["bash", "-c", f'. {env_lines} && printf "%s\\n%s" "$FA_DB" "$FA_SLURM_LOG"'], cwd=work,
+                           env={"PATH": os.environ["PATH"], "SLURM_ARRAY_JOB_ID": "7", "SLURM_ARRAY_TASK_ID": "1"},
+                           capture_output=True, text=True, check=True).stdout.splitlines()
+    assert not list(work.iterdir()) and not list(tmp_path.glob("PWNED*"))
+    assert shown == [url, f"{tmp_path}/d/logs/fa-7_1.out"]
+    # A FA_DB in the submitting environment still wins over the written one.
+    chosen = subprocess.run(["bash", "-c", f'. {env_lines} && printf %s "$FA_DB"'], cwd=work,
+                            env={"PATH": os.environ["PATH"], "FA_DB": "sqlite:////elsewhere.sqlite",
+                                 "SLURM_ARRAY_JOB_ID": "7", "SLURM_ARRAY_TASK_ID": "1"},
+                            capture_output=True, text=True, check=True).stdout
+    assert chosen == "sqlite:////elsewhere.sqlite"
+    for field in ("partition", "account", "mem", "qos", "nodelist", "time"):
+        with pytest.raises(LaunchError, match=f"--{field} .* is not a Slurm value"):
+            render_script(SlurmOptions(workers=1, **{field: "cpu\ntouch PWNED"}), url, directory=tmp_path,
+                          python="p", name="n", secret_url=False)
+    for directory in ("a\nb", "d$(touch PWNED)"):
+        with pytest.raises(LaunchError, match="--dir .* is not a Slurm value"):
+            render_script(SlurmOptions(workers=1), url, directory=tmp_path / directory, python="p", name="n",
+                          secret_url=False)
+    with pytest.raises(LaunchError, match="newline or control character"):
+        render_script(SlurmOptions(workers=1, extra=("--gres=gpu:1\ntouch PWNED",)), url, directory=tmp_path,
+                      python="p", name="n", secret_url=False)
+
+
 def test_databases_the_nodes_cannot_share_are_refused() -> None:
     with pytest.raises(LaunchError, match="SQLite cannot be shared by tasks on more than one node"):
         check_reachable("sqlite:////scratch/runs.sqlite", 2)
