@@ -28,10 +28,13 @@ class BackupResult:
 
 def pg_dump_advice(url: str, dest: Path) -> str:
     """The one line that says how to back a PostgreSQL database up instead."""
-    plain = url.replace("+psycopg", "")
+    from fa_cli.untrusted import mask_password
+
+    plain = mask_password(url.replace("+psycopg", ""))
+    secret = " (give the password through PGPASSWORD or ~/.pgpass, not on the command line)" if plain != url.replace("+psycopg", "") else ""
     return (
         f"fa backup copies SQLite files; for PostgreSQL use pg_dump: pg_dump --format=custom --file {dest} '{plain}' "
-        f"(restore with: pg_restore --dbname 'URL' {dest})"
+        f"(restore with: pg_restore --dbname 'URL' {dest}){secret}"
     )
 
 

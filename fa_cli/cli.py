@@ -61,7 +61,10 @@ DbOption = Annotated[
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
-    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    from fa_cli.untrusted import shown
+
+    # Messages quote names and values from specs and databases: no markup, no control characters, no 10 MB line.
+    err_console.print(f"[bold red]error:[/] {shown(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -160,14 +163,16 @@ def plan(
     if store is not None:
         rates = {**rates, **measured_rates(store)}
     result = add_jobs(store, planned, dry_run=dry_run, rates=rates)
-    table = Table(title=f"fa plan {spec} ({target})")
+    from fa_cli.untrusted import shown
+
+    table = Table(title=shown(f"fa plan {spec} ({target})"))
     table.add_column("phase")
     table.add_column("would add" if dry_run else "added", justify="right")
     table.add_column("already planned", justify="right")
     table.add_column("CPU-hours", justify="right")
     phases = list(dict.fromkeys(job.config.phase for job in planned))
     for phase in phases:
-        table.add_row(phase, str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.1f}")
+        table.add_row(shown(phase), str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.1f}")
     table.add_row(
         "[bold]total", str(sum(result.added.values())), str(sum(result.existing.values())),
         f"{sum(result.cpu_hours.values()):.1f}",
@@ -175,7 +180,7 @@ def plan(
     if result.measured:
         named = sorted(group_text(g) for g in result.measured)
         which = ", ".join(named) if len(named) <= 3 else f"{len(named)} groups (env, arch and noise width)"
-        table.caption = (f"CPU-hours of {which} from measured "
+        table.caption = (f"CPU-hours of {shown(which)} from measured "
                          "rates (finished attempts); the rest from plan-time estimates (steps/s per env in "
                          "fa_cli/presets.py over each arch's cost at the frame's tokens in fa_cli/architectures.py), "
                          "scaled as the measured groups ran against theirs")

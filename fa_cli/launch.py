@@ -346,7 +346,9 @@ def launch_slurm(db: str | None, options: SlurmOptions, *, directory: Path = Pat
         store.dispose()
     open_jobs = counts.get("queued", 0) + counts.get("running", 0)
     if open_jobs == 0:
-        raise LaunchError(f"nothing to run in {make_url(url).render_as_string(hide_password=True)}: "
+        from fa_cli.untrusted import mask_password
+
+        raise LaunchError(f"nothing to run in {mask_password(url)}: "
                           "`fa plan SPEC` adds jobs, `fa retry --failed` queues failed ones again (nothing submitted)")
     name = f"fa-{db_tag(url)}"
     directory = directory.expanduser().resolve()

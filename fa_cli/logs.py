@@ -13,11 +13,11 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.markup import escape
 from sqlalchemy import select
 
 from fa_cli.config import FaError
 from fa_cli.store import Attempt, Job, Store
+from fa_cli.untrusted import shown
 
 
 class LogsError(FaError, LookupError):
@@ -88,12 +88,12 @@ def print_logs(report: dict[str, Any], console: Console) -> None:
 
     job = report["job"]
     console.print(
-        f"[bold]job {job['id']}[/] ({escape(short_condition(job['condition']))} seed {job['seed']}, phase {escape(job['phase'])}): "
-        f"{job['status']}, {job['steps']:,}/{job['budget']:,} steps, attempt {job['attempts']} of {job['max_attempts']}",
+        f"[bold]job {job['id']}[/] ({shown(short_condition(job['condition']))} seed {job['seed']}, phase {shown(job['phase'])}): "
+        f"{shown(job['status'])}, {job['steps']:,}/{job['budget']:,} steps, attempt {job['attempts']} of {job['max_attempts']}",
         highlight=False,
     )
     if not report["attempts"]:
-        console.print("no attempt yet" + (f"; held by {job['lease_owner']}" if job["lease_owner"] else ""), highlight=False)
+        console.print("no attempt yet" + (f"; held by {shown(job['lease_owner'])}" if job["lease_owner"] else ""), highlight=False)
     for a in report["attempts"]:
         where = a["host"] or a["owner"].split("/")[0]
         slurm = a.get("slurm") or None
@@ -102,17 +102,17 @@ def print_logs(report: dict[str, Any], console: Console) -> None:
             where += f", Slurm job {task}" + (f" (restart {slurm['restart_count']})" if slurm.get("restart_count") else "")
         steps = f"steps {a['start_step']:,} -> {a['end_step']:,}" if a["end_step"] is not None else f"from step {a['start_step']:,}"
         console.print(
-            f"\n[bold]── attempt {a['attempt']}: {a['outcome'] or '?'}[/] on {escape(where)}, {_when(a['started_at'])}"
+            f"\n[bold]── attempt {a['attempt']}: {shown(a['outcome'] or '?')}[/] on {shown(where)}, {_when(a['started_at'])}"
             f"{_span(a['started_at'], a['ended_at'])}, {steps}",
             highlight=False, soft_wrap=True,
         )
         core = f"; attention: {a['attention_core']}" if a.get("attention_core") else ""
-        console.print(f"worker {escape(a['owner'])}{escape(core)}", highlight=False)
+        console.print(f"worker {shown(a['owner'])}{shown(core)}", highlight=False)
         if slurm and slurm.get("log"):
             here = "" if Path(slurm["log"]).exists() else " (not on this machine)"
-            console.print(f"Slurm log: {escape(slurm['log'])}{here}", highlight=False)
+            console.print(f"Slurm log: {shown(slurm['log'])}{here}", highlight=False)
         if a["log"]:
-            console.print(escape(a["log"]), highlight=False, soft_wrap=True)
+            console.print(shown(a["log"], limit=None, one_line=False), highlight=False, soft_wrap=True)
         elif a["outcome"] == "lost":
             console.print("no log: the worker was killed or lost its lease before it could write one"
                           + (" (see the Slurm log)" if slurm and slurm.get("log") else ""), highlight=False)
@@ -120,4 +120,4 @@ def print_logs(report: dict[str, Any], console: Console) -> None:
             console.print("still running: the log is written when the attempt ends", highlight=False)
     if job["status"] == "failed" and job["error"] and not any("Traceback" in (a["log"] or "") for a in report["attempts"]):
         console.print("\n[bold]── the job's last error[/]", highlight=False)
-        console.print(escape(job["error"]), highlight=False, soft_wrap=True)
+        console.print(shown(job["error"], limit=None, one_line=False), highlight=False, soft_wrap=True)

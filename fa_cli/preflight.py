@@ -51,6 +51,8 @@ FA_SETS_PPO = {
     "seed": "fa seeds each job from 'seeds'",
     "device": "fa trains on the CPU",
     "verbose": "fa reports progress itself",
+    # A job writes nothing but its database rows: a path here would let a spec or database write anywhere.
+    "tensorboard_log": "fa writes no files while training; `fa tensorboard` exports the metrics",
     "_init_setup_model": "fa builds the model itself",
     "rollout_buffer_kwargs": "fa uses SB3's own rollout buffer, which SB3 configures itself",
 }

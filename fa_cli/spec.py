@@ -102,6 +102,7 @@ def load_spec(path: Path) -> dict[str, Any]:
             f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line}); TOML must be UTF-8: "
             "re-save the file as UTF-8"
         ) from None
+    text = text.removeprefix("\ufeff")  # a byte-order mark some editors write: not part of the TOML
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -346,6 +347,11 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
         raise SpecError("every phase needs a 'name' (a non-empty string)")
     for key, value in merged.items():
         _check_values(key, value, json_ints=key in ("ppo", "arch_kwargs"))
+    from fa_cli.untrusted import has_control
+
+    if has_control(merged["name"]):
+        raise SpecError("the phase name holds a control character (a newline, tab or escape): "
+                        "give it printable characters only")
     for key in ("env", "arch"):
         if key not in merged:
             raise SpecError(f"missing key {key!r} ({PHASE_KEYS[key]})")

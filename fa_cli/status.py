@@ -10,6 +10,7 @@ from sqlalchemy import func, select
 
 from fa_cli.states import JOB_STATES, JobStatus
 from fa_cli.store import Job, Store, db_epoch
+from fa_cli.untrusted import shown
 
 
 def collect_status(store: Store) -> dict[str, Any]:
@@ -97,7 +98,7 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
     for state in JOB_STATES:
         table.add_column(state, justify="right")
     for phase, states in snapshot["phases"].items():
-        table.add_row(phase, *(str(states[s]) for s in JOB_STATES))
+        table.add_row(shown(phase), *(str(states[s]) for s in JOB_STATES))
     table.add_row("[bold]total", *(str(snapshot["totals"][s]) for s in JOB_STATES))
     console.print(table)
     if snapshot["running"]:
@@ -113,12 +114,12 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
             if r["cancel_requested"]:
                 beat += " (cancelling)"
             running.add_row(
-                str(r["id"]), short_condition(r["condition"]), str(r["seed"]),
+                str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]),
                 f"{r['steps']:,}/{r['budget']:,} ({100 * r['steps'] / r['budget']:.0f}%)",
                 f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
                 f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
-                f"{r['attempts']}/{r['max_attempts']}", r["lease_owner"] or "-", beat,
-                *((_slurm_cell(r.get("slurm")),) if slurm else ()),
+                f"{r['attempts']}/{r['max_attempts']}", shown(r["lease_owner"] or "-"), beat,
+                *((shown(_slurm_cell(r.get("slurm"))),) if slurm else ()),
             )
         console.print(running)
     if snapshot["failed"]:
@@ -126,7 +127,8 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
         for column in ("job", "run", "seed", "attempts", "error"):
             failed.add_column(column)
         for r in snapshot["failed"]:
-            failed.add_row(str(r["id"]), short_condition(r["condition"]), str(r["seed"]), str(r["attempts"]), r["error"])
+            failed.add_row(str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]), str(r["attempts"]),
+                           shown(r["error"]))
         console.print(failed)
 
 

@@ -243,7 +243,10 @@ class Store:
 
     @property
     def url(self) -> str:
-        return self.engine.url.render_as_string(hide_password=True)
+        """The URL to show: its password masked, a ``?password=`` in the query too."""
+        from fa_cli.untrusted import mask_password
+
+        return mask_password(self.engine.url.render_as_string(hide_password=True))
 
     @contextmanager
     def write(self) -> Iterator[Connection]:
@@ -365,6 +368,9 @@ def read_only_error(url: str, reason: str) -> DatabaseUnavailable:
 
 
 def _make_engine(url: str, *, writable: bool = True) -> Engine:
+    from fa_cli.untrusted import mask_password
+
+    shown = mask_password(url)
     try:
         if url.startswith("sqlite"):
             database = make_url(url).database
@@ -377,12 +383,13 @@ def _make_engine(url: str, *, writable: bool = True) -> Engine:
             return engine
         return create_engine(url, pool_pre_ping=True)
     except NoSuchModuleError as exc:
-        raise StoreError(f"database URL {url!r} names a dialect or driver that is not available ({exc})") from None
+        raise StoreError(f"database URL {shown!r} names a dialect or driver that is not available "
+                         f"({mask_password(str(exc))})") from None
     except ModuleNotFoundError as exc:
         hint = "pip install 'fa-cli[postgres]'  (psycopg 3)" if "psycopg" in str(exc) else f"pip install {exc.name}"
-        raise StoreError(f"the driver for {url!r} is not installed: {hint}") from None
+        raise StoreError(f"the driver for {shown!r} is not installed: {hint}") from None
     except (ArgumentError, ValueError) as exc:  # ValueError: e.g. a port that is not a number
-        raise StoreError(f"cannot parse database URL {url!r}: {exc}") from None
+        raise StoreError(f"cannot parse database URL {shown!r}: {mask_password(str(exc))}") from None
 
 
 def open_store(db: str | None = None, *, create: bool = True, upgrade: bool | None = None) -> Store:

@@ -34,6 +34,7 @@ from rich.table import Table
 
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.states import Outcome
+from fa_cli.untrusted import shown
 
 if TYPE_CHECKING:  # the parent process of fa work never imports torch
     from fa_cli.train import Progress
@@ -450,12 +451,12 @@ class LiveDisplay:
             row.update(state="running", job=event["job"], label=event["label"], steps=event["resume"] or 0,
                        budget=event["budget"], rate=None, last_eval=None, started=time.monotonic())
             resumed = f", resuming from step {event['resume']}" if event["resume"] else ""
-            self.say(f"worker {event['worker']}: job {event['job']} ({event['label']}) attempt {event['attempt']}{resumed}")
+            self.say(f"worker {event['worker']}: job {event['job']} ({shown(event['label'])}) attempt {event['attempt']}{resumed}")
         elif kind == "progress":
             row.update(steps=event["steps"], rate=event["rate"], last_eval=event["last_eval"])
         elif kind == "finished":
             row.update(state="between jobs")
-            extra = f": {event['error']}" if event.get("error") else ""
+            extra = f": {shown(event['error'])}" if event.get("error") else ""
             self.say(f"worker {event['worker']}: job {event['job']} {event['outcome']}{extra}")
             progress = self.queue_progress(refresh=True) if self._live is None else None
             if progress is not None:  # a log, not a terminal: the queue's progress after each job
@@ -463,9 +464,9 @@ class LiveDisplay:
 
                 self.say(progress_line(progress))
         elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used
-            self.say(f"worker {event['worker']}: job {event['job']}: {event['message']}")
+            self.say(f"worker {event['worker']}: job {event['job']}: {shown(event['message'])}")
         elif kind in ("fault", "waiting"):  # a database fault being retried; a lease --exit-when-empty waits for
-            self.say(f"worker {event['worker']}: {event['message']}")
+            self.say(f"worker {event['worker']}: {shown(event['message'])}")
         elif kind == "fatal":
             self.fatal.append(event["message"])
         elif kind == "idle":
@@ -498,7 +499,7 @@ class LiveDisplay:
             table.add_row(
                 str(index),
                 str(row["job"]),
-                row["label"],
+                shown(row["label"]),
                 f"{row['steps']:,}/{row['budget']:,}",
                 f"{rate:,.0f}" if rate else "?",
                 eta,

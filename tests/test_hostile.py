@@ -1,0 +1,183 @@
+"""Hostile input, part two (issue 38): databases and values crafted by someone else.
+
+A database is data from elsewhere: its names, errors and configs are shown escaped, checked
+before use, and a bad row costs only itself. Passwords never reach a message, ``ps`` or a
+row. Each test here failed before its fix; the real thing runs (real SQLite files, the real
+PostgreSQL, a real terminal for escapes, real FIFOs, a real foreign SQLite file).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pty
+import select as io_select
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from sqlalchemy import text, update
+
+from fa_cli.store import Job, open_store
+
+from conftest import FA, REPO, job_row, run_fa, write_spec
+
+LUNAR_SPEC = """
+[defaults]
+seeds = [0]
+eval_points = 1
+eval_episodes = 1
+n_envs = 1
+ppo = {{ n_steps = 64, batch_size = 32 }}
+
+[[phase]]
+name = {name}
+env = "LunarLanderContinuous-v3"
+arch = "mlp"
+timesteps = 64
+"""
+
+
+def one_line(result: subprocess.CompletedProcess[str], *expected: str, code: int = 2) -> str:
+    """Exit ``code``, one ``error:`` line on stderr, no traceback; returns it."""
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == code, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr and len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    for text_ in expected:
+        assert text_ in lines[0], lines[0]
+    return lines[0]
+
+
+def plan(tmp_path: Path, db: str, name: str = '"p"') -> subprocess.CompletedProcess[str]:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LUNAR_SPEC.format(name=name))
+    return run_fa("plan", str(spec), "--db", db)
+
+
+def set_row(db: str, job_id: int = 1, **values) -> None:
+    store = open_store(db)
+    try:
+        with store.write() as conn:
+            conn.execute(update(Job).where(Job.id == job_id).values(**values))
+    finally:
+        store.dispose()
+
+
+def raw_sql(db: str, statement: str) -> None:
+    store = open_store(db)
+    try:
+        with store.write() as conn:
+            conn.execute(text(statement))
+    finally:
+        store.dispose()
+
+
+def on_terminal(*args: str, timeout: float = 120) -> tuple[int, bytes]:
+    """Run the real ``fa`` on a pseudo-terminal (rich sees a terminal) and return what it wrote."""
+    pid, fd = pty.fork()
+    if pid == 0:  # the child: fa, with the terminal as stdout and stderr
+        os.chdir(REPO)
+        os.execve(sys.executable, [*FA, *args], {**os.environ, "COLUMNS": "200", "TERM": "xterm-256color"})
+    out = b""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = io_select.select([fd], [], [], 1.0)
+        if ready:
+            try:
+                chunk = os.read(fd, 65536)
+            except OSError:  # the child closed the terminal
+                break
+            if not chunk:
+                break
+            out += chunk
+    _, status = os.waitpid(pid, 0)
+    os.close(fd)
+    return os.waitstatus_to_exitcode(status), out
+
+
+# --- 2. markup and terminal control sequences from the database ---------------------------------
+
+
+def test_markup_names_plan_and_show_as_text(tmp_path: Path, db_url: str) -> None:
+    planned = plan(tmp_path, db_url, name='"[/x] [link=file:///etc/passwd]click[/link]"')
+    assert planned.returncode == 0, planned.stderr
+    assert "[/x] [link=file:///etc/passwd]click[/link]" in planned.stdout
+    shown = run_fa("status", "--db", db_url)
+    assert shown.returncode == 0, shown.stderr
+    assert "[/x] [link=file:///etc/passwd]click[/link]" in shown.stdout
+
+
+def test_control_characters_in_a_name_are_refused_at_plan_time(tmp_path: Path, sqlite_url: str) -> None:
+    refused = plan(tmp_path, sqlite_url, name='"p\\u001b]0;owned\\u0007"')
+    one_line(refused, "control character")
+    assert not Path(sqlite_url.removeprefix("sqlite:///")).exists() or "jobs" not in str(refused.stdout)
+
+
+def test_escape_sequences_from_the_database_never_reach_the_terminal(tmp_path: Path, db_url: str) -> None:
+    assert plan(tmp_path, db_url).returncode == 0
+    osc, link = "\x1b]0;owned\x07", "[link=file:///etc/passwd]x[/link]"
+    set_row(db_url, phase=f"p{osc}", condition=f"Lunar|mlp{osc}{link}|F1|clean", status="failed",
+            error=f"boom{osc}\x1b[2J{link}")
+    code, out = on_terminal("status", "--db", db_url)
+    assert code == 0, out
+    assert b"\x1b]" not in out  # no OSC at all: no title change, no hyperlink (OSC 8)
+    assert b"\x1b[2J" not in out and b"boom" in out and b"[link=file:///etc/passwd]x[/link]" in out
+
+
+# --- 3. passwords -------------------------------------------------------------------------------
+
+
+def test_no_password_in_any_message(tmp_path: Path) -> None:
+    backup = run_fa("backup", str(tmp_path / "copy"), "--db", "postgresql+psycopg://postgres:hunter2@127.0.0.1:5432/x")
+    assert "hunter2" not in backup.stdout + backup.stderr and "postgres:***@" in backup.stderr
+    malformed = run_fa("status", "--db", "postgresql+psycopg://postgres:hunter2@[::1/x")
+    one_line(malformed, "postgres:***@")
+    assert "hunter2" not in malformed.stderr
+    query = run_fa("status", "--db", "postgresql+psycopg://postgres@127.0.0.1:1/x?password=hunter2")
+    assert query.returncode != 0 and "hunter2" not in query.stderr and "password=***" in query.stderr, query.stderr
+
+
+@pytest.mark.slow  # a real fa work, on the real PostgreSQL
+def test_no_password_reaches_ps_or_the_database(tmp_path: Path, pg_url: str) -> None:
+    # The test server trusts local connections: a password in the URL is accepted and ignored.
+    secret = pg_url.replace("postgres@", "postgres:hunter2@", 1)
+    assert "hunter2" in secret
+    assert run_fa("plan", str(write_spec(tmp_path / "s.toml")), "--db", secret).returncode == 0
+    work = subprocess.Popen([*FA, "work", "--workers", "1", "--exit-when-empty", "--db", secret], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "COLUMNS": "200"})
+    seen: list[str] = []
+    while work.poll() is None:
+        for proc in Path("/proc").iterdir():
+            try:
+                if proc.name.isdigit():
+                    seen.append((proc / "cmdline").read_bytes().decode(errors="replace"))
+            except OSError:
+                pass
+        time.sleep(0.5)
+    output = work.stdout.read()
+    assert work.returncode == 0, output
+    assert not [cmd for cmd in seen if "hunter2" in cmd]
+    assert "hunter2" not in output
+    store = open_store(pg_url, create=False)
+    try:
+        with store.read() as conn:
+            tables = [t for (t,) in conn.execute(text("SELECT tablename FROM pg_tables WHERE schemaname = 'public'"))]
+            for table in tables:
+                dump = conn.execute(text(f'SELECT row_to_json(t)::text FROM "{table}" t')).scalars().all()
+                assert not [row for row in dump if "hunter2" in row], table
+    finally:
+        store.dispose()
+
+
+# --- 4. keys that write files -------------------------------------------------------------------
+
+
+def test_tensorboard_log_is_refused_in_a_spec(tmp_path: Path, sqlite_url: str) -> None:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LUNAR_SPEC.format(name='"p"').replace("batch_size = 32", f'batch_size = 32, tensorboard_log = "{tmp_path}/tb"'))
+    one_line(run_fa("plan", str(spec), "--db", sqlite_url), "ppo.tensorboard_log")
+    assert not (tmp_path / "tb").exists()
