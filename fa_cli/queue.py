@@ -22,7 +22,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import and_, case, delete, func, insert, or_, select, update
+from sqlalchemy import Text, and_, case, delete, func, insert, or_, select, type_coerce, update
 
 from fa_cli import checkpoints
 from fa_cli.config import DEFAULT_LEASE_SECONDS, FaError, JobConfig
@@ -60,6 +60,7 @@ class ClaimedJob:
     owner: str
     checkpoint_step: int | None
     noisy_positions: tuple[int, ...] = ()
+    invalid: str | None = None  # why the row cannot be trained (then ``config`` is a placeholder)
 
 
 @dataclass(frozen=True)
@@ -192,18 +193,80 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
                 heartbeat_at=now,
                 started_at=func.coalesce(Job.started_at, now),
             )
-            .returning(Job.id, Job.config, Job.attempts, Job.checkpoint_step, Job.noisy_positions)
+            # As text: a config that is not JSON must fail its job below, not every claim.
+            .returning(Job.id, type_coerce(Job.config, Text).label("config"), Job.attempts,
+                       type_coerce(Job.checkpoint_step, Text).label("checkpoint_step"),
+                       type_coerce(Job.noisy_positions, Text).label("noisy_positions"))
         ).first()
     if row is None:
         return None
-    return ClaimedJob(
-        id=row.id,
-        config=JobConfig.from_dict(row.config),
-        attempt=row.attempts,
-        owner=owner,
-        checkpoint_step=row.checkpoint_step,
-        noisy_positions=tuple(row.noisy_positions or ()),
-    )
+    try:
+        config, checkpoint_step, positions = _checked_row(row)
+    except ValueError as exc:
+        return ClaimedJob(id=row.id, config=JobConfig(env_id="?"), attempt=row.attempts, owner=owner,
+                          checkpoint_step=None, invalid=f"job {row.id}: {exc}")
+    return ClaimedJob(id=row.id, config=config, attempt=row.attempts, owner=owner,
+                      checkpoint_step=checkpoint_step, noisy_positions=positions)
+
+
+def _checked_row(row: Any) -> tuple[JobConfig, int | None, tuple[int, ...]]:
+    """A claimed row's config, checkpoint step and noise positions, checked as ``fa plan`` checks a spec.
+
+    :raises ValueError: one line naming the field that is wrong (a hand edit, a newer fa's row)
+    """
+    import json
+
+    from fa_cli.config import ConfigError, NoiseConfig
+    from fa_cli.preflight import check_ppo
+    from fa_cli.untrusted import cut
+
+    def loaded(value: Any, field_name: str) -> Any:
+        if not isinstance(value, str):
+            return value
+        try:
+            return json.loads(value)
+        except ValueError:
+            raise ValueError(f"its {field_name} is not JSON ({cut(value, 60)!r})") from None
+
+    data = loaded(row.config, "config")
+    if not isinstance(data, dict):
+        raise ValueError(f"its config is not a JSON object (got {type(data).__name__})")
+    known = {name for name in JobConfig.__dataclass_fields__}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"config key {cut(unknown[0], 60)!r} is not one this fa knows (a newer fa's field, or a hand "
+                         "edit): run it with the fa that planned it, or plan it again")
+    noise = data.get("noise", {})
+    if not isinstance(noise, dict) or set(noise) - set(NoiseConfig.__dataclass_fields__):
+        raise ValueError("config key 'noise' is not a noise table this fa knows")
+    try:
+        config = JobConfig.from_dict(data)
+        if not isinstance(config.ppo, dict) or not isinstance(config.env_id, str):
+            raise ConfigError("'ppo' must be a table and 'env_id' a string")
+        check_ppo(config.ppo, config.n_envs)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise ValueError(f"config: {' '.join(str(exc).split())}") from None
+    step = row.checkpoint_step
+    if isinstance(step, str):
+        step = int(step) if step.isascii() and step.isdigit() else step
+    if step is not None and (not isinstance(step, int) or isinstance(step, bool) or step < 0):
+        raise ValueError(f"its checkpoint_step {cut(str(step), 60)!r} is not a step")
+    positions = loaded(row.noisy_positions, "noisy_positions") or []
+    if not isinstance(positions, list) or not all(isinstance(p, int) and not isinstance(p, bool) for p in positions):
+        raise ValueError("its noisy_positions is not a list of integers")
+    return config, step, tuple(positions)
+
+
+def fail_invalid(store: Store, job: ClaimedJob) -> None:
+    """Fail a claimed job whose row cannot be trained, for good: another attempt would fail the same."""
+    now = db_epoch()
+    with store.write() as conn:
+        conn.execute(
+            update(Job)
+            .where(_owned(job.id, job.owner))
+            .values(status=JobStatus.FAILED, error=job.invalid, lease_owner=None, lease_expires_at=None,
+                    steps_per_second=None, finished_at=now)
+        )
 
 
 def _owned(job_id: int, owner: str) -> Any:

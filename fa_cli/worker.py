@@ -198,6 +198,11 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             while time.monotonic() < deadline and not stopping["count"]:
                 time.sleep(0.2)
             continue
+        if job.invalid is not None:  # a bad row fails its own job, and the worker goes on with the next
+            guard.retry(faults.with_reserve(reserve, lambda: queue.fail_invalid(store, job)),
+                        doing=f"failing job {job.id}")
+            send("finished", job=job.id, outcome="failed (its row cannot be trained)", error=job.invalid)
+            continue
         config = job.config
         label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
         send("claimed", job=job.id, label=label, attempt=job.attempt, budget=config.timesteps, resume=job.checkpoint_step)

@@ -181,3 +181,40 @@ def test_tensorboard_log_is_refused_in_a_spec(tmp_path: Path, sqlite_url: str) -
     spec.write_text(LUNAR_SPEC.format(name='"p"').replace("batch_size = 32", f'batch_size = 32, tensorboard_log = "{tmp_path}/tb"'))
     one_line(run_fa("plan", str(spec), "--db", sqlite_url), "ppo.tensorboard_log")
     assert not (tmp_path / "tb").exists()
+
+
+# --- 6. a bad job row fails that job; the queue goes on ------------------------------------------
+
+
+@pytest.mark.slow  # a real fa work trains the good job
+def test_a_bad_row_fails_only_its_own_job(tmp_path: Path, db_url: str) -> None:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LUNAR_SPEC.format(name='"p"').replace("seeds = [0]", "seeds = [0, 1, 2, 3]"))
+    assert run_fa("plan", str(spec), "--db", db_url).returncode == 0
+    set_row(db_url, 3, config={**job_row(db_url, 3).config, "ppo": {"n_steps": 64, "batch_size": 32,
+                                                                       "tensorboard_log": str(tmp_path / "tb")}})
+    store = open_store(db_url)
+    try:
+        with store.write() as conn:
+            if store.is_sqlite:  # SQLite stores any text: a config that is not JSON at all
+                conn.execute(text("UPDATE jobs SET config = json_set(config, '$.newer_field', 1) WHERE id = 1"))
+                conn.execute(text("UPDATE jobs SET config = 'not json {' WHERE id = 2"))
+            else:  # PostgreSQL's json type holds only JSON: a JSON value that is no config
+                conn.execute(text("UPDATE jobs SET config = (config::jsonb || '{\"newer_field\": 1}')::json WHERE id = 1"))
+                conn.execute(text("UPDATE jobs SET config = '\"just a string\"'::json WHERE id = 2"))
+    finally:
+        store.dispose()
+    work = run_fa("work", "--workers", "1", "--exit-when-empty", "--db", db_url, timeout=600)
+    assert "Traceback" not in work.stdout + work.stderr, work.stdout + work.stderr
+    store = open_store(db_url, create=False)
+    try:
+        with store.read() as conn:
+            rows = {r.id: r for r in conn.execute(text("SELECT id, status, error, attempts FROM jobs"))}
+    finally:
+        store.dispose()
+    assert [rows[i].status for i in (1, 2, 3, 4)] == ["failed", "failed", "failed", "done"], work.stdout
+    assert "config key 'newer_field' is not one this fa knows" in rows[1].error
+    assert "config" in rows[2].error and "\n" not in rows[2].error
+    assert "ppo.tensorboard_log" in rows[3].error and not (tmp_path / "tb").exists()
+    assert [rows[i].attempts for i in (1, 2, 3)] == [1, 1, 1]
+    assert "job 1: config key 'newer_field'" in work.stdout
