@@ -47,7 +47,7 @@ from sqlalchemy import func, select
 
 from fa_cli.config import FaError, appended_dims
 from fa_cli.states import JobStatus
-from fa_cli.store import Attempt, Job, Store, db_epoch
+from fa_cli.store import Attempt, Job, Store, db_epoch, sound_job
 
 MEASURED, RUNNING, ESTIMATED = "finished attempts", "running jobs", "plan-time estimate"
 
@@ -116,6 +116,7 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
         jobs = conn.execute(
             select(Job.id, Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, Job.status, Job.timesteps,
                    Job.steps_done, Job.steps_per_second, Job.lease_owner, Job.lease_expires_at)
+            .where(sound_job(store))
         ).all()
         open_attempts = conn.execute(
             select(Attempt.job_id, Attempt.started_at, Attempt.start_step).where(Attempt.ended_at.is_(None))

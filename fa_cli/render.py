@@ -45,7 +45,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from fa_cli import checkpoints
 from fa_cli.config import FaError, JobConfig
-from fa_cli.store import Job, Store
+from fa_cli.store import Job, Store, unsound_jobs
 
 DEFAULT_FPS = 30
 # imageio-ffmpeg's 0-10 scale; 6 is libx264 CRF 20: crisp edges on flat-colour scenes.
@@ -237,6 +237,9 @@ def _find_job(store: Store, job_id: int) -> _JobInfo:
         ).first()
     if row is None:
         raise RenderError(f"no job with id {job_id}; `fa status` lists the jobs")
+    bad = [name for name in unsound_jobs(store) if name.startswith(f"job {job_id} (")]
+    if bad:
+        raise RenderError(f"{bad[0]}: the row is not one fa wrote (a hand edit?); fix it or render another job")
     return _JobInfo(row.id, row.env_id, row.status, int(row.steps_done or 0), row.timesteps, row.config)
 
 

@@ -9,7 +9,7 @@ from rich.table import Table
 from sqlalchemy import func, select
 
 from fa_cli.states import JOB_STATES, JobStatus
-from fa_cli.store import Job, Store, db_epoch
+from fa_cli.store import Job, Store, db_epoch, sound_job, unsound_jobs
 from fa_cli.untrusted import shown
 
 
@@ -17,18 +17,21 @@ def collect_status(store: Store) -> dict[str, Any]:
     """A JSON-able snapshot of the queue, timed by the database's clock."""
     with store.read() as conn:
         now = conn.execute(select(db_epoch())).scalar_one()
-        counts = conn.execute(select(Job.phase, Job.status, func.count()).group_by(Job.phase, Job.status)).all()
+        sound = sound_job(store)
+        counts = conn.execute(
+            select(Job.phase, Job.status, func.count()).where(sound).group_by(Job.phase, Job.status)
+        ).all()
         running = conn.execute(
             select(
                 Job.id, Job.phase, Job.condition, Job.seed, Job.steps_done, Job.timesteps, Job.attempts,
                 Job.max_attempts, Job.lease_owner, Job.heartbeat_at, Job.lease_expires_at,
                 Job.steps_per_second, Job.last_eval_return, Job.cancel_requested,
             )
-            .where(Job.status == JobStatus.RUNNING)
+            .where(Job.status == JobStatus.RUNNING, sound)
             .order_by(Job.id)
         ).all()
         failed = conn.execute(
-            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == JobStatus.FAILED).order_by(Job.id)
+            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == JobStatus.FAILED, sound).order_by(Job.id)
         ).all()
     phases: dict[str, dict[str, int]] = {}
     for phase, state, count in counts:
@@ -37,6 +40,7 @@ def collect_status(store: Store) -> dict[str, Any]:
     from fa_cli.progress import queue_progress
 
     return {
+        "skipped": unsound_jobs(store),  # rows no reading command can show: named, not counted
         "totals": totals,
         "progress": queue_progress(store).to_dict(),
         "phases": phases,
@@ -87,6 +91,12 @@ def short_condition(condition: str) -> str:
 
 def print_status(snapshot: dict[str, Any], console: Console) -> None:
     """Render a snapshot as rich tables."""
+    if snapshot.get("skipped"):
+        names = snapshot["skipped"]
+        shown_names = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+        console.print(f"[yellow]skipped {len(names)} bad job row(s):[/] {shown(shown_names, limit=None)} "
+                      "(a hand edit or another program's write; `fa cancel JOB` or fix the row)", highlight=False,
+                      soft_wrap=True)
     if not snapshot["phases"]:
         console.print("no jobs yet: `fa plan SPEC` adds some")
         return

@@ -273,6 +273,49 @@ class Store:
         self.engine.dispose()
 
 
+# Integer columns a reading command formats and adds up; SQLite stores any text in them.
+_COUNTED = ("timesteps", "steps_done", "attempts", "max_attempts", "seed")
+
+
+def sound_job(store: Store) -> Any:
+    """A WHERE clause for the job rows a reading command can show: a known status and, on SQLite
+    (which stores any value in any column), whole numbers where numbers belong."""
+    from sqlalchemy import and_, func, or_
+
+    from fa_cli.states import JOB_STATES
+
+    clauses = [Job.status.in_(JOB_STATES)]
+    if store.is_sqlite:
+        clauses += [func.typeof(getattr(Job, name)) == "integer" for name in _COUNTED]
+        clauses.append(or_(Job.checkpoint_step.is_(None), func.typeof(Job.checkpoint_step) == "integer"))
+    return and_(*clauses)
+
+
+def unsound_jobs(store: Store) -> list[str]:
+    """The rows :func:`sound_job` leaves out, each as ``job N (field 'value')``, for a reading command to name."""
+    from sqlalchemy import not_, select, type_coerce
+
+    from fa_cli.states import JOB_STATES
+    from fa_cli.untrusted import cut, plain
+
+    names = ("status", *_COUNTED, "checkpoint_step")
+    with store.read() as conn:
+        rows = conn.execute(
+            select(Job.id, *(type_coerce(getattr(Job, n), String).label(n) for n in names)).where(not_(sound_job(store)))
+            .order_by(Job.id)
+        ).all()
+    found = []
+    for row in rows:
+        for name in names:
+            value = getattr(row, name)
+            bad = value not in JOB_STATES if name == "status" else not (
+                value is None and name == "checkpoint_step" or isinstance(value, int) and not isinstance(value, bool))
+            if bad:
+                found.append(f"job {row.id} ({name} {cut(plain(value, one_line=True), 40)!r})")
+                break
+    return found
+
+
 def read_only_reason(path: Path) -> str | None:
     """Why a SQLite file (or, when it does not exist, its folder) cannot be written; None if it can.
 

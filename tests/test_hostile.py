@@ -218,3 +218,26 @@ def test_a_bad_row_fails_only_its_own_job(tmp_path: Path, db_url: str) -> None:
     assert "ppo.tensorboard_log" in rows[3].error and not (tmp_path / "tb").exists()
     assert [rows[i].attempts for i in (1, 2, 3)] == [1, 1, 1]
     assert "job 1: config key 'newer_field'" in work.stdout
+
+
+def test_reading_commands_skip_and_name_bad_rows(tmp_path: Path, db_url: str) -> None:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LUNAR_SPEC.format(name='"p"').replace("seeds = [0]", "seeds = [0, 1, 2]"))
+    assert run_fa("plan", str(spec), "--db", db_url).returncode == 0
+    raw_sql(db_url, "UPDATE jobs SET status = 'bogus' WHERE id = 1")
+    if db_url.startswith("sqlite"):  # only SQLite stores text in an integer column
+        raw_sql(db_url, "UPDATE jobs SET steps_done = 'abc', status = 'running' WHERE id = 2")
+    shown = run_fa("status", "--db", db_url)
+    assert shown.returncode == 0, shown.stderr
+    assert "job 1 (status 'bogus')" in shown.stdout
+    bad = 2 if db_url.startswith("sqlite") else 1
+    assert f"skipped {bad} bad job row(s)" in shown.stdout
+    as_json = run_fa("status", "--json", "--db", db_url)
+    import json
+
+    snapshot = json.loads(as_json.stdout)
+    assert snapshot["totals"]["queued"] == 3 - bad and len(snapshot["skipped"]) == bad
+    report = run_fa("report", "--db", db_url, "--out", str(tmp_path / "rep"))
+    assert report.returncode == 2 and "Traceback" not in report.stderr  # no metrics yet: one line
+    if db_url.startswith("sqlite"):
+        one_line(run_fa("render-policy", "2", "--db", db_url, "--out", str(tmp_path / "x.mp4")), "steps_done 'abc'")

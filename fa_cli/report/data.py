@@ -25,7 +25,7 @@ from fa_cli import provenance, records
 from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, then the attention variants
 from fa_cli.config import FaError, NoiseConfig
 from fa_cli.states import Outcome
-from fa_cli.store import Attempt, Job, Metric, Store
+from fa_cli.store import Attempt, Job, Metric, Store, sound_job
 
 METRICS = ("eval", "train")
 # Training episodes are binned per run into this many equal bins of the budget.
@@ -141,7 +141,7 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
                 Job.id, Job.phase, Job.env_id, Job.arch, Job.seed, Job.status, Job.timesteps,
                 Job.steps_done, Job.noisy_positions, Job.error,
                 Job.frame_stack, Job.noise_type, Job.noise_dims, Job.noise_mode,
-            ).order_by(Job.id)
+            ).where(sound_job(store)).order_by(Job.id)
         ).all()
         if not job_rows:
             raise ReportError(f"no jobs in {url}: run `fa plan SPEC` and then `fa work` first")
@@ -338,7 +338,7 @@ def load_compute(store: Store) -> tuple[list[ComputeGroup], float]:
     with store.read() as conn:
         jobs = conn.execute(
             select(Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, Job.status, Job.timesteps, Job.steps_done)
-            .where(Job.status != "cancelled")
+            .where(Job.status != "cancelled", sound_job(store))
         ).all()
         attempts = conn.execute(
             select(Job.env_id, Job.arch, Attempt.outcome, func.count(),
