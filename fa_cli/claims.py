@@ -151,7 +151,9 @@ class ClaimResult:
 def load_claims(path: Path) -> list[Claim]:
     """Read and expand a claims file. :raises ClaimsError: unreadable or invalid"""
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        if Path(path).exists() and not Path(path).is_file():  # a FIFO would block the read forever
+            raise ClaimsError(f"claims file {path} is not a regular file (a FIFO, folder or device): pass a TOML file")
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8").removeprefix("\ufeff"))
     except OSError as exc:
         raise ClaimsError(f"cannot read claims file {path}: {exc.strerror or exc}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

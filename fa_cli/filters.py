@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from sqlalchemy import ColumnElement, and_, or_, true
 
-from fa_cli.config import NOISE_MODES, NOISE_TYPES, FaError, JobConfig
+from fa_cli.config import MAX_DB_INT, NOISE_MODES, NOISE_TYPES, FaError, JobConfig
 from fa_cli.store import Job
 
 FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "noise_mode", "dims", "seed")
@@ -45,6 +45,12 @@ class Filters:
         return and_(true(), *(or_(*(_column_test(key, v) for v in sorted(allowed))) for key, allowed in self.values.items()))
 
 
+def _cut(text: str) -> str:
+    from fa_cli.untrusted import cut
+
+    return cut(text, 60)
+
+
 def parse_filters(items: Sequence[str], option: str = "--only") -> Filters:
     """Parse ``KEY=VALUE`` items; ``option`` names the flag in error messages.
 
@@ -57,8 +63,12 @@ def parse_filters(items: Sequence[str], option: str = "--only") -> Filters:
             raise FilterError(f"{option} {item!r}: expected KEY=VALUE, e.g. {option} arch=mlp")
         if key not in FILTER_KEYS:
             raise FilterError(f"{option} {item!r}: unknown key {key!r}; allowed: {', '.join(FILTER_KEYS)}")
-        if key in _INTEGER_KEYS and not value.lstrip("-").isdigit():
+        digits = value.removeprefix("-")
+        if key in _INTEGER_KEYS and not (digits.isascii() and digits.isdigit()):
             raise FilterError(f"{option} {item!r}: {key} takes an integer, e.g. {option} {key}=4")
+        if key in _INTEGER_KEYS and not -MAX_DB_INT <= int(value) <= MAX_DB_INT:
+            # The columns are 32-bit on both databases: no job holds such a value.
+            raise FilterError(f"{option} {_cut(item)!r}: {key} is at most {MAX_DB_INT:,}, so no job has it (nothing changed)")
         if key == "noise" and _noise_parts(value) is None:
             raise FilterError(
                 f"{option} {item!r}: a noise label is 'clean' or TYPE-DIMS[-corrupt], e.g. {option} noise=uniform-20"

@@ -204,7 +204,12 @@ class Checkpoint(Base):
 
 
 def resolve_url(db: str | None) -> str:
-    """``--db`` wins, then ``$FA_DB``, then ``runs.sqlite`` here. A bare path means SQLite."""
+    """``--db`` wins, then ``$FA_DB``, then ``runs.sqlite`` here. A bare path means SQLite.
+
+    :raises StoreError: ``--db ''`` (an empty value is a mistake, not the default)
+    """
+    if db is not None and not db.strip():
+        raise StoreError("--db is empty: give a SQLite path or a database URL, or leave --db out for $FA_DB or runs.sqlite")
     value = db or os.environ.get("FA_DB") or DEFAULT_DB
     if "://" in value:
         return value
@@ -435,6 +440,72 @@ def _make_engine(url: str, *, writable: bool = True) -> Engine:
         raise StoreError(f"cannot parse database URL {shown!r}: {mask_password(str(exc))}") from None
 
 
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def _check_sqlite_file(url: str, *, create: bool) -> None:
+    """Look at a SQLite database file before any connection can change it (a connection that
+    writes first switches the file to WAL mode, which rewrites its header).
+
+    :raises StoreError: not a regular file, a path the system refuses, not SQLite, another
+        application's SQLite file, or (``create`` False) an empty file
+    """
+    import errno
+    import stat
+
+
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        return  # the engine's own message names what is wrong
+    if parsed.query:
+        raise StoreError(f"database URL {url!r} has options ({'&'.join(parsed.query)}): fa sets SQLite's "
+                         "options itself (reading commands never write); give the bare path")
+    database = parsed.database
+    if not database or database == ":memory:" or database.startswith("file:"):
+        return
+    path = Path(database)
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        if path.is_symlink():
+            raise StoreError(f"database {database} is a symlink to nothing: pass --db the real file") from None
+        return
+    except OSError as exc:
+        why = {errno.ELOOP: "a loop of symlinks", errno.ENAMETOOLONG: "a path too long for this system",
+               errno.ENOTDIR: "a path through something that is not a folder"}.get(exc.errno, exc.strerror or str(exc))
+        raise StoreError(f"database {database} cannot be opened: {why}; pass --db a SQLite file") from None
+    if not stat.S_ISREG(info.st_mode):
+        kind = ("a folder" if stat.S_ISDIR(info.st_mode) else "a FIFO" if stat.S_ISFIFO(info.st_mode)
+                else "a device" if stat.S_ISCHR(info.st_mode) or stat.S_ISBLK(info.st_mode) else "not a regular file")
+        raise StoreError(f"database {database} is {kind}, not a SQLite file: pass --db a file (nothing was changed)")
+    if info.st_size == 0:
+        if not create:
+            raise NoDatabase(f"database {url} is empty: run `fa plan SPEC` first")
+        return
+    try:
+        with open(path, "rb") as handle:  # no other connection of this process is open on it yet
+            header = handle.read(len(SQLITE_HEADER))
+    except OSError as exc:
+        raise StoreError(f"cannot read database {database}: {exc.strerror or exc}") from None
+    if header != SQLITE_HEADER:
+        raise StoreError(f"{database} is not a SQLite database (its first bytes say otherwise): it is not an fa "
+                         "database; pass another --db (nothing was changed)")
+    try:
+        conn = sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True, timeout=60)
+        try:
+            tables = {name for (name,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError:
+        return  # the engine says what is wrong, with the same care for read-only mounts
+    if tables and not tables & {"alembic_version", "schema_version"}:
+        raise StoreError(
+            f"database sqlite:///{database} holds tables {sorted(tables)[:5]} but no fa schema revision: "
+            "it is not an fa database; pass another --db (nothing was changed)"
+        )
+
+
 def open_store(db: str | None = None, *, create: bool = True, upgrade: bool | None = None) -> Store:
     """Open (and on first use create) the database; check its schema revision.
 
@@ -446,6 +517,8 @@ def open_store(db: str | None = None, *, create: bool = True, upgrade: bool | No
     :raises StoreError: unreachable, unknown schema revision, or no database where one is required
     """
     url = resolve_url(db)
+    if url.startswith("sqlite"):
+        _check_sqlite_file(url, create=create)
     if url.startswith("sqlite:///") and not create:
         path = Path(url.removeprefix("sqlite:///"))
         if not path.exists():
@@ -486,7 +559,14 @@ def schema_revision(store: Store) -> str | None:
     tables = set(inspect(store.engine).get_table_names())
     with store.read() as conn:
         if "alembic_version" in tables:
-            return conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
+            revision = conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
+            if revision in KNOWN_REVISIONS and "jobs" not in tables:
+                raise StoreError(
+                    f"database {store.url} is stamped schema revision {revision} but has no jobs table: it is not a "
+                    "complete fa database (an interrupted copy or a hand edit); restore it from a backup or pass "
+                    "another --db (nothing was changed)"
+                )
+            return revision
         if "schema_version" in tables:
             versions = [v for (v,) in conn.exec_driver_sql("SELECT version FROM schema_version")]
             if versions == [1]:

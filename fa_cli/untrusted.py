@@ -73,5 +73,6 @@ def mask_password(text: str) -> str:
         user = head[:at].split(":", 1)[0]
         return f"{match.group(1)}{user}:***{rest[at:]}"
 
-    text = re.sub(r"([A-Za-z][A-Za-z0-9+.\-]*://)(\S*)", userinfo, text)
+    # The scheme is bounded and starts a word, so a long run of letters costs one pass, not n^2.
+    text = re.sub(r"(?<![A-Za-z0-9+.\-])([A-Za-z][A-Za-z0-9+.\-]{0,40}://)(\S*)", userinfo, text)
     return _QUERY_PASSWORD.sub(r"\1***", text)

@@ -241,3 +241,87 @@ def test_reading_commands_skip_and_name_bad_rows(tmp_path: Path, db_url: str) ->
     assert report.returncode == 2 and "Traceback" not in report.stderr  # no metrics yet: one line
     if db_url.startswith("sqlite"):
         one_line(run_fa("render-policy", "2", "--db", db_url, "--out", str(tmp_path / "x.mp4")), "steps_done 'abc'")
+
+
+# --- 7, 8, 11, 12: what a database path or file may be ------------------------------------------
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_a_fifo_is_refused_not_read(tmp_path: Path, sqlite_url: str) -> None:
+    fifo = tmp_path / "fifo.sqlite"
+    os.mkfifo(fifo)
+    claims = tmp_path / "fifo.toml"
+    os.mkfifo(claims)
+    assert plan(tmp_path, sqlite_url).returncode == 0
+    for args in (["status", "--db", str(fifo)], ["work", "--exit-when-empty", "--db", str(fifo)],
+                 ["report", "--db", sqlite_url, "--claims", str(claims), "--out", str(tmp_path / "rep")]):
+        one_line(subprocess.run([*FA, *args], cwd=REPO, capture_output=True, text=True, timeout=60), "FIFO")
+
+
+def test_paths_that_are_no_database_file(tmp_path: Path) -> None:
+    loop = tmp_path / "loop"
+    loop.symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(loop)
+    for db, says in ((str(tmp_path), "a folder"), ("/dev/null", "a device"), (str(loop), "a loop of symlinks"),
+                     (str(tmp_path / ("x" * 300)), "a path too long"), ("", "--db is empty")):
+        for command in (["status"], ["retry", "1"], ["upgrade"]):
+            one_line(run_fa(*command, "--db", db), says)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["loop", "loop2"]
+
+
+def test_failed_commands_leave_a_foreign_or_empty_file_unchanged(tmp_path: Path) -> None:
+    foreign = tmp_path / "other-app.sqlite"
+    conn = sqlite3.connect(foreign)
+    conn.execute("CREATE TABLE notes (body TEXT)")
+    conn.commit()
+    conn.close()
+    before = sha(foreign)
+    assert foreign.read_bytes()[18:20] == b"\x01\x01"  # rollback-journal mode
+    for command in (["plan", str(write_spec(tmp_path / "s.toml"))], ["retry", "1"], ["upgrade"], ["cancel", "1"],
+                    ["status"]):
+        one_line(run_fa(*command, "--db", str(foreign)), "not an fa database")
+    assert sha(foreign) == before and sorted(p.name for p in tmp_path.iterdir()) == ["other-app.sqlite", "s.toml"]
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    for command in (["upgrade"], ["retry", "1"]):
+        one_line(run_fa(*command, "--db", str(empty)), "is empty")
+    assert empty.stat().st_size == 0 and not Path(f"{empty}-wal").exists() and not Path(f"{empty}-shm").exists()
+
+
+def test_a_stamped_database_without_tables_is_refused_at_once(tmp_path: Path) -> None:
+    stamped = tmp_path / "stamped.sqlite"
+    conn = sqlite3.connect(stamped)
+    conn.execute("CREATE TABLE alembic_version (version_num VARCHAR(32) NOT NULL)")
+    conn.execute("INSERT INTO alembic_version VALUES ('0003')")
+    conn.commit()
+    conn.close()
+    started = time.monotonic()
+    work = subprocess.run([*FA, "work", "--exit-when-empty", "--no-wait", "--db", str(stamped)], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    one_line(work, "not a complete fa database")
+    assert time.monotonic() - started < 60
+    one_line(run_fa("upgrade", "--db", str(stamped)), "not a complete fa database")
+
+
+def test_filter_values_beyond_the_columns_are_one_line_on_both(tmp_path: Path, db_url: str) -> None:
+    assert plan(tmp_path, db_url).returncode == 0
+    for value in ("99999999999999999999999", "3000000000", "-3000000000"):
+        one_line(run_fa("cancel", "--where", f"seed={value}", "--db", db_url), "at most 2,147,483,647")
+    one_line(run_fa("cancel", "--where", "seed=١٢", "--db", db_url), "takes an integer")
+    assert job_row(db_url).status == "queued"
+
+
+def test_small_ones(tmp_path: Path, sqlite_url: str) -> None:
+    spec = tmp_path / "bom.toml"
+    spec.write_bytes(b"\xef\xbb\xbf" + LUNAR_SPEC.format(name='"p"').encode())
+    assert run_fa("plan", str(spec), "--db", sqlite_url, "--dry-run").returncode == 0
+    huge = plan(tmp_path, sqlite_url, name='"' + "n" * 10_000_000 + '"')
+    assert huge.returncode == 2 and len(huge.stderr) < 2_000, len(huge.stderr)
+    assert plan(tmp_path, sqlite_url).returncode == 0
+    path = sqlite_url.removeprefix("sqlite:///")
+    before = sha(Path(path))
+    one_line(run_fa("cancel", "1", "--db", f"{sqlite_url}?mode=ro"), "fa sets SQLite's options itself")
+    assert sha(Path(path)) == before and job_row(sqlite_url).status == "queued"
