@@ -73,9 +73,6 @@ def worker_owner() -> str:
 
 def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> None:
     """Body of one worker process."""
-    import torch
-
-    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
     stopping = {"count": 0}
 
     def on_term(signum: int, _frame: Any) -> None:
@@ -84,9 +81,14 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         if stopping["count"] > 1:
             os._exit(1)  # second signal: at once; the lease expires and the job is resumed elsewhere
 
+    # The handlers come first: importing torch takes seconds, and a stop in them must checkpoint, not kill.
     for stop_signal in STOP_SIGNALS:
         signal.signal(stop_signal, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    events.put({"kind": "ready", "worker": index})  # fa work signals a worker only once it can take the signal
+    import torch
+
+    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
 
     from fa_cli import faults, provenance, queue
     from fa_cli.store import open_store
@@ -333,8 +335,16 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
     def stop(why: str) -> None:
         display.stopping = True  # the workers are leaving: the ETA counts none of them
         display.say(f"[yellow]stopping{why}: checkpointing running jobs (signal again to exit at once)[/]")
-        for process in processes:
-            if process.pid and process.is_alive():
+        forward_stop()
+
+    signalled: set[int] = set()
+
+    def forward_stop() -> None:
+        """SIGTERM to each worker that has its handlers; one still starting gets it once it says it is ready."""
+        for index, process in enumerate(processes):
+            if (index not in signalled and display.rows[index].get("ready") and process.pid
+                    and process.is_alive()):
+                signalled.add(index)
                 os.kill(process.pid, signal.SIGTERM)
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -356,6 +366,8 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
         with display.live():
             while any(p.is_alive() for p in processes):
                 display.drain(events, timeout=0.5)
+                if display.stopping:
+                    forward_stop()
                 if deadline is not None and time.monotonic() >= deadline and not display.stopping:
                     from fa_cli.progress import duration
 
@@ -452,6 +464,9 @@ class LiveDisplay:
     def apply(self, event: dict[str, Any]) -> None:
         row = self.rows[event["worker"]]
         kind = event["kind"]
+        if kind == "ready":  # its stop handlers are installed
+            row["ready"] = True
+            return
         if kind == "claimed":
             row.update(state="running", job=event["job"], label=event["label"], steps=event["resume"] or 0,
                        budget=event["budget"], rate=None, last_eval=None, started=time.monotonic())

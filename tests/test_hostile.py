@@ -325,3 +325,15 @@ def test_small_ones(tmp_path: Path, sqlite_url: str) -> None:
     before = sha(Path(path))
     one_line(run_fa("cancel", "1", "--db", f"{sqlite_url}?mode=ro"), "fa sets SQLite's options itself")
     assert sha(Path(path)) == before and job_row(sqlite_url).status == "queued"
+
+
+# --- 10. --stop-after during start-up -----------------------------------------------------------
+
+
+@pytest.mark.slow  # real worker processes
+def test_stop_after_during_start_up_stops_cleanly(tmp_path: Path, sqlite_url: str) -> None:
+    assert plan(tmp_path, sqlite_url).returncode == 0
+    work = run_fa("work", "--workers", "2", "--stop-after", "0.1s", "--db", sqlite_url, timeout=300)
+    assert work.returncode == 0, work.stdout + work.stderr
+    assert "killed by" not in work.stderr and job_row(sqlite_url).status == "queued"
+    one_line(run_fa("work", "--stop-after", "١٢s", "--db", sqlite_url), "not a duration")
