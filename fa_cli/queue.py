@@ -300,6 +300,20 @@ def heartbeat(
     return Lease(held=True, cancel_requested=bool(row.cancel_requested))
 
 
+def renew_lease(store: Store, job: ClaimedJob, *, lease_seconds: float = DEFAULT_LEASE_SECONDS) -> bool:
+    """Extend the lease only (no progress): what keeps a job held while it builds, loads or evaluates.
+    Returns whether the lease is still this worker's."""
+    now = db_epoch()
+    with store.write() as conn:
+        row = conn.execute(
+            update(Job)
+            .where(_owned(job.id, job.owner))
+            .values(heartbeat_at=now, lease_expires_at=now + lease_seconds)
+            .returning(Job.id)
+        ).first()
+    return row is not None
+
+
 def record_progress(
     store: Store,
     job: ClaimedJob,

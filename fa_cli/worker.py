@@ -218,7 +218,9 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             send("notice", job=job_id, message=message)
 
         backoff = 0.0
+        lease = LeaseThread(store, job, lease_seconds=options.lease_seconds, heartbeat_seconds=options.heartbeat_seconds)
         try:
+            lease.start()
             attempt_id = queue.start_attempt(store, job, provenance.collect())
             outcome = run_job(
                 store,
@@ -231,9 +233,11 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
                 on_notice=notice,
                 on_checkpoint=lambda _step: guard.ok(),
             )
+            lease.stop()  # the attempt is over: nothing may renew it now
             check_database(force=True)  # "done" only if it went into the database fa work opened
             send("finished", job=job.id, outcome=outcome)
         except Exception as exc:  # a failed job must not take the worker down
+            lease.stop()
             kind, error = faults.describe(exc)
             if kind == "replaced":
                 raise faults.replaced(exc) from None
@@ -271,6 +275,46 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             guard.wait(backoff)
         elif outcome == Outcome.DONE:
             guard.ok()
+
+
+class LeaseThread:
+    """Renew a claimed job's lease every ``heartbeat_seconds`` from a thread, for the attempt's whole
+    life: building the env and model, loading a checkpoint and evaluating send no heartbeats of
+    their own (the training loop's :class:`fa_cli.train.LeaseKeeper` does, with progress).
+
+    A renewal that fails (a database fault) is tried again at the next beat; a lost lease is left to
+    the training loop to act on. :meth:`stop` ends it at once.
+
+    :param store: the worker's database
+    :param job: the claimed job
+    :param lease_seconds: how long each renewal holds the lease
+    :param heartbeat_seconds: the time between renewals
+    """
+
+    def __init__(self, store: Any, job: Any, *, lease_seconds: float, heartbeat_seconds: float):
+        import threading
+
+        self.store, self.job = store, job
+        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"fa-lease-{job.id}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        from fa_cli import queue
+
+        while not self._stop.wait(self.heartbeat_seconds):
+            try:
+                if not queue.renew_lease(self.store, self.job, lease_seconds=self.lease_seconds):
+                    return  # no longer ours (done, released, failed, or taken over): nothing left to keep
+            except Exception:  # a fault: the worker's own path handles it; try again at the next beat
+                continue
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=max(5.0, self.heartbeat_seconds))
 
 
 def _sibling(owner: str | None) -> bool:

@@ -337,3 +337,35 @@ def test_stop_after_during_start_up_stops_cleanly(tmp_path: Path, sqlite_url: st
     assert work.returncode == 0, work.stdout + work.stderr
     assert "killed by" not in work.stderr and job_row(sqlite_url).status == "queued"
     one_line(run_fa("work", "--stop-after", "١٢s", "--db", sqlite_url), "not a duration")
+
+
+# --- 5. the lease holds through every phase of an attempt ----------------------------------------
+
+
+@pytest.mark.slow  # two real fa work processes; one long evaluation
+def test_a_long_eval_under_a_short_lease_loses_nothing(tmp_path: Path, db_url: str) -> None:
+    from conftest import wait_for
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LUNAR_SPEC.format(name='"p"').replace("eval_episodes = 1", "eval_episodes = 300"))
+    assert run_fa("plan", str(spec), "--db", db_url).returncode == 0
+    lease = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"]
+    first = subprocess.Popen([*FA, "work", "--workers", "1", "--exit-when-empty", *lease, "--db", db_url], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             env={**os.environ, "COLUMNS": "200"})
+    wait_for(lambda: job_row(db_url).status == "running", what="the first fa work to claim the job")
+    # Another fa work waits for the first one's lease and takes the job over if it ever lapses:
+    # while the model is built and while the 300 episodes are evaluated, no rollout sends heartbeats.
+    second = subprocess.run([*FA, "work", "--workers", "1", "--exit-when-empty", *lease, "--db", db_url], cwd=REPO,
+                            capture_output=True, text=True, timeout=600, env={**os.environ, "COLUMNS": "200"})
+    out, _ = first.communicate(timeout=600)
+    assert first.returncode == 0 and second.returncode == 0, out + second.stdout + second.stderr
+    row = job_row(db_url)
+    assert (row.status, row.attempts) == ("done", 1), out + second.stdout
+    store = open_store(db_url, create=False)
+    try:
+        with store.read() as conn:
+            outcomes = conn.execute(text("SELECT outcome FROM attempts ORDER BY id")).scalars().all()
+    finally:
+        store.dispose()
+    assert outcomes == ["done"], out + second.stdout
