@@ -381,7 +381,9 @@ def release(store: Store, job: ClaimedJob, *, cancelled: bool = False) -> None:
         if cancelled:
             values: dict[str, Any] = {"status": JobStatus.CANCELLED, "finished_at": now}
         else:
-            values = {"status": JobStatus.QUEUED, "attempts": Job.attempts - 1}
+            # Live progress past the last checkpoint is lost with the stop: show the step it resumes from.
+            values = {"status": JobStatus.QUEUED, "attempts": Job.attempts - 1,
+                      "steps_done": func.coalesce(Job.checkpoint_step, 0)}
         conn.execute(
             update(Job)
             .where(_owned(job.id, job.owner))

@@ -369,3 +369,19 @@ def test_a_long_eval_under_a_short_lease_loses_nothing(tmp_path: Path, db_url: s
     finally:
         store.dispose()
     assert outcomes == ["done"], out + second.stdout
+
+
+def test_a_released_job_shows_the_step_it_resumes_from(tmp_path: Path, db_url: str) -> None:
+    from fa_cli import queue
+
+    assert plan(tmp_path, db_url).returncode == 0
+    store = open_store(db_url)
+    try:
+        job = queue.claim(store, "host/1", lease_seconds=60)
+        assert job is not None and job.invalid is None
+        set_row(db_url, job.id, steps_done=5120, checkpoint_step=4096)
+        queue.release(store, job)
+    finally:
+        store.dispose()
+    row = job_row(db_url, job.id)
+    assert (row.status, row.steps_done, row.checkpoint_step) == ("queued", 4096, 4096)
