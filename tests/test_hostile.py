@@ -146,9 +146,10 @@ def test_no_password_reaches_ps_or_the_database(tmp_path: Path, pg_url: str) -> 
     secret = pg_url.replace("postgres@", "postgres:hunter2@", 1)
     assert "hunter2" in secret
     assert run_fa("plan", str(write_spec(tmp_path / "s.toml")), "--db", secret).returncode == 0
-    work = subprocess.Popen([*FA, "work", "--workers", "1", "--exit-when-empty", "--db", secret], cwd=REPO,
+    # Given through $FA_DB (never a command line of its own): fa must not put it on any, its workers' included.
+    work = subprocess.Popen([*FA, "work", "--workers", "1", "--exit-when-empty"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "COLUMNS": "200"})
+                            env={**os.environ, "COLUMNS": "200", "FA_DB": secret})
     seen: list[str] = []
     while work.poll() is None:
         for proc in Path("/proc").iterdir():
