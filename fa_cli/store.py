@@ -489,8 +489,8 @@ def _check_sqlite_file(url: str, *, create: bool) -> None:
     except OSError as exc:
         raise StoreError(f"cannot read database {database}: {exc.strerror or exc}") from None
     if header != SQLITE_HEADER:
-        raise StoreError(f"{database} is not a SQLite database (its first bytes say otherwise): it is not an fa "
-                         "database; pass another --db (nothing was changed)")
+        raise StoreError(f"cannot use database {database}: file is not a database (its first bytes are not SQLite's); "
+                         "pass another --db (nothing was changed)")
     try:
         conn = sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True, timeout=60)
         try:
