@@ -10,25 +10,29 @@ from sqlalchemy import func, select
 
 from fa_cli.holders import dead_holders
 from fa_cli.states import JOB_STATES, JobStatus
-from fa_cli.store import Job, Store, db_epoch
+from fa_cli.store import Job, Store, db_epoch, sound_job, unsound_jobs
+from fa_cli.untrusted import shown
 
 
 def collect_status(store: Store) -> dict[str, Any]:
     """A JSON-able snapshot of the queue, timed by the database's clock."""
     with store.read() as conn:
         now = conn.execute(select(db_epoch())).scalar_one()
-        counts = conn.execute(select(Job.phase, Job.status, func.count()).group_by(Job.phase, Job.status)).all()
+        sound = sound_job(store)
+        counts = conn.execute(
+            select(Job.phase, Job.status, func.count()).where(sound).group_by(Job.phase, Job.status)
+        ).all()
         running = conn.execute(
             select(
                 Job.id, Job.phase, Job.condition, Job.seed, Job.steps_done, Job.timesteps, Job.attempts,
                 Job.max_attempts, Job.lease_owner, Job.heartbeat_at, Job.lease_expires_at,
                 Job.steps_per_second, Job.last_eval_return, Job.cancel_requested,
             )
-            .where(Job.status == JobStatus.RUNNING)
+            .where(Job.status == JobStatus.RUNNING, sound)
             .order_by(Job.id)
         ).all()
         failed = conn.execute(
-            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == JobStatus.FAILED).order_by(Job.id)
+            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == JobStatus.FAILED, sound).order_by(Job.id)
         ).all()
     phases: dict[str, dict[str, int]] = {}
     for phase, state, count in counts:
@@ -39,6 +43,7 @@ def collect_status(store: Store) -> dict[str, Any]:
     dead = dead_holders(r.lease_owner for r in running if r.lease_owner)
 
     return {
+        "skipped": unsound_jobs(store),  # rows no reading command can show: named, not counted
         "totals": totals,
         "progress": queue_progress(store).to_dict(),
         "phases": phases,
@@ -90,6 +95,12 @@ def short_condition(condition: str) -> str:
 
 def print_status(snapshot: dict[str, Any], console: Console) -> None:
     """Render a snapshot as rich tables."""
+    if snapshot.get("skipped"):
+        names = snapshot["skipped"]
+        shown_names = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+        console.print(f"[yellow]skipped {len(names)} bad job row(s):[/] {shown(shown_names, limit=None)} "
+                      "(a hand edit or another program's write; `fa cancel JOB` or fix the row)", highlight=False,
+                      soft_wrap=True)
     if not snapshot["phases"]:
         console.print("no jobs yet: `fa plan SPEC` adds some")
         return
@@ -101,7 +112,7 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
     for state in JOB_STATES:
         table.add_column(state, justify="right")
     for phase, states in snapshot["phases"].items():
-        table.add_row(phase, *(str(states[s]) for s in JOB_STATES))
+        table.add_row(shown(phase), *(str(states[s]) for s in JOB_STATES))
     table.add_row("[bold]total", *(str(snapshot["totals"][s]) for s in JOB_STATES))
     console.print(table)
     if snapshot["running"]:
@@ -119,12 +130,12 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
             if r["cancel_requested"]:
                 beat += " (cancelling)"
             running.add_row(
-                str(r["id"]), short_condition(r["condition"]), str(r["seed"]),
+                str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]),
                 f"{r['steps']:,}/{r['budget']:,} ({100 * r['steps'] / r['budget']:.0f}%)",
                 f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
                 f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
-                f"{r['attempts']}/{r['max_attempts']}", r["lease_owner"] or "-", beat,
-                *((_slurm_cell(r.get("slurm")),) if slurm else ()),
+                f"{r['attempts']}/{r['max_attempts']}", shown(r["lease_owner"] or "-"), beat,
+                *((shown(_slurm_cell(r.get("slurm"))),) if slurm else ()),
             )
         console.print(running)
     if snapshot["failed"]:
@@ -132,7 +143,8 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
         for column in ("job", "run", "seed", "attempts", "error"):
             failed.add_column(column)
         for r in snapshot["failed"]:
-            failed.add_row(str(r["id"]), short_condition(r["condition"]), str(r["seed"]), str(r["attempts"]), r["error"])
+            failed.add_row(str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]), str(r["attempts"]),
+                           shown(r["error"]))
         console.print(failed)
 
 

@@ -35,6 +35,7 @@ from rich.table import Table
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.holders import holder_name, parse_holder, why_dead
 from fa_cli.states import Outcome
+from fa_cli.untrusted import shown
 
 if TYPE_CHECKING:  # the parent process of fa work never imports torch
     from fa_cli.train import Progress
@@ -74,9 +75,6 @@ def worker_owner() -> str:
 
 def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> None:
     """Body of one worker process."""
-    import torch
-
-    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
     stopping = {"count": 0}
 
     def on_term(signum: int, _frame: Any) -> None:
@@ -85,9 +83,14 @@ def _worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> 
         if stopping["count"] > 1:
             os._exit(1)  # second signal: at once; the lease expires and the job is resumed elsewhere
 
+    # The handlers come first: importing torch takes seconds, and a stop in them must checkpoint, not kill.
     for stop_signal in STOP_SIGNALS:
         signal.signal(stop_signal, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    events.put({"kind": "ready", "worker": index})  # fa work signals a worker only once it can take the signal
+    import torch
+
+    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
 
     from fa_cli import faults, provenance, queue
     from fa_cli.store import open_store
@@ -199,6 +202,11 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             while time.monotonic() < deadline and not stopping["count"]:
                 time.sleep(0.2)
             continue
+        if job.invalid is not None:  # a bad row fails its own job, and the worker goes on with the next
+            guard.retry(faults.with_reserve(reserve, lambda: queue.fail_invalid(store, job)),
+                        doing=f"failing job {job.id}")
+            send("finished", job=job.id, outcome="failed (its row cannot be trained)", error=job.invalid)
+            continue
         if job.config.engine == "grouped":  # with the other queued seeds of its condition (fa_cli.group_run)
             from fa_cli.group_run import work_group
 
@@ -218,7 +226,9 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             send("notice", job=job_id, message=message)
 
         backoff = 0.0
+        lease = LeaseThread(store, job, lease_seconds=options.lease_seconds, heartbeat_seconds=options.heartbeat_seconds)
         try:
+            lease.start()
             attempt_id = queue.start_attempt(store, job, {**provenance.collect(), "engine": "sb3"})
             outcome = run_job(
                 store,
@@ -231,9 +241,11 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
                 on_notice=notice,
                 on_checkpoint=lambda _step: guard.ok(),
             )
+            lease.stop()  # the attempt is over: nothing may renew it now
             check_database(force=True)  # "done" only if it went into the database fa work opened
             send("finished", job=job.id, outcome=outcome)
         except Exception as exc:  # a failed job must not take the worker down
+            lease.stop()
             kind, error = faults.describe(exc)
             if kind == "replaced":
                 raise faults.replaced(exc) from None
@@ -271,6 +283,46 @@ def _work_loop(index: int, options: WorkOptions, store: Any, owner: str, guard: 
             guard.wait(backoff)
         elif outcome == Outcome.DONE:
             guard.ok()
+
+
+class LeaseThread:
+    """Renew a claimed job's lease every ``heartbeat_seconds`` from a thread, for the attempt's whole
+    life: building the env and model, loading a checkpoint and evaluating send no heartbeats of
+    their own (the training loop's :class:`fa_cli.train.LeaseKeeper` does, with progress).
+
+    A renewal that fails (a database fault) is tried again at the next beat; a lost lease is left to
+    the training loop to act on. :meth:`stop` ends it at once.
+
+    :param store: the worker's database
+    :param job: the claimed job
+    :param lease_seconds: how long each renewal holds the lease
+    :param heartbeat_seconds: the time between renewals
+    """
+
+    def __init__(self, store: Any, job: Any, *, lease_seconds: float, heartbeat_seconds: float):
+        import threading
+
+        self.store, self.job = store, job
+        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"fa-lease-{job.id}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        from fa_cli import queue
+
+        while not self._stop.wait(self.heartbeat_seconds):
+            try:
+                if not queue.renew_lease(self.store, self.job, lease_seconds=self.lease_seconds):
+                    return  # no longer ours (done, released, failed, or taken over): nothing left to keep
+            except Exception:  # a fault: the worker's own path handles it; try again at the next beat
+                continue
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=max(5.0, self.heartbeat_seconds))
 
 
 def _sibling(owner: str | None) -> bool:
@@ -318,8 +370,16 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
     def stop(why: str) -> None:
         display.stopping = True  # the workers are leaving: the ETA counts none of them
         display.say(f"[yellow]stopping{why}: checkpointing running jobs (signal again to exit at once)[/]")
-        for process in processes:
-            if process.pid and process.is_alive():
+        forward_stop()
+
+    signalled: set[int] = set()
+
+    def forward_stop() -> None:
+        """SIGTERM to each worker that has its handlers; one still starting gets it once it says it is ready."""
+        for index, process in enumerate(processes):
+            if (index not in signalled and display.rows[index].get("ready") and process.pid
+                    and process.is_alive()):
+                signalled.add(index)
                 os.kill(process.pid, signal.SIGTERM)
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -348,6 +408,8 @@ def run_workers(options: WorkOptions, workers: int, console: Console, *, stop_af
         with display.live():
             while any(p.is_alive() for p in processes):
                 display.drain(events, timeout=0.5)
+                if display.stopping:
+                    forward_stop()
                 if deadline is not None and time.monotonic() >= deadline and not display.stopping:
                     from fa_cli.progress import duration
 
@@ -451,16 +513,19 @@ class LiveDisplay:
     def apply(self, event: dict[str, Any]) -> None:
         row = self.rows[event["worker"]]
         kind = event["kind"]
+        if kind == "ready":  # its stop handlers are installed
+            row["ready"] = True
+            return
         if kind == "claimed":
             row.update(state="running", job=event["job"], label=event["label"], steps=event["resume"] or 0,
                        budget=event["budget"], rate=None, last_eval=None, started=time.monotonic())
             resumed = f", resuming from step {event['resume']}" if event["resume"] else ""
-            self.say(f"worker {event['worker']}: job {event['job']} ({event['label']}) attempt {event['attempt']}{resumed}")
+            self.say(f"worker {event['worker']}: job {event['job']} ({shown(event['label'])}) attempt {event['attempt']}{resumed}")
         elif kind == "progress":
             row.update(steps=event["steps"], rate=event["rate"], last_eval=event["last_eval"])
         elif kind == "finished":
             row.update(state="between jobs")
-            extra = f": {event['error']}" if event.get("error") else ""
+            extra = f": {shown(event['error'])}" if event.get("error") else ""
             self.say(f"worker {event['worker']}: job {event['job']} {event['outcome']}{extra}")
             progress = self.queue_progress(refresh=True) if self._live is None else None
             if progress is not None:  # a log, not a terminal: the queue's progress after each job
@@ -468,9 +533,9 @@ class LiveDisplay:
 
                 self.say(progress_line(progress))
         elif kind == "notice":  # e.g. the resume skipped an unreadable checkpoint: which one it used
-            self.say(f"worker {event['worker']}: job {event['job']}: {event['message']}")
+            self.say(f"worker {event['worker']}: job {event['job']}: {shown(event['message'])}")
         elif kind in ("fault", "waiting"):  # a database fault being retried; a lease --exit-when-empty waits for
-            self.say(f"worker {event['worker']}: {event['message']}")
+            self.say(f"worker {event['worker']}: {shown(event['message'])}")
         elif kind == "fatal":
             self.fatal.append(event["message"])
         elif kind == "idle":
@@ -503,7 +568,7 @@ class LiveDisplay:
             table.add_row(
                 str(index),
                 str(row["job"]),
-                row["label"],
+                shown(row["label"]),
                 f"{row['steps']:,}/{row['budget']:,}",
                 f"{rate:,.0f}" if rate else "?",
                 eta,

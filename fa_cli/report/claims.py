@@ -235,7 +235,9 @@ def load_claims(path: Path) -> ClaimsFile:
     from fa_cli.report.behaviour import known_endpoint
 
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        if Path(path).exists() and not Path(path).is_file():  # a FIFO would block the read forever
+            raise ClaimsError(f"claims file {path} is not a regular file (a FIFO, folder or device): pass a TOML file")
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8").removeprefix("\ufeff"))
     except OSError as exc:
         raise ClaimsError(f"cannot read claims file {path}: {exc.strerror or exc}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
