@@ -21,6 +21,7 @@ from fa_cli import config as limits
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.config import (
     ARCHS,
+    ATTENTION_IN,
     DEFAULT_EVAL_EPISODES,
     DEFAULT_EVAL_POINTS,
     DEFAULT_MAX_ATTEMPTS,
@@ -341,6 +342,13 @@ def _check_columns(job: PlannedJob) -> None:
             )
 
 
+def _attention_in(merged: dict[str, Any]) -> str:
+    value = merged.get("attention_in", "actor")
+    if value not in ATTENTION_IN:
+        raise SpecError(f"key 'attention_in' has {value!r}; allowed: {', '.join(ATTENTION_IN)}")
+    return value
+
+
 def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[PlannedJob]:
     from fa_cli.envs import validate_env
 
@@ -385,6 +393,7 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
     max_attempts = _positive_int(merged, "max_attempts", DEFAULT_MAX_ATTEMPTS, "MAX_ATTEMPTS")
     eval_points = _positive_int(merged, "eval_points", DEFAULT_EVAL_POINTS, "MAX_EVAL_POINTS")
     eval_episodes = _positive_int(merged, "eval_episodes", DEFAULT_EVAL_EPISODES, "MAX_EVAL_EPISODES")
+    attention_in = _attention_in(merged)
     engine = merged.get("engine", "sb3")
     if engine not in ENGINES:
         raise SpecError(f"key 'engine' must be one of {', '.join(ENGINES)} (got {engine!r})")
@@ -417,7 +426,7 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
                 ppo=ppo,
                 arch_kwargs=_arch_kwargs_for(arch, merged.get("arch_kwargs", {}), archs),
                 # An MLP has no attention to place: one key and one condition whatever the phase says.
-                attention_in=merged.get("attention_in", "actor") if arch != "mlp" else "actor",
+                attention_in=attention_in if arch != "mlp" else "actor",
                 grad_clip=merged.get("grad_clip", "global"),
                 eval_points=eval_points,
                 eval_episodes=eval_episodes,

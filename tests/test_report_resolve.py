@@ -9,6 +9,7 @@ from sqlalchemy import select
 from typer.testing import CliRunner
 
 from fa_cli.cli import app
+from fa_cli.config import JobConfig
 from fa_cli.report.resolve import resolve
 from fa_cli.store import Job, open_store
 
@@ -66,7 +67,10 @@ def test_resolve_plans_exactly_the_needed_seeds_once(tmp_path: Path) -> None:
     assert all(r.status == "queued" for r in new) and len(new) == 2 * (needed - 3)
     old = next(r for r in rows if r.seed == 0 and r.arch == "mlp")
     twin = next(r for r in new if r.arch == "mlp")
-    assert {k: v for k, v in twin.config.items() if k != "seed"} == {k: v for k, v in old.config.items() if k != "seed"}
+    def resolved(config: dict) -> dict:  # as fa reads a stored config: fields added later at their defaults
+        return {k: v for k, v in JobConfig.from_dict(config).to_dict().items() if k != "seed"}
+
+    assert resolved(twin.config) == resolved(old.config)
     # The target was fixed from the table at 3 seeds; the new jobs have not run, so nothing more is added:
     # both claims wait for the seeds already planned.
     again = runner.invoke(app, ["plan", "--resolve", str(claims), "--max-seeds", "10", "--db", str(db)])
