@@ -19,6 +19,7 @@ for: torch (2 s) for ``fa plan`` and ``fa status``, which never train.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import types
 from collections.abc import Callable, Sequence
@@ -157,8 +158,7 @@ def work(
     :param heartbeat_seconds: seconds between lease renewals, shorter than the lease
         (default :data:`fa_cli.config.DEFAULT_HEARTBEAT_SECONDS`)
     :param checkpoint_minutes: also checkpoint after this long without one (default: at eval points only)
-    :param fault_patience: seconds to keep retrying an unusable database before stopping
-        (default :data:`fa_cli.config.DEFAULT_FAULT_PATIENCE_SECONDS`)
+    :param fault_patience: seconds to retry an unusable database (:data:`fa_cli.config.DEFAULT_FAULT_PATIENCE_SECONDS`)
     :param stop_after: seconds after which to stop as an interrupt does (checkpoint and release)
     :param display: gets the workers' events (default: one line each on stdout)
     :param handle_signals: install SIGINT, SIGTERM and SIGUSR2 handlers (``fa work`` does); without,
@@ -168,7 +168,7 @@ def work(
     """
     from fa_cli import config
     from fa_cli.db.engine import open_store as _open_store
-    from fa_cli.errors import ConfigError
+    from fa_cli.errors import ConfigError, FaError
     from fa_cli.workers.faults import file_identity
     from fa_cli.workers.pool import run_workers
     from fa_cli.workers.loop import WorkOptions
@@ -185,7 +185,13 @@ def work(
         fault_patience=config.DEFAULT_FAULT_PATIENCE_SECONDS if fault_patience is None else fault_patience,
         db_identity=file_identity(url), wait_for_leases=wait_for_leases,
     )
-    return run_workers(options, workers, display=display, stop_after=stop_after, handle_signals=handle_signals)
+    code = run_workers(options, workers, display=display, stop_after=stop_after, handle_signals=handle_signals)
+    if url.startswith("sqlite") and code == 0:
+        # The last connection to close, if it is a writing one, checkpoints the WAL and removes
+        # it; the display's was read-only, so close one writing connection last.
+        with contextlib.suppress(FaError):
+            _open_store(url, create=False, upgrade=True).dispose()
+    return code
 
 
 def run_job(

@@ -10,12 +10,13 @@ from __future__ import annotations
 import functools
 import os
 import platform
-import re
 import socket
 import subprocess
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+from fa_cli.holders import holder_name, parse_holder
 
 
 # The packages whose versions can change a result (the distribution names).
@@ -119,20 +120,16 @@ def slurm_owner_suffix() -> str:
     return f" slurm={slurm['job_id']}"
 
 
-OWNER_PATTERN = re.compile(r"^(?P<host>[^/\s]+)/(?P<pid>\d+)(?: slurm=(?P<job>\d+)(?:_(?P<task>\d+))?)?")
-
-
 def parse_owner(owner: str | None) -> dict[str, Any] | None:
-    """``node42/1234 slurm=5001_7`` -> host, pid, Slurm job and array task (None where absent)."""
-    if not owner:
+    """``node42/1234:98765 slurm=5001_7`` -> host, pid, Slurm job and array task (None where absent)."""
+    holder = parse_holder(owner)
+    if holder is None:
         return None
-    match = OWNER_PATTERN.match(owner)
-    if match is None:
-        return None
-    return {"host": match["host"], "pid": int(match["pid"]), "slurm_job": match["job"], "array_task": match["task"]}
+    return {"host": holder.host, "pid": holder.pid, "slurm_job": holder.slurm_job, "array_task": holder.array_task}
 
 
 def worker_owner() -> str:
-    """Lease holder name: host and pid, so ``fa status`` says where a job runs; under Slurm
-    also its job and array task (``node42/1234 slurm=5001_7``, :func:`parse_owner`)."""
-    return f"{socket.gethostname()}/{os.getpid()}{slurm_owner_suffix()}"
+    """Lease holder name: host, pid and the process's start time, so ``fa status`` says where a
+    job runs and a dead holder is recognised (:mod:`fa_cli.holders`); under Slurm also its job
+    and array task (``node42/1234:98765 slurm=5001_7``)."""
+    return holder_name(slurm_owner_suffix())

@@ -22,15 +22,28 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import and_, case, delete, func, insert, or_, select, update
+from sqlalchemy import (
+    Text,
+    and_,
+    case,
+    delete,
+    func,
+    insert,
+    or_,
+    select,
+    type_coerce,
+    update,
+)
 
 from fa_cli.checkpoints import storage as checkpoints
 from fa_cli.config import DEFAULT_LEASE_SECONDS, JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Attempt, Checkpoint, Job, Metric, db_epoch
 from fa_cli.errors import FilterError, QueueError
+from fa_cli.holders import dead_holders
 from fa_cli.planning.estimate import cpu_hours_by_phase
 from fa_cli.planning.filters import parse_filters
+from fa_cli.planning.spec import checked_row
 from fa_cli.states import JobStatus, Outcome
 
 if TYPE_CHECKING:
@@ -59,6 +72,7 @@ class ClaimedJob:
     owner: str
     checkpoint_step: int | None
     noisy_positions: tuple[int, ...] = ()
+    invalid: str | None = None  # why the row cannot be trained (then ``config`` is a placeholder)
 
 
 @dataclass(frozen=True)
@@ -143,6 +157,7 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
     one that has used up its attempts is failed instead.
     """
     now = db_epoch()
+    _expire_dead_holders(store)
     with store.write() as conn:
         # A dead worker's job with no attempts left is failed, not retried forever.
         conn.execute(
@@ -174,18 +189,98 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
                 heartbeat_at=now,
                 started_at=func.coalesce(Job.started_at, now),
             )
-            .returning(Job.id, Job.config, Job.attempts, Job.checkpoint_step, Job.noisy_positions)
+            # As text: a config that is not JSON must fail its job below, not every claim.
+            .returning(Job.id, type_coerce(Job.config, Text).label("config"), Job.attempts,
+                       type_coerce(Job.checkpoint_step, Text).label("checkpoint_step"),
+                       type_coerce(Job.noisy_positions, Text).label("noisy_positions"))
         ).first()
     if row is None:
         return None
-    return ClaimedJob(
-        id=row.id,
-        config=JobConfig.from_dict(row.config),
-        attempt=row.attempts,
-        owner=owner,
-        checkpoint_step=row.checkpoint_step,
-        noisy_positions=tuple(row.noisy_positions or ()),
-    )
+    try:
+        config, checkpoint_step, positions = checked_row(row)
+    except ValueError as exc:
+        return ClaimedJob(id=row.id, config=JobConfig(env_id="?"), attempt=row.attempts, owner=owner,
+                          checkpoint_step=None, invalid=f"job {row.id}: {exc}")
+    return ClaimedJob(id=row.id, config=config, attempt=row.attempts, owner=owner,
+                      checkpoint_step=checkpoint_step, noisy_positions=positions)
+
+
+def fail_invalid(store: Store, job: ClaimedJob) -> None:
+    """Fail a claimed job whose row cannot be trained, for good: another attempt would fail the same."""
+    now = db_epoch()
+    with store.write() as conn:
+        conn.execute(
+            update(Job)
+            .where(_owned(job.id, job.owner))
+            .values(status=JobStatus.FAILED, error=job.invalid, lease_owner=None, lease_expires_at=None,
+                    steps_per_second=None, finished_at=now)
+        )
+
+
+def _expire_dead_holders(store: Store) -> dict[int, str]:
+    """End the leases of running jobs whose holders are provably dead (:mod:`fa_cli.holders`), so
+    that they are claimable at once instead of when their leases run out; job id -> why.
+
+    The check runs outside the write lock; the update is conditional on the same holder
+    still holding the lease, so a job claimed meanwhile is left alone.
+    """
+    with store.read() as conn:
+        held = conn.execute(
+            select(Job.id, Job.lease_owner).where(Job.status == JobStatus.RUNNING, Job.lease_owner.is_not(None),
+                                                  Job.lease_expires_at >= db_epoch())
+        ).all()
+    if not held:
+        return {}
+    dead = dead_holders(owner for _, owner in held)
+    expired = {job_id: dead[owner] for job_id, owner in held if owner in dead}
+    if expired:
+        with store.write() as conn:
+            for job_id, owner in held:
+                if owner in dead:
+                    conn.execute(update(Job).where(_owned(job_id, owner)).values(lease_expires_at=db_epoch() - 1.0))
+    return expired
+
+
+def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
+                   lease_seconds: float = DEFAULT_LEASE_SECONDS) -> list[ClaimedJob]:
+    """Also take up to ``limit`` claimable jobs whose configs equal ``job``'s but for the seed
+    (the grouped engine trains them with it), in claim order; each is claimed as :func:`claim`
+    claims one (its own lease and attempt)."""
+    if limit < 1:
+        return []
+    mine = {k: v for k, v in job.config.to_dict().items() if k not in ("seed", "phase")}
+    now = db_epoch()
+    taken: list[ClaimedJob] = []
+    with store.write() as conn:
+        candidates = conn.execute(
+            select(Job.id, Job.config)
+            .where(_claimable(now), Job.condition == job.config.condition, Job.id != job.id,
+                   Job.attempts < Job.max_attempts)
+            .order_by(Job.priority.desc(), Job.id)
+        ).all()
+        for candidate in candidates:
+            if len(taken) == limit:
+                break
+            theirs = {k: v for k, v in JobConfig.from_dict(candidate.config).to_dict().items() if k not in ("seed", "phase")}
+            if theirs != mine:
+                continue
+            row = conn.execute(
+                update(Job)
+                .where(Job.id == candidate.id, _claimable(now))
+                .values(
+                    status=JobStatus.RUNNING,
+                    attempts=Job.attempts + 1,
+                    lease_owner=owner,
+                    lease_expires_at=now + lease_seconds,
+                    heartbeat_at=now,
+                    started_at=func.coalesce(Job.started_at, now),
+                )
+                .returning(Job.id, Job.config, Job.attempts, Job.checkpoint_step, Job.noisy_positions)
+            ).first()
+            if row is not None:
+                taken.append(ClaimedJob(id=row.id, config=JobConfig.from_dict(row.config), attempt=row.attempts, owner=owner,
+                                        checkpoint_step=row.checkpoint_step, noisy_positions=tuple(row.noisy_positions or ())))
+    return taken
 
 
 def _owned(job_id: int, owner: str) -> Any:
@@ -217,6 +312,20 @@ def heartbeat(
     if row is None:
         return Lease(held=False)
     return Lease(held=True, cancel_requested=bool(row.cancel_requested))
+
+
+def renew_lease(store: Store, job: ClaimedJob, *, lease_seconds: float = DEFAULT_LEASE_SECONDS) -> bool:
+    """Extend the lease only (no progress): what keeps a job held while it builds, loads or evaluates.
+    Returns whether the lease is still this worker's."""
+    now = db_epoch()
+    with store.write() as conn:
+        row = conn.execute(
+            update(Job)
+            .where(_owned(job.id, job.owner))
+            .values(heartbeat_at=now, lease_expires_at=now + lease_seconds)
+            .returning(Job.id)
+        ).first()
+    return row is not None
 
 
 def record_progress(
@@ -286,7 +395,9 @@ def release(store: Store, job: ClaimedJob, *, cancelled: bool = False) -> None:
         if cancelled:
             values: dict[str, Any] = {"status": JobStatus.CANCELLED, "finished_at": now}
         else:
-            values = {"status": JobStatus.QUEUED, "attempts": Job.attempts - 1}
+            # Live progress past the last checkpoint is lost with the stop: show the step it resumes from.
+            values = {"status": JobStatus.QUEUED, "attempts": Job.attempts - 1,
+                      "steps_done": func.coalesce(Job.checkpoint_step, 0)}
         conn.execute(
             update(Job)
             .where(_owned(job.id, job.owner))
@@ -453,61 +564,3 @@ def end_attempt(store: Store, attempt_id: int, *, outcome: str, log: str | None 
         conn.execute(
             update(Attempt).where(Attempt.id == attempt_id).values(ended_at=db_epoch(), outcome=outcome, end_step=step, log=log)
         )
-
-
-@dataclass(frozen=True)
-class PruneResult:
-    """What :func:`prune_checkpoints` dropped (or would drop) and kept."""
-
-    dropped: int
-    dropped_bytes: int
-    kept: int
-    keep_seeds: tuple[int, ...]
-    size_before: int | None = None
-    size_after: int | None = None
-
-
-def prune_checkpoints(
-    store: Store, *, keep_seeds: Sequence[int] = (0,), keep_where: Sequence[str] = (), dry_run: bool = False
-) -> PruneResult:
-    """Drop the checkpoints of ``done`` jobs whose seed is not kept; unfinished jobs keep theirs.
-
-    A done job's checkpoint only serves ``fa render-policy``: keeping one seed per
-    condition is enough for videos and shrinks a database to what git can carry.
-    On SQLite the file is then compacted (VACUUM), so the space is really returned.
-
-    :param keep_where: ``KEY=VALUE`` filters (:data:`fa_cli.planning.filters.FILTER_KEYS`): if given, a kept seed's
-        checkpoint stays only where its job also matches them (e.g. the conditions a video shows)
-    """
-    keep = tuple(sorted(set(keep_seeds)))
-    try:
-        wanted = parse_filters(keep_where, option="--keep-where")
-    except FilterError as exc:
-        raise QueueError(str(exc)) from None
-    kept_here = and_(Job.seed.in_(keep), wanted.clause())
-    done_checkpoints = select(Checkpoint.id, Checkpoint.size).join(Job, Job.id == Checkpoint.job_id)
-    with store.read() as conn:
-        rows = conn.execute(done_checkpoints.where(Job.status == JobStatus.DONE, ~kept_here)).all()
-        kept = conn.execute(
-            select(func.count()).select_from(done_checkpoints.where(Job.status == JobStatus.DONE, kept_here).subquery())
-        ).scalar_one()
-    result = PruneResult(len(rows), sum(r.size for r in rows), kept, keep)
-    if dry_run or not rows:
-        return result
-    size_before = _sqlite_size(store)
-    with store.write() as conn:
-        conn.execute(delete(Checkpoint).where(Checkpoint.id.in_([r.id for r in rows])))
-    if store.is_sqlite:
-        with store.outside_transaction() as conn:
-            conn.exec_driver_sql("VACUUM")
-            conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")  # VACUUM's pages go to the WAL first
-    return PruneResult(result.dropped, result.dropped_bytes, kept, keep, size_before, _sqlite_size(store))
-
-
-def _sqlite_size(store: Store) -> int | None:
-    from pathlib import Path
-
-    database = store.engine.url.database
-    if not store.is_sqlite or not database or not Path(database).exists():
-        return None
-    return sum(Path(database + suffix).stat().st_size for suffix in ("", "-wal") if Path(database + suffix).exists())

@@ -12,12 +12,9 @@ import contextlib
 import functools
 import os
 import re
-import shutil
 import signal
-import socket
 import sqlite3
 import subprocess
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -30,6 +27,7 @@ from fa_cli.db.models import Attempt, Job
 
 from conftest import FA, REPO, job_row, run_fa, write_spec
 from conftest import wait_for as _wait_for
+from pg_server import PrivateServer, free_port, start_private_server
 
 pytestmark = pytest.mark.slow  # real faults: a private PostgreSQL stopped and made read-only, full disks, immutable files
 
@@ -52,7 +50,7 @@ class Worker:
         with open(log, "w") as out, open(self.err, "w") as err:
             self.proc = subprocess.Popen(
                 [*FA, "work", "--db", db, "--workers", "1", *extra],
-                cwd=REPO, stdout=out, stderr=err, text=True, start_new_session=True,
+                cwd=log.parent, stdout=out, stderr=err, text=True, start_new_session=True,
                 env={**os.environ, "COLUMNS": "200"},
             )
 
@@ -209,57 +207,12 @@ def test_sqlite_made_immutable_mid_run_costs_no_attempt_and_the_worker_stops_in_
 # --- PostgreSQL stopped under a worker ------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class PrivateServer:
-    """A PostgreSQL server of our own (so stopping it disturbs nobody), run as the postgres user."""
-
-    def __init__(self) -> None:
-        self.bin = Path(subprocess.run(["pg_config", "--bindir"], capture_output=True, text=True).stdout.strip() or "/usr/lib/postgresql/15/bin")
-        self.dir = Path(tempfile.mkdtemp(prefix="fa_pg_"))
-        self.port = _free_port()
-        shutil.chown(self.dir, "postgres", "postgres")
-        self._as_postgres(str(self.bin / "initdb"), "-D", str(self.dir / "data"), "--auth=trust", "-U", "postgres")
-
-    def _as_postgres(self, *cmd: str) -> None:
-        subprocess.run(["runuser", "-u", "postgres", "--", *cmd], check=True, capture_output=True, timeout=120)
-
-    def start(self) -> None:
-        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w",
-                          "-o", f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1", "start")
-
-    def stop(self) -> None:
-        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-m", "fast", "-w", "stop")
-
-    def sql(self, *statements: str) -> None:
-        """Each statement in its own transaction, all in one session."""
-        args = [a for st in statements for a in ("-c", st)]
-        subprocess.run(["psql", "-X", "-q", "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres", "-d", "postgres", *args],
-                       check=True, capture_output=True, timeout=60)
-
-    @property
-    def url(self) -> str:
-        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
-
-    def remove(self) -> None:
-        with contextlib.suppress(Exception):
-            self.stop()
-        shutil.rmtree(self.dir, ignore_errors=True)
-
-
 @pytest.fixture
 def private_pg() -> Iterator[PrivateServer]:
-    if not ROOT or shutil.which("runuser") is None:
-        pytest.skip("a private PostgreSQL server needs root (to run it as the postgres user)")
     try:
-        server = PrivateServer()
-        server.start()
-    except (subprocess.CalledProcessError, FileNotFoundError, KeyError, LookupError) as exc:
-        pytest.skip(f"cannot start a private PostgreSQL server: {exc}")
+        server = start_private_server()
+    except RuntimeError as exc:
+        pytest.skip(str(exc))
     try:
         yield server
     finally:
@@ -336,7 +289,31 @@ def test_database_deleted_mid_run_stops_the_worker_with_an_error(tmp_path: Path,
 # --- a lease left behind by a kill -----------------------------------------------------------------
 
 
-def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path: Path, workers) -> None:
+def test_a_killed_workers_job_is_resumed_at_once_by_the_next_worker(tmp_path: Path, workers) -> None:
+    """kill -9, then `fa work --max-jobs 1` at once: the holder's PID is gone, so its lease (an hour
+    long) is not waited out, and the job resumes from its checkpoint as attempt 2."""
+    db = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    plan(tmp_path, db)
+    lease = ["--lease-seconds", "3600", "--heartbeat-seconds", "0.5"]
+    first = Worker(db, *lease, log=tmp_path / "first.log")
+    workers.append(first)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) > 0, what="the first checkpoint")
+    holder = job_row(db).lease_owner
+    first.kill()
+    status = run_fa("status", "--db", db)
+    assert "presumed dead" in status.stdout and "is gone" in status.stdout, status.stdout
+    again = run_fa("work", "--db", db, "--workers", "1", *lease, "--max-jobs", "1", "--exit-when-empty", timeout=300)
+    assert again.returncode == 0, again.stderr
+    row = job_row(db)
+    assert (row.status, row.attempts, row.steps_done) == ("done", 2, 2048), again.stdout
+    with open_store(db).read() as conn:
+        attempts = conn.execute(select(Attempt.owner, Attempt.outcome, Attempt.start_step).order_by(Attempt.id)).all()
+    assert [(a.owner, a.outcome) for a in attempts] == [(holder, "lost"), (attempts[1].owner, "done")]
+    assert attempts[1].start_step > 0  # resumed, not started over
+
+
+def test_exit_when_empty_waits_for_a_holder_it_cannot_judge(tmp_path: Path, workers) -> None:
+    """A holder on another host, outside Slurm: fa cannot prove it dead, so it waits for the lease."""
     db = f"sqlite:///{tmp_path / 'runs.sqlite'}"
     plan(tmp_path, db)
     lease = ["--lease-seconds", "40", "--heartbeat-seconds", "0.5"]
@@ -344,11 +321,13 @@ def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path:
     workers.append(first)
     wait_for(lambda: job_row(db).status == "running" and job_row(db).steps_done > 0, what="the job to run")
     first.kill()
-    # The dead worker's lease is moved by hand, not waited out: no timing in the test depends on the machine's load.
+    # The lease is moved to a holder elsewhere by hand, not waited out: no timing depends on the load.
+    with open_store(db).write() as conn:
+        conn.execute(update(Job).where(Job.id == 1).values(lease_owner="elsewhere/4242:17"))
     set_lease_expiry(db, seconds_from_now=3600)
     quick = run_fa("work", "--db", db, "--workers", "1", *lease, "--exit-when-empty", "--no-wait", timeout=120)
     assert quick.returncode == 0, quick.stderr
-    assert "job 1 is held by" in quick.stdout and "a worker that is gone" in quick.stdout, quick.stdout
+    assert "job 1 is held by elsewhere/4242:17;" in quick.stdout, quick.stdout
     left = re.search(r"claimable in (\d+)s", quick.stdout)
     assert left and 3000 < int(left.group(1)) <= 3600, quick.stdout  # the lease as moved, less the start-up
     assert job_row(db).status == "running"  # --no-wait took nothing
@@ -359,6 +338,39 @@ def test_exit_when_empty_after_a_kill_says_what_waits_and_waits_for_it(tmp_path:
     assert patient.wait(timeout=300) == 0, patient.stderr()
     row = job_row(db)
     assert (row.status, row.attempts, row.steps_done) == ("done", 2, 2048), patient.output()
+
+
+def test_a_clean_exit_leaves_no_wal_behind(tmp_path: Path) -> None:
+    path = tmp_path / "runs.sqlite"
+    plan(tmp_path, f"sqlite:///{path}", timesteps=512)
+    done = run_fa("work", "--db", f"sqlite:///{path}", "--workers", "1", "--exit-when-empty", timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert not Path(f"{path}-wal").exists(), "a clean fa work leaves its WAL checkpointed and removed"
+    assert job_row(f"sqlite:///{path}").status == "done"
+
+
+def _worker_processes(pid: int) -> list[int]:
+    """fa work's worker processes (multiprocessing's spawned children, not its resource tracker)."""
+    children = [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    found = []
+    for child in children:
+        with contextlib.suppress(OSError):
+            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                found.append(child)
+    return found
+
+
+def test_ctrl_c_while_the_workers_start_stops_quietly(tmp_path: Path, workers) -> None:
+    """A terminal's Ctrl-C reaches the whole process group, workers still importing torch included."""
+    db = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    plan(tmp_path, db)
+    worker = Worker(db, log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: _worker_processes(worker.proc.pid), timeout=60, what="the worker process to start")
+    os.killpg(worker.proc.pid, signal.SIGINT)
+    assert worker.wait(timeout=120) == 0, worker.stderr()
+    assert "Traceback" not in worker.stderr() and "Process fa-worker" not in worker.stderr(), worker.stderr()
+    assert job_row(db).status == "queued"
 
 
 def set_lease_expiry(db: str, *, seconds_from_now: float) -> None:
@@ -438,7 +450,7 @@ def test_reading_commands_leave_a_zero_byte_file_alone(tmp_path: Path) -> None:
 
 def test_dry_run_against_an_unreachable_database_fails_instead_of_counting_against_none(tmp_path: Path) -> None:
     spec = write_spec(tmp_path / "spec.toml")
-    gone = run_fa("plan", str(spec), "--dry-run", "--db", f"postgresql+psycopg://postgres@127.0.0.1:{_free_port()}/nothing")
+    gone = run_fa("plan", str(spec), "--dry-run", "--db", f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/nothing")
     assert gone.returncode == 1 and "cannot open database" in one_error_line(gone.stderr), gone.stdout + gone.stderr
     missing = tmp_path / "not-yet.sqlite"
     fresh = run_fa("plan", str(spec), "--dry-run", "--db", str(missing))

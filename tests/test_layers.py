@@ -27,10 +27,11 @@ PACKAGE = Path(__file__).resolve().parent.parent / "fa_cli"
 # Bottom first. A module belongs to the layer of the longest prefix that names it (a package
 # prefix covers its submodules; "fa_cli" itself is only the library, fa_cli/__init__.py).
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("errors and states: import nothing of fa", ("fa_cli.errors", "fa_cli.states")),
+    ("errors, states, shown text, lease holders: import nothing of fa", ("fa_cli.errors", "fa_cli.states", "fa_cli.untrusted", "fa_cli.holders")),
     ("the architectures' registry (torch-free)", ("fa_cli.architectures",)),
+    ("env presets: hyperparameters and plan-time rates", ("fa_cli.presets",)),
     ("configuration: every default and limit", ("fa_cli.config",)),
-    ("env presets, metric rows, the host", ("fa_cli.presets", "fa_cli.records", "fa_cli.host")),
+    ("metric rows, the host", ("fa_cli.records", "fa_cli.host")),
     ("the database's tables", ("fa_cli.db.models",)),
     ("the schema's migrations", ("fa_cli.db.migrations",)),
     ("opening a database, backups", ("fa_cli.db",)),
@@ -60,14 +61,19 @@ FUNCTION_IMPORTS: dict[tuple[str, str], str] = {
     ("fa_cli.cli.app", "fa_cli.watch.tensorboard"): "the TensorBoard writer only for `fa tensorboard`",
     ("fa_cli.cli.app", "fa_cli.report"): "matplotlib and scipy only for `fa report`",
     ("fa_cli.cli.app", "fa_cli.report.tables"): "matplotlib and scipy only for `fa report`",
-    # fa_cli/report, claims.py and diagnostics.py are reworked on the statistics branch; settled at its merge.
-    ("fa_cli.report.data", "fa_cli.planning.estimate"): "report/ is reworked on its own branch (settled at the merge)",
-    ("fa_cli.diagnostics", "fa_cli.report.figures"): "report/ is reworked on its own branch (settled at the merge)",
-    ("fa_cli.diagnostics", "fa_cli.report.stats"): "report/ is reworked on its own branch (settled at the merge)",
-    ("fa_cli.report.figures", "fa_cli.diagnostics"): "report/ is reworked on its own branch (settled at the merge)",
+    ("fa_cli.cli.app", "fa_cli.report.resolve"): "matplotlib and scipy only for `fa plan --resolve`",
+    ("fa_cli.workers.loop", "fa_cli.training.group_run"): "torch in the worker process only, for a job of the grouped engine",
+    # fa_cli/report and diagnostics.py as the statistics branch wrote them: their own cycles, to untangle there.
+    ("fa_cli.diagnostics", "fa_cli.report.figures"): "the report's own cycle (diagnostics, figures): to untangle in report/",
+    ("fa_cli.diagnostics", "fa_cli.report.stats"): "the report's own cycle (diagnostics, figures): to untangle in report/",
+    ("fa_cli.report.figures", "fa_cli.diagnostics"): "the report's own cycle (diagnostics, figures): to untangle in report/",
+    ("fa_cli.report", "fa_cli.diagnostics"): "the report's own cycle (claims, behaviour, stats): to untangle in report/",
+    ("fa_cli.report.behaviour", "fa_cli.report.stats"): "the report's own cycle (claims, behaviour, stats): to untangle in report/",
+    ("fa_cli.report.claims", "fa_cli.report.behaviour"): "the report's own cycle (claims, behaviour, stats): to untangle in report/",
 }
-# The one cycle left: fa_cli/diagnostics.py and fa_cli/report/figures.py, owned by the statistics branch.
-KNOWN_CYCLES: list[set[str]] = [{"fa_cli.diagnostics", "fa_cli.report.figures"}]
+# The cycles left, both inside the report (fa_cli/report, fa_cli/diagnostics.py), as the statistics branch wrote them.
+KNOWN_CYCLES: list[set[str]] = [{"fa_cli.diagnostics", "fa_cli.report.figures"},
+                                 {"fa_cli.report.behaviour", "fa_cli.report.claims", "fa_cli.report.stats"}]
 LIBRARY = "fa_cli"  # imports inside every function (module docstring)
 
 
@@ -209,16 +215,21 @@ def test_no_module_over_600_lines(module: str) -> None:
 
 
 # Justified exceptions to the 600-line and 60-line limits (docs/layout.md lists them).
-LONG_MODULES: dict[str, str] = {}
+LONG_MODULES: dict[str, str] = {"fa_cli.report.claims": "the report, as the statistics branch wrote it: to split"}
 LONG_FUNCTIONS: dict[str, str] = {
     "fa_cli.db.migrations.versions.0001_initial.upgrade": "a revision's schema, one create per table: it is history, never edited",
     "fa_cli.db.migrations.versions.0002_columns_attempts_episodes.upgrade": "a revision's schema change, as it shipped: history",
-    # fa_cli/report, plots.py: reworked on the statistics branch; split there or at the merge.
-    "fa_cli.plots.plot_attention": "reworked on the statistics branch",
-    "fa_cli.report.build_report": "reworked on the statistics branch",
-    "fa_cli.report.data.load_runs": "reworked on the statistics branch",
-    "fa_cli.report.data.load_compute": "reworked on the statistics branch",
-    "fa_cli.report.tables.write_tables": "reworked on the statistics branch",
+    # fa_cli/report and plots.py as the statistics branch wrote them: to split there.
+    "fa_cli.plots.plot_attention": "the report, as the statistics branch wrote it: to split",
+    "fa_cli.report.build_report": "the report, as the statistics branch wrote it: to split",
+    "fa_cli.report.data.load_runs": "the report, as the statistics branch wrote it: to split",
+    "fa_cli.report.data.load_compute": "the report, as the statistics branch wrote it: to split",
+    "fa_cli.report.tables.write_tables": "the report, as the statistics branch wrote it: to split",
+    "fa_cli.report.claims._evaluate_one": "the report, as the statistics branch wrote it: to split",
+    "fa_cli.plots.plot_noise_grid": "the report, as the statistics branch wrote it: to split",
+    "fa_cli.training.grouped.train": "the grouped engine's PPO update, step for step beside SB3's PPO.train that it mirrors",
+    "fa_cli.training.group_run.work_group": "the grouped engine's worker turn, beside fa_cli.workers.loop.Worker: to split with it",
+    "fa_cli.db.engine._check_sqlite_file": "one check per way a SQLite file can be unusable, in the order they are tried",
 }
 
 

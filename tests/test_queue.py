@@ -225,7 +225,7 @@ def test_prune_keeps_the_kept_seeds_and_unfinished_jobs_checkpoints(tmp_path: Pa
     result = runner.invoke(app, ["prune", "--db", url, "--keep-seed", "0", "--keep-seed", "2"])
     assert result.exit_code == 0 and "dropped 1 final checkpoint(s)" in result.output, result.output
     assert kept() == [(0, True), (2, True), (3, False)]
-    pruned = queue.prune_checkpoints(store, keep_seeds=[0])
+    pruned = storage.prune_checkpoints(store, keep_seeds=[0])
     assert pruned.dropped == 1 and kept() == [(0, True), (3, False)]
     assert pruned.size_after < pruned.size_before  # VACUUM gave the space back to the file system
     store.dispose()

@@ -1,4 +1,4 @@
-"""Checkpoints in the database: their rows, and the step a job resumes from.
+"""Checkpoints in the database: their rows, the step a job resumes from, and pruning done jobs' ones.
 
 Torch-free: the queue stores, lists and prunes checkpoints through this module; a blob is
 only decoded (:func:`fa_cli.checkpoints.format.unpack_checkpoint`, torch inside) when a
@@ -8,11 +8,13 @@ resume reads one.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from sqlalchemy import (
     Connection,
     LargeBinary,
+    and_,
     cast,
     delete,
     func,
@@ -27,8 +29,16 @@ from fa_cli.checkpoints.format import (
     unpack_checkpoint,
 )
 from fa_cli.db.engine import Store
-from fa_cli.db.models import Checkpoint
-from fa_cli.errors import CheckpointError, CheckpointMissing, LegacyCheckpointError
+from fa_cli.db.models import Checkpoint, Job
+from fa_cli.errors import (
+    CheckpointError,
+    CheckpointMissing,
+    FilterError,
+    LegacyCheckpointError,
+    QueueError,
+)
+from fa_cli.planning.filters import parse_filters
+from fa_cli.states import JobStatus
 
 KEEP_CHECKPOINTS = 2  # while running: the latest, plus one to fall back on if the latest is unreadable
 
@@ -145,3 +155,61 @@ def resume_point(store: Store, job_id: int, durable_step: int | None) -> ResumeP
             point.skipped.append(str(exc))
             drop_checkpoint(store, job_id, step)  # fall back to the previous one
     return point
+
+
+@dataclass(frozen=True)
+class PruneResult:
+    """What :func:`prune_checkpoints` dropped (or would drop) and kept."""
+
+    dropped: int
+    dropped_bytes: int
+    kept: int
+    keep_seeds: tuple[int, ...]
+    size_before: int | None = None
+    size_after: int | None = None
+
+
+def prune_checkpoints(
+    store: Store, *, keep_seeds: Sequence[int] = (0,), keep_where: Sequence[str] = (), dry_run: bool = False
+) -> PruneResult:
+    """Drop the checkpoints of ``done`` jobs whose seed is not kept; unfinished jobs keep theirs.
+
+    A done job's checkpoint only serves ``fa render-policy``: keeping one seed per
+    condition is enough for videos and shrinks a database to what git can carry.
+    On SQLite the file is then compacted (VACUUM), so the space is really returned.
+
+    :param keep_where: ``KEY=VALUE`` filters (:data:`fa_cli.planning.filters.FILTER_KEYS`): if given, a kept seed's
+        checkpoint stays only where its job also matches them (e.g. the conditions a video shows)
+    """
+    keep = tuple(sorted(set(keep_seeds)))
+    try:
+        wanted = parse_filters(keep_where, option="--keep-where")
+    except FilterError as exc:
+        raise QueueError(str(exc)) from None
+    kept_here = and_(Job.seed.in_(keep), wanted.clause())
+    done_checkpoints = select(Checkpoint.id, Checkpoint.size).join(Job, Job.id == Checkpoint.job_id)
+    with store.read() as conn:
+        rows = conn.execute(done_checkpoints.where(Job.status == JobStatus.DONE, ~kept_here)).all()
+        kept = conn.execute(
+            select(func.count()).select_from(done_checkpoints.where(Job.status == JobStatus.DONE, kept_here).subquery())
+        ).scalar_one()
+    result = PruneResult(len(rows), sum(r.size for r in rows), kept, keep)
+    if dry_run or not rows:
+        return result
+    size_before = _sqlite_size(store)
+    with store.write() as conn:
+        conn.execute(delete(Checkpoint).where(Checkpoint.id.in_([r.id for r in rows])))
+    if store.is_sqlite:
+        with store.outside_transaction() as conn:
+            conn.exec_driver_sql("VACUUM")
+            conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")  # VACUUM's pages go to the WAL first
+    return PruneResult(result.dropped, result.dropped_bytes, kept, keep, size_before, _sqlite_size(store))
+
+
+def _sqlite_size(store: Store) -> int | None:
+    from pathlib import Path
+
+    database = store.engine.url.database
+    if not store.is_sqlite or not database or not Path(database).exists():
+        return None
+    return sum(Path(database + suffix).stat().st_size for suffix in ("", "-wal") if Path(database + suffix).exists())

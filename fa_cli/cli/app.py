@@ -9,6 +9,7 @@ an exception fa did not foresee. ``fa work`` exits 1 when a worker process crash
 
 from __future__ import annotations
 
+
 import json
 import sys
 from enum import Enum
@@ -17,10 +18,10 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
-from rich.markup import escape
 from rich.table import Table
 
 import fa_cli
+from fa_cli.untrusted import shown
 from fa_cli.cli.display import LiveDisplay, print_logs, print_status
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
@@ -37,7 +38,7 @@ from fa_cli.errors import FaError
 from fa_cli.planning.estimate import group_text
 from fa_cli.queue import cancel as cancel_jobs
 from fa_cli.queue import prioritize as prioritize_jobs
-from fa_cli.queue import prune_checkpoints
+from fa_cli.checkpoints.storage import prune_checkpoints
 from fa_cli.queue import retry as retry_jobs
 from fa_cli.watch.logs import collect_logs
 from fa_cli.watch.progress import parse_duration
@@ -90,7 +91,8 @@ DbOption = Annotated[
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
-    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    # Messages quote names and values from specs and databases: no markup, no control characters, no 10 MB line.
+    err_console.print(f"[bold red]error:[/] {shown(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -151,7 +153,7 @@ def main_options(
 @app.command()
 @guarded
 def plan(
-    spec: Annotated[Path, typer.Argument(help="Curriculum spec (TOML), e.g. jobs/smoke.toml.")],
+    spec: Annotated[Path | None, typer.Argument(help="Curriculum spec (TOML), e.g. jobs/smoke.toml.")] = None,
     db: DbOption = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Count and estimate only; write nothing.")] = False,
     only: Annotated[list[str] | None, typer.Option("--only", help="Keep jobs with KEY=VALUE (repeatable).")] = None,
@@ -160,18 +162,29 @@ def plan(
     rates_from: Annotated[
         str | None, typer.Option("--rates-from", help="Estimate CPU-hours from this database's finished attempts.")
     ] = None,
+    resolve: Annotated[
+        Path | None, typer.Option("--resolve", help="Instead of a spec: add the seeds each inconclusive claim of this claims file needs at 80% power.")
+    ] = None,
+    max_seeds: Annotated[int, typer.Option("--max-seeds", min=2, help="With --resolve: the most seeds a condition may get.")] = 10,
 ) -> None:
-    """Expand a curriculum spec into the job table (idempotent)."""
+    """Expand a curriculum spec into the job table (idempotent), or with --resolve the seeds claims need."""
+    if resolve is not None:
+        from fa_cli.report.resolve import plan_command
+
+        plan_command(resolve, db, max_seeds=max_seeds, dry_run=dry_run, console=console)
+        return
+    if spec is None:
+        fail("missing argument SPEC: give a curriculum spec (e.g. jobs/smoke.toml), or --resolve CLAIMS (see fa plan --help)")
     # The trial build of each policy imports torch (~2 s): a dry run checks everything else.
     planned = fa_cli.plan(spec, db, dry_run=dry_run, only=only or (), timesteps=timesteps, seeds=seeds, rates_from=rates_from)
     result, target = planned.result, planned.target
-    table = Table(title=f"fa plan {spec} ({target})")
+    table = Table(title=shown(f"fa plan {spec} ({target})"))
     table.add_column("phase")
     table.add_column("would add" if dry_run else "added", justify="right")
     table.add_column("already planned", justify="right")
     table.add_column("CPU-hours", justify="right")
     for phase in planned.phases:
-        table.add_row(phase, str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.1f}")
+        table.add_row(shown(phase), str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.1f}")
     table.add_row(
         "[bold]total", str(sum(result.added.values())), str(sum(result.existing.values())),
         f"{sum(result.cpu_hours.values()):.1f}",
@@ -179,7 +192,7 @@ def plan(
     if result.measured:
         named = sorted(group_text(g) for g in result.measured)
         which = ", ".join(named) if len(named) <= 3 else f"{len(named)} groups (env, arch and noise width)"
-        table.caption = (f"CPU-hours of {which} from measured "
+        table.caption = (f"CPU-hours of {shown(which)} from measured "
                          "rates (finished attempts); the rest from plan-time estimates (steps/s per env in "
                          "fa_cli/presets.py over each arch's cost at the frame's tokens in fa_cli/architectures.py), "
                          "scaled as the measured groups ran against theirs")

@@ -14,18 +14,24 @@ from typing import Any
 
 from rich.console import Console, Group
 from rich.live import Live
-from rich.markup import escape
 from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
 from fa_cli.states import JOB_STATES
+from fa_cli.untrusted import shown
 from fa_cli.watch.progress import QueueProgress, eta_text, steps_text
 from fa_cli.watch.status import short_condition
 from fa_cli.workers.pool import WorkerEvents
 
 def print_status(snapshot: dict[str, Any], console: Console) -> None:
     """Render a snapshot as rich tables."""
+    if snapshot.get("skipped"):
+        names = snapshot["skipped"]
+        shown_names = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+        console.print(f"[yellow]skipped {len(names)} bad job row(s):[/] {shown(shown_names, limit=None)} "
+                      "(a hand edit or another program's write; `fa cancel JOB` or fix the row)", highlight=False,
+                      soft_wrap=True)
     if not snapshot["phases"]:
         console.print("no jobs yet: `fa plan SPEC` adds some")
         return
@@ -35,7 +41,7 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
     for state in JOB_STATES:
         table.add_column(state, justify="right")
     for phase, states in snapshot["phases"].items():
-        table.add_row(phase, *(str(states[s]) for s in JOB_STATES))
+        table.add_row(shown(phase), *(str(states[s]) for s in JOB_STATES))
     table.add_row("[bold]total", *(str(snapshot["totals"][s]) for s in JOB_STATES))
     console.print(table)
     if snapshot["running"]:
@@ -48,15 +54,17 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
             beat = f"{r['heartbeat_age_s']:.0f}s ago" if r["heartbeat_age_s"] is not None else "-"
             if r["lease_expired"]:
                 beat += " (lease expired: worker lost)"
+            elif r.get("holder_dead"):
+                beat += f" (presumed dead: {r['holder_dead']}; the next claim resumes it)"
             if r["cancel_requested"]:
                 beat += " (cancelling)"
             running.add_row(
-                str(r["id"]), short_condition(r["condition"]), str(r["seed"]),
+                str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]),
                 f"{r['steps']:,}/{r['budget']:,} ({100 * r['steps'] / r['budget']:.0f}%)",
                 f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
                 f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
-                f"{r['attempts']}/{r['max_attempts']}", r["lease_owner"] or "-", beat,
-                *((_slurm_cell(r.get("slurm")),) if slurm else ()),
+                f"{r['attempts']}/{r['max_attempts']}", shown(r["lease_owner"] or "-"), beat,
+                *((shown(_slurm_cell(r.get("slurm"))),) if slurm else ()),
             )
         console.print(running)
     if snapshot["failed"]:
@@ -64,7 +72,8 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
         for column in ("job", "run", "seed", "attempts", "error"):
             failed.add_column(column)
         for r in snapshot["failed"]:
-            failed.add_row(str(r["id"]), short_condition(r["condition"]), str(r["seed"]), str(r["attempts"]), r["error"])
+            failed.add_row(str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]), str(r["attempts"]),
+                           shown(r["error"]))
         console.print(failed)
 
 
@@ -79,12 +88,12 @@ def print_logs(report: dict[str, Any], console: Console) -> None:
     """Render :func:`collect_logs`' account: a header, then each attempt and its log."""
     job = report["job"]
     console.print(
-        f"[bold]job {job['id']}[/] ({escape(short_condition(job['condition']))} seed {job['seed']}, phase {escape(job['phase'])}): "
-        f"{job['status']}, {job['steps']:,}/{job['budget']:,} steps, attempt {job['attempts']} of {job['max_attempts']}",
+        f"[bold]job {job['id']}[/] ({shown(short_condition(job['condition']))} seed {job['seed']}, phase {shown(job['phase'])}): "
+        f"{shown(job['status'])}, {job['steps']:,}/{job['budget']:,} steps, attempt {job['attempts']} of {job['max_attempts']}",
         highlight=False,
     )
     if not report["attempts"]:
-        console.print("no attempt yet" + (f"; held by {job['lease_owner']}" if job["lease_owner"] else ""), highlight=False)
+        console.print("no attempt yet" + (f"; held by {shown(job['lease_owner'])}" if job["lease_owner"] else ""), highlight=False)
     for a in report["attempts"]:
         where = a["host"] or a["owner"].split("/")[0]
         slurm = a.get("slurm") or None
@@ -93,17 +102,17 @@ def print_logs(report: dict[str, Any], console: Console) -> None:
             where += f", Slurm job {task}" + (f" (restart {slurm['restart_count']})" if slurm.get("restart_count") else "")
         steps = f"steps {a['start_step']:,} -> {a['end_step']:,}" if a["end_step"] is not None else f"from step {a['start_step']:,}"
         console.print(
-            f"\n[bold]── attempt {a['attempt']}: {a['outcome'] or '?'}[/] on {escape(where)}, {_when(a['started_at'])}"
+            f"\n[bold]── attempt {a['attempt']}: {shown(a['outcome'] or '?')}[/] on {shown(where)}, {_when(a['started_at'])}"
             f"{_span(a['started_at'], a['ended_at'])}, {steps}",
             highlight=False, soft_wrap=True,
         )
         core = f"; attention: {a['attention_core']}" if a.get("attention_core") else ""
-        console.print(f"worker {escape(a['owner'])}{escape(core)}", highlight=False)
+        console.print(f"worker {shown(a['owner'])}{shown(core)}", highlight=False)
         if slurm and slurm.get("log"):
             here = "" if Path(slurm["log"]).exists() else " (not on this machine)"
-            console.print(f"Slurm log: {escape(slurm['log'])}{here}", highlight=False)
+            console.print(f"Slurm log: {shown(slurm['log'])}{here}", highlight=False)
         if a["log"]:
-            console.print(escape(a["log"]), highlight=False, soft_wrap=True)
+            console.print(shown(a["log"], limit=None, one_line=False), highlight=False, soft_wrap=True)
         elif a["outcome"] == "lost":
             console.print("no log: the worker was killed or lost its lease before it could write one"
                           + (" (see the Slurm log)" if slurm and slurm.get("log") else ""), highlight=False)
@@ -111,7 +120,7 @@ def print_logs(report: dict[str, Any], console: Console) -> None:
             console.print("still running: the log is written when the attempt ends", highlight=False)
     if job["status"] == "failed" and job["error"] and not any("Traceback" in (a["log"] or "") for a in report["attempts"]):
         console.print("\n[bold]── the job's last error[/]", highlight=False)
-        console.print(escape(job["error"]), highlight=False, soft_wrap=True)
+        console.print(shown(job["error"], limit=None, one_line=False), highlight=False, soft_wrap=True)
 
 
 def progress_renderable(p: QueueProgress, width: int = 40) -> Group:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from fa_cli.db.engine import Store, resolve_url
 from fa_cli.errors import StoreError
+from fa_cli.untrusted import mask_password
 
 
 @dataclass(frozen=True)
@@ -29,10 +30,11 @@ class BackupResult:
 
 def pg_dump_advice(url: str, dest: Path) -> str:
     """The one line that says how to back a PostgreSQL database up instead."""
-    plain = url.replace("+psycopg", "")
+    plain = mask_password(url.replace("+psycopg", ""))
+    secret = " (give the password through PGPASSWORD or ~/.pgpass, not on the command line)" if plain != url.replace("+psycopg", "") else ""
     return (
         f"fa backup copies SQLite files; for PostgreSQL use pg_dump: pg_dump --format=custom --file {dest} '{plain}' "
-        f"(restore with: pg_restore --dbname 'URL' {dest})"
+        f"(restore with: pg_restore --dbname 'URL' {dest}){secret}"
     )
 
 

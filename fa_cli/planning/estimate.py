@@ -23,7 +23,11 @@ from fa_cli.architectures import ARCHITECTURES
 from fa_cli.config import JobConfig, appended_dims
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Attempt, Job
-from fa_cli.presets import DEFAULT_STEPS_PER_SECOND, TRAIN_STEPS_PER_SECOND, frame_tokens
+from fa_cli.presets import (
+    DEFAULT_STEPS_PER_SECOND,
+    TRAIN_STEPS_PER_SECOND,
+    frame_tokens,
+)
 
 if TYPE_CHECKING:
     from fa_cli.planning.spec import PlannedJob

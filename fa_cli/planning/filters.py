@@ -10,17 +10,20 @@ different keys must all match.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from sqlalchemy import ColumnElement, and_, or_, true
 
-from fa_cli.errors import FilterError
-from fa_cli.config import NOISE_MODES, NOISE_TYPES, JobConfig
+from fa_cli.config import MAX_DB_INT, NOISE_MODES, NOISE_TYPES, JobConfig
 from fa_cli.db.models import Job
+from fa_cli.errors import FilterError
+from fa_cli.untrusted import cut
 
-FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "noise_mode", "dims", "seed")
+FILTER_KEYS = ("phase", "env", "arch", "frame_stack", "noise", "noise_type", "noise_mode", "dims", "seed", "variant")
 _INTEGER_KEYS = ("frame_stack", "dims", "seed")
+_VARIANT = re.compile(r"[a-z0-9.+-]+")  # JobConfig.variant's tags, or "none"
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,10 @@ class Filters:
         return and_(true(), *(or_(*(_column_test(key, v) for v in sorted(allowed))) for key, allowed in self.values.items()))
 
 
+def _cut(text: str) -> str:
+    return cut(text, 60)
+
+
 def parse_filters(items: Sequence[str], option: str = "--only") -> Filters:
     """Parse ``KEY=VALUE`` items; ``option`` names the flag in error messages.
 
@@ -54,11 +61,19 @@ def parse_filters(items: Sequence[str], option: str = "--only") -> Filters:
             raise FilterError(f"{option} {item!r}: expected KEY=VALUE, e.g. {option} arch=mlp")
         if key not in FILTER_KEYS:
             raise FilterError(f"{option} {item!r}: unknown key {key!r}; allowed: {', '.join(FILTER_KEYS)}")
-        if key in _INTEGER_KEYS and not value.lstrip("-").isdigit():
+        digits = value.removeprefix("-")
+        if key in _INTEGER_KEYS and not (digits.isascii() and digits.isdigit()):
             raise FilterError(f"{option} {item!r}: {key} takes an integer, e.g. {option} {key}=4")
+        if key in _INTEGER_KEYS and not -MAX_DB_INT <= int(value) <= MAX_DB_INT:
+            # The columns are 32-bit on both databases: no job holds such a value.
+            raise FilterError(f"{option} {_cut(item)!r}: {key} is at most {MAX_DB_INT:,}, so no job has it (nothing changed)")
         if key == "noise" and _noise_parts(value) is None:
             raise FilterError(
                 f"{option} {item!r}: a noise label is 'clean' or TYPE-DIMS[-corrupt], e.g. {option} noise=uniform-20"
+            )
+        if key == "variant" and not _VARIANT.fullmatch(value):
+            raise FilterError(
+                f"{option} {item!r}: a variant is 'none' or tags joined by '+', e.g. {option} variant=normalize"
             )
         values.setdefault(key, set()).add(value)
     return Filters({key: frozenset(v) for key, v in values.items()})
@@ -75,6 +90,7 @@ def job_fields(config: JobConfig) -> dict[str, str]:
         "noise_type": config.noise.type,
         "noise_mode": config.noise.mode,
         "dims": str(config.noise.dims),
+        "variant": config.variant or "none",
         "seed": str(config.seed),
     }
 
@@ -93,6 +109,11 @@ def _noise_parts(label: str) -> tuple[str, int, str] | None:
 
 
 def _column_test(key: str, value: str) -> ColumnElement[bool]:
+    if key == "variant":
+        # The variant is the condition's fifth part (JobConfig.condition): none, or "...|<tags>".
+        if value == "none":
+            return ~Job.condition.like("%|%|%|%|%")
+        return Job.condition.like(f"%|%|%|%|{value}")  # tags hold no LIKE wildcard (parse_filters)
     if key == "noise":
         noise_type, dims, mode = _noise_parts(value)  # type: ignore[misc]  # validated by parse_filters
         if noise_type == "none":

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import functools
 import itertools
+import json
 import math
 import tomllib
 from dataclasses import dataclass
@@ -21,9 +22,11 @@ from fa_cli import config as limits
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.config import (
     ARCHS,
+    ATTENTION_IN,
     DEFAULT_EVAL_EPISODES,
     DEFAULT_EVAL_POINTS,
     DEFAULT_MAX_ATTEMPTS,
+    ENGINES,
     SB3_N_STEPS,
     JobConfig,
     NoiseConfig,
@@ -34,6 +37,7 @@ from fa_cli.planning.estimate import planned_cpu_hours
 from fa_cli.planning.filters import parse_filters
 from fa_cli.planning.preflight import check_build, check_ppo, check_sizes
 from fa_cli.presets import preset_for
+from fa_cli.untrusted import cut, has_control
 
 # Keys a phase (or [defaults]) may hold, with what each means; anything else is an error.
 PHASE_KEYS = {
@@ -41,7 +45,7 @@ PHASE_KEYS = {
     "env": "gymnasium id or list of ids",
     "arch": f"architecture or list of: {', '.join(ARCHS)}",
     "frame_stack": f"int or list of ints, 1 to {limits.MAX_FRAME_STACK}",
-    "noise": "'none', or a table {type = [...], dims = [...], mode = 'append'|'corrupt'}",
+    "noise": "'none', or a table {type = [...], dims = [...], mode = 'append'|'corrupt', scale = 1.0}",
     "seeds": "list of seeds (or an int n meaning 0..n-1)",
     "timesteps": "training budget in steps (rounded up to whole rollouts)",
     "n_envs": "parallel training envs",
@@ -49,12 +53,14 @@ PHASE_KEYS = {
     "ppo": "table of SB3 PPO keyword overrides",
     "arch_kwargs": "table of attention hyperparameters",
     "attention_in": "'actor' or 'both'",
+    "grad_clip": "'global' (SB3's) or 'per_module' (a control)",
     "eval_points": "evaluations per run",
     "eval_episodes": "episodes per evaluation",
     "priority": "higher runs first",
     "max_attempts": "claims before a job is failed",
+    "engine": "'sb3' (SB3's PPO.learn) or 'grouped' (a worker trains queued seeds of one condition together)",
 }
-NOISE_KEYS = {"type", "dims", "mode"}
+NOISE_KEYS = {"type", "dims", "mode", "scale"}
 
 
 @dataclass(frozen=True)
@@ -98,6 +104,7 @@ def load_spec(path: Path) -> dict[str, Any]:
             f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line}); TOML must be UTF-8: "
             "re-save the file as UTF-8"
         ) from None
+    text = text.removeprefix("\ufeff")  # a byte-order mark some editors write: not part of the TOML
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -249,6 +256,9 @@ def _noise_grid(value: Any) -> list[NoiseConfig]:
     dims = value.get("dims", [])
     dims = dims if isinstance(dims, list) else [dims]
     mode = value.get("mode", "append")
+    scale = value.get("scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, int | float):
+        raise SpecError(f"key 'noise.scale' has {scale!r}; expected a number above 0 (1 is the paper's noise)")
     if not types:
         raise SpecError("key 'noise.type' is an empty list; give at least one noise type")
     grid = []
@@ -262,7 +272,7 @@ def _noise_grid(value: Any) -> list[NoiseConfig]:
             if not isinstance(k, int) or isinstance(k, bool):
                 raise SpecError(f"key 'noise.dims' has {k!r}; expected integers >= 1")
             _within("noise.dims", k, "MAX_NOISE_DIMS", " noisy dims")
-            grid.append(NoiseConfig(type=noise_type, dims=k, mode=mode))
+            grid.append(NoiseConfig(type=noise_type, dims=k, mode=mode, scale=float(scale)))
     return grid
 
 
@@ -337,6 +347,9 @@ def _grid(merged: dict[str, Any]) -> tuple[list[str], list[str], list[int], list
         raise SpecError("every phase needs a 'name' (a non-empty string)")
     for key, value in merged.items():
         _check_values(key, value, json_ints=key in ("ppo", "arch_kwargs"))
+    if has_control(merged["name"]):
+        raise SpecError("the phase name holds a control character (a newline, tab or escape): "
+                        "give it printable characters only")
     for key in ("env", "arch"):
         if key not in merged:
             raise SpecError(f"missing key {key!r} ({PHASE_KEYS[key]})")
@@ -358,6 +371,13 @@ def _grid(merged: dict[str, Any]) -> tuple[list[str], list[str], list[int], list
     return envs, archs, stacks, noises, seeds
 
 
+def _attention_in(merged: dict[str, Any]) -> str:
+    value = merged.get("attention_in", "actor")
+    if value not in ATTENTION_IN:
+        raise SpecError(f"key 'attention_in' has {value!r}; allowed: {', '.join(ATTENTION_IN)}")
+    return value
+
+
 def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[PlannedJob]:
     from fa_cli.envs import validate_env
 
@@ -371,6 +391,10 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
     max_attempts = _positive_int(merged, "max_attempts", DEFAULT_MAX_ATTEMPTS, "MAX_ATTEMPTS")
     eval_points = _positive_int(merged, "eval_points", DEFAULT_EVAL_POINTS, "MAX_EVAL_POINTS")
     eval_episodes = _positive_int(merged, "eval_episodes", DEFAULT_EVAL_EPISODES, "MAX_EVAL_EPISODES")
+    attention_in = _attention_in(merged)
+    engine = merged.get("engine", "sb3")
+    if engine not in ENGINES:
+        raise SpecError(f"key 'engine' must be one of {', '.join(ENGINES)} (got {engine!r})")
     jobs = []
     for env_id in envs:
         widths = {noise: validate_env(env_id, noise) + noise.appended for noise in noises}
@@ -399,10 +423,13 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
                 normalize=normalize,
                 ppo=ppo,
                 arch_kwargs=_arch_kwargs_for(arch, merged.get("arch_kwargs", {}), archs),
-                attention_in=merged.get("attention_in", "actor"),
+                # An MLP has no attention to place: one key and one condition whatever the phase says.
+                attention_in=attention_in if arch != "mlp" else "actor",
+                grad_clip=merged.get("grad_clip", "global"),
                 eval_points=eval_points,
                 eval_episodes=eval_episodes,
                 phase=merged["name"],
+                engine=engine,
             )
             job = PlannedJob.of(config, priority=priority, max_attempts=max_attempts)
             _check_columns(job)
@@ -411,3 +438,46 @@ def _expand_phase(merged: dict[str, Any], *, build: bool = True) -> list[Planned
                 check_build(config, stack * widths[noise])
             jobs.append(job)
     return jobs
+
+
+def checked_row(row: Any) -> tuple[JobConfig, int | None, tuple[int, ...]]:
+    """A stored job row's config, checkpoint step and noise positions, checked as ``fa plan`` checks a spec
+    (the queue checks each row it claims: a hand edit or a newer fa's row fails its own job).
+
+    :raises ValueError: one line naming the field that is wrong (a hand edit, a newer fa's row)
+    """
+    def loaded(value: Any, field_name: str) -> Any:
+        if not isinstance(value, str):
+            return value
+        try:
+            return json.loads(value)
+        except ValueError:
+            raise ValueError(f"its {field_name} is not JSON ({cut(value, 60)!r})") from None
+
+    data = loaded(row.config, "config")
+    if not isinstance(data, dict):
+        raise ValueError(f"its config is not a JSON object (got {type(data).__name__})")
+    known = {name for name in JobConfig.__dataclass_fields__}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"config key {cut(unknown[0], 60)!r} is not one this fa knows (a newer fa's field, or a hand "
+                         "edit): run it with the fa that planned it, or plan it again")
+    noise = data.get("noise", {})
+    if not isinstance(noise, dict) or set(noise) - set(NoiseConfig.__dataclass_fields__):
+        raise ValueError("config key 'noise' is not a noise table this fa knows")
+    try:
+        config = JobConfig.from_dict(data)
+        if not isinstance(config.ppo, dict) or not isinstance(config.env_id, str):
+            raise ConfigError("'ppo' must be a table and 'env_id' a string")
+        check_ppo(config.ppo, config.n_envs)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise ValueError(f"config: {' '.join(str(exc).split())}") from None
+    step = row.checkpoint_step
+    if isinstance(step, str):
+        step = int(step) if step.isascii() and step.isdigit() else step
+    if step is not None and (not isinstance(step, int) or isinstance(step, bool) or step < 0):
+        raise ValueError(f"its checkpoint_step {cut(str(step), 60)!r} is not a step")
+    positions = loaded(row.noisy_positions, "noisy_positions") or []
+    if not isinstance(positions, list) or not all(isinstance(p, int) and not isinstance(p, bool) for p in positions):
+        raise ValueError("its noisy_positions is not a list of integers")
+    return config, step, tuple(positions)

@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from fa_cli.checkpoints.format import PPO_COUNTERS, LoadedCheckpoint
 from fa_cli.config import JobConfig
 from fa_cli.envs import find_vecnormalize
-from fa_cli.nets.registry import policy_for
+from fa_cli.nets.registry import clip_each_module, policy_for
 
 
 def build_model(config: JobConfig, venv: VecEnv) -> PPO:
@@ -31,7 +31,10 @@ def build_model(config: JobConfig, venv: VecEnv) -> PPO:
     policy, policy_kwargs = policy_for(
         config.arch, ppo_kwargs.pop("policy_kwargs", {}), config.arch_kwargs, config.attention_in, config.frame_stack
     )
-    return PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
+    model = PPO(policy, venv, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0, **ppo_kwargs)
+    if config.grad_clip == "per_module":
+        clip_each_module(model)
+    return model
 
 
 def restore_normalization(venv: VecEnv, saved: Any | None) -> None:

@@ -29,7 +29,8 @@ the finished groups' median). Every finished rate is scaled by it (the ETA is
 about these workers); ``pace`` is None where no running job can say.
 
 Live workers are the distinct lease holders of running jobs whose lease has not
-expired (``fa status``), or the worker processes of this ``fa work``.
+expired and who are not provably dead (:mod:`fa_cli.holders`; ``fa status``), or the
+worker processes of this ``fa work``.
 """
 
 from __future__ import annotations
@@ -41,16 +42,11 @@ from typing import Any
 
 from sqlalchemy import select
 
-from fa_cli.db.engine import Store
+from fa_cli.db.engine import Store, sound_job
 from fa_cli.db.models import Attempt, Job, db_epoch
 from fa_cli.errors import FaError
-from fa_cli.planning.estimate import (
-    ESTIMATED,
-    RateModel,
-    measured_rates,
-    planned_rate,
-    rate_group,
-)
+from fa_cli.holders import dead_holders
+from fa_cli.planning.estimate import ESTIMATED, RateModel, measured_rates, planned_rate, rate_group
 from fa_cli.states import JobStatus
 
 # A running attempt's rate counts towards the pace once it has run this long: its start-up
@@ -118,15 +114,17 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
         jobs = conn.execute(
             select(Job.id, Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, Job.status, Job.timesteps,
                    Job.steps_done, Job.steps_per_second, Job.lease_owner, Job.lease_expires_at)
+            .where(sound_job(store))
         ).all()
         open_attempts = conn.execute(
             select(Attempt.job_id, Attempt.started_at, Attempt.start_step).where(Attempt.ended_at.is_(None))
         ).all()
     attempt_rates = measured_rates(store)
     live_steps = live_steps or {}
-    if workers is None:
-        workers = len({j.lease_owner for j in jobs if j.status == JobStatus.RUNNING and j.lease_owner
-                       and j.lease_expires_at is not None and j.lease_expires_at >= now})
+    if workers is None:  # live holders: leases not expired, holders not provably dead
+        holders = {j.lease_owner for j in jobs if j.status == JobStatus.RUNNING and j.lease_owner
+                   and j.lease_expires_at is not None and j.lease_expires_at >= now}
+        workers = len(holders - set(dead_holders(holders)))
     steps_now = {j.id: max(int(j.steps_done or 0), live_steps.get(j.id, 0)) for j in jobs if j.status == JobStatus.RUNNING}
     attempt_paces = {
         a.job_id: (steps_now[a.job_id] - a.start_step) / (now - a.started_at)
@@ -206,7 +204,7 @@ def duration(seconds: float) -> str:
     return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
 
 
-_DURATION = re.compile(r"(?:(\d+(?:\.\d+)?)h)?(?:(\d+(?:\.\d+)?)m)?(?:(\d+(?:\.\d+)?)s)?")
+_DURATION = re.compile(r"(?:([0-9]+(?:\.[0-9]+)?)h)?(?:([0-9]+(?:\.[0-9]+)?)m)?(?:([0-9]+(?:\.[0-9]+)?)s)?", re.ASCII)
 
 
 def parse_duration(text: str) -> float:

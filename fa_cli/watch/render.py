@@ -47,7 +47,7 @@ from sqlalchemy import select
 
 from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
-from fa_cli.db.engine import Store
+from fa_cli.db.engine import Store, unsound_jobs
 from fa_cli.db.models import Job
 from fa_cli.envs import env_seed
 from fa_cli.errors import (
@@ -237,6 +237,9 @@ def _find_job(store: Store, job_id: int) -> JobInfo:
         ).first()
     if row is None:
         raise RenderError(f"no job with id {job_id}; `fa status` lists the jobs")
+    bad = [name for name in unsound_jobs(store) if name.startswith(f"job {job_id} (")]
+    if bad:
+        raise RenderError(f"{bad[0]}: the row is not one fa wrote (a hand edit?); fix it or render another job")
     return JobInfo(row.id, row.env_id, row.status, int(row.steps_done or 0), row.timesteps, row.config)
 
 

@@ -6,8 +6,9 @@ from typing import Any
 
 from sqlalchemy import func, select
 
-from fa_cli.db.engine import Store
+from fa_cli.db.engine import Store, sound_job, unsound_jobs
 from fa_cli.db.models import Job, db_epoch
+from fa_cli.holders import dead_holders
 from fa_cli.host import parse_owner
 from fa_cli.states import JOB_STATES, JobStatus
 from fa_cli.watch.progress import queue_progress
@@ -17,24 +18,30 @@ def collect_status(store: Store) -> dict[str, Any]:
     """A JSON-able snapshot of the queue, timed by the database's clock."""
     with store.read() as conn:
         now = conn.execute(select(db_epoch())).scalar_one()
-        counts = conn.execute(select(Job.phase, Job.status, func.count()).group_by(Job.phase, Job.status)).all()
+        sound = sound_job(store)
+        counts = conn.execute(
+            select(Job.phase, Job.status, func.count()).where(sound).group_by(Job.phase, Job.status)
+        ).all()
         running = conn.execute(
             select(
                 Job.id, Job.phase, Job.condition, Job.seed, Job.steps_done, Job.timesteps, Job.attempts,
                 Job.max_attempts, Job.lease_owner, Job.heartbeat_at, Job.lease_expires_at,
                 Job.steps_per_second, Job.last_eval_return, Job.cancel_requested,
             )
-            .where(Job.status == JobStatus.RUNNING)
+            .where(Job.status == JobStatus.RUNNING, sound)
             .order_by(Job.id)
         ).all()
         failed = conn.execute(
-            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == JobStatus.FAILED).order_by(Job.id)
+            select(Job.id, Job.condition, Job.seed, Job.attempts, Job.error).where(Job.status == JobStatus.FAILED, sound).order_by(Job.id)
         ).all()
     phases: dict[str, dict[str, int]] = {}
     for phase, state, count in counts:
         phases.setdefault(phase, {s: 0 for s in JOB_STATES})[state] = count
     totals = {s: sum(p[s] for p in phases.values()) for s in JOB_STATES}
+    dead = dead_holders(r.lease_owner for r in running if r.lease_owner)
+
     return {
+        "skipped": unsound_jobs(store),  # rows no reading command can show: named, not counted
         "totals": totals,
         "progress": queue_progress(store).to_dict(),
         "phases": phases,
@@ -52,6 +59,7 @@ def collect_status(store: Store) -> dict[str, Any]:
                 "slurm": _slurm_holder(r.lease_owner),
                 "heartbeat_age_s": round(now - r.heartbeat_at, 1) if r.heartbeat_at else None,
                 "lease_expired": bool(r.lease_expires_at is not None and r.lease_expires_at < now),
+                "holder_dead": dead.get(r.lease_owner or ""),
                 "steps_per_second": r.steps_per_second,
                 "last_eval_return": r.last_eval_return,
                 "cancel_requested": bool(r.cancel_requested),

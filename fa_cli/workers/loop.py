@@ -18,6 +18,7 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -33,6 +34,7 @@ from fa_cli.config import (
 )
 from fa_cli.db.engine import Store, open_store
 from fa_cli.errors import StoreError, WorkerStop
+from fa_cli.holders import parse_holder, why_dead
 from fa_cli.nets import native
 from fa_cli.states import Outcome
 from fa_cli.workers import faults
@@ -85,11 +87,6 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
     :param events: where its events go (``put(dict)``: a multiprocessing queue, or a Slurm task's printer)
     :param claims: a shared counter of the pool's claims (``multiprocessing.Value``)
     """
-    import torch
-
-    from fa_cli.training.run import run_job  # the worker trains: torch here, never in fa work's parent
-
-    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
     stopping = {"count": 0}
 
     def on_term(signum: int, _frame: Any) -> None:
@@ -101,6 +98,13 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
     for stop_signal in STOP_SIGNALS:
         signal.signal(stop_signal, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The handlers come first: importing torch takes seconds, and a stop in them must checkpoint, not kill.
+    events.put({"kind": "ready", "worker": index})  # fa work signals a worker only once it can take the signal
+    import torch
+
+    from fa_cli.training.run import run_job  # the worker trains: torch here, never in fa work's parent
+
+    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
 
     def send(kind: str, **fields: Any) -> None:
         events.put({"kind": kind, "worker": index, **fields})
@@ -111,7 +115,7 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
         send("fatal", message=f"cannot open the database: {faults.first_line(exc)}")
         send("exit")
         sys.exit(1)
-    worker = Worker(options, store, send, lambda: stopping["count"] > 0, claims, run_job)
+    worker = Worker(options, store, send, stopping, claims, run_job)
     try:
         worker.run()
     except StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
@@ -143,22 +147,26 @@ class Worker:
     :param options: the pool's options
     :param store: this worker's store
     :param send: ``send(kind, **fields)`` reports an event (``claimed``, ``progress``, ``finished``, ...)
-    :param stopping: true once a stop signal came
+    :param stopping: ``{"count": n}``, the stop signals this worker got
     :param claims: the pool's shared claim counter
     :param train: trains one claimed job (:func:`fa_cli.training.run.run_job`)
     """
 
-    def __init__(self, options: WorkOptions, store: Store, send: Callable[..., None], stopping: Callable[[], bool],
+    def __init__(self, options: WorkOptions, store: Store, send: Callable[..., None], stopping: dict[str, int],
                  claims: Any, train: Train) -> None:
-        self.options, self.store, self.send, self.stopping, self.claims, self.train = (
+        self.options, self.store, self.send, self.signals, self.claims, self.train = (
             options, store, send, stopping, claims, train)
         self.owner = host.worker_owner()
-        self.guard = faults.FaultGuard(options.fault_patience, lambda m: send("fault", message=m), stopping,
+        self.guard = faults.FaultGuard(options.fault_patience, lambda m: send("fault", message=m), self.stopping,
                                        hint=lambda: faults.read_only_hint(options.db_url))
         self.reserve = faults.Reserve(options.db_url)  # room to give a job back on a full disk
         self.reserve.clean_stale()
         self._checked_at = -math.inf
         self._said_waiting: set[tuple[int, str]] = set()
+
+    def stopping(self) -> bool:
+        """Whether a stop signal came."""
+        return self.signals["count"] > 0
 
     def check_database(self, force: bool = False) -> None:
         """Stop if the SQLite file is no longer the one fa work opened (deleted or replaced)."""
@@ -193,7 +201,18 @@ class Worker:
                 if self._nothing_to_claim():
                     continue
                 break
-            self._attempt(job)
+            if job.invalid is not None:  # a bad row fails its own job, and the worker goes on with the next
+                self.guard.retry(faults.with_reserve(self.reserve, lambda: queue.fail_invalid(self.store, job)),
+                                 doing=f"failing job {job.id}")
+                self.send("finished", job=job.id, outcome="failed (its row cannot be trained)", error=job.invalid)
+            elif job.config.engine == "grouped":  # with the other queued seeds of its condition
+                from fa_cli.training.group_run import work_group  # torch: in the worker process only
+
+                work_group(job, self.options, self.store, self.owner, self.guard, self.check_database, self.progress,
+                           self.send, self.signals, self.claims, faults=faults, provenance=host, queue=queue,
+                           reserve=self.reserve)
+            else:
+                self._attempt(job)
 
     def _count_claim(self, step: int) -> bool:
         """Count a claim (+1: False when ``max_jobs`` are claimed already) or take one back (-1)."""
@@ -251,16 +270,21 @@ class Worker:
 
         attempt_id: int | None = None
         backoff, error = 0.0, None
+        lease = LeaseThread(self.store, job, lease_seconds=self.options.lease_seconds,
+                            heartbeat_seconds=self.options.heartbeat_seconds)
         try:
-            attempt_id = queue.start_attempt(self.store, job, host.collect(native.describe()))
+            lease.start()
+            attempt_id = queue.start_attempt(self.store, job, {**host.collect(native.describe()), "engine": "sb3"})
             outcome = self.train(
                 self.store, job, should_stop=self.stopping, lease_seconds=self.options.lease_seconds,
                 heartbeat_seconds=self.options.heartbeat_seconds, checkpoint_seconds=self.options.checkpoint_seconds,
                 on_progress=self.progress, on_notice=notice, on_checkpoint=lambda _step: self.guard.ok(),
             )
+            lease.stop()  # the attempt is over: nothing may renew it now
             self.check_database(force=True)  # "done" only if it went into the database fa work opened
             self.send("finished", job=job.id, outcome=outcome)
         except Exception as exc:  # a failed job must not take the worker down
+            lease.stop()
             log.append(traceback.format_exc())
             outcome, backoff, error = self._failed(job, exc)
         log.append(_stamp(self.owner, outcome))
@@ -303,6 +327,42 @@ class Worker:
             ) from None
         self.send("finished", job=job.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
         return Outcome.RELEASED, backoff, error
+
+
+class LeaseThread:
+    """Renew a claimed job's lease every ``heartbeat_seconds`` from a thread, for the attempt's whole
+    life: building the env and model, loading a checkpoint and evaluating send no heartbeats of
+    their own (the training loop's :class:`fa_cli.training.callbacks.LeaseKeeper` does, with progress).
+
+    A renewal that fails (a database fault) is tried again at the next beat; a lost lease is left to
+    the training loop to act on. :meth:`stop` ends it at once.
+
+    :param store: the worker's database
+    :param job: the claimed job
+    :param lease_seconds: how long each renewal holds the lease
+    :param heartbeat_seconds: the time between renewals
+    """
+
+    def __init__(self, store: Any, job: Any, *, lease_seconds: float, heartbeat_seconds: float):
+        self.store, self.job = store, job
+        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"fa-lease-{job.id}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.heartbeat_seconds):
+            try:
+                if not queue.renew_lease(self.store, self.job, lease_seconds=self.lease_seconds):
+                    return  # no longer ours (done, released, failed, or taken over): nothing left to keep
+            except Exception:  # a fault: the worker's own path handles it; try again at the next beat
+                continue
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=max(5.0, self.heartbeat_seconds))
 
 
 def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float, checkpoint_seconds: float | None,
@@ -348,31 +408,14 @@ def _sibling(owner: str | None) -> bool:
         return False
 
 
-def _alive_here(owner: str | None) -> bool | None:
-    """Whether a lease holder on this host still runs (None: another host, cannot tell)."""
-    host, _, rest = (owner or "").partition("/")
-    pid = "".join(itertools.takewhile(str.isdigit, rest))
-    if host != socket.gethostname() or not pid:
-        return None
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return True
-    try:  # a killed worker whose parent died too lingers as a zombie until something reaps it
-        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
 def _waiting_line(held: Any, *, wait: bool = True) -> str:
     """What ``--exit-when-empty`` waits for: a job under another worker's lease, and when it can be claimed."""
     at = time.strftime("%H:%M:%S", time.localtime(time.time() + max(held.expires_in, 0)))
-    alive = _alive_here(held.owner)
-    who = f"{held.owner}, a worker that is gone" if alive is False else f"{held.owner}"
+    holder = parse_holder(held.owner)
+    dead = why_dead(holder) if holder else None  # a dead holder on another host without Slurm: fa cannot tell
+    who = f"{held.owner} ({dead})" if dead else f"{held.owner}"
     when = (f"claimable in {max(held.expires_in, 0):.0f}s (at {at}) if its lease is not renewed"
-            if alive is not False else f"claimable in {max(held.expires_in, 0):.0f}s (at {at}), when its lease expires")
+            if not dead else f"claimable in {max(held.expires_in, 0):.0f}s (at {at}), when its lease expires")
     if not wait:
         return f"not waiting (--no-wait): job {held.id} is held by {who}; {when}"
     return f"waiting: job {held.id} is held by {who}; {when} (--no-wait exits instead)"
