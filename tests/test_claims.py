@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from fa_cli.report.claims import (
-    ClaimsError, ConditionRef, load_claims, pooled_interval, pooled_probability_better, probability_better, welch_interval,
-)
+from fa_cli.report.claims_file import ClaimsError, ConditionRef, load_claims
+from fa_cli.report.estimators import pooled_interval, pooled_probability_better, probability_better, welch_interval
 from fa_cli.report import build_report
 
 from conftest import REPO

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from fa_cli.report import build_report
-from fa_cli.report.claims import load_claims
+from fa_cli.report.claims_file import load_claims
 
 from conftest import REPO, run_fa
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from fa_cli.diagnostics import DIAGNOSTIC_KEYS, condition_curve, load_diagnostics
+from fa_cli.report.diagnostics import DIAGNOSTIC_KEYS, condition_curve, load_diagnostics
 from fa_cli.report import build_report
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Metric

@@ -44,7 +44,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("figures", ("fa_cli.plots",)),
     ("watching a queue", ("fa_cli.watch",)),
     ("workers", ("fa_cli.workers",)),
-    ("the report", ("fa_cli.claims", "fa_cli.diagnostics", "fa_cli.report")),
+    ("the report", ("fa_cli.report",)),
     ("the library", ("fa_cli",)),
     ("the command line", ("fa_cli.cli",)),
 ]
@@ -63,17 +63,7 @@ FUNCTION_IMPORTS: dict[tuple[str, str], str] = {
     ("fa_cli.cli.app", "fa_cli.report.tables"): "matplotlib and scipy only for `fa report`",
     ("fa_cli.cli.app", "fa_cli.report.resolve"): "matplotlib and scipy only for `fa plan --resolve`",
     ("fa_cli.workers.loop", "fa_cli.training.group_run"): "torch in the worker process only, for a job of the grouped engine",
-    # fa_cli/report and diagnostics.py as the statistics branch wrote them: their own cycles, to untangle there.
-    ("fa_cli.diagnostics", "fa_cli.report.figures"): "the report's own cycle (diagnostics, figures): to untangle in report/",
-    ("fa_cli.diagnostics", "fa_cli.report.stats"): "the report's own cycle (diagnostics, figures): to untangle in report/",
-    ("fa_cli.report.figures", "fa_cli.diagnostics"): "the report's own cycle (diagnostics, figures): to untangle in report/",
-    ("fa_cli.report", "fa_cli.diagnostics"): "the report's own cycle (claims, behaviour, stats): to untangle in report/",
-    ("fa_cli.report.behaviour", "fa_cli.report.stats"): "the report's own cycle (claims, behaviour, stats): to untangle in report/",
-    ("fa_cli.report.claims", "fa_cli.report.behaviour"): "the report's own cycle (claims, behaviour, stats): to untangle in report/",
 }
-# The cycles left, both inside the report (fa_cli/report, fa_cli/diagnostics.py), as the statistics branch wrote them.
-KNOWN_CYCLES: list[set[str]] = [{"fa_cli.diagnostics", "fa_cli.report.figures"},
-                                 {"fa_cli.report.behaviour", "fa_cli.report.claims", "fa_cli.report.stats"}]
 LIBRARY = "fa_cli"  # imports inside every function (module docstring)
 
 
@@ -179,7 +169,7 @@ def test_every_module_is_in_a_layer() -> None:
 
 
 def test_no_cycle() -> None:
-    assert [c for c in _cycles() if c not in KNOWN_CYCLES] == []
+    assert _cycles() == []
 
 
 def test_no_import_of_a_higher_layer() -> None:
@@ -215,7 +205,7 @@ def test_no_module_over_600_lines(module: str) -> None:
 
 
 # Justified exceptions to the 600-line and 60-line limits (docs/layout.md lists them).
-LONG_MODULES: dict[str, str] = {"fa_cli.report.claims": "the report, as the statistics branch wrote it: to split"}
+LONG_MODULES: dict[str, str] = {}
 LONG_FUNCTIONS: dict[str, str] = {
     "fa_cli.db.migrations.versions.0001_initial.upgrade": "a revision's schema, one create per table: it is history, never edited",
     "fa_cli.db.migrations.versions.0002_columns_attempts_episodes.upgrade": "a revision's schema change, as it shipped: history",

@@ -22,17 +22,16 @@ from fa_cli.presets import ANT, LUNAR, preset_for
 from fa_cli.report import ReportError, build_report, print_summary
 from fa_cli.report.data import Condition, load_runs
 from fa_cli.report.tables import cost_line
-from fa_cli.report.stats import (
-    ANT_HIGH_RETURN,
+from fa_cli.report.estimators import (
     align_curves,
     curve_auc,
     iqm,
     mean_and_std,
     moving_average,
     probability_of_improvement,
-    reward_without_locomotion,
     t_interval,
 )
+from fa_cli.report.stats import ANT_HIGH_RETURN, reward_without_locomotion
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Job, Metric
 

@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli.report import claims
-from fa_cli.diagnostics import write_late_table
+from fa_cli.report.claims_file import load_claims
+from fa_cli.report.diagnostics import load_diagnostics, write_late_table
 from fa_cli.report.data import (
     METRICS, ComputeGroup, Condition, ReportError, Run, Sitting, load_compute, load_provenance, load_runs, load_sittings,
 )
@@ -132,10 +133,9 @@ def build_report(
         store = open_store(store, create=False)
     out_dir = Path(out_dir)
 
-    claim_list = claims.load_claims(Path(claims_file)) if claims_file is not None else None
+    claim_list = load_claims(Path(claims_file)) if claims_file is not None else None
     runs = load_runs(store, metric)
     conditions = summarize(runs, seeds_required)
-    from fa_cli.diagnostics import load_diagnostics
 
     explained = load_diagnostics(store, [r.job_id for c in conditions for r in c.used], ("train/explained_variance",))
     mark_collapsed(conditions, explained)

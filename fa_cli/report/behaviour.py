@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from fa_cli.report.data import TRAIN_LAST_SHARE, Run
+from fa_cli.report.estimators import curve_auc
 
 LAST_SHARE = 0.25  # the primary endpoint's window: the last 25% of eval points
 ENDPOINTS = {
@@ -63,7 +64,6 @@ def last_points(n: int, share: float = LAST_SHARE) -> int:
 
 def endpoint_value(run: Run, name: str) -> float:
     """One seed's value of endpoint ``name`` (:data:`ENDPOINTS`); NaN where the run has none."""
-    from fa_cli.report.stats import curve_auc
 
     y = run.eval_y
     if name == "train_last10":

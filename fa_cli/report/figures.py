@@ -9,7 +9,7 @@ order ``index.md`` lists them.
 
 from __future__ import annotations
 
-from collections import Counter, defaultdict
+from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,13 +18,14 @@ from typing import Any
 import numpy as np
 
 from fa_cli import plots
-from fa_cli.config import NOISE_MODES
 from fa_cli.plots import ARCH_LABELS, CurveSeries, PointSeries
 from fa_cli.report.data import ARCH_ORDER, ENV_ORDER, NOISE_ORDER, ReportError, Run, load_attention_matrix, order_index
-from fa_cli.report.stats import ConditionSummary, align_curves, curve_band, moving_average
+from fa_cli.report.diagnostics import diagnostics_figures
+from fa_cli.report.estimators import align_curves, curve_band, moving_average
+from fa_cli.report.panels import noise_row, noise_row_title, ordered_noise_rows, preferred_stack
+from fa_cli.report.stats import ConditionSummary
 from fa_cli.db.engine import Store
 
-PREFERRED_STACK = 4  # the paper's stack for every noise run
 CLEAN_ARCHS = ("mlp", "frame_attention")  # paper Figs 2-3
 
 
@@ -125,15 +126,6 @@ def _archs(conditions: Iterable[ConditionSummary]) -> list[str]:
     return sorted({c.arch for c in conditions}, key=lambda a: order_index(a, ARCH_ORDER))
 
 
-def preferred_stack(stacks: Iterable[int]) -> int | None:
-    counts = Counter(stacks)
-    if not counts:
-        return None
-    if PREFERRED_STACK in counts:
-        return PREFERRED_STACK
-    return max(counts, key=lambda f: (counts[f], -f))
-
-
 def clean_figures(conditions, curve: CurveMaker, ylabel: str, out_dir: Path, figures, skipped) -> None:
     """``clean_<env>`` (paper Figs 2-3): PPO against Frame Attention on clean observations, one per env."""
     drawn = False
@@ -162,26 +154,6 @@ def clean_figures(conditions, curve: CurveMaker, ylabel: str, out_dir: Path, fig
             drawn = True
     if not drawn:
         skipped["clean_<env>"] = "no runs of mlp or frame_attention on clean observations with data"
-
-
-def noise_row(noise_type: str, mode: str) -> str:
-    """The noise grid's row of a condition: the noise type, with ``-corrupt`` for noise added onto real features.
-
-    The two readings never share a panel: appended noisy features (the paper's Fig 4) and noise added to
-    the env's own features (e.g. the additive ramp) answer different questions.
-    """
-    return noise_type if mode == "append" else f"{noise_type}-{mode}"
-
-
-def ordered_noise_rows(rows: Iterable[str]) -> list[str]:
-    """The noise rows among ``rows``, in the noise grid's order: each noise type appended, then added to real features."""
-    present = set(rows)
-    return [r for r in (noise_row(t, m) for t in NOISE_ORDER[1:] for m in NOISE_MODES) if r in present]
-
-
-def noise_row_title(row: str) -> str:
-    noise_type, _, mode = row.partition("-")
-    return f"{noise_type} noise, added to real features" if mode == "corrupt" else f"{noise_type} noise, appended dims"
 
 
 def noise_grid_figure(conditions, curve: CurveMaker, ylabel: str, out_dir: Path, figures, skipped) -> None:
@@ -330,7 +302,6 @@ def draw_figures(
     out_dir: Path,
 ) -> tuple[dict[str, list[Path]], dict[str, str]]:
     """Draw every figure into ``out_dir``: (figure name -> [PNG, SVG], figure name -> why it was not drawn)."""
-    from fa_cli.diagnostics import diagnostics_figures  # PPO's KL, clip fraction, entropy, explained variance
 
     figures: dict[str, list[Path]] = {}
     skipped: dict[str, str] = {}

@@ -21,6 +21,7 @@ from sqlalchemy import select
 
 from fa_cli.config import JobConfig
 from fa_cli.report import claims as claims_mod
+from fa_cli.report.claims_file import load_claims
 from fa_cli.report.data import load_runs
 from fa_cli.report.stats import summarize
 from fa_cli.db.engine import Store
@@ -50,7 +51,7 @@ class Resolution:
 
 def resolve(store: Store, claims_file: Path, max_seeds: int) -> Resolution:
     """The seeds each inconclusive claim needs, as new jobs (nothing is written here)."""
-    claim_list = claims_mod.load_claims(Path(claims_file))
+    claim_list = load_claims(Path(claims_file))
     conditions = summarize(load_runs(store))
     results = claims_mod.evaluate(claim_list, conditions)
     out = Resolution()

@@ -24,7 +24,7 @@ comes from here. The rules (see also the README):
 - **P(beats MLP)** is ``rliable.metrics.probability_of_improvement``: the
   probability that a random seed of the arch has a higher final return than a
   random seed of PPO (MLP) in the same env, stack, noise and budget (ties count
-  half), with a score interval (:func:`fa_cli.report.claims.probability_better`) that,
+  half), with a score interval (:func:`fa_cli.report.estimators.probability_better`) that,
   unlike a percentile bootstrap, does not collapse to [1, 1] when every pair agrees.
 - **Reward without locomotion**: an Ant condition whose mean final return is
   above :data:`ANT_HIGH_RETURN` while its mean forward distance is below
@@ -40,13 +40,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.stats
-from rliable import metrics as rly
 
-from fa_cli.report import behaviour, claims
+from fa_cli.report import behaviour
+from fa_cli.report.estimators import curve_auc, iqm, mean_and_std, probability_of_improvement, t_interval, welch_interval
 from fa_cli.report.data import Condition, Run
 
-CONFIDENCE = 0.95
 # The Ant "scores well and stands still" flag. PyBullet's Ant earns +1 per step for
 # staying up (z > 0.26) plus progress, so an ant that only stands can approach ~1000
 # over a 1000-step episode, while a walking PPO policy scores ~2000-2900. 500 is well
@@ -57,133 +55,11 @@ ANT_STILL_DISTANCE = 1.0
 BEHAVIOUR_KEYS = ("forward_distance", "forward_speed", "landed", "fuel")
 
 
-# --- estimators ---------------------------------------------------------------------------
-
-
-def t_interval(values: Sequence[float] | np.ndarray, *, axis: int = 0, confidence: float = CONFIDENCE
-               ) -> tuple[np.ndarray | float, np.ndarray | float, np.ndarray | float]:
-    """The mean over seeds with its Student t interval: (mean, low, high), vectorized along ``axis``.
-
-    mean +/- t_{(1+confidence)/2, n-1} * s / sqrt(n), s the sample std (ddof=1). Every interval
-    the report labels 95% for a mean over seeds comes from here.
-
-    :param values: seeds along ``axis`` (e.g. seeds x eval points)
-    :param axis: the seeds axis
-    :param confidence: the interval's level
-    :returns: floats for a 1-D input, else arrays; low and high NaN when there are fewer than 2 seeds
-    """
-    x = np.asarray(values, dtype=float)
-    n = x.shape[axis]
-    if n == 0:
-        mean = np.full(np.delete(np.array(x.shape), axis), np.nan) if x.ndim > 1 else np.float64(np.nan)
-    else:
-        mean = x.mean(axis=axis)
-    if n < 2:
-        nan = np.full(np.shape(mean), np.nan)
-        low, high = nan, nan.copy()
-    else:
-        half = float(scipy.stats.t.ppf(0.5 + confidence / 2, n - 1)) * x.std(axis=axis, ddof=1) / math.sqrt(n)
-        low, high = mean - half, mean + half
-    if x.ndim <= 1:
-        return float(mean), float(low), float(high)
-    return np.asarray(mean), np.asarray(low), np.asarray(high)
-
-
-def iqm(values: Sequence[float]) -> float:
-    """Interquartile mean of ``values`` (``rliable.metrics.aggregate_iqm``, runs x 1 task)."""
-    return float(rly.aggregate_iqm(np.asarray(values, dtype=float)[:, None]))
-
-
-def mean_and_std(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and sample standard deviation (ddof=1) over seeds; std is NaN for one seed."""
-    v = np.asarray(values, dtype=float)
-    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else math.nan
-
-
-def curve_auc(timesteps: np.ndarray, values: np.ndarray) -> float:
-    """Area under an eval curve over the span of its points, divided by that span.
-
-    That is the mean return over training (a single point is its own mean).
-
-    :param timesteps: eval timesteps, increasing
-    :param values: eval returns
-    """
-    t, y = np.asarray(timesteps, dtype=float), np.asarray(values, dtype=float)
-    if len(t) == 0:
-        return math.nan
-    if len(t) == 1 or t[-1] == t[0]:
-        return float(y.mean())
-    return float(np.trapezoid(y, t) / (t[-1] - t[0]))
-
-
-def probability_of_improvement(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
-    """P(a random run of X beats a random run of Y), rliable's estimator, with a 95% interval.
-
-    The interval is the score interval of :func:`fa_cli.report.claims.probability_better`, not a
-    percentile bootstrap: over 3 x 3 seed pairs a bootstrap collapses to [1, 1] whenever
-    every pair agrees, while three seeds a side cannot rule out a coin flip.
-
-    :param x: final returns of X's seeds
-    :param y: final returns of Y's seeds
-    :returns: (estimate, low, high)
-    """
-    xs, ys = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    estimate = float(rly.probability_of_improvement(xs[:, None], ys[:, None]))
-    _, low, high = claims.probability_better(xs, ys)
-    return estimate, float(low), float(high)
-
-
 def reward_without_locomotion(env_id: str, mean_return: float, forward_distance: float | None) -> bool:
     """Ant scores well (> :data:`ANT_HIGH_RETURN`) but barely moves (< :data:`ANT_STILL_DISTANCE` m)."""
     if not env_id.startswith("Ant") or forward_distance is None or math.isnan(forward_distance):
         return False
     return mean_return > ANT_HIGH_RETURN and abs(forward_distance) < ANT_STILL_DISTANCE
-
-
-# --- curves -------------------------------------------------------------------------------
-
-
-def moving_average(values: np.ndarray, k: int) -> np.ndarray:
-    """Trailing moving average over ``k`` points along the last axis (shorter windows at the start).
-
-    Trailing, so a point never averages in evaluations that came after it.
-    """
-    y = np.asarray(values, dtype=float)
-    if k <= 1 or y.shape[-1] == 0:
-        return y
-    csum = np.cumsum(y, axis=-1)
-    shifted = np.zeros_like(csum)
-    shifted[..., k:] = csum[..., :-k]
-    counts = np.minimum(np.arange(1, y.shape[-1] + 1), k)
-    return (csum - shifted) / counts
-
-
-def align_curves(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray] | None:
-    """Put seeds' curves on common timesteps: (grid, runs x grid matrix).
-
-    Seeds of one config evaluate at the same steps, so this is normally exact.
-    Otherwise (unfinished seeds, another eval cadence) the grid is every timestep
-    inside the range all seeds cover, and each curve is interpolated onto it.
-    """
-    curves = [(t, y) for t, y in curves if len(t)]
-    if not curves:
-        return None
-    first = curves[0][0]
-    if all(len(t) == len(first) and np.array_equal(t, first) for t, _ in curves):
-        return first, np.vstack([y for _, y in curves])
-    lo, hi = max(t[0] for t, _ in curves), min(t[-1] for t, _ in curves)
-    grid = np.unique(np.concatenate([t for t, _ in curves]))
-    grid = grid[(grid >= lo) & (grid <= hi)]
-    if len(grid) == 0:
-        return None
-    return grid, np.vstack([np.interp(grid, t, y) for t, y in curves])
-
-
-def curve_band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Seeds x points -> (mean, low, high) per point, the t interval of :func:`t_interval` at each point;
-    one seed has no interval, so its band is its line."""
-    mean, low, high = t_interval(np.atleast_2d(matrix), axis=0)
-    return mean, np.where(np.isnan(low), mean, low), np.where(np.isnan(high), mean, high)
 
 
 # --- conditions -----------------------------------------------------------------------------
@@ -425,7 +301,7 @@ def _fill_statistics(s: ConditionSummary) -> None:
 def mark_collapsed(summaries: Sequence[ConditionSummary], explained: dict[int, dict[str, Any]]) -> None:
     """Flag each summary's collapsed seeds (:func:`fa_cli.report.behaviour.collapse_reasons`).
 
-    :param explained: per job id, PPO diagnostics as :func:`fa_cli.diagnostics.load_diagnostics` gives them
+    :param explained: per job id, PPO diagnostics as :func:`fa_cli.report.diagnostics.load_diagnostics` gives them
     """
     for s in summaries:
         by_job = behaviour.attach(s.used, explained)
@@ -442,4 +318,4 @@ def _fill_improvement(summaries: list[ConditionSummary]) -> None:
             continue
         s.mlp = mlp
         s.p_beats_mlp, s.p_low, s.p_high = probability_of_improvement(s.finals, mlp.finals)
-        s.diff_mlp, s.diff_mlp_low, s.diff_mlp_high = claims.welch_interval(s.finals, mlp.finals)
+        s.diff_mlp, s.diff_mlp_low, s.diff_mlp_high = welch_interval(s.finals, mlp.finals)

@@ -21,7 +21,8 @@ from rich.text import Text
 
 from fa_cli.report import behaviour, claims
 from fa_cli.report.data import SITTING_GAP_SECONDS, TRAIN_BINS
-from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, CONFIDENCE, ConditionSummary
+from fa_cli.report.estimators import CONFIDENCE, welch_interval
+from fa_cli.report.stats import ANT_HIGH_RETURN, ANT_STILL_DISTANCE, ConditionSummary
 
 if TYPE_CHECKING:
     from fa_cli.report import ReportResult
@@ -219,7 +220,7 @@ def ranking(result: ReportResult) -> list[tuple[ConditionSummary, ...]]:
 
 
 def _order_text(ranked: tuple[ConditionSummary, ...], steps: list[tuple[float, float, float]]) -> str:
-    """``a > b ≈ c``: ">" where the Welch interval of a step (:func:`fa_cli.report.claims.welch_interval` of two
+    """``a > b ≈ c``: ">" where the Welch interval of a step (:func:`fa_cli.report.estimators.welch_interval` of two
     neighbours) lies above 0, "≈" where it reaches 0 or cannot be formed (a single seed)."""
     text = ranked[0].arch
     for (_, low, _), below in zip(steps, ranked[1:]):
@@ -246,7 +247,7 @@ def write_ranking(result: ReportResult) -> Path | None:
     ]
     groups: dict[tuple, list[tuple[ConditionSummary, ...]]] = {}
     for ranked in settings:
-        steps = [claims.welch_interval(above.finals, below.finals) for above, below in zip(ranked, ranked[1:])]
+        steps = [welch_interval(above.finals, below.finals) for above, below in zip(ranked, ranked[1:])]
         lines += ["", f"## `{_md_cell(ranked[0].setting_label)}` at {ranked[0].budget:,} steps", "", f"Order: {_order_text(ranked, steps)}", "",
                   "| Rank | Arch | Seeds | Final (mean ± std) | Final per seed | Mean [95% CI] | Minus the next [95% CI] |",
                   "|---:|---|---|---:|---|---|---|"]
@@ -376,7 +377,7 @@ def settings() -> dict[str, Any]:
 _FIGURE_NOTES = {
     "diagnostics": "PPO's approximate KL, clip fraction, entropy loss and explained variance at every update "
                    "(rows) per observation setting (columns: clean, other stacks, each noise of the noise grid), one line "
-                   "per condition, mean over seeds with a t 95% band (fa_cli/diagnostics.py)",
+                   "per condition, mean over seeds with a t 95% band (fa_cli/report/diagnostics.py)",
     "clean": "learning curves on clean observations, PPO-MLP (red) against Frame Attention (blue), "
              "mean over seeds with a t 95% band (paper Figs 2-3)",
     "noise_grid": "learning curves under observation noise: rows ramp / uniform / gaussian on appended dims, "

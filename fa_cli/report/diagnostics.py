@@ -24,6 +24,8 @@ from fa_cli import plots, records
 from fa_cli.plots import ARCH_LABELS, CurveSeries
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Metric
+from fa_cli.report.estimators import align_curves, curve_band
+from fa_cli.report.panels import noise_row, noise_row_title, ordered_noise_rows, preferred_stack
 
 # SB3 logger key -> panel title
 DIAGNOSTIC_KEYS = {
@@ -76,8 +78,6 @@ def _thin(grid: np.ndarray, matrix: np.ndarray, limit: int = MAX_POINTS) -> tupl
 
 def condition_curve(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, ...] | None:
     """Seeds' curves of one key -> (steps, mean, low, high), as :class:`fa_cli.report.figures.CurveMaker` does."""
-    from fa_cli.report.stats import align_curves, curve_band
-
     aligned = align_curves(curves)
     if aligned is None:
         return None
@@ -137,8 +137,6 @@ def _columns(chosen: Sequence[Any]) -> tuple[dict[str, str], dict[str, list[Any]
 
     :return: column -> title, column -> its conditions (in drawing order), the preferred stack
     """
-    from fa_cli.report.figures import noise_row, noise_row_title, ordered_noise_rows, preferred_stack
-
     stack = preferred_stack(c.frame_stack for c in chosen)
     titles: dict[str, str] = {}
     members: dict[str, list[Any]] = defaultdict(list)
