@@ -14,7 +14,7 @@ with the number of noisy dimensions shown by the line style.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 from dataclasses import dataclass
 from pathlib import Path
@@ -471,6 +471,7 @@ def plot_diagnostics(
     columns: Mapping[str, str],
     out_dir: Path,
     name: str,
+    log_rows: Collection[str] = (),
 ) -> list[Path]:
     """PPO's diagnostics in one env: a row per logger key (approx KL, clip fraction, entropy loss,
     explained variance), a column per observation setting, one line per condition with its 95% band.
@@ -481,6 +482,7 @@ def plot_diagnostics(
     :param panels: ``(logger key, column)`` -> the curves of that panel
     :param titles: logger key -> row title, in row order
     :param columns: column -> title, in column order
+    :param log_rows: logger keys whose row has a log y axis (gradient norms span decades)
     """
     keys, cols = list(titles), list(columns)
     fig = Figure(figsize=(3.4 * len(cols) + 0.8, 2.3 * len(keys) + 1.4), layout="constrained")
@@ -510,6 +512,8 @@ def plot_diagnostics(
                 ax.set_ylabel(f"{titles[key]}\n({key})", fontsize="small")
             if i == len(keys) - 1:
                 ax.set_xlabel("timesteps")
+            if key in log_rows and panels.get((key, column)):
+                ax.set_yscale("log")
             ax.grid(alpha=0.3)
     handles = [Patch(color=arch_colour(a), label=ARCH_LABELS.get(a, a)) for a in archs]
     handles += [Line2D([], [], color="black", linestyle=width_style(w), marker=width_marker(w) or None, markersize=4,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from fa_cli.report.diagnostics import DIAGNOSTIC_KEYS, condition_curve, load_diagnostics
+from fa_cli.report.diagnostics import DIAGNOSTIC_KEYS, GRADIENT_KEYS, condition_curve, load_diagnostics
 from fa_cli.report import build_report
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Metric
@@ -30,6 +30,11 @@ def test_report_draws_ppo_diagnostics_per_env_as_the_mean_over_seeds(tmp_path: P
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "<svg" in svg.read_text()[:2000]
     assert f"({name}.png)" in result.index.read_text() and "approximate KL" in result.index.read_text()
     assert name not in result.skipped
+    # The per-module gradient norms after the global clip, and its factor, are rows of their own (log scale).
+    drawn = svg.read_text()
+    for key, title in {**DIAGNOSTIC_KEYS, **GRADIENT_KEYS}.items():
+        if key != "grad/extractor_norm_clipped":  # mlp has no extractor weights; this spec trains mlp only
+            assert f"<!-- {title} -->" in drawn.replace("&#39;", "'") and f"<!-- ({key}) -->" in drawn, key
 
     # The curves are the seeds' mean, update by update, of what the worker stored.
     store = open_store(db, create=False)

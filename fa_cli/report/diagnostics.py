@@ -1,7 +1,8 @@
 """PPO's own diagnostics in ``fa report``: one figure per env, ``diagnostics_<env>``.
 
 A row of panels per diagnostic (approximate KL, clip fraction, entropy loss,
-explained variance) against steps, a column per observation setting (clean,
+explained variance, and where stored the extractor's, actor's and critic's gradient norms after
+the clip with the global clip's factor, on a log scale) against steps, a column per observation setting (clean,
 each noise of the noise grid), one line per condition: the mean over the condition's seeds at
 each PPO update, with a t 95% band, the same seeds and the same
 interval as the learning curves (:mod:`fa_cli.report.figures`). The values are the
@@ -33,6 +34,15 @@ DIAGNOSTIC_KEYS = {
     "train/clip_fraction": "clip fraction",
     "train/entropy_loss": "entropy loss",
     "train/explained_variance": "explained variance",
+}
+# Per-module gradient norms after the clip, and the global clip's factor (fa_cli.training.callbacks.GradientNorms):
+# a module starved by the clip shows as a row far below the others. Drawn on a log scale; rows with
+# nothing stored (databases from before fa kept them) are left out.
+GRADIENT_KEYS = {
+    "grad/extractor_norm_clipped": "extractor's gradient norm, clipped",
+    "grad/actor_norm_clipped": "actor's gradient norm, clipped",
+    "grad/critic_norm_clipped": "critic's gradient norm, clipped",
+    "grad/clip_factor": "global clip's scale factor",
 }
 MAX_POINTS = 200  # a curve with more updates is averaged over consecutive updates down to this many
 
@@ -105,7 +115,8 @@ def write_late_table(store: Store, conditions: Sequence[Any], out_dir: Path) -> 
     """Write ``diagnostics.md``: per condition, the median of each diagnostic over the updates of its last
     20% of training (steps >= :data:`LATE_FRACTION` x budget), all its seeds' updates pooled; None if none stored."""
     chosen = _chosen(conditions)
-    data = load_diagnostics(store, (r.job_id for c in chosen.values() for r in c.used))
+    data = load_diagnostics(store, (r.job_id for c in chosen.values() for r in c.used),
+                            (*DIAGNOSTIC_KEYS, *GRADIENT_KEYS))
     if not data:
         return None
     lines = [
@@ -165,7 +176,8 @@ def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, 
         group with the most finished seeds (then the biggest budget), its ``used`` seeds
     """
     chosen = _chosen(conditions)
-    data = load_diagnostics(store, (r.job_id for c in chosen.values() for r in c.used))
+    data = load_diagnostics(store, (r.job_id for c in chosen.values() for r in c.used),
+                            (*DIAGNOSTIC_KEYS, *GRADIENT_KEYS))
     if not data:  # none stored (a database from before fa kept them, or nothing trained yet): no figure, no note
         return
     drawn = False
@@ -179,7 +191,7 @@ def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, 
                 own_colour = shade if column == "clean-stacks" else None
                 label = (f"{ARCH_LABELS.get(c.arch, c.arch)}, F={c.frame_stack}" if column.startswith("clean")
                          else f"{ARCH_LABELS.get(c.arch, c.arch)}, {c.noise_dims} dims")
-                for key in DIAGNOSTIC_KEYS:
+                for key in (*DIAGNOSTIC_KEYS, *GRADIENT_KEYS):
                     curves = [data[r.job_id][key] for r in c.used if key in data.get(r.job_id, {})]
                     made = condition_curve(curves)
                     if made is None:
@@ -191,8 +203,10 @@ def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, 
                         dims=0 if column.startswith("clean") else c.noise_dims, partial=c.partial, colour=own_colour))
         if panels:
             name = f"diagnostics_{plots.safe_name(env)}"
-            figures[name] = plots.plot_diagnostics(env, panels, titles=DIAGNOSTIC_KEYS, columns=columns,
-                                                   out_dir=out_dir, name=name)
+            stored = {key for key, _ in panels}
+            titles = {**DIAGNOSTIC_KEYS, **{k: t for k, t in GRADIENT_KEYS.items() if k in stored}}
+            figures[name] = plots.plot_diagnostics(env, panels, titles=titles, columns=columns, out_dir=out_dir,
+                                                   name=name, log_rows=set(GRADIENT_KEYS))
             drawn = True
     if not drawn:
         skipped["diagnostics_<env>"] = "no condition's seeds share PPO diagnostics at common steps"
