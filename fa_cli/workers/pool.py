@@ -88,6 +88,7 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
     finally:
         for process in processes:
             process.join()
+        display.close()  # its read-only connection closed first, so a writing one can close last
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return _exit_status(processes, display, signalled=signals_seen["count"] > 0)
@@ -165,6 +166,12 @@ class WorkerEvents:
             except Exception:  # the display must never stop the work; keep the last one
                 pass
         return self._progress
+
+    def close(self) -> None:
+        """Close the connection the progress is read through (the pool calls it once the workers are done)."""
+        if self._store is not None:
+            self._store.dispose()
+            self._store = None
 
     def live(self) -> Any:
         """A context manager the pool holds while the workers run (a live view's; none here)."""
