@@ -345,20 +345,20 @@ def test_a_failure_mid_video_leaves_nothing(
     store: Store, trained: Trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """An error (or Ctrl-C) after frames were encoded removes the temporary file; the old video stays."""
-    import fa_cli.watch.render as render
+    import fa_cli.watch.scenes as scenes
 
     out = tmp_path / "v.mp4"
     out.write_bytes(b"old")
-    draw = render._Captioner.draw
+    draw = scenes._Captioner.draw
     calls = {"n": 0}
 
-    def draw_then_fail(self: render._Captioner, frame, lines):  # type: ignore[no-untyped-def]
+    def draw_then_fail(self: scenes._Captioner, frame, lines):  # type: ignore[no-untyped-def]
         calls["n"] += 1
         if calls["n"] > 15:
             raise KeyboardInterrupt
         return draw(self, frame, lines)
 
-    monkeypatch.setattr(render._Captioner, "draw", draw_then_fail)
+    monkeypatch.setattr(scenes._Captioner, "draw", draw_then_fail)
     with pytest.raises(KeyboardInterrupt):
         render_policy(store, trained.lunar, out, progress=False)
     assert calls["n"] == 16

@@ -173,7 +173,7 @@ def test_per_module_clip_clips_each_module_in_real_ppo_updates() -> None:
     """grad_clip = "per_module": every Adam step sees each module's gradient at most max_grad_norm,
     SB3's global clip is off, and the diagnostics say what each module got."""
     from fa_cli.training.agent import build_model
-    from fa_cli.nets.frame_attention import gradient_module
+    from fa_cli.nets.registry import gradient_module
     from fa_cli.training.callbacks import DiagnosticsRecorder
 
     cfg = JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", frame_stack=2, n_envs=2, seed=0,
