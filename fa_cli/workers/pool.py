@@ -60,12 +60,20 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
     if display.db_url is None:  # where the queue's progress is read: the workers' database
         display.db_url = options.db_url
 
+    terminated: set[int] = set()
+
+    def terminate_ready() -> None:
+        """SIGTERM, once, each worker whose handlers are in place (its "ready" event came); one still
+        starting gets it as soon as it says so, since before that a SIGTERM would kill it outright."""
+        for i, process in enumerate(processes):
+            if i in display.ready and i not in terminated and process.pid and process.is_alive():
+                os.kill(process.pid, signal.SIGTERM)
+                terminated.add(i)
+
     def stop(why: str) -> None:
         display.stopping = True  # the workers are leaving: the ETA counts none of them
         display.warn(f"stopping{why}: checkpointing running jobs (signal again to exit at once)")
-        for process in processes:
-            if process.pid and process.is_alive():
-                os.kill(process.pid, signal.SIGTERM)
+        terminate_ready()
 
     def on_signal(signum: int, _frame: Any) -> None:
         signals_seen["count"] += 1
@@ -84,7 +92,7 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
         process.start()
     try:
         with display.live():
-            _wait(processes, events, display, stop, stop_after, handle_signals)
+            _wait(processes, events, display, stop, terminate_ready, stop_after, handle_signals)
     finally:
         for process in processes:
             process.join()
@@ -94,9 +102,10 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
     return _exit_status(processes, display, signalled=signals_seen["count"] > 0)
 
 
-def _wait(processes: list[Any], events: Any, display: WorkerEvents, stop: Any, stop_after: float | None,
-          handle_signals: bool) -> None:
-    """Pass the workers' events to ``display`` until every worker has exited."""
+def _wait(processes: list[Any], events: Any, display: WorkerEvents, stop: Any, terminate_ready: Any,
+          stop_after: float | None, handle_signals: bool) -> None:
+    """Pass the workers' events to ``display`` until every worker has exited; once stopping, signal
+    each worker as it becomes ready for it."""
     deadline = None if stop_after is None else time.monotonic() + stop_after
     while any(p.is_alive() for p in processes):
         try:
@@ -107,6 +116,8 @@ def _wait(processes: list[Any], events: Any, display: WorkerEvents, stop: Any, s
             stop("")
         if deadline is not None and time.monotonic() >= deadline and not display.stopping:
             stop(f" (--stop-after {duration(stop_after)} reached)")
+        if display.stopping:
+            terminate_ready()
     display.drain(events, timeout=0)
 
 
@@ -148,6 +159,7 @@ class WorkerEvents:
         self._progress_at = -math.inf
         self.fatal: list[str] = []  # the lines of workers that stopped on a database fault
         self.stopping = False  # set on the first stop signal: no worker will claim again
+        self.ready: set[int] = set()  # workers whose stop handlers are installed
 
     def queue_progress(self, *, refresh: bool = False) -> Any:
         """The whole queue's progress (fa_cli.watch.progress), read at most every PROGRESS_SECONDS;
@@ -221,6 +233,8 @@ class WorkerEvents:
             row.update(state="waiting for jobs")
         elif kind == "exit":
             row.update(state="exited")
+        elif kind == "ready":
+            self.ready.add(event["worker"])
 
     def say(self, line: str) -> None:
         """One event, one line, stamped with the local time (so a long run's log says when)."""
