@@ -68,16 +68,23 @@ def parse_holder(owner: str | None) -> Holder | None:
     return Holder(match["host"], int(match["pid"]), int(start) if start else None, match["job"], match["task"])
 
 
+# The kernel's PF_EXITING flag (field 9 of /proc/<pid>/stat): the process is on its way out (after
+# kill -9 it can show state R for a second or more on a loaded machine before it becomes a zombie).
+_PF_EXITING = 0x4
+
+
 def process_start(pid: int) -> int | None:
     """A process's start time in clock ticks since boot (field 22 of ``/proc/<pid>/stat``); None if
-    it is gone or a zombie (killed, its parent not yet reaped it: it runs no more)."""
+    it is gone, exiting, or a zombie (killed, its parent not yet reaped it): it runs no more."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
     # The command name (field 2) is in parentheses and may hold spaces: count after the last ")".
     fields = stat[stat.rindex(")") + 2 :].split()
-    return None if fields[0] in ("Z", "X") else int(fields[19])
+    if fields[0] in ("Z", "X") or int(fields[6]) & _PF_EXITING:
+        return None
+    return int(fields[19])
 
 
 def holder_name(slurm_suffix: str = "") -> str:
