@@ -14,7 +14,7 @@ with the number of noisy dimensions shown by the line style.
 from __future__ import annotations
 
 import re
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from typing import Any
 from dataclasses import dataclass
 from pathlib import Path
@@ -515,6 +515,14 @@ def plot_diagnostics(
             if key in log_rows and panels.get((key, column)):
                 ax.set_yscale("log")
             ax.grid(alpha=0.3)
+    _diagnostics_legend(fig, archs, widths, own, any_partial, 2 * len(cols))
+    fig.suptitle(f"{env_title(env_id)}: PPO diagnostics (mean over seeds, t 95% band)")
+    return save(fig, out_dir, name)
+
+
+def _diagnostics_legend(fig: Figure, archs: Iterable[str], widths: set[int], own: Mapping[str, str],
+                        any_partial: bool, max_columns: int) -> None:
+    """The diagnostics figure's legend: the archs' colours, the widths' line styles, the series' own colours."""
     handles = [Patch(color=arch_colour(a), label=ARCH_LABELS.get(a, a)) for a in archs]
     handles += [Line2D([], [], color="black", linestyle=width_style(w), marker=width_marker(w) or None, markersize=4,
                        label=f"{w} noisy dims") for w in sorted(widths)]
@@ -522,6 +530,4 @@ def plot_diagnostics(
     if any_partial:
         handles.append(Line2D([], [], color="gray", linewidth=1.1, alpha=0.6, label="thin: unfinished seeds (partial)"))
     if handles:
-        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 2 * len(cols)), fontsize="small")
-    fig.suptitle(f"{env_title(env_id)}: PPO diagnostics (mean over seeds, t 95% band)")
-    return save(fig, out_dir, name)
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), max_columns), fontsize="small")

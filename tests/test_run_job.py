@@ -151,7 +151,8 @@ def test_the_live_display_gets_each_jobs_progress_from_heartbeats_and_checkpoint
     queue.add_jobs(store, [PlannedJob.of(tiny("display"))])
     job = queue.claim(store, "test")
     reports: list[Progress] = []
-    assert run_job(store, job, on_progress=reports.append, lease_seconds=60.0, heartbeat_seconds=0.05) is Outcome.DONE
+    # A heartbeat due at every step (1 ms): the first step's comes after the model's build, on any machine.
+    assert run_job(store, job, on_progress=reports.append, lease_seconds=60.0, heartbeat_seconds=0.001) is Outcome.DONE
 
     evals = {t: v for t, v, _ in rows(store, job.id, records.EVAL)}
     assert sorted(evals) == [256, 512]

@@ -20,6 +20,7 @@ import os
 import queue as stdlib_queue
 import signal
 import sys
+import threading
 import time
 from contextlib import nullcontext
 from typing import Any
@@ -48,13 +49,7 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
         the workers); without, a KeyboardInterrupt (a notebook's interrupt) stops them as cleanly
     :returns: the exit status for ``fa work`` (0 unless a worker process crashed or stopped on a fault)
     """
-    context = mp.get_context("spawn")
-    events = context.Queue()
-    claims = context.Value("i", 0)
-    processes = [
-        context.Process(target=worker_main, args=(i, options, events, claims), name=f"fa-worker-{i}", daemon=False)
-        for i in range(workers)
-    ]
+    processes, events = _worker_processes(options, workers)
     signals_seen = {"count": 0}
     display = display if display is not None else WorkerEvents(workers)
     if display.db_url is None:  # where the queue's progress is read: the workers' database
@@ -88,8 +83,7 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
 
     stop_signals = (signal.SIGINT, *STOP_SIGNALS) if handle_signals else ()
     previous = {s: signal.signal(s, on_signal) for s in stop_signals}
-    for process in processes:
-        process.start()
+    _start_ignoring_interrupts(processes)
     try:
         with display.live():
             _wait(processes, events, display, stop, terminate_ready, stop_after, handle_signals)
@@ -100,6 +94,34 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return _exit_status(processes, display, signalled=signals_seen["count"] > 0)
+
+
+def _worker_processes(options: WorkOptions, workers: int) -> tuple[list[Any], Any]:
+    """The (unstarted) worker processes, spawned so each has its own clean interpreter, and their events' queue."""
+    context = mp.get_context("spawn")
+    events = context.Queue()
+    claims = context.Value("i", 0)  # the pool's claims, against --max-jobs
+    processes = [
+        context.Process(target=worker_main, args=(i, options, events, claims), name=f"fa-worker-{i}", daemon=False)
+        for i in range(workers)
+    ]
+    return processes, events
+
+
+def _start_ignoring_interrupts(processes: list[Any]) -> None:
+    """Start the workers with SIGINT ignored, which they inherit through exec: a terminal's Ctrl-C
+    reaches the whole process group, and one during their imports would print a traceback. This
+    process handles it and stops them with SIGTERM once they are ready for it."""
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        for process in processes:
+            process.start()
+        return
+    interrupt = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        for process in processes:
+            process.start()
+    finally:
+        signal.signal(signal.SIGINT, interrupt)
 
 
 def _wait(processes: list[Any], events: Any, display: WorkerEvents, stop: Any, terminate_ready: Any,
