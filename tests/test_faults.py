@@ -23,7 +23,7 @@ import pytest
 from sqlalchemy import select, update
 
 from fa_cli.db.engine import open_store
-from fa_cli.db.models import Attempt, Job
+from fa_cli.db.models import Attempt, Job, Metric
 
 from conftest import FA, REPO, job_row, run_fa, write_spec
 from conftest import wait_for as _wait_for
@@ -284,6 +284,32 @@ def test_database_deleted_mid_run_stops_the_worker_with_an_error(tmp_path: Path,
     assert "was deleted" in line, line
     assert " done" not in worker.output(), worker.output()
     assert not path.exists()  # and nothing created a fresh, empty one in its place
+
+
+def test_wal_deleted_mid_run_stops_the_worker_before_it_says_done(tmp_path: Path, workers) -> None:
+    """Only -wal and -shm deleted under a running worker: its commits go on into a file no other
+    process sees, so it must stop in one line instead of calling the job done; the next worker
+    trains the job from what the database file holds, to exactly its budget."""
+    path = tmp_path / "runs.sqlite"
+    db = f"sqlite:///{path}"
+    plan(tmp_path, db, timesteps=8192)
+    worker = Worker(db, *FAST_LEASE, "--exit-when-empty", log=tmp_path / "work.log")
+    workers.append(worker)
+    wait_for(lambda: (job_row(db).checkpoint_step or 0) >= 512, what="the first checkpoint")
+    for suffix in ("-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink()
+    assert worker.wait(timeout=180) == 1, worker.output() + worker.stderr()
+    line = one_error_line(worker.stderr())
+    assert "runs.sqlite-wal" in line and "deleted or replaced" in line, line
+    assert " done" not in worker.output(), worker.output()
+    again = run_fa("work", "--db", db, "--workers", "1", *FAST_LEASE, "--exit-when-empty", timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    row = job_row(db)
+    assert (row.status, row.steps_done) == ("done", 8192), again.stdout
+    with open_store(db).read() as conn:
+        steps = conn.execute(select(Metric.timestep).where(Metric.job_id == 1, Metric.kind == "eval")
+                             .order_by(Metric.timestep)).scalars().all()
+    assert steps == [2048, 4096, 6144, 8192]  # each eval point once
 
 
 # --- a lease left behind by a kill -----------------------------------------------------------------

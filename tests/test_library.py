@@ -51,6 +51,32 @@ def test_run_job_records_a_failure_and_returns_it(tmp_path: Path) -> None:
     assert failed is not None and failed.outcome == "failed" and failed.error
 
 
+def test_run_job_stops_instead_of_done_when_its_wal_is_deleted(tmp_path: Path) -> None:
+    """The -wal and -shm files deleted while the job trains: its commits go to a file no other
+    process reads, so run_job raises instead of returning done; a WAL SQLite itself recreated is
+    no fault."""
+    from fa_cli.errors import DatabaseReplaced
+    from fa_cli.workers.faults import lost_wal_files
+
+    spec = write_spec(tmp_path / "spec.toml", timesteps=512)
+    db = str(tmp_path / "runs.sqlite")
+    fa_cli.plan(spec, db)
+
+    def delete_wal(_progress) -> None:
+        for suffix in ("-wal", "-shm"):
+            Path(f"{db}{suffix}").unlink(missing_ok=True)
+
+    with pytest.raises(DatabaseReplaced, match=r"runs\.sqlite-shm and runs\.sqlite-wal were deleted or replaced"):
+        fa_cli.run_job(db, heartbeat_seconds=0.01, on_progress=delete_wal)
+    store = fa_cli.open_store(db)  # every connection closed: a fresh WAL, the one at its path
+    try:
+        with store.read() as conn:
+            conn.exec_driver_sql("SELECT count(*) FROM jobs").scalar()
+        assert Path(f"{db}-wal").exists() and lost_wal_files(f"sqlite:///{db}") == []
+    finally:
+        store.dispose()
+
+
 def test_work_needs_no_rich_and_leaves_the_signal_handlers_alone(tmp_path: Path) -> None:
     """plan and work in a process where rich cannot be imported; SIGINT's handler is Python's after."""
     spec = write_spec(tmp_path / "spec.toml", timesteps=256)

@@ -10,7 +10,9 @@ and the job's lease expiring hands it to the next worker.
 
 A SQLite file that is deleted or replaced under a running worker (``rm
 runs.sqlite*``) is noticed by its device and inode: the worker stops with an
-error instead of writing on into a file nobody can open any more.
+error instead of writing on into a file nobody can open any more. So is a
+``-wal`` or ``-shm`` file deleted or replaced under it (:func:`check_wal`): its
+commits would go on into the deleted WAL, which no other process reads.
 """
 
 from __future__ import annotations
@@ -126,6 +128,51 @@ def check_identity(url: str, identity: tuple[int, int] | None) -> None:
         f"database {path} {what} while this worker ran; what it trained since went to the old file and is lost: "
         "stopping (restore the database from a backup, or plan again, then run fa work)"
     )
+
+
+WAL_SUFFIXES = ("-wal", "-shm")
+DELETED = " (deleted)"  # how Linux's /proc/PID/fd names a file that was unlinked while open
+
+
+def lost_wal_files(url: str) -> list[str]:
+    """The database's ``-wal`` and ``-shm`` files that this process has open but that are no longer
+    at their path (deleted, or replaced by another file): what it commits there no one else reads.
+
+    Read from ``/proc/self/fd`` (Linux); elsewhere nothing is found.
+    """
+    path = sqlite_path(url)
+    fds = Path("/proc/self/fd")
+    if path is None or not fds.is_dir():
+        return []
+    base = os.path.realpath(path)
+    names = {base + suffix for suffix in WAL_SUFFIXES}
+    lost: set[str] = set()
+    for fd in os.listdir(fds):
+        try:
+            target = os.readlink(fds / fd)
+            if target.endswith(DELETED) and target.removesuffix(DELETED) in names:
+                lost.add(target.removesuffix(DELETED))
+            elif target in names:
+                held, there = os.fstat(int(fd)), os.stat(target)
+                if (held.st_dev, held.st_ino) != (there.st_dev, there.st_ino):
+                    lost.add(target)
+        except FileNotFoundError:  # the fd closed, or the file went, since the listing: look again next time
+            continue
+        except (OSError, ValueError):
+            continue
+    return sorted(lost)
+
+
+def check_wal(url: str) -> None:
+    """:raises DatabaseReplaced: a ``-wal`` or ``-shm`` file this process writes through was deleted or replaced."""
+    lost = lost_wal_files(url)
+    if lost:
+        raise DatabaseReplaced(
+            f"database {sqlite_path(url)}: its {' and '.join(Path(name).name for name in lost)} "
+            f"{'was' if len(lost) == 1 else 'were'} deleted or replaced while this worker ran; what it wrote since "
+            "went to the deleted file, which no other process reads, and is lost: stopping (the job keeps what the "
+            "database file holds, and the next fa work resumes it from there)"
+        )
 
 
 def read_only_hint(url: str) -> str | None:

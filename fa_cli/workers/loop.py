@@ -169,11 +169,13 @@ class Worker:
         return self.signals["count"] > 0
 
     def check_database(self, force: bool = False) -> None:
-        """Stop if the SQLite file is no longer the one fa work opened (deleted or replaced)."""
+        """Stop if the SQLite file is no longer the one fa work opened, or its WAL not the one this
+        worker writes through (deleted or replaced)."""
         now = time.monotonic()
         if force or now - self._checked_at >= 1.0:
             self._checked_at = now
             faults.check_identity(self.options.db_url, self.options.db_identity)
+            faults.check_wal(self.options.db_url)
 
     def progress(self, p: Progress) -> None:
         self.check_database()
@@ -384,8 +386,11 @@ def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float,
         outcome = run_job(store, job, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
                           checkpoint_seconds=checkpoint_seconds, on_progress=on_progress,
                           on_notice=lambda m: log.append(_stamp(owner, m)))
+        faults.check_wal(str(store.engine.url))  # "done" only if it went where other processes read
         error = None
     except Exception as exc:  # recorded as a worker records it: the job fails this attempt
+        if faults.replaced(exc) is not None:
+            raise  # what it would record would go to the lost file too
         error = faults.first_line(exc)
         log.append(traceback.format_exc())
         queue.fail(store, job, f"{error}\n{traceback.format_exc(limit=-3)}")
