@@ -33,7 +33,7 @@ from fa_cli.config import (
     DEFAULT_LEASE_SECONDS,
 )
 from fa_cli.db.engine import Store, open_store
-from fa_cli.errors import StoreError, WorkerStop
+from fa_cli.errors import DatabaseReplaced, StoreError, WorkerStop
 from fa_cli.holders import parse_holder, why_dead
 from fa_cli.nets import native
 from fa_cli.states import Outcome
@@ -125,6 +125,8 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
             events.close()  # then exit without closing SQLite on a file that may be gone or immutable
             events.join_thread()  # (closing it there has crashed the process before the line was sent)
             os._exit(1)
+        if isinstance(exc, DatabaseReplaced):  # a Slurm task: its lines are flushed; closing SQLite on a lost
+            os._exit(1)  # WAL would copy it over the file and delete the WAL other processes use now
         store.dispose()
         send("exit")
         sys.exit(1)
