@@ -77,6 +77,30 @@ def test_run_job_stops_instead_of_done_when_its_wal_is_deleted(tmp_path: Path) -
         store.dispose()
 
 
+def test_opening_a_second_store_keeps_the_first_ones_wal(tmp_path: Path) -> None:
+    """A store opened while another is open in the same process must not drop that one's SQLite
+    locks (closing any descriptor of the file would): else another process's close deletes the WAL
+    the first store reads and writes through, and it reads stale rows from then on."""
+    from conftest import run_fa_process
+    from fa_cli.workers.faults import lost_wal_files
+
+    spec = write_spec(tmp_path / "spec.toml", timesteps=256)
+    db = str(tmp_path / "runs.sqlite")
+    fa_cli.plan(spec, db)
+    first = fa_cli.open_store(db)
+    try:
+        with first.read() as conn:
+            assert conn.exec_driver_sql("SELECT priority FROM jobs").scalar() == 0
+        fa_cli.open_store(db, create=False).dispose()
+        changed = run_fa_process("prioritize", "--priority", "5", "1", "--db", db)  # another process: opens, writes, closes
+        assert changed.returncode == 0, changed.stderr
+        assert Path(f"{db}-wal").exists() and lost_wal_files(f"sqlite:///{db}") == []
+        with first.read() as conn:
+            assert conn.exec_driver_sql("SELECT priority FROM jobs").scalar() == 5
+    finally:
+        first.dispose()
+
+
 def test_work_needs_no_rich_and_leaves_the_signal_handlers_alone(tmp_path: Path) -> None:
     """plan and work in a process where rich cannot be imported; SIGINT's handler is Python's after."""
     spec = write_spec(tmp_path / "spec.toml", timesteps=256)

@@ -282,9 +282,6 @@ def _make_engine(url: str, *, writable: bool = True) -> Engine:
         raise StoreError(f"cannot parse database URL {shown!r}: {mask_password(str(exc))}") from None
 
 
-SQLITE_HEADER = b"SQLite format 3\x00"
-
-
 def _check_sqlite_file(url: str, *, create: bool) -> None:
     """Look at a SQLite database file before any connection can change it (a connection that
     writes first switches the file to WAL mode, which rewrites its header).
@@ -325,21 +322,19 @@ def _check_sqlite_file(url: str, *, create: bool) -> None:
         if not create:
             raise NoDatabase(f"database {url} is empty: run `fa plan SPEC` first")
         return
-    try:
-        with open(path, "rb") as handle:  # no other connection of this process is open on it yet
-            header = handle.read(len(SQLITE_HEADER))
-    except OSError as exc:
-        raise StoreError(f"cannot read database {database}: {exc.strerror or exc}") from None
-    if header != SQLITE_HEADER:
-        raise StoreError(f"cannot use database {database}: file is not a database (its first bytes are not SQLite's); "
-                         "pass another --db (nothing was changed)")
+    # Read through SQLite, never with open(): this process may hold connections on the file already
+    # (a library caller's store), and closing any descriptor of a file drops every POSIX lock the
+    # process holds on it; another process's close would then delete the WAL those connections use.
     try:
         conn = sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True, timeout=60)
         try:
             tables = {name for (name,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
         finally:
             conn.close()
-    except sqlite3.DatabaseError:
+    except sqlite3.DatabaseError as exc:
+        if getattr(exc, "sqlite_errorcode", None) == sqlite3.SQLITE_NOTADB or "file is not a database" in str(exc):
+            raise StoreError(f"cannot use database {database}: file is not a database (its first bytes are not SQLite's); "
+                             "pass another --db (nothing was changed)") from None
         return  # the engine says what is wrong, with the same care for read-only mounts
     if tables and not tables & {"alembic_version", "schema_version"}:
         raise StoreError(
