@@ -283,8 +283,13 @@ def job_table(db: str) -> list:
     from fa_cli.db.engine import open_store
     from fa_cli.db.models import Job
 
-    with open_store(db).read() as conn:
-        return conn.execute(select(Job.id, Job.arch, Job.status, Job.steps_done, Job.timesteps, Job.attempts).order_by(Job.id)).all()
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            return conn.execute(select(Job.id, Job.arch, Job.status, Job.steps_done, Job.timesteps, Job.attempts)
+                                .order_by(Job.id)).all()
+    finally:
+        store.dispose()
 
 
 def attempt_rows(db: str) -> list:
@@ -293,8 +298,12 @@ def attempt_rows(db: str) -> list:
     from fa_cli.db.engine import open_store
     from fa_cli.db.models import Attempt
 
-    with open_store(db).read() as conn:
-        return conn.execute(select(Attempt.job_id, Attempt.outcome, Attempt.provenance).order_by(Attempt.id)).all()
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            return conn.execute(select(Attempt.job_id, Attempt.outcome, Attempt.provenance).order_by(Attempt.id)).all()
+    finally:
+        store.dispose()
 
 
 @pytest.mark.slow
@@ -379,3 +388,45 @@ def test_a_group_checkpoints_between_eval_points_when_checkpoints_are_due(tmp_pa
     assert sorted(taken) == sorted([128, 256, 384, 512] * 2)
     for job in jobs:
         assert [r[0] for r in metric_rows(store, job.id, "eval")] == [512]
+
+
+LONG_EVAL_SPEC = """
+[defaults]
+eval_points = 1
+eval_episodes = 300
+n_envs = 1
+ppo = { n_steps = 64, batch_size = 32 }
+
+[[phase]]
+name = "grouped"
+engine = "grouped"
+env = "LunarLanderContinuous-v3"
+arch = "mlp"
+seeds = [0, 1]
+timesteps = 64
+"""
+
+
+@pytest.mark.slow  # two real fa work processes; two long evaluations, one after the other
+def test_a_group_under_a_short_lease_loses_no_job_through_long_evals(tmp_path, db_url) -> None:
+    """While one job of a group builds, resumes or evaluates (300 episodes), no rollout of the other
+    sends heartbeats: each job's own lease thread keeps it, so a second fa work that would take over
+    any lapsed lease finds nothing, and each job ends done in one attempt."""
+    import os
+    import subprocess
+
+    from conftest import FA, REPO, run_fa, wait_for
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LONG_EVAL_SPEC)
+    assert run_fa("plan", str(spec), "--db", db_url).returncode == 0
+    first = subprocess.Popen([*FA, "work", "--workers", "1", "--exit-when-empty", *FAST_LEASE, "--db", db_url], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "COLUMNS": "200"})
+    wait_for(lambda: [r.status for r in job_table(db_url)] == ["running"] * 2, what="the group's claim")
+    second = subprocess.run([*FA, "work", "--workers", "1", "--exit-when-empty", *FAST_LEASE, "--db", db_url], cwd=REPO,
+                            capture_output=True, text=True, timeout=600, env={**os.environ, "COLUMNS": "200"})
+    out, _ = first.communicate(timeout=600)
+    assert first.returncode == 0 and second.returncode == 0, out + second.stdout + second.stderr
+    assert [(r.status, r.steps_done, r.attempts) for r in job_table(db_url)] == [("done", 64, 1)] * 2, out + second.stdout
+    assert [(a.job_id, a.outcome, a.provenance["group"]) for a in attempt_rows(db_url)] == [
+        (1, "done", [1, 2]), (2, "done", [1, 2])], out + second.stdout

@@ -39,7 +39,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("planning: specs, filters, estimates", ("fa_cli.planning",)),
     ("checkpoints", ("fa_cli.checkpoints",)),
     ("the migrations' scripts (Alembic loads them by path)", ("fa_cli.db.migrations.versions",)),
-    ("the queue", ("fa_cli.queue",)),
+    ("the queue, and the thread that renews a lease", ("fa_cli.queue", "fa_cli.leases")),
     ("training one job", ("fa_cli.training",)),
     ("figures", ("fa_cli.plots",)),
     ("watching a queue", ("fa_cli.watch",)),
@@ -228,7 +228,6 @@ LONG_FUNCTIONS: dict[str, str] = {
     "fa_cli.report.claims._evaluate_one": "the report, as the statistics branch wrote it: to split",
     "fa_cli.plots.plot_noise_grid": "the report, as the statistics branch wrote it: to split",
     "fa_cli.training.grouped.train": "the grouped engine's PPO update, step for step beside SB3's PPO.train that it mirrors",
-    "fa_cli.training.group_run.work_group": "the grouped engine's worker turn, beside fa_cli.workers.loop.Worker: to split with it",
     "fa_cli.db.engine._check_sqlite_file": "one check per way a SQLite file can be unusable, in the order they are tried",
 }
 

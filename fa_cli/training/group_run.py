@@ -22,6 +22,7 @@ from fa_cli.checkpoints.storage import resume_point
 from fa_cli.training.agent import build_model, load_model, restore_rng
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.envs import build_vec_env, env_seed
+from fa_cli.leases import LeaseThread
 from fa_cli.nets import native
 from fa_cli.training.grouped import GroupedPPO, Seed
 from fa_cli.states import Outcome
@@ -75,6 +76,7 @@ def run_group(
     on_progress: ProgressHook | None = None,
     on_notice: Callable[[str, int], None] | None = None,
     on_checkpoint: Callable[[int], None] | None = None,
+    on_end: Callable[[int], None] | None = None,
 ) -> list[Outcome]:
     """Train claimed jobs whose configs differ only in the seed together, each until its budget, a stop or a lost lease.
 
@@ -85,6 +87,7 @@ def run_group(
     :param jobs: the claimed jobs (their configs equal but for the seed)
     :param on_notice: gets one line and the job's id when a resume skipped an unreadable checkpoint
     :param on_checkpoint: gets the step of each checkpoint the database took
+    :param on_end: gets a job's id the moment its outcome is set (its attempt in the group is over)
     :returns: each job's outcome, in the order of ``jobs``
     :raises Exception: whatever setting up or training raised; every job of the group is then
         the caller's to record as a failed attempt
@@ -105,12 +108,16 @@ def run_group(
                     member.targets.pop(0)
                 if not member.targets:
                     member.outcome = Outcome.DONE
+                    if on_end is not None:
+                        on_end(member.job.id)
             running = [m for m in running if m.outcome is None]
             if not running:
                 break
             GroupedPPO([m.seed for m in running]).learn([m.targets[0] for m in running])
             for member in running:
                 member.outcome = _after_chunk(store, member, lease_seconds, checkpoint_seconds, on_checkpoint)
+                if member.outcome is not None and on_end is not None:
+                    on_end(member.job.id)
         return [m.outcome for m in members]
     finally:
         for member in members:
@@ -210,20 +217,19 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
     - 1 more jobs that differ from it only in the seed, train them together (:func:`run_group`)
     and record each job's attempt and outcome, as :class:`fa_cli.workers.loop.Worker` does for one.
 
-    Each job has its own attempt row, whose provenance names the engine and the group's job ids.
-    An exception while training fails (or, for an infrastructure fault, gives back) every job of
-    the group: they were one process.
+    Each job has its own attempt row, whose provenance names the engine and the group's job ids,
+    and its own :class:`~fa_cli.leases.LeaseThread`, renewing its lease from its claim until its
+    outcome is set. An exception while training fails (or, for an infrastructure fault, gives
+    back) every job of the group: they were one process.
     """
-    import traceback
-
-    with claims.get_lock():  # the siblings count against --max-jobs: room for them is taken first
-        room = MAX_GROUP - 1 if options.max_jobs is None else min(MAX_GROUP - 1, max(0, options.max_jobs - claims.value))
-        claims.value += room
-    siblings = guard.retry(lambda: queue.claim_siblings(store, owner, job, room, lease_seconds=options.lease_seconds),
-                           doing="claiming a group")
-    with claims.get_lock():
-        claims.value -= room - len(siblings)
-    jobs = [job, *siblings]
+    leases = {job.id: _lease(store, job, options)}  # held while its siblings are claimed, too
+    try:
+        jobs = _claim_group(job, options, store, owner, guard, claims, queue)
+    except BaseException:
+        leases[job.id].stop()
+        raise
+    for sibling in jobs[1:]:
+        leases[sibling.id] = _lease(store, sibling, options)
     ids = [j.id for j in jobs]
     logs: dict[int, list[str]] = {}
     attempts: dict[int, int] = {}
@@ -246,28 +252,16 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
             attempts[member.id] = queue.start_attempt(store, member, {**provenance.collect(native.describe()), "engine": "grouped", "group": ids})
         results = run_group(store, jobs, should_stop=lambda: stopping["count"] > 0, lease_seconds=options.lease_seconds,
                             heartbeat_seconds=options.heartbeat_seconds, checkpoint_seconds=options.checkpoint_seconds,
-                            on_progress=progress, on_notice=notice, on_checkpoint=lambda _step: guard.ok())
+                            on_progress=progress, on_notice=notice, on_checkpoint=lambda _step: guard.ok(),
+                            on_end=lambda job_id: leases[job_id].stop())
+        _stop_all(leases)
         check_database(force=True)
         for member, outcome in zip(jobs, results, strict=True):
             outcomes[member.id] = outcome
             send("finished", job=member.id, outcome=outcome)
     except Exception as exc:  # a failed group must not take the worker down
-        kind, error = faults.describe(exc)
-        if kind == "replaced":
-            raise faults.replaced(exc) from None
-        detail = traceback.format_exc(limit=-3)
-        for member in jobs:
-            logs[member.id].append(traceback.format_exc())
-            if kind == "infra":
-                guard.retry(faults.with_reserve(reserve, lambda m=member: queue.release(store, m)),
-                            doing=f"giving job {member.id} back to the queue")
-                outcomes[member.id] = Outcome.RELEASED
-                send("finished", job=member.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
-            else:
-                status = guard.retry(faults.with_reserve(reserve, lambda m=member: queue.fail(store, m, f"{error}\n{detail}")),
-                                     doing=f"recording job {member.id}'s failure")
-                outcomes[member.id] = Outcome.FAILED
-                send("finished", job=member.id, outcome=f"error ({status})", error=error)
+        _stop_all(leases)
+        outcomes = _group_failed(exc, jobs, logs, store, guard, send, faults=faults, queue=queue, reserve=reserve)
     for member in jobs:
         outcome = outcomes.get(member.id, Outcome.FAILED)
         logs[member.id].append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
@@ -276,3 +270,52 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
                 store, attempts[m.id], outcome=o, log="\n".join(logs[m.id]))), doing=f"closing job {member.id}'s attempt record")
     if all(o == Outcome.DONE for o in outcomes.values()):
         guard.ok()
+
+
+def _lease(store: Store, job: queue.ClaimedJob, options: Any) -> LeaseThread:
+    lease = LeaseThread(store, job, lease_seconds=options.lease_seconds, heartbeat_seconds=options.heartbeat_seconds)
+    lease.start()
+    return lease
+
+
+def _stop_all(leases: dict[int, LeaseThread]) -> None:
+    for lease in leases.values():
+        lease.stop()  # a lease already stopped (its job ended earlier) returns at once
+
+
+def _claim_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, guard: Any, claims: Any,
+                 queue: Any) -> list[queue.ClaimedJob]:
+    """``job`` and up to :data:`MAX_GROUP` - 1 queued jobs that differ from it only in the seed, claimed."""
+    with claims.get_lock():  # the siblings count against --max-jobs: room for them is taken first
+        room = MAX_GROUP - 1 if options.max_jobs is None else min(MAX_GROUP - 1, max(0, options.max_jobs - claims.value))
+        claims.value += room
+    siblings = guard.retry(lambda: queue.claim_siblings(store, owner, job, room, lease_seconds=options.lease_seconds),
+                           doing="claiming a group")
+    with claims.get_lock():
+        claims.value -= room - len(siblings)
+    return [job, *siblings]
+
+
+def _group_failed(exc: Exception, jobs: list[queue.ClaimedJob], logs: dict[int, list[str]], store: Store, guard: Any,
+                  send: Any, *, faults: Any, queue: Any, reserve: Any) -> dict[int, Any]:
+    """Record every job of a group that raised: failed, or given back for an infrastructure fault."""
+    import traceback
+
+    kind, error = faults.describe(exc)
+    if kind == "replaced":
+        raise faults.replaced(exc) from None
+    detail = traceback.format_exc(limit=-3)
+    outcomes: dict[int, Any] = {}
+    for member in jobs:
+        logs[member.id].append(traceback.format_exc())
+        if kind == "infra":
+            guard.retry(faults.with_reserve(reserve, lambda m=member: queue.release(store, m)),
+                        doing=f"giving job {member.id} back to the queue")
+            outcomes[member.id] = Outcome.RELEASED
+            send("finished", job=member.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
+        else:
+            status = guard.retry(faults.with_reserve(reserve, lambda m=member: queue.fail(store, m, f"{error}\n{detail}")),
+                                 doing=f"recording job {member.id}'s failure")
+            outcomes[member.id] = Outcome.FAILED
+            send("finished", job=member.id, outcome=f"error ({status})", error=error)
+    return outcomes

@@ -18,7 +18,6 @@ import os
 import signal
 import socket
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -35,6 +34,7 @@ from fa_cli.config import (
 from fa_cli.db.engine import Store, open_store
 from fa_cli.errors import DatabaseReplaced, StoreError, WorkerStop
 from fa_cli.holders import parse_holder, why_dead
+from fa_cli.leases import LeaseThread
 from fa_cli.nets import native
 from fa_cli.states import Outcome
 from fa_cli.workers import faults
@@ -331,42 +331,6 @@ class Worker:
             ) from None
         self.send("finished", job=job.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
         return Outcome.RELEASED, backoff, error
-
-
-class LeaseThread:
-    """Renew a claimed job's lease every ``heartbeat_seconds`` from a thread, for the attempt's whole
-    life: building the env and model, loading a checkpoint and evaluating send no heartbeats of
-    their own (the training loop's :class:`fa_cli.training.callbacks.LeaseKeeper` does, with progress).
-
-    A renewal that fails (a database fault) is tried again at the next beat; a lost lease is left to
-    the training loop to act on. :meth:`stop` ends it at once.
-
-    :param store: the worker's database
-    :param job: the claimed job
-    :param lease_seconds: how long each renewal holds the lease
-    :param heartbeat_seconds: the time between renewals
-    """
-
-    def __init__(self, store: Any, job: Any, *, lease_seconds: float, heartbeat_seconds: float):
-        self.store, self.job = store, job
-        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"fa-lease-{job.id}", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.heartbeat_seconds):
-            try:
-                if not queue.renew_lease(self.store, self.job, lease_seconds=self.lease_seconds):
-                    return  # no longer ours (done, released, failed, or taken over): nothing left to keep
-            except Exception:  # a fault: the worker's own path handles it; try again at the next beat
-                continue
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=max(5.0, self.heartbeat_seconds))
 
 
 def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float, checkpoint_seconds: float | None,
