@@ -211,7 +211,7 @@ def metric_rows(store, job_id: int, kind: str) -> list:
 
 
 @pytest.mark.slow
-def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path) -> None:
+def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path, db_url) -> None:
     """Of a group of two, one is cancelled at its first checkpoint and the other finishes; retried, the
     cancelled one resumes from its checkpoint in a group with a fresh job, and ends at exactly its
     budget as it ends trained straight through alone."""
@@ -221,7 +221,7 @@ def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path) -> No
     from fa_cli.states import Outcome
     from fa_cli.training.run import run_job
 
-    store = queued(f"sqlite:///{tmp_path / 'runs.sqlite'}", [3, 4])
+    store = queued(db_url, [3, 4])
     first, second = (queue.claim(store, "test") for _ in range(2))
     assert queue.cancel(store, [first.id]) == (0, 1)  # running: seen at its first checkpoint
     assert run_group(store, [first, second], **NO_HEARTBEAT) == [Outcome.CANCELLED, Outcome.DONE]
@@ -307,7 +307,7 @@ def attempt_rows(db: str) -> list:
 
 
 @pytest.mark.slow
-def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_after_kill_9(tmp_path, sqlite_url) -> None:
+def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_after_kill_9(tmp_path, db_url) -> None:
     """A worker claims the three seeds of a condition together (the other arch's seeds are a group of
     their own); killed with -9 after a checkpoint, the next worker resumes every job from its own
     checkpoint, and each ends at exactly its budget with each eval point once."""
@@ -322,7 +322,7 @@ def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_a
     from fa_cli.db.engine import open_store
     from fa_cli.db.models import Metric
 
-    db = sqlite_url
+    db = db_url
     plan_grouped(tmp_path, db, timesteps=2048)  # rollouts of 256, evals at 512, 1024, 1536, 2048
     worker = subprocess.Popen([*FA, "work", "--db", db, "--workers", "1", *FAST_LEASE], cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -337,11 +337,15 @@ def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_a
     rows = job_table(db)
     assert all(r.status == "done" and r.steps_done == r.timesteps == 2048 for r in rows), rows
     assert [r.attempts for r in rows] == [2, 2, 2, 1, 1, 1]
-    with open_store(db).read() as conn:
-        for r in rows:
-            steps = conn.execute(select(Metric.timestep).where(Metric.job_id == r.id, Metric.kind == "eval")
-                                 .order_by(Metric.id)).scalars().all()
-            assert steps == [512, 1024, 1536, 2048]  # each once, none missing
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            for r in rows:
+                steps = conn.execute(select(Metric.timestep).where(Metric.job_id == r.id, Metric.kind == "eval")
+                                     .order_by(Metric.id)).scalars().all()
+                assert steps == [512, 1024, 1536, 2048]  # each once, none missing
+    finally:
+        store.dispose()
     groups = [(a.job_id, a.provenance["engine"], a.provenance["group"]) for a in attempt_rows(db)]
     assert {tuple(g) for _, _, g in groups} == {(1, 2, 3), (4, 5, 6)}
     assert {e for _, e, _ in groups} == {"grouped"}
