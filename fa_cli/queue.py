@@ -405,15 +405,19 @@ def release(store: Store, job: ClaimedJob, *, cancelled: bool = False) -> None:
         )
 
 
-def fail(store: Store, job: ClaimedJob, error: str) -> str:
-    """Record a failed attempt: ``queued`` again while attempts remain, else ``failed``. Returns the new status."""
+def fail(store: Store, job: ClaimedJob, error: str, *, for_good: bool = False) -> str:
+    """Record a failed attempt: ``queued`` again while attempts remain, else ``failed``. Returns the new status.
+
+    :param for_good: ``failed`` now, whatever attempts remain: another attempt would fail the same way
+    """
     now = db_epoch()
     with store.write() as conn:
         row = conn.execute(
             update(Job)
             .where(_owned(job.id, job.owner))
             .values(
-                status=case((Job.attempts >= Job.max_attempts, JobStatus.FAILED), else_=JobStatus.QUEUED),
+                status=JobStatus.FAILED if for_good else case((Job.attempts >= Job.max_attempts, JobStatus.FAILED),
+                                                              else_=JobStatus.QUEUED),
                 error=error,
                 lease_owner=None,
                 lease_expires_at=None,
@@ -433,8 +437,12 @@ def _select_ids(conn: Any, ids: Sequence[int]) -> list[int]:
     return list(ids)
 
 
-def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False) -> int:
-    """Queue failed or cancelled jobs again with fresh attempts. Returns how many were queued."""
+def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False, from_scratch: bool = False) -> int:
+    """Queue failed or cancelled jobs again with fresh attempts. Returns how many were queued.
+
+    :param from_scratch: also drop their checkpoints and metrics, so they train again from step 0
+        (a checkpoint no fa can read, such as an old one `fa upgrade` could not convert)
+    """
     if not ids and not failed:
         raise QueueError("name job ids or pass --failed")
     with store.write() as conn:
@@ -443,12 +451,15 @@ def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False) -> int
             target = and_(target, Job.id.in_(_select_ids(conn, ids)))
         else:
             target = Job.status == JobStatus.FAILED
-        result = conn.execute(
-            update(Job)
-            .where(target)
-            .values(status=JobStatus.QUEUED, attempts=0, error=None, cancel_requested=False, finished_at=None)
-        )
-        return result.rowcount
+        chosen = list(conn.execute(select(Job.id).where(target)).scalars())
+        values: dict[str, Any] = {"status": JobStatus.QUEUED, "attempts": 0, "error": None, "cancel_requested": False,
+                                  "finished_at": None}
+        if from_scratch and chosen:
+            conn.execute(delete(Checkpoint).where(Checkpoint.job_id.in_(chosen)))
+            conn.execute(delete(Metric).where(Metric.job_id.in_(chosen)))
+            values.update(steps_done=0, checkpoint_step=None, last_eval_return=None)
+        result = conn.execute(update(Job).where(Job.id.in_(chosen)).values(**values)) if chosen else None
+        return result.rowcount if result is not None else 0
 
 
 def _chosen_jobs(conn: Any, ids: Sequence[int], where: Sequence[str], statuses: Sequence[str]) -> list[int]:

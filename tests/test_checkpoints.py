@@ -267,11 +267,13 @@ def test_a_legacy_checkpoint_is_refused_at_resume_and_render(legacy_blob: bytes,
     job = queue.claim(store, "test")
     hostile = hostile_variants(legacy_blob, marker)["rng.pkl"]
     assert queue.record_progress(store, job, step=128, metrics=[], checkpoint=hostile).held
-    with pytest.raises(LegacyCheckpointError, match="`fa upgrade`") as info:
+    # A database at revision 0003 was upgraded already: the way out is a fresh start, not `fa upgrade`.
+    with pytest.raises(LegacyCheckpointError, match="could not convert it: `fa retry 1 --from-scratch` trains job 1 "
+                                                    "again from step 0") as info:
         storage.resume_point(store, job.id, 128)
     assert "\n" not in str(info.value)
-    assert storage.checkpoint_steps(store, job.id) == [128]  # refused, not dropped: the upgrade converts it
-    with pytest.raises(RenderError, match="old format that holds pickles.*`fa upgrade`"):
+    assert storage.checkpoint_steps(store, job.id) == [128]  # refused, not dropped: nothing is lost unasked
+    with pytest.raises(RenderError, match="old format that holds pickles.*could not convert it; render another job"):
         render_policy(store, job.id, tmp_path / "v.mp4", progress=False)
     assert not marker.exists() and not (tmp_path / "v.mp4").exists()
 
@@ -381,6 +383,57 @@ def test_fa_upgrade_leaves_a_hostile_checkpoint_unconverted_and_never_runs_it(le
     assert rendered.exit_code == 2 and "old format that holds pickles" in rendered.output
     assert "Traceback" not in rendered.output and len(rendered.output.strip().splitlines()) == 1
     assert not marker.exists() and not (tmp_path / "v.mp4").exists()
+
+
+@pytest.mark.slow  # real fa work processes
+def test_an_unconvertible_checkpoint_fails_its_job_once_and_retry_from_scratch_trains_it(
+        legacy_blob: bytes, tmp_path: Path, db_url: str) -> None:
+    """A job whose checkpoint is an old one `fa upgrade` could not convert: the first fa work fails
+    it for good in one line (not queued again to spend an attempt on every run), naming the
+    checkpoint and `fa retry --from-scratch`, which drops its checkpoints and metrics; then it
+    trains from step 0 to exactly its budget."""
+    from conftest import job_row, run_fa, write_spec
+
+    marker = tmp_path / "pwned"
+    assert run_fa("plan", str(write_spec(tmp_path / "spec.toml", timesteps=512)), "--db", db_url).returncode == 0
+    store = open_store(db_url)
+    try:
+        job = queue.claim(store, "test")
+        queue.record_progress(store, job, step=256, metrics=[{"kind": "eval", "timestep": 256, "value": 1.0}],
+                              checkpoint=hostile_variants(legacy_blob, marker)["rng.pkl"])
+        queue.release(store, job)
+    finally:
+        store.dispose()
+    for _ in range(2):  # the second fa work finds nothing to claim: no attempt is spent again
+        work = run_fa("work", "--workers", "1", "--exit-when-empty", "--db", db_url)
+        assert work.returncode == 0 and "Traceback" not in work.stdout + work.stderr, work.stdout + work.stderr
+    row = job_row(db_url)
+    assert (row.status, row.attempts, row.checkpoint_step) == ("failed", 1, 256)
+    assert row.error == ("checkpoint of job 1 at step 256 is in the old format that holds pickles, which fa no longer "
+                         "reads (a pickle can run code), and `fa upgrade` could not convert it: `fa retry 1 "
+                         "--from-scratch` trains job 1 again from step 0 (its checkpoints and metrics dropped)")
+    again = run_fa("retry", "1", "--from-scratch", "--db", db_url)
+    assert again.returncode == 0 and "queued 1 job(s) again, from step 0" in again.stdout, again.stdout + again.stderr
+    row = job_row(db_url)
+    assert (row.status, row.attempts, row.steps_done, row.checkpoint_step) == ("queued", 0, 0, None)
+    store = open_store(db_url, create=False)
+    try:
+        assert storage.checkpoint_steps(store, 1) == []
+    finally:
+        store.dispose()
+    done = run_fa("work", "--workers", "1", "--exit-when-empty", "--db", db_url)
+    assert done.returncode == 0, done.stdout + done.stderr
+    row = job_row(db_url)
+    assert (row.status, row.attempts, row.steps_done) == ("done", 1, 512)
+    store = open_store(db_url, create=False)
+    try:
+        with store.read() as conn:
+            evals = conn.execute(select(Metric.timestep, Metric.value).where(Metric.kind == "eval")
+                                 .order_by(Metric.timestep)).all()
+    finally:
+        store.dispose()
+    assert [e.timestep for e in evals] == [256, 512] and evals[0].value != 1.0  # the old eval row went with it
+    assert not marker.exists()
 
 
 # --- a bad blob is corrupt: the resume falls back and says which checkpoint it used --------------

@@ -241,6 +241,52 @@ def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path, db_ur
     assert resumed_end.state["ppo"] == straight_end.state["ppo"]
 
 
+def test_an_unconvertible_checkpoint_fails_its_own_job_of_a_group_and_the_others_train(tmp_path) -> None:
+    """A job of a group whose checkpoint is an old one `fa upgrade` could not convert is failed for
+    good, in one line that names it and the way out; its sibling trains to its budget as if alone."""
+    from fa_cli import queue
+    from fa_cli.states import Outcome
+    from fa_cli.training.group_run import run_group
+    from test_checkpoints import hostile_variants, pack_legacy, small, trained
+
+    store = queued(f"sqlite:///{tmp_path / 'runs.sqlite'}", [3, 4])
+    old, fine = (queue.claim(store, "test") for _ in range(2))
+    legacy = pack_legacy(*trained(small(), 128), step=128, job_id=old.id, attempt=1)
+    assert queue.record_progress(store, old, step=256, metrics=[], checkpoint=hostile_variants(legacy, tmp_path / "pwned")["rng.pkl"]).held
+    queue.release(store, old)
+    old = queue.claim(store, "test")
+    assert old.checkpoint_step == 256
+    notices: list[tuple[str, int]] = []
+    ended: list[int] = []
+    outcomes = run_group(store, [old, fine], on_notice=lambda line, job_id: notices.append((line, job_id)),
+                         on_end=ended.append, **NO_HEARTBEAT)
+    assert outcomes == [Outcome.FAILED, Outcome.DONE] and ended == [old.id, fine.id]
+    assert [job_id for _, job_id in notices] == [old.id] and "`fa retry 1 --from-scratch`" in notices[0][0]
+    rows = job_rows(store)
+    assert rows[old.id] == ("failed", 1, notices[0][0]) and rows[fine.id][:2] == ("done", 1)
+    alone = queued(f"sqlite:///{tmp_path / 'alone.sqlite'}", [4])
+    (only,) = [queue.claim(alone, "test")]
+    run_job_alone(alone, only)
+    assert_same_run(final(store, fine.id), final(alone, only.id))
+    assert not (tmp_path / "pwned").exists()
+
+
+def job_rows(store) -> dict:
+    from sqlalchemy import select
+
+    from fa_cli.db.models import Job
+
+    with store.read() as conn:
+        return {r.id: (r.status, r.attempts, r.error) for r in conn.execute(select(Job.id, Job.status, Job.attempts, Job.error))}
+
+
+def run_job_alone(store, job) -> None:
+    from fa_cli.states import Outcome
+    from fa_cli.training.run import run_job
+
+    assert run_job(store, job, **NO_HEARTBEAT) is Outcome.DONE
+
+
 def planned(cfg: JobConfig):
     from fa_cli.planning.spec import PlannedJob
 

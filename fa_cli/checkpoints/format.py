@@ -53,7 +53,6 @@ if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecEnv
 
 FORMAT = 2
-UPGRADE_HINT = "`fa upgrade` converts such checkpoints (and names any it cannot)"
 # PPO's attributes that a resume carries over (SB3's load restores them from its data section).
 PPO_COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_num_timesteps_at_start", "_total_timesteps",
                 "_current_progress_remaining")
@@ -228,9 +227,10 @@ def unpack_checkpoint(blob: bytes, sha256: str, *, job_id: int, step: int) -> Lo
         with zipfile.ZipFile(io.BytesIO(blob)) as archive:
             names = set(archive.namelist())
             if "model.zip" in names:
+                # Only a database at revision 0003 is read, and its upgrade converted every one it could.
                 raise LegacyCheckpointError(
                     f"{where} is in the old format that holds pickles, which fa no longer reads "
-                    f"(a pickle can run code): {UPGRADE_HINT}"
+                    "(a pickle can run code), and `fa upgrade` could not convert it"
                 )
             state = json.loads(archive.read("state.json"))
             if not isinstance(state, dict) or state.get("format") != FORMAT:

@@ -135,7 +135,7 @@ def resume_point(store: Store, job_id: int, durable_step: int | None) -> ResumeP
     previous one tried. A format-1 one is refused, not dropped.
 
     :param durable_step: the job's ``checkpoint_step`` when claimed (None: none)
-    :raises LegacyCheckpointError: the checkpoint to resume from holds pickles
+    :raises LegacyCheckpointError: the checkpoint to resume from holds pickles (the message says what to do)
     """
     point = ResumePoint(None)
     if durable_step is None:
@@ -147,8 +147,11 @@ def resume_point(store: Store, job_id: int, durable_step: int | None) -> ResumeP
             blob, sha = load_checkpoint(store, job_id, step)
             point.checkpoint = unpack_checkpoint(blob, sha, job_id=job_id, step=step)
             return point
-        except LegacyCheckpointError:
-            raise
+        except LegacyCheckpointError as exc:  # another attempt would meet it again: the job is failed for good
+            raise LegacyCheckpointError(
+                f"{exc}: `fa retry {job_id} --from-scratch` trains job {job_id} again from step 0 "
+                "(its checkpoints and metrics dropped)"
+            ) from None
         except CheckpointMissing:
             continue
         except CheckpointError as exc:

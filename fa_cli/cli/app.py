@@ -303,11 +303,13 @@ def tensorboard_command(
 def retry(
     jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to queue again.", callback=_ids_in_range)] = None,
     failed: Annotated[bool, typer.Option("--failed", help="Queue every failed job again.")] = False,
+    from_scratch: Annotated[bool, typer.Option(
+        "--from-scratch", help="Drop their checkpoints and metrics: they train again from step 0.")] = False,
     db: DbOption = None,
 ) -> None:
     """Queue failed or cancelled jobs again, with fresh attempts (they resume from their checkpoints)."""
-    count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed)
-    console.print(f"queued {count} job(s) again", soft_wrap=True)
+    count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed, from_scratch=from_scratch)
+    console.print(f"queued {count} job(s) again" + (", from step 0" if from_scratch and count else ""), soft_wrap=True)
 
 
 @app.command()

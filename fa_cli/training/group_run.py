@@ -22,6 +22,7 @@ from fa_cli.checkpoints.storage import resume_point
 from fa_cli.training.agent import build_model, load_model, restore_rng
 from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
 from fa_cli.envs import build_vec_env, env_seed
+from fa_cli.errors import LegacyCheckpointError
 from fa_cli.leases import LeaseThread
 from fa_cli.nets import native
 from fa_cli.training.grouped import GroupedPPO, Seed
@@ -88,7 +89,8 @@ def run_group(
     :param on_notice: gets one line and the job's id when a resume skipped an unreadable checkpoint
     :param on_checkpoint: gets the step of each checkpoint the database took
     :param on_end: gets a job's id the moment its outcome is set (its attempt in the group is over)
-    :returns: each job's outcome, in the order of ``jobs``
+    :returns: each job's outcome, in the order of ``jobs``; a job whose checkpoint no fa reads (an old
+        one `fa upgrade` could not convert) is failed for good, with its line, and the others train on
     :raises Exception: whatever setting up or training raised; every job of the group is then
         the caller's to record as a failed attempt
     """
@@ -97,32 +99,42 @@ def run_group(
                for job in jobs]
     try:
         for member in members:
-            _set_up(store, member, should_stop, lease_seconds, heartbeat_seconds, checkpoint_seconds, on_progress, on_notice)
+            try:
+                _set_up(store, member, should_stop, lease_seconds, heartbeat_seconds, checkpoint_seconds, on_progress, on_notice)
+            except LegacyCheckpointError as exc:  # this job's alone, and another attempt would meet it again
+                _fail_for_good(store, member, str(exc), on_notice, on_end)
+        ended = on_end or (lambda _job_id: None)
         while True:
-            running = [m for m in members if m.outcome is None]
-            if not running:
-                break
-            for member in running:
+            for member in [m for m in members if m.outcome is None]:
                 assert member.targets is not None and member.seed is not None
                 while member.targets and member.targets[0] <= member.seed.model.num_timesteps:
                     member.targets.pop(0)
                 if not member.targets:
                     member.outcome = Outcome.DONE
-                    if on_end is not None:
-                        on_end(member.job.id)
-            running = [m for m in running if m.outcome is None]
+                    ended(member.job.id)
+            running = [m for m in members if m.outcome is None]
             if not running:
                 break
             GroupedPPO([m.seed for m in running]).learn([m.targets[0] for m in running])
             for member in running:
                 member.outcome = _after_chunk(store, member, lease_seconds, checkpoint_seconds, on_checkpoint)
-                if member.outcome is not None and on_end is not None:
-                    on_end(member.job.id)
+                if member.outcome is not None:
+                    ended(member.job.id)
         return [m.outcome for m in members]
     finally:
         for member in members:
             member.train_env.close()
             member.eval_env.close()
+
+
+def _fail_for_good(store: Store, member: _Member, error: str, on_notice: Callable[[str, int], None] | None,
+                   on_end: Callable[[int], None] | None) -> None:
+    queue.fail(store, member.job, error, for_good=True)
+    member.outcome = Outcome.FAILED
+    if on_notice is not None:
+        on_notice(error, member.job.id)
+    if on_end is not None:
+        on_end(member.job.id)
 
 
 def _set_up(store: Store, member: _Member, should_stop: Callable[[], bool], lease_seconds: float, heartbeat_seconds: float,

@@ -126,7 +126,9 @@ def load_side(store: Store, job: JobInfo, config: JobConfig, step: int) -> Side:
             f"job {job.id}'s checkpoint at step {step} was just replaced by a newer one; run render-policy again"
         ) from None
     except LegacyCheckpointError as exc:
-        raise RenderError(str(exc)) from None
+        others = [s for s in storage.checkpoint_steps(store, job.id) if s != step]
+        hint = f"try --checkpoint {others[0]}, or render another job" if others else "render another job"
+        raise RenderError(f"{exc}; {hint}") from None
     except CheckpointError as exc:
         others = [s for s in storage.checkpoint_steps(store, job.id) if s != step]
         hint = f"; try --checkpoint {others[0]}" if others else ""

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from fa_cli.db.engine import read_only_reason
-from fa_cli.errors import DatabaseReplaced, WorkerStop
+from fa_cli.errors import DatabaseReplaced, LegacyCheckpointError, WorkerStop
 
 T = TypeVar("T")
 
@@ -328,6 +328,12 @@ class FaultGuard:
                         f"the database stayed unusable for {self.elapsed():.0f}s ({self.explain(reason)}) while {doing}"
                     ) from None
                 self.wait(self.note(reason, doing=doing))
+
+
+def for_good(exc: BaseException) -> bool:
+    """Whether another attempt would fail the same way (a checkpoint no fa reads): fail the job now,
+    with its one line, instead of spending its attempts on every run."""
+    return any(isinstance(e, LegacyCheckpointError) for e in _chain(exc))
 
 
 def describe(exc: BaseException) -> Any:

@@ -314,9 +314,11 @@ class Worker:
         if kind == "replaced":
             raise faults.replaced(exc) from None
         if kind != "infra":
-            detail = traceback.format_exc(limit=-3)
-            status = self.guard.retry(faults.with_reserve(self.reserve, lambda: queue.fail(self.store, job, f"{error}\n{detail}")),
-                                      doing=f"recording job {job.id}'s failure")
+            final = faults.for_good(exc)  # then its one line says it all, and no attempt is spent again
+            error = str(exc) if final else error
+            stored = error if final else f"{error}\n{traceback.format_exc(limit=-3)}"
+            status = self.guard.retry(faults.with_reserve(self.reserve, lambda: queue.fail(
+                self.store, job, stored, for_good=final)), doing=f"recording job {job.id}'s failure")
             self.send("finished", job=job.id, outcome=f"error ({status})", error=error)
             return Outcome.FAILED, 0.0, error
         backoff = self.guard.note(error, doing=f"running job {job.id}")
@@ -359,7 +361,8 @@ def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float,
             raise  # what it would record would go to the lost file too
         error = faults.first_line(exc)
         log.append(traceback.format_exc())
-        queue.fail(store, job, f"{error}\n{traceback.format_exc(limit=-3)}")
+        final = faults.for_good(exc)
+        queue.fail(store, job, error if final else f"{error}\n{traceback.format_exc(limit=-3)}", for_good=final)
         outcome = Outcome.FAILED
     log.append(_stamp(owner, outcome))
     queue.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log))
