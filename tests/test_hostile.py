@@ -223,26 +223,37 @@ def test_a_bad_row_fails_only_its_own_job(tmp_path: Path, db_url: str) -> None:
 
 
 def test_reading_commands_skip_and_name_bad_rows(tmp_path: Path, db_url: str) -> None:
+    """status and report leave out the rows fa cannot read and name each in one line; the good
+    rows are shown and reported as ever."""
+    import json
+
+    import fa_cli
+
     spec = tmp_path / "spec.toml"
     spec.write_text(LUNAR_SPEC.format(name='"p"').replace("seeds = [0]", "seeds = [0, 1, 2]"))
     assert run_fa("plan", str(spec), "--db", db_url).returncode == 0
-    raw_sql(db_url, "UPDATE jobs SET status = 'bogus' WHERE id = 1")
+    assert fa_cli.run_job(db_url) == fa_cli.JobResult(job_id=1, outcome="done")  # a job the report can show
+    raw_sql(db_url, "UPDATE jobs SET status = 'bogus' WHERE id = 2")
+    named = ["skipped job 2: status 'bogus' is not one of queued, running, done, failed, cancelled"]
     if db_url.startswith("sqlite"):  # only SQLite stores text in an integer column
-        raw_sql(db_url, "UPDATE jobs SET steps_done = 'abc', status = 'running' WHERE id = 2")
+        raw_sql(db_url, "UPDATE jobs SET steps_done = 'abc', status = 'running' WHERE id = 3")
+        named.append("skipped job 3: steps_done 'abc' is not an integer")
     shown = run_fa("status", "--db", db_url)
     assert shown.returncode == 0, shown.stderr
-    assert "job 1 (status 'bogus')" in shown.stdout
-    bad = 2 if db_url.startswith("sqlite") else 1
-    assert f"skipped {bad} bad job row(s)" in shown.stdout
-    as_json = run_fa("status", "--json", "--db", db_url)
-    import json
-
-    snapshot = json.loads(as_json.stdout)
-    assert snapshot["totals"]["queued"] == 3 - bad and len(snapshot["skipped"]) == bad
+    assert [line for line in shown.stdout.splitlines() if line.startswith("skipped")] == named, shown.stdout
+    snapshot = json.loads(run_fa("status", "--json", "--db", db_url).stdout)
+    assert snapshot["totals"]["done"] == 1 and sum(snapshot["totals"].values()) == 3 - len(named)
+    assert ["skipped " + name for name in snapshot["skipped"]] == named
     report = run_fa("report", "--db", db_url, "--out", str(tmp_path / "rep"))
-    assert report.returncode == 2 and "Traceback" not in report.stderr  # no metrics yet: one line
+    assert report.returncode == 0, report.stdout + report.stderr
+    assert [line for line in report.stdout.splitlines() if line.startswith("skipped")] == named, report.stdout
+    index = (tmp_path / "rep" / "index.md").read_text()
+    assert all(f"- skipped `{line.removeprefix('skipped ')}`" in index for line in named), index
     if db_url.startswith("sqlite"):
-        one_line(run_fa("render-policy", "2", "--db", db_url, "--out", str(tmp_path / "x.mp4")), "steps_done 'abc'")
+        one_line(run_fa("render-policy", "3", "--db", db_url, "--out", str(tmp_path / "x.mp4")), "steps_done 'abc'")
+    raw_sql(db_url, "UPDATE jobs SET status = 'bogus'")  # no row left that fa can read: one line that says so
+    one_line(run_fa("report", "--db", db_url, "--out", str(tmp_path / "none")),
+             "no job row", "that fa can read: skipped job 1: status 'bogus'", "and 2 more (`fa status` names them)")
 
 
 # --- 7, 8, 11, 12: what a database path or file may be ------------------------------------------

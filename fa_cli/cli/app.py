@@ -22,7 +22,7 @@ from rich.table import Table
 
 import fa_cli
 from fa_cli.untrusted import shown
-from fa_cli.cli.display import LiveDisplay, print_logs, print_status
+from fa_cli.cli.display import LiveDisplay, print_logs, print_skipped_rows, print_status
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
     DEFAULT_HEARTBEAT_SECONDS,
@@ -415,6 +415,7 @@ def report(
     from fa_cli.report.tables import cost_line
 
     result = fa_cli.report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
+    print_skipped_rows(result.skipped_rows, console, listed_by=f"{result.out_dir}/index.md")
     print_summary(result, console)
     if result.claims:
         print_claims(result, console)

@@ -19,19 +19,29 @@ from rich.table import Table
 from rich.text import Text
 
 from fa_cli.states import JOB_STATES
-from fa_cli.untrusted import shown
+from fa_cli.untrusted import plain, shown
 from fa_cli.watch.progress import QueueProgress, eta_text, steps_text
 from fa_cli.watch.status import short_condition
 from fa_cli.workers.pool import WorkerEvents
 
+SKIPPED_LINES = 10  # bad rows named one line each; the rest counted in one more
+
+
+def print_skipped_rows(names: list[str], console: Console, *, listed_by: str) -> None:
+    """One line per job row a reading command left out (``skipped job 7: steps_done 'abc' is not an integer``)."""
+    for name in names[:SKIPPED_LINES]:
+        console.print(Text("skipped ", style="yellow") + Text(plain(name, limit=None)), soft_wrap=True)
+    if len(names) > SKIPPED_LINES:
+        console.print(Text(f"skipped {len(names) - SKIPPED_LINES} more bad job rows ({listed_by} lists them all)",
+                           style="yellow"), soft_wrap=True)
+    if names:
+        console.print(Text("(a bad row is a hand edit or another program's write: fix it in the database, or restore a backup)"),
+                      soft_wrap=True)
+
+
 def print_status(snapshot: dict[str, Any], console: Console) -> None:
     """Render a snapshot as rich tables."""
-    if snapshot.get("skipped"):
-        names = snapshot["skipped"]
-        shown_names = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
-        console.print(f"[yellow]skipped {len(names)} bad job row(s):[/] {shown(shown_names, limit=None)} "
-                      "(a hand edit or another program's write; `fa cancel JOB` or fix the row)", highlight=False,
-                      soft_wrap=True)
+    print_skipped_rows(snapshot.get("skipped") or [], console, listed_by="`fa status --json`")
     if not snapshot["phases"]:
         console.print("no jobs yet: `fa plan SPEC` adds some")
         return

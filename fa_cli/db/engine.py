@@ -144,7 +144,8 @@ def sound_job(store: Store) -> Any:
 
 
 def unsound_jobs(store: Store) -> list[str]:
-    """The rows :func:`sound_job` leaves out, each as ``job N (field 'value')``, for a reading command to name."""
+    """The rows :func:`sound_job` leaves out, each as ``job N: field 'value' is not ...``, for a reading
+    command to name (``skipped job 7: steps_done 'abc' is not an integer``)."""
     from sqlalchemy import not_, select, type_coerce
 
     names = ("status", *_COUNTED, "checkpoint_step")
@@ -160,7 +161,9 @@ def unsound_jobs(store: Store) -> list[str]:
             bad = value not in JOB_STATES if name == "status" else not (
                 value is None and name == "checkpoint_step" or isinstance(value, int) and not isinstance(value, bool))
             if bad:
-                found.append(f"job {row.id} ({name} {cut(plain(value, one_line=True), 40)!r})")
+                shown = "NULL" if value is None else repr(cut(plain(value, one_line=True), 40))
+                what = f"one of {', '.join(JOB_STATES)}" if name == "status" else "an integer"
+                found.append(f"job {row.id}: {name} {shown} is not {what}")
                 break
     return found
 

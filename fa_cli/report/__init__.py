@@ -44,7 +44,7 @@ from fa_cli.report.stats import ConditionSummary, mark_collapsed, summarize
 from fa_cli.report.tables import (
     print_claims, print_summary, write_index, write_ranking, write_tables, write_versus,
 )
-from fa_cli.db.engine import Store, open_store
+from fa_cli.db.engine import Store, open_store, unsound_jobs
 
 __all__ = [
     "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report", "print_claims",
@@ -72,6 +72,8 @@ class ReportResult:
     :param compute: what each env and arch's jobs cost (:func:`load_compute`)
     :param busy_seconds: wall time during which at least one attempt ran
     :param sittings: the run's stretches between stops (:func:`load_sittings`)
+    :param skipped_rows: the job rows left out because fa cannot read them, one line each
+        (:func:`fa_cli.db.engine.unsound_jobs`)
     """
 
     db: str
@@ -91,6 +93,7 @@ class ReportResult:
     compute: list[ComputeGroup] = field(default_factory=list)
     busy_seconds: float = 0.0
     sittings: list[Sitting] = field(default_factory=list)
+    skipped_rows: list[str] = field(default_factory=list)
 
 
 def build_report(
@@ -163,7 +166,7 @@ def build_report(
         skipped=skipped, tables=[], index=out_dir / "index.md", status_counts=status_counts,
         failed_jobs=failed_jobs, attention_job=attention.run.job_id if attention else None, seconds=0.0,
         provenance=load_provenance(store), claims=claim_results,
-        compute=compute, busy_seconds=busy_seconds, sittings=load_sittings(store),
+        compute=compute, busy_seconds=busy_seconds, sittings=load_sittings(store), skipped_rows=unsound_jobs(store),
     )
     result.tables = write_tables(result, smoothing)
     versus = write_versus(result)

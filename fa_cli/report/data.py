@@ -28,7 +28,7 @@ from fa_cli.config import NoiseConfig
 from fa_cli.errors import FaError
 from fa_cli.planning.estimate import ESTIMATED, RateModel, measured_rates, measured_totals, planned_rate, rate_group
 from fa_cli.states import Outcome
-from fa_cli.db.engine import Store, sound_job
+from fa_cli.db.engine import Store, sound_job, unsound_jobs
 from fa_cli.db.models import Attempt, Job, Metric
 
 METRICS = ("eval", "train")
@@ -170,6 +170,10 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             ).where(sound_job(store)).order_by(Job.id)
         ).all()
         if not job_rows:
+            bad = unsound_jobs(store)
+            if bad:
+                raise ReportError(f"no job row in {url} that fa can read: skipped {bad[0]}"
+                                  + (f" and {len(bad) - 1} more (`fa status` names them)" if len(bad) > 1 else ""))
             raise ReportError(f"no jobs in {url}: run `fa plan SPEC` and then `fa work` first")
         eval_rows = conn.execute(
             select(

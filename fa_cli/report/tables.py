@@ -97,6 +97,14 @@ def _md_cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
+def _skipped_row_lines(result: ReportResult) -> list[str]:
+    """The job rows the report left out, as fa cannot read them (as code: the text is the database's)."""
+    if not result.skipped_rows:
+        return []
+    return ["Left out, as fa cannot read their rows:", "",
+            *(f"- skipped `{name.replace('`', chr(39))}`" for name in result.skipped_rows), ""]
+
+
 def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
     """Write ``summary.md``, ``summary.csv`` and ``summary.json``; returns their paths."""
     out = result.out_dir
@@ -403,15 +411,9 @@ def write_index(result: ReportResult, smoothing: int) -> None:
     curves = "eval returns" if result.metric == "eval" else f"training episode returns ({TRAIN_BINS} bins per run)"
     if smoothing > 1:
         curves += f", moving average of {smoothing} points"
-    lines = [
-        "# fa report",
-        "",
-        f"Database `{result.db}`. Learning curves show {curves}. Jobs: "
-        + ", ".join(f"{n} {s}" for s, n in result.status_counts.items()) + ".",
-        "",
-        "## Figures",
-        "",
-    ]
+    jobs = ", ".join(f"{n} {s}" for s, n in result.status_counts.items())
+    lines = ["# fa report", "", f"Database `{result.db}`. Learning curves show {curves}. Jobs: {jobs}.", "",
+             *_skipped_row_lines(result), "## Figures", ""]
     for name, paths in result.figures.items():
         links = " · ".join(f"[{p.suffix[1:].upper()}]({p.name})" for p in paths)
         lines.append(f"- **{name}** ({links}): {_figure_note(name)}.")

@@ -237,7 +237,7 @@ def _find_job(store: Store, job_id: int) -> JobInfo:
         ).first()
     if row is None:
         raise RenderError(f"no job with id {job_id}; `fa status` lists the jobs")
-    bad = [name for name in unsound_jobs(store) if name.startswith(f"job {job_id} (")]
+    bad = [name for name in unsound_jobs(store) if name.startswith(f"job {job_id}: ")]
     if bad:
         raise RenderError(f"{bad[0]}: the row is not one fa wrote (a hand edit?); fix it or render another job")
     return JobInfo(row.id, row.env_id, row.status, int(row.steps_done or 0), row.timesteps, row.config)
