@@ -252,8 +252,10 @@ def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
     now = db_epoch()
     taken: list[ClaimedJob] = []
     with store.write() as conn:
-        candidates = conn.execute(
-            select(Job.id, Job.config)
+        candidates = conn.execute(  # as text, and checked: a row fa cannot train is left for its own claim to fail
+            select(Job.id, type_coerce(Job.config, Text).label("config"),
+                   type_coerce(Job.checkpoint_step, Text).label("checkpoint_step"),
+                   type_coerce(Job.noisy_positions, Text).label("noisy_positions"))
             .where(_claimable(now), Job.condition == job.config.condition, Job.id != job.id,
                    Job.attempts < Job.max_attempts)
             .order_by(Job.priority.desc(), Job.id)
@@ -261,8 +263,11 @@ def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
         for candidate in candidates:
             if len(taken) == limit:
                 break
-            theirs = {k: v for k, v in JobConfig.from_dict(candidate.config).to_dict().items() if k not in ("seed", "phase")}
-            if theirs != mine:
+            try:
+                config, checkpoint_step, positions = checked_row(candidate)
+            except ValueError:
+                continue
+            if {k: v for k, v in config.to_dict().items() if k not in ("seed", "phase")} != mine:
                 continue
             row = conn.execute(
                 update(Job)
@@ -275,11 +280,11 @@ def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
                     heartbeat_at=now,
                     started_at=func.coalesce(Job.started_at, now),
                 )
-                .returning(Job.id, Job.config, Job.attempts, Job.checkpoint_step, Job.noisy_positions)
+                .returning(Job.id, Job.attempts)
             ).first()
             if row is not None:
-                taken.append(ClaimedJob(id=row.id, config=JobConfig.from_dict(row.config), attempt=row.attempts, owner=owner,
-                                        checkpoint_step=row.checkpoint_step, noisy_positions=tuple(row.noisy_positions or ())))
+                taken.append(ClaimedJob(id=row.id, config=config, attempt=row.attempts, owner=owner,
+                                        checkpoint_step=checkpoint_step, noisy_positions=positions))
     return taken
 
 

@@ -418,6 +418,34 @@ def test_siblings_are_the_claimable_jobs_that_differ_only_in_the_seed(tmp_path) 
     assert first.config.engine == "grouped" and first.config.key == replace(base, engine="sb3").key
 
 
+def test_a_sibling_whose_row_cannot_be_trained_is_left_for_its_own_claim(tmp_path, db_url) -> None:
+    """A queued seed whose config fa cannot read (a newer fa's key; on SQLite, not JSON at all) is
+    no sibling: the group is claimed without it, and its own claim fails it in one line."""
+    from dataclasses import replace
+
+    from sqlalchemy import text
+
+    from fa_cli import queue
+    from fa_cli.db.engine import open_store
+    from fa_cli.planning.spec import PlannedJob
+
+    store = open_store(db_url)
+    base = replace(tiny_job(0), engine="grouped")
+    queue.add_jobs(store, [PlannedJob.of(replace(base, seed=s)) for s in range(4)])
+    with store.write() as conn:
+        if store.is_sqlite:
+            conn.execute(text("UPDATE jobs SET config = json_set(config, '$.newer_field', 1) WHERE id = 2"))
+            conn.execute(text("UPDATE jobs SET config = 'not json {' WHERE id = 3"))
+        else:
+            conn.execute(text("UPDATE jobs SET config = (config::jsonb || '{\"newer_field\": 1}')::json WHERE id IN (2, 3)"))
+    first = queue.claim(store, "test")
+    assert [j.id for j in queue.claim_siblings(store, "test", first, 3)] == [4]
+    for job_id in (2, 3):
+        bad = queue.claim(store, "test")
+        assert bad.id == job_id and bad.invalid is not None and "\n" not in bad.invalid
+    store.dispose()
+
+
 def test_a_group_checkpoints_between_eval_points_when_checkpoints_are_due(tmp_path) -> None:
     """With checkpoint_seconds, each job also checkpoints at the rollout boundaries between its eval
     points (0 s: at every one), without evaluating there, as run_job does."""
