@@ -252,8 +252,10 @@ def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
     now = db_epoch()
     taken: list[ClaimedJob] = []
     with store.write() as conn:
-        candidates = conn.execute(
-            select(Job.id, Job.config)
+        candidates = conn.execute(  # as text, and checked: a row fa cannot train is left for its own claim to fail
+            select(Job.id, type_coerce(Job.config, Text).label("config"),
+                   type_coerce(Job.checkpoint_step, Text).label("checkpoint_step"),
+                   type_coerce(Job.noisy_positions, Text).label("noisy_positions"))
             .where(_claimable(now), Job.condition == job.config.condition, Job.id != job.id,
                    Job.attempts < Job.max_attempts)
             .order_by(Job.priority.desc(), Job.id)
@@ -261,8 +263,11 @@ def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
         for candidate in candidates:
             if len(taken) == limit:
                 break
-            theirs = {k: v for k, v in JobConfig.from_dict(candidate.config).to_dict().items() if k not in ("seed", "phase")}
-            if theirs != mine:
+            try:
+                config, checkpoint_step, positions = checked_row(candidate)
+            except ValueError:
+                continue
+            if {k: v for k, v in config.to_dict().items() if k not in ("seed", "phase")} != mine:
                 continue
             row = conn.execute(
                 update(Job)
@@ -275,11 +280,11 @@ def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
                     heartbeat_at=now,
                     started_at=func.coalesce(Job.started_at, now),
                 )
-                .returning(Job.id, Job.config, Job.attempts, Job.checkpoint_step, Job.noisy_positions)
+                .returning(Job.id, Job.attempts)
             ).first()
             if row is not None:
-                taken.append(ClaimedJob(id=row.id, config=JobConfig.from_dict(row.config), attempt=row.attempts, owner=owner,
-                                        checkpoint_step=row.checkpoint_step, noisy_positions=tuple(row.noisy_positions or ())))
+                taken.append(ClaimedJob(id=row.id, config=config, attempt=row.attempts, owner=owner,
+                                        checkpoint_step=checkpoint_step, noisy_positions=positions))
     return taken
 
 
@@ -405,15 +410,19 @@ def release(store: Store, job: ClaimedJob, *, cancelled: bool = False) -> None:
         )
 
 
-def fail(store: Store, job: ClaimedJob, error: str) -> str:
-    """Record a failed attempt: ``queued`` again while attempts remain, else ``failed``. Returns the new status."""
+def fail(store: Store, job: ClaimedJob, error: str, *, for_good: bool = False) -> str:
+    """Record a failed attempt: ``queued`` again while attempts remain, else ``failed``. Returns the new status.
+
+    :param for_good: ``failed`` now, whatever attempts remain: another attempt would fail the same way
+    """
     now = db_epoch()
     with store.write() as conn:
         row = conn.execute(
             update(Job)
             .where(_owned(job.id, job.owner))
             .values(
-                status=case((Job.attempts >= Job.max_attempts, JobStatus.FAILED), else_=JobStatus.QUEUED),
+                status=JobStatus.FAILED if for_good else case((Job.attempts >= Job.max_attempts, JobStatus.FAILED),
+                                                              else_=JobStatus.QUEUED),
                 error=error,
                 lease_owner=None,
                 lease_expires_at=None,
@@ -433,8 +442,12 @@ def _select_ids(conn: Any, ids: Sequence[int]) -> list[int]:
     return list(ids)
 
 
-def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False) -> int:
-    """Queue failed or cancelled jobs again with fresh attempts. Returns how many were queued."""
+def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False, from_scratch: bool = False) -> int:
+    """Queue failed or cancelled jobs again with fresh attempts. Returns how many were queued.
+
+    :param from_scratch: also drop their checkpoints and metrics, so they train again from step 0
+        (a checkpoint no fa can read, such as an old one `fa upgrade` could not convert)
+    """
     if not ids and not failed:
         raise QueueError("name job ids or pass --failed")
     with store.write() as conn:
@@ -443,12 +456,15 @@ def retry(store: Store, ids: Sequence[int] = (), *, failed: bool = False) -> int
             target = and_(target, Job.id.in_(_select_ids(conn, ids)))
         else:
             target = Job.status == JobStatus.FAILED
-        result = conn.execute(
-            update(Job)
-            .where(target)
-            .values(status=JobStatus.QUEUED, attempts=0, error=None, cancel_requested=False, finished_at=None)
-        )
-        return result.rowcount
+        chosen = list(conn.execute(select(Job.id).where(target)).scalars())
+        values: dict[str, Any] = {"status": JobStatus.QUEUED, "attempts": 0, "error": None, "cancel_requested": False,
+                                  "finished_at": None}
+        if from_scratch and chosen:
+            conn.execute(delete(Checkpoint).where(Checkpoint.job_id.in_(chosen)))
+            conn.execute(delete(Metric).where(Metric.job_id.in_(chosen)))
+            values.update(steps_done=0, checkpoint_step=None, last_eval_return=None)
+        result = conn.execute(update(Job).where(Job.id.in_(chosen)).values(**values)) if chosen else None
+        return result.rowcount if result is not None else 0
 
 
 def _chosen_jobs(conn: Any, ids: Sequence[int], where: Sequence[str], statuses: Sequence[str]) -> list[int]:

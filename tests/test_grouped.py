@@ -211,7 +211,7 @@ def metric_rows(store, job_id: int, kind: str) -> list:
 
 
 @pytest.mark.slow
-def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path) -> None:
+def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path, db_url) -> None:
     """Of a group of two, one is cancelled at its first checkpoint and the other finishes; retried, the
     cancelled one resumes from its checkpoint in a group with a fresh job, and ends at exactly its
     budget as it ends trained straight through alone."""
@@ -221,7 +221,7 @@ def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path) -> No
     from fa_cli.states import Outcome
     from fa_cli.training.run import run_job
 
-    store = queued(f"sqlite:///{tmp_path / 'runs.sqlite'}", [3, 4])
+    store = queued(db_url, [3, 4])
     first, second = (queue.claim(store, "test") for _ in range(2))
     assert queue.cancel(store, [first.id]) == (0, 1)  # running: seen at its first checkpoint
     assert run_group(store, [first, second], **NO_HEARTBEAT) == [Outcome.CANCELLED, Outcome.DONE]
@@ -239,6 +239,52 @@ def test_a_cancelled_job_leaves_its_group_and_resumes_in_another(tmp_path) -> No
     # A resume starts fresh episodes, so the weights differ from then on; the RNG draws do not.
     assert torch.equal(resumed_end.rng["torch"], straight_end.rng["torch"])
     assert resumed_end.state["ppo"] == straight_end.state["ppo"]
+
+
+def test_an_unconvertible_checkpoint_fails_its_own_job_of_a_group_and_the_others_train(tmp_path) -> None:
+    """A job of a group whose checkpoint is an old one `fa upgrade` could not convert is failed for
+    good, in one line that names it and the way out; its sibling trains to its budget as if alone."""
+    from fa_cli import queue
+    from fa_cli.states import Outcome
+    from fa_cli.training.group_run import run_group
+    from test_checkpoints import hostile_variants, pack_legacy, small, trained
+
+    store = queued(f"sqlite:///{tmp_path / 'runs.sqlite'}", [3, 4])
+    old, fine = (queue.claim(store, "test") for _ in range(2))
+    legacy = pack_legacy(*trained(small(), 128), step=128, job_id=old.id, attempt=1)
+    assert queue.record_progress(store, old, step=256, metrics=[], checkpoint=hostile_variants(legacy, tmp_path / "pwned")["rng.pkl"]).held
+    queue.release(store, old)
+    old = queue.claim(store, "test")
+    assert old.checkpoint_step == 256
+    notices: list[tuple[str, int]] = []
+    ended: list[int] = []
+    outcomes = run_group(store, [old, fine], on_notice=lambda line, job_id: notices.append((line, job_id)),
+                         on_end=ended.append, **NO_HEARTBEAT)
+    assert outcomes == [Outcome.FAILED, Outcome.DONE] and ended == [old.id, fine.id]
+    assert [job_id for _, job_id in notices] == [old.id] and "`fa retry 1 --from-scratch`" in notices[0][0]
+    rows = job_rows(store)
+    assert rows[old.id] == ("failed", 1, notices[0][0]) and rows[fine.id][:2] == ("done", 1)
+    alone = queued(f"sqlite:///{tmp_path / 'alone.sqlite'}", [4])
+    (only,) = [queue.claim(alone, "test")]
+    run_job_alone(alone, only)
+    assert_same_run(final(store, fine.id), final(alone, only.id))
+    assert not (tmp_path / "pwned").exists()
+
+
+def job_rows(store) -> dict:
+    from sqlalchemy import select
+
+    from fa_cli.db.models import Job
+
+    with store.read() as conn:
+        return {r.id: (r.status, r.attempts, r.error) for r in conn.execute(select(Job.id, Job.status, Job.attempts, Job.error))}
+
+
+def run_job_alone(store, job) -> None:
+    from fa_cli.states import Outcome
+    from fa_cli.training.run import run_job
+
+    assert run_job(store, job, **NO_HEARTBEAT) is Outcome.DONE
 
 
 def planned(cfg: JobConfig):
@@ -283,8 +329,13 @@ def job_table(db: str) -> list:
     from fa_cli.db.engine import open_store
     from fa_cli.db.models import Job
 
-    with open_store(db).read() as conn:
-        return conn.execute(select(Job.id, Job.arch, Job.status, Job.steps_done, Job.timesteps, Job.attempts).order_by(Job.id)).all()
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            return conn.execute(select(Job.id, Job.arch, Job.status, Job.steps_done, Job.timesteps, Job.attempts)
+                                .order_by(Job.id)).all()
+    finally:
+        store.dispose()
 
 
 def attempt_rows(db: str) -> list:
@@ -293,12 +344,16 @@ def attempt_rows(db: str) -> list:
     from fa_cli.db.engine import open_store
     from fa_cli.db.models import Attempt
 
-    with open_store(db).read() as conn:
-        return conn.execute(select(Attempt.job_id, Attempt.outcome, Attempt.provenance).order_by(Attempt.id)).all()
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            return conn.execute(select(Attempt.job_id, Attempt.outcome, Attempt.provenance).order_by(Attempt.id)).all()
+    finally:
+        store.dispose()
 
 
 @pytest.mark.slow
-def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_after_kill_9(tmp_path, sqlite_url) -> None:
+def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_after_kill_9(tmp_path, db_url) -> None:
     """A worker claims the three seeds of a condition together (the other arch's seeds are a group of
     their own); killed with -9 after a checkpoint, the next worker resumes every job from its own
     checkpoint, and each ends at exactly its budget with each eval point once."""
@@ -313,7 +368,7 @@ def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_a
     from fa_cli.db.engine import open_store
     from fa_cli.db.models import Metric
 
-    db = sqlite_url
+    db = db_url
     plan_grouped(tmp_path, db, timesteps=2048)  # rollouts of 256, evals at 512, 1024, 1536, 2048
     worker = subprocess.Popen([*FA, "work", "--db", db, "--workers", "1", *FAST_LEASE], cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -328,11 +383,15 @@ def test_fa_work_trains_the_seeds_of_a_condition_as_one_group_and_resumes_each_a
     rows = job_table(db)
     assert all(r.status == "done" and r.steps_done == r.timesteps == 2048 for r in rows), rows
     assert [r.attempts for r in rows] == [2, 2, 2, 1, 1, 1]
-    with open_store(db).read() as conn:
-        for r in rows:
-            steps = conn.execute(select(Metric.timestep).where(Metric.job_id == r.id, Metric.kind == "eval")
-                                 .order_by(Metric.id)).scalars().all()
-            assert steps == [512, 1024, 1536, 2048]  # each once, none missing
+    store = open_store(db, create=False)
+    try:
+        with store.read() as conn:
+            for r in rows:
+                steps = conn.execute(select(Metric.timestep).where(Metric.job_id == r.id, Metric.kind == "eval")
+                                     .order_by(Metric.id)).scalars().all()
+                assert steps == [512, 1024, 1536, 2048]  # each once, none missing
+    finally:
+        store.dispose()
     groups = [(a.job_id, a.provenance["engine"], a.provenance["group"]) for a in attempt_rows(db)]
     assert {tuple(g) for _, _, g in groups} == {(1, 2, 3), (4, 5, 6)}
     assert {e for _, e, _ in groups} == {"grouped"}
@@ -359,6 +418,34 @@ def test_siblings_are_the_claimable_jobs_that_differ_only_in_the_seed(tmp_path) 
     assert first.config.engine == "grouped" and first.config.key == replace(base, engine="sb3").key
 
 
+def test_a_sibling_whose_row_cannot_be_trained_is_left_for_its_own_claim(tmp_path, db_url) -> None:
+    """A queued seed whose config fa cannot read (a newer fa's key; on SQLite, not JSON at all) is
+    no sibling: the group is claimed without it, and its own claim fails it in one line."""
+    from dataclasses import replace
+
+    from sqlalchemy import text
+
+    from fa_cli import queue
+    from fa_cli.db.engine import open_store
+    from fa_cli.planning.spec import PlannedJob
+
+    store = open_store(db_url)
+    base = replace(tiny_job(0), engine="grouped")
+    queue.add_jobs(store, [PlannedJob.of(replace(base, seed=s)) for s in range(4)])
+    with store.write() as conn:
+        if store.is_sqlite:
+            conn.execute(text("UPDATE jobs SET config = json_set(config, '$.newer_field', 1) WHERE id = 2"))
+            conn.execute(text("UPDATE jobs SET config = 'not json {' WHERE id = 3"))
+        else:
+            conn.execute(text("UPDATE jobs SET config = (config::jsonb || '{\"newer_field\": 1}')::json WHERE id IN (2, 3)"))
+    first = queue.claim(store, "test")
+    assert [j.id for j in queue.claim_siblings(store, "test", first, 3)] == [4]
+    for job_id in (2, 3):
+        bad = queue.claim(store, "test")
+        assert bad.id == job_id and bad.invalid is not None and "\n" not in bad.invalid
+    store.dispose()
+
+
 def test_a_group_checkpoints_between_eval_points_when_checkpoints_are_due(tmp_path) -> None:
     """With checkpoint_seconds, each job also checkpoints at the rollout boundaries between its eval
     points (0 s: at every one), without evaluating there, as run_job does."""
@@ -379,3 +466,45 @@ def test_a_group_checkpoints_between_eval_points_when_checkpoints_are_due(tmp_pa
     assert sorted(taken) == sorted([128, 256, 384, 512] * 2)
     for job in jobs:
         assert [r[0] for r in metric_rows(store, job.id, "eval")] == [512]
+
+
+LONG_EVAL_SPEC = """
+[defaults]
+eval_points = 1
+eval_episodes = 300
+n_envs = 1
+ppo = { n_steps = 64, batch_size = 32 }
+
+[[phase]]
+name = "grouped"
+engine = "grouped"
+env = "LunarLanderContinuous-v3"
+arch = "mlp"
+seeds = [0, 1]
+timesteps = 64
+"""
+
+
+@pytest.mark.slow  # two real fa work processes; two long evaluations, one after the other
+def test_a_group_under_a_short_lease_loses_no_job_through_long_evals(tmp_path, db_url) -> None:
+    """While one job of a group builds, resumes or evaluates (300 episodes), no rollout of the other
+    sends heartbeats: each job's own lease thread keeps it, so a second fa work that would take over
+    any lapsed lease finds nothing, and each job ends done in one attempt."""
+    import os
+    import subprocess
+
+    from conftest import FA, REPO, run_fa, wait_for
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LONG_EVAL_SPEC)
+    assert run_fa("plan", str(spec), "--db", db_url).returncode == 0
+    first = subprocess.Popen([*FA, "work", "--workers", "1", "--exit-when-empty", *FAST_LEASE, "--db", db_url], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "COLUMNS": "200"})
+    wait_for(lambda: [r.status for r in job_table(db_url)] == ["running"] * 2, what="the group's claim")
+    second = subprocess.run([*FA, "work", "--workers", "1", "--exit-when-empty", *FAST_LEASE, "--db", db_url], cwd=REPO,
+                            capture_output=True, text=True, timeout=600, env={**os.environ, "COLUMNS": "200"})
+    out, _ = first.communicate(timeout=600)
+    assert first.returncode == 0 and second.returncode == 0, out + second.stdout + second.stderr
+    assert [(r.status, r.steps_done, r.attempts) for r in job_table(db_url)] == [("done", 64, 1)] * 2, out + second.stdout
+    assert [(a.job_id, a.outcome, a.provenance["group"]) for a in attempt_rows(db_url)] == [
+        (1, "done", [1, 2]), (2, "done", [1, 2])], out + second.stdout

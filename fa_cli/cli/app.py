@@ -22,7 +22,7 @@ from rich.table import Table
 
 import fa_cli
 from fa_cli.untrusted import shown
-from fa_cli.cli.display import LiveDisplay, print_logs, print_status
+from fa_cli.cli.display import LiveDisplay, print_logs, print_skipped_rows, print_status
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
     DEFAULT_HEARTBEAT_SECONDS,
@@ -303,11 +303,13 @@ def tensorboard_command(
 def retry(
     jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to queue again.", callback=_ids_in_range)] = None,
     failed: Annotated[bool, typer.Option("--failed", help="Queue every failed job again.")] = False,
+    from_scratch: Annotated[bool, typer.Option(
+        "--from-scratch", help="Drop their checkpoints and metrics: they train again from step 0.")] = False,
     db: DbOption = None,
 ) -> None:
     """Queue failed or cancelled jobs again, with fresh attempts (they resume from their checkpoints)."""
-    count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed)
-    console.print(f"queued {count} job(s) again", soft_wrap=True)
+    count = retry_jobs(open_store(db, create=False, upgrade=True), jobs or [], failed=failed, from_scratch=from_scratch)
+    console.print(f"queued {count} job(s) again" + (", from step 0" if from_scratch and count else ""), soft_wrap=True)
 
 
 @app.command()
@@ -413,6 +415,7 @@ def report(
     from fa_cli.report.tables import cost_line
 
     result = fa_cli.report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
+    print_skipped_rows(result.skipped_rows, console, listed_by=f"{result.out_dir}/index.md")
     print_summary(result, console)
     if result.claims:
         print_claims(result, console)

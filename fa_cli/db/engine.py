@@ -144,7 +144,8 @@ def sound_job(store: Store) -> Any:
 
 
 def unsound_jobs(store: Store) -> list[str]:
-    """The rows :func:`sound_job` leaves out, each as ``job N (field 'value')``, for a reading command to name."""
+    """The rows :func:`sound_job` leaves out, each as ``job N: field 'value' is not ...``, for a reading
+    command to name (``skipped job 7: steps_done 'abc' is not an integer``)."""
     from sqlalchemy import not_, select, type_coerce
 
     names = ("status", *_COUNTED, "checkpoint_step")
@@ -160,7 +161,9 @@ def unsound_jobs(store: Store) -> list[str]:
             bad = value not in JOB_STATES if name == "status" else not (
                 value is None and name == "checkpoint_step" or isinstance(value, int) and not isinstance(value, bool))
             if bad:
-                found.append(f"job {row.id} ({name} {cut(plain(value, one_line=True), 40)!r})")
+                shown = "NULL" if value is None else repr(cut(plain(value, one_line=True), 40))
+                what = f"one of {', '.join(JOB_STATES)}" if name == "status" else "an integer"
+                found.append(f"job {row.id}: {name} {shown} is not {what}")
                 break
     return found
 
@@ -292,6 +295,7 @@ def _check_sqlite_file(url: str, *, create: bool) -> None:
     import errno
     import stat
 
+
     try:
         parsed = make_url(url)
     except ArgumentError:
@@ -321,9 +325,9 @@ def _check_sqlite_file(url: str, *, create: bool) -> None:
         if not create:
             raise NoDatabase(f"database {url} is empty: run `fa plan SPEC` first")
         return
-    # Read through SQLite, never a file handle of our own: closing any descriptor of a file drops
-    # every POSIX lock this process holds on it, the SQLite connections' too, and another process
-    # could then checkpoint the WAL under a reader of this one (which then reads a malformed image).
+    # Read through SQLite, never with open(): this process may hold connections on the file already
+    # (a library caller's store), and closing any descriptor of a file drops every POSIX lock the
+    # process holds on it; another process's close would then delete the WAL those connections use.
     try:
         conn = sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True, timeout=60)
         try:
@@ -331,9 +335,9 @@ def _check_sqlite_file(url: str, *, create: bool) -> None:
         finally:
             conn.close()
     except sqlite3.DatabaseError as exc:
-        if "file is not a database" in str(exc):
-            raise StoreError(f"cannot use database {database}: file is not a database (its first bytes are not "
-                             "SQLite's); pass another --db (nothing was changed)") from None
+        if getattr(exc, "sqlite_errorcode", None) == sqlite3.SQLITE_NOTADB or "file is not a database" in str(exc):
+            raise StoreError(f"cannot use database {database}: file is not a database (its first bytes are not SQLite's); "
+                             "pass another --db (nothing was changed)") from None
         return  # the engine says what is wrong, with the same care for read-only mounts
     if tables and not tables & {"alembic_version", "schema_version"}:
         raise StoreError(

@@ -18,7 +18,6 @@ import os
 import signal
 import socket
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -33,8 +32,9 @@ from fa_cli.config import (
     DEFAULT_LEASE_SECONDS,
 )
 from fa_cli.db.engine import Store, open_store
-from fa_cli.errors import StoreError, WorkerStop
+from fa_cli.errors import DatabaseReplaced, StoreError, WorkerStop
 from fa_cli.holders import parse_holder, why_dead
+from fa_cli.leases import LeaseThread
 from fa_cli.nets import native
 from fa_cli.states import Outcome
 from fa_cli.workers import faults
@@ -125,6 +125,8 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
             events.close()  # then exit without closing SQLite on a file that may be gone or immutable
             events.join_thread()  # (closing it there has crashed the process before the line was sent)
             os._exit(1)
+        if isinstance(exc, DatabaseReplaced):  # a Slurm task: its lines are flushed; closing SQLite on a lost
+            os._exit(1)  # WAL would copy it over the file and delete the WAL other processes use now
         store.dispose()
         send("exit")
         sys.exit(1)
@@ -169,11 +171,13 @@ class Worker:
         return self.signals["count"] > 0
 
     def check_database(self, force: bool = False) -> None:
-        """Stop if the SQLite file is no longer the one fa work opened (deleted or replaced)."""
+        """Stop if the SQLite file is no longer the one fa work opened, or its WAL not the one this
+        worker writes through (deleted or replaced)."""
         now = time.monotonic()
         if force or now - self._checked_at >= 1.0:
             self._checked_at = now
             faults.check_identity(self.options.db_url, self.options.db_identity)
+            faults.check_wal(self.options.db_url)
 
     def progress(self, p: Progress) -> None:
         self.check_database()
@@ -310,9 +314,11 @@ class Worker:
         if kind == "replaced":
             raise faults.replaced(exc) from None
         if kind != "infra":
-            detail = traceback.format_exc(limit=-3)
-            status = self.guard.retry(faults.with_reserve(self.reserve, lambda: queue.fail(self.store, job, f"{error}\n{detail}")),
-                                      doing=f"recording job {job.id}'s failure")
+            final = faults.for_good(exc)  # then its one line says it all, and no attempt is spent again
+            error = str(exc) if final else error
+            stored = error if final else f"{error}\n{traceback.format_exc(limit=-3)}"
+            status = self.guard.retry(faults.with_reserve(self.reserve, lambda: queue.fail(
+                self.store, job, stored, for_good=final)), doing=f"recording job {job.id}'s failure")
             self.send("finished", job=job.id, outcome=f"error ({status})", error=error)
             return Outcome.FAILED, 0.0, error
         backoff = self.guard.note(error, doing=f"running job {job.id}")
@@ -327,42 +333,6 @@ class Worker:
             ) from None
         self.send("finished", job=job.id, outcome="back in the queue (database fault; attempt not counted)", error=error)
         return Outcome.RELEASED, backoff, error
-
-
-class LeaseThread:
-    """Renew a claimed job's lease every ``heartbeat_seconds`` from a thread, for the attempt's whole
-    life: building the env and model, loading a checkpoint and evaluating send no heartbeats of
-    their own (the training loop's :class:`fa_cli.training.callbacks.LeaseKeeper` does, with progress).
-
-    A renewal that fails (a database fault) is tried again at the next beat; a lost lease is left to
-    the training loop to act on. :meth:`stop` ends it at once.
-
-    :param store: the worker's database
-    :param job: the claimed job
-    :param lease_seconds: how long each renewal holds the lease
-    :param heartbeat_seconds: the time between renewals
-    """
-
-    def __init__(self, store: Any, job: Any, *, lease_seconds: float, heartbeat_seconds: float):
-        self.store, self.job = store, job
-        self.lease_seconds, self.heartbeat_seconds = lease_seconds, heartbeat_seconds
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"fa-lease-{job.id}", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.heartbeat_seconds):
-            try:
-                if not queue.renew_lease(self.store, self.job, lease_seconds=self.lease_seconds):
-                    return  # no longer ours (done, released, failed, or taken over): nothing left to keep
-            except Exception:  # a fault: the worker's own path handles it; try again at the next beat
-                continue
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=max(5.0, self.heartbeat_seconds))
 
 
 def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float, checkpoint_seconds: float | None,
@@ -384,11 +354,15 @@ def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float,
         outcome = run_job(store, job, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
                           checkpoint_seconds=checkpoint_seconds, on_progress=on_progress,
                           on_notice=lambda m: log.append(_stamp(owner, m)))
+        faults.check_wal(str(store.engine.url))  # "done" only if it went where other processes read
         error = None
     except Exception as exc:  # recorded as a worker records it: the job fails this attempt
+        if faults.replaced(exc) is not None:
+            raise  # what it would record would go to the lost file too
         error = faults.first_line(exc)
         log.append(traceback.format_exc())
-        queue.fail(store, job, f"{error}\n{traceback.format_exc(limit=-3)}")
+        final = faults.for_good(exc)
+        queue.fail(store, job, error if final else f"{error}\n{traceback.format_exc(limit=-3)}", for_good=final)
         outcome = Outcome.FAILED
     log.append(_stamp(owner, outcome))
     queue.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log))
