@@ -21,7 +21,7 @@ The tests:
 A claim may pin its own ``endpoint`` (learning speed is the area under the curve); ``overhead`` and
 the attention test do not depend on the return endpoint. Every claim belongs to a ``family`` (its
 id's stem unless named); Holm's step-down adjustment is applied within each family
-(``statsmodels.stats.multitest.multipletests``), and the headline tally counts the adjusted
+(:func:`holm_adjusted`, statsmodels' ``multipletests`` arithmetic), and the headline tally counts the adjusted
 verdicts of the per-condition claims whose verdict does not change with the endpoint. Pooled
 claims, which reuse the per-condition seeds, are counted apart.
 
@@ -476,10 +476,21 @@ def evaluate(claims: ClaimsFile | Sequence[Claim], conditions: Sequence[Any]) ->
     return results
 
 
+def holm_adjusted(ps: Sequence[float]) -> np.ndarray:
+    """Holm's step-down adjusted p's, in the order given: statsmodels' ``multipletests(ps, method="holm")[1]``,
+    the same arithmetic in the same order (so the same floats), without its ``gc.collect()`` per call,
+    which costs a report with matplotlib's figures in memory some 0.15 s for each family and endpoint."""
+    p = np.asarray(ps, dtype=float)
+    order = np.argsort(p)
+    adjusted = np.maximum.accumulate(np.take(p, order) * np.arange(len(p), 0, -1))
+    adjusted[adjusted > 1] = 1
+    out = np.empty_like(adjusted)
+    out[order] = adjusted
+    return out
+
+
 def _holm(results: Sequence[ClaimResult]) -> None:
     """Holm-adjust each family's p's, endpoint by endpoint; an adjusted p < 0.05 keeps its side's verdict."""
-    from statsmodels.stats.multitest import multipletests
-
     groups: dict[tuple[str, str], list[EndpointResult]] = {}
     for r in results:
         for name, e in r.endpoints.items():
@@ -489,7 +500,7 @@ def _holm(results: Sequence[ClaimResult]) -> None:
         tested = [e for e in members if math.isfinite(e.p)]
         if not tested:
             continue
-        _, adjusted, _, _ = multipletests([e.p for e in tested], alpha=ALPHA, method="holm")
+        adjusted = holm_adjusted([e.p for e in tested])
         for e, p in zip(tested, adjusted):
             e.p_adjusted = float(p)
             if e.verdict in ("supported", "contradicted") and p < ALPHA:
