@@ -104,12 +104,13 @@ def plan(
     :param only: keep the jobs with ``KEY=VALUE`` (each a filter, as ``fa plan --only``)
     :param timesteps: override every phase's budget
     :param seeds: use seeds ``0..seeds-1`` in every phase
-    :param rates_from: estimate CPU-hours from this database's finished attempts too
+    :param rates_from: estimate CPU-hours from this database's finished attempts too (read only: never upgraded
+        or written; :func:`fa_cli.planning.estimate.fit_costs`)
     :raises fa_cli.errors.SpecError: a bad spec, or no job matches ``only``
     """
     from fa_cli.db.engine import open_store as _open_store
     from fa_cli.errors import NoDatabase, SpecError
-    from fa_cli.planning.estimate import measured_rates
+    from fa_cli.planning.estimate import CostFit, fit_costs
     from fa_cli.planning.spec import expand_spec
     from fa_cli.queue import add_jobs
 
@@ -125,11 +126,13 @@ def plan(
     else:
         store = _open_store(db)
         target = store.url
-    # Measured rates beat the plan-time estimate: this database's own finished attempts, or rates_from's.
-    rates = measured_rates(_open_store(rates_from, create=False)) if rates_from else {}
+    # Measured costs beat the plan-time ones: this database's own finished attempts, or rates_from's (read only).
+    fits = [fit_costs(_open_store(rates_from, create=False, upgrade=False))] if rates_from else []
     if store is not None:
-        rates = {**rates, **measured_rates(store)}
-    return Plan(jobs, add_jobs(store, jobs, dry_run=dry_run, rates=rates), target)
+        fits.append(fit_costs(store))
+    fit = CostFit({k: v for f in fits for k, v in f.rates.items()},
+                  {k: v for f in fits for k, v in f.eval_episode_steps.items()})
+    return Plan(jobs, add_jobs(store, jobs, dry_run=dry_run, fit=fit), target)
 
 
 def work(

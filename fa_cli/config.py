@@ -28,6 +28,10 @@ GRAD_CLIPS = ("global", "per_module")
 # How a worker trains a job: SB3's PPO.learn, or with the other queued seeds of its condition in one
 # process (fa_cli.training.grouped). Not part of a job's identity: either trains the same run.
 ENGINES = ("sb3", "grouped")
+# Most jobs one grouped worker trains at once: the issue's largest measured group.
+MAX_GROUP_SIZE = 5
+# Most envs an eval env steps side by side (one per eval episode up to this).
+MAX_EVAL_ENVS = 5
 
 # --- Defaults ----------------------------------------------------------------------------
 # Each written once here; the commands, the spec reader, the worker and the store read them.

@@ -36,12 +36,12 @@ from sqlalchemy import (
 )
 
 from fa_cli.checkpoints import storage as checkpoints
-from fa_cli.config import DEFAULT_LEASE_SECONDS, JobConfig
+from fa_cli.config import DEFAULT_LEASE_SECONDS, ENGINES, JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Attempt, Checkpoint, Job, Metric, db_epoch
 from fa_cli.errors import FilterError, QueueError
 from fa_cli.holders import dead_holders
-from fa_cli.planning.estimate import cpu_hours_by_phase
+from fa_cli.planning.estimate import CostFit, cpu_hours_by_phase
 from fa_cli.planning.filters import parse_filters
 from fa_cli.planning.spec import checked_row
 from fa_cli.states import JobStatus, Outcome
@@ -58,8 +58,9 @@ class PlanResult:
 
     added: Counter[str] = field(default_factory=Counter)
     existing: Counter[str] = field(default_factory=Counter)
-    cpu_hours: Counter[str] = field(default_factory=Counter)
+    cpu_hours: Counter[str] = field(default_factory=Counter)  # each job under its own engine
     measured: set[str] = field(default_factory=set)  # env|arch groups estimated from measured rates
+    by_engine: dict[str, Counter[str]] = field(default_factory=dict)  # engine -> phase -> CPU-hours, every job under it
 
 
 @dataclass(frozen=True)
@@ -84,14 +85,14 @@ class Lease:
 
 
 def add_jobs(
-    store: Store | None, planned: Sequence[PlannedJob], *, dry_run: bool = False, rates: dict[str, float] | None = None
+    store: Store | None, planned: Sequence[PlannedJob], *, dry_run: bool = False, fit: CostFit | None = None
 ) -> PlanResult:
     """Insert planned jobs that are not in the database yet (by key). Idempotent.
 
     :param store: the database; None (with ``dry_run``) counts against an empty one
     :param dry_run: count only, write nothing
-    :param rates: rate group -> measured steps/s of one worker (:func:`fa_cli.planning.estimate.measured_rates`);
-        the CPU-hours of those groups come from them, and the other groups' plan-time estimates are
+    :param fit: what a database measured (:func:`fa_cli.planning.estimate.fit_costs`): the CPU-hours of
+        the groups it has rates for come from them, and the other groups' plan-time estimates are
         scaled by how fast the measured ones ran against theirs (:class:`fa_cli.planning.estimate.RateModel`)
     """
     result = PlanResult()
@@ -106,7 +107,8 @@ def add_jobs(
             for start in range(0, len(keys), 500):
                 chunk = keys[start : start + 500]
                 existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
-    result.cpu_hours, result.measured = cpu_hours_by_phase(by_key.values(), rates)
+    result.cpu_hours, result.measured = cpu_hours_by_phase(by_key.values(), fit)
+    result.by_engine = {engine: cpu_hours_by_phase(by_key.values(), fit, engine=engine)[0] for engine in ENGINES}
     rows = []
     for key, job in by_key.items():
         config = job.config

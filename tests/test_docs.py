@@ -29,7 +29,7 @@ from conftest import REPO, run_fa
 PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 MARKER = re.compile(r"^<!-- (output of|figures from): (fa plan [^>]*--dry-run[^>]*?) -->\n", re.M)
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
-ROW = re.compile(r"^\W*([a-z][\w-]*)\W+(\d+)\W+(\d+)\W+(\d+\.\d)\W*$")
+ROW = re.compile(r"^\W*([a-z][\w-]*)\W+(\d+)\W+(\d+)\W+(\d+\.\d+)\W*$")
 
 
 def _markers() -> list[tuple[Path, str, str, str]]:

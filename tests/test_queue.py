@@ -13,6 +13,7 @@ from sqlalchemy import func, select, update
 from fa_cli import queue
 from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
+from fa_cli.presets import LUNAR, TRAIN_STEPS_PER_SECOND
 from fa_cli.planning.spec import PlannedJob
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Attempt, Checkpoint, Job
@@ -176,7 +177,8 @@ def test_missing_driver_names_the_pip_command() -> None:
 
 
 def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str) -> None:
-    from fa_cli.planning.estimate import measured_rates
+    from fa_cli.config import MAX_EVAL_ENVS
+    from fa_cli.planning.estimate import CostModel, fit_costs, fixed_costs, measured_rates
 
     store = open_store(db_url)
     plan_jobs(db_url, 2)
@@ -184,17 +186,24 @@ def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str)
     attempt = queue.start_attempt(store, job, {"host": "h"})
     queue.record_progress(store, job, step=1024, checkpoint=b"c", metrics=[], final=True)
     queue.end_attempt(store, attempt, outcome="done")
-    with store.write() as conn:  # the attempt took 4 s: 256 steps/s
+    with store.write() as conn:  # the attempt took 4 s, of which its start-up and envs are fixed costs
         conn.execute(update(Attempt).values(started_at=Attempt.ended_at - 4.0))
+    costs, config = fixed_costs(LUNAR), job.config
+    fixed = costs.start_up + costs.env_build * (config.n_envs + min(config.eval_episodes, MAX_EVAL_ENVS))
     rates = measured_rates(store)
-    assert rates == {"LunarLanderContinuous-v3|mlp|0": 256.0}  # env, arch, appended noisy dims
+    assert rates == {"LunarLanderContinuous-v3|mlp|0": pytest.approx(1024 / (4.0 - fixed))}  # env, arch, appended noisy dims
     mlp = PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", seed=7, timesteps=921_600, phase="p"))
     fa = PlannedJob.of(JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", seed=7, timesteps=921_600, phase="p"))
-    result = queue.add_jobs(store, [mlp, fa], dry_run=True, rates=rates)
+    result = queue.add_jobs(store, [mlp, fa], dry_run=True, fit=fit_costs(store))
     assert result.measured == {"LunarLanderContinuous-v3|mlp|0"}
-    # mlp from the measured rate (921,600 / 256 / 3600 = 1 hour); frame_attention from its plan-time estimate,
-    # slowed as much as the measured group ran slower than its own (256 against 6,000 steps/s)
-    assert result.cpu_hours["p"] == pytest.approx(1.0 + fa.cpu_hours * 6000 / 256)
+    # mlp from the measured rate; frame_attention from its plan-time estimate, slowed as much as the
+    # measured group ran slower than its own (about 290 against 6,000 steps/s): training and evaluations
+    # at that rate, the fixed costs too.
+    model = CostModel(fit_costs(store))
+    assert model.job_cost(mlp.config).train == pytest.approx(921_600 / rates["LunarLanderContinuous-v3|mlp|0"])
+    slow = rates["LunarLanderContinuous-v3|mlp|0"] / TRAIN_STEPS_PER_SECOND[LUNAR]
+    assert model.job_cost(fa.config).total == pytest.approx(fa.cpu_hours * 3600 / slow)
+    assert result.cpu_hours["p"] == pytest.approx((model.job_cost(mlp.config).total + model.job_cost(fa.config).total) / 3600)
     # Without measurements, the plan-time estimates as they are.
     assert queue.add_jobs(store, [mlp, fa], dry_run=True).cpu_hours["p"] == pytest.approx(mlp.cpu_hours + fa.cpu_hours)
 

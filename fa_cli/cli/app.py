@@ -183,20 +183,26 @@ def plan(
     table.add_column("would add" if dry_run else "added", justify="right")
     table.add_column("already planned", justify="right")
     table.add_column("CPU-hours", justify="right")
+    digits = 1 if sum(result.cpu_hours.values()) >= 10 else 2  # a smoke plan is minutes: hundredths
     for phase in planned.phases:
-        table.add_row(shown(phase), str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.1f}")
+        table.add_row(shown(phase), str(result.added[phase]), str(result.existing[phase]), f"{result.cpu_hours[phase]:.{digits}f}")
     table.add_row(
         "[bold]total", str(sum(result.added.values())), str(sum(result.existing.values())),
-        f"{sum(result.cpu_hours.values()):.1f}",
+        f"{sum(result.cpu_hours.values()):.{digits}f}",
     )
+    rest = ("plan-time estimates (steps/s per env in fa_cli/presets.py over each arch's cost at the frame's tokens in "
+            "fa_cli/architectures.py; start-up, envs, evaluations and checkpoints in fa_cli/planning/estimate.py)")
     if result.measured:
         named = sorted(group_text(g) for g in result.measured)
         which = ", ".join(named) if len(named) <= 3 else f"{len(named)} groups (env, arch and noise width)"
-        table.caption = (f"CPU-hours of {shown(which)} from measured "
-                         "rates (finished attempts); the rest from plan-time estimates (steps/s per env in "
-                         "fa_cli/presets.py over each arch's cost at the frame's tokens in fa_cli/architectures.py), "
-                         "scaled as the measured groups ran against theirs")
+        table.caption = (f"CPU-hours of {shown(which)} from measured rates (finished attempts, net of their fixed "
+                         f"costs and evaluations); the rest from {rest}, scaled as the measured groups ran against theirs")
+    else:
+        table.caption = f"CPU-hours from {rest}"
     console.print(table)
+    if dry_run:  # what the engine choice is worth (engine = "sb3" | "grouped" in the spec)
+        console.print("CPU-hours with every job on engine " + "; ".join(
+            f"{engine}: {sum(hours.values()):.{digits}f}" for engine, hours in result.by_engine.items()))
 
 
 @app.command()

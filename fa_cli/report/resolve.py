@@ -26,7 +26,7 @@ from fa_cli.report.stats import summarize
 from fa_cli.db.engine import Store
 from fa_cli.db.models import Job
 from fa_cli.db.engine import open_store
-from fa_cli.planning.estimate import RateModel, measured_rates, rate_group
+from fa_cli.planning.estimate import CostModel, fit_costs
 from fa_cli.planning.spec import PlannedJob
 from fa_cli.queue import add_jobs
 from fa_cli.report.data import Condition
@@ -106,20 +106,19 @@ def plan_command(claims_file: Path, db: str | None, *, max_seeds: int, dry_run: 
     if not dry_run:
         store = open_store(db)
     res = resolve(store, claims_file, max_seeds)
-    result = add_jobs(store, res.planned, dry_run=dry_run, rates=measured_rates(store) or None)
+    fit = fit_costs(store)
+    result = add_jobs(store, res.planned, dry_run=dry_run, fit=fit)
     verb = "would add" if dry_run else "added"
     table = Table(title=f"fa plan --resolve {claims_file} --max-seeds {max_seeds} ({store.url}"
                         + (", dry run, nothing written)" if dry_run else ")"))
     for name in ("condition", "seeds now", "target", verb, "CPU-hours"):
         table.add_column(name, justify="left" if name == "condition" else "right")
-    rates = measured_rates(store)
-    model = RateModel(rates) if rates else None
+    model = CostModel(fit)
     by_label: dict[str, list[float]] = {}
     for job in res.planned:
         c = job.config
         label = Condition(c.env_id, c.arch, c.frame_stack, c.noise.type, c.noise.dims, c.noise.mode).label
-        hours = job.cpu_hours if model is None else c.timesteps / model.rate(rate_group(c.env_id, c.arch, c.noise.dims, c.noise.mode))[0] / 3600.0
-        by_label.setdefault(label, []).append(hours)
+        by_label.setdefault(label, []).append(model.job_cost(c).total / 3600.0)
     for label, hours in sorted(by_label.items()):
         target = res.targets.get(label, len(hours))
         table.add_row(label, str(target - len(hours)), str(target), str(len(hours)), f"{sum(hours):.1f}")

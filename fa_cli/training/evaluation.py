@@ -12,12 +12,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
 from fa_cli import records
-from fa_cli.config import (
-    JobConfig,
-)
+from fa_cli.config import JobConfig
 from fa_cli.nets.registry import actor_attention
-
-MAX_EVAL_ENVS = 5
 
 
 class AttentionMeter:

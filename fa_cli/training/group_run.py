@@ -20,14 +20,14 @@ from fa_cli import queue, records
 from fa_cli.checkpoints.format import pack_checkpoint
 from fa_cli.checkpoints.storage import resume_point
 from fa_cli.training.agent import build_model, load_model, restore_rng
-from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS
+from fa_cli.config import DEFAULT_HEARTBEAT_SECONDS, DEFAULT_LEASE_SECONDS, MAX_EVAL_ENVS, MAX_GROUP_SIZE
 from fa_cli.envs import build_vec_env, env_seed
 from fa_cli.nets import native
 from fa_cli.training.grouped import GroupedPPO, Seed
 from fa_cli.states import Outcome
 from fa_cli.db.engine import Store
 from fa_cli.training.run import _stop
-from fa_cli.training.evaluation import MAX_EVAL_ENVS, evaluate
+from fa_cli.training.evaluation import evaluate
 from fa_cli.training.callbacks import (
     DiagnosticsRecorder,
     EpisodeRecorder,
@@ -199,8 +199,7 @@ def _after_chunk(store: Store, member: _Member, lease_seconds: float, checkpoint
     return Outcome.DONE if target == config.timesteps else None
 
 
-# Most jobs one grouped worker trains at once: the largest measured group.
-MAX_GROUP = 5
+MAX_GROUP = MAX_GROUP_SIZE  # most jobs one grouped worker trains at once (fa_cli.config)
 
 
 def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, guard: Any, check_database: Any,

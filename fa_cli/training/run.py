@@ -25,6 +25,7 @@ from fa_cli.checkpoints.storage import resume_point
 from fa_cli.config import (
     DEFAULT_HEARTBEAT_SECONDS,
     DEFAULT_LEASE_SECONDS,
+    MAX_EVAL_ENVS,
     RESUME_RESEED_STRIDE,
     JobConfig,
 )
@@ -42,7 +43,7 @@ from fa_cli.training.callbacks import (
     ProgressReporter,
     StopOnSignal,
 )
-from fa_cli.training.evaluation import MAX_EVAL_ENVS, evaluate
+from fa_cli.training.evaluation import evaluate
 
 
 def run_job(

@@ -2,14 +2,18 @@
 
 ``fa status`` and ``fa work``'s live display show it. The ETA is the work left
 (each queued or running job's remaining steps at its rate group's rate: env,
-arch and appended noise width, :func:`~fa_cli.planning.estimate.rate_group`), spread over the live
+arch and appended noise width, :func:`~fa_cli.planning.estimate.rate_group`; plus
+its evaluations and checkpoints left, a queued job's start-up and envs, and the
+grouped engine's speed where the job's engine is ``grouped``:
+:class:`~fa_cli.planning.estimate.CostModel`), spread over the live
 workers, but never shorter than the longest single job left (one job runs on
 one worker). A rate, in steps per second of one worker, comes from the first of
 (:class:`~fa_cli.planning.estimate.RateModel`):
 
 1. finished attempts of the group's jobs: their steps over their time from
-   claim to end (so evaluation, checkpoints and start-up count), scaled by the
-   running workers' **pace** (below);
+   claim to end less their fixed costs and evaluations
+   (:func:`~fa_cli.planning.estimate.fit_costs`), scaled by the running workers'
+   **pace** (below);
 2. the group's running jobs: their open attempts' steps over their time so far
    (else the steps/s they report at their heartbeats);
 3. the plan-time estimate at the group's tokens
@@ -46,7 +50,8 @@ from fa_cli.db.engine import Store, sound_job
 from fa_cli.db.models import Attempt, Job, db_epoch
 from fa_cli.errors import FaError
 from fa_cli.holders import dead_holders
-from fa_cli.planning.estimate import ESTIMATED, RateModel, measured_rates, planned_rate, rate_group
+from fa_cli.config import JobConfig
+from fa_cli.planning.estimate import ESTIMATED, CostFit, CostModel, fit_costs, group_sizes, planned_rate, rate_group
 from fa_cli.states import JobStatus
 
 # A running attempt's rate counts towards the pace once it has run this long: its start-up
@@ -113,13 +118,14 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
         now = conn.execute(select(db_epoch())).scalar_one()
         jobs = conn.execute(
             select(Job.id, Job.env_id, Job.arch, Job.noise_dims, Job.noise_mode, Job.status, Job.timesteps,
-                   Job.steps_done, Job.steps_per_second, Job.lease_owner, Job.lease_expires_at)
+                   Job.steps_done, Job.steps_per_second, Job.lease_owner, Job.lease_expires_at, Job.config)
             .where(sound_job(store))
         ).all()
         open_attempts = conn.execute(
             select(Attempt.job_id, Attempt.started_at, Attempt.start_step).where(Attempt.ended_at.is_(None))
         ).all()
-    attempt_rates = measured_rates(store)
+    fit = fit_costs(store)
+    attempt_rates = fit.rates
     live_steps = live_steps or {}
     if workers is None:  # live holders: leases not expired, holders not provably dead
         holders = {j.lease_owner for j in jobs if j.status == JobStatus.RUNNING and j.lease_owner
@@ -131,42 +137,31 @@ def queue_progress(store: Store, *, workers: int | None = None, live_steps: dict
         for a in open_attempts
         if a.job_id in steps_now and now - a.started_at >= PACE_MIN_SECONDS and steps_now[a.job_id] > a.start_step
     }
-    return summarize(jobs, attempt_rates, workers, live_steps, attempt_paces)
+    return summarize(jobs, attempt_rates, workers, live_steps, attempt_paces, fit.eval_episode_steps)
 
 
 def summarize(
     jobs: list[Any], attempt_rates: dict[str, float], workers: int, live_steps: dict[int, int],
-    attempt_paces: dict[int, float] | None = None,
+    attempt_paces: dict[int, float] | None = None, eval_episode_steps: dict[str, float] | None = None,
 ) -> QueueProgress:
     """The progress of ``jobs`` (rows with id, env_id, arch, noise_dims, noise_mode, status, timesteps,
-    steps_done, steps_per_second) given the measured rates per rate group (:func:`measured_rates`).
+    steps_done, steps_per_second, and optionally config) given the measured training rates per rate group
+    (:func:`fa_cli.planning.estimate.measured_rates`).
+
+    A job left whose row has its config costs what :class:`~fa_cli.planning.estimate.CostModel` says
+    (its evaluations and checkpoints left, a queued job's start-up and envs, its engine); one without,
+    its steps left at its rate.
 
     :param attempt_paces: running job id -> steps/s of its open attempt so far, for those that have
         trained :data:`PACE_MIN_SECONDS` (the others' rates are their heartbeats')
+    :param eval_episode_steps: env -> the mean length of its eval episodes, where measured
     """
     p = QueueProgress(workers=workers)
-    attempt_paces = attempt_paces or {}
-    running_rates: dict[str, list[float]] = {}
-    now_vs_then: list[float] = []
-    paced_groups: dict[int, str] = {}  # running job id -> its rate group, for the jobs with an attempt pace
-    for j in jobs:
-        if j.status != JobStatus.RUNNING:
-            continue
-        group = rate_group(j.env_id, j.arch, j.noise_dims, j.noise_mode)
-        rate = attempt_paces.get(j.id) or (float(j.steps_per_second) if j.steps_per_second else None)
-        if rate:
-            running_rates.setdefault(group, []).append(rate)
-        if j.id in attempt_paces:
-            paced_groups[j.id] = group
-            if group in attempt_rates:
-                now_vs_then.append(attempt_paces[j.id] / attempt_rates[group])
-    if now_vs_then:
-        p.pace = statistics.median(now_vs_then)
-    elif paced_groups and attempt_rates:  # only new groups run: compare both with their plan-time rates
-        now = statistics.median(attempt_paces[i] / planned_rate(g) for i, g in paced_groups.items())
-        then = statistics.median(rate / planned_rate(g) for g, rate in attempt_rates.items())
-        p.pace = now / then
-    model = RateModel(attempt_rates, {g: sum(r) / len(r) for g, r in running_rates.items()}, p.pace or 1.0)
+    running_rates, p.pace = _running_rates(jobs, attempt_rates, attempt_paces or {})
+    model = CostModel(CostFit(attempt_rates, eval_episode_steps or {}),
+                      {g: sum(r) / len(r) for g, r in running_rates.items()}, p.pace or 1.0)
+    configs = _configs(j for j in jobs if j.status in (JobStatus.QUEUED, JobStatus.RUNNING))
+    sizes = group_sizes(configs.values())
     longest = 0.0
     for j in jobs:
         if j.status == JobStatus.CANCELLED:
@@ -184,12 +179,55 @@ def summarize(
         if group not in p.rates:
             p.rates[group], p.rate_sources[group] = model.rate(group)
             p.estimated |= p.rate_sources[group] == ESTIMATED
-        seconds = (budget - steps) / p.rates[group]
+        config = configs.get(j.id)
+        seconds = ((budget - steps) / p.rates[group] if config is None else
+                   model.job_cost(config, steps_done=steps, started=j.status == JobStatus.RUNNING,
+                                  group_size=sizes.get(config.key, 1)).total)
         p.work_seconds += seconds
         longest = max(longest, seconds)
     if p.work_seconds > 0 and workers > 0:
         p.eta_seconds = max(p.work_seconds / workers, longest)
     return p
+
+
+def _running_rates(jobs: list[Any], attempt_rates: dict[str, float],
+                   attempt_paces: dict[int, float]) -> tuple[dict[str, list[float]], float | None]:
+    """The running jobs' rates by rate group, and the pace (module docstring; None where none can say)."""
+    running_rates: dict[str, list[float]] = {}
+    now_vs_then: list[float] = []
+    paced_groups: dict[int, str] = {}  # running job id -> its rate group, for the jobs with an attempt pace
+    for j in jobs:
+        if j.status != JobStatus.RUNNING:
+            continue
+        group = rate_group(j.env_id, j.arch, j.noise_dims, j.noise_mode)
+        rate = attempt_paces.get(j.id) or (float(j.steps_per_second) if j.steps_per_second else None)
+        if rate:
+            running_rates.setdefault(group, []).append(rate)
+        if j.id in attempt_paces:
+            paced_groups[j.id] = group
+            if group in attempt_rates:
+                now_vs_then.append(attempt_paces[j.id] / attempt_rates[group])
+    if now_vs_then:
+        return running_rates, statistics.median(now_vs_then)
+    if paced_groups and attempt_rates:  # only new groups run: compare both with their plan-time rates
+        now = statistics.median(attempt_paces[i] / planned_rate(g) for i, g in paced_groups.items())
+        then = statistics.median(rate / planned_rate(g) for g, rate in attempt_rates.items())
+        return running_rates, now / then
+    return running_rates, None
+
+
+def _configs(jobs: Any) -> dict[int, JobConfig]:
+    """Job id -> its config, for the rows that carry a readable one (a bad row is costed by its steps alone)."""
+    configs: dict[int, JobConfig] = {}
+    for j in jobs:
+        data = getattr(j, "config", None)
+        if not isinstance(data, dict):
+            continue
+        try:
+            configs[j.id] = JobConfig.from_dict(data)
+        except (FaError, TypeError, ValueError):
+            continue
+    return configs
 
 
 def duration(seconds: float) -> str:
