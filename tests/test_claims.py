@@ -329,3 +329,15 @@ def test_seeds_for_power_matches_the_noncentral_t() -> None:
     assert scipy.stats.nct.sf(crit, df, 10 / se) >= 0.8
     assert seeds_for_power(EndpointResult(effect=0.0, se=1.0, df=4.0), 0.0, 3) is None
     assert seeds_for_power(EndpointResult(effect=1.0, se=100.0, df=4.0), 1.0, 3) is None  # beyond 100
+
+
+def test_holm_adjusted_is_statsmodels_to_the_last_bit() -> None:
+    from statsmodels.stats.multitest import multipletests
+
+    from fa_cli.report.claims import holm_adjusted
+
+    rng = np.random.default_rng(7)
+    cases = [[0.5], [0.01, 0.04, 0.03, 0.2], [0.02, 0.02, 0.02], [0.9, 0.6, 0.7]]  # ties, and adjusted p's above 1
+    cases += [list(rng.uniform(0, 0.2, n)) for n in (2, 5, 12, 40)]
+    for ps in cases:
+        assert holm_adjusted(ps).tolist() == multipletests(ps, alpha=0.05, method="holm")[1].tolist(), ps
