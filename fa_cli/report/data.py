@@ -26,7 +26,7 @@ from fa_cli import host as provenance
 from fa_cli.architectures import ARCH_ORDER  # the registry's order: MLP first, then the attention variants
 from fa_cli.config import NoiseConfig
 from fa_cli.errors import FaError
-from fa_cli.planning.estimate import ESTIMATED, RateModel, measured_rates, measured_totals, planned_rate, rate_group
+from fa_cli.planning.estimate import ESTIMATED, RateModel, measured_totals, planned_rate, rate_group
 from fa_cli.states import Outcome
 from fa_cli.db.engine import Store, sound_job
 from fa_cli.db.models import Attempt, Job, Metric
@@ -486,7 +486,7 @@ class Sitting:
     :param worker_seconds: the ended attempts' time from claim to end, summed
     :param pace: how fast the sitting trained against the whole run: the time its ended attempts
         would have taken at the run's rates (each attempt's steps at its rate group's steps/s over all
-        finished attempts, :func:`fa_cli.planning.estimate.measured_rates`) over the time they took; above 1 is
+        finished attempts, all in: :func:`fa_cli.planning.estimate.measured_totals`) over the time they took; above 1 is
         faster. None where none of them trained. Machines, and their load, differ between sittings.
     :param outcomes: attempts by outcome (``running`` for an open one)
     :param resumed: (job id, step) of each attempt that began from a checkpoint
@@ -526,7 +526,7 @@ def load_sittings(store: Store) -> list[Sitting]:
             .join(Job, Job.id == Attempt.job_id)
             .order_by(Attempt.started_at, Attempt.id)
         ).all()
-    run_rates = measured_rates(store)
+    run_rates = {group: steps / seconds for group, (steps, seconds) in measured_totals(store).items()}
     stretches: list[list[Any]] = []
     end, last_outcome = -math.inf, None  # the latest end so far, and how that attempt ended
     for attempt in attempts:
