@@ -1,107 +1,206 @@
-"""Benchmark `fa report` (fa_cli.report.build_report) on a synthetic database of finished jobs.
+"""Benchmark `fa report` on a real database and on a bigger one, with where the time goes.
 
-Builds, in a temporary folder, a SQLite database shaped like a paper-scale
-curriculum: 200 finished jobs by default (both envs; PPO at stacks 1-6 on clean
-observations; PPO and Frame Attention under ramp, uniform and gaussian noise at
-10, 20, 40, 100 dims; then Feature-Attention, seeds 0-3), each with 10 eval rows
-(episode returns, behaviour and, for attention archs, the noise share and a full
-d x d attention matrix, as the worker writes them) and 2000 training episodes.
-The numbers are synthetic curves; only the time matters. Then it times
-build_report for --metric eval and --metric train.
+Two databases, each a copy in a temporary folder (the originals are only read):
 
-    .venv/bin/python bench/bench_report.py [--jobs 200] [--evals 10] [--episodes 2000]
+- ``results/lunarlander.sqlite`` (the LunarLander run: 126 jobs, with PPO diagnostics, attention
+  and training episodes as the workers wrote them);
+- the same grown to ``--jobs`` (default 258, the paper's curriculum): its jobs copied, rows and
+  metrics alike, with new keys and new seeds, so that each condition has more seeds.
+
+Each is reported with ``claims/lunarlander.toml`` in rounds, the code of this checkout and, with
+``--before REV``, the code of git revision REV (``git archive`` into the temporary folder, first on
+``PYTHONPATH``) side by side in each round, each in a fresh process:
+
+- ``fa report`` wall time, as a user runs it (imports and the terminal summary included);
+- in a second process, :func:`fa_cli.report.build_report` with each stage timed (loading, statistics,
+  claims, compute, each figure, the tables): where the time goes.
+
+With ``--before``, each round also checks that both wrote byte-identical files. The cores may be
+shared: the load average is printed beside every round, the comparison is the ratio within rounds,
+and each ``fa report`` also gives its CPU time (one process, one thread: about its wall time on
+quiet cores).
+
+    .venv/bin/python bench/bench_report.py [--rounds 3] [--jobs 258] [--before main] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import os
+import resource
+import shutil
+import sqlite3
+import subprocess
+import sys
 import tempfile
 import time
-from itertools import product
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-from sqlalchemy import insert
+import common  # noqa: F401  (puts the checkout on sys.path)
+from common import REPO, load_average, median
 
-from fa_cli.config import JobConfig, NoiseConfig
-from fa_cli.presets import ANT, LUNAR
-from fa_cli.report import build_report
-from fa_cli.db.engine import open_store
-from fa_cli.db.models import Job, Metric
+DATABASE = REPO / "results" / "lunarlander.sqlite"
+CLAIMS = REPO / "claims" / "lunarlander.toml"
 
-OBS_DIM = {ANT: 28, LUNAR: 8}
-BUDGET = {ANT: 4_000_000, LUNAR: 1_000_000}
-
-
-def curriculum() -> list[tuple[str, str, int, NoiseConfig]]:
-    conditions = []
-    for env in (ANT, LUNAR):
-        conditions += [(env, "mlp", f, NoiseConfig()) for f in range(1, 7)]
-        conditions.append((env, "frame_attention", 4, NoiseConfig()))
-        for kind, dims, arch in product(("ramp", "uniform", "gaussian"), (10, 20, 40, 100), ("mlp", "frame_attention")):
-            conditions.append((env, arch, 4, NoiseConfig(kind, dims)))
-    for env, kind, dims in product((ANT, LUNAR), ("uniform", "gaussian"), (20, 40)):
-        conditions.append((env, "feature_attention", 4, NoiseConfig(kind, dims)))
-    return conditions
+# The stages of build_report, by the names it calls them under in fa_cli.report (and its helpers').
+STAGES = {
+    "fa_cli.report": ["load_runs", "summarize", "mark_collapsed", "choose_attention", "load_compute", "load_provenance",
+                      "load_sittings", "write_tables", "write_versus", "write_ranking", "write_late_table",
+                      "write_index"],
+    "fa_cli.report.claims": ["load_claims", "evaluate", "write"],
+    "fa_cli.report.figures": ["clean_figures", "noise_grid_figure", "stack_sweep_figure", "ablation_figure",
+                              "robustness_figure", "attention_figure"],
+    "fa_cli.diagnostics": ["diagnostics_figures"],
+}
 
 
-def build_database(path: Path, n_jobs: int, n_evals: int, n_episodes: int) -> None:
-    rng = np.random.default_rng(0)
-    store = open_store(str(path))
-    jobs = [(c, seed) for seed in range(4) for c in curriculum()][:n_jobs]
-    with store.write() as conn:
-        for (env, arch, stack, noise), seed in jobs:
-            cfg = JobConfig(env_id=env, arch=arch, frame_stack=stack, noise=noise, seed=seed,
-                            timesteps=BUDGET[env], eval_points=n_evals, phase="bench")
-            d = OBS_DIM[env] + noise.dims
-            noisy = sorted(rng.choice(d, noise.dims, replace=False).tolist()) if noise.dims else []
-            job_id = conn.execute(insert(Job).values(
-                key=cfg.key, phase=cfg.phase, env_id=env, arch=arch, condition=cfg.condition, seed=seed,
-                config=cfg.to_dict(), status="done", timesteps=cfg.timesteps, steps_done=cfg.timesteps,
-                noisy_positions=noisy,
-            )).inserted_primary_key[0]
-            top = 2500.0 if env == ANT else 250.0
-            rows = []
-            for i in range(1, n_evals + 1):
-                step = cfg.timesteps * i // n_evals  # evenly spaced, the last at the budget
-                returns = (top * i / n_evals + rng.normal(0, top / 20, cfg.eval_episodes)).tolist()
-                behaviour = ({"forward_distance": float(rng.uniform(0, 20)), "forward_speed": float(rng.uniform(0, 1))}
-                             if env == ANT else {"landed": float(rng.uniform()), "fuel": float(rng.uniform(10, 60))})
-                data = {"returns": returns, "lengths": [1000] * cfg.eval_episodes, "behaviour": behaviour}
-                if arch != "mlp":
-                    matrix = rng.dirichlet(np.ones(d), size=d)
-                    data["attention"] = {"noise_share": float(matrix[:, noisy].sum(axis=1).mean()) if noisy else 0.0,
-                                         "matrix": matrix.tolist()}
-                rows.append({"job_id": job_id, "kind": "eval", "timestep": step, "value": float(np.mean(returns)),
-                             "data": data, "attempt": 1})
-            steps = np.linspace(cfg.timesteps / n_episodes, cfg.timesteps, n_episodes).astype(int)
-            values = top * steps / cfg.timesteps + rng.normal(0, top / 10, n_episodes)
-            lengths = rng.integers(100, 1001, n_episodes)
-            rows += [{"job_id": job_id, "kind": "train", "timestep": int(t), "value": float(v),
-                      "data": {"length": int(n)}, "attempt": 1} for t, v, n in zip(steps, values, lengths)]
-            conn.execute(insert(Metric), rows)
-    store.dispose()
+def grow(source: Path, target: Path, n_jobs: int) -> None:
+    """Copy ``source`` to ``target`` and copy its jobs (rows, attempts and metrics; not checkpoints) until
+    it holds ``n_jobs``: each copy a new key and seed (seed + 3 x the copy's round), its condition the same."""
+    shutil.copy(source, target)
+    db = sqlite3.connect(target)
+    ids = [row[0] for row in db.execute("select id from jobs order by id")]
+    columns = [row[1] for row in db.execute("pragma table_info(jobs)") if row[1] != "id"]
+    made, generation = len(ids), 0
+    while made < n_jobs:
+        generation += 1
+        for old in ids:
+            if made >= n_jobs:
+                break
+            quoted = ", ".join(f'"{c}"' for c in columns)
+            values = dict(zip(columns, db.execute(f"select {quoted} from jobs where id = ?", (old,)).fetchone()))
+            config = json.loads(values["config"])
+            config["seed"] = values["seed"] = values["seed"] + 3 * generation
+            values["config"] = json.dumps(config)
+            values["key"] = hashlib.sha256(f"{values['key']}/{generation}".encode()).hexdigest()[:32]
+            new = db.execute(f"insert into jobs ({quoted}) values ({', '.join('?' * len(columns))})",
+                             [values[c] for c in columns]).lastrowid
+            for table in ("attempts", "metrics"):
+                cols = [row[1] for row in db.execute(f"pragma table_info({table})") if row[1] not in ("id", "job_id")]
+                db.execute(f"insert into {table} (job_id, {', '.join(cols)}) select ?, {', '.join(cols)} from {table} "
+                           "where job_id = ? order by id", (new, old))
+            made += 1
+    db.commit()
+    db.close()
+
+
+def child(db: str, out: str) -> None:
+    """In this process: build_report with every stage timed; print the timings as JSON."""
+    import importlib
+
+    timings: dict[str, float] = {}
+
+    def timed(name: str, fn: Any) -> Any:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            started = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                timings[name] = timings.get(name, 0.0) + time.perf_counter() - started
+        return wrapper
+
+    started = time.perf_counter()
+    report = importlib.import_module("fa_cli.report")  # (the package fa_cli has a function report too)
+    print(f"code: {Path(report.__file__).parent}", file=sys.stderr)
+
+    imports = time.perf_counter() - started
+    for module_name, names in STAGES.items():
+        module = importlib.import_module(module_name)
+        for name in names:
+            if hasattr(module, name):
+                setattr(module, name, timed(f"{module_name.split('.')[-1]}.{name}", getattr(module, name)))
+    cpu, started = time.process_time(), time.perf_counter()
+    report.build_report(db, out, claims_file=CLAIMS)
+    total = time.perf_counter() - started
+    print(json.dumps({"imports": imports, "build_report": total, "cpu": time.process_time() - cpu, "stages": timings}))
+
+
+def hashes(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def one_round(code: str, pythonpath: str | None, db: Path, tmp: Path, tag: str) -> dict[str, Any]:
+    env = {**os.environ, "COLUMNS": "120"}
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    out = tmp / f"cli-{tag}"
+    shutil.rmtree(out, ignore_errors=True)
+    started, children = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
+    run = subprocess.run([sys.executable, "-c", "import sys; from fa_cli.cli import main; sys.argv[0] = 'fa'; main()", "report", "--db", str(db), "--out",
+                          str(out), "--claims", str(CLAIMS)], env=env, capture_output=True, text=True, cwd=tmp)
+    wall, after = time.perf_counter() - started, resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime + after.ru_stime - children.ru_utime - children.ru_stime  # what quiet cores would take
+    if run.returncode != 0:
+        raise SystemExit(f"fa report ({code}) failed: {run.stderr[-2000:]}")
+    staged = tmp / f"staged-{tag}"
+    shutil.rmtree(staged, ignore_errors=True)
+    # Run from the temporary folder: `python -c` puts the current folder first on sys.path, before PYTHONPATH.
+    stages = subprocess.run([sys.executable, __file__, "--child", str(db), str(staged)], env=env, capture_output=True,
+                            text=True, cwd=tmp)
+    if stages.returncode != 0:
+        raise SystemExit(f"build_report ({code}) failed: {stages.stderr[-2000:]}")
+    return {"code": code, "cli_wall_s": wall, "cli_cpu_s": cpu, **json.loads(stages.stdout.splitlines()[-1]), "load_1m": load_average()[0],
+            "hashes": hashes(out)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--jobs", type=int, default=200)
-    parser.add_argument("--evals", type=int, default=10)
-    parser.add_argument("--episodes", type=int, default=2000)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--jobs", type=int, default=258, help="jobs in the grown database")
+    parser.add_argument("--before", help="a git revision to compare with, side by side in each round")
+    parser.add_argument("--json", type=Path, help="write the rounds here")
+    parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        db = Path(tmp) / "bench.sqlite"
-        started = time.perf_counter()
-        build_database(db, args.jobs, args.evals, args.episodes)
-        print(f"database: {args.jobs} done jobs x ({args.evals} evals + {args.episodes} train episodes), "
-              f"{db.stat().st_size / 1e6:.0f} MB, built in {time.perf_counter() - started:.1f} s")
-        for metric in ("eval", "train"):
-            started, cpu = time.perf_counter(), time.process_time()
-            result = build_report(str(db), Path(tmp) / f"report_{metric}", metric=metric)
-            elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu
-            # CPU time alongside wall time: on a shared machine the wall time includes waiting.
-            print(f"build_report --metric {metric}: {elapsed:.2f} s wall, {cpu:.2f} s CPU "
-                  f"({len(result.conditions)} conditions, {len(result.figures)} figures, skipped: {result.skipped or 'none'})")
+    if args.child:
+        child(*args.child)
+        return
+    with tempfile.TemporaryDirectory() as name:
+        tmp = Path(name)
+        codes = [("this checkout", None)]
+        if args.before:
+            export = tmp / "before"
+            export.mkdir()
+            archive = subprocess.run(["git", "-C", str(REPO), "archive", args.before], capture_output=True, check=True).stdout
+            subprocess.run(["tar", "-x", "-C", str(export)], input=archive, check=True)
+            codes.append((args.before, str(export)))
+        databases = {"lunarlander (126 jobs)": tmp / "lunarlander.sqlite", f"grown ({args.jobs} jobs)": tmp / "grown.sqlite"}
+        shutil.copy(DATABASE, databases["lunarlander (126 jobs)"])
+        grow(DATABASE, databases[f"grown ({args.jobs} jobs)"], args.jobs)
+        results: dict[str, list[dict[str, Any]]] = {}
+        for r in range(args.rounds):
+            for label, db in databases.items():
+                order = codes if r % 2 == 0 else codes[::-1]  # each round starts with the other one
+                got = [one_round(code, path, db, tmp, f"{i}") for i, (code, path) in enumerate(order)]
+                if len(got) == 2 and got[0]["hashes"] != got[1]["hashes"]:
+                    differ = sorted(k for k in got[0]["hashes"] if got[0]["hashes"].get(k) != got[1]["hashes"].get(k))
+                    raise SystemExit(f"{label}: the two revisions wrote different files: {differ}")
+                for g in got:
+                    results.setdefault(f"{label}|{g['code']}", []).append({k: v for k, v in g.items() if k != "hashes"})
+                    print(f"round {r + 1} {label} {g['code']}: fa report {g['cli_wall_s']:.1f} s wall ({g['cli_cpu_s']:.1f} s CPU), build_report "
+                          f"{g['build_report']:.1f} s ({g['cpu']:.1f} s CPU), load {g['load_1m']:.1f}", flush=True)
+                if len(got) == 2:
+                    then, now = _by(got, codes[1][0]), _by(got, codes[0][0])
+                    print(f"round {r + 1} {label}: identical files; {codes[1][0]} / this checkout: wall "
+                          f"{then['cli_wall_s'] / now['cli_wall_s']:.2f}x, CPU {then['cli_cpu_s'] / now['cli_cpu_s']:.2f}x", flush=True)
+        print()
+        for key, rounds in results.items():
+            stages: dict[str, list[float]] = {}
+            for row in rounds:
+                for stage, seconds in row["stages"].items():
+                    stages.setdefault(stage, []).append(seconds)
+            top = sorted(((median(v), k) for k, v in stages.items()), reverse=True)[:8]
+            print(f"{key.replace('|', ', ')}: fa report {median([x['cli_wall_s'] for x in rounds]):.1f} s wall, "
+                  f"{median([x['cli_cpu_s'] for x in rounds]):.1f} s CPU (medians of {len(rounds)}), build_report {median([x['build_report'] for x in rounds]):.1f} s; "
+                  "where: " + ", ".join(f"{k} {s:.2f}" for s, k in top))
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=2) + "\n")
+
+
+def _by(rounds: list[dict[str, Any]], code: str) -> dict[str, Any]:
+    return next(g for g in rounds if g["code"] == code)
 
 
 if __name__ == "__main__":

@@ -224,9 +224,11 @@ def fit_costs(store: Store) -> CostFit:
     seconds: Counter[str] = Counter()
     for job_id, attempt, wall, steps, provenance, env, arch, dims, mode, config in attempts:
         costs = fixed_costs(env)
-        group_size = len((provenance or {}).get("group") or [job_id]) if (provenance or {}).get("engine") == "grouped" else 1
+        provenance = provenance if isinstance(provenance, dict) else {}  # a hand-edited row is costed as SB3's
+        members = provenance.get("group") if provenance.get("engine") == "grouped" else None
+        group_size = len(members) if isinstance(members, list) and members else 1
         worker = float(wall) / group_size
-        envs = int(config.get("n_envs", 1)) + min(int(config.get("eval_episodes", 1)), MAX_EVAL_ENVS)
+        envs = _envs_built(config)
         n_evals = eval_count[(job_id, attempt)]
         fixed = costs.start_up / group_size + costs.env_build * envs + costs.checkpoint * n_evals
         per_eval_step = costs.eval_step if arch == "mlp" else costs.eval_step_attention
@@ -236,6 +238,14 @@ def fit_costs(store: Store) -> CostFit:
         seconds[group] += max(worker - fixed, 0.1 * worker)  # the fixed costs are estimates: never all of it
     rates = {g: work[g] / seconds[g] for g in work if seconds[g] > 0}
     return CostFit(rates, {env: sum(v) / len(v) for env, v in lengths.items() if v})
+
+
+def _envs_built(config: Any) -> int:
+    """The envs an attempt of a stored config builds (train and eval); 1 + 1 for a row that does not say."""
+    try:
+        return int(config.get("n_envs", 1)) + min(int(config.get("eval_episodes", 1)), MAX_EVAL_ENVS)
+    except (AttributeError, TypeError, ValueError):
+        return 2
 
 
 @dataclass(frozen=True)
