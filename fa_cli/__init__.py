@@ -233,7 +233,7 @@ def run_job(
 
 
 def report(
-    db: str | None = None,
+    db: Store | str | None = None,
     out: str | Path = "reports",
     *,
     metric: str = "eval",
@@ -243,7 +243,7 @@ def report(
 ) -> ReportResult:
     """Write the report (figures, tables, ``index.md``) of a database into a folder.
 
-    :param db: the database (see :func:`open_store`)
+    :param db: the database (see :func:`open_store`), or an open store
     :param out: the output folder
     :param metric: learning curves of ``eval`` returns or of ``train`` episodes
     :param smoothing: moving average over this many curve points (0: none)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -122,15 +123,17 @@ def test_signatures_read_from_source_equal_the_imported_ones(name: str) -> None:
             assert preflight._matches(mine, value) == preflight._matches(param.annotation, value), (param.name, value)
 
 
-def _imports_after(*args: str) -> dict:
+HEAVY = ("torch", "stable_baselines3")
+
+
+def _imports_after(*args: str, heavy: tuple[str, ...] = HEAVY, cwd: Path = REPO) -> dict:
     """Run ``fa ARGS`` in a fresh interpreter; which heavy modules it imported, and its exit status."""
     code = (
         "import sys\nfrom fa_cli.cli import main\nsys.argv = ['fa', *sys.argv[1:]]\n"
         "try:\n    main()\nexcept SystemExit as exc:\n    code = exc.code\nelse:\n    code = 0\n"
-        "import json\nprint(json.dumps({'code': code, 'heavy': [m for m in ('torch', 'stable_baselines3') "
-        "if m in sys.modules]}))\n"
+        f"import json\nprint(json.dumps({{'code': code, 'heavy': [m for m in {heavy!r} if m in sys.modules]}}))\n"
     )
-    done = subprocess.run([sys.executable, "-c", code, *args], cwd=REPO, capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, "-c", code, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -140,6 +143,28 @@ def test_plan_dry_run_and_status_do_not_import_torch(tmp_path: Path) -> None:
     assert runner.invoke(app, ["plan", str(REPO / "jobs/smoke.toml"), "--db", db]).exit_code == 0
     assert _imports_after("status", "--db", db) == {"code": 0, "heavy": []}
     assert _imports_after("plan", "jobs/paper.toml", "--dry-run", "--db", db) == {"code": 0, "heavy": []}
+
+
+def test_bad_input_to_the_heavy_commands_fails_before_their_imports(tmp_path: Path) -> None:
+    # report needs matplotlib and scipy, render-policy torch and SB3, tensorboard torch's writer:
+    # none of it is imported before their input is checked.
+    heavy = (*HEAVY, "matplotlib", "scipy", "gymnasium")
+    db = tmp_path / "runs.sqlite"
+    shutil.copy(REPO / "runs.sqlite.example", db)
+    missing = str(tmp_path / "missing.sqlite")
+    (tmp_path / "afile").write_text("")
+    for args in (
+        ("report", "--db", missing),
+        ("report", "--db", str(db), "--claims", str(tmp_path / "missing.toml")),
+        ("report", "--db", str(db), "--out", str(tmp_path / "afile")),
+        ("render-policy", "1", "--db", missing),
+        ("render-policy", "999", "--db", str(db)),
+        ("render-policy", "1", "--db", str(db), "--out", str(tmp_path / "video.avi")),
+        ("render-policy", "1", "--db", str(db), "--checkpoint", "7"),
+        ("tensorboard", "--db", missing),
+        ("tensorboard", "--db", str(db), "--only", "nonsense"),
+    ):
+        assert _imports_after(*args, heavy=heavy, cwd=tmp_path) == {"code": 2, "heavy": []}, args
 
 
 def test_what_only_sb3_asserts_is_refused_when_plan_writes(tmp_path: Path) -> None:

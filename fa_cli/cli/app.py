@@ -42,6 +42,7 @@ from fa_cli.checkpoints.storage import prune_checkpoints
 from fa_cli.queue import retry as retry_jobs
 from fa_cli.watch.logs import collect_logs
 from fa_cli.watch.progress import parse_duration
+from fa_cli.watch.render_checks import check_render
 from fa_cli.watch.status import collect_status
 from fa_cli.workers.faults import infrastructure_fault
 from fa_cli.workers.slurm import (
@@ -409,16 +410,27 @@ def report(
     ] = None,
 ) -> None:
     """Learning curves, the paper's figures, robust statistics, behaviour, attention and claims."""
+    store = open_store(db, create=False)  # a bad --db, --out or --claims is one line before matplotlib and scipy
+    _check_report_paths(out, claims)
     from fa_cli.report import print_claims, print_summary
     from fa_cli.report.tables import cost_line
 
-    result = fa_cli.report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
+    result = fa_cli.report(store, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
     print_summary(result, console)
     if result.claims:
         print_claims(result, console)
     if result.compute:
         console.print(cost_line(result), highlight=False, soft_wrap=True)
     console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s", soft_wrap=True)
+
+
+def _check_report_paths(out: Path, claims: Path | None) -> None:
+    """What ``fa report`` can check of its paths without the report's libraries (the report checks the rest)."""
+    if out.exists() and not out.is_dir():
+        fail(f"cannot write the report to {out}: it is not a folder; pass another --out")
+    if claims is not None and not claims.is_file():
+        what = "does not exist" if not claims.exists() else "is not a regular file (a FIFO, folder or device)"
+        fail(f"claims file {claims} {what}: pass a TOML file such as claims/lunarlander.toml")
 
 
 @app.command("render-policy")
@@ -439,13 +451,17 @@ def render_policy(
     max_steps: Annotated[int | None, typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
 ) -> None:
     """Record a job's policy acting in its own env stack (noise, stacking, frozen normalization) to an H.264 MP4."""
+    out = out or Path(f"job{job}.mp4")
+    store = open_store(db, create=False)
+    # Torch-free: a bad job, step or output is one line before the seconds of torch, SB3 and gymnasium.
+    check_render(store, out, job, episodes=episodes, checkpoint=checkpoint, seed=seed,
+                 side_by_side=side_by_side, max_steps=max_steps)
     import torch
 
     from fa_cli.watch.render import render_policy as render
     torch.set_num_threads(1)
-    store = open_store(db, create=False)
     result = render(
-        store, job, out or Path(f"job{job}.mp4"), episodes=episodes, checkpoint=checkpoint, seed=seed,
+        store, job, out, episodes=episodes, checkpoint=checkpoint, seed=seed,
         side_by_side=side_by_side, max_steps=max_steps, console=err_console,
     )
     console.print(result.summary(), highlight=False, soft_wrap=True)

@@ -17,6 +17,7 @@ from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.envs import build_vec_env
+from fa_cli.watch.render_checks import JobInfo
 from fa_cli.errors import (
     CheckpointError,
     CheckpointMissing,
@@ -29,18 +30,6 @@ DEFAULT_FPS = 30
 
 if TYPE_CHECKING:
     from fa_cli.watch.render import _Bar
-
-
-@dataclass(frozen=True)
-class JobInfo:
-    """The columns of a job row that rendering needs."""
-
-    id: int
-    env_id: str
-    status: str
-    steps_done: int
-    timesteps: int
-    config: dict[str, Any]
 
 
 # --- one side of the video: a job's env stack and policy ----------------------------------------
