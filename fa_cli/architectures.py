@@ -105,6 +105,7 @@ class Architecture:
     :param clean_colour: its colour on clean observations (paper Figs 2-3), if the paper gives one
     :param weights: ``weights(d, frames, kwargs)``, the extractor's number of weights for ``d``
         features a frame, ``frames`` frames and its full keyword arguments; None for vanilla PPO
+    :param short: its name in the terminal's compact tables (``fa`` for Frame Attention), at most 4 letters
     :param scaling: how its extra cost over ``mlp`` grows with the tokens d of a frame: the shares,
         at :data:`REFERENCE_TOKENS`, that stay constant, grow with d and grow with d^2 (see
         :meth:`relative_cost`)
@@ -119,6 +120,7 @@ class Architecture:
     clean_colour: str | None = None
     weights: Callable[[int, int, Mapping[str, int]], int] | None = None
     scaling: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    short: str = ""
 
     def __post_init__(self) -> None:
         # Frozen all the way down: a caller that edits the defaults would change every job planned after.
@@ -156,22 +158,22 @@ class Architecture:
 # Scalings (constant, with d, with d^2): how that cost grows with the tokens of a frame, fitted over
 # 8, 28, 48 and 108 tokens by bench/bench_tokens.py (rounded to sum to 1).
 _REGISTRY = (
-    Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red"),
+    Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red", short="mlp"),
     Architecture(
         "frame_attention", "Frame Attention", "tab:purple", 1.98, "fa_cli.nets.frame_attention:FrameAttentionExtractor",
-        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27),
+        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27), short="fa",
     ),
     Architecture(
         "feature_attention", "Feature-Attention", "tab:green", 2.37, "fa_cli.nets.variants:FeatureAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.18, 0.70, 0.12),
+        _ATTENTION_DEFAULTS, weights=_feature_attention_weights, scaling=(0.18, 0.70, 0.12), short="feat",
     ),
     Architecture(
         "selective_attention", "Selective-Attention", "tab:brown", 2.17, "fa_cli.nets.variants:SelectiveAttentionExtractor",
-        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.28, 0.51, 0.21),
+        {**_ATTENTION_DEFAULTS, "bottleneck": 8}, weights=_selective_attention_weights, scaling=(0.28, 0.51, 0.21), short="sel",
     ),
     Architecture(
         "hard_gated_attention", "Hard-Gated Attention", "tab:cyan", 1.92, "fa_cli.nets.variants:HardGatedAttentionExtractor",
-        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.57, 0.00, 0.43),
+        _ATTENTION_DEFAULTS, weights=_hard_gated_attention_weights, scaling=(0.57, 0.00, 0.43), short="hard",
     ),
 )
 
@@ -184,6 +186,7 @@ ARCH_ORDER = ARCHS
 ARCH_LABELS: Mapping[str, str] = MappingProxyType({a.name: a.label for a in _REGISTRY})
 ARCH_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.colour for a in _REGISTRY})
 CLEAN_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.clean_colour for a in _REGISTRY if a.clean_colour})
+ARCH_SHORT: Mapping[str, str] = MappingProxyType({a.name: a.short or a.name for a in _REGISTRY})
 ARCH_COST: Mapping[str, float] = MappingProxyType({a.name: a.cost for a in _REGISTRY})
 
 

@@ -59,7 +59,7 @@ FUNCTION_IMPORTS: dict[tuple[str, str], str] = {
     ("fa_cli.watch.tensorboard", "fa_cli.plots"): "matplotlib's colours only when an export writes them, not for `fa status`",
     ("fa_cli.cli.app", "fa_cli.watch.render"): "torch and SB3 only for `fa render-policy`",
     ("fa_cli.cli.app", "fa_cli.watch.tensorboard"): "the TensorBoard writer only for `fa tensorboard`",
-    ("fa_cli.cli.app", "fa_cli.report"): "matplotlib and scipy only for `fa report`",
+    ("fa_cli.cli.display", "fa_cli.report.tables"): "matplotlib and scipy only for `fa report`'s summary",
     ("fa_cli.cli.app", "fa_cli.report.tables"): "matplotlib and scipy only for `fa report`",
     ("fa_cli.cli.app", "fa_cli.report.resolve"): "matplotlib and scipy only for `fa plan --resolve`",
     ("fa_cli.workers.loop", "fa_cli.training.group_run"): "torch in the worker process only, for a job of the grouped engine",

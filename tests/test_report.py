@@ -19,7 +19,8 @@ from sqlalchemy import insert
 from fa_cli import plots, records
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.presets import ANT, LUNAR, preset_for
-from fa_cli.report import ReportError, build_report, print_summary
+from fa_cli.cli.display import print_report
+from fa_cli.report import ReportError, build_report
 from fa_cli.report.data import Condition, load_runs
 from fa_cli.report.tables import cost_line
 from fa_cli.report.stats import (
@@ -486,11 +487,11 @@ def test_no_ranking_without_three_architectures_in_a_setting(report) -> None:
     assert "ranking.md" not in report.index.read_text()
 
 
-def test_print_summary_is_a_rich_table(report) -> None:
-    console = Console(file=io.StringIO(), width=260)
-    table = print_summary(report, console)
-    assert table.row_count == len(report.conditions)
+def test_the_terminal_summary_has_a_row_per_condition(report) -> None:
+    console = Console(file=io.StringIO(), width=260, force_terminal=True)
+    print_report(report, console)
     text = console.file.getvalue()
+    assert sum(line.startswith("│ ") for line in text.splitlines()) == len(report.conditions)
     assert "reward without locomotion" in text and "1/3 (1 running, 1 queued)" in text
 
 

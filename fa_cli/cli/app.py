@@ -22,7 +22,7 @@ from rich.table import Table
 
 import fa_cli
 from fa_cli.untrusted import shown
-from fa_cli.cli.display import LiveDisplay, print_logs, print_status
+from fa_cli.cli.display import LiveDisplay, print_logs, print_report, print_status
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
     DEFAULT_HEARTBEAT_SECONDS,
@@ -408,17 +408,23 @@ def report(
     claims: Annotated[
         Path | None, typer.Option("--claims", help="Evaluate a claims file (TOML), e.g. claims/lunarlander.toml, into claims.md.")
     ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the conditions and claims as JSON (summary.json, claims.json).")] = False,
 ) -> None:
     """Learning curves, the paper's figures, robust statistics, behaviour, attention and claims."""
     store = open_store(db, create=False)  # a bad --db, --out or --claims is one line before matplotlib and scipy
     _check_report_paths(out, claims)
-    from fa_cli.report import print_claims, print_summary
     from fa_cli.report.tables import cost_line
 
     result = fa_cli.report(store, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
-    print_summary(result, console)
-    if result.claims:
-        print_claims(result, console)
+    if as_json:
+        summary = json.loads((result.out_dir / "summary.json").read_text())
+        claims_json = result.out_dir / "claims.json"
+        payload = {"index": str(result.index), "seconds": round(result.seconds, 1), "conditions": summary["conditions"],
+                   "claims": json.loads(claims_json.read_text())["claims"] if claims is not None else [],
+                   "compute": summary["compute"]}
+        print(json.dumps(payload, indent=2))
+        return
+    print_report(result, console)
     if result.compute:
         console.print(cost_line(result), highlight=False, soft_wrap=True)
     console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s", soft_wrap=True)

@@ -10,8 +10,9 @@ import sys
 import time
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from rich import box
 from rich.console import Console, Group
 from rich.live import Live
 from rich.progress_bar import ProgressBar
@@ -20,12 +21,43 @@ from rich.text import Text
 
 from fa_cli.states import JOB_STATES
 from fa_cli.untrusted import shown
-from fa_cli.watch.progress import QueueProgress, eta_text, steps_text
-from fa_cli.watch.status import short_condition
+from fa_cli.watch.progress import QueueProgress, eta_text, progress_line, steps_text
+from fa_cli.watch.status import compact_condition, compact_label, short_condition
 from fa_cli.workers.pool import WorkerEvents
 
+if TYPE_CHECKING:
+    from fa_cli.report import ReportResult
+
+# Below this many columns the tables switch to their compact layout (short labels, fewer columns).
+COMPACT_BELOW = 100
+VERDICT_STYLES = {"supported": "green", "contradicted": "red", "inconclusive": "yellow", "not testable": "dim"}
+
+
+def layout(console: Console) -> str:
+    """``plain`` when stdout is not a terminal (a pipe, a file), else ``compact`` below
+    :data:`COMPACT_BELOW` columns and ``wide`` from it."""
+    if not console.is_terminal:
+        return "plain"
+    return "compact" if console.width < COMPACT_BELOW else "wide"
+
+
+def plain_lines(headers: list[str], rows: list[list[str]]) -> list[str]:
+    """A table as aligned plain text (two spaces between columns; no box, no colour, never cut)."""
+    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
+    return ["  ".join(cell.ljust(w) for cell, w in zip(line, widths)).rstrip() for line in [headers, *rows]]
+
+
+def print_plain(console: Console, lines: list[str]) -> None:
+    for line in lines:
+        console.print(Text(line), soft_wrap=True, highlight=False)
+
+
+def _fixed_column(table: Table, header: str, cells: list[str], justify: Any = "right") -> None:
+    """A column that is never wrapped or cut: as wide as its header and its widest cell."""
+    table.add_column(header, justify=justify, no_wrap=True, min_width=max([len(header), *map(len, cells)]))
+
 def print_status(snapshot: dict[str, Any], console: Console) -> None:
-    """Render a snapshot as rich tables."""
+    """Render a snapshot: rich tables on a terminal (compact below 100 columns), plain text otherwise."""
     if snapshot.get("skipped"):
         names = snapshot["skipped"]
         shown_names = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
@@ -35,46 +67,84 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
     if not snapshot["phases"]:
         console.print("no jobs yet: `fa plan SPEC` adds some")
         return
-    console.print(progress_renderable(QueueProgress.from_dict(snapshot["progress"])))
-    table = Table(title="jobs by phase")
-    table.add_column("phase")
-    for state in JOB_STATES:
-        table.add_column(state, justify="right")
-    for phase, states in snapshot["phases"].items():
-        table.add_row(shown(phase), *(str(states[s]) for s in JOB_STATES))
-    table.add_row("[bold]total", *(str(snapshot["totals"][s]) for s in JOB_STATES))
-    console.print(table)
+    style = layout(console)
+    progress = QueueProgress.from_dict(snapshot["progress"])
+    if style == "plain":
+        print_plain(console, [progress_line(progress)])
+    else:
+        console.print(progress_renderable(progress, width=20 if style == "compact" else 40))
+    phase_rows = [[phase, *(str(states[s]) for s in JOB_STATES)] for phase, states in snapshot["phases"].items()]
+    phase_rows.append(["total", *(str(snapshot["totals"][s]) for s in JOB_STATES)])
+    _print_table(console, style, "jobs by phase", ["phase", *JOB_STATES], phase_rows, left=1)
     if snapshot["running"]:
-        running = Table(title="running")
-        slurm = any(r.get("slurm") for r in snapshot["running"])
-        for column in ("job", "run", "seed", "progress", "steps/s", "last eval", "attempt", "lease holder", "heartbeat",
-                       *(("slurm job_task @ node",) if slurm else ())):
-            running.add_column(column)
-        for r in snapshot["running"]:
-            beat = f"{r['heartbeat_age_s']:.0f}s ago" if r["heartbeat_age_s"] is not None else "-"
-            if r["lease_expired"]:
-                beat += " (lease expired: worker lost)"
-            elif r.get("holder_dead"):
-                beat += f" (presumed dead: {r['holder_dead']}; the next claim resumes it)"
-            if r["cancel_requested"]:
-                beat += " (cancelling)"
-            running.add_row(
-                str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]),
-                f"{r['steps']:,}/{r['budget']:,} ({100 * r['steps'] / r['budget']:.0f}%)",
-                f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
-                f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
-                f"{r['attempts']}/{r['max_attempts']}", shown(r["lease_owner"] or "-"), beat,
-                *((shown(_slurm_cell(r.get("slurm"))),) if slurm else ()),
-            )
-        console.print(running)
+        wrap = {"heartbeat", "lease holder"}
+        headers, rows = _running_rows(snapshot["running"], compact=style == "compact", full=style == "plain")
+        if style == "wide" and _table_width(headers, rows, wrap) > console.width:
+            style = "compact"  # a wide table that would not fit: the compact one, never a cut column
+            headers, rows = _running_rows(snapshot["running"], compact=True)
+        _print_table(console, style, "running", headers, rows, left=2, wrap=wrap)
     if snapshot["failed"]:
-        failed = Table(title="failed (fa retry --failed queues them again)")
-        for column in ("job", "run", "seed", "attempts", "error"):
-            failed.add_column(column)
-        for r in snapshot["failed"]:
-            failed.add_row(str(r["id"]), shown(short_condition(r["condition"])), str(r["seed"]), str(r["attempts"]),
-                           shown(r["error"]))
-        console.print(failed)
+        label = (lambda condition: condition) if style == "plain" else compact_condition
+        rows = [[str(r["id"]), shown(label(r["condition"])), str(r["seed"]), str(r["attempts"]), shown(r["error"])]
+                for r in snapshot["failed"]]
+        _print_table(console, style, "failed (fa retry --failed queues them again)",
+                     ["job", "run", "seed", "attempts", "error"], rows, left=5, wrap={"error"})
+
+
+def _print_table(console: Console, style: str, title: str, headers: list[str], rows: list[list[str]], *,
+                 left: int, wrap: set[str] = frozenset()) -> None:  # type: ignore[assignment]
+    """One table: plain text, or rich with every column fixed (never cut) but those in ``wrap``.
+
+    :param left: the first ``left`` columns are left-justified, the rest right-justified
+    """
+    if style == "plain":
+        console.print(Text(f"{title}:"), highlight=False, soft_wrap=True)
+        print_plain(console, plain_lines(headers, rows))
+        return
+    table = Table(title=title, box=box.SIMPLE_HEAD if style == "compact" else box.HEAVY_HEAD)
+    for index, header in enumerate(headers):
+        justify = "left" if index < left or header in wrap else "right"
+        if header in wrap:
+            table.add_column(header, justify=justify, overflow="fold", ratio=1, min_width=len(header))
+        else:
+            _fixed_column(table, header, [r[index] for r in rows], justify)
+    for row in rows:
+        table.add_row(*(Text(cell) for cell in row), style="bold" if row[0] == "total" else None)
+    console.print(table)
+
+
+def _table_width(headers: list[str], rows: list[list[str]], wrap: set[str]) -> int:
+    """The columns a heavy-box table of these cells needs, folding columns at their header's width."""
+    widths = [len(h) if h in wrap else max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
+    return sum(widths) + 3 * len(widths) + 1
+
+
+def _running_rows(running: list[dict[str, Any]], *, compact: bool, full: bool = False) -> tuple[list[str], list[list[str]]]:
+    """The running table: job, run (its compact label), seed, progress, steps/s, last eval, then (wide) attempt and
+    lease holder, and heartbeat; ``full``: the whole condition (plain text)."""
+    slurm = any(r.get("slurm") for r in running) and not compact
+    headers = ["job", "run", "seed", "progress", "steps/s", "eval" if compact else "last eval",
+               *(() if compact else ("attempt", "lease holder")), "heartbeat", *(("slurm job_task @ node",) if slurm else ())]
+    rows = []
+    for r in running:
+        beat = f"{r['heartbeat_age_s']:.0f}s ago" if r["heartbeat_age_s"] is not None else "-"
+        if r["lease_expired"]:
+            beat += " (lease expired: worker lost)"
+        elif r.get("holder_dead"):
+            beat += f" (presumed dead: {r['holder_dead']}; the next claim resumes it)"
+        if r["cancel_requested"]:
+            beat += " (cancelling)"
+        done = 100 * r["steps"] / r["budget"]
+        progress = (f"{done:.0f}% of {steps_text(r['budget'])}" if compact
+                    else f"{r['steps']:,}/{r['budget']:,} ({done:.0f}%)")
+        rows.append([
+            str(r["id"]), shown(r["condition"] if full else compact_condition(r["condition"])),
+            str(r["seed"]), progress, f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
+            f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
+            *(() if compact else (f"{r['attempts']}/{r['max_attempts']}", shown(r["lease_owner"] or "-"))),
+            shown(beat), *((shown(_slurm_cell(r.get("slurm"))),) if slurm else ()),
+        ])
+    return headers, rows
 
 
 def _slurm_cell(slurm: dict[str, Any] | None) -> str:
@@ -218,3 +288,103 @@ def _span(start: float | None, end: float | None) -> str:
     hours, rest = divmod(seconds, 3600)
     minutes, secs = divmod(rest, 60)
     return f" ({hours}h{minutes:02d}m)" if hours else f" ({minutes}m{secs:02d}s)"
+
+
+# --- fa report ------------------------------------------------------------------------------
+
+
+def print_report(result: ReportResult, console: Console) -> None:
+    """The report's terminal summary and claims: compact below 100 columns, plain text when piped."""
+    # Already imported by the report that made ``result``; at the top it would cost every command scipy.
+    from fa_cli.report.tables import claim_cells, claims_lines, condition_cells
+
+    style = layout(console)
+    cells = condition_cells(result)
+    for cell in cells:
+        c = cell["condition"]
+        label = (compact_label(c.env_id, c.arch, c.frame_stack, c.noise_label, c.variant or "") if style != "plain"
+                 else c.label)
+        cell["label"] = label + (f" @{cell['budget']:,}" if cell["budget"] else "")
+    if style == "plain":
+        headers = ["condition", "seeds", "final mean ± std", "mean [95% CI]", "AUC", "P(>mlp)", "behaviour", "flags"]
+        rows = [[c["label"], c["seeds"], c["final"], c["ci"], c["auc"], f"{c['p']} {c['p_ci']}".strip(), c["behaviour"],
+                 c["flags"]] for c in cells]
+        print_plain(console, [f"fa report: {result.db}", *plain_lines(headers, rows)])
+    else:
+        table, behaviour = _summary_table(result, cells, compact=style == "compact", width=console.width)
+        console.print(table)
+        for c in cells:
+            if c["flags"]:
+                console.print(Text(f"{c['label']}: {c['flags']}", style="yellow"), highlight=False)
+        left_out = ("" if behaviour else "behaviour, ") + ("AUC and P(>mlp)'s intervals" if style == "compact" else "")
+        if left_out:
+            console.print(Text(f"{left_out.removesuffix(', ')}: {result.out_dir}/summary.md"), highlight=False)
+    if result.skipped:
+        console.print(Text("not drawn: " + "; ".join(f"{k} ({v})" for k, v in result.skipped.items())),
+                      soft_wrap=style == "plain")
+    if result.claims:
+        _print_claims(console, style, claim_cells(result), claims_lines(result))
+
+
+# The wide layout shows the behaviour column only where it gets this many columns.
+BEHAVIOUR_MIN_WIDTH = 40
+
+
+def _summary_table(result: ReportResult, cells: list[dict[str, Any]], *, compact: bool, width: int) -> tuple[Table, bool]:
+    """The conditions as a rich table, numbers never wrapped; and whether it has the behaviour column
+    (wide layout, where :data:`BEHAVIOUR_MIN_WIDTH` columns are left for it; it folds, nothing else does)."""
+    table = Table(title=f"fa report: {shown(result.db)}", caption=f"written to {result.out_dir}/ (index.md)",
+                  box=box.SIMPLE_HEAD if compact else box.HEAVY_HEAD)
+    columns = ([("condition", "label", "left"), ("seeds", "done", "left"), ("final ± std", "final", "right"),
+                ("95% CI", "ci", "right"), ("P(>mlp)", "p", "right")] if compact else
+               [("Condition", "label", "left"), ("Seeds", "seeds", "left"), ("Final mean ± std", "final", "right"),
+                ("Mean [95% CI]", "ci", "right"), ("AUC", "auc", "right"), ("P(>mlp) [95% CI]", "p_both", "right")])
+    for c in cells:
+        c["p_both"] = f"{c['p']} {c['p_ci']}".strip()
+    used = 1
+    for header, key, justify in columns:
+        values = [c[key] for c in cells]
+        _fixed_column(table, header, values, justify)
+        used += max([len(header), *map(len, values)]) + 3
+    behaviour = not compact and width - used - 3 >= BEHAVIOUR_MIN_WIDTH
+    if behaviour:
+        table.add_column("Behaviour", overflow="fold", ratio=1)
+    for c in cells:
+        row = [Text(c[key]) for _, key, _ in columns]  # Text, not markup: "[n/a]" must print as written
+        table.add_row(*row, *((Text(c["behaviour"]),) if behaviour else ()),
+                      style="yellow" if c["partial"] else ("dim" if not c["has_data"] else None))
+    return table, behaviour
+
+
+def _print_claims(console: Console, style: str, cells: list[dict[str, Any]], lines: list[str]) -> None:
+    """The testable claims: a table where it fits, else two lines a claim (the id never cut)."""
+    title = "claims, primary endpoint (rule: claims.md)"
+    headers = ["claim", "effect [95% CI]", "P(a>b) [95% CI]", "raw", "Holm", "seeds needed"]
+    rows = [[c["id"], c["effect"], c["p"], c["verdict"] + (" (endpoint-sensitive)" if c["sensitive"] else ""), c["holm"],
+             c["needed"]] for c in cells]
+    if style == "plain":
+        print_plain(console, [f"{title}:", *plain_lines(headers, rows), *lines])
+        return
+    needed = sum(max([len(h), *(len(r[i]) for r in rows)]) + 3 for i, h in enumerate(headers)) + 1
+    if style == "wide" and needed <= console.width:
+        table = Table(title=title, box=box.HEAVY_HEAD)
+        for index, header in enumerate(headers):
+            _fixed_column(table, header, [r[index] for r in rows], "left")
+        for row, c in zip(rows, cells):
+            table.add_row(*(Text(x) for x in row[:3]), Text(row[3], style=VERDICT_STYLES[c["verdict"]]),
+                          Text(row[4], style=VERDICT_STYLES[c["holm"]]), Text(row[5]))
+        console.print(table)
+    else:
+        console.print(Text(title, style="bold"))
+        for row, c in zip(rows, cells):
+            console.print(Text(row[0], style="bold"), highlight=False, soft_wrap=True)
+            console.print(Text("  effect " + row[1] + (f", P(a>b) {row[2]}" if row[2] else "")), highlight=False)
+            detail = Text("  ")
+            detail.append(row[3], style=VERDICT_STYLES[c["verdict"]])
+            detail.append(", Holm ")
+            detail.append(row[4], style=VERDICT_STYLES[c["holm"]])
+            if row[5]:
+                detail.append(f"; {row[5]} seeds needed")
+            console.print(detail, highlight=False)
+    for line in lines:
+        console.print(Text(line))

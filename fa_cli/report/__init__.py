@@ -21,7 +21,7 @@ One module per concern, in the order a report runs them:
 - :mod:`fa_cli.report.stats`: t intervals, IQM, P(improvement), AUC and the
   per-condition summaries (the statistics' rules are in its docstring);
 - :mod:`fa_cli.report.figures`: which figures exist for which conditions, drawn by :mod:`fa_cli.plots`;
-- :mod:`fa_cli.report.tables`: Markdown, CSV and JSON tables, ``index.md`` and the terminal summary.
+- :mod:`fa_cli.report.tables`: Markdown, CSV and JSON tables, ``index.md`` and the terminal summary's cells.
 
 This module holds :func:`build_report`, which runs them, and :class:`ReportResult`, what it returns.
 """
@@ -42,14 +42,12 @@ from fa_cli.report.data import (
 from fa_cli.report.figures import choose_attention, draw_figures
 from fa_cli.report.stats import ConditionSummary, mark_collapsed, summarize
 from fa_cli.report.tables import (
-    print_claims, print_summary, write_index, write_ranking, write_tables, write_versus,
+    write_index, write_ranking, write_tables, write_versus,
 )
 from fa_cli.db.engine import Store, open_store
 
 __all__ = [
-    "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report", "print_claims",
-    "print_summary",
-]
+    "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report"]
 
 
 @dataclass

@@ -1,5 +1,5 @@
 """The report's tables: ``summary.md``, ``summary.csv``, ``summary.json``, ``versus.md``, ``ranking.md``,
-``index.md``, and the terminal summary (rich tables of the conditions and of the claims).
+``index.md``, and the terminal summary's cells as text (:mod:`fa_cli.cli.display` renders them).
 
 Everything here formats numbers :mod:`fa_cli.report.stats` computed and lists the figures
 :mod:`fa_cli.report.figures` drew; nothing is computed or read from the database.
@@ -14,10 +14,6 @@ from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-
-from rich.console import Console
-from rich.table import Table
-from rich.text import Text
 
 from fa_cli.report import behaviour, claims
 from fa_cli.report.data import SITTING_GAP_SECONDS, TRAIN_BINS
@@ -460,67 +456,57 @@ def write_index(result: ReportResult, smoothing: int) -> None:
     result.index.write_text("\n".join(lines) + "\n")
 
 
-# --- terminal ---------------------------------------------------------------------------
+# --- terminal: cells for fa_cli.cli.display ---------------------------------------------------
 
 
-def print_summary(result: ReportResult, console: Console | None = None) -> Table:
-    """Print the per-condition summary as a rich Table (and what was written) and return the table.
+def condition_cells(result: ReportResult) -> list[dict[str, Any]]:
+    """The terminal summary's cells, as text: one dict per condition (``fa report``'s display renders them).
 
-    :param result: what :func:`build_report` returned
-    :param console: where to print; None makes a new :class:`rich.console.Console`
+    Keys: ``condition`` (the typed :class:`~fa_cli.report.data.Condition`), ``budget`` (shown where one
+    condition has several), ``seeds``, ``final`` (mean ± std), ``ci`` (the 95% interval), ``auc``,
+    ``p`` and ``p_ci`` (P(>mlp)), ``behaviour``, ``flags``, ``partial`` and ``has_data``.
     """
-    console = console or Console()
-    table = Table(title=f"fa report: {result.db}", caption=f"written to {result.out_dir}/ (index.md)")
-    for name, justify in (("Condition", "left"), ("Seeds", "left"), ("Final mean ± std", "right"),
-                          ("Mean [95% CI]", "right"), ("AUC", "right"), ("P(>mlp)", "right"),
-                          ("Behaviour", "left"), ("Flags", "left")):
-        table.add_column(name, justify=justify)
-    # Show the budget next to a condition only where one condition has several budgets.
     several = Counter(c.condition for c in result.conditions)
-    several = {k: n > 1 for k, n in several.items()}
+    cells = []
     for c in result.conditions:
-        style = "yellow" if c.partial else ("dim" if not c.has_data else None)
-        cells = (
-            f"{c.condition.label} @{c.budget:,}" if several[c.condition] else c.condition.label,
-            _seeds_text(c),
-            f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a",
-            f"{_fmt(c.final_mean)} {_fmt_ci(c.final_low, c.final_high)}" if c.has_data else "n/a",
-            _fmt(c.auc_mean),
-            _p_text(c),
-            _behaviour_text(c),
-            _flags_text(c),
-        )
-        # Text, not markup: "[n/a]" and "[1.0, 2.0]" must print as written.
-        table.add_row(*(Text(cell) for cell in cells), style=style)
-    console.print(table)
-    if result.skipped:
-        console.print(Text("not drawn: " + "; ".join(f"{k} ({v})" for k, v in result.skipped.items())))
-    return table
+        cells.append({
+            "condition": c.condition, "budget": c.budget if several[c.condition] > 1 else None,
+            "seeds": _seeds_text(c), "done": f"{c.done}/{c.planned}",
+            "final": f"{_fmt(c.final_mean)} ± {_fmt(c.final_std)}" if c.has_data else "n/a",
+            "ci": _fmt_ci(c.final_low, c.final_high) if c.has_data else "n/a",
+            "auc": _fmt(c.auc_mean),
+            "p": "" if math.isnan(c.p_beats_mlp) else f"{c.p_beats_mlp:.2f}",
+            "p_ci": "" if math.isnan(c.p_beats_mlp) else _fmt_ci(c.p_low, c.p_high, 2),
+            "behaviour": _behaviour_text(c), "flags": _flags_text(c), "partial": c.partial, "has_data": c.has_data,
+        })
+    return cells
 
 
-def print_claims(result: ReportResult, console: Console) -> None:
-    """The claims and their verdicts, one line each."""
-    colours = {"supported": "green", "contradicted": "red", "inconclusive": "yellow", "not testable": "dim"}
-    table = Table(title="claims, primary endpoint (rule: claims.md)")
-    for name in ("claim", "effect [95% CI]", "P(a>b) [95% CI]", "raw", "Holm", "seeds needed"):
-        table.add_column(name)
-    untestable = [r for r in result.claims if r.verdict == "not testable"]
+def claim_cells(result: ReportResult) -> list[dict[str, Any]]:
+    """The testable claims' cells, as text: ``id``, ``effect``, ``p``, ``verdict``, ``sensitive``, ``holm``, ``needed``."""
+    cells = []
     for r in result.claims:
-        if r in untestable:
+        if r.verdict == "not testable":
             continue
         digits = 3 if r.claim.test in ("attention_below_uniform", "overhead") else 1
-        effect = f"{_fmt(r.effect, digits)} {_fmt_ci(r.low, r.high, digits)}"
-        p = "" if math.isnan(r.p_better) else f"{r.p_better:.2f} {_fmt_ci(r.p_low, r.p_high, 2)}"
-        raw = Text(r.verdict + (" (endpoint-sensitive)" if r.sensitive else ""), style=colours[r.verdict])
-        needed = str(r.seeds_needed or "") if r.verdict == "inconclusive" else ""
-        table.add_row(Text(r.claim.id), Text(effect), Text(p), raw, Text(r.adjusted, style=colours[r.adjusted]), Text(needed))
-    console.print(table)
+        cells.append({
+            "id": r.claim.id, "effect": f"{_fmt(r.effect, digits)} {_fmt_ci(r.low, r.high, digits)}",
+            "p": "" if math.isnan(r.p_better) else f"{r.p_better:.2f} {_fmt_ci(r.p_low, r.p_high, 2)}",
+            "verdict": r.verdict, "sensitive": r.sensitive, "holm": r.adjusted,
+            "needed": str(r.seeds_needed or "") if r.verdict == "inconclusive" else "",
+        })
+    return cells
+
+
+def claims_lines(result: ReportResult) -> list[str]:
+    """The lines under the claims: the headline tally and how many claims could not be tested."""
     t = claims.tally(result.claims)
-    console.print(Text("headline (Holm, endpoint-sensitive left out): "
-                       + ", ".join(f"{n} {v}" for v, n in t["headline"].items())
-                       + f"; {t['endpoint_sensitive']} endpoint-sensitive; pooled apart"))
+    lines = ["headline (Holm, endpoint-sensitive left out): " + ", ".join(f"{n} {v}" for v, n in t["headline"].items())
+             + f"; {t['endpoint_sensitive']} endpoint-sensitive; pooled apart"]
+    untestable = sum(r.verdict == "not testable" for r in result.claims)
     if untestable:
-        console.print(Text(f"{len(untestable)} claim(s) compare conditions this database never ran: not testable (see claims.md)"))
+        lines.append(f"{untestable} claim(s) compare conditions this database never ran: not testable (see claims.md)")
+    return lines
 
 
 def cost_line(result: ReportResult) -> str:

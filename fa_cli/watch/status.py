@@ -6,6 +6,7 @@ from typing import Any
 
 from sqlalchemy import func, select
 
+from fa_cli.architectures import ARCH_SHORT
 from fa_cli.db.engine import Store, sound_job, unsound_jobs
 from fa_cli.db.models import Job, db_epoch
 from fa_cli.holders import dead_holders
@@ -87,3 +88,20 @@ def short_condition(condition: str) -> str:
     env, _, rest = condition.partition("|")
     name = env.split("-")[0].replace("BulletEnv", "").replace("Continuous", "")
     return " ".join([name, *rest.split("|")])
+
+
+# The envs' names in the terminal's compact tables (any other env: its name before the version).
+ENV_SHORT = {"LunarLanderContinuous-v3": "LL", "AntBulletEnv-v0": "Ant"}
+
+
+def compact_label(env_id: str, arch: str, frame_stack: int | str, noise: str, variant: str = "") -> str:
+    """``LL F4 uniform-20 fa``: env, stack, noise, then arch (and variant), for tables under 100 columns."""
+    env = ENV_SHORT.get(env_id, env_id.split("-")[0])
+    stack = frame_stack if isinstance(frame_stack, str) else f"F{frame_stack}"
+    return " ".join(part for part in (env, stack, noise, ARCH_SHORT.get(arch, arch), variant) if part)
+
+
+def compact_condition(condition: str) -> str:
+    """``LunarLanderContinuous-v3|frame_attention|F4|uniform-20`` -> ``LL F4 uniform-20 fa``."""
+    env, arch, stack, noise, *variant = condition.split("|") + ["", "", ""][: max(0, 4 - condition.count("|") - 1)]
+    return compact_label(env, arch, stack, noise, "|".join(variant))
