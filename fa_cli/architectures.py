@@ -96,13 +96,12 @@ class Architecture:
 
     :param name: what a spec's ``arch`` says, e.g. ``"frame_attention"``
     :param label: its name in figures and tables
-    :param colour: its matplotlib colour in figures that compare architectures (paper Fig 4)
+    :param colour: its matplotlib colour in every figure (clean and noisy observations alike)
     :param cost: time per training step relative to ``mlp``, for CPU-hour estimates
         (measured on LunarLander by bench/bench_arch.py)
     :param extractor: ``"module:Class"`` of its SB3 ``BaseFeaturesExtractor``; None for vanilla PPO
     :param defaults: the documented defaults of the extractor's keyword arguments (beside
         ``observation_space`` and ``frame_stack``); a spec's ``arch_kwargs`` override them
-    :param clean_colour: its colour on clean observations (paper Figs 2-3), if the paper gives one
     :param weights: ``weights(d, frames, kwargs)``, the extractor's number of weights for ``d``
         features a frame, ``frames`` frames and its full keyword arguments; None for vanilla PPO
     :param short: its name in the terminal's compact tables (``fa`` for Frame Attention), at most 4 letters
@@ -117,7 +116,6 @@ class Architecture:
     cost: float
     extractor: str | None = None
     defaults: Mapping[str, int] = field(default_factory=dict)
-    clean_colour: str | None = None
     weights: Callable[[int, int, Mapping[str, int]], int] | None = None
     scaling: tuple[float, float, float] = (1.0, 0.0, 0.0)
     short: str = ""
@@ -151,17 +149,17 @@ class Architecture:
 
 
 # In the order reports, tables and error messages list them: vanilla PPO, the paper's Frame
-# Attention, then the variants of section III.D. Colours follow the paper (clean: PPO red, Frame
-# Attention blue; noise: orange and purple).
+# Attention, then the variants of section III.D. Colours: one per arch in every figure (the
+# paper's noise figures' orange and purple for PPO and Frame Attention).
 # Costs: each arch's time per PPO step over vanilla PPO's on LunarLander at 28 tokens, measured side
 # by side on quiet cores (bench/bench_arch.py; BENCHMARKS.md keeps the current table and its command).
 # Scalings (constant, with d, with d^2): how that cost grows with the tokens of a frame, fitted over
 # 8, 28, 48 and 108 tokens by bench/bench_tokens.py (rounded to sum to 1).
 _REGISTRY = (
-    Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, clean_colour="tab:red", short="mlp"),
+    Architecture("mlp", "PPO (MLP)", "tab:orange", 1.0, short="mlp"),
     Architecture(
         "frame_attention", "Frame Attention", "tab:purple", 1.98, "fa_cli.nets.frame_attention:FrameAttentionExtractor",
-        _ATTENTION_DEFAULTS, clean_colour="tab:blue", weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27), short="fa",
+        _ATTENTION_DEFAULTS, weights=_frame_attention_weights, scaling=(0.33, 0.40, 0.27), short="fa",
     ),
     Architecture(
         "feature_attention", "Feature-Attention", "tab:green", 2.37, "fa_cli.nets.variants:FeatureAttentionExtractor",
@@ -185,7 +183,6 @@ ARCHS: tuple[str, ...] = tuple(ARCHITECTURES)
 ARCH_ORDER = ARCHS
 ARCH_LABELS: Mapping[str, str] = MappingProxyType({a.name: a.label for a in _REGISTRY})
 ARCH_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.colour for a in _REGISTRY})
-CLEAN_COLOURS: Mapping[str, str] = MappingProxyType({a.name: a.clean_colour for a in _REGISTRY if a.clean_colour})
 ARCH_SHORT: Mapping[str, str] = MappingProxyType({a.name: a.short or a.name for a in _REGISTRY})
 ARCH_COST: Mapping[str, float] = MappingProxyType({a.name: a.cost for a in _REGISTRY})
 

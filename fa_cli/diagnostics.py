@@ -16,8 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib import colormaps
-from matplotlib.colors import to_hex
+from matplotlib.colors import to_hex, to_rgb
 from sqlalchemy import select
 
 from fa_cli import plots, records
@@ -175,8 +174,8 @@ def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, 
         columns, members, stack = _columns([c for c in chosen.values() if c.env_id == env])
         panels: dict[tuple[str, str], list[CurveSeries]] = defaultdict(list)
         for column, group in members.items():
-            # The other stacks' column: a colour per condition along viridis (none of it the archs' orange or purple).
-            shades = [to_hex(colormaps["viridis"](x)) for x in np.linspace(0.0, 0.85, len(group))]
+            # The other stacks' column: each condition a shade of its arch's colour (colour is the arch everywhere).
+            shades = [_shade(plots.arch_colour(c.arch), x) for c, x in zip(group, np.linspace(-0.45, 0.45, len(group)))]
             for c, shade in zip(group, shades):
                 own_colour = shade if column == "clean-stacks" else None
                 label = (f"{ARCH_LABELS.get(c.arch, c.arch)}, F={c.frame_stack}" if column.startswith("clean")
@@ -198,3 +197,10 @@ def diagnostics_figures(store: Store, conditions: Sequence[Any], out_dir: Path, 
             drawn = True
     if not drawn:
         skipped["diagnostics_<env>"] = "no condition's seeds share PPO diagnostics at common steps"
+
+
+def _shade(colour: str, amount: float) -> str:
+    """``colour`` lighter (``amount`` > 0, towards white) or darker (< 0, towards black): the same hue."""
+    rgb = np.array(to_rgb(colour))
+    target = np.ones(3) if amount > 0 else np.zeros(3)
+    return to_hex(rgb + abs(amount) * (target - rgb))

@@ -28,11 +28,12 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 from matplotlib.ticker import MaxNLocator
 
-# The architectures' labels and colours come from their registry: CLEAN_COLOURS for paper
-# Figs 2-3 (clean observations: PPO red, Frame Attention blue), ARCH_COLOURS for Fig 4 (noise:
-# PPO orange, Frame Attention purple) and every figure that compares architectures, ARCH_LABELS
-# for legends and labels.
-from fa_cli.architectures import ARCH_COLOURS, ARCH_LABELS, CLEAN_COLOURS
+# One palette, one meaning per colour, in every figure: an arch's colour comes from its registry
+# (ARCH_COLOURS: PPO orange, Frame Attention purple, ...), on clean and noisy observations alike;
+# the colours below mean one other thing each and are none of the archs'; gray is for references
+# (bands, uniform shares, "no runs"). ARCH_LABELS name the archs in legends.
+from fa_cli.architectures import ARCH_COLOURS, ARCH_LABELS
+from fa_cli.untrusted import safe_name  # noqa: F401  (figure names: plots.safe_name, as before)
 
 # Fig 4: a line style and a marker per width (10, 20, 40, 100 noisy dimensions), so that two
 # widths never differ by dash pattern alone: dotted with circles, long dashes with squares,
@@ -42,7 +43,7 @@ WIDTH_MARKERS: dict[int, str] = {10: "o", 20: "s", 40: "^", 100: ""}
 _EXTRA_STYLES: list[tuple[int, tuple[int, ...]]] = [
     (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2)), (0, (1, 3)), (0, (3, 1, 3, 3)),
 ]
-_FALLBACK_COLOURS = ["tab:olive", "tab:pink", "tab:gray", "black"]
+_FALLBACK_COLOURS = ["tab:olive", "black"]  # an arch missing from the registry: none of the colours below
 ENV_TITLES = {"AntBulletEnv-v0": "AntBullet", "LunarLanderContinuous-v3": "LunarLanderContinuous"}
 
 PNG_DPI = 120
@@ -94,11 +95,6 @@ class PointSeries:
     partial: Sequence[bool]
 
 
-def safe_name(text: str) -> str:
-    """A file-name-safe form of ``text`` (env ids keep their dashes and dots)."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", text)
-
-
 def arch_colour(arch: str, palette: Mapping[str, str] = ARCH_COLOURS) -> str:
     """The colour of ``arch`` in ``palette``, or a stable fallback for an arch it lacks."""
     if arch in palette:
@@ -135,7 +131,10 @@ def env_title(env_id: str) -> str:
     return ENV_TITLES.get(env_id, env_id)
 
 
-ATTENTION_GROUP_COLOURS = {"real_to_noisy": "tab:purple", "noisy_to_noisy": "tab:red", "all_to_noisy": "tab:gray"}
+NOISE_COLOUR = "tab:red"  # noise: the noisy features' strips, the noisy queries' attention
+REAL_COLOUR = "tab:blue"  # the real features' queries
+ENTROPY_COLOUR = "tab:pink"  # attention rows' entropy
+ATTENTION_GROUP_COLOURS = {"real_to_noisy": REAL_COLOUR, "noisy_to_noisy": NOISE_COLOUR, "all_to_noisy": "tab:gray"}
 
 
 def save(fig: Figure, out_dir: Path, name: str) -> list[Path]:
@@ -166,7 +165,7 @@ def _draw_curve(ax, series: CurveSeries, colour: str, linestyle="-", band_alpha:
 
 
 def plot_clean(env_id: str, series: Sequence[CurveSeries], *, ylabel: str, out_dir: Path, name: str) -> list[Path]:
-    """Paper Figs 2-3: PPO against Frame Attention on clean observations in one env.
+    """Paper Figs 2-3: PPO against Frame Attention on clean observations in one env, written as PNG and SVG.
 
     :param env_id: the env (title)
     :param series: one curve per architecture
@@ -174,16 +173,21 @@ def plot_clean(env_id: str, series: Sequence[CurveSeries], *, ylabel: str, out_d
     :param out_dir: where to write
     :param name: file name without extension
     """
+    return save(clean_figure(env_id, series, ylabel=ylabel), out_dir, name)
+
+
+def clean_figure(env_id: str, series: Sequence[CurveSeries], *, ylabel: str) -> Figure:
+    """The figure :func:`plot_clean` writes: each arch in its colour, as in every other figure."""
     fig = Figure(figsize=(6.4, 4.2), layout="constrained")
     ax = fig.add_subplot()
     for s in series:
-        _draw_curve(ax, s, arch_colour(s.arch, CLEAN_COLOURS))
+        _draw_curve(ax, s, arch_colour(s.arch))
     ax.set_title(f"{env_title(env_id)}: clean observations")
     ax.set_xlabel("timesteps")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
-    return save(fig, out_dir, name)
+    return fig
 
 
 def plot_noise_grid(
@@ -208,6 +212,14 @@ def plot_noise_grid(
     :param name: file name without extension
     :param row_titles: row -> how panel titles name it (default: "<row> noise")
     """
+    return save(noise_grid_figure(panels, noise_types, envs, stacks=stacks, ylabel=ylabel, row_titles=row_titles),
+                out_dir, name)
+
+
+def noise_grid_figure(panels: dict[tuple[str, str], Sequence[CurveSeries]], noise_types: Sequence[str],
+                      envs: Sequence[str], *, stacks: dict[str, int], ylabel: str,
+                      row_titles: Mapping[str, str] | None = None) -> Figure:
+    """The figure :func:`plot_noise_grid` writes."""
     rows, cols = len(noise_types), len(envs)
     fig = Figure(figsize=(5.6 * cols, 3.2 * rows + 1.2), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False, sharex="col", sharey="col")
@@ -246,7 +258,7 @@ def plot_noise_grid(
     if handles:
         # Two entries per column of panels: a wider legend is cut off at the figure's edges (one env: 5.2 inches).
         fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 2 * cols), fontsize="small")
-    return save(fig, out_dir, name)
+    return fig
 
 
 def _draw_points(ax, series: PointSeries, positions: np.ndarray, *, connect: bool) -> None:
@@ -421,7 +433,7 @@ def plot_attention(
     for transform, strips in ((top, [Rectangle((p - 0.5, 1.004), 1.0, 0.018) for p in noisy]),
                               (left, [Rectangle((-0.022, p - 0.5), 0.018, 1.0) for p in noisy])):
         # One collection per axis: a hundred noisy features are one artist, not a hundred.
-        ax_m.add_collection(PatchCollection(strips, transform=transform, facecolor="red", linewidth=0,
+        ax_m.add_collection(PatchCollection(strips, transform=transform, facecolor=NOISE_COLOUR, linewidth=0,
                                             clip_on=False), autolim=False)
     ax_m.tick_params(axis="y", pad=9)
     ax_m.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -431,7 +443,7 @@ def plot_attention(
     # Above the red strips that mark noisy keys along the top edge.
     ax_m.set_title(f"mean attention at step {matrix_step:,}", pad=18)
     if noisy:
-        ax_m.legend(handles=[Patch(color="red", label=f"noisy feature ({len(noisy)} of {d})")],
+        ax_m.legend(handles=[Patch(color=NOISE_COLOUR, label=f"noisy feature ({len(noisy)} of {d})")],
                     loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize="small")
 
     for attr, style, label in (("real_to_noisy", "o-", "real-feature queries"), ("noisy_to_noisy", "s-", "noisy queries"),
@@ -449,7 +461,7 @@ def plot_attention(
 
     entropy = [(p.timestep, p.entropy) for p in points if p.entropy is not None]
     if entropy:
-        ax_h.plot(*zip(*entropy), "o-", color="tab:green", label="mean row entropy")
+        ax_h.plot(*zip(*entropy), "o-", color=ENTROPY_COLOUR, label="mean row entropy")
     else:
         ax_h.text(0.5, 0.5, "not recorded for this job", transform=ax_h.transAxes, ha="center", color="gray")
     ax_h.axhline(float(np.log(d)), color="gray", linestyle="--", label=f"uniform rows: ln {d} = {np.log(d):.2f}")

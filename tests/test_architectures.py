@@ -69,7 +69,6 @@ def test_the_registry_holds_the_labels_colours_order_and_costs_the_other_tables_
     assert architectures.ARCHS == ("mlp", "frame_attention", "feature_attention", "selective_attention",
                                    "hard_gated_attention")
     assert plots.ARCH_LABELS is architectures.ARCH_LABELS and plots.ARCH_COLOURS is architectures.ARCH_COLOURS
-    assert plots.CLEAN_COLOURS is architectures.CLEAN_COLOURS
     assert report_data.ARCH_ORDER is architectures.ARCH_ORDER
     assert presets.ARCH_COST is architectures.ARCH_COST and architectures.ARCH_COST["mlp"] == 1.0
 

@@ -20,6 +20,7 @@ from fa_cli import plots, records
 from fa_cli.config import JobConfig, NoiseConfig
 from fa_cli.presets import ANT, LUNAR, preset_for
 from fa_cli.cli.display import print_report
+from fa_cli.watch.status import compact_label
 from fa_cli.report import ReportError, build_report
 from fa_cli.report.data import Condition, load_runs
 from fa_cli.report.tables import cost_line
@@ -267,11 +268,11 @@ def _pixels(png: Path, colour: str, tol: float = 0.03) -> tuple[int, float]:
 def test_every_figure_is_written(report, filled_db) -> None:
     _, ids = filled_db
     attention = f"attention_{ids['ramp_fa_0']}"
-    # Each figure's series in their colours (plots.CLEAN_COLOURS, ARCH_COLOURS; red strips mark noisy features).
-    colours = {f"clean_{LUNAR}": ("tab:red", "tab:blue"), f"clean_{ANT}": ("tab:red", "tab:blue"),
+    # Each figure's series in their colours (one palette: ARCH_COLOURS everywhere; red strips mark noisy features).
+    colours = {f"clean_{LUNAR}": ("tab:orange", "tab:purple"), f"clean_{ANT}": ("tab:orange", "tab:purple"),
                "noise_grid": ("tab:orange", "tab:purple"), "stack_sweep": ("tab:orange",),
                "ablation": ("tab:orange", "tab:purple"), "robustness": ("tab:orange", "tab:purple"),
-               attention: ("tab:purple", "red", "tab:green")}
+               attention: ("tab:blue", "tab:red", "tab:pink")}
     expected = set(colours)
     assert set(report.figures) == expected
     assert report.skipped == {}
@@ -491,7 +492,9 @@ def test_the_terminal_summary_has_a_row_per_condition(report) -> None:
     console = Console(file=io.StringIO(), width=260, force_terminal=True)
     print_report(report, console)
     text = console.file.getvalue()
-    assert sum(line.startswith("│ ") for line in text.splitlines()) == len(report.conditions)
+    for c in report.conditions:  # every condition by its compact label (a budget beside it where it has several)
+        assert compact_label(c.condition.env_id, c.condition.arch, c.condition.frame_stack, c.condition.noise_label,
+                             c.condition.variant or "") in text, c.condition.label
     assert "reward without locomotion" in text and "1/3 (1 running, 1 queued)" in text
 
 
