@@ -77,3 +77,8 @@ def mask_password(text: str) -> str:
     # The scheme is bounded and starts a word, so a long run of letters costs one pass, not n^2.
     text = re.sub(r"(?<![A-Za-z0-9+.\-])([A-Za-z][A-Za-z0-9+.\-]{0,40}://)(\S*)", userinfo, text)
     return _QUERY_PASSWORD.sub(r"\1***", text)
+
+
+def safe_name(text: str) -> str:
+    """A file-name-safe form of ``text`` (env ids keep their dashes and dots)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text)

@@ -56,7 +56,6 @@ FUNCTION_IMPORTS: dict[tuple[str, str], str] = {
     ("fa_cli.planning.preflight", "fa_cli.nets.registry"): "torch only for the trial build of each policy (`fa plan` without --dry-run)",
     ("fa_cli.planning.spec", "fa_cli.envs"): "gymnasium only where a spec names an env to check, not for `fa status`' imports",
     ("fa_cli.workers.loop", "fa_cli.training.run"): "torch in the worker process only: fa work's parent never imports it",
-    ("fa_cli.watch.tensorboard", "fa_cli.plots"): "matplotlib's colours only when an export writes them, not for `fa status`",
     ("fa_cli.cli.app", "fa_cli.watch.render"): "torch and SB3 only for `fa render-policy`",
     ("fa_cli.cli.app", "fa_cli.watch.tensorboard"): "the TensorBoard writer only for `fa tensorboard`",
     ("fa_cli.cli.display", "fa_cli.report.tables"): "matplotlib and scipy only for `fa report`'s summary",

@@ -36,9 +36,11 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import itertools
 import json
 import math
 import os
+import socket
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator, Sequence
@@ -54,6 +56,7 @@ from fa_cli.db.engine import Store
 from fa_cli.db.models import Job, Metric
 from fa_cli.errors import ExportError, FilterError
 from fa_cli.planning.filters import Filters, parse_filters
+from fa_cli.untrusted import safe_name
 from fa_cli.watch.status import short_condition
 
 STATE_FILE = ".fa-tensorboard.json"
@@ -127,7 +130,6 @@ def row_points(kind: str, timestep: int, value: float, data: dict[str, Any] | No
 
 def run_name(phase: str, condition: str, seed: int, job_id: int) -> str:
     """``tiny/LunarLander_mlp_F2_uniform-4_s0_job1``: the TensorBoard run (folder) of a job."""
-    from fa_cli.plots import safe_name
     return f"{safe_name(phase)}/{safe_name(short_condition(condition).replace(' ', '_'))}_s{seed}_job{job_id}"
 
 
@@ -211,23 +213,60 @@ def _save_state(out: Path, db: str, state: dict[int, RunState]) -> None:
 # --- the writer ------------------------------------------------------------------------------
 
 
+class _EventFile:
+    """One event file, written as it is told: TensorBoard's record format (a length, its masked CRC,
+    the serialized ``Event``, its CRC) through tensorboard's own ``RecordWriter``. No writer thread
+    and no queue (a point handed to a thread cost more in locks than its write), and no torch."""
+
+    _serial = itertools.count()
+
+    def __init__(self, folder: Path):
+        from tensorboard.compat.proto.event_pb2 import Event
+        from tensorboard.summary.writer.record_writer import RecordWriter
+
+        # The name TensorBoard's EventFileWriter gives: its second, host, process and a serial.
+        name = f"{EVENT_PREFIX}{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.{next(self._serial)}"
+        self.path = folder / name
+        self._records = RecordWriter(open(self.path, "ab"))  # noqa: SIM115 (closed by close())
+        self._event = Event
+        self.write(Event(wall_time=time.time(), file_version="brain.Event:2"))
+
+    def write(self, event: Any) -> None:
+        self._records.write(event.SerializeToString())
+
+    def add_summary(self, summary: Any, step: int | None = None) -> None:
+        event = self._event(wall_time=time.time(), summary=summary)
+        if step is not None:
+            event.step = int(step)
+        self.write(event)
+
+    def add_scalars(self, step: int, values: list[tuple[str, float]]) -> None:
+        """All of one step's scalars in one event (TensorBoard reads them as one point per tag)."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        self.add_summary(Summary(value=[Summary.Value(tag=tag, simple_value=value) for tag, value in values]), step)
+
+    def flush(self) -> None:
+        self._records.flush()
+
+    def close(self) -> None:
+        self._records.close()
+
+
 class _Writers:
-    """One open event-file writer per run (torch's ``FileWriter``, over tensorboard's own
-    ``EventFileWriter``), opened when the run first gets a point and kept for ``--follow``."""
+    """One open event file per run, opened when the run first gets a point and kept for ``--follow``."""
 
     def __init__(self, out: Path):
         self.out = out
-        self.open: dict[str, Any] = {}
+        self.open: dict[str, _EventFile] = {}
 
-    def get(self, run: str) -> Any:
+    def get(self, run: str) -> _EventFile:
         writer = self.open.get(run)
         if writer is None:
-            from torch.utils.tensorboard.writer import FileWriter
-
             folder = self.out / run
             folder.mkdir(parents=True, exist_ok=True)
             _after_existing_files(folder)
-            writer = self.open[run] = FileWriter(str(folder), max_queue=1000, flush_secs=3600)
+            writer = self.open[run] = _EventFile(folder)
         return writer
 
     def discard(self, run: str) -> None:
@@ -344,7 +383,6 @@ class Exporter:
         :param fingerprint: the job's (rows, sum of their attempts) now: unchanged means nothing to do
         """
         from tensorboard.plugins.hparams import summary_v2 as hp
-        from torch.utils.tensorboard.summary import scalar
 
         state = self.state.get(job.id)
         if state is not None and state.key != job.key:
@@ -384,20 +422,30 @@ class Exporter:
             .where(Metric.job_id == job.id, Metric.id.in_(wanted))
             .order_by(Metric.timestep, Metric.id)
         ).all()
-        points = [p for r in rows for p in row_points(r.kind, r.timestep, r.value, r.data)]
-        points.sort(key=lambda p: (p[0], p[1]))
-        writer = self.writers.get(state.run)
-        count = 0
-        for tag, step, value in points:
-            if step <= state.steps.get(tag, -1):
-                continue  # never a duplicate or a step going backwards
-            writer.add_summary(scalar(tag, value), global_step=step)
-            state.steps[tag] = step
-            count += 1
+        count = self._write_points(self.writers.get(state.run), state,
+                                   [p for r in rows for p in row_points(r.kind, r.timestep, r.value, r.data)])
         state.rows = sorted([list(p) for p in written | {(int(r.id), int(r.attempt)) for r in rows}])
         if count:
             result.points += count
             result.runs.append(state.run)
+
+
+    @staticmethod
+    def _write_points(writer: _EventFile, state: RunState, points: list[Point]) -> int:
+        """Write ``points`` one event per step, in step order; returns how many were written.
+
+        A tag's step at or before the last one written for it is left out: never a duplicate or a
+        step going backwards; where rows give a tag twice at one step, the first row's value is the one written.
+        """
+        by_step: dict[int, dict[str, float]] = {}
+        for tag, step, value in points:
+            if step > state.steps.get(tag, -1):
+                by_step.setdefault(step, {}).setdefault(tag, value)
+        for step in sorted(by_step):
+            writer.add_scalars(step, sorted(by_step[step].items()))
+            for tag in by_step[step]:
+                state.steps[tag] = max(step, state.steps.get(tag, -1))
+        return sum(len(values) for values in by_step.values())
 
 
 def export(store: Store, out: Path, *, only: Sequence[str] = ()) -> PassResult:
