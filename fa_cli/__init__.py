@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     from fa_cli.planning.spec import PlannedJob
     from fa_cli.queue import PlanResult
     from fa_cli.report import ReportResult
+    from fa_cli.stages import ProgressCallback
     from fa_cli.workers.pool import WorkerEvents
 
 __all__ = ["Plan", "JobResult", "open_store", "plan", "work", "run_job", "report", "results"]
@@ -240,6 +241,7 @@ def report(
     smoothing: int = 0,
     attention_job: int | None = None,
     claims_file: str | Path | None = None,
+    progress: ProgressCallback | None = None,
 ) -> ReportResult:
     """Write the report (figures, tables, ``index.md``) of a database into a folder.
 
@@ -249,12 +251,14 @@ def report(
     :param smoothing: moving average over this many curve points (0: none)
     :param attention_job: the job whose attention to plot (default: one fa picks)
     :param claims_file: a claims file (TOML) to evaluate into ``claims.md``
+    :param progress: told each stage as it starts (:mod:`fa_cli.stages`)
     :returns: what was written and measured (:class:`fa_cli.report.ReportResult`)
     """
     from fa_cli.report import build_report
 
     claims = None if claims_file is None else Path(claims_file)
-    return build_report(db, Path(out), metric=metric, smoothing=smoothing, attention_job=attention_job, claims_file=claims)
+    return build_report(db, Path(out), metric=metric, smoothing=smoothing, attention_job=attention_job, claims_file=claims,
+                        progress=progress)
 
 
 def results(db: str | None = None, *, metric: str = "eval") -> pandas.DataFrame:

@@ -27,7 +27,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "fa_cli"
 # Bottom first. A module belongs to the layer of the longest prefix that names it (a package
 # prefix covers its submodules; "fa_cli" itself is only the library, fa_cli/__init__.py).
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("errors, states, shown text, lease holders: import nothing of fa", ("fa_cli.errors", "fa_cli.states", "fa_cli.untrusted", "fa_cli.holders")),
+    ("errors, states, shown text, lease holders, progress callbacks: import nothing of fa", ("fa_cli.errors", "fa_cli.states", "fa_cli.untrusted", "fa_cli.holders", "fa_cli.stages")),
     ("the architectures' registry (torch-free)", ("fa_cli.architectures",)),
     ("env presets: hyperparameters and plan-time rates", ("fa_cli.presets",)),
     ("configuration: every default and limit", ("fa_cli.config",)),

@@ -6,7 +6,6 @@ and ``fa work`` in subprocesses. Every render runs with no display (DISPLAY unse
 
 from __future__ import annotations
 
-import io
 import os
 import subprocess
 from collections.abc import Iterator
@@ -17,7 +16,6 @@ import imageio.v2 as imageio
 import imageio_ffmpeg
 import pytest
 import torch
-from rich.console import Console
 from sqlalchemy import select, update
 
 from conftest import run_fa
@@ -176,8 +174,12 @@ def assert_only(folder: Path, *names: str) -> None:
 
 def test_lunar_video_with_noise_and_frame_stack(store: Store, trained: Trained, tmp_path: Path) -> None:
     out = tmp_path / "lunar.mp4"
-    shown = io.StringIO()
-    result = render_policy(store, trained.lunar, out, episodes=2, progress=True, console=Console(file=shown, width=100))
+    told: list[tuple[str, int | None, int | None]] = []
+    result = render_policy(store, trained.lunar, out, episodes=2, progress=lambda *stage: told.append(stage))
+    # The progress callback: loading, then each episode's frames counted up to all of them, then the MP4.
+    names = list(dict.fromkeys(stage for stage, _, _ in told))
+    assert names == ["loading the policy and its env stack", "episode 1/2", "episode 2/2", "finishing the MP4"]
+    assert told[-1][1] == result.frames
 
     assert isinstance(result, RenderResult) and result.path == out
     assert len(result.episode_returns) == len(result.episode_lengths) == 2
@@ -267,15 +269,14 @@ def test_unfinished_job_renders_with_a_notice(store: Store, trained: Trained, tm
     with store.write() as conn:
         conn.execute(update(Job).where(Job.id == trained.lunar_other).values(status="running"))
     try:
-        shown = io.StringIO()
-        result = render_policy(
-            store, trained.lunar_other, tmp_path / "wip.mp4", max_steps=10, progress=False, console=Console(file=shown)
-        )
+        told: list[str] = []
+        result = render_policy(store, trained.lunar_other, tmp_path / "wip.mp4", max_steps=10,
+                               progress=lambda stage, done, total: told.append(stage))
     finally:
         with store.write() as conn:
             conn.execute(update(Job).where(Job.id == trained.lunar_other).values(status="done"))
     assert "is running" in result.notices[0] and "step 512" in result.notices[0]
-    assert "not a final policy" in shown.getvalue()
+    assert told[0].startswith("notice: ") and "not a final policy" in told[0]
 
 
 def test_errors_write_nothing(store: Store, trained: Trained, tmp_path: Path) -> None:

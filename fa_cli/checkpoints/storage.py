@@ -38,6 +38,7 @@ from fa_cli.errors import (
     QueueError,
 )
 from fa_cli.planning.filters import parse_filters
+from fa_cli.stages import ProgressCallback, tell
 from fa_cli.states import JobStatus
 
 KEEP_CHECKPOINTS = 2  # while running: the latest, plus one to fall back on if the latest is unreadable
@@ -170,7 +171,8 @@ class PruneResult:
 
 
 def prune_checkpoints(
-    store: Store, *, keep_seeds: Sequence[int] = (0,), keep_where: Sequence[str] = (), dry_run: bool = False
+    store: Store, *, keep_seeds: Sequence[int] = (0,), keep_where: Sequence[str] = (), dry_run: bool = False,
+    progress: ProgressCallback | None = None,
 ) -> PruneResult:
     """Drop the checkpoints of ``done`` jobs whose seed is not kept; unfinished jobs keep theirs.
 
@@ -180,12 +182,14 @@ def prune_checkpoints(
 
     :param keep_where: ``KEY=VALUE`` filters (:data:`fa_cli.planning.filters.FILTER_KEYS`): if given, a kept seed's
         checkpoint stays only where its job also matches them (e.g. the conditions a video shows)
+    :param progress: told each stage (:mod:`fa_cli.stages`): finding, deleting, compacting
     """
     keep = tuple(sorted(set(keep_seeds)))
     try:
         wanted = parse_filters(keep_where, option="--keep-where")
     except FilterError as exc:
         raise QueueError(str(exc)) from None
+    tell(progress, "finding the done jobs' checkpoints")
     kept_here = and_(Job.seed.in_(keep), wanted.clause())
     done_checkpoints = select(Checkpoint.id, Checkpoint.size).join(Job, Job.id == Checkpoint.job_id)
     with store.read() as conn:
@@ -197,9 +201,11 @@ def prune_checkpoints(
     if dry_run or not rows:
         return result
     size_before = _sqlite_size(store)
+    tell(progress, f"deleting {len(rows)} checkpoint(s)")
     with store.write() as conn:
         conn.execute(delete(Checkpoint).where(Checkpoint.id.in_([r.id for r in rows])))
     if store.is_sqlite:
+        tell(progress, "compacting the file (VACUUM)")
         with store.outside_transaction() as conn:
             conn.exec_driver_sql("VACUUM")
             conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")  # VACUUM's pages go to the WAL first

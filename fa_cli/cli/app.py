@@ -22,7 +22,7 @@ from rich.table import Table
 
 import fa_cli
 from fa_cli.untrusted import shown
-from fa_cli.cli.display import LiveDisplay, print_logs, print_report, print_status
+from fa_cli.cli.display import LiveDisplay, StageProgress, print_logs, print_report, print_status
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
     DEFAULT_HEARTBEAT_SECONDS,
@@ -268,7 +268,8 @@ def tensorboard_command(
 
     store = open_store(db, create=False)
     if not follow:
-        result = export(store, out, only=only or [])
+        with StageProgress(err_console, "tensorboard") as progress:
+            result = export(store, out, only=only or [], progress=progress)
         rebuilt = f"; {len(result.rebuilt)} written again after a resume rewrote their rows" if result.rebuilt else ""
         console.print(
             f"{result.points:,} new point(s) in {len(result.runs)} of {result.jobs} job run(s){rebuilt} -> {out}"
@@ -342,7 +343,9 @@ def prioritize(
 @guarded
 def upgrade(db: DbOption = None) -> None:
     """Upgrade the database's schema to this fa's (after a backup copy on SQLite); writing commands do it too."""
-    store = open_store(db, create=False, upgrade=True)
+    with StageProgress(err_console, "upgrade") as progress:
+        progress("upgrading the schema (after a backup copy on SQLite)")
+        store = open_store(db, create=False, upgrade=True)
     console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})", soft_wrap=True)
 
 
@@ -355,7 +358,8 @@ def backup(
     """A consistent copy of a SQLite database, live or not, its WAL included (VACUUM INTO); `cp` is not safe while it is in use."""
     url = check_target(db, dest)  # PostgreSQL: the pg_dump line; an existing DEST is never overwritten
     store = open_store(url, create=False)  # only reads: works on a read-only database too
-    result = backup_sqlite(store, dest)
+    with StageProgress(err_console, "backup") as progress:
+        result = backup_sqlite(store, dest, progress=progress)
     console.print(
         f"backed up {store.url} to {result.dest} ({result.size / 1e6:.1f} MB, {result.jobs} jobs, "
         f"schema revision {result.revision}); use it with --db {result.dest}", highlight=False, soft_wrap=True,
@@ -377,9 +381,9 @@ def prune(
 ) -> None:
     """Drop the final checkpoints of done jobs except the seeds kept for videos, and compact the file."""
     store = open_store(db, create=False, upgrade=not dry_run)
-    result = prune_checkpoints(
-        store, keep_seeds=keep_seeds if keep_seeds else [0], keep_where=keep_where or [], dry_run=dry_run
-    )
+    with StageProgress(err_console, "prune") as progress:
+        result = prune_checkpoints(store, keep_seeds=keep_seeds if keep_seeds else [0], keep_where=keep_where or [],
+                                   dry_run=dry_run, progress=progress)
     verb = "would drop" if dry_run else "dropped"
     where = f" where {', '.join(keep_where)}" if keep_where else ""
     console.print(
@@ -415,7 +419,9 @@ def report(
     _check_report_paths(out, claims)
     from fa_cli.report.tables import cost_line
 
-    result = fa_cli.report(store, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
+    with StageProgress(err_console, "report") as progress:
+        result = fa_cli.report(store, out, metric=metric.value, smoothing=smooth, attention_job=attention,
+                               claims_file=claims, progress=progress)
     if as_json:
         summary = json.loads((result.out_dir / "summary.json").read_text())
         claims_json = result.out_dir / "claims.json"
@@ -462,14 +468,14 @@ def render_policy(
     # Torch-free: a bad job, step or output is one line before the seconds of torch, SB3 and gymnasium.
     check_render(store, out, job, episodes=episodes, checkpoint=checkpoint, seed=seed,
                  side_by_side=side_by_side, max_steps=max_steps)
-    import torch
+    with StageProgress(err_console, "render-policy") as progress:
+        progress("importing torch and SB3")
+        import torch
 
-    from fa_cli.watch.render import render_policy as render
-    torch.set_num_threads(1)
-    result = render(
-        store, job, out, episodes=episodes, checkpoint=checkpoint, seed=seed,
-        side_by_side=side_by_side, max_steps=max_steps, console=err_console,
-    )
+        from fa_cli.watch.render import render_policy as render
+        torch.set_num_threads(1)
+        result = render(store, job, out, episodes=episodes, checkpoint=checkpoint, seed=seed,
+                        side_by_side=side_by_side, max_steps=max_steps, progress=progress)
     console.print(result.summary(), highlight=False, soft_wrap=True)
 
 

@@ -388,3 +388,65 @@ def _print_claims(console: Console, style: str, cells: list[dict[str, Any]], lin
             console.print(detail, highlight=False)
     for line in lines:
         console.print(Text(line))
+
+
+# --- progress of the long commands ------------------------------------------------------------
+
+
+class StageProgress:
+    """A long call's progress (:mod:`fa_cli.stages`) on stderr: rich's progress on a terminal, one
+    line per stage otherwise (a log gets each stage once, with its count when it ends).
+
+    Use as a context manager and pass the object as the call's ``progress``.
+    """
+
+    def __init__(self, console: Console, command: str):
+        self.console, self.command = console, command
+        self.interactive = console.is_terminal
+        self._progress: Any = None
+        self._task: Any = None
+        self._stage: str | None = None
+        self._last: tuple[int | None, int | None] = (None, None)
+        self._started = time.perf_counter()
+
+    def __enter__(self) -> StageProgress:
+        if self.interactive:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                      TimeElapsedColumn(), console=self.console, transient=True)
+            self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
+        elif self._stage is not None and exc[0] is None:
+            self._line_end()
+
+    def __call__(self, stage: str, done: int | None = None, total: int | None = None) -> None:
+        if stage.startswith("notice: "):
+            self.console.print(Text("notice: ", style="yellow") + Text(stage.removeprefix("notice: ")),
+                               highlight=False, soft_wrap=True)
+            return
+        if self._progress is not None:
+            description = f"{self.command}: {stage}"
+            if self._task is None:
+                self._task = self._progress.add_task(description, total=total)
+            self._progress.update(self._task, description=description, total=total, completed=done or 0)
+            return
+        if stage != self._stage:
+            if self._stage is not None:
+                self._line_end()
+            self._stage = stage
+            self.console.print(Text(f"{time.strftime('%H:%M:%S')} {self.command}: {stage}"), highlight=False,
+                               soft_wrap=True)
+        self._last = (done, total)
+
+    def _line_end(self) -> None:
+        """A counted stage's count when it ends (one line, not one per item)."""
+        done, total = self._last
+        if done is not None and total:
+            self.console.print(Text(f"{time.strftime('%H:%M:%S')} {self.command}: {self._stage}: {done:,} of {total:,}"),
+                               highlight=False, soft_wrap=True)
+        self._last = (None, None)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from fa_cli.db.engine import Store, resolve_url
 from fa_cli.errors import StoreError
+from fa_cli.stages import ProgressCallback, tell
 from fa_cli.untrusted import mask_password
 
 
@@ -53,8 +54,12 @@ def check_target(db: str | None, dest: Path) -> str:
     return url
 
 
-def backup_sqlite(store: Store, dest: Path) -> BackupResult:
-    """Copy ``store`` into the new file ``dest`` with ``VACUUM INTO`` and check the copy."""
+def backup_sqlite(store: Store, dest: Path, progress: ProgressCallback | None = None) -> BackupResult:
+    """Copy ``store`` into the new file ``dest`` with ``VACUUM INTO`` and check the copy.
+
+    :param progress: told each stage (:mod:`fa_cli.stages`): copying, checking the copy
+    """
+    tell(progress, "copying (VACUUM INTO)")
     partial = dest.with_name(f".{dest.name}.partial-{os.getpid()}")
     raw = store.engine.raw_connection()
     try:
@@ -64,6 +69,7 @@ def backup_sqlite(store: Store, dest: Path) -> BackupResult:
         raise StoreError(f"cannot write {dest}: {exc} (nothing was written)") from None
     finally:
         raw.close()
+    tell(progress, "checking the copy (quick_check)")
     try:
         copy = sqlite3.connect(f"{partial.absolute().as_uri()}?mode=ro", uri=True)
         try:

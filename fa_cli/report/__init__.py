@@ -45,6 +45,7 @@ from fa_cli.report.tables import (
     write_index, write_ranking, write_tables, write_versus,
 )
 from fa_cli.db.engine import Store, open_store
+from fa_cli.stages import ProgressCallback, tell
 
 __all__ = [
     "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report"]
@@ -100,6 +101,7 @@ def build_report(
     attention_job: int | None = None,
     seeds_required: int | None = None,
     claims_file: Path | str | None = None,
+    progress: ProgressCallback | None = None,
 ) -> ReportResult:
     """Read the database and write figures, tables and ``index.md`` into ``out_dir``.
 
@@ -116,6 +118,7 @@ def build_report(
         frame_attention job with the most eval points
     :param seeds_required: seeds a condition should have (the "planned" count); None: as planned
     :param claims_file: a claims file (:mod:`fa_cli.report.claims`) to evaluate into ``claims.md``
+    :param progress: told each stage (:mod:`fa_cli.stages`): reading, statistics, figures, tables
     :raises ReportError: no jobs, no metrics yet, bad arguments or an unusable attention job
     :raises StoreError: the database cannot be opened
     """
@@ -131,7 +134,9 @@ def build_report(
     out_dir = Path(out_dir)
 
     claim_list = claims.load_claims(Path(claims_file)) if claims_file is not None else None
+    tell(progress, "reading the database")
     runs = load_runs(store, metric)
+    tell(progress, "statistics")
     conditions = summarize(runs, seeds_required)
     from fa_cli.diagnostics import load_diagnostics
 
@@ -148,6 +153,7 @@ def build_report(
         probe.unlink()
     except OSError as exc:
         raise ReportError(f"cannot write the report to {out_dir}: {exc.strerror or exc}; pass another --out") from None
+    tell(progress, "drawing figures")
     figures, skipped = draw_figures(store, conditions, attention, metric=metric, smoothing=smoothing, out_dir=out_dir)
 
     status_counts = dict(sorted(Counter(r.status for r in runs).items()))
@@ -163,6 +169,7 @@ def build_report(
         provenance=load_provenance(store), claims=claim_results,
         compute=compute, busy_seconds=busy_seconds, sittings=load_sittings(store),
     )
+    tell(progress, "writing tables")
     result.tables = write_tables(result, smoothing)
     versus = write_versus(result)
     if versus is not None:

@@ -30,25 +30,17 @@ import os
 import secrets
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-)
 from fa_cli.config import JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.envs import env_seed
 from fa_cli.errors import (
     RenderError,
 )
+from fa_cli.stages import ProgressCallback, tell
 from fa_cli.watch.render_checks import JobInfo, check_render
 from fa_cli.watch.scenes import Rollout, Side, load_side
 
@@ -108,8 +100,7 @@ def render_policy(
     seed: int | None = None,
     side_by_side: int | None = None,
     max_steps: int | None = None,
-    progress: bool = True,
-    console: Console | None = None,
+    progress: ProgressCallback | None = None,
 ) -> RenderResult:
     """Render deterministic episodes of a job's policy to an H.264 MP4.
 
@@ -126,14 +117,14 @@ def render_policy(
     :param side_by_side: another job of the same env, shown on the right, in the
         same worlds (its newest checkpoint); the shorter episode holds its last frame
     :param max_steps: cut every episode after this many steps (Ant episodes are 1000)
-    :param progress: show a rich progress bar
-    :param console: where notices and the progress bar go (default: stderr)
+    :param progress: told the stages (:mod:`fa_cli.stages`): loading, then the frames rendered of all the
+        episodes' (``"rendering"``, ``"episode 2/3"``), then ``"finishing the MP4"``; each notice as
+        ``"notice: ..."`` when it is known
     :raises RenderError: a missing job, no or an unknown checkpoint, an
         unreadable checkpoint, an output that cannot be written, jobs of
         different envs side by side
     """
     started = time.perf_counter()
-    console = console or Console(stderr=True)
     out = Path(out)
     jobs, steps, notices = check_render(store, out, job_id, episodes=episodes, checkpoint=checkpoint, seed=seed,
                                  side_by_side=side_by_side, max_steps=max_steps)
@@ -142,11 +133,11 @@ def render_policy(
     first_seed = seed if seed is not None else _default_seed(configs[0])
 
     frames, sides, rollout = _film(store, out, jobs, configs, steps, notices, episodes=episodes, first_seed=first_seed,
-                                   max_steps=max_steps, console=console, progress=progress)
+                                   max_steps=max_steps, progress=progress)
     fps = sides[0].fps
     if rollout.cut:
         notices.append(f"{rollout.cut} episode(s) cut at max_steps={max_steps}: their returns are partial")
-        console.print(f"[yellow]notice:[/] {notices[-1]}", highlight=False)
+        tell(progress, f"notice: {notices[-1]}")
     height, width = rollout.size
     other = sides[1] if len(sides) > 1 else None
     return RenderResult(
@@ -158,20 +149,20 @@ def render_policy(
 
 
 def _film(store: Store, out: Path, jobs: list[JobInfo], configs: list[JobConfig], steps: list[int], notices: list[str], *,
-          episodes: int, first_seed: int, max_steps: int | None, console: Console, progress: bool) -> tuple[int, list[Side], Rollout]:
+          episodes: int, first_seed: int, max_steps: int | None, progress: ProgressCallback | None) -> tuple[int, list[Side], Rollout]:
     """Play the episodes and encode their frames into ``out`` (atomically): (frames, sides, rollout)."""
     _headless()
     temp = _reserve_temp(out)
     sides: list[Side] = []
     try:
+        for notice in notices:
+            tell(progress, f"notice: {notice}")
+        tell(progress, "loading the policy and its env stack")
         for job, config, step in zip(jobs, configs, steps):
             sides.append(load_side(store, job, config, step))
-        for notice in notices:
-            console.print(f"[yellow]notice:[/] {notice}", highlight=False)
         rollout = Rollout(sides, episodes, first_seed, max_steps)
-        total = episodes * rollout.cap if rollout.cap else None
-        with _progress(console, progress, total) as bar:
-            frames = _encode(temp, rollout.frames(bar), sides[0].fps, bar)
+        bar = _Bar(progress, episodes * rollout.cap if rollout.cap else None)
+        frames = _encode(temp, rollout.frames(bar), sides[0].fps, bar)
         os.replace(temp, out)
     except BaseException:
         temp.unlink(missing_ok=True)
@@ -254,32 +245,16 @@ def _encode(path: Path, frames: Iterator[np.ndarray], fps: float, bar: _Bar) -> 
 
 
 class _Bar:
-    """A rich progress bar, or nothing at all (``progress=False``)."""
+    """The frames rendered so far, told to ``progress`` under the current stage's name."""
 
-    def __init__(self, progress: Progress | None, total: int | None) -> None:
-        self._progress = progress
-        self._task = progress.add_task("rendering", total=total) if progress is not None else None
+    def __init__(self, progress: ProgressCallback | None, total: int | None) -> None:
+        self._progress, self._total, self._done, self._stage = progress, total, 0, "rendering"
 
     def describe(self, text: str) -> None:
-        if self._progress is not None:
-            self._progress.update(self._task, description=text)
+        self._stage = text
+        tell(self._progress, text, self._done, self._total)
 
     def advance(self, frames: int) -> None:
-        if self._progress is not None and frames > 0:
-            self._progress.advance(self._task, frames)
-
-
-@contextmanager
-def _progress(console: Console, enabled: bool, total: int | None) -> Iterator[_Bar]:
-    if not enabled:
-        yield _Bar(None, total)
-        return
-    columns = (
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("steps"),
-        TimeElapsedColumn(),
-    )
-    with Progress(*columns, console=console, transient=True) as progress:
-        yield _Bar(progress, total)
+        if frames > 0:
+            self._done += frames
+            tell(self._progress, self._stage, self._done, self._total)

@@ -56,6 +56,7 @@ from fa_cli.db.engine import Store
 from fa_cli.db.models import Job, Metric
 from fa_cli.errors import ExportError, FilterError
 from fa_cli.planning.filters import Filters, parse_filters
+from fa_cli.stages import ProgressCallback, tell
 from fa_cli.untrusted import safe_name
 from fa_cli.watch.status import short_condition
 
@@ -357,8 +358,8 @@ class Exporter:
     def close(self) -> None:
         self.writers.close()
 
-    def run_pass(self) -> PassResult:
-        """Write everything new since the last pass; returns what was written."""
+    def run_pass(self, progress: ProgressCallback | None = None) -> PassResult:
+        """Write everything new since the last pass (one job after another, told to ``progress``); returns what was written."""
         result = PassResult()
         with self.store.read() as conn:
             jobs = _selected_jobs(conn, self.filters)
@@ -371,8 +372,10 @@ class Exporter:
                     .where(Metric.job_id.in_(ids)).group_by(Metric.job_id)
                 )
             } if ids else {}
-            for job in jobs:
+            for done, job in enumerate(jobs):
+                tell(progress, "writing event files", done, len(jobs))
                 self._export_job(conn, job, counts.get(job.id, (0, 0)), result)
+            tell(progress, "writing event files", len(jobs), len(jobs))
         self.writers.flush()  # the events first, then the state that says they were written
         _save_state(self.out, self.store.url, self.state)
         return result
@@ -448,12 +451,12 @@ class Exporter:
         return sum(len(values) for values in by_step.values())
 
 
-def export(store: Store, out: Path, *, only: Sequence[str] = ()) -> PassResult:
-    """One pass: write what is new into ``out`` (see the module docstring)."""
+def export(store: Store, out: Path, *, only: Sequence[str] = (), progress: ProgressCallback | None = None) -> PassResult:
+    """One pass: write what is new into ``out`` (see the module docstring); ``progress`` is told each job."""
     exporter = Exporter(store, out, only)
     with _locked(exporter.out):
         try:
-            return exporter.run_pass()
+            return exporter.run_pass(progress)
         finally:
             exporter.close()
 
