@@ -179,7 +179,7 @@ def test_lunar_video_with_noise_and_frame_stack(store: Store, trained: Trained, 
     # The progress callback: loading, then each episode's frames counted up to all of them, then the MP4.
     names = list(dict.fromkeys(stage for stage, _, _ in told))
     assert names == ["loading the policy and its env stack", "episode 1/2", "episode 2/2", "finishing the MP4"]
-    assert told[-1][1] == result.frames
+    assert told[-1][1] == told[-1][2]  # counted up to the whole (an episode that ends early skips its share)
 
     assert isinstance(result, RenderResult) and result.path == out
     assert len(result.episode_returns) == len(result.episode_lengths) == 2
