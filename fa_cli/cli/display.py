@@ -7,6 +7,7 @@ through these.
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -20,7 +21,7 @@ from rich.table import Table
 from rich.text import Text
 
 from fa_cli.states import JOB_STATES
-from fa_cli.untrusted import shown
+from fa_cli.untrusted import mask_password, plain, shown
 from fa_cli.watch.progress import QueueProgress, eta_text, progress_line, steps_text
 from fa_cli.watch.status import compact_condition, compact_label, short_condition
 from fa_cli.workers.pool import WorkerEvents
@@ -39,6 +40,12 @@ def layout(console: Console) -> str:
     if not console.is_terminal:
         return "plain"
     return "compact" if console.width < COMPACT_BELOW else "wide"
+
+
+def cell(value: Any) -> str:
+    """Text from the database for a ``Text`` cell or a plain line: no control characters, no password,
+    no 10 MB run; markup is not escaped (``Text`` prints it as written)."""
+    return plain(mask_password(str(value)) if value is not None else "", one_line=True)
 
 
 def plain_lines(headers: list[str], rows: list[list[str]]) -> list[str]:
@@ -73,7 +80,7 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
         print_plain(console, [progress_line(progress)])
     else:
         console.print(progress_renderable(progress, width=20 if style == "compact" else 40))
-    phase_rows = [[phase, *(str(states[s]) for s in JOB_STATES)] for phase, states in snapshot["phases"].items()]
+    phase_rows = [[cell(phase), *(str(states[s]) for s in JOB_STATES)] for phase, states in snapshot["phases"].items()]
     phase_rows.append(["total", *(str(snapshot["totals"][s]) for s in JOB_STATES)])
     _print_table(console, style, "jobs by phase", ["phase", *JOB_STATES], phase_rows, left=1)
     if snapshot["running"]:
@@ -85,14 +92,14 @@ def print_status(snapshot: dict[str, Any], console: Console) -> None:
         _print_table(console, style, "running", headers, rows, left=2, wrap=wrap)
     if snapshot["failed"]:
         label = (lambda condition: condition) if style == "plain" else compact_condition
-        rows = [[str(r["id"]), shown(label(r["condition"])), str(r["seed"]), str(r["attempts"]), shown(r["error"])]
+        rows = [[str(r["id"]), cell(label(r["condition"])), str(r["seed"]), str(r["attempts"]), cell(r["error"])]
                 for r in snapshot["failed"]]
         _print_table(console, style, "failed (fa retry --failed queues them again)",
                      ["job", "run", "seed", "attempts", "error"], rows, left=5, wrap={"error"})
 
 
 def _print_table(console: Console, style: str, title: str, headers: list[str], rows: list[list[str]], *,
-                 left: int, wrap: set[str] = frozenset()) -> None:  # type: ignore[assignment]
+                 left: int, wrap: frozenset[str] | set[str] = frozenset()) -> None:
     """One table: plain text, or rich with every column fixed (never cut) but those in ``wrap``.
 
     :param left: the first ``left`` columns are left-justified, the rest right-justified
@@ -113,7 +120,7 @@ def _print_table(console: Console, style: str, title: str, headers: list[str], r
     console.print(table)
 
 
-def _table_width(headers: list[str], rows: list[list[str]], wrap: set[str]) -> int:
+def _table_width(headers: list[str], rows: list[list[str]], wrap: frozenset[str] | set[str]) -> int:
     """The columns a heavy-box table of these cells needs, folding columns at their header's width."""
     widths = [len(h) if h in wrap else max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
     return sum(widths) + 3 * len(widths) + 1
@@ -138,11 +145,11 @@ def _running_rows(running: list[dict[str, Any]], *, compact: bool, full: bool = 
         progress = (f"{done:.0f}% of {steps_text(r['budget'])}" if compact
                     else f"{r['steps']:,}/{r['budget']:,} ({done:.0f}%)")
         rows.append([
-            str(r["id"]), shown(r["condition"] if full else compact_condition(r["condition"])),
+            str(r["id"]), cell(r["condition"] if full else compact_condition(r["condition"])),
             str(r["seed"]), progress, f"{r['steps_per_second']:,.0f}" if r["steps_per_second"] else "-",
             f"{r['last_eval_return']:.1f}" if r["last_eval_return"] is not None else "-",
-            *(() if compact else (f"{r['attempts']}/{r['max_attempts']}", shown(r["lease_owner"] or "-"))),
-            shown(beat), *((shown(_slurm_cell(r.get("slurm"))),) if slurm else ()),
+            *(() if compact else (f"{r['attempts']}/{r['max_attempts']}", cell(r["lease_owner"] or "-"))),
+            cell(beat), *((cell(_slurm_cell(r.get("slurm"))),) if slurm else ()),
         ])
     return headers, rows
 
@@ -300,11 +307,11 @@ def print_report(result: ReportResult, console: Console) -> None:
 
     style = layout(console)
     cells = condition_cells(result)
-    for cell in cells:
-        c = cell["condition"]
+    for entry in cells:
+        c = entry["condition"]
         label = (compact_label(c.env_id, c.arch, c.frame_stack, c.noise_label, c.variant or "") if style != "plain"
                  else c.label)
-        cell["label"] = label + (f" @{cell['budget']:,}" if cell["budget"] else "")
+        entry["label"] = plain(label, one_line=True) + (f" @{entry['budget']:,}" if entry["budget"] else "")
     if style == "plain":
         headers = ["condition", "seeds", "final mean ± std", "mean [95% CI]", "AUC", "P(>mlp)", "behaviour", "flags"]
         rows = [[c["label"], c["seeds"], c["final"], c["ci"], c["auc"], f"{c['p']} {c['p_ci']}".strip(), c["behaviour"],
@@ -360,7 +367,7 @@ def _print_claims(console: Console, style: str, cells: list[dict[str, Any]], lin
     """The testable claims: a table where it fits, else two lines a claim (the id never cut)."""
     title = "claims, primary endpoint (rule: claims.md)"
     headers = ["claim", "effect [95% CI]", "P(a>b) [95% CI]", "raw", "Holm", "seeds needed"]
-    rows = [[c["id"], c["effect"], c["p"], c["verdict"] + (" (endpoint-sensitive)" if c["sensitive"] else ""), c["holm"],
+    rows = [[plain(c["id"], one_line=True), c["effect"], c["p"], c["verdict"] + (" (endpoint-sensitive)" if c["sensitive"] else ""), c["holm"],
              c["needed"]] for c in cells]
     if style == "plain":
         print_plain(console, [f"{title}:", *plain_lines(headers, rows), *lines])
@@ -397,8 +404,12 @@ class StageProgress:
     """A long call's progress (:mod:`fa_cli.stages`) on stderr: rich's progress on a terminal, one
     line per stage otherwise (a log gets each stage once, with its count when it ends).
 
+    The lines wait until the command has run :data:`QUIET_SECONDS`: a command that fails at once
+    (bad input found by the library) still says one line, its error, and nothing else.
     Use as a context manager and pass the object as the call's ``progress``.
     """
+
+    QUIET_SECONDS = 2.0
 
     def __init__(self, console: Console, command: str):
         self.console, self.command = console, command
@@ -407,7 +418,10 @@ class StageProgress:
         self._task: Any = None
         self._stage: str | None = None
         self._last: tuple[int | None, int | None] = (None, None)
-        self._started = time.perf_counter()
+        self._held: list[Text] | None = []  # lines waiting for QUIET_SECONDS; None once they print at once
+        self._lock = threading.Lock()
+        self._timer = threading.Timer(self.QUIET_SECONDS, self._release)
+        self._timer.daemon = True
 
     def __enter__(self) -> StageProgress:
         if self.interactive:
@@ -416,18 +430,26 @@ class StageProgress:
             self._progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                                       TimeElapsedColumn(), console=self.console, transient=True)
             self._progress.__enter__()
+        else:
+            self._timer.start()
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        self._timer.cancel()
         if self._progress is not None:
             self._progress.__exit__(*exc)
-        elif self._stage is not None and exc[0] is None:
+            return
+        if exc[0] is not None:
+            with self._lock:
+                self._held = None if self._held is None else []  # failed at once: only its error
+            return
+        if self._stage is not None:
             self._line_end()
+        self._release()
 
     def __call__(self, stage: str, done: int | None = None, total: int | None = None) -> None:
         if stage.startswith("notice: "):
-            self.console.print(Text("notice: ", style="yellow") + Text(stage.removeprefix("notice: ")),
-                               highlight=False, soft_wrap=True)
+            self._say(Text("notice: ", style="yellow") + Text(stage.removeprefix("notice: ")))
             return
         if self._progress is not None:
             description = f"{self.command}: {stage}"
@@ -439,14 +461,26 @@ class StageProgress:
             if self._stage is not None:
                 self._line_end()
             self._stage = stage
-            self.console.print(Text(f"{time.strftime('%H:%M:%S')} {self.command}: {stage}"), highlight=False,
-                               soft_wrap=True)
+            self._say(Text(f"{time.strftime('%H:%M:%S')} {self.command}: {stage}"))
         self._last = (done, total)
 
     def _line_end(self) -> None:
         """A counted stage's count when it ends (one line, not one per item)."""
         done, total = self._last
         if done is not None and total:
-            self.console.print(Text(f"{time.strftime('%H:%M:%S')} {self.command}: {self._stage}: {done:,} of {total:,}"),
-                               highlight=False, soft_wrap=True)
+            self._say(Text(f"{time.strftime('%H:%M:%S')} {self.command}: {self._stage}: {done:,} of {total:,}"))
         self._last = (None, None)
+
+    def _say(self, line: Text) -> None:
+        with self._lock:
+            if self._held is not None:
+                self._held.append(line)
+                return
+        self.console.print(line, highlight=False, soft_wrap=True)
+
+    def _release(self) -> None:
+        """Print the lines held so far, and every later one at once."""
+        with self._lock:
+            held, self._held = self._held or [], None
+            for line in held:
+                self.console.print(line, highlight=False, soft_wrap=True)
