@@ -55,6 +55,7 @@ def plain_lines(headers: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def print_plain(console: Console, lines: list[str]) -> None:
+    """Lines as they are: no markup, no highlighting, never wrapped (a pipe has no width)."""
     for line in lines:
         console.print(Text(line), soft_wrap=True, highlight=False)
 
@@ -62,6 +63,7 @@ def print_plain(console: Console, lines: list[str]) -> None:
 def _fixed_column(table: Table, header: str, cells: list[str], justify: Any = "right") -> None:
     """A column that is never wrapped or cut: as wide as its header and its widest cell."""
     table.add_column(header, justify=justify, no_wrap=True, min_width=max([len(header), *map(len, cells)]))
+
 
 def print_status(snapshot: dict[str, Any], console: Console) -> None:
     """Render a snapshot: rich tables on a terminal (compact below 100 columns), plain text otherwise."""
