@@ -13,7 +13,6 @@ with the number of noisy dimensions shown by the line style.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 from dataclasses import dataclass
