@@ -27,7 +27,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "fa_cli"
 # Bottom first. A module belongs to the layer of the longest prefix that names it (a package
 # prefix covers its submodules; "fa_cli" itself is only the library, fa_cli/__init__.py).
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("errors, states, shown text, lease holders: import nothing of fa", ("fa_cli.errors", "fa_cli.states", "fa_cli.untrusted", "fa_cli.holders")),
+    ("errors, states, shown text, lease holders, progress callbacks: import nothing of fa", ("fa_cli.errors", "fa_cli.states", "fa_cli.untrusted", "fa_cli.holders", "fa_cli.stages")),
     ("the architectures' registry (torch-free)", ("fa_cli.architectures",)),
     ("env presets: hyperparameters and plan-time rates", ("fa_cli.presets",)),
     ("configuration: every default and limit", ("fa_cli.config",)),
@@ -56,10 +56,9 @@ FUNCTION_IMPORTS: dict[tuple[str, str], str] = {
     ("fa_cli.planning.preflight", "fa_cli.nets.registry"): "torch only for the trial build of each policy (`fa plan` without --dry-run)",
     ("fa_cli.planning.spec", "fa_cli.envs"): "gymnasium only where a spec names an env to check, not for `fa status`' imports",
     ("fa_cli.workers.loop", "fa_cli.training.run"): "torch in the worker process only: fa work's parent never imports it",
-    ("fa_cli.watch.tensorboard", "fa_cli.plots"): "matplotlib's colours only when an export writes them, not for `fa status`",
     ("fa_cli.cli.app", "fa_cli.watch.render"): "torch and SB3 only for `fa render-policy`",
     ("fa_cli.cli.app", "fa_cli.watch.tensorboard"): "the TensorBoard writer only for `fa tensorboard`",
-    ("fa_cli.cli.app", "fa_cli.report"): "matplotlib and scipy only for `fa report`",
+    ("fa_cli.cli.display", "fa_cli.report.tables"): "matplotlib and scipy only for `fa report`'s summary",
     ("fa_cli.cli.app", "fa_cli.report.tables"): "matplotlib and scipy only for `fa report`",
     ("fa_cli.cli.app", "fa_cli.report.resolve"): "matplotlib and scipy only for `fa plan --resolve`",
     ("fa_cli.workers.loop", "fa_cli.training.group_run"): "torch in the worker process only, for a job of the grouped engine",

@@ -22,7 +22,7 @@ from rich.table import Table
 
 import fa_cli
 from fa_cli.untrusted import shown
-from fa_cli.cli.display import LiveDisplay, print_logs, print_skipped_rows, print_status
+from fa_cli.cli.display import LiveDisplay, StageProgress, print_logs, print_report, print_skipped_rows, print_status
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
     DEFAULT_HEARTBEAT_SECONDS,
@@ -42,6 +42,7 @@ from fa_cli.checkpoints.storage import prune_checkpoints
 from fa_cli.queue import retry as retry_jobs
 from fa_cli.watch.logs import collect_logs
 from fa_cli.watch.progress import parse_duration
+from fa_cli.watch.render_checks import check_render
 from fa_cli.watch.status import collect_status
 from fa_cli.workers.faults import infrastructure_fault
 from fa_cli.workers.slurm import (
@@ -273,7 +274,8 @@ def tensorboard_command(
 
     store = open_store(db, create=False)
     if not follow:
-        result = export(store, out, only=only or [])
+        with StageProgress(err_console, "tensorboard") as progress:
+            result = export(store, out, only=only or [], progress=progress)
         rebuilt = f"; {len(result.rebuilt)} written again after a resume rewrote their rows" if result.rebuilt else ""
         console.print(
             f"{result.points:,} new point(s) in {len(result.runs)} of {result.jobs} job run(s){rebuilt} -> {out}"
@@ -349,7 +351,9 @@ def prioritize(
 @guarded
 def upgrade(db: DbOption = None) -> None:
     """Upgrade the database's schema to this fa's (after a backup copy on SQLite); writing commands do it too."""
-    store = open_store(db, create=False, upgrade=True)
+    with StageProgress(err_console, "upgrade") as progress:
+        progress("upgrading the schema (after a backup copy on SQLite)")
+        store = open_store(db, create=False, upgrade=True)
     console.print(f"{store.url} is at schema revision {schema_revision(store)} (this fa writes {SCHEMA_REVISION})", soft_wrap=True)
 
 
@@ -362,7 +366,8 @@ def backup(
     """A consistent copy of a SQLite database, live or not, its WAL included (VACUUM INTO); `cp` is not safe while it is in use."""
     url = check_target(db, dest)  # PostgreSQL: the pg_dump line; an existing DEST is never overwritten
     store = open_store(url, create=False)  # only reads: works on a read-only database too
-    result = backup_sqlite(store, dest)
+    with StageProgress(err_console, "backup") as progress:
+        result = backup_sqlite(store, dest, progress=progress)
     console.print(
         f"backed up {store.url} to {result.dest} ({result.size / 1e6:.1f} MB, {result.jobs} jobs, "
         f"schema revision {result.revision}); use it with --db {result.dest}", highlight=False, soft_wrap=True,
@@ -384,9 +389,9 @@ def prune(
 ) -> None:
     """Drop the final checkpoints of done jobs except the seeds kept for videos, and compact the file."""
     store = open_store(db, create=False, upgrade=not dry_run)
-    result = prune_checkpoints(
-        store, keep_seeds=keep_seeds if keep_seeds else [0], keep_where=keep_where or [], dry_run=dry_run
-    )
+    with StageProgress(err_console, "prune") as progress:
+        result = prune_checkpoints(store, keep_seeds=keep_seeds if keep_seeds else [0], keep_where=keep_where or [],
+                                   dry_run=dry_run, progress=progress)
     verb = "would drop" if dry_run else "dropped"
     where = f" where {', '.join(keep_where)}" if keep_where else ""
     console.print(
@@ -415,19 +420,38 @@ def report(
     claims: Annotated[
         Path | None, typer.Option("--claims", help="Evaluate a claims file (TOML), e.g. claims/lunarlander.toml, into claims.md.")
     ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the conditions and claims as JSON (summary.json, claims.json).")] = False,
 ) -> None:
     """Learning curves, the paper's figures, robust statistics, behaviour, attention and claims."""
-    from fa_cli.report import print_claims, print_summary
+    store = open_store(db, create=False)  # a bad --db, --out or --claims is one line before matplotlib and scipy
+    _check_report_paths(out, claims)
     from fa_cli.report.tables import cost_line
 
-    result = fa_cli.report(db, out, metric=metric.value, smoothing=smooth, attention_job=attention, claims_file=claims)
-    print_skipped_rows(result.skipped_rows, console, listed_by=f"{result.out_dir}/index.md")
-    print_summary(result, console)
-    if result.claims:
-        print_claims(result, console)
+    with StageProgress(err_console, "report") as progress:
+        result = fa_cli.report(store, out, metric=metric.value, smoothing=smooth, attention_job=attention,
+                               claims_file=claims, progress=progress)
+    print_skipped_rows(result.skipped_rows, err_console if as_json else console, listed_by=f"{result.out_dir}/index.md")
+    if as_json:
+        summary = json.loads((result.out_dir / "summary.json").read_text())
+        claims_json = result.out_dir / "claims.json"
+        payload = {"index": str(result.index), "seconds": round(result.seconds, 1), "conditions": summary["conditions"],
+                   "claims": json.loads(claims_json.read_text())["claims"] if claims is not None else [],
+                   "compute": summary["compute"]}
+        print(json.dumps(payload, indent=2))
+        return
+    print_report(result, console)
     if result.compute:
         console.print(cost_line(result), highlight=False, soft_wrap=True)
     console.print(f"report written to {result.out_dir}/index.md in {result.seconds:.1f}s", soft_wrap=True)
+
+
+def _check_report_paths(out: Path, claims: Path | None) -> None:
+    """What ``fa report`` can check of its paths without the report's libraries (the report checks the rest)."""
+    if out.exists() and not out.is_dir():
+        fail(f"cannot write the report to {out}: it is not a folder; pass another --out")
+    if claims is not None and not claims.is_file():
+        what = "does not exist" if not claims.exists() else "is not a regular file (a FIFO, folder or device)"
+        fail(f"claims file {claims} {what}: pass a TOML file such as claims/lunarlander.toml")
 
 
 @app.command("render-policy")
@@ -448,15 +472,19 @@ def render_policy(
     max_steps: Annotated[int | None, typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
 ) -> None:
     """Record a job's policy acting in its own env stack (noise, stacking, frozen normalization) to an H.264 MP4."""
-    import torch
-
-    from fa_cli.watch.render import render_policy as render
-    torch.set_num_threads(1)
+    out = out or Path(f"job{job}.mp4")
     store = open_store(db, create=False)
-    result = render(
-        store, job, out or Path(f"job{job}.mp4"), episodes=episodes, checkpoint=checkpoint, seed=seed,
-        side_by_side=side_by_side, max_steps=max_steps, console=err_console,
-    )
+    # Torch-free: a bad job, step or output is one line before the seconds of torch, SB3 and gymnasium.
+    check_render(store, out, job, episodes=episodes, checkpoint=checkpoint, seed=seed,
+                 side_by_side=side_by_side, max_steps=max_steps)
+    with StageProgress(err_console, "render-policy") as progress:
+        progress("importing torch and SB3")
+        import torch
+
+        from fa_cli.watch.render import render_policy as render
+        torch.set_num_threads(1)
+        result = render(store, job, out, episodes=episodes, checkpoint=checkpoint, seed=seed,
+                        side_by_side=side_by_side, max_steps=max_steps, progress=progress)
     console.print(result.summary(), highlight=False, soft_wrap=True)
 
 

@@ -21,7 +21,7 @@ One module per concern, in the order a report runs them:
 - :mod:`fa_cli.report.stats`: t intervals, IQM, P(improvement), AUC and the
   per-condition summaries (the statistics' rules are in its docstring);
 - :mod:`fa_cli.report.figures`: which figures exist for which conditions, drawn by :mod:`fa_cli.plots`;
-- :mod:`fa_cli.report.tables`: Markdown, CSV and JSON tables, ``index.md`` and the terminal summary.
+- :mod:`fa_cli.report.tables`: Markdown, CSV and JSON tables, ``index.md`` and the terminal summary's cells.
 
 This module holds :func:`build_report`, which runs them, and :class:`ReportResult`, what it returns.
 """
@@ -43,14 +43,13 @@ from fa_cli.report.data import (
 from fa_cli.report.figures import choose_attention, draw_figures
 from fa_cli.report.stats import ConditionSummary, mark_collapsed, summarize
 from fa_cli.report.tables import (
-    print_claims, print_summary, write_index, write_ranking, write_tables, write_versus,
+    write_index, write_ranking, write_tables, write_versus,
 )
 from fa_cli.db.engine import Store, open_store, unsound_jobs
+from fa_cli.stages import ProgressCallback, tell
 
 __all__ = [
-    "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report", "print_claims",
-    "print_summary",
-]
+    "Condition", "ConditionSummary", "ReportError", "ReportResult", "Run", "build_report"]
 
 
 @dataclass
@@ -106,6 +105,7 @@ def build_report(
     attention_job: int | None = None,
     seeds_required: int | None = None,
     claims_file: Path | str | None = None,
+    progress: ProgressCallback | None = None,
 ) -> ReportResult:
     """Read the database and write figures, tables and ``index.md`` into ``out_dir``.
 
@@ -122,6 +122,7 @@ def build_report(
         frame_attention job with the most eval points
     :param seeds_required: seeds a condition should have (the "planned" count); None: as planned
     :param claims_file: a claims file (:mod:`fa_cli.report.claims`) to evaluate into ``claims.md``
+    :param progress: told each stage (:mod:`fa_cli.stages`): reading, statistics, figures, tables
     :raises ReportError: no jobs, no metrics yet, bad arguments or an unusable attention job
     :raises StoreError: the database cannot be opened
     """
@@ -137,7 +138,9 @@ def build_report(
     out_dir = Path(out_dir)
 
     claim_list = load_claims(Path(claims_file)) if claims_file is not None else None
+    tell(progress, "reading the database")
     runs = load_runs(store, metric)
+    tell(progress, "statistics")
     conditions = summarize(runs, seeds_required)
 
     explained = load_diagnostics(store, [r.job_id for c in conditions for r in c.used], ("train/explained_variance",))
@@ -153,6 +156,7 @@ def build_report(
         probe.unlink()
     except OSError as exc:
         raise ReportError(f"cannot write the report to {out_dir}: {exc.strerror or exc}; pass another --out") from None
+    tell(progress, "drawing figures")
     figures, skipped = draw_figures(store, conditions, attention, metric=metric, smoothing=smoothing, out_dir=out_dir)
 
     status_counts = dict(sorted(Counter(r.status for r in runs).items()))
@@ -168,6 +172,7 @@ def build_report(
         provenance=load_provenance(store), claims=claim_results,
         compute=compute, busy_seconds=busy_seconds, sittings=load_sittings(store), skipped_rows=unsound_jobs(store),
     )
+    tell(progress, "writing tables")
     result.tables = write_tables(result, smoothing)
     versus = write_versus(result)
     if versus is not None:
