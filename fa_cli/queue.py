@@ -523,6 +523,23 @@ def held_jobs(store: Store) -> list[HeldJob]:
     return [HeldJob(r.id, r.lease_owner, float(r.left)) for r in rows]
 
 
+def waiting_reason(store: Store, stale_seconds: float) -> str | None:
+    """Why a worker with nothing to claim should stay (a Slurm task's tail): a queued job, or a
+    running job with no heartbeat for ``stale_seconds`` (its holder looks dead); None: nothing."""
+    now = db_epoch()
+    with store.read() as conn:
+        queued = conn.execute(select(func.count()).where(Job.status == JobStatus.QUEUED)).scalar_one()
+        left = conn.execute(
+            select(func.min(Job.lease_expires_at - now))
+            .where(Job.status == JobStatus.RUNNING, Job.heartbeat_at < now - stale_seconds)
+        ).scalar_one()
+    if queued:
+        return f"{queued} job(s) queued"
+    if left is not None:
+        return f"a running job's worker stopped sending heartbeats; its lease expires in {max(0.0, float(left)):.0f}s"
+    return None
+
+
 def queue_counts(store: Store) -> dict[str, int]:
     """Number of jobs per status."""
     with store.read() as conn:

@@ -11,6 +11,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -75,7 +76,7 @@ def test_hostile_values_never_run_from_the_script(tmp_path: Path) -> None:
     """A database path or directory holding shell syntax stays data; a newline in a value is refused."""
     hostile = tmp_path / "$(touch PWNED)`touch PWNED2`\"'x"
     url = f"sqlite:///{hostile}/runs.sqlite"
-    text = render_script(SlurmOptions(workers=2), url, directory=tmp_path / "d", python="/venv/bin/python",
+    text = render_script(SlurmOptions(workers=2), url, directory=tmp_path / "d", python=sys.executable,
                          name="fa-x", secret_url=False)
     script = tmp_path / "s.sbatch"
     script.write_text(text)
@@ -374,3 +375,33 @@ def test_second_signal_exits_at_once_and_a_live_task_resumes_after_the_lease(
                              .order_by(Metric.id)).scalars().all()
     assert steps == [2048, 4096, 6144, 8192]
     wait_for(lambda: not squeue(slurm, array), timeout=60, what="the array to finish")
+
+
+def test_an_exclusive_task_fills_its_node_and_every_worker_releases_on_the_warning(
+    tmp_path: Path, pg_url: str, slurm: LocalSlurm
+) -> None:
+    plan(tmp_path, pg_url, slurm, eval_points=16, seeds=2, timesteps=16384)  # checkpoints every 1024 steps
+    array = launch(slurm, tmp_path, pg_url, "--workers", "1", "--exclusive")  # the node's 2 CPUs: 2 workers
+    task = f"{array}_0"
+    wait_for(lambda: all((j.checkpoint_step or 0) >= 1024 for j in jobs(pg_url)), what="both jobs' first checkpoints")
+    holders = [parse_owner(j.lease_owner) for j in jobs(pg_url)]
+    assert {(h["slurm_job"], h["array_task"]) for h in holders} == {(array, "0")} and len({h["pid"] for h in holders}) == 2
+    shown = fa(slurm, "launch", "status", "--db", pg_url)
+    assert shown.returncode == 0 and f"{task} RUNNING {slurm.host} jobs 1, 2" in " ".join(shown.stdout.split()), shown.stdout
+    subprocess.run(["scancel", "--batch", "--signal=USR2", task], check=True, env=slurm.env)  # the time limit is near
+    wait_for(lambda: sorted(a.outcome or "" for a in attempts(pg_url)) == ["released", "released"], timeout=120,
+             what="both workers to release their jobs")
+    wait_for(lambda: dict(squeue(slurm, array)).get(task) == "PENDING", timeout=60, what="the task to requeue itself")
+    assert [(j.status, j.attempts) for j in jobs(pg_url)] == [("queued", 0)] * 2
+    log = Path(attempts(pg_url)[0].provenance["slurm"]["log"]).read_text()
+    assert "2 worker(s) of 1 thread(s)" in log and "stopped by SIGUSR2" in log and "requeueing Slurm job" in log
+    assert fa(slurm, "launch", "status", "--db", pg_url).stdout.split()[:2] == [task, "PENDING"]
+    cancelled = fa(slurm, "launch", "cancel", "--db", pg_url)
+    assert "removed 1 pending task(s)" in cancelled.stdout, cancelled.stdout + cancelled.stderr
+
+
+def test_a_script_sbatch_refuses_is_not_left_behind(tmp_path: Path, sqlite_url: str, slurm: LocalSlurm) -> None:
+    plan(tmp_path, sqlite_url, slurm)
+    refused = fa(slurm, "launch", "slurm", "--workers", "2000", "--db", sqlite_url, "--dir", str(tmp_path / "s"))
+    assert refused.returncode == 2 and "sbatch --parsable" in refused.stderr, refused.stderr
+    assert not list((tmp_path / "s").glob("*.sbatch"))

@@ -48,9 +48,11 @@ from fa_cli.workers.slurm import (
     SlurmOptions,
     cancel_launch,
     launch_slurm,
+    launch_status,
     launch_url,
     run_task,
 )
+from fa_cli.workers.slurm_script import setup_lines
 
 
 class OneLineUsageErrors(typer.core.TyperGroup):
@@ -476,9 +478,11 @@ app.add_typer(launch_app, name="launch")
 @launch_app.command("slurm")
 @guarded
 def launch_slurm_command(
-    workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=100_000, help="Array tasks, one worker each.")],
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=100_000, help="Array tasks.")],
     db: DbOption = None,
-    cpus_per_worker: Annotated[int, typer.Option(min=1, max=1024, help="CPUs per task (fa trains on one thread).")] = 1,
+    workers_per_task: Annotated[int | None, typer.Option(min=1, max=1024, help="Worker processes in each task (default 1; under --exclusive, as many as the node's CPUs hold).")] = None,
+    cpus_per_worker: Annotated[int, typer.Option(min=1, max=1024, help="CPUs (threads) of each worker.")] = 1,
+    exclusive: Annotated[bool, typer.Option("--exclusive", help="Whole nodes (#SBATCH --exclusive): a task fills its node with workers.")] = False,
     partition: Annotated[str | None, typer.Option(help="Slurm partition (default: the cluster's default).")] = None,
     time_limit: Annotated[str | None, typer.Option("--time", help="Time limit per task, HH:MM:SS or D-HH:MM:SS.")] = None,
     mem: Annotated[str | None, typer.Option(help="Memory per task, e.g. 4G.")] = None,
@@ -493,23 +497,28 @@ def launch_slurm_command(
     checkpoint_minutes: Annotated[
         float | None, typer.Option(min=0.0, help="Also checkpoint after this long without one (bounds a kill's loss).")
     ] = None,
+    setup: Annotated[list[str] | None, typer.Option("--setup", help="A shell line run before the workers start, e.g. 'module load python/3.11' (repeatable).")] = None,
+    setup_file: Annotated[Path | None, typer.Option("--setup-file", help="A file of such lines.")] = None,
+    sbatch_option: Annotated[list[str] | None, typer.Option("--sbatch-option", help="A further #SBATCH option, e.g. --sbatch-option=--constraint=avx2 (repeatable).")] = None,
     directory: Annotated[Path, typer.Option("--dir", help="Where the sbatch script and the Slurm logs go.")] = Path("slurm"),
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the sbatch script; submit nothing.")] = False,
 ) -> None:
     """Submit a Slurm job array whose tasks drain the queue (PostgreSQL; SQLite on one node only)."""
     options = SlurmOptions(
-        workers=workers, cpus_per_worker=cpus_per_worker, partition=partition, time=time_limit, mem=mem,
+        workers=workers, cpus_per_worker=cpus_per_worker, exclusive=exclusive,
+        workers_per_task=workers_per_task if workers_per_task is not None else (None if exclusive else 1),
+        setup=setup_lines(tuple(setup or ()), setup_file), extra=tuple(sbatch_option or ()), partition=partition, time=time_limit, mem=mem,
         account=account, qos=qos, max_parallel=max_parallel, nodelist=nodelist, requeue=requeue,
         signal_seconds=signal_seconds, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
         checkpoint_minutes=checkpoint_minutes,
     )
     result = launch_slurm(db, options, directory=directory, dry_run=dry_run)
-    spare = f"; {workers - result.open_jobs} task(s) will find nothing to claim" if workers > result.open_jobs else ""
     if dry_run:
         print(result.text, end="")
-        console.print(f"# dry run: would write {result.script} and run `sbatch --parsable {result.script}` "
-                      f"({result.open_jobs} open job(s){spare}); nothing submitted", highlight=False, soft_wrap=True)
+        console.print(f"# dry run: would write {result.script} and run `sbatch --parsable {result.script}`; "
+                      "nothing submitted (no database read)", highlight=False, soft_wrap=True)
         return
+    spare = f"; {workers - result.open_jobs} task(s) will find nothing to claim" if workers > result.open_jobs else ""
     console.print(
         f"submitted Slurm array job {result.job_id}: {workers} task(s) ({result.name}) for {result.open_jobs} open job(s){spare}\n"
         f"script {result.script}\nlogs   {result.script.parent / 'logs'}/fa-{result.job_id}_<task>.out\n"
@@ -535,6 +544,21 @@ def launch_cancel_command(
                   f"{result.running} running task(s) {how}", highlight=False, soft_wrap=True)
 
 
+@launch_app.command("status")
+@guarded
+def launch_status_command(db: DbOption = None) -> None:
+    """This database's Slurm tasks with their states (squeue), beside the fa jobs they hold."""
+    tasks, gone = launch_status(db)
+    if not tasks and not gone:
+        console.print("no Slurm task of this database's launches is queued or running", highlight=False)
+    for row in tasks:
+        held = ", ".join(map(str, row.jobs)) or "-"
+        console.print(f"{shown(row.task):<14} {shown(row.state):<12} {shown(row.node):<16} jobs {held}", highlight=False)
+    for job_id, task in gone:
+        console.print(f"job {job_id} is held by Slurm task {shown(task)}, which is no longer in Slurm's queue: "
+                      "fa reclaims it at the next claim", highlight=False, soft_wrap=True)
+
+
 @app.command("slurm-task", hidden=True)
 @guarded
 def slurm_task_command(
@@ -543,10 +567,13 @@ def slurm_task_command(
     heartbeat_seconds: Annotated[float, typer.Option(min=0.1)] = DEFAULT_HEARTBEAT_SECONDS,
     checkpoint_minutes: Annotated[float | None, typer.Option(min=0.0)] = None,
     requeue: Annotated[bool, typer.Option("--requeue")] = False,
+    threads: Annotated[int, typer.Option(min=1)] = 1,
+    workers_per_task: Annotated[int | None, typer.Option(min=1)] = None,
 ) -> None:
     """Internal: the body of one Slurm array task (what the scripts of `fa launch slurm` exec)."""
     raise typer.Exit(run_task(launch_url(db), lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
-                              checkpoint_minutes=checkpoint_minutes, requeue=requeue))
+                              checkpoint_minutes=checkpoint_minutes, requeue=requeue, threads=threads,
+                              workers=workers_per_task))
 
 
 def main() -> None:

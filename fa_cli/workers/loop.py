@@ -45,6 +45,8 @@ if TYPE_CHECKING:
 IDLE_POLL_SECONDS = 5.0
 # SIGUSR2: Slurm's warning before a time limit (`fa launch slurm` asks for it; submitit's convention).
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR2)
+# A stop signal this soon after the first is that same stop arriving twice, not a second one.
+REPEATED_SIGNAL_SECONDS = 1.0
 received_signals: list[int] = []  # in a worker process: the stop signals it got, in order (fa_cli.workers.slurm reads it)
 Train = Callable[..., str]  # fa_cli.training.run.run_job
 
@@ -63,6 +65,10 @@ class WorkOptions:
     :param db_identity: the SQLite file's (device, inode) when fa work opened it, to notice it
         deleted or replaced (:func:`fa_cli.workers.faults.file_identity`)
     :param wait_for_leases: with ``exit_when_empty``, wait for jobs whose leases may still expire
+    :param wait_for_abandoned: with ``exit_when_empty``, wait instead only while a job is queued or a
+        running job sent no heartbeat for this many seconds (its holder looks dead): a Slurm task's
+        tail holds no idle allocation, and a killed task's job is still taken over
+    :param threads: torch threads of each worker (``--cpus-per-worker``)
     """
 
     db_url: str
@@ -74,6 +80,8 @@ class WorkOptions:
     fault_patience: float = DEFAULT_FAULT_PATIENCE_SECONDS
     db_identity: tuple[int, int] | None = None
     wait_for_leases: bool = True
+    wait_for_abandoned: float | None = None
+    threads: int = 1
 
 
 def _stamp(owner: str, message: str) -> str:
@@ -88,9 +96,14 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
     :param claims: a shared counter of the pool's claims (``multiprocessing.Value``)
     """
     stopping = {"count": 0}
+    first_at = {"time": -math.inf}
 
     def on_term(signum: int, _frame: Any) -> None:
         received_signals.append(signum)
+        now = time.monotonic()
+        if stopping["count"] == 1 and now - first_at["time"] < REPEATED_SIGNAL_SECONDS:
+            return  # the same stop twice: Slurm signals every process of a task, and the task's pool passes it on
+        first_at["time"] = now
         stopping["count"] += 1
         if stopping["count"] > 1:
             os._exit(1)  # second signal: at once; the lease expires and the job is resumed elsewhere
@@ -104,7 +117,7 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
 
     from fa_cli.training.run import run_job  # the worker trains: torch here, never in fa work's parent
 
-    torch.set_num_threads(1)  # N workers on N cores must not fight over threads
+    torch.set_num_threads(options.threads)  # N workers on N cores must not fight over threads
 
     def send(kind: str, **fields: Any) -> None:
         events.put({"kind": kind, "worker": index, **fields})
@@ -116,6 +129,7 @@ def worker_main(index: int, options: WorkOptions, events: Any, claims: Any) -> N
         send("exit")
         sys.exit(1)
     worker = Worker(options, store, send, stopping, claims, run_job)
+    worker.torch_threads = torch.get_num_threads()  # recorded with each attempt: what --cpus-per-worker gave
     try:
         worker.run()
     except StoreError as exc:  # WorkerStop, DatabaseReplaced: one line, exit 1
@@ -163,6 +177,8 @@ class Worker:
         self.reserve.clean_stale()
         self._checked_at = -math.inf
         self._said_waiting: set[tuple[int, str]] = set()
+        self._said_waiting_for: set[str] = set()
+        self.torch_threads: int | None = None
 
     def stopping(self) -> bool:
         """Whether a stop signal came."""
@@ -239,6 +255,8 @@ class Worker:
             self.send("idle")
             self._pause(IDLE_POLL_SECONDS)
             return True
+        if self.options.wait_for_abandoned is not None:
+            return self._wait_for_abandoned(self.options.wait_for_abandoned)
         held = self.guard.retry(lambda: queue.held_jobs(self.store), doing="looking for leased jobs")
         held = [h for h in held if not _sibling(h.owner)]
         for h in held:
@@ -248,6 +266,19 @@ class Worker:
         if not held or not self.options.wait_for_leases:
             return False
         self._pause(max(0.5, min(IDLE_POLL_SECONDS, min(h.expires_in for h in held) + 0.5)))
+        return True
+
+    def _wait_for_abandoned(self, stale_seconds: float) -> bool:
+        """Wait while a job is queued or a running one looks abandoned; False: nothing left here."""
+        reason = self.guard.retry(lambda: queue.waiting_reason(self.store, stale_seconds),
+                                  doing="looking for abandoned jobs")
+        if reason is None:
+            self.send("waiting", message="nothing left to claim: exiting")
+            return False
+        if reason not in self._said_waiting_for:
+            self._said_waiting_for.add(reason)
+            self.send("waiting", message=f"nothing to claim yet ({reason}): waiting")
+        self._pause(IDLE_POLL_SECONDS)
         return True
 
     def _pause(self, seconds: float) -> None:
@@ -274,7 +305,8 @@ class Worker:
                             heartbeat_seconds=self.options.heartbeat_seconds)
         try:
             lease.start()
-            attempt_id = queue.start_attempt(self.store, job, {**host.collect(native.describe()), "engine": "sb3"})
+            attempt_id = queue.start_attempt(self.store, job, {**host.collect(native.describe()), "engine": "sb3",
+                                                               "torch_threads": self.torch_threads})
             outcome = self.train(
                 self.store, job, should_stop=self.stopping, lease_seconds=self.options.lease_seconds,
                 heartbeat_seconds=self.options.heartbeat_seconds, checkpoint_seconds=self.options.checkpoint_seconds,

@@ -36,7 +36,7 @@ PROGRESS_SECONDS = 2.0  # how often the live display reads the whole queue's pro
 
 
 def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | None = None,
-                stop_after: float | None = None, handle_signals: bool = True) -> int:
+                stop_after: float | None = None, handle_signals: bool = True, received: list[int] | None = None) -> int:
     """Start ``workers`` processes, report their events, and wait for them.
 
     :param options: what every worker process gets
@@ -46,6 +46,7 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
     :param stop_after: seconds after which to stop as the first Ctrl-C does (``fa work --stop-after``)
     :param handle_signals: turn SIGINT, SIGTERM and SIGUSR2 into a clean stop (a second one kills
         the workers); without, a KeyboardInterrupt (a notebook's interrupt) stops them as cleanly
+    :param received: where to append each stop signal the pool gets (a Slurm task requeues after SIGUSR2)
     :returns: the exit status for ``fa work`` (0 unless a worker process crashed or stopped on a fault)
     """
     context = mp.get_context("spawn")
@@ -68,6 +69,8 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
                 os.kill(process.pid, signal.SIGTERM)
 
     def on_signal(signum: int, _frame: Any) -> None:
+        if received is not None:
+            received.append(signum)
         signals_seen["count"] += 1
         if signals_seen["count"] == 1:
             if not display.stopping:

@@ -6,14 +6,17 @@ nothing but ``sbatch``, ``squeue``, ``scontrol`` and ``scancel``: not slurmdbd
 (``sacct``), which many clusters' users and this project's test cluster lack, and
 which submitit reads job states through.
 
-Each array task runs ONE worker process, :func:`run_task` (``python -m
-fa_cli.workers.slurm task``), in the batch step itself (the script ``exec``s it), so a
-signal sent to the batch step reaches exactly the process that holds the lease,
-once. The contract with Slurm:
+Each array task runs one process, :func:`run_task` (``python -m fa_cli.cli slurm-task``), in
+the batch step itself (the script ``exec``s it): fa's worker pool
+(:func:`fa_cli.workers.pool.run_workers`) with ``--workers-per-task`` worker processes of
+``--cpus-per-worker`` threads each (under ``--exclusive``, by default as many as the task's CPUs
+hold). A signal sent to the batch step reaches the pool, which passes one stop to every worker;
+one Slurm sends to every process of the task reaches each worker once (a worker takes a repeat
+within a second for the same stop). The contract with Slurm:
 
-- ``--signal=B:USR2@S``: S seconds before the time limit Slurm sends SIGUSR2. The
+- ``--signal=B:USR2@S``: S seconds before the time limit Slurm sends SIGUSR2. Each
   worker checkpoints at its last whole rollout, releases the job (``queued`` again,
-  the attempt not counted), and with ``--requeue`` puts this array task back in
+  the attempt not counted), and with ``--requeue`` the task puts itself back in
   the queue (``scontrol requeue``) while jobs remain, like submitit does.
 - SIGTERM (preemption, ``fa launch cancel``): the same checkpoint and release,
   then exit; on preemption Slurm itself requeues a requeueable task.
@@ -22,95 +25,47 @@ once. The contract with Slurm:
 - ``--open-mode=append``: a requeued task appends to its log instead of truncating it.
 
 A task exits when nothing is claimable and no running job looks abandoned (no
-heartbeat for :data:`STALE_HEARTBEATS` heartbeat intervals); while one does, it waits for that job's lease to
-expire and takes it over. So the tail of a curriculum does not hold N idle
+heartbeat for :data:`STALE_HEARTBEATS` heartbeat intervals); while one does, its workers wait for
+that job's lease to expire and take it over. So the tail of a curriculum does not hold N idle
 allocations, and a task killed outright still has its job resumed by a live one.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
-import multiprocessing as mp
+import ipaddress
 import os
-import re
-import shlex
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from fa_cli.config import (
-    DEFAULT_HEARTBEAT_SECONDS,
-    DEFAULT_LEASE_SECONDS,
-    DEFAULT_SIGNAL_SECONDS,
-)
+from sqlalchemy import select
+
 from fa_cli.db.engine import open_store, resolve_url
-from fa_cli.db.models import Job, db_epoch
+from fa_cli.db.models import Job
 from fa_cli.errors import LaunchError
-from fa_cli.host import slurm_environment, worker_owner
-from fa_cli.queue import queue_counts
+from fa_cli.holders import parse_holder
+from fa_cli.host import slurm_environment
+from fa_cli.queue import queue_counts, waiting_reason
+from fa_cli.states import JobStatus
 from fa_cli.untrusted import mask_password
-from fa_cli.workers import loop
 from fa_cli.workers.loop import WorkOptions
+from fa_cli.workers.pool import run_workers
+from fa_cli.workers.slurm_script import (  # noqa: F401  (the script's names, re-exported for fa launch's callers)
+    SIGNAL_NAME,
+    SlurmOptions,
+    parse_slurm_time,
+    render_script,
+    task_workers,
+)
 
-SIGNAL_NAME = "USR2"  # submitit's convention for "the time limit is near"
 STALE_HEARTBEATS = 3  # heartbeats missed before a running job's holder looks dead (an eval pause: a harmless wait)
-IDLE_POLL_SECONDS = 5.0
 MAX_ARRAY_TASKS = 100_000  # far above a curriculum's jobs; Slurm's MaxArraySize is usually lower
-
-
-@dataclass(frozen=True)
-class SlurmOptions:
-    """What ``fa launch slurm`` asks Slurm for."""
-
-    workers: int
-    cpus_per_worker: int = 1
-    partition: str | None = None
-    time: str | None = None
-    mem: str | None = None
-    account: str | None = None
-    qos: str | None = None
-    max_parallel: int | None = None
-    nodelist: str | None = None
-    requeue: bool = True
-    signal_seconds: int = DEFAULT_SIGNAL_SECONDS
-    lease_seconds: float = DEFAULT_LEASE_SECONDS
-    heartbeat_seconds: float = DEFAULT_HEARTBEAT_SECONDS
-    checkpoint_minutes: float | None = None
-    extra: tuple[str, ...] = field(default_factory=tuple)  # further "#SBATCH" options, verbatim
-
-
-# --- Slurm's time format -----------------------------------------------------------------
-
-
-def parse_slurm_time(value: str) -> int:
-    """Seconds in a Slurm time limit: ``MM``, ``MM:SS``, ``HH:MM:SS``, ``D-HH``, ``D-HH:MM``, ``D-HH:MM:SS``."""
-    text = value.strip()
-    days = 0
-    match = re.fullmatch(r"(\d+)-(.+)", text)
-    if match:
-        days, text = int(match.group(1)), match.group(2)
-        parts = [int(p) for p in text.split(":")] if re.fullmatch(r"\d+(:\d+){0,2}", text) else None
-        if parts is None:
-            raise LaunchError(f"--time {value!r} is not a Slurm time (HH:MM:SS, D-HH:MM:SS, MM, ...)")
-        hours, minutes, seconds = (parts + [0, 0])[:3]
-    else:
-        if not re.fullmatch(r"\d+(:\d+){0,2}", text):
-            raise LaunchError(f"--time {value!r} is not a Slurm time (HH:MM:SS, D-HH:MM:SS, MM, ...)")
-        parts = [int(p) for p in text.split(":")]
-        if len(parts) == 1:
-            hours, minutes, seconds = 0, parts[0], 0
-        elif len(parts) == 2:
-            hours, minutes, seconds = 0, parts[0], parts[1]
-        else:
-            hours, minutes, seconds = parts
-    return ((days * 24 + hours) * 60 + minutes) * 60 + seconds
 
 
 # --- where the database can be reached from ---------------------------------------------
@@ -136,10 +91,22 @@ def db_tag(url: str) -> str:
     return hashlib.sha256(shown.encode()).hexdigest()[:8]
 
 
-def _is_local_host(host: str | None) -> bool:
+def _loopback(host: str | None) -> str | None:
+    """How a database host is this machine as each node sees it (a socket, a loopback address, or a
+    name that resolves to one here: 127.x, ::1), or None. A name that does not resolve here is not."""
     if not host:
-        return True  # a Unix socket on this machine
-    return host in ("localhost", "::1") or host.startswith("127.")
+        return "a local socket"
+    if host in ("localhost", "::1") or host.startswith("127."):
+        return host
+    try:
+        found = socket.getaddrinfo(host.strip("[]"), None)
+    except (OSError, UnicodeError):
+        return None
+    for info in found:
+        address = str(info[4][0]).split("%")[0]
+        if ipaddress.ip_address(address).is_loopback:
+            return f"{host} (it resolves to {address} here)"
+    return None
 
 
 def check_reachable(url: str, nodes: int | None) -> None:
@@ -158,10 +125,10 @@ def check_reachable(url: str, nodes: int | None) -> None:
             "use PostgreSQL (--db postgresql+psycopg://USER@SERVER/DB, see README \"Running on a cluster\"), "
             "or keep every task on one node (--nodelist NODE)"
         )
-    host = make_url(url).host
-    if _is_local_host(host):
+    host = _loopback(make_url(url).host)
+    if host is not None:
         raise LaunchError(
-            f"the database host {host or '(local socket)'} is this machine as each node sees it, so tasks on {spread} "
+            f"the database host {host} is this machine as each node sees it, so tasks on {spread} "
             "cannot reach it: name the server by a hostname the nodes resolve, or keep every task on one node (--nodelist NODE)"
         )
 
@@ -217,93 +184,6 @@ def launch_nodes(options: SlurmOptions) -> int | None:
     return _partition_nodes(options.partition)
 
 
-# --- the script ---------------------------------------------------------------------------
-
-
-# What a value on an ``#SBATCH`` line may hold: Slurm's own option syntax (names, sizes, times,
-# node lists, paths), nothing that ends the line or that sbatch's option parser reads as quoting.
-_SBATCH_VALUE = re.compile(r"[A-Za-z0-9_.,:/@%=+\-\[\]]+")
-
-
-def _sbatch_line(option: str, value: Any, *, given_as: str | None = None) -> str:
-    text = str(value)
-    if not _SBATCH_VALUE.fullmatch(text):
-        raise LaunchError(f"{given_as or '--' + option} {_cut(text)!r} is not a Slurm value: use letters, digits and . , : / @ % = + - [ ] "
-                          "only (no spaces, quotes, newlines or shell characters; nothing written)")
-    return f"#SBATCH --{option}={text}"
-
-
-def _cut(text: str, limit: int = 80) -> str:
-    return text if len(text) <= limit else text[:limit] + "..."
-
-
-def render_script(options: SlurmOptions, url: str, *, directory: Path, python: str, name: str, secret_url: bool) -> str:
-    """The sbatch script of one launch: ``#SBATCH`` options, then one worker per array task."""
-    logs = directory / "logs"
-    last = options.workers - 1
-    array = f"0-{last}" + (f"%{options.max_parallel}" if options.max_parallel else "")
-    lines = [
-        "#!/bin/bash",
-        f"# Written by `fa launch slurm` on {time.strftime('%Y-%m-%d %H:%M:%S %Z')} from {socket.gethostname()}.",
-        f"# {options.workers} array task(s), one fa worker each, draining the job queue in $FA_DB.",
-        f"# SIG{SIGNAL_NAME} {options.signal_seconds}s before the time limit, or SIGTERM (preemption, `fa launch cancel`):",
-        "# the worker checkpoints its job at the last whole rollout and gives it back to the queue;"
-        + (" on SIGUSR2 it" if options.requeue else ""),
-        "# then requeues this task while jobs remain (scontrol requeue)." if options.requeue else "# (no requeue: --no-requeue).",
-        "# Resubmit by hand with: FA_DB=... sbatch THIS_FILE",
-        _sbatch_line("job-name", name),
-        _sbatch_line("array", array),
-        _sbatch_line("ntasks", 1),
-        _sbatch_line("cpus-per-task", options.cpus_per_worker),
-    ]
-    for option, value in (("partition", options.partition), ("time", options.time), ("mem", options.mem),
-                          ("account", options.account), ("qos", options.qos), ("nodelist", options.nodelist)):
-        if value:
-            lines.append(_sbatch_line(option, value))
-    lines += [
-        _sbatch_line("signal", f"B:{SIGNAL_NAME}@{options.signal_seconds}"),
-        "#SBATCH --requeue" if options.requeue else "#SBATCH --no-requeue",
-        _sbatch_line("open-mode", "append"),
-        _sbatch_line("output", logs / "fa-%A_%a.out", given_as="--dir"),
-        *(_extra_line(extra) for extra in options.extra),
-        "",
-        "set -u",
-    ]
-    if secret_url:
-        lines.append('# FA_DB comes from the submitting environment: the URL has a password, which is not written here.')
-        lines.append(': "${FA_DB:?set FA_DB to the database URL}"')
-    else:
-        # The URL is quoted for the shell and reaches FA_DB through a variable: a default word in
-        # ${FA_DB:-...} would itself be expanded, and run any $(...) in a path.
-        lines.append(f"FA_DB_WRITTEN={shlex.quote(url)}")
-        lines.append('export FA_DB="${FA_DB:-$FA_DB_WRITTEN}"')
-    lines += [
-        f'export FA_SLURM_LOG={shlex.quote(str(logs))}"/fa-${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}.out"',
-        "export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1  # fa trains on one thread per worker",
-        "exec " + " ".join(shlex.quote(p) for p in _task_command(options, python)),
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def _extra_line(extra: str) -> str:
-    """A further ``#SBATCH`` option given verbatim: one line, so nothing after it becomes a script line."""
-    if any(ord(c) < 32 or ord(c) == 127 for c in extra):
-        raise LaunchError(f"#SBATCH option {_cut(extra)!r} holds a newline or control character: one option per line "
-                          "(nothing written)")
-    return f"#SBATCH {extra}"
-
-
-def _task_command(options: SlurmOptions, python: str) -> list[str]:
-    command = [python, "-m", "fa_cli.cli", "slurm-task", "--lease-seconds", f"{options.lease_seconds:g}",
-               "--heartbeat-seconds", f"{options.heartbeat_seconds:g}"]
-    if options.checkpoint_minutes is not None:
-        command += ["--checkpoint-minutes", f"{options.checkpoint_minutes:g}"]
-    if options.requeue:
-        command.append("--requeue")
-    return command
-
-
 @dataclass(frozen=True)
 class Launch:
     """A written (and, unless a dry run, submitted) launch."""
@@ -312,7 +192,7 @@ class Launch:
     text: str
     name: str
     nodes: int | None
-    open_jobs: int
+    open_jobs: int | None  # None: a dry run, which reads no database
     job_id: str | None = None
     submitted_at: float | None = None
 
@@ -340,6 +220,30 @@ def launch_slurm(db: str | None, options: SlurmOptions, *, directory: Path = Pat
     url = launch_url(db)
     nodes = launch_nodes(options)
     check_reachable(url, nodes)
+    name = f"fa-{db_tag(url)}"
+    directory = directory.expanduser().resolve()
+    secret = make_url(url).password is not None if not url.startswith("sqlite") else False
+    text = render_script(options, url, directory=directory, python=sys.executable, name=name, secret_url=secret)
+    open_jobs = None if dry_run else _open_jobs(url)  # a dry run reads no database: preview before planning
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    script = directory / f"{name}-{stamp}.sbatch"
+    if dry_run:
+        return Launch(script, text, name, nodes, open_jobs)
+    (directory / "logs").mkdir(parents=True, exist_ok=True)
+    script.write_text(text)
+    submitted_at = time.time()
+    try:
+        # sbatch hands its environment to the tasks (--export=ALL): FA_DB travels there, password included.
+        out = _slurm("sbatch", "--parsable", str(script), env={**os.environ, "FA_DB": url}).stdout.strip()
+    except LaunchError:
+        script.unlink(missing_ok=True)  # nothing was submitted: leave no script that looks like a launch
+        raise
+    job_id = out.split(";")[0]
+    return Launch(script, text, name, nodes, open_jobs, job_id=job_id, submitted_at=submitted_at)
+
+
+def _open_jobs(url: str) -> int:
+    """Queued and running jobs; refuses an empty queue."""
     store = open_store(url)  # creates or upgrades the schema here, once, not in 64 tasks at the same moment
     try:
         counts = queue_counts(store)
@@ -349,21 +253,7 @@ def launch_slurm(db: str | None, options: SlurmOptions, *, directory: Path = Pat
     if open_jobs == 0:
         raise LaunchError(f"nothing to run in {mask_password(url)}: "
                           "`fa plan SPEC` adds jobs, `fa retry --failed` queues failed ones again (nothing submitted)")
-    name = f"fa-{db_tag(url)}"
-    directory = directory.expanduser().resolve()
-    secret = make_url(url).password is not None if not url.startswith("sqlite") else False
-    text = render_script(options, url, directory=directory, python=sys.executable, name=name, secret_url=secret)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    script = directory / f"{name}-{stamp}.sbatch"
-    if dry_run:
-        return Launch(script, text, name, nodes, open_jobs)
-    (directory / "logs").mkdir(parents=True, exist_ok=True)
-    script.write_text(text)
-    submitted_at = time.time()
-    # sbatch hands its environment to the tasks (--export=ALL): FA_DB travels there, password included.
-    out = _slurm("sbatch", "--parsable", str(script), env={**os.environ, "FA_DB": url}).stdout.strip()
-    job_id = out.split(";")[0]
-    return Launch(script, text, name, nodes, open_jobs, job_id=job_id, submitted_at=submitted_at)
+    return open_jobs
 
 
 # --- cancel -------------------------------------------------------------------------------
@@ -376,16 +266,16 @@ class CancelResult:
     running: int
 
 
-def launched_tasks(url: str, job: str | None = None) -> list[tuple[str, str, str]]:
-    """(array job id, task id, state) of this database's launches still in Slurm's queue."""
+def launched_tasks(url: str, job: str | None = None) -> list[tuple[str, str, str, str]]:
+    """(array job id, task id, state, node) of this database's launches still in Slurm's queue."""
     name = f"fa-{db_tag(url)}"
-    args = ["squeue", "-h", "--array", "-o", "%F|%K|%T|%j"]
+    args = ["squeue", "-h", "--array", "-o", "%F|%K|%T|%N|%j"]
     args += ["-j", job] if job else ["-n", name]
     rows = []
     for line in _slurm(*args).stdout.splitlines():
         parts = line.strip().split("|")
-        if len(parts) == 4 and (job or parts[3] == name):
-            rows.append((parts[0], parts[1], parts[2]))
+        if len(parts) == 5 and (job or parts[4] == name):
+            rows.append((parts[0], parts[1], parts[2], parts[3]))
     return rows
 
 
@@ -398,9 +288,9 @@ def cancel_launch(db: str | None, *, job: str | None = None, now: bool = False) 
     """
     url = launch_url(db)
     tasks = launched_tasks(url, job)
-    arrays = sorted({a for a, _, _ in tasks}, key=lambda a: int(a) if a.isdigit() else 0)
-    pending = sum(1 for _, _, s in tasks if s in ("PENDING", "REQUEUED", "REQUEUE_HOLD", "SUSPENDED"))
-    running = sum(1 for _, _, s in tasks if s in ("RUNNING", "CONFIGURING", "COMPLETING"))
+    arrays = sorted({a for a, _, _, _ in tasks}, key=lambda a: int(a) if a.isdigit() else 0)
+    pending = sum(1 for _, _, s, _ in tasks if s in ("PENDING", "REQUEUED", "REQUEUE_HOLD", "SUSPENDED"))
+    running = sum(1 for _, _, s, _ in tasks if s in ("RUNNING", "CONFIGURING", "COMPLETING"))
     if arrays:
         if now:
             scancel(*arrays)
@@ -424,59 +314,47 @@ def scancel(*args: str) -> None:
         raise LaunchError(f"`scancel {' '.join(args)}` failed: {message or f'exit status {done.returncode}'}")
 
 
-# --- the owner string and provenance of a worker under Slurm ------------------------------
+# --- fa launch status ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TaskRow:
+    """One Slurm task of this database's launches, and the fa jobs its workers hold."""
+
+    task: str  # 5001_7, as squeue and fa status name it
+    state: str  # squeue's
+    node: str
+    jobs: tuple[int, ...]
+
+
+def launch_status(db: str | None) -> tuple[list[TaskRow], list[tuple[int, str]]]:
+    """This database's Slurm tasks with their squeue states and held jobs; and the running jobs held by
+    a Slurm task that has left Slurm's queue (job id, task): their leases expire, or fa reclaims them."""
+    url = launch_url(db)
+    tasks = launched_tasks(url)
+    store = open_store(url, create=False)
+    try:
+        with store.read() as conn:
+            held = conn.execute(select(Job.id, Job.lease_owner).where(Job.status == JobStatus.RUNNING)
+                                .order_by(Job.id)).all()
+    finally:
+        store.dispose()
+    by_task: dict[str, list[int]] = {}
+    for job_id, owner in held:
+        holder = parse_holder(owner)
+        if holder is not None and holder.slurm_id is not None:
+            by_task.setdefault(holder.slurm_id, []).append(job_id)
+    rows = [TaskRow(f"{a}_{k}", state, node or "-", tuple(by_task.pop(f"{a}_{k}", ())))
+            for a, k, state, node in tasks]
+    gone = [(job_id, task) for task, ids in by_task.items() for job_id in ids]
+    return rows, sorted(gone)
 
 
 # --- one array task -----------------------------------------------------------------------
 
 
-class _LinePrinter:
-    """The worker's events as timestamped lines in the Slurm log (stdout is a file)."""
-
-    def put(self, event: dict[str, Any]) -> None:
-        kind = event["kind"]
-        if kind == "claimed":
-            resumed = f", resuming from step {event['resume']}" if event["resume"] else ""
-            line = f"job {event['job']} ({event['label']}) attempt {event['attempt']}{resumed}"
-        elif kind == "finished":
-            line = f"job {event['job']} {event['outcome']}" + (f": {event['error']}" if event.get("error") else "")
-        elif kind == "notice":
-            line = f"job {event['job']}: {event['message']}"
-        elif kind == "waiting":  # fa work's wait for held leases; run_task decides about waiting itself
-            return
-        elif event.get("message"):  # e.g. a database fault being retried, or why the worker stopped
-            line = f"{kind}: {event['message']}"
-        else:
-            return
-        _say(line)
-
-
 def _say(line: str) -> None:
     print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}", flush=True)
-
-
-def _waiting_reason(url: str, heartbeat_seconds: float) -> str | None:
-    """Why a task with nothing to claim should stay: a queued job, or a running one whose holder looks dead."""
-    from sqlalchemy import func, select
-
-    store = open_store(url, create=False)
-    try:
-        with store.read() as conn:
-            now = conn.execute(select(db_epoch())).scalar_one()
-            queued = conn.execute(select(func.count()).where(Job.status == "queued")).scalar_one()
-            stale = conn.execute(
-                select(func.min(Job.lease_expires_at)).where(
-                    Job.status == "running",
-                    Job.heartbeat_at < now - STALE_HEARTBEATS * heartbeat_seconds,
-                )
-            ).scalar_one()
-    finally:
-        store.dispose()
-    if queued:
-        return f"{queued} job(s) queued"
-    if stale is not None:
-        return f"a running job's worker stopped sending heartbeats; its lease expires in {max(0.0, stale - now):.0f}s"
-    return None
 
 
 def _requeue_self() -> None:
@@ -496,39 +374,39 @@ def _requeue_self() -> None:
 
 
 def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkpoint_minutes: float | None,
-             requeue: bool) -> int:
-    """Body of one array task: fa's worker loop in this very process, until nothing is left to do here."""
+             requeue: bool, threads: int = 1, workers: int | None = 1) -> int:
+    """Body of one array task: fa's worker pool (:func:`fa_cli.workers.pool.run_workers`), ``workers``
+    processes of ``threads`` threads (None: as many as the task's CPUs hold), until nothing is left here.
+
+    The pool turns the first SIGUSR2 or SIGTERM into a checkpoint and release in every worker; after
+    SIGUSR2 (the time limit), with ``requeue``, the task then requeues itself while jobs remain.
+    """
     slurm = slurm_environment() or {}
     task = f"{slurm.get('array_job_id')}_{slurm.get('array_task_id')}" if slurm.get("array_job_id") else slurm.get("job_id")
-    _say(f"fa worker {worker_owner()} (Slurm {task}, restart {slurm.get('restart_count', 0)}) on "
-         f"{slurm.get('node', socket.gethostname())}")
-    settings: dict[str, Any] = {
-        "db_url": url, "max_jobs": None, "exit_when_empty": True, "lease_seconds": lease_seconds,
-        "heartbeat_seconds": heartbeat_seconds,
-        "checkpoint_seconds": None if checkpoint_minutes is None else checkpoint_minutes * 60.0,
-    }
-    if "wait_for_leases" in {f.name for f in dataclasses.fields(WorkOptions)}:
-        settings["wait_for_leases"] = False  # not for every held job: only for abandoned ones (_waiting_reason)
-    options = WorkOptions(**settings)
-    claims = mp.Value("i", 0)  # the worker loop's claim counter (for --max-jobs, unused here)
-    events = _LinePrinter()
-    while True:
-        loop.worker_main(0, options, events, claims)  # returns when nothing is claimable, or after a signal
-        if loop.received_signals:
-            break
-        reason = _waiting_reason(url, heartbeat_seconds)
-        if reason is None:
-            _say("nothing left to claim: exiting")
-            return 0
-        _say(f"nothing to claim yet ({reason}): waiting")
-        deadline = time.monotonic() + IDLE_POLL_SECONDS
-        while time.monotonic() < deadline and not loop.received_signals:
-            time.sleep(0.2)
-        if loop.received_signals:
-            break
-    names = ", ".join(signal.Signals(s).name for s in loop.received_signals)
-    _say(f"stopped by {names}")
-    if requeue and signal.SIGUSR2 in loop.received_signals and _waiting_reason(url, heartbeat_seconds) is not None:
+    count = workers if workers is not None else task_workers(dict(os.environ), threads)
+    _say(f"fa task {os.getpid()} (Slurm {task}, restart {slurm.get('restart_count', 0)}) on "
+         f"{slurm.get('node', socket.gethostname())}: {count} worker(s) of {threads} thread(s)")
+    stale = STALE_HEARTBEATS * heartbeat_seconds
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(threads)  # the workers inherit them
+    options = WorkOptions(
+        db_url=url, exit_when_empty=True, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
+        checkpoint_seconds=None if checkpoint_minutes is None else checkpoint_minutes * 60.0,
+        wait_for_leases=False, wait_for_abandoned=stale, threads=threads,  # wait only for abandoned jobs
+    )
+    received: list[int] = []
+    status = run_workers(options, count, received=received)
+    if not received:
+        return status
+    _say(f"stopped by {', '.join(dict.fromkeys(signal.Signals(s).name for s in received))}")
+    if requeue and signal.SIGUSR2 in received and _jobs_remain(url, stale):
         signal.signal(signal.SIGTERM, lambda *_: os._exit(0))  # requeueing ends this process: that is expected
         _requeue_self()
-    return 0
+    return status
+
+
+def _jobs_remain(url: str, stale_seconds: float) -> bool:
+    store = open_store(url, create=False)
+    try:
+        return waiting_reason(store, stale_seconds) is not None
+    finally:
+        store.dispose()
