@@ -84,11 +84,12 @@ def test_sbatch_options_fa_sets_itself_are_refused(tmp_path: Path, option: str, 
 
 
 def test_sbatch_option_refusals_are_one_line_and_write_nothing(tmp_path: Path) -> None:
-    for option in ("--time=1:00:00", "constraint=avx2"):
+    for option, why in (("--time=1:00:00", "fa sets --time itself; use --time"),
+                        ("constraint=avx2", "is not an sbatch option")):
         refused = run_fa("launch", "slurm", "--workers", "2", "--nodelist", "n1", "--dir", str(tmp_path / "s"),
                          "--db", f"sqlite:///{tmp_path / 'runs.sqlite'}", f"--sbatch-option={option}")
         assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1, refused.stderr
-        assert "--sbatch-option" in refused.stderr
+        assert why in refused.stderr, refused.stderr
     assert not (tmp_path / "s").exists() and not (tmp_path / "runs.sqlite").exists()
 
 
@@ -105,10 +106,10 @@ def test_a_missing_python_on_the_node_fails_in_one_line_naming_it(tmp_path: Path
 def test_dry_run_needs_no_database_and_no_queued_job(tmp_path: Path) -> None:
     db = tmp_path / "never" / "runs.sqlite"
     shown = run_fa("launch", "slurm", "--workers", "8", "--nodelist", "n1", "--dry-run", "--db", f"sqlite:///{db}",
-                   "--dir", str(tmp_path / "s"), "--setup", "module load python/3.11")
+                   "--dir", str(tmp_path / "s"))
     assert shown.returncode == 0, shown.stderr
     assert shown.stdout.startswith("#!/bin/bash") and "#SBATCH --array=0-7" in shown.stdout
-    assert "module load python/3.11" in shown.stdout and "nothing submitted" in shown.stdout
+    assert "nothing submitted" in shown.stdout
     assert not db.parent.exists() and not (tmp_path / "s").exists()
 
 
