@@ -143,23 +143,7 @@ class LocalSlurm:
         memory = int(int(next(l for l in Path("/proc/meminfo").read_text().splitlines() if l.startswith("MemTotal")).split()[1]) / 1024 * 0.8)
         self.conf.write_text(SLURM_CONF.format(host=self.host, root=self.root, cpus=self.cpus, memory=memory,
                                                ctld_port=6817, slurmd_port=6818))
-        if not _munge_answers():
-            Path("/run/munge").mkdir(parents=True, exist_ok=True)
-            shutil.chown("/run/munge", "munge", "munge")
-            key = Path("/etc/munge/munge.key")
-            if not key.exists():
-                _run("mungekey", "--create")
-                shutil.chown(key, "munge", "munge")
-            done = _run("runuser", "-u", "munge", "--", "munged")
-            if done.returncode != 0:
-                raise SlurmUnavailable(f"munged did not start: {done.stderr.strip()}")
-            self.started_munged = True
-            for _ in range(50):
-                if _munge_answers():
-                    break
-                time.sleep(0.1)
-            else:
-                raise SlurmUnavailable("munged started but does not answer")
+        self.started_munged = ensure_munged()
         for daemon in ("slurmctld", "slurmd"):
             # -D: stay in the foreground as our child, so that stop() knows exactly which process to end.
             log = open(self.root / f"{daemon}.out", "w")
@@ -217,6 +201,26 @@ class LocalSlurm:
             self.started_munged = False
         if STATE_FILE.exists():
             STATE_FILE.unlink()
+
+
+def ensure_munged() -> bool:
+    """Start munged unless one answers already; True when this call started it."""
+    if _munge_answers():
+        return False
+    Path("/run/munge").mkdir(parents=True, exist_ok=True)
+    shutil.chown("/run/munge", "munge", "munge")
+    key = Path("/etc/munge/munge.key")
+    if not key.exists():
+        _run("mungekey", "--create")
+        shutil.chown(key, "munge", "munge")
+    done = _run("runuser", "-u", "munge", "--", "munged")
+    if done.returncode != 0:
+        raise SlurmUnavailable(f"munged did not start: {done.stderr.strip()}")
+    for _ in range(50):
+        if _munge_answers():
+            return True
+        time.sleep(0.1)
+    raise SlurmUnavailable("munged started but does not answer")
 
 
 def _exited(pid: int) -> bool:
