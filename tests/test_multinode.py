@@ -6,6 +6,7 @@ Skipped, with the reason, only where the namespaces or Slurm cannot be made (not
 
 from __future__ import annotations
 
+import re
 import subprocess
 import uuid
 from collections.abc import Iterator
@@ -116,9 +117,11 @@ def test_six_workers_on_three_nodes_drain_the_queue_exactly_once(tmp_path: Path,
     assert [(j.status, j.steps_done, j.attempts) for j in jobs(db)] == [("done", 1024, 1)] * 6
     records = attempts(db)
     assert sorted(r.job_id for r in records) == [1, 2, 3, 4, 5, 6] and {r.outcome for r in records} == {"done"}
-    nodes = {r.provenance["slurm"]["node"] for r in records}
-    hosts = {parse_owner(r.owner)["host"] for r in records}
-    assert nodes == set(cluster.names) and hosts == nodes  # every node trained, each under its own host name
+    # The six tasks ran on the three nodes; each attempt names its node, and its holder that node's host name.
+    logs = sorted((tmp_path / "slurm" / "logs").glob(f"fa-{array}_*.out"))
+    ran_on = {re.search(r" on (\S+): ", log.read_text())[1] for log in logs}
+    assert len(logs) == 6 and ran_on == set(cluster.names), ran_on
+    assert all(r.provenance["slurm"]["node"] == parse_owner(r.owner)["host"] in ran_on for r in records)
     assert all(eval_steps(db, j) == [512, 1024] for j in range(1, 7))
 
 

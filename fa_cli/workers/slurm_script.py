@@ -188,8 +188,8 @@ def _header(options: SlurmOptions, directory: Path, name: str) -> list[str]:
     last = options.workers - 1
     array = f"0-{last}" + (f"%{options.max_parallel}" if options.max_parallel else "")
     per_task = options.workers_per_task
-    each = ("as many fa workers as its CPUs hold" if per_task is None else
-            f"{per_task} fa worker(s)") + f" of {options.cpus_per_worker} thread(s)"
+    threads = f"of {options.cpus_per_worker} thread(s)"
+    each = f"as many fa workers {threads} as its CPUs hold" if per_task is None else f"{per_task} fa worker(s) {threads}"
     lines = [
         "#!/bin/bash",
         f"# Written by `fa launch slurm` on {time.strftime('%Y-%m-%d %H:%M:%S %Z')} from {socket.gethostname()}.",
