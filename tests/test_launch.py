@@ -163,9 +163,11 @@ def fa(slurm: LocalSlurm, *args: str, cwd: Path | None = None) -> subprocess.Com
 
 
 def squeue(slurm: LocalSlurm, array: str) -> list[tuple[str, str]]:
-    out = subprocess.run(["squeue", "-h", "--array", "-j", array, "-o", "%i|%T"], capture_output=True, text=True,
-                         env=slurm.env).stdout
-    return [tuple(line.split("|")) for line in out.split()]
+    done = subprocess.run(["squeue", "-h", "--array", "-j", array, "-o", "%i|%T"], capture_output=True, text=True,
+                          env=slurm.env)
+    if done.returncode != 0 and "Invalid job id" not in done.stderr:  # no answer is not an empty queue
+        return [("?", f"squeue failed: {done.stderr.strip()}")]
+    return [tuple(line.split("|")) for line in done.stdout.split()]
 
 
 

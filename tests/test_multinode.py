@@ -79,8 +79,11 @@ def launch(cluster: NamespaceSlurm, tmp_path: Path, db: str, *args: str) -> str:
 
 
 def in_queue(cluster: NamespaceSlurm, array: str) -> list[str]:
-    return subprocess.run(["squeue", "-h", "--array", "-j", array, "-o", "%i|%T|%N"], capture_output=True, text=True,
-                          env=cluster.env).stdout.split()
+    done = subprocess.run(["squeue", "-h", "--array", "-j", array, "-o", "%i|%T|%N"], capture_output=True, text=True,
+                          env=cluster.env)
+    if done.returncode != 0 and "Invalid job id" not in done.stderr:  # no answer is not an empty queue
+        return [f"squeue failed: {done.stderr.strip()}"]
+    return done.stdout.split()
 
 
 def jobs(db: str) -> list:
