@@ -271,21 +271,29 @@ def results(db: str | None = None, *, metric: str = "eval") -> pandas.DataFrame:
     ``noise_dims``, ``noise_mode``, ``seed``, ``status``, ``budget``, ``steps_done``, then
     ``timestep`` and ``value`` (an eval's mean return, or a training-episode bin's with
     ``metric="train"``). A job with no point yet has one row with ``timestep`` and ``value`` NaN.
+    A job row fa cannot read (a hand edit, another program's write) is left out with a
+    ``UserWarning`` naming it, as ``fa status`` names it; ``frame.attrs["skipped_rows"]`` lists them.
 
     :param db: the database (see :func:`open_store`); opened read-only
     :param metric: ``eval`` or ``train`` (as :func:`fa_cli.report.data.load_runs` reads them)
     :raises fa_cli.errors.FaError: no database, no jobs, or no metrics of that kind
     """
+    import warnings
+
     import pandas as pd
 
     from fa_cli.db.engine import open_store as _open_store
+    from fa_cli.db.engine import unsound_jobs
     from fa_cli.report.data import load_runs
 
     store = _open_store(db, create=False)
     try:
         runs = load_runs(store, metric=metric)
+        skipped = unsound_jobs(store)
     finally:
         store.dispose()
+    for name in skipped:
+        warnings.warn(f"skipped {name}", stacklevel=2)
     rows = []
     for run in runs:
         c = run.condition
@@ -295,7 +303,9 @@ def results(db: str | None = None, *, metric: str = "eval") -> pandas.DataFrame:
         xs, ys = (run.train_t, run.train_y) if metric == "train" else (run.eval_t, run.eval_y)
         points = list(zip(xs.tolist(), ys.tolist(), strict=True)) or [(float("nan"), float("nan"))]
         rows.extend({**base, "timestep": t, "value": y} for t, y in points)
-    return pd.DataFrame(rows)
+    frame = pd.DataFrame(rows)
+    frame.attrs["skipped_rows"] = skipped
+    return frame
 
 
 class _Library(types.ModuleType):

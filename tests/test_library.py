@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +36,20 @@ def test_plan_run_and_results_from_python(tmp_path: Path) -> None:
         assert store.url == f"sqlite:///{db}"
     finally:
         store.dispose()
+
+
+def test_results_name_the_rows_they_leave_out(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path / "spec.toml", timesteps=512)
+    spec.write_text(spec.read_text().replace("seeds = [0]", "seeds = [0, 1]"))
+    db = str(tmp_path / "runs.sqlite")
+    fa_cli.plan(spec, db)
+    assert fa_cli.run_job(db) == fa_cli.JobResult(job_id=1, outcome="done")
+    with sqlite3.connect(db) as conn:  # a hand edit: not a number
+        conn.execute("UPDATE jobs SET steps_done = 'abc' WHERE id = 2")
+    with pytest.warns(UserWarning, match=r"^skipped job 2: steps_done 'abc' is not an integer$"):
+        frame = fa_cli.results(db)
+    assert list(frame["job_id"].unique()) == [1]
+    assert frame.attrs["skipped_rows"] == ["job 2: steps_done 'abc' is not an integer"]
 
 
 def test_run_job_records_a_failure_and_returns_it(tmp_path: Path) -> None:
