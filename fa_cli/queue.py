@@ -547,10 +547,8 @@ def waiting_reason(store: Store, stale_seconds: float) -> str | None:
     now = db_epoch()
     with store.read() as conn:
         queued = conn.execute(select(func.count()).where(Job.status == JobStatus.QUEUED)).scalar_one()
-        left = conn.execute(
-            select(func.min(Job.lease_expires_at - now))
-            .where(Job.status == JobStatus.RUNNING, Job.heartbeat_at < now - stale_seconds)
-        ).scalar_one()
+        left = conn.execute(select(func.min(Job.lease_expires_at - now)).where(
+            Job.status == JobStatus.RUNNING, Job.heartbeat_at < now - stale_seconds)).scalar_one()
     if queued:
         return f"{queued} job(s) queued"
     if left is not None:

@@ -50,26 +50,16 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
     :param received: where to append each stop signal the pool gets (a Slurm task requeues after SIGUSR2)
     :returns: the exit status for ``fa work`` (0 unless a worker process crashed or stopped on a fault)
     """
-    processes, events = _worker_processes(options, workers)
+    # The claims counter is held here until the workers are joined: Process.start() drops its
+    # arguments, and a worker still unpickling them would find the counter's semaphore gone.
+    processes, events, claims = _worker_processes(options, workers)
     signals_seen = {"count": 0}
     display = display if display is not None else WorkerEvents(workers)
     if display.db_url is None:  # where the queue's progress is read: the workers' database
         display.db_url = options.db_url
 
-    terminated: set[int] = set()
-
-    def terminate_ready() -> None:
-        """SIGTERM, once, each worker whose handlers are in place (its "ready" event came); one still
-        starting gets it as soon as it says so, since before that a SIGTERM would kill it outright."""
-        for i, process in enumerate(processes):
-            if i in display.ready and i not in terminated and process.pid and process.is_alive():
-                os.kill(process.pid, signal.SIGTERM)
-                terminated.add(i)
-
-    def stop(why: str) -> None:
-        display.stopping = True  # the workers are leaving: the ETA counts none of them
-        display.warn(f"stopping{why}: checkpointing running jobs (signal again to exit at once)")
-        terminate_ready()
+    stopper = _Stopper(processes, display)
+    stop, terminate_ready = stopper.stop, stopper.terminate_ready
 
     def on_signal(signum: int, _frame: Any) -> None:
         if received is not None:
@@ -93,22 +83,45 @@ def run_workers(options: WorkOptions, workers: int, *, display: WorkerEvents | N
     finally:
         for process in processes:
             process.join()
+        del claims  # every worker is gone: the counter may go
         display.close()  # its read-only connection closed first, so a writing one can close last
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return _exit_status(processes, display, signalled=signals_seen["count"] > 0)
 
 
-def _worker_processes(options: WorkOptions, workers: int) -> tuple[list[Any], Any]:
-    """The (unstarted) worker processes, spawned so each has its own clean interpreter, and their events' queue."""
+class _Stopper:
+    """Stops the pool's workers: SIGTERM to each, once, as soon as it can take it."""
+
+    def __init__(self, processes: list[Any], display: WorkerEvents):
+        self.processes, self.display = processes, display
+        self.terminated: set[int] = set()
+
+    def terminate_ready(self) -> None:
+        """SIGTERM, once, each worker whose handlers are in place (its "ready" event came); one still
+        starting gets it as soon as it says so, since before that a SIGTERM would kill it outright."""
+        for i, process in enumerate(self.processes):
+            if i in self.display.ready and i not in self.terminated and process.pid and process.is_alive():
+                os.kill(process.pid, signal.SIGTERM)
+                self.terminated.add(i)
+
+    def stop(self, why: str) -> None:
+        self.display.stopping = True  # the workers are leaving: the ETA counts none of them
+        self.display.warn(f"stopping{why}: checkpointing running jobs (signal again to exit at once)")
+        self.terminate_ready()
+
+
+def _worker_processes(options: WorkOptions, workers: int) -> tuple[list[Any], Any, Any]:
+    """The (unstarted) worker processes, spawned so each has its own clean interpreter, their
+    events' queue and the pool's shared count of claims (against --max-jobs)."""
     context = mp.get_context("spawn")
     events = context.Queue()
-    claims = context.Value("i", 0)  # the pool's claims, against --max-jobs
+    claims = context.Value("i", 0)
     processes = [
         context.Process(target=worker_main, args=(i, options, events, claims), name=f"fa-worker-{i}", daemon=False)
         for i in range(workers)
     ]
-    return processes, events
+    return processes, events, claims
 
 
 def _start_ignoring_interrupts(processes: list[Any]) -> None:
