@@ -1,27 +1,24 @@
 """The ``fa`` command line: parse, call the library, print.
 
-Library errors (:class:`~fa_cli.errors.FaError`: a bad spec, URL, job,
-checkpoint or output path) become one line on stderr here with exit status 2;
-``--debug`` shows the traceback instead. So do Typer's own usage errors (a bad
-value, an unknown option or command: one line, exit 2) and, with exit status 1,
-an exception fa did not foresee. ``fa work`` exits 1 when a worker process crashed.
+Every error is one line on stderr (:mod:`fa_cli.cli.base`): exit status 2 for bad input, 1 where
+the database or an unforeseen exception is at fault. ``fa work`` exits 1 when a worker process crashed.
 """
 
 from __future__ import annotations
-
 
 import json
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 import fa_cli
-from fa_cli.untrusted import shown
+from fa_cli.cli.base import (
+    STATE, DbOption, OneLineUsageErrors, ids_in_range, step_in_range, console, err_console, fail, guarded,
+)
 from fa_cli.cli.display import LiveDisplay, StageProgress, print_logs, print_report, print_skipped_rows, print_status
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
@@ -43,8 +40,8 @@ from fa_cli.queue import retry as retry_jobs
 from fa_cli.watch.logs import collect_logs
 from fa_cli.watch.progress import parse_duration
 from fa_cli.watch.render_checks import check_render
+from fa_cli.untrusted import shown
 from fa_cli.watch.status import collect_status
-from fa_cli.workers.faults import infrastructure_fault
 from fa_cli.workers.slurm import (
     SlurmOptions,
     cancel_launch,
@@ -56,26 +53,6 @@ from fa_cli.workers.slurm import (
 from fa_cli.workers.slurm_script import setup_lines
 
 
-class OneLineUsageErrors(typer.core.TyperGroup):
-    """Typer's own usage errors (a bad value, an unknown option or command) as one line, like fa's."""
-
-    def make_context(self, *args: Any, **kwargs: Any) -> Any:
-        try:
-            return super().make_context(*args, **kwargs)
-        except typer._click.exceptions.NoArgsIsHelpError:
-            raise
-        except typer._click.exceptions.UsageError as exc:
-            usage_error(exc)
-
-    def invoke(self, ctx: Any) -> Any:
-        try:
-            return super().invoke(ctx)
-        except typer._click.exceptions.NoArgsIsHelpError:
-            raise
-        except typer._click.exceptions.UsageError as exc:
-            usage_error(exc)
-
-
 app = typer.Typer(
     cls=OneLineUsageErrors,
     name="fa",
@@ -84,68 +61,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-console = Console()
-err_console = Console(stderr=True)
-STATE = {"debug": False}
-
-DbOption = Annotated[
-    str | None, typer.Option("--db", help="Database URL or SQLite path (default: $FA_DB, else runs.sqlite).")
-]
-
-
-def fail(message: str, code: int = 2) -> NoReturn:
-    # Messages quote names and values from specs and databases: no markup, no control characters, no 10 MB line.
-    err_console.print(f"[bold red]error:[/] {shown(message)}", highlight=False, soft_wrap=True)
-    raise typer.Exit(code)
-
-
-def usage_error(exc: Any) -> NoReturn:
-    """One line for a click UsageError, with where to find the command's options; exit 2."""
-    command = exc.ctx.command_path if exc.ctx is not None else "fa"
-    message = " ".join(exc.format_message().split()).rstrip(".")
-    fail(f"{message}; see `{command} --help`", 2)
-
-
-def _ids_in_range(value: Any) -> Any:
-    """Job ids beyond the id column (32-bit on PostgreSQL, the same limit on SQLite) name no job."""
-    for job in value if isinstance(value, list) else [value]:
-        if job is not None and not 1 <= job <= MAX_DB_INT:
-            fail(f"no job with id {job}; `fa status` lists the jobs (nothing changed)")
-    return value
-
-
-def _step_in_range(value: int | None) -> int | None:
-    if value is not None and not 0 <= value <= MAX_DB_INT:
-        fail(f"no checkpoint at step {value}; `fa status` shows each job's steps (nothing changed)")
-    return value
-
-
-def guarded(func: Any) -> Any:
-    """Turn the library's errors into one clear line (or a traceback with --debug)."""
-    import functools
-
-    @functools.wraps(func)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return func(*args, **kwargs)
-        except FaError as exc:
-            if STATE["debug"]:
-                raise
-            fail(str(exc), getattr(exc, "exit_code", 2))  # 1 where the database, not the input, is at fault
-        except (typer.Exit, typer.Abort, typer._click.exceptions.ClickException):
-            raise
-        except Exception as exc:  # a failure fa did not foresee: still one line, exit 1
-            if STATE["debug"]:
-                raise
-            fault = infrastructure_fault(exc)
-            if fault is not None:  # the disk or the database server, not the input; the transaction rolled back
-                fail(f"database error: {fault}; nothing was changed: fix the database (space, mount, server), then run it again", 1)
-            msg = " ".join(str(exc).split()) or "no message"
-            fail(f"{type(exc).__name__}: {msg} (unexpected; `fa --debug ...` shows the traceback)", 1)
-
-    return wrapper
-
-
 @app.callback()
 def main_options(
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks instead of one-line errors.")] = False,
@@ -311,7 +226,7 @@ def tensorboard_command(
 @app.command()
 @guarded
 def retry(
-    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to queue again.", callback=_ids_in_range)] = None,
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to queue again.", callback=ids_in_range)] = None,
     failed: Annotated[bool, typer.Option("--failed", help="Queue every failed job again.")] = False,
     from_scratch: Annotated[bool, typer.Option(
         "--from-scratch", help="Drop their checkpoints and metrics: they train again from step 0.")] = False,
@@ -325,7 +240,7 @@ def retry(
 @app.command()
 @guarded
 def cancel(
-    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to cancel.", callback=_ids_in_range)] = None,
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to cancel.", callback=ids_in_range)] = None,
     where: Annotated[list[str] | None, typer.Option("--where", help="Cancel jobs with KEY=VALUE (repeatable).")] = None,
     db: DbOption = None,
 ) -> None:
@@ -340,7 +255,7 @@ def prioritize(
     priority: Annotated[
         int, typer.Option("--priority", min=-MAX_DB_INT, max=MAX_DB_INT, help="The new priority (higher runs first).")
     ],
-    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to reorder.", callback=_ids_in_range)] = None,
+    jobs: Annotated[list[int] | None, typer.Argument(help="Job ids to reorder.", callback=ids_in_range)] = None,
     where: Annotated[list[str] | None, typer.Option("--where", help="Reorder jobs with KEY=VALUE (repeatable).")] = None,
     db: DbOption = None,
 ) -> None:
@@ -417,7 +332,7 @@ def report(
     metric: Annotated[Metric, typer.Option(help="Learning curves of eval returns or of training episodes.")] = Metric.eval,
     smooth: Annotated[int, typer.Option("--smooth", min=0, max=MAX_DB_INT, help="Moving average over K curve points.")] = 0,
     attention: Annotated[
-        int | None, typer.Option("--attention", help="Job whose attention to plot.", callback=_ids_in_range)
+        int | None, typer.Option("--attention", help="Job whose attention to plot.", callback=ids_in_range)
     ] = None,
     claims: Annotated[
         Path | None, typer.Option("--claims", help="Evaluate a claims file (TOML), e.g. claims/lunarlander.toml, into claims.md.")
@@ -459,17 +374,17 @@ def _check_report_paths(out: Path, claims: Path | None) -> None:
 @app.command("render-policy")
 @guarded
 def render_policy(
-    job: Annotated[int, typer.Argument(help="Job id (see fa status).", callback=_ids_in_range)],
+    job: Annotated[int, typer.Argument(help="Job id (see fa status).", callback=ids_in_range)],
     db: DbOption = None,
     out: Annotated[Path | None, typer.Option("--out", help="Video file (.mp4); default job<ID>.mp4.")] = None,
     episodes: Annotated[int, typer.Option(min=1, help="Deterministic episodes to record.")] = 1,
     checkpoint: Annotated[
-        int | None, typer.Option(help="Render the checkpoint at this step (default: the newest).", callback=_step_in_range)
+        int | None, typer.Option(help="Render the checkpoint at this step (default: the newest).", callback=step_in_range)
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the first episode's world.")] = None,
     side_by_side: Annotated[
         int | None,
-        typer.Option("--side-by-side", help="Another job of the same env, shown on the right.", callback=_ids_in_range),
+        typer.Option("--side-by-side", help="Another job of the same env, shown on the right.", callback=ids_in_range),
     ] = None,
     max_steps: Annotated[int | None, typer.Option(min=1, help="Cut each episode after this many steps.")] = None,
 ) -> None:
@@ -493,7 +408,7 @@ def render_policy(
 @app.command()
 @guarded
 def logs(
-    job: Annotated[int, typer.Argument(help="Job id (see fa status).", callback=_ids_in_range)],
+    job: Annotated[int, typer.Argument(help="Job id (see fa status).", callback=ids_in_range)],
     attempt: Annotated[int | None, typer.Option("--attempt", min=1, max=MAX_DB_INT, help="Only this attempt.")] = None,
     db: DbOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
