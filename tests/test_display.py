@@ -183,7 +183,7 @@ def _status_text(db: Path, width: int) -> str:
 
 STATUS_80 = """\
 queue ━━━━━━━━━━━━━━━━━━━   96.9% of 3.2M steps
-jobs: 12 done, 1 running, 0 queued, 0 failed of 13; ETA 3m14s (1 worker)
+jobs: 12 done, 1 running, 0 queued, 0 failed of 13; ETA 3m15s (1 worker)
                             jobs by phase                            
                                                                      
   phase                queued   running   done   failed   cancelled  
@@ -203,7 +203,7 @@ jobs: 12 done, 1 running, 0 queued, 0 failed of 13; ETA 3m14s (1 worker)
 
 STATUS_120 = """\
 queue ━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━╸   96.9% of 3.2M steps
-jobs: 12 done, 1 running, 0 queued, 0 failed of 13; ETA 3m14s (1 worker)
+jobs: 12 done, 1 running, 0 queued, 0 failed of 13; ETA 3m15s (1 worker)
                             jobs by phase                            
 ┏━━━━━━━━━━━━━━━━━━━━┳━━━━━━━━┳━━━━━━━━━┳━━━━━━┳━━━━━━━━┳━━━━━━━━━━━┓
 ┃ phase              ┃ queued ┃ running ┃ done ┃ failed ┃ cancelled ┃

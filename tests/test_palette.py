@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.colors import to_hex, to_rgb
 
-from fa_cli import diagnostics, plots
+from fa_cli import plots
+from fa_cli.report import diagnostics
 from fa_cli.architectures import ARCH_COLOURS, ARCHS
 from fa_cli.plots import CurveSeries
 

@@ -46,7 +46,9 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
                                      "steps_total", "workers", "eta_seconds", "fraction")} == {
         "total": 2, "done": 1, "running": 0, "queued": 1, "failed": 0, "cancelled": 1, "steps_done": 512,
         "steps_total": 1024, "workers": 0, "eta_seconds": None, "fraction": 0.5}
-    assert abs(progress["work_seconds"] - 512 / rate) < 0.2
+    # The queued job's 512 steps at the measured rate, plus its start-up, envs, evaluations and
+    # checkpoints (fa_cli/planning/estimate.py's fixed costs: seconds for a tiny LunarLander job).
+    assert 512 / rate < progress["work_seconds"] < 512 / rate + 10
     # The rate is the finished attempt's steps over its time, claim to end.
     with open_store(db, create=False).read() as conn:
         attempt = conn.execute(select(Attempt)).one()
