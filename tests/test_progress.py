@@ -49,13 +49,15 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
     # The queued job's 512 steps at the measured rate, plus its start-up, envs, evaluations and
     # checkpoints (fa_cli/planning/estimate.py's fixed costs: seconds for a tiny LunarLander job).
     assert 512 / rate < progress["work_seconds"] < 512 / rate + 10
-    # The rate is the finished attempt's steps over its time, claim to end.
+    # The rate is the finished attempt's training rate, net of its fixed costs and evaluations
+    # (fit_costs): above its steps over its whole time, claim to end.
     with open_store(db, create=False).read() as conn:
         attempt = conn.execute(select(Attempt)).one()
-    assert abs(rate - 512 / (attempt.ended_at - attempt.started_at)) < 0.01
+    assert rate > 512 / (attempt.ended_at - attempt.started_at)
     shown = run_fa("status", "--db", db)
-    assert "jobs: 1 done, 0 running, 1 queued, 0 failed of 2 (1 cancelled)" in shown.stdout
-    assert "50.0% of 1.0k steps" in shown.stdout and "ETA: no live worker" in shown.stdout
+    # Piped: plain text, the queue in one line.
+    assert ("queue: 1/2 done, 0 running, 1 queued, 0 failed, 1 cancelled not counted; steps 512/1.0k (50.0%); "
+            "ETA: no live worker") in shown.stdout
 
     # fa work's live display: the same numbers, running jobs' steps from the workers' events.
     console = Console(width=160, record=True, force_terminal=False)
@@ -68,11 +70,12 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
     assert "75.0% of 1.0k steps" in text and "(2 workers)" in text
     live = display.queue_progress(refresh=True)
     assert live.steps_done == 768 and live.workers == 2
-    assert abs(live.eta_seconds - 256 / rate) < 0.2  # one job left: no faster with two workers
+    # One job left, no faster with two workers: its 256 steps, its last evaluation and checkpoint.
+    assert 256 / rate < live.eta_seconds < 256 / rate + 10
 
     # A worker that trains slower than the finished attempt did (another machine, more load): once its
-    # attempt has run PACE_MIN_SECONDS, its pace scales the finished rate, and the ETA says the rest of
-    # the job takes as long as its first half did.
+    # attempt has run PACE_MIN_SECONDS, its pace scales the finished rate, and the ETA gives the rest of
+    # the job at that pace.
     store = open_store(db)
     job = claim(store, "slow-host/1")
     start_attempt(store, job, provenance={})
@@ -83,7 +86,8 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
     pace = (256 / 600) / rate
     assert progress["pace"] == pytest.approx(pace, rel=0.02) and progress["workers"] == 1
     assert progress["rates"][f"{LUNAR}|mlp|0"] == pytest.approx(256 / 600, rel=0.02)
-    assert progress["eta_seconds"] == pytest.approx(600, rel=0.02)
+    # The rest of the job: its 256 steps as long as the first 256 took, and its last evaluation at that pace too.
+    assert 600 * 0.98 < progress["eta_seconds"] < 600 * 3
     assert f"(1 worker, at {pace:.2f}x the finished jobs' pace)" in run_fa("status", "--db", db).stdout
 
 
