@@ -420,10 +420,18 @@ def plot_attention(
     """
     d = matrix.shape[0]
     noisy = sorted(p for p in set(noisy_positions) if 0 <= p < d)
-    uniform = len(noisy) / d
     fig = Figure(figsize=(16, 4.8), layout="constrained")
     ax_m, ax_s, ax_h = fig.subplots(1, 3, width_ratios=[1.1, 1.0, 0.8])
+    _attention_matrix_panel(fig, ax_m, matrix, matrix_step, noisy)
+    _noise_share_panel(ax_s, points, noisy, d)
+    _entropy_panel(ax_h, points, d)
+    fig.suptitle(title)
+    return save(fig, out_dir, name)
 
+
+def _attention_matrix_panel(fig: Figure, ax_m: Any, matrix: np.ndarray, matrix_step: int, noisy: list[int]) -> None:
+    """The mean attention matrix, noisy keys and queries marked along its edges."""
+    d = matrix.shape[0]
     image = ax_m.imshow(matrix, cmap="viridis", interpolation="nearest", aspect="equal")
     fig.colorbar(image, ax=ax_m, label="attention weight", shrink=0.85)
     # Thin red strips just outside the top and left edges mark noisy keys and queries;
@@ -445,6 +453,10 @@ def plot_attention(
         ax_m.legend(handles=[Patch(color=NOISE_COLOUR, label=f"noisy feature ({len(noisy)} of {d})")],
                     loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize="small")
 
+
+def _noise_share_panel(ax_s: Any, points: Sequence[Any], noisy: list[int], d: int) -> None:
+    """The attention mass on noisy keys over training, by who is asking, against the uniform share."""
+    uniform = len(noisy) / d
     for attr, style, label in (("real_to_noisy", "o-", "real-feature queries"), ("noisy_to_noisy", "s-", "noisy queries"),
                                ("all_to_noisy", ":", "all queries")):
         series = [(p.timestep, getattr(p, attr)) for p in points if getattr(p, attr) is not None]
@@ -458,6 +470,9 @@ def plot_attention(
     ax_s.grid(alpha=0.3)
     ax_s.legend(fontsize="small")
 
+
+def _entropy_panel(ax_h: Any, points: Sequence[Any], d: int) -> None:
+    """How peaked attention rows are over training, against uniform rows."""
     entropy = [(p.timestep, p.entropy) for p in points if p.entropy is not None]
     if entropy:
         ax_h.plot(*zip(*entropy), "o-", color=ENTROPY_COLOUR, label="mean row entropy")
@@ -470,8 +485,6 @@ def plot_attention(
     ax_h.set_title("how peaked attention rows are")
     ax_h.grid(alpha=0.3)
     ax_h.legend(fontsize="small")
-    fig.suptitle(title)
-    return save(fig, out_dir, name)
 
 
 def plot_diagnostics(

@@ -208,14 +208,6 @@ LONG_MODULES: dict[str, str] = {}
 LONG_FUNCTIONS: dict[str, str] = {
     "fa_cli.db.migrations.versions.0001_initial.upgrade": "a revision's schema, one create per table: it is history, never edited",
     "fa_cli.db.migrations.versions.0002_columns_attempts_episodes.upgrade": "a revision's schema change, as it shipped: history",
-    # fa_cli/report and plots.py as the statistics branch wrote them: to split there.
-    "fa_cli.plots.plot_attention": "the report, as the statistics branch wrote it: to split",
-    "fa_cli.report.build_report": "the report, as the statistics branch wrote it: to split",
-    "fa_cli.report.data.load_runs": "the report, as the statistics branch wrote it: to split",
-    "fa_cli.report.data.load_compute": "the report, as the statistics branch wrote it: to split",
-    "fa_cli.report.tables.write_tables": "the report, as the statistics branch wrote it: to split",
-    "fa_cli.report.claims._evaluate_one": "the report, as the statistics branch wrote it: to split",
-    "fa_cli.plots.plot_noise_grid": "the report, as the statistics branch wrote it: to split",
     "fa_cli.training.grouped.train": "the grouped engine's PPO update, step for step beside SB3's PPO.train that it mirrors",
     "fa_cli.db.engine._check_sqlite_file": "one check per way a SQLite file can be unusable, in the order they are tried",
 }

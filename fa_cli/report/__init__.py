@@ -109,17 +109,15 @@ def build_report(
 ) -> ReportResult:
     """Read the database and write figures, tables and ``index.md`` into ``out_dir``.
 
-    Everything is read and checked before anything is written, so an unusable
-    database or a bad ``attention_job`` leaves no output folder behind.
+    Everything is read and checked before anything is written: an unusable database or a bad
+    ``attention_job`` leaves no output folder behind.
 
     :param store: an open :class:`~fa_cli.db.engine.Store`, or a URL / path to open read-only
     :param out_dir: output folder (created)
-    :param metric: ``eval`` (deterministic eval returns) or ``train`` (training episode
-        returns, binned into :data:`~fa_cli.report.data.TRAIN_BINS` bins per run) for the
-        learning curves; tables always use eval returns
+    :param metric: the learning curves' ``eval`` (deterministic eval returns) or ``train`` (training
+        episodes, in :data:`~fa_cli.report.data.TRAIN_BINS` bins a run); tables always use eval returns
     :param smoothing: trailing moving average over this many curve points (0 or 1: none)
-    :param attention_job: job for the attention figure; None picks the finished noisy
-        frame_attention job with the most eval points
+    :param attention_job: job for the attention figure; None: the finished noisy one with the most evals
     :param seeds_required: seeds a condition should have (the "planned" count); None: as planned
     :param claims_file: a claims file (:mod:`fa_cli.report.claims`) to evaluate into ``claims.md``
     :param progress: told each stage (:mod:`fa_cli.stages`): reading, statistics, figures, tables
@@ -127,52 +125,68 @@ def build_report(
     :raises StoreError: the database cannot be opened
     """
     started = time.perf_counter()
+    _check_arguments(metric, smoothing, seeds_required)
+    store = store if isinstance(store, Store) else open_store(store, create=False)
+    out_dir = Path(out_dir)
+    claim_list = load_claims(Path(claims_file)) if claims_file is not None else None
+    tell(progress, "reading the database")
+    runs = load_runs(store, metric)
+    tell(progress, "statistics")
+    conditions = summarize(runs, seeds_required)
+    mark_collapsed(conditions, load_diagnostics(store, [r.job_id for c in conditions for r in c.used],
+                                                ("train/explained_variance",)))
+    attention = choose_attention(store, runs, attention_job)
+    compute, busy_seconds = load_compute(store)
+    claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
+    _check_writable(out_dir)
+    tell(progress, "drawing figures")
+    figures, skipped = draw_figures(store, conditions, attention, metric=metric, smoothing=smoothing, out_dir=out_dir)
+    result = ReportResult(
+        db=store.url, out_dir=out_dir, metric=metric, conditions=conditions, figures=figures,
+        skipped=skipped, tables=[], index=out_dir / "index.md",
+        status_counts=dict(sorted(Counter(r.status for r in runs).items())),
+        failed_jobs=_failed_jobs(runs), attention_job=attention.run.job_id if attention else None, seconds=0.0,
+        provenance=load_provenance(store), claims=claim_results,
+        compute=compute, busy_seconds=busy_seconds, sittings=load_sittings(store), skipped_rows=unsound_jobs(store),
+    )
+    tell(progress, "writing tables")
+    _write_tables(result, store, smoothing, claim_list, claims_file)
+    result.seconds = time.perf_counter() - started
+    return result
+
+
+def _failed_jobs(runs: list[Run]) -> list[dict[str, Any]]:
+    """The failed jobs, each with its error's last line."""
+    return [
+        {"job_id": r.job_id, "condition": r.condition.label, "seed": r.seed,
+         "error": (r.error or "").strip().splitlines()[-1][:200] if (r.error or "").strip() else ""}
+        for r in runs if r.status == "failed"
+    ]
+
+
+def _check_arguments(metric: str, smoothing: int, seeds_required: int | None) -> None:
     if metric not in METRICS:
         raise ReportError(f"unknown metric {metric!r}: use one of {', '.join(METRICS)}")
     if smoothing < 0:
         raise ReportError(f"smoothing must be >= 0 points (got {smoothing})")
     if seeds_required is not None and seeds_required < 1:
         raise ReportError(f"seeds_required must be >= 1 (got {seeds_required})")
-    if not isinstance(store, Store):
-        store = open_store(store, create=False)
-    out_dir = Path(out_dir)
 
-    claim_list = load_claims(Path(claims_file)) if claims_file is not None else None
-    tell(progress, "reading the database")
-    runs = load_runs(store, metric)
-    tell(progress, "statistics")
-    conditions = summarize(runs, seeds_required)
 
-    explained = load_diagnostics(store, [r.job_id for c in conditions for r in c.used], ("train/explained_variance",))
-    mark_collapsed(conditions, explained)
-    attention = choose_attention(store, runs, attention_job)
-    compute, busy_seconds = load_compute(store)
-    claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
-
-    try:  # find an unwritable --out now, as one line, not half-way through the figures
+def _check_writable(out_dir: Path) -> None:
+    """Find an unwritable --out now, as one line, not half-way through the figures."""
+    try:
         out_dir.mkdir(parents=True, exist_ok=True)
         probe = out_dir / ".fa-write-test"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
         raise ReportError(f"cannot write the report to {out_dir}: {exc.strerror or exc}; pass another --out") from None
-    tell(progress, "drawing figures")
-    figures, skipped = draw_figures(store, conditions, attention, metric=metric, smoothing=smoothing, out_dir=out_dir)
 
-    status_counts = dict(sorted(Counter(r.status for r in runs).items()))
-    failed_jobs = [
-        {"job_id": r.job_id, "condition": r.condition.label, "seed": r.seed,
-         "error": (r.error or "").strip().splitlines()[-1][:200] if (r.error or "").strip() else ""}
-        for r in runs if r.status == "failed"
-    ]
-    result = ReportResult(
-        db=store.url, out_dir=out_dir, metric=metric, conditions=conditions, figures=figures,
-        skipped=skipped, tables=[], index=out_dir / "index.md", status_counts=status_counts,
-        failed_jobs=failed_jobs, attention_job=attention.run.job_id if attention else None, seconds=0.0,
-        provenance=load_provenance(store), claims=claim_results,
-        compute=compute, busy_seconds=busy_seconds, sittings=load_sittings(store), skipped_rows=unsound_jobs(store),
-    )
-    tell(progress, "writing tables")
+
+def _write_tables(result: ReportResult, store: Store, smoothing: int, claim_list: Any, claims_file: Path | str | None
+                  ) -> None:
+    """Every table of the report, then ``index.md`` listing them."""
     result.tables = write_tables(result, smoothing)
     versus = write_versus(result)
     if versus is not None:
@@ -180,11 +194,9 @@ def build_report(
     ranked = write_ranking(result)
     if ranked is not None:
         result.tables.append(ranked)
-    late = write_late_table(store, conditions, out_dir)
+    late = write_late_table(store, result.conditions, result.out_dir)
     if late is not None:
         result.tables.append(late)
     if claim_list is not None:
-        result.tables += claims.write(claim_results, Path(claims_file), out_dir, claim_list)
+        result.tables += claims.write(result.claims, Path(claims_file), result.out_dir, claim_list)
     write_index(result, smoothing)
-    result.seconds = time.perf_counter() - started
-    return result

@@ -286,6 +286,34 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any], endpoint: str, res
     out = EndpointResult()
     if endpoint != result.primary:  # the means, seeds and P(a>b) shown are the primary endpoint's
         result = ClaimResult(claim, primary=result.primary)
+    pairs = _pairs(claim, by_condition, out)
+    if pairs is None:
+        return out
+    summaries = [s for pair in pairs for s in pair if s is not None]
+    result.seeds_a = (sum(a.done for a, _ in pairs), sum(a.planned for a, _ in pairs))
+    if claim.strata[0][1] is not None:
+        result.seeds_b = (sum(b.done for _, b in pairs), sum(b.planned for _, b in pairs))
+    result.seeds_now = min(s.done for s in summaries)
+    unstarted = [s for s in summaries if s.done == 0]
+    if unstarted:
+        out.why = "no finished seed yet: " + ", ".join(f"{s.condition.label} 0/{s.planned}" for s in unstarted)
+        return out
+    if claim.test == "attention_below_uniform":
+        sides = _attention_test(pairs, result, out)
+    elif claim.test == "overhead":
+        sides = _overhead_test(claim, pairs, result, out)
+    else:
+        sides = _return_test(claim, pairs, endpoint, result, out)
+    if sides is None:  # out.why says what is missing
+        return out
+    if claim.test != "overhead":
+        _fill_interval(out, out.effect)
+    _decide(out, *sides, short=[s for s in summaries if s.done < s.planned])
+    return out
+
+
+def _pairs(claim: Claim, by_condition: dict[str, Any], out: EndpointResult) -> list[tuple[Any, Any]] | None:
+    """Each stratum's (a, b) summaries; None, with ``out`` not testable, when a condition did not run."""
     pairs = []
     for ref_a, ref_b in claim.strata:
         a = by_condition.get(ref_a.condition)
@@ -293,84 +321,87 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any], endpoint: str, res
         if a is None or (ref_b is not None and b is None):
             out.verdict = "not testable"
             out.why = f"not run: {ref_a.condition if a is None else ref_b.condition} is not in this database"
-            return out
+            return None
         pairs.append((a, b))
-    summaries = [s for pair in pairs for s in pair if s is not None]
-    result.seeds_a = (sum(a.done for a, _ in pairs), sum(a.planned for a, _ in pairs))
-    if claim.strata[0][1] is not None:
-        result.seeds_b = (sum(b.done for _, b in pairs), sum(b.planned for _, b in pairs))
-    result.seeds_now = min(s.done for s in summaries)
-    short = [s for s in summaries if s.done < s.planned]
-    unstarted = [s for s in summaries if s.done == 0]
-    if unstarted:
-        out.why = "no finished seed yet: " + ", ".join(f"{s.condition.label} 0/{s.planned}" for s in unstarted)
-        return out
+    return pairs
 
+
+def _attention_test(pairs: list[tuple[Any, Any]], result: ClaimResult, out: EndpointResult) -> tuple[float, float] | None:
+    """Real-feature queries' attention on noisy keys against the uniform share: (claimed, other) p-values."""
+    shares = [_attention_gaps(a) for a, _ in pairs]
+    if not all(shares):
+        out.why = "no attention summary with noise in this condition"
+        return None
+    result.mean_a = float(np.mean([np.mean([s for s, _ in stratum]) for stratum in shares]))
+    result.mean_b = float(np.mean([np.mean([u for _, u in stratum]) for stratum in shares]))
+    samples = [([s - u for s, u in stratum], None) for stratum in shares]
+    out.effect, out.se, out.df = pooled_test(samples)
+    return _t_sides(-out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, below=0.0)[0]
+
+
+def _overhead_test(claim: Claim, pairs: list[tuple[Any, Any]], result: ClaimResult, out: EndpointResult
+                   ) -> tuple[float, float] | None:
+    """Time per step of a against b, on the log scale, against the margin: (claimed, other) p-values."""
+    logs = [(_log_time_per_step(a), _log_time_per_step(b)) for a, b in pairs]
+    if any(len(x) < 1 or len(y) < 1 for x, y in logs):
+        out.why = "no measured attempt yet"
+        return None
+    result.mean_a = float(np.mean([np.exp(-x).mean() for x, _ in logs]))  # steps/s
+    result.mean_b = float(np.mean([np.exp(-y).mean() for _, y in logs]))
+    log_effect, out.se, out.df = pooled_test(logs)
+    out.effect = math.expm1(log_effect)
+    bound = math.log1p(claim.margin)
+    sides = _t_sides(log_effect, out.se, out.df, above=bound)[1], _t_sides(log_effect, out.se, out.df, below=bound)[0]
+    _fill_interval(out, log_effect, transform=math.expm1)
+    return sides
+
+
+def _return_test(claim: Claim, pairs: list[tuple[Any, Any]], endpoint: str, result: ClaimResult,
+                 out: EndpointResult) -> tuple[float, float] | None:
+    """The tests on a return endpoint (better, not_worse, comparable, slightly_better, at_least,
+    at_most, trend): (claimed, other) p-values."""
     test = claim.test
-    if test == "attention_below_uniform":
-        shares = [_attention_gaps(a) for a, _ in pairs]
-        if not all(shares):
-            out.why = "no attention summary with noise in this condition"
-            return out
-        result.mean_a = float(np.mean([np.mean([s for s, _ in stratum]) for stratum in shares]))
-        result.mean_b = float(np.mean([np.mean([u for _, u in stratum]) for stratum in shares]))
-        samples = [([s - u for s, u in stratum], None) for stratum in shares]
-        out.effect, out.se, out.df = pooled_test(samples)
-        claimed, other = _t_sides(-out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, below=0.0)[0]
-    elif test == "overhead":
-        logs = [(_log_time_per_step(a), _log_time_per_step(b)) for a, b in pairs]
-        if any(len(x) < 1 or len(y) < 1 for x, y in logs):
-            out.why = "no measured attempt yet"
-            return out
-        result.mean_a = float(np.mean([np.exp(-x).mean() for x, _ in logs]))  # steps/s
-        result.mean_b = float(np.mean([np.exp(-y).mean() for _, y in logs]))
-        log_effect, out.se, out.df = pooled_test(logs)
-        out.effect = math.expm1(log_effect)
-        bound = math.log1p(claim.margin)
-        claimed, other = _t_sides(log_effect, out.se, out.df, above=bound)[1], _t_sides(log_effect, out.se, out.df, below=bound)[0]
-        _fill_interval(out, log_effect, transform=math.expm1)
-    else:
-        values = [(_values(a, endpoint), _values(b, endpoint) if b is not None else None) for a, b in pairs]
-        if any(len(va) == 0 or (vb is not None and len(vb) == 0) for va, vb in values):
-            out.why = f"no finished seed with endpoint {endpoint}"
-            return out
-        result.mean_a = float(np.mean([va.mean() for va, _ in values]))
-        if test == "trend" and len(set(claim.xs)) < 2:
-            out.why = "a trend needs two widths or more"
-            return out
-        if test == "trend":
-            x = np.concatenate([np.full(len(va), math.log2(xv)) for (va, _), xv in zip(values, claim.xs)])
-            y = np.concatenate([va for va, _ in values])
-            fit = scipy.stats.linregress(x, y)
-            out.effect, out.se, out.df = float(fit.slope), float(fit.stderr), float(len(y) - 2)
-            sign = -1.0 if claim.direction == "decreasing" else 1.0
-            claimed = _t_sides(sign * out.effect, out.se, out.df, below=0.0)[0]
-            other = _t_sides(-sign * out.effect, out.se, out.df, below=0.0)[0]
-        elif test in ("at_least", "at_most"):
-            assert claim.value is not None
-            result.mean_b = claim.value
-            out.effect, out.se, out.df = pooled_test([(va - claim.value, None) for va, _ in values])
-            above, below = _t_sides(out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, above=0.0)[1]
-            claimed, other = (above, below) if test == "at_least" else (below, above)
-        else:
-            result.mean_b = float(np.mean([vb.mean() for _, vb in values]))
-            out.effect, out.se, out.df = pooled_test(values)
-            result.p_better, result.p_low, result.p_high = pooled_probability_better(values)
-            result.hedges_g = hedges_g(values)
-            m = claim.margin
-            e, se, df = out.effect, out.se, out.df
-            if test == "better":
-                claimed, other = _t_sides(e, se, df, below=0.0)[0], _t_sides(e, se, df, above=0.0)[1]
-            elif test == "not_worse":
-                claimed, other = _t_sides(e, se, df, below=-m)[0], _t_sides(e, se, df, above=-m)[1]
-            elif test == "comparable":  # inside (-m, m): both one-sided tests (TOST); outside: either
-                claimed = max(_t_sides(e, se, df, below=-m)[0], _t_sides(e, se, df, above=m)[1])
-                other = min(_t_sides(e, se, df, below=m)[0], _t_sides(e, se, df, above=-m)[1])
-            else:  # slightly_better: inside (0, m)
-                claimed = max(_t_sides(e, se, df, below=0.0)[0], _t_sides(e, se, df, above=m)[1])
-                other = min(_t_sides(e, se, df, below=m)[0], _t_sides(e, se, df, above=0.0)[1])
-    if test != "overhead":
-        _fill_interval(out, out.effect)
+    values = [(_values(a, endpoint), _values(b, endpoint) if b is not None else None) for a, b in pairs]
+    if any(len(va) == 0 or (vb is not None and len(vb) == 0) for va, vb in values):
+        out.why = f"no finished seed with endpoint {endpoint}"
+        return None
+    result.mean_a = float(np.mean([va.mean() for va, _ in values]))
+    if test == "trend" and len(set(claim.xs)) < 2:
+        out.why = "a trend needs two widths or more"
+        return None
+    if test == "trend":
+        x = np.concatenate([np.full(len(va), math.log2(xv)) for (va, _), xv in zip(values, claim.xs)])
+        y = np.concatenate([va for va, _ in values])
+        fit = scipy.stats.linregress(x, y)
+        out.effect, out.se, out.df = float(fit.slope), float(fit.stderr), float(len(y) - 2)
+        sign = -1.0 if claim.direction == "decreasing" else 1.0
+        return (_t_sides(sign * out.effect, out.se, out.df, below=0.0)[0],
+                _t_sides(-sign * out.effect, out.se, out.df, below=0.0)[0])
+    if test in ("at_least", "at_most"):
+        assert claim.value is not None
+        result.mean_b = claim.value
+        out.effect, out.se, out.df = pooled_test([(va - claim.value, None) for va, _ in values])
+        above, below = _t_sides(out.effect, out.se, out.df, below=0.0)[0], _t_sides(out.effect, out.se, out.df, above=0.0)[1]
+        return (above, below) if test == "at_least" else (below, above)
+    result.mean_b = float(np.mean([vb.mean() for _, vb in values]))
+    out.effect, out.se, out.df = pooled_test(values)
+    result.p_better, result.p_low, result.p_high = pooled_probability_better(values)
+    result.hedges_g = hedges_g(values)
+    m, e, se, df = claim.margin, out.effect, out.se, out.df
+    if test == "better":
+        return _t_sides(e, se, df, below=0.0)[0], _t_sides(e, se, df, above=0.0)[1]
+    if test == "not_worse":
+        return _t_sides(e, se, df, below=-m)[0], _t_sides(e, se, df, above=-m)[1]
+    if test == "comparable":  # inside (-m, m): both one-sided tests (TOST); outside: either
+        return (max(_t_sides(e, se, df, below=-m)[0], _t_sides(e, se, df, above=m)[1]),
+                min(_t_sides(e, se, df, below=m)[0], _t_sides(e, se, df, above=-m)[1]))
+    # slightly_better: inside (0, m)
+    return (max(_t_sides(e, se, df, below=0.0)[0], _t_sides(e, se, df, above=m)[1]),
+            min(_t_sides(e, se, df, below=m)[0], _t_sides(e, se, df, above=0.0)[1]))
+
+
+def _decide(out: EndpointResult, claimed: float, other: float, *, short: list[Any]) -> None:
+    """The verdict from the one-sided p-values of the claimed side and the other."""
     out.p, out.side = (claimed, "supported") if claimed <= other else (other, "contradicted")
     if not math.isfinite(out.se):
         out.p = math.nan
@@ -384,7 +415,6 @@ def _evaluate_one(claim: Claim, by_condition: dict[str, Any], endpoint: str, res
         out.why = "95% interval on the claimed side" if out.side == "supported" else "95% interval on the other side"
     else:
         out.why = "95% interval spans the bound"
-    return out
 
 
 def _fill_interval(out: EndpointResult, centre: float, transform: Any = None) -> None:

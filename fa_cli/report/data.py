@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 from collections import Counter, defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -170,11 +171,7 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             ).where(sound_job(store)).order_by(Job.id)
         ).all()
         if not job_rows:
-            bad = unsound_jobs(store)
-            if bad:
-                raise ReportError(f"no job row in {url} that fa can read: skipped {bad[0]}"
-                                  + (f" and {len(bad) - 1} more (`fa status` names them)" if len(bad) > 1 else ""))
-            raise ReportError(f"no jobs in {url}: run `fa plan SPEC` and then `fa work` first")
+            raise _no_jobs_error(store, url)
         eval_rows = conn.execute(
             select(
                 Metric.job_id, Metric.timestep, Metric.value,
@@ -201,32 +198,52 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
         ).all()
         wanted = eval_rows if metric == "eval" else train_rows
         if not wanted:
-            kinds = dict(conn.execute(select(Metric.kind, func.count()).group_by(Metric.kind)).all())
-            states = Counter(r.status for r in job_rows)
-            jobs = f"{len(job_rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in sorted(states.items()))
-            if not kinds:
-                raise ReportError(f"no metrics in {url} yet ({jobs}): run `fa work` first")
-            if metric == "eval":
-                raise ReportError(
-                    f"no evaluations in {url} yet ({jobs}; only training episodes): "
-                    "let `fa work` reach the first evaluation, or use --metric train"
-                )
-            raise ReportError(f"no training episodes in {url} ({jobs}): use --metric eval")
+            raise _no_metrics_error(conn, url, job_rows, metric)
+    runs = {r.id: _run_of(r) for r in job_rows}
+    _attach_evals(runs, eval_rows)
+    _attach_attempts(store, runs)
+    _attach_episodes(runs, train_rows, metric)
+    return list(runs.values())
 
-    runs: dict[int, Run] = {}
-    for r in job_rows:
-        condition = Condition(
-            env_id=r.env_id, arch=r.arch, frame_stack=int(r.frame_stack or 1), noise_type=r.noise_type or "none",
-            noise_dims=int(r.noise_dims or 0), noise_mode=r.noise_mode or "append",
-            variant=(r.condition or "").split("|", 4)[4] if (r.condition or "").count("|") >= 4 else "",
-        )
-        runs[r.id] = Run(
-            job_id=r.id, condition=condition, phase=r.phase, seed=r.seed, status=r.status, budget=int(r.timesteps),
-            steps_done=int(r.steps_done or 0), noisy_positions=[int(p) for p in (r.noisy_positions or [])],
-            error=r.error,
-        )
 
-    # Eval rows arrive sorted by job then timestep: split them into per-run arrays.
+def _no_jobs_error(store: Store, url: str) -> ReportError:
+    bad = unsound_jobs(store)
+    if bad:
+        return ReportError(f"no job row in {url} that fa can read: skipped {bad[0]}"
+                           + (f" and {len(bad) - 1} more (`fa status` names them)" if len(bad) > 1 else ""))
+    return ReportError(f"no jobs in {url}: run `fa plan SPEC` and then `fa work` first")
+
+
+def _no_metrics_error(conn: Any, url: str, job_rows: Sequence[Any], metric: str) -> ReportError:
+    kinds = dict(conn.execute(select(Metric.kind, func.count()).group_by(Metric.kind)).all())
+    states = Counter(r.status for r in job_rows)
+    jobs = f"{len(job_rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in sorted(states.items()))
+    if not kinds:
+        return ReportError(f"no metrics in {url} yet ({jobs}): run `fa work` first")
+    if metric == "eval":
+        return ReportError(
+            f"no evaluations in {url} yet ({jobs}; only training episodes): "
+            "let `fa work` reach the first evaluation, or use --metric train"
+        )
+    return ReportError(f"no training episodes in {url} ({jobs}): use --metric eval")
+
+
+def _run_of(r: Any) -> Run:
+    """A job row as a :class:`Run` without its metrics."""
+    condition = Condition(
+        env_id=r.env_id, arch=r.arch, frame_stack=int(r.frame_stack or 1), noise_type=r.noise_type or "none",
+        noise_dims=int(r.noise_dims or 0), noise_mode=r.noise_mode or "append",
+        variant=(r.condition or "").split("|", 4)[4] if (r.condition or "").count("|") >= 4 else "",
+    )
+    return Run(
+        job_id=r.id, condition=condition, phase=r.phase, seed=r.seed, status=r.status, budget=int(r.timesteps),
+        steps_done=int(r.steps_done or 0), noisy_positions=[int(p) for p in (r.noisy_positions or [])],
+        error=r.error,
+    )
+
+
+def _attach_evals(runs: dict[int, Run], eval_rows: Sequence[Any]) -> None:
+    """Eval rows arrive sorted by job then timestep: split them into per-run arrays."""
     by_job: dict[int, list[Any]] = defaultdict(list)
     for row in eval_rows:
         by_job[row.job_id].append(row)
@@ -247,6 +264,9 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             {k: float(v) for k, v in (_json(row.behaviour) or {}).items() if isinstance(v, (int, float))} for row in rows
         ]
 
+
+def _attach_attempts(store: Store, runs: dict[int, Run]) -> None:
+    """Each run's result versions and its ended attempts' seconds and steps."""
     with store.read() as conn:
         for row in conn.execute(select(Attempt.job_id, Attempt.provenance)):
             if row.job_id in runs and row.provenance:
@@ -258,6 +278,9 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
             if job_id in runs:
                 runs[job_id].attempt_seconds, runs[job_id].attempt_steps = float(seconds or 0.0), int(steps or 0)
 
+
+def _attach_episodes(runs: dict[int, Run], train_rows: Sequence[Any], metric: str) -> None:
+    """The training episodes: the train curve (``metric="train"``) and the training-return endpoint."""
     episodes: dict[int, list[tuple[int, float, int]]] = defaultdict(list)
     for row in train_rows:
         episodes[row.job_id].extend(records.expand_episodes(row.data))
@@ -268,7 +291,6 @@ def load_runs(store: Store, metric: str = "eval") -> list[Run]:
         if metric == "train":
             run.train_t, run.train_y = _bin_episodes(triples, run.budget)
         run.train_last = train_last_share(triples, run.budget)
-    return list(runs.values())
 
 
 TRAIN_LAST_SHARE = 0.10  # the training-return endpoint: episodes ending in the last 10% of the budget

@@ -107,14 +107,22 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
     out = result.out_dir
     rows = [c.row() for c in result.conditions]
     csv_path, json_path, md_path = out / "summary.csv", out / "summary.json", out / "summary.md"
+    _write_csv(csv_path, rows)
+    _write_summary_json(json_path, result, rows, smoothing)
+    _write_summary_md(md_path, result)
+    return [md_path, csv_path, json_path]
 
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     columns = list(dict.fromkeys(k for row in rows for k in row))
-    with csv_path.open("w", newline="") as fh:
+    with path.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         for row in rows:
             writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in columns})
 
+
+def _write_summary_json(path: Path, result: ReportResult, rows: list[dict[str, Any]], smoothing: int) -> None:
     payload = {
         "database": result.db,
         "metric": result.metric,
@@ -130,8 +138,10 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         "compute": compute_payload(result),
         "sittings": [sitting.row() for sitting in result.sittings],
     }
-    json_path.write_text(json.dumps(payload, indent=2) + "\n")
+    path.write_text(json.dumps(payload, indent=2) + "\n")
 
+
+def _write_summary_md(path: Path, result: ReportResult) -> None:
     lines = [
         "# Summary",
         "",
@@ -169,8 +179,7 @@ def write_tables(result: ReportResult, smoothing: int) -> list[Path]:
         lines += ["", "## Failed jobs", "", "| Job | Condition | Seed | Last error line |", "|---:|---|---:|---|"]
         for f in result.failed_jobs:
             lines.append(f"| {f['job_id']} | `{_md_cell(f['condition'])}` | {f['seed']} | {_md_cell(f['error'])} |")
-    md_path.write_text("\n".join(lines) + "\n")
-    return [md_path, csv_path, json_path]
+    path.write_text("\n".join(lines) + "\n")
 
 
 def write_versus(result: ReportResult) -> Path | None:
