@@ -45,14 +45,15 @@ from common import REPO, load_average, median
 DATABASE = REPO / "results" / "lunarlander.sqlite"
 CLAIMS = REPO / "claims" / "lunarlander.toml"
 
-# The stages of build_report, by the names it calls them under in fa_cli.report (and its helpers').
+# The stages of build_report, by the names it calls them under in fa_cli.report (and its helpers'),
+# in this layout and in older revisions' (a module or name a revision lacks is skipped).
 STAGES = {
-    "fa_cli.report": ["load_runs", "summarize", "mark_collapsed", "choose_attention", "load_compute", "load_provenance",
+    "fa_cli.report": ["load_claims", "load_runs", "summarize", "mark_collapsed", "choose_attention", "load_compute", "load_provenance",
                       "load_sittings", "write_tables", "write_versus", "write_ranking", "write_late_table",
                       "write_index"],
     "fa_cli.report.claims": ["load_claims", "evaluate", "write"],
     "fa_cli.report.figures": ["clean_figures", "noise_grid_figure", "stack_sweep_figure", "ablation_figure",
-                              "robustness_figure", "attention_figure"],
+                              "robustness_figure", "attention_figure", "diagnostics_figures"],
     "fa_cli.diagnostics": ["diagnostics_figures"],
 }
 
@@ -108,7 +109,10 @@ def child(db: str, out: str) -> None:
 
     imports = time.perf_counter() - started
     for module_name, names in STAGES.items():
-        module = importlib.import_module(module_name)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError:
+            continue
         for name in names:
             if hasattr(module, name):
                 setattr(module, name, timed(f"{module_name.split('.')[-1]}.{name}", getattr(module, name)))
