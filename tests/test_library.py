@@ -71,7 +71,6 @@ def test_run_job_stops_instead_of_done_when_its_wal_is_deleted(tmp_path: Path) -
     process reads, so run_job raises instead of returning done; a WAL SQLite itself recreated is
     no fault."""
     from fa_cli.errors import DatabaseReplaced
-    from fa_cli.workers.faults import lost_wal_files
 
     spec = write_spec(tmp_path / "spec.toml", timesteps=512)
     db = str(tmp_path / "runs.sqlite")
@@ -83,13 +82,13 @@ def test_run_job_stops_instead_of_done_when_its_wal_is_deleted(tmp_path: Path) -
 
     with pytest.raises(DatabaseReplaced, match=r"runs\.sqlite-shm and runs\.sqlite-wal were deleted or replaced"):
         fa_cli.run_job(db, heartbeat_seconds=0.01, on_progress=delete_wal)
-    store = fa_cli.open_store(db)  # every connection closed: a fresh WAL, the one at its path
-    try:
-        with store.read() as conn:
-            conn.exec_driver_sql("SELECT count(*) FROM jobs").scalar()
-        assert Path(f"{db}-wal").exists() and lost_wal_files(f"sqlite:///{db}") == []
-    finally:
-        store.dispose()
+    # The next process (this one keeps the deleted files' SQLite state: it never closed them, so that
+    # no close could write the stale WAL back) gets a fresh WAL, the one at its path.
+    reopen = ("import sys, fa_cli; from fa_cli.workers.faults import lost_wal_files; s = fa_cli.open_store(sys.argv[1]); "
+              "c = s.engine.connect(); c.exec_driver_sql('SELECT count(*) FROM jobs').scalar(); "
+              "print(lost_wal_files('sqlite:///' + sys.argv[1])); c.close(); s.dispose()")
+    reopened = subprocess.run([sys.executable, "-c", reopen, db], capture_output=True, text=True, timeout=120)
+    assert reopened.returncode == 0 and reopened.stdout.strip() == "[]", reopened.stdout + reopened.stderr
 
 
 def test_opening_a_second_store_keeps_the_first_ones_wal(tmp_path: Path) -> None:
