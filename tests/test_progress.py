@@ -14,10 +14,11 @@ from sqlalchemy import select, update
 from fa_cli.architectures import ARCHITECTURES
 from fa_cli.presets import TRAIN_STEPS_PER_SECOND
 from fa_cli.watch.progress import eta_text, summarize
-from fa_cli.planning.estimate import ESTIMATED, MEASURED, RUNNING, planned_rate
+from fa_cli.config import JobConfig
+from fa_cli.planning.estimate import ESTIMATED, MEASURED, RUNNING, CostModel, fit_costs, planned_rate
 from fa_cli.queue import claim, heartbeat, start_attempt
 from fa_cli.db.engine import open_store
-from fa_cli.db.models import Attempt
+from fa_cli.db.models import Attempt, Job
 from fa_cli.cli.display import LiveDisplay
 
 from conftest import run_fa
@@ -46,9 +47,15 @@ def test_status_and_work_show_the_whole_queue_with_an_eta_from_measured_rates(tm
                                      "steps_total", "workers", "eta_seconds", "fraction")} == {
         "total": 2, "done": 1, "running": 0, "queued": 1, "failed": 0, "cancelled": 1, "steps_done": 512,
         "steps_total": 1024, "workers": 0, "eta_seconds": None, "fraction": 0.5}
-    # The queued job's 512 steps at the measured rate, plus its start-up, envs, evaluations and
-    # checkpoints (fa_cli/planning/estimate.py's fixed costs: seconds for a tiny LunarLander job).
-    assert 512 / rate < progress["work_seconds"] < 512 / rate + 10
+    # The queued job's cost under the model fitted to this database (fa_cli/planning/estimate.py):
+    # its 512 steps at the measured rate, plus its start-up, envs, evaluations and checkpoints.
+    store = open_store(db, create=False)
+    with store.read() as conn:
+        queued = JobConfig.from_dict(conn.execute(select(Job.config).where(Job.status == "queued")).scalar_one())
+    expected = CostModel(fit_costs(store)).job_cost(queued)
+    store.dispose()
+    assert expected.train == pytest.approx(512 / rate, rel=1e-3) and expected.fixed > 0  # the JSON rounds the rate
+    assert progress["work_seconds"] == pytest.approx(expected.total, abs=0.1)
     # The rate is the finished attempt's training rate, net of its fixed costs and evaluations
     # (fit_costs): above its steps over its whole time, claim to end.
     with open_store(db, create=False).read() as conn:
