@@ -433,7 +433,9 @@ class GroupedPPO:
         return completed
 
     def _collect(self, seeds: Sequence[Seed]) -> dict[int, bool]:
-        """One rollout for each seed, their envs stepped together; per seed, whether it may go on."""
+        """One rollout for each seed, turn by turn: each turn steps a seed's envs with its actions
+        and runs its rollout on to its next actions, under its RNG streams (one swap a turn: the
+        swap costs more than the policy's forward); per seed, whether it may go on."""
         results: dict[int, bool] = {}
         pending: dict[int, tuple[Seed, Generator[np.ndarray, tuple, bool], np.ndarray]] = {}
         for seed in seeds:
@@ -441,17 +443,10 @@ class GroupedPPO:
                 generator = _collect_rollout(seed.model, seed._callback)
                 pending[id(seed)] = (seed, generator, next(generator))
         while pending:
-            for seed, _, actions in pending.values():
-                with seed.streams.active():
-                    seed.model.env.step_async(actions)
-            stepped = []
-            for key, (seed, generator, _) in pending.items():
-                with seed.streams.active():
-                    stepped.append((key, seed, generator, seed.model.env.step_wait()))
-            for key, seed, generator, result in stepped:
+            for key, (seed, generator, actions) in list(pending.items()):
                 with seed.streams.active():
                     try:
-                        pending[key] = (seed, generator, generator.send(result))
+                        pending[key] = (seed, generator, generator.send(seed.model.env.step(actions)))
                     except StopIteration as end:
                         results[key] = bool(end.value)
                         del pending[key]
