@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -99,7 +101,9 @@ class Sbx:
     """SBX's PPO on the same env stack and preset (mlp: ``net_arch`` and ``activation_fn`` as SB3's)."""
 
     def __init__(self, config: JobConfig) -> None:
-        import sbx  # sbx-rl
+        # JAX on one thread, as every other contender runs (set before jax is first imported).
+        os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+        import sbx  # sbx-rl: not one of fa's dependencies (`.venv/bin/pip install sbx-rl` to measure it)
         from fa_cli.envs import build_vec_env
 
         ppo = dict(config.ppo)
@@ -116,14 +120,52 @@ class Sbx:
         self.model.learn(steps, reset_num_timesteps=False, log_interval=None)
 
 
-def measure(contender: Any, steps: int) -> dict[str, float]:
-    """Train ``steps`` more a seed; per-seed steps per CPU-second and per wall second."""
+class Split:
+    """CPU seconds spent in rollouts and in updates: wraps an object's two methods (the instance's
+    attributes, so other contenders are untouched)."""
+
+    def __init__(self, owner: Any, rollout: str, update: str) -> None:
+        self.seconds = {"rollout": 0.0, "update": 0.0}
+        for part, name in (("rollout", rollout), ("update", update)):
+            setattr(owner, name, self._timed(part, getattr(owner, name)))
+
+    def _timed(self, part: str, method: Any) -> Any:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            started = time.process_time()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                self.seconds[part] += time.process_time() - started
+        return timed
+
+    def take(self) -> dict[str, float]:
+        taken, self.seconds = self.seconds, {"rollout": 0.0, "update": 0.0}
+        return taken
+
+
+def split_of(contender: Any) -> Split | None:
+    """Where a contender's time goes: SB3's collect_rollouts and train, or the group's."""
+    if isinstance(contender, Grouped):
+        return Split(contender.engine, "_collect", "train")
+    if isinstance(contender, (Sb3Path, Sbx)):
+        return Split(contender.model, "collect_rollouts", "train")
+    return None
+
+
+def measure(contender: Any, steps: int, split: Split | None = None) -> dict[str, float]:
+    """Train ``steps`` more a seed; per-seed steps per CPU-second and per wall second, and per seed
+    the CPU seconds of its rollouts and of its updates."""
+    if split is not None:
+        split.take()
     wall, cpu = time.perf_counter(), time.process_time()
     contender.train(steps)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     # K seeds share the process's time: each seed costs cpu / K.
-    return {"wall_s": wall, "cpu_s": cpu, "seed_steps_per_cpu_s": steps * contender.seeds / cpu,
-            "seed_steps_per_wall_s": steps * contender.seeds / wall}
+    result = {"wall_s": wall, "cpu_s": cpu, "seed_steps_per_cpu_s": steps * contender.seeds / cpu,
+              "seed_steps_per_wall_s": steps * contender.seeds / wall}
+    if split is not None:
+        result.update({f"seed_{part}_cpu_s": seconds / contender.seeds for part, seconds in split.take().items()})
+    return result
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -147,11 +189,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             except ImportError as exc:
                 log(f"sbx left out: {exc}")
         names = list(contenders)
+        splits = {name: split_of(c) for name, c in contenders.items()}
         per: dict[str, list[dict[str, float]]] = {n: [] for n in names}
         for r in range(rounds):
             order = names[r % len(names):] + names[: r % len(names)]
             for name in order:
-                result = measure(contenders[name], steps)
+                result = measure(contenders[name], steps, splits[name])
                 per[name].append(result)
                 log(f"{arch} round {r + 1}/{rounds} {name}: {result['seed_steps_per_cpu_s']:.0f} seed steps/CPU-s")
         table = {}
@@ -160,6 +203,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             ratios = [x["seed_steps_per_cpu_s"] / b["seed_steps_per_cpu_s"] for x, b in zip(per[name], per["sb3"], strict=True)]
             table[name] = {"seed_steps_per_cpu_s": median(rates), "rounds": rates, "ratio_to_sb3": median(ratios),
                            "ratio_rounds": ratios, "seed_steps_per_wall_s": median([x["seed_steps_per_wall_s"] for x in per[name]])}
+            for part in ("rollout", "update"):
+                if all(f"seed_{part}_cpu_s" in x for x in per[name]):
+                    table[name][f"seed_{part}_cpu_s"] = median([x[f"seed_{part}_cpu_s"] for x in per[name]])
         out["conditions"][arch] = table
     return out
 
@@ -167,12 +213,37 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def markdown(result: dict[str, Any]) -> str:
     lines = [f"Per-seed training steps per CPU-second, {result['env']}, {result['rounds']} rounds of "
              f"{result['steps_per_round']} steps a seed", "",
-             "| condition | contender | seed steps / CPU-s | x SB3 path (median of rounds) | rounds |", "|---|---|---|---|---|"]
+             "| condition | contender | seed steps / CPU-s | x SB3 path (median of rounds) | rounds | a seed's rollouts, CPU-s | its updates, CPU-s |",
+             "|---|---|---|---|---|---|---|"]
     for arch, table in result["conditions"].items():
         for name, row in table.items():
+            parts = " | ".join(f"{row[f'seed_{p}_cpu_s']:.2f}" if f"seed_{p}_cpu_s" in row else "" for p in ("rollout", "update"))
             lines.append(f"| {arch} | {name} | {row['seed_steps_per_cpu_s']:.0f} | {row['ratio_to_sb3']:.2f}x | "
-                         f"{spread(row['ratio_rounds'], '{:.2f}')} |")
+                         f"{spread(row['ratio_rounds'], '{:.2f}')} | {parts} |")
     return "\n".join(lines)
+
+
+def load_note(result: dict[str, Any]) -> str:
+    """``; 1-minute load average ...`` for a run that recorded it at its start and end."""
+    seen = result.get("load_1m_start_end")
+    return f"; 1-minute load average at its start and end: {seen[0]:.2f} and {seen[1]:.2f}" if seen else ""
+
+
+def target_rows(result: dict[str, Any], verdict: Any) -> list[str]:
+    """The Targets rows this bench measures (K = 5 on LunarLander; fa grouped against SBX)."""
+    rows = []
+    for arch, wanted, label in (("mlp", 2.5, "LunarLander mlp"), ("frame_attention", 2.0, "LunarLander Frame Attention (uniform-20, F=4)")):
+        row = result["conditions"].get(arch, {}).get("grouped-5")
+        if row:
+            rows.append(f"| grouped engine, K = 5, per-seed training steps per CPU-s vs the SB3 path, {label} | >= {wanted}x | "
+                        f"{row['ratio_to_sb3']:.2f}x (section 9) | {verdict(row['ratio_to_sb3'] >= wanted)} |")
+    mlp = result["conditions"].get("mlp", {})
+    if "sbx" in mlp and "grouped-5" in mlp:
+        best = max((v["ratio_to_sb3"], k) for k, v in mlp.items() if k.startswith("grouped-"))
+        rows.append(f"| fa grouped vs SBX's PPO, LunarLander mlp, per-seed steps per CPU-s | >= 1x | {best[1]} "
+                    f"{best[0]:.2f}x the SB3 path, SBX {mlp['sbx']['ratio_to_sb3']:.2f}x (section 9) | "
+                    f"{verdict(best[0] >= mlp['sbx']['ratio_to_sb3'])} |")
+    return rows
 
 
 def main() -> None:
@@ -188,10 +259,13 @@ def main() -> None:
     parser.add_argument("--sbx", action="store_true", help="also SBX's PPO (sbx-rl), mlp only")
     parser.add_argument("--json", type=Path, default=RESULTS / "grouped.json")
     args = parser.parse_args()
-    started = time.perf_counter()
+    started, load_start = time.perf_counter(), os.getloadavg()[0]
     result = run(args)
     result["seconds"] = round(time.perf_counter() - started, 1)
     result["quick"] = args.quick
+    result["ks"] = [str(k) for k in args.ks]
+    result["load_1m_start_end"] = [round(load_start, 2), round(os.getloadavg()[0], 2)]
+    result["command"] = ".venv/bin/python bench/bench_grouped.py " + " ".join(sys.argv[1:])
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2) + "\n")
     print(markdown(result))

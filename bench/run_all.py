@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 from common import PYTHON, REPO, log  # noqa: E402
 
-BENCHES = ("floor", "overhead", "workers", "queue", "checkpoint", "arch", "minibatch", "fixes")
+BENCHES = ("floor", "overhead", "workers", "queue", "checkpoint", "arch", "minibatch", "grouped", "fixes")
 
 
 def run_bench(name: str, quick: bool, out_dir: Path, extra: list[str] | None = None) -> dict[str, Any] | None:
@@ -80,6 +80,7 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
     import bench_checkpoint
     import bench_fixes
     import bench_floor
+    import bench_grouped
     import bench_minibatch
     import bench_overhead
     import bench_queue
@@ -103,6 +104,9 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
         took = f"; took {res['seconds']:.0f} s" if res and "seconds" in res else ""
         seen = loads(res)
         load = f"; 1-minute load average during it: {min(seen):.2f} to {max(seen):.2f}" if seen else ""
+        command = res.get("command") if res else None
+        if command:  # the bench's own command line, where it records one
+            return f"Reproduce: `{command}`{took}{load}."
         return f"Reproduce: `.venv/bin/python bench/bench_{name}.py{mode}` (or `bench/run_all.py{mode} --only {name}`){took}{load}."
 
     lines = [
@@ -157,6 +161,8 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
         if variants_ok is not None:
             targets.append(f"| each variant's time per PPO step vs mlp (same setting) | <= {bench_arch.VARIANT_TARGET}x | "
                            f"{worst:.2f}x, the slowest (section 6) | {verdict(variants_ok)} |")
+    if r.get("grouped"):
+        targets += bench_grouped.target_rows(r["grouped"], verdict)
     if targets:
         lines += ["| target | wanted | measured | |", "|---|---|---|---|", *targets]
     else:
@@ -169,6 +175,7 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
         ("checkpoint", "5. Checkpoint cost", bench_checkpoint),
         ("arch", "6. Architectures: Frame Attention and the variants against mlp", bench_arch),
         ("minibatch", "6b. One PPO minibatch: forward, backward, optimizer, against the floor", bench_minibatch),
+        ("grouped", "9. The grouped engine: K seeds in one process against the SB3 path", bench_grouped),
         ("fixes", "Before and after the performance fix", bench_fixes),
     ]
     notes = notes_for(r)
@@ -184,6 +191,12 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
         lines += ["", how(name)]
         if notes.get(name):
             lines += ["", *notes[name]]
+        grouped_ant = load(out_dir, "grouped_ant") if name == "grouped" else None
+        if grouped_ant:  # written by bench_grouped.py --env AntBulletEnv-v0 --json bench/results/grouped_ant.json
+            lines += ["", "### 9a. The same on AntBulletEnv-v0", "", bench_grouped.markdown(grouped_ant), "",
+                      f"Reproduce: `.venv/bin/python bench/bench_grouped.py --env AntBulletEnv-v0 --ks {' '.join(grouped_ant.get('ks', ['3']))} "
+                      f"--rounds {grouped_ant['rounds']} --steps {grouped_ant['steps_per_round']} --json bench/results/grouped_ant.json`; "
+                      f"took {grouped_ant['seconds']:.0f} s{bench_grouped.load_note(grouped_ant)}."]
         ant = load(out_dir, "arch_ant") if name == "arch" else None
         if ant:  # written by bench_arch.py --env AntBulletEnv-v0 --json bench/results/arch_ant.json (not run by run_all)
             lines += ["", "### 6a. The same on AntBulletEnv-v0", "", bench_arch.markdown(ant), "",
@@ -427,6 +440,8 @@ def main() -> int:
                     rates_path = args.out / "rates.json"
                     rates_path.write_text(json.dumps(rates, indent=2) + "\n")
                     extra = ["--rates", str(rates_path)]
+            if name == "grouped":
+                extra = ["--compile", "--sbx"]  # SBX where it is installed; left out, and said so, where not
             run_bench(name, args.quick, args.out, extra)
         meta["load_average_end"] = [round(x, 2) for x in common.load_average()]
         meta["finished"] = time.strftime("%Y-%m-%d %H:%M %Z")

@@ -35,6 +35,7 @@ from sqlalchemy import (
     update,
 )
 
+from fa_cli.attempts import close_lost_attempts
 from fa_cli.checkpoints import storage as checkpoints
 from fa_cli.config import DEFAULT_LEASE_SECONDS, ENGINES, JobConfig
 from fa_cli.db.engine import Store
@@ -161,6 +162,7 @@ def claim(store: Store, owner: str, *, lease_seconds: float = DEFAULT_LEASE_SECO
     now = db_epoch()
     _expire_dead_holders(store)
     with store.write() as conn:
+        close_lost_attempts(conn, now)
         # A dead worker's job with no attempts left is failed, not retried forever.
         conn.execute(
             update(Job)
@@ -254,6 +256,7 @@ def claim_siblings(store: Store, owner: str, job: ClaimedJob, limit: int, *,
     now = db_epoch()
     taken: list[ClaimedJob] = []
     with store.write() as conn:
+        close_lost_attempts(conn, now)
         candidates = conn.execute(  # as text, and checked: a row fa cannot train is left for its own claim to fail
             select(Job.id, type_coerce(Job.config, Text).label("config"),
                    type_coerce(Job.checkpoint_step, Text).label("checkpoint_step"),
@@ -560,40 +563,3 @@ def queue_counts(store: Store) -> dict[str, int]:
     """Number of jobs per status."""
     with store.read() as conn:
         return dict(conn.execute(select(Job.status, func.count()).group_by(Job.status)).all())
-
-
-# --- attempts: who ran a job, on what, and how it ended -----------------------------------
-
-
-def start_attempt(store: Store, job: ClaimedJob, provenance: dict[str, Any]) -> int:
-    """Record that this worker now runs ``job`` (its provenance included); returns the record's id.
-
-    An earlier attempt still open here was a worker that died (its lease expired): it ends ``lost``.
-    """
-    with store.write() as conn:
-        conn.execute(
-            update(Attempt)
-            .where(Attempt.job_id == job.id, Attempt.ended_at.is_(None))
-            .values(ended_at=db_epoch(), outcome=Outcome.LOST)
-        )
-        return conn.execute(
-            insert(Attempt)
-            .values(
-                job_id=job.id,
-                attempt=job.attempt,
-                owner=job.owner,
-                start_step=job.checkpoint_step or 0,
-                provenance=provenance,
-            )
-            .returning(Attempt.id)
-        ).scalar_one()
-
-
-def end_attempt(store: Store, attempt_id: int, *, outcome: str, log: str | None = None) -> None:
-    """Close an attempt record: how it ended, the job's durable step then, and its log."""
-    with store.write() as conn:
-        job_id = select(Attempt.job_id).where(Attempt.id == attempt_id).scalar_subquery()
-        step = select(Job.steps_done).where(Job.id == job_id).scalar_subquery()
-        conn.execute(
-            update(Attempt).where(Attempt.id == attempt_id).values(ended_at=db_epoch(), outcome=outcome, end_step=step, log=log)
-        )

@@ -10,9 +10,10 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from sqlalchemy import select
 
-from fa_cli import queue
+from fa_cli import attempts, queue
 from fa_cli.holders import dead_holders, holder_name, parse_holder, process_start, why_dead
 from fa_cli.planning.spec import expand_spec
 from fa_cli.db.engine import open_store
@@ -78,18 +79,24 @@ def test_a_dead_holders_job_is_claimed_at_once_and_its_attempt_is_lost(db_url: s
     # A live holder (this process) keeps its job, however long its lease.
     alive = holder_name()
     first = queue.claim(store, alive, lease_seconds=3600)
-    queue.start_attempt(store, first, {"test": True})
+    attempts.start_attempt(store, first, {"test": True})
     assert queue.claim(store, "other/1:1", lease_seconds=3600) is None
     # The same job held by a process that has ended (as after kill -9 of its worker).
     pid, start = _ended_process()
     gone = f"{HOST}/{pid}:{start}"
     with store.write() as conn:
-        conn.execute(Job.__table__.update().values(lease_owner=gone))
+        started = conn.execute(select(Attempt.started_at)).scalar_one()
+        # It last beat 7 s into its attempt, at step 256, and was found dead much later.
+        conn.execute(Job.__table__.update().values(lease_owner=gone, heartbeat_at=started + 7.0, steps_done=256))
         conn.execute(Attempt.__table__.update().values(owner=gone))
     # The dead one's job goes to the next claim, long before its hour is up.
     second = queue.claim(store, "other/1:1", lease_seconds=3600)
     assert second is not None and (second.id, second.attempt) == (first.id, 2)
-    queue.start_attempt(store, second, {"test": True})
+    attempts.start_attempt(store, second, {"test": True})
     with store.read() as conn:
         outcomes = conn.execute(select(Attempt.owner, Attempt.outcome).order_by(Attempt.id)).all()
     assert [tuple(o) for o in outcomes] == [(gone, "lost"), ("other/1:1", None)]
+    # The dead attempt ran until its last heartbeat, not until it was found: that is what it cost.
+    with store.read() as conn:
+        lost = conn.execute(select(Attempt.started_at, Attempt.ended_at, Attempt.end_step).order_by(Attempt.id)).first()
+    assert lost.ended_at == pytest.approx(lost.started_at + 7.0) and lost.end_step == 256

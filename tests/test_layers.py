@@ -39,6 +39,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("planning: specs, filters, estimates", ("fa_cli.planning",)),
     ("checkpoints", ("fa_cli.checkpoints",)),
     ("the migrations' scripts (Alembic loads them by path)", ("fa_cli.db.migrations.versions",)),
+    ("attempts", ("fa_cli.attempts",)),
     ("the queue, and the thread that renews a lease", ("fa_cli.queue", "fa_cli.leases")),
     ("training one job", ("fa_cli.training",)),
     ("figures", ("fa_cli.plots",)),

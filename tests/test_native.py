@@ -232,7 +232,8 @@ def test_every_attempt_says_which_attention_ran_it_and_fa_logs_shows_it(tmp_path
     from test_tensorboard import plan
 
     from fa_cli import host as provenance
-    from fa_cli.queue import claim, start_attempt
+    from fa_cli.attempts import start_attempt
+    from fa_cli.queue import claim
     from fa_cli.db.engine import open_store
 
     plan(tmp_path, sqlite_url, arch='"frame_attention"')

@@ -16,7 +16,8 @@ from fa_cli.presets import TRAIN_STEPS_PER_SECOND
 from fa_cli.watch.progress import eta_text, summarize
 from fa_cli.config import JobConfig
 from fa_cli.planning.estimate import ESTIMATED, MEASURED, RUNNING, CostModel, fit_costs, planned_rate
-from fa_cli.queue import claim, heartbeat, start_attempt
+from fa_cli.attempts import start_attempt
+from fa_cli.queue import claim, heartbeat
 from fa_cli.db.engine import open_store
 from fa_cli.db.models import Attempt, Job
 from fa_cli.cli.display import LiveDisplay

@@ -85,8 +85,10 @@ DEFAULT_FIXED_COSTS = FixedCosts(start_up=0.5, env_build=0.04, checkpoint=0.03, 
 
 # Per-seed training speed of the grouped engine against the SB3 path at K = 3 (the paper's seeds),
 # (env, "mlp" | "attention") -> the median ratio of steps per CPU-second over rounds side by side
-# (bench/bench_grouped.py; bench/results/grouped.json). Ant is not measured: 1, the SB3 path's.
-GROUPED_SPEEDUP: dict[tuple[str, str], float] = {(LUNAR, "mlp"): 1.17, (LUNAR, "attention"): 1.08}
+# on quiet cores (bench/bench_grouped.py; bench/results/grouped.json and grouped_ant.json).
+GROUPED_SPEEDUP: dict[tuple[str, str], float] = {
+    (LUNAR, "mlp"): 1.17, (LUNAR, "attention"): 0.96, (ANT, "mlp"): 1.00, (ANT, "attention"): 0.94,
+}
 
 
 def fixed_costs(env_id: str) -> FixedCosts:

@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import Any
 
 from fa_cli.report import claims
-from fa_cli.report.claims_file import load_claims
+from fa_cli.report.claims_file import DEFAULT_ENDPOINTS, load_claims
+from fa_cli.report.controls import write_controls
 from fa_cli.report.diagnostics import load_diagnostics, write_late_table
 from fa_cli.report.data import (
     METRICS, ComputeGroup, Condition, ReportError, Run, Sitting, load_compute, load_provenance, load_runs, load_sittings,
@@ -197,6 +198,10 @@ def _write_tables(result: ReportResult, store: Store, smoothing: int, claim_list
     late = write_late_table(store, result.conditions, result.out_dir)
     if late is not None:
         result.tables.append(late)
+    controls = write_controls(result.conditions, claim_list.primary if claim_list is not None else DEFAULT_ENDPOINTS[0],
+                              result.out_dir)
+    if controls is not None:
+        result.tables.append(controls)
     if claim_list is not None:
         result.tables += claims.write(result.claims, Path(claims_file), result.out_dir, claim_list)
     write_index(result, smoothing)

@@ -441,6 +441,10 @@ def write_index(result: ReportResult, smoothing: int) -> None:
     if any(p.name == "ranking.md" for p in result.tables):
         lines.append("- [ranking.md](ranking.md): where three or more architectures ran the same setting (the "
                      "ablation), their order by final return, each against the next, and their mean rank.")
+    if any(p.name == "controls.md" for p in result.tables):
+        lines.append("- [controls.md](controls.md): each control (a labelled departure from the paper's setup) against the "
+                     "paper's condition: the attention arch's effect over PPO-MLP with and without it, and what it changed "
+                     "for each arch, with 95% intervals.")
     if any(p.name == "diagnostics.md" for p in result.tables):
         lines.append("- [diagnostics.md](diagnostics.md): per condition, PPO's approximate KL, clip fraction, entropy "
                      "loss and explained variance late in training (medians over the updates of the last 20% of the budget).")

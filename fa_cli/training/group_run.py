@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from fa_cli import queue, records
+from fa_cli import attempts, queue, records
 from fa_cli.checkpoints.format import pack_checkpoint
 from fa_cli.checkpoints.storage import resume_point
 from fa_cli.training.agent import build_model, load_model, restore_rng
@@ -243,7 +243,7 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
         leases[sibling.id] = _lease(store, sibling, options)
     ids = [j.id for j in jobs]
     logs: dict[int, list[str]] = {}
-    attempts: dict[int, int] = {}
+    attempt_ids: dict[int, int] = {}
     for member in jobs:
         config = member.config
         label = f"{config.env_id} {config.arch} F{config.frame_stack} {config.noise.label} s{config.seed}"
@@ -260,7 +260,7 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
     outcomes: dict[int, Any] = {}
     try:
         for member in jobs:
-            attempts[member.id] = queue.start_attempt(store, member, {**provenance.collect(native.describe()), "engine": "grouped", "group": ids})
+            attempt_ids[member.id] = attempts.start_attempt(store, member, {**provenance.collect(native.describe()), "engine": "grouped", "group": ids})
         results = run_group(store, jobs, should_stop=lambda: stopping["count"] > 0, lease_seconds=options.lease_seconds,
                             heartbeat_seconds=options.heartbeat_seconds, checkpoint_seconds=options.checkpoint_seconds,
                             on_progress=progress, on_notice=notice, on_checkpoint=lambda _step: guard.ok(),
@@ -276,9 +276,9 @@ def work_group(job: queue.ClaimedJob, options: Any, store: Store, owner: str, gu
     for member in jobs:
         outcome = outcomes.get(member.id, Outcome.FAILED)
         logs[member.id].append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {owner}: {outcome}")
-        if member.id in attempts:
-            guard.retry(faults.with_reserve(reserve, lambda m=member, o=outcome: queue.end_attempt(
-                store, attempts[m.id], outcome=o, log="\n".join(logs[m.id]))), doing=f"closing job {member.id}'s attempt record")
+        if member.id in attempt_ids:
+            guard.retry(faults.with_reserve(reserve, lambda m=member, o=outcome: attempts.end_attempt(
+                store, attempt_ids[m.id], outcome=o, log="\n".join(logs[m.id]))), doing=f"closing job {member.id}'s attempt record")
     if all(o == Outcome.DONE for o in outcomes.values()):
         guard.ok()
 

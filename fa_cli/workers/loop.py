@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fa_cli import host, queue
+from fa_cli import attempts, host, queue
 from fa_cli.config import (
     DEFAULT_FAULT_PATIENCE_SECONDS,
     DEFAULT_HEARTBEAT_SECONDS,
@@ -309,7 +309,7 @@ class Worker:
                             heartbeat_seconds=self.options.heartbeat_seconds)
         try:
             lease.start()
-            attempt_id = queue.start_attempt(self.store, job, {**host.collect(native.describe()), "engine": "sb3",
+            attempt_id = attempts.start_attempt(self.store, job, {**host.collect(native.describe()), "engine": "sb3",
                                                                "torch_threads": self.torch_threads})
             outcome = self.train(
                 self.store, job, should_stop=self.stopping, lease_seconds=self.options.lease_seconds,
@@ -325,7 +325,7 @@ class Worker:
             outcome, backoff, error = self._failed(job, exc)
         log.append(_stamp(self.owner, outcome))
         if attempt_id is not None:
-            self.guard.retry(faults.with_reserve(self.reserve, lambda: queue.end_attempt(
+            self.guard.retry(faults.with_reserve(self.reserve, lambda: attempts.end_attempt(
                 self.store, attempt_id, outcome=outcome, log="\n".join(log))), doing=f"closing job {job.id}'s attempt record")
         if backoff:
             if self.guard.exhausted():
@@ -380,7 +380,7 @@ def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float,
     job = queue.claim(store, owner, lease_seconds=lease_seconds)
     if job is None:
         return None
-    attempt_id = queue.start_attempt(store, job, host.collect(native.describe()))
+    attempt_id = attempts.start_attempt(store, job, host.collect(native.describe()))
     log = [_stamp(owner, f"attempt {job.attempt} of job {job.id}")]
     try:
         outcome = run_job(store, job, lease_seconds=lease_seconds, heartbeat_seconds=heartbeat_seconds,
@@ -397,7 +397,7 @@ def run_attempt(store: Store, *, lease_seconds: float, heartbeat_seconds: float,
         queue.fail(store, job, error if final else f"{error}\n{traceback.format_exc(limit=-3)}", for_good=final)
         outcome = Outcome.FAILED
     log.append(_stamp(owner, outcome))
-    queue.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log))
+    attempts.end_attempt(store, attempt_id, outcome=outcome, log="\n".join(log))
     return result(job_id=job.id, outcome=str(outcome), error=error)
 
 
