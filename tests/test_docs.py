@@ -10,6 +10,11 @@ the command, and the test runs that command and compares:
 
 The commands run against a database that does not exist, so they use the plan-time rates, as a
 user's first dry run does.
+
+A figure quoted from a file a command writes (the committed report) follows
+``<!-- figures from: PATH -->``: every decimal number in the paragraph must stand in that file,
+and every "N supported, N contradicted, N inconclusive" too; another test redraws the file from
+the committed database and compares.
 """
 
 from __future__ import annotations
@@ -160,3 +165,55 @@ def test_plan_figures_in_the_docs_match_the_command(tmp_path: Path) -> None:
             total_jobs, _, total_hours = rows["total"]
             assert all(n == total_jobs for n in jobs), f"{where}: quotes {jobs} jobs; the command: {total_jobs}"
             assert all(x == total_hours for x in hours), f"{where}: quotes {hours} CPU-hours; the command: {total_hours}"
+
+
+FILE_MARKER = re.compile(r"^<!-- (figures|every figure on this page) from: ((?:results/[\w/.-]+ ?)+) -->\n", re.M)
+TALLY = re.compile(r"\d+ supported, \d+ contradicted, \d+ inconclusive")
+DECIMAL = re.compile(r"(?:(?<=[\s(\[])-)?\d[\d,]*\.\d+")  # a minus only where it is a sign, not a range's dash
+
+
+def _file_markers() -> list[tuple[Path, list[str], str]]:
+    """(page, the files or folders named, the text governed: its paragraph, or the page outside code blocks)."""
+    found = []
+    for page in PAGES:
+        text = page.read_text()
+        for match in FILE_MARKER.finditer(text):
+            if match.group(1) == "figures":
+                body = re.split(r"\n\s*\n", text[match.end():].lstrip("\n"), maxsplit=1)[0]
+            else:
+                body = re.sub(r"^    .*$", "", MARKER.sub("", text), flags=re.M)  # indented blocks are commands
+            found.append((page, match.group(2).split(), body))
+    return found
+
+
+def _source_text(paths: list[str]) -> str:
+    files = [f for p in paths for f in ((REPO / p).rglob("*") if (REPO / p).is_dir() else [REPO / p])]
+    return "\n".join(f.read_text() for f in sorted(files) if f.suffix in (".md", ".txt"))
+
+
+def test_figures_quoted_from_the_committed_report_stand_in_it() -> None:
+    markers = _file_markers()
+    assert {page.name for page, _, _ in markers} >= {"README.md", "results.md"}
+    for page, paths, body in markers:
+        source = _source_text(paths)
+        tokens = {n.lstrip("-") for n in DECIMAL.findall(source)}  # unsigned: the docs may quote b - a as -(a - b)
+        numbers = [n.lstrip("-") for n in DECIMAL.findall(body)]
+        assert numbers or TALLY.search(body), f"{page.name}: the text under the marker for {paths} quotes no figure"
+        missing = [n for n in numbers if n not in tokens]
+        assert not missing, f"{page.name}: {missing} are not in {' '.join(paths)} (redraw it, or quote what it says)"
+        for tally in TALLY.findall(body):
+            assert tally in source, f"{page.name}: '{tally}' is not in {' '.join(paths)}"
+
+
+@pytest.mark.slow
+def test_the_committed_claims_table_is_what_fa_report_writes(tmp_path: Path) -> None:
+    """results/report/claims.md, which the README quotes, is the report of the committed database."""
+    db = tmp_path / "lunarlander.sqlite"
+    db.write_bytes((REPO / "results" / "lunarlander.sqlite").read_bytes())
+    result = run_fa("report", "--db", str(db), "--claims", str(REPO / "claims" / "lunarlander.toml"), "--out", str(tmp_path / "r"))
+    assert result.returncode == 0, result.stderr
+
+    def rows(text: str) -> list[str]:  # the claims' rows and the tally, not the line naming the paths
+        return [line.split("**Headline**")[-1] for line in text.splitlines() if line.startswith("| **") or TALLY.search(line)]
+
+    assert rows((tmp_path / "r" / "claims.md").read_text()) == rows((REPO / "results" / "report" / "claims.md").read_text())

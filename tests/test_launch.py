@@ -284,7 +284,14 @@ def test_launch_cancel_checkpoints_and_releases_then_a_new_launch_finishes(
     job = jobs(pg_url)[0]
     assert job.status == "queued" and job.lease_owner is None and job.checkpoint_step >= 8192 and job.steps_done < 65536
     (record,) = attempts(pg_url, 1)
-    assert record.outcome == "released" and "stopped by SIGTERM" in Path(record.provenance["slurm"]["log"]).read_text()
+    log = Path(record.provenance["slurm"]["log"]).read_text()
+    assert record.outcome == "released" and "stopped by SIGTERM" in log and "ending Slurm job" in log, log
+    # Slurm's record of the cancelled task says so (not COMPLETED); the idle task that found nothing did complete.
+    states = {}
+    for task in (record.provenance["slurm"]["array_task_id"], "0" if record.provenance["slurm"]["array_task_id"] != "0" else "1"):
+        shown = subprocess.run(["scontrol", "show", "job", "-o", f"{array}_{task}"], capture_output=True, text=True, env=slurm.env)
+        states[task] = next((w.split("=", 1)[1] for w in shown.stdout.split() if w.startswith("JobState=")), shown.stderr)
+    assert list(states.values()) == ["CANCELLED", "COMPLETED"], states
     again = launch(slurm, tmp_path, pg_url, "--workers", "1")
     wait_for(lambda: not squeue(slurm, again), what="the second launch to finish")
     job = jobs(pg_url)[0]
@@ -407,3 +414,20 @@ def test_a_script_sbatch_refuses_is_not_left_behind(tmp_path: Path, sqlite_url: 
     refused = fa(slurm, "launch", "slurm", "--workers", "2000", "--db", sqlite_url, "--dir", str(tmp_path / "s"))
     assert refused.returncode == 2 and "sbatch --parsable" in refused.stderr, refused.stderr
     assert not list((tmp_path / "s").glob("*.sbatch"))
+
+
+def test_launch_status_names_a_job_held_by_a_task_that_left_slurms_queue(
+    tmp_path: Path, sqlite_url: str, slurm: LocalSlurm
+) -> None:
+    plan(tmp_path, sqlite_url, slurm)
+    store = open_store(sqlite_url)
+    try:
+        with store.write() as conn:  # as a task killed outright leaves its job: running, its holder gone from squeue
+            conn.execute(update(Job).where(Job.id == 1).values(status="running", lease_owner="node9/4242:77 slurm=999999_3",
+                                                               lease_expires_at=time.time() + 3600))
+    finally:
+        store.dispose()
+    shown = fa(slurm, "launch", "status", "--db", sqlite_url)
+    assert shown.returncode == 0, shown.stderr
+    assert ("job 1 is held by Slurm task 999999_3, which is no longer in Slurm's queue: fa reclaims it at the next claim"
+            in " ".join(shown.stdout.split())), shown.stdout

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select, update
 
-from fa_cli import queue
+from fa_cli import attempts, queue
 from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
 from fa_cli.presets import LUNAR, TRAIN_STEPS_PER_SECOND
@@ -183,9 +183,9 @@ def test_plan_estimates_from_measured_rates_where_attempts_finished(db_url: str)
     store = open_store(db_url)
     plan_jobs(db_url, 2)
     job = queue.claim(store, "w")
-    attempt = queue.start_attempt(store, job, {"host": "h"})
+    attempt = attempts.start_attempt(store, job, {"host": "h"})
     queue.record_progress(store, job, step=1024, checkpoint=b"c", metrics=[], final=True)
-    queue.end_attempt(store, attempt, outcome="done")
+    attempts.end_attempt(store, attempt, outcome="done")
     with store.write() as conn:  # the attempt took 4 s, of which its start-up and envs are fixed costs
         conn.execute(update(Attempt).values(started_at=Attempt.ended_at - 4.0))
     costs, config = fixed_costs(LUNAR), job.config

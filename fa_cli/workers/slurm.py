@@ -259,6 +259,9 @@ def _open_jobs(url: str) -> int:
 # --- cancel -------------------------------------------------------------------------------
 
 
+CANCEL_MARK = "fa-launch-cancel"  # the Comment `fa launch cancel` gives the tasks it stops
+
+
 @dataclass(frozen=True)
 class CancelResult:
     array_jobs: list[str]
@@ -298,6 +301,10 @@ def cancel_launch(db: str | None, *, job: str | None = None, now: bool = False) 
             scancel("--state=PENDING", *arrays)
             _slurm("scancel", "--state=SUSPENDED", *arrays, check=False)
             if running:
+                # Marked first: a task that then stops on SIGTERM ends itself as CANCELLED (a preempted one,
+                # unmarked, leaves Slurm to requeue it), so Slurm's record says what happened, not COMPLETED.
+                for array in arrays:
+                    _slurm("scontrol", "update", f"JobId={array}", f"Comment={CANCEL_MARK}", check=False)
                 scancel("--batch", "--signal=TERM", "--state=RUNNING", *arrays)
     return CancelResult(arrays, pending, running)
 
@@ -401,7 +408,20 @@ def run_task(url: str, *, lease_seconds: float, heartbeat_seconds: float, checkp
     if requeue and signal.SIGUSR2 in received and _jobs_remain(url, stale):
         signal.signal(signal.SIGTERM, lambda *_: os._exit(0))  # requeueing ends this process: that is expected
         _requeue_self()
+    elif signal.SIGTERM in received and task and _marked_cancelled(task):
+        signal.signal(signal.SIGTERM, lambda *_: os._exit(0))  # the scancel ends this process: that is expected
+        _say(f"stopped by `fa launch cancel`: ending Slurm job {task} as CANCELLED")
+        subprocess.run(["scancel", task], capture_output=True, text=True, timeout=60)
     return status
+
+
+def _marked_cancelled(task: str) -> bool:
+    """Whether `fa launch cancel` marked this task (its Comment) before it sent SIGTERM."""
+    try:
+        shown = subprocess.run(["scontrol", "show", "job", "-o", task], capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return f"Comment={CANCEL_MARK}" in shown.stdout.split()
 
 
 def _jobs_remain(url: str, stale_seconds: float) -> bool:
