@@ -340,3 +340,26 @@ def test_holm_adjusted_is_statsmodels_to_the_last_bit() -> None:
     cases += [list(rng.uniform(0, 0.2, n)) for n in (2, 5, 12, 40)]
     for ps in cases:
         assert holm_adjusted(ps).tolist() == multipletests(ps, alpha=0.05, method="holm")[1].tolist(), ps
+
+
+def test_verdicts_on_the_first_seeds_stand_beside_those_on_all(tmp_path: Path) -> None:
+    from fa_cli.report.claims import FIRST_SEEDS, attach_first_seeds, markdown
+
+    # Seeds 0-2 spread too wide to decide; seeds 3-9 tight around the same lead: all ten decide it.
+    lead = {0: 40.0, 1: -30.0, 2: 60.0, **{s: 25.0 + s for s in range(3, 10)}}
+    runs = [_run(s, "frame_attention", 20, s, [lead[s]] * 8) for s in range(10)]
+    runs += [_run(100 + s, "mlp", 20, s, [0.0 + (s % 2)] * 8) for s in range(10)]
+    claims = _claims('[[claim]]\nid="x"\npaper="p"\ntest="better"\na={arch="frame_attention", noise="uniform-20"}\n'
+                     'b={arch="mlp", noise="uniform-20"}\n', tmp_path)
+    (everything,) = evaluate(claims, summarize(runs))
+    (first,) = evaluate(claims, summarize([r for r in runs if r.seed < FIRST_SEEDS]))
+    assert (everything.adjusted, first.adjusted) == ("supported", "inconclusive")
+    attach_first_seeds([everything], [first])
+    text = markdown([everything], tmp_path / "c.toml")
+    assert "On seeds 0-2 alone (the first run's" in text and "0 supported, 0 contradicted, 1 inconclusive" in text
+    header, _, row = text.strip().splitlines()[-3:]
+    assert "| Seeds 0-2 alone: effect, Holm |" in header and header.count("|") == row.count("|") - row.count("\\|")
+    assert f"{first.effect:.1f} [{first.low:.1f}, {first.high:.1f}] **inconclusive**" in row
+    assert everything.row()["verdict_holm_first_seeds"] == "inconclusive"
+    # Without added seeds the table is as before: no column, no sentence.
+    assert "Seeds 0-2 alone" not in markdown([first], tmp_path / "c.toml") and "On seeds 0-2" not in markdown([first], tmp_path / "c.toml")

@@ -139,6 +139,9 @@ def build_report(
     attention = choose_attention(store, runs, attention_job)
     compute, busy_seconds = load_compute(store)
     claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
+    if claim_results and max((c.n_used for c in conditions), default=0) > claims.FIRST_SEEDS:
+        first = summarize([r for r in runs if r.seed < claims.FIRST_SEEDS])
+        claims.attach_first_seeds(claim_results, claims.evaluate(claim_list, first))
     _check_writable(out_dir)
     tell(progress, "drawing figures")
     figures, skipped = draw_figures(store, conditions, attention, metric=metric, smoothing=smoothing, out_dir=out_dir)

@@ -130,6 +130,8 @@ class ClaimResult:
     sensitive: bool = False
     seeds_needed: int | None = None
     seeds_now: int = 0  # finished seeds per condition now (the smallest of its conditions)
+    # The same claim on the first run's seeds alone (0 to FIRST_SEEDS - 1), where conditions have more.
+    first_seeds: ClaimResult | None = None
 
     def row(self) -> dict[str, Any]:
         c = self.claim
@@ -144,6 +146,7 @@ class ClaimResult:
             "p_better": self.p_better, "p_ci_low": self.p_low, "p_ci_high": self.p_high,
             "verdict": self.verdict, "verdict_holm": self.adjusted, "p_holm": self.p_adjusted,
             "endpoint_sensitive": self.sensitive, "seeds_needed_per_side": self.seeds_needed, "why": self.why,
+            "verdict_holm_first_seeds": self.first_seeds.adjusted if self.first_seeds else None,
             "endpoints": {name: {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in vars(e).items()}
                           for name, e in self.endpoints.items()},
         }
@@ -469,6 +472,18 @@ def _num(value: float, digits: int = 1) -> str:
     return "n/a" if value is None or math.isnan(value) else f"{value:,.{digits}f}"
 
 
+# The first run's seeds per condition: where more were added, claims.md shows the verdicts on these
+# alone beside those on all, so that what the added seeds changed is visible.
+FIRST_SEEDS = 3
+
+
+def attach_first_seeds(results: Sequence[ClaimResult], first: Sequence[ClaimResult]) -> None:
+    """Give each result its claim's result on the first run's seeds (``first``, the same claims)."""
+    by_id = {r.claim.id: r for r in first}
+    for r in results:
+        r.first_seeds = by_id.get(r.claim.id)
+
+
 def tally(results: Sequence[ClaimResult]) -> dict[str, Any]:
     """The headline counts: Holm-adjusted primary verdicts of the per-condition claims not endpoint-sensitive;
     the endpoint-sensitive, pooled and not-testable claims counted apart; and the raw primary counts."""
@@ -502,7 +517,8 @@ def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAUL
         "",
         f"From `{source}`. **Headline** (per-condition claims, Holm-adjusted within their families, on the primary "
         f"endpoint, endpoint-sensitive claims left out): {head}. Endpoint-sensitive: {t['endpoint_sensitive']}. "
-        f"Not testable (the runs do not exist): {t['not_testable']}. Pooled claims, counted apart: {pooled or 'none'}.",
+        f"Not testable (the runs do not exist): {t['not_testable']}. Pooled claims, counted apart: {pooled or 'none'}."
+        + _first_seeds_tally(results),
         "",
         f"Primary endpoint: `{primary}`, {endpoint_text(primary)}. Sensitivity endpoints: "
         + "; ".join(f"`{n}`, {endpoint_text(n)}" for n in sensitivity) + ". A claim pinned to its own endpoint says so "
@@ -512,9 +528,9 @@ def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAUL
         RULE,
         "",
         "| Claim (paper's words) | Family | Test | a | b / value | Seeds a, b | Mean a | Mean b | Effect [95% CI] (primary) "
-        "| g | P(a>b) [95% CI] | Verdict raw / Holm | " + " | ".join(f"`{n}`" for n in sensitivity)
-        + " | Seeds needed (80% power) |",
-        "|" + "---|" * (13 + len(sensitivity)),
+        "| g | P(a>b) [95% CI] | Verdict raw / Holm | " + (first_head := _first_seeds_head(results))
+        + " | ".join(f"`{n}`" for n in sensitivity) + " | Seeds needed (80% power) |",
+        "|" + "---|" * (13 + len(sensitivity) + bool(first_head)),
     ]
     last_paper = None
     for r in results:
@@ -536,11 +552,27 @@ def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAUL
             verdict += f" ({r.why})"
         needed = ("" if r.verdict != "inconclusive" else
                   f"{r.seeds_needed}" if r.seeds_needed else "> 100 or no effect")
+        first = [] if not first_head else [
+            f"{_num(r.first_seeds.effect, digits)} [{_num(r.first_seeds.low, digits)}, {_num(r.first_seeds.high, digits)}] "
+            f"**{r.first_seeds.adjusted}**" if r.first_seeds else "-"]
         cells = [paper, c.family, test, f"`{c.a_label}`", f"`{other}`", seeds, _num(r.mean_a, digits),
-                 _num(r.mean_b, digits), effect, _num(r.hedges_g, 2), p, verdict,
+                 _num(r.mean_b, digits), effect, _num(r.hedges_g, 2), p, verdict, *first,
                  *(_endpoint_cell(r, n) for n in sensitivity), needed]
         lines.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _first_seeds_head(results: Sequence[ClaimResult]) -> str:
+    return f"Seeds 0-{FIRST_SEEDS - 1} alone: effect, Holm | " if any(r.first_seeds for r in results) else ""
+
+
+def _first_seeds_tally(results: Sequence[ClaimResult]) -> str:
+    first = [r.first_seeds for r in results if r.first_seeds is not None]
+    if not first:
+        return ""
+    head = ", ".join(f"{n} {v}" for v, n in tally(first)["headline"].items())
+    return (f" On seeds 0-{FIRST_SEEDS - 1} alone (the first run's, before seeds were added for the inconclusive "
+            f"claims): {head}, in the column beside the verdicts.")
 
 
 def write(results: Sequence[ClaimResult], source: Path, out_dir: Path, claims_file: ClaimsFile | None = None) -> list[Path]:
