@@ -108,8 +108,9 @@ def add_jobs(
             for start in range(0, len(keys), 500):
                 chunk = keys[start : start + 500]
                 existing.update(conn.execute(select(Job.key).where(Job.key.in_(chunk))).scalars())
-    result.cpu_hours, result.measured = cpu_hours_by_phase(by_key.values(), fit)
-    result.by_engine = {engine: cpu_hours_by_phase(by_key.values(), fit, engine=engine)[0] for engine in ENGINES}
+    configs = [job.config for job in by_key.values()]
+    result.cpu_hours, result.measured = cpu_hours_by_phase(configs, fit)
+    result.by_engine = {engine: cpu_hours_by_phase(configs, fit, engine=engine)[0] for engine in ENGINES}
     rows = []
     for key, job in by_key.items():
         config = job.config

@@ -27,7 +27,7 @@ import statistics
 from collections import Counter, defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sqlalchemy import func, select
 
@@ -43,8 +43,6 @@ from fa_cli.presets import (
     frame_tokens,
 )
 
-if TYPE_CHECKING:
-    from fa_cli.planning.spec import PlannedJob
 
 # Where a rate came from (RateModel.rate).
 MEASURED, RUNNING, ESTIMATED = "finished attempts", "running jobs", "plan-time estimate"
@@ -334,23 +332,22 @@ def _sibling_key(config: JobConfig) -> str:
 
 
 def cpu_hours_by_phase(
-    jobs: Iterable[PlannedJob], fit: CostFit | None = None, *, engine: str | None = None
+    configs: Iterable[JobConfig], fit: CostFit | None = None, *, engine: str | None = None
 ) -> tuple[Counter[str], set[str]]:
     """Single-core hours of each phase's jobs (:class:`CostModel`), and the rate groups estimated from measured rates.
 
-    :param jobs: the planned jobs (each config once)
+    :param configs: the planned jobs' configs (each once)
     :param fit: what a database measured (:func:`fit_costs`): the CPU-hours of the groups it has rates for come
         from them, and the other groups' plan-time estimates are scaled by how fast the measured ones ran
         against theirs (:class:`RateModel`). None: plan-time only.
     :param engine: cost every job under this engine (default: each job's own)
     """
-    jobs = list(jobs)
+    configs = list(configs)
     model = CostModel(fit)
-    sizes = group_sizes(job.config for job in jobs) if engine == "grouped" or any(j.config.engine == "grouped" for j in jobs) else {}
+    sizes = group_sizes(configs) if engine == "grouped" or any(c.engine == "grouped" for c in configs) else {}
     hours: Counter[str] = Counter()
     measured: set[str] = set()
-    for job in jobs:
-        config = job.config
+    for config in configs:
         cost = model.job_cost(config, engine=engine, group_size=sizes.get(config.key, 1))
         hours[config.phase] += cost.total / 3600.0
         group = rate_group(config.env_id, config.arch, config.noise.dims, config.noise.mode)

@@ -42,7 +42,7 @@ from fa_cli.errors import (
 )
 from fa_cli.stages import ProgressCallback, tell
 from fa_cli.watch.render_checks import JobInfo, check_render
-from fa_cli.watch.scenes import Rollout, Side, load_side
+from fa_cli.watch.scenes import FrameCount, Rollout, Side, load_side
 
 # imageio-ffmpeg's 0-10 scale; 6 is libx264 CRF 20: crisp edges on flat-colour scenes.
 VIDEO_QUALITY = 6
@@ -161,7 +161,7 @@ def _film(store: Store, out: Path, jobs: list[JobInfo], configs: list[JobConfig]
         for job, config, step in zip(jobs, configs, steps):
             sides.append(load_side(store, job, config, step))
         rollout = Rollout(sides, episodes, first_seed, max_steps)
-        bar = _Bar(progress, episodes * rollout.cap if rollout.cap else None)
+        bar = FrameCount(progress, episodes * rollout.cap if rollout.cap else None)
         frames = _encode(temp, rollout.frames(bar), sides[0].fps, bar)
         os.replace(temp, out)
     except BaseException:
@@ -204,7 +204,7 @@ def _reserve_temp(out: Path) -> Path:
 # --- encoding and progress -----------------------------------------------------------------------
 
 
-def _encode(path: Path, frames: Iterator[np.ndarray], fps: float, bar: _Bar) -> int:
+def _encode(path: Path, frames: Iterator[np.ndarray], fps: float, bar: FrameCount) -> int:
     """Stream frames into an H.264/yuv420p MP4 at ``fps``; returns the number of frames."""
     import imageio.v2 as imageio
 
@@ -242,19 +242,3 @@ def _encode(path: Path, frames: Iterator[np.ndarray], fps: float, bar: _Bar) -> 
     if count == 0:
         raise RenderError("no frames were produced")
     return count
-
-
-class _Bar:
-    """The frames rendered so far, told to ``progress`` under the current stage's name."""
-
-    def __init__(self, progress: ProgressCallback | None, total: int | None) -> None:
-        self._progress, self._total, self._done, self._stage = progress, total, 0, "rendering"
-
-    def describe(self, text: str) -> None:
-        self._stage = text
-        tell(self._progress, text, self._done, self._total)
-
-    def advance(self, frames: int) -> None:
-        if frames > 0:
-            self._done += frames
-            tell(self._progress, self._stage, self._done, self._total)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -17,6 +17,7 @@ from fa_cli.checkpoints import storage
 from fa_cli.config import JobConfig
 from fa_cli.db.engine import Store
 from fa_cli.envs import build_vec_env
+from fa_cli.stages import ProgressCallback, tell
 from fa_cli.watch.render_checks import JobInfo
 from fa_cli.errors import (
     CheckpointError,
@@ -27,9 +28,6 @@ from fa_cli.errors import (
 from fa_cli.training import agent
 
 DEFAULT_FPS = 30
-
-if TYPE_CHECKING:
-    from fa_cli.watch.render import _Bar
 
 
 # --- one side of the video: a job's env stack and policy ----------------------------------------
@@ -177,7 +175,7 @@ class Rollout:
         self.size: tuple[int, int] = (0, 0)  # (height, width) of the composed frame
         self._captions: list[_Captioner | None] = [None] * len(sides)
 
-    def frames(self, bar: _Bar) -> Iterator[np.ndarray]:
+    def frames(self, bar: FrameCount) -> Iterator[np.ndarray]:
         for episode in range(self.episodes):
             bar.describe(f"episode {episode + 1}/{self.episodes}")
             observations = []
@@ -292,3 +290,19 @@ def _font(image_font: Any, size: int) -> Any:
         return image_font.load_default(size=size)
     except (TypeError, ImportError, OSError):
         return image_font.load_default()
+
+
+class FrameCount:
+    """The frames rendered so far, told to ``progress`` under the current stage's name."""
+
+    def __init__(self, progress: ProgressCallback | None, total: int | None) -> None:
+        self._progress, self._total, self._done, self._stage = progress, total, 0, "rendering"
+
+    def describe(self, text: str) -> None:
+        self._stage = text
+        tell(self._progress, text, self._done, self._total)
+
+    def advance(self, frames: int) -> None:
+        if frames > 0:
+            self._done += frames
+            tell(self._progress, self._stage, self._done, self._total)

@@ -11,17 +11,27 @@ lock (PostgreSQL) and re-check the revision once they hold it.
 from __future__ import annotations
 
 import sys
+from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Connection, inspect
+from sqlalchemy import Connection, Engine, inspect
 
 from fa_cli.db.models import SCHEMA_REVISION, Base
 
-if TYPE_CHECKING:
-    from fa_cli.db.engine import Store
+
+class Store(Protocol):
+    """What a migration needs of :class:`fa_cli.db.engine.Store` (which opens the database and calls these)."""
+
+    engine: Engine
+    url: str
+    is_sqlite: bool
+
+    def write(self) -> AbstractContextManager[Connection]: ...
+
+    def outside_transaction(self) -> AbstractContextManager[Connection]: ...
 
 SCRIPTS = Path(__file__).parent
 _LOCK_KEY = 0x6661  # "fa": the PostgreSQL advisory lock for schema changes
