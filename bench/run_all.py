@@ -203,6 +203,8 @@ def write_markdown(out_dir: Path, benches: tuple[str, ...] = BENCHES) -> str:
                       f"Reproduce: `.venv/bin/python bench/bench_arch.py --env AntBulletEnv-v0 --rounds {ant['rounds']} "
                       f"--steps {ant['steps_per_round']} --json bench/results/arch_ant.json`; took {ant['seconds']:.0f} s."]
     lines += ["", "## Elsewhere", "",
+              "- The grouped engine against the SB3 path over a whole budget (the returns, not the speed):\n"
+              "  `bench/bench_engine_proof.py` (about 5 CPU-hours at its defaults).",
               "- `fa report` alone, with its own options: `bench/bench_report.py` (its database builder is reused by "
               "section 4).", ""]
     return "\n".join(lines)

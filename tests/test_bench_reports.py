@@ -8,6 +8,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 
@@ -173,3 +175,22 @@ def test_a_partial_run_rewrites_its_own_sections_and_leaves_the_rest_as_it_was()
     others = [row for row in before["## Targets"] if row.startswith("| ") and row.split("|")[1] not in
               {r.split("|")[1] for r in queue_rows}]
     assert all(row in after["## Targets"] for row in others)
+
+
+def test_the_engine_proof_pairs_seeds_and_holds_only_inside_the_seed_spread() -> None:
+    import bench_engine_proof
+    import scipy.stats
+
+    sb3 = {0: 100.0, 1: 150.0, 2: 200.0, 3: 120.0, 4: 180.0}
+    close = {s: v + d for (s, v), d in zip(sb3.items(), (2.0, -3.0, 1.0, -1.0, 2.0), strict=True)}
+    result = bench_engine_proof.compare(sb3, close)
+    diff = [close[s] - sb3[s] for s in sb3]
+    half = scipy.stats.t.ppf(0.975, 4) * scipy.stats.tstd(diff) / 5 ** 0.5
+    assert result["mean_difference"] == sum(diff) / 5 and result["spread_sb3"] == 100.0
+    assert (result["low"], result["high"]) == pytest.approx((sum(diff) / 5 - half, sum(diff) / 5 + half))
+    assert result["holds"] is True
+    shifted = {s: v + 60.0 + (s % 2) for s, v in sb3.items()}  # a bias, however tight
+    assert bench_engine_proof.compare(sb3, shifted)["holds"] is False
+    wild = {s: v + d for (s, v), d in zip(sb3.items(), (150.0, -160.0, 140.0, -150.0, 20.0), strict=True)}
+    assert bench_engine_proof.compare(sb3, wild)["holds"] is False  # contains 0, wider than the spread
+    assert bench_engine_proof.compare({0: 1.0}, {0: 2.0})["holds"] is None
