@@ -510,6 +510,7 @@ def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAUL
              sensitivity: Sequence[str] = DEFAULT_ENDPOINTS[1]) -> str:
 
     t = tally(results)
+    first_head = _first_seeds_head(results)
     head = ", ".join(f"{n} {v}" for v, n in t["headline"].items())
     pooled = ", ".join(f"{n} {v}" for v, n in t["pooled"].items() if n)
     lines = [
@@ -528,7 +529,7 @@ def markdown(results: Sequence[ClaimResult], source: Path, primary: str = DEFAUL
         RULE,
         "",
         "| Claim (paper's words) | Family | Test | a | b / value | Seeds a, b | Mean a | Mean b | Effect [95% CI] (primary) "
-        "| g | P(a>b) [95% CI] | Verdict raw / Holm | " + (first_head := _first_seeds_head(results))
+        "| g | P(a>b) [95% CI] | Verdict raw / Holm | " + first_head
         + " | ".join(f"`{n}`" for n in sensitivity) + " | Seeds needed (80% power) |",
         "|" + "---|" * (13 + len(sensitivity) + bool(first_head)),
     ]
