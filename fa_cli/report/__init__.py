@@ -139,7 +139,7 @@ def build_report(
     attention = choose_attention(store, runs, attention_job)
     compute, busy_seconds = load_compute(store)
     claim_results = claims.evaluate(claim_list, conditions) if claim_list is not None else []
-    if claim_results and max((c.n_used for c in conditions), default=0) > claims.FIRST_SEEDS:
+    if claim_results and max((c.planned for c in conditions), default=0) > claims.FIRST_SEEDS:  # seeds were added
         first = summarize([r for r in runs if r.seed < claims.FIRST_SEEDS])
         claims.attach_first_seeds(claim_results, claims.evaluate(claim_list, first))
     _check_writable(out_dir)

@@ -472,8 +472,9 @@ def _num(value: float, digits: int = 1) -> str:
     return "n/a" if value is None or math.isnan(value) else f"{value:,.{digits}f}"
 
 
-# The first run's seeds per condition: where more were added, claims.md shows the verdicts on these
-# alone beside those on all, so that what the added seeds changed is visible.
+# The first run's seeds per condition: where more were planned, claims.md shows the verdicts on these
+# alone beside those on all (which stay inconclusive until the added seeds are done), so that the first
+# run's verdicts stay in view and what the added seeds changed is visible.
 FIRST_SEEDS = 3
 
 
@@ -572,7 +573,7 @@ def _first_seeds_tally(results: Sequence[ClaimResult]) -> str:
     if not first:
         return ""
     head = ", ".join(f"{n} {v}" for v, n in tally(first)["headline"].items())
-    return (f" On seeds 0-{FIRST_SEEDS - 1} alone (the first run's, before seeds were added for the inconclusive "
+    return (f" On seeds 0-{FIRST_SEEDS - 1} alone (the first run's, before seeds were added for its inconclusive "
             f"claims): {head}, in the column beside the verdicts.")
 
 
