@@ -73,3 +73,18 @@ def test_no_controls_no_table_and_every_tag_named(tmp_path: Path) -> None:
     assert question_of("normalize+noise-x0.078").startswith("input scale: VecNormalize")
     assert "real features' scale" in question_of("noise-x0.45")
     assert question_of("something-new") == "something-new"
+
+
+def test_a_control_is_a_setting_of_its_own_never_paired_or_ranked_with_the_papers() -> None:
+    runs = (_runs("frame_attention", ("ramp", 100), "", [-140.0, -126.0, -156.0]) + _runs("mlp", ("ramp", 100), "", [221.0, 205.0, 271.0])
+            + _runs("frame_attention", ("ramp", 100), "clip-per-module", [-138.0, 225.0, 293.0])
+            + _runs("frame_attention", ("uniform", 20), "normalize", [180.0, 190.0, 200.0])
+            + _runs("mlp", ("uniform", 20), "normalize", [150.0, 130.0, 170.0]))
+    by_label = {c.condition.label: c for c in summarize(runs)}
+    paper = by_label["LunarLanderContinuous-v3|frame_attention|F4|ramp-100"]
+    clip = by_label["LunarLanderContinuous-v3|frame_attention|F4|ramp-100|clip-per-module"]
+    normalize = by_label["LunarLanderContinuous-v3|frame_attention|F4|uniform-20|normalize"]
+    assert paper.mlp is by_label["LunarLanderContinuous-v3|mlp|F4|ramp-100"]
+    assert clip.mlp is None and clip.setting_key() != paper.setting_key()  # no PPO-MLP ran this control
+    assert normalize.mlp is by_label["LunarLanderContinuous-v3|mlp|F4|uniform-20|normalize"]
+    assert clip.setting_label == "LunarLanderContinuous-v3|F4|ramp-100|clip-per-module"

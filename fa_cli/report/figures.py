@@ -39,8 +39,8 @@ class AttentionFigure:
 
 
 def choose_attention(store: Store, runs: Sequence[Run], job_id: int | None) -> AttentionFigure | None:
-    """The attention figure's job: ``job_id``, or else the finished noisy frame_attention job with the most
-    eval points that recorded attention (None when there is none).
+    """The attention figure's job: ``job_id``, or else the finished noisy frame_attention job of the paper's
+    setup (no control) with the most eval points that recorded attention (None when there is none).
 
     :raises ReportError: ``job_id`` is not in the database, or has no attention matrix
     """
@@ -50,7 +50,7 @@ def choose_attention(store: Store, runs: Sequence[Run], job_id: int | None) -> A
             raise ReportError(f"no job {job_id} in {store.url}: see `fa status` for job ids")
     else:
         candidates = [r for r in runs if r.condition.arch == "frame_attention" and r.status == "done"
-                      and not r.condition.clean and r.attention]
+                      and not r.condition.clean and not r.condition.variant and r.attention]
         if not candidates:
             return None
         chosen = max(candidates, key=lambda r: (len(r.attention), -r.job_id))
@@ -301,17 +301,22 @@ def draw_figures(
     smoothing: int,
     out_dir: Path,
 ) -> tuple[dict[str, list[Path]], dict[str, str]]:
-    """Draw every figure into ``out_dir``: (figure name -> [PNG, SVG], figure name -> why it was not drawn)."""
+    """Draw every figure into ``out_dir``: (figure name -> [PNG, SVG], figure name -> why it was not drawn).
+
+    The paper's figures show the paper's conditions only; the controls (conditions with a variant) are
+    in controls.md and in the diagnostics figure, each on its own row.
+    """
 
     figures: dict[str, list[Path]] = {}
     skipped: dict[str, str] = {}
     ylabel = curve_ylabel(metric, smoothing)
     curve = CurveMaker(metric, smoothing)
-    clean_figures(conditions, curve, ylabel, out_dir, figures, skipped)
-    noise_grid_figure(conditions, curve, ylabel, out_dir, figures, skipped)
-    stack_sweep_figure(conditions, out_dir, figures, skipped)
-    ablation_figure(conditions, out_dir, figures, skipped)
-    robustness_figure(conditions, out_dir, figures, skipped)
+    paper = [c for c in conditions if not c.condition.variant]
+    clean_figures(paper, curve, ylabel, out_dir, figures, skipped)
+    noise_grid_figure(paper, curve, ylabel, out_dir, figures, skipped)
+    stack_sweep_figure(paper, out_dir, figures, skipped)
+    ablation_figure(paper, out_dir, figures, skipped)
+    robustness_figure(paper, out_dir, figures, skipped)
     diagnostics_figures(store, conditions, out_dir, figures, skipped)
     attention_figure(attention, out_dir, figures, skipped)
     return figures, skipped

@@ -167,15 +167,17 @@ class ConditionSummary:
         return (*self.condition.sort_key(), self.budget)
 
     def setting_key(self) -> tuple:
-        """What architectures are compared within: env, frame stack, noise and budget."""
+        """What architectures are compared within: env, frame stack, noise, variant and budget (a
+        control is a setting of its own: never ranked or paired with the paper's conditions)."""
         c = self.condition
-        return (c.env_id, c.frame_stack, c.noise_type, c.noise_dims, c.noise_mode, self.budget)
+        return (c.env_id, c.frame_stack, c.noise_type, c.noise_dims, c.noise_mode, c.variant, self.budget)
 
     @property
     def setting_label(self) -> str:
-        """``env|F<stack>|<noise>``: the condition's label without its arch."""
+        """``env|F<stack>|<noise>[|<variant>]``: the condition's label without its arch."""
         c = self.condition
-        return f"{c.env_id}|F{c.frame_stack}|{c.noise_label}"
+        label = f"{c.env_id}|F{c.frame_stack}|{c.noise_label}"
+        return f"{label}|{c.variant}" if c.variant else label
 
     def endpoint(self, name: str) -> np.ndarray:
         """Each used seed's value of endpoint ``name`` (:data:`fa_cli.report.behaviour.ENDPOINTS`), NaNs dropped."""

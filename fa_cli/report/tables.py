@@ -305,7 +305,7 @@ def _compute_lines(result: ReportResult) -> list[str]:
     lines = [
         "", "## What it cost", "",
         "Worker-hours: the ended attempts' time from claim to end, one worker each (start-up, evaluation and "
-        "checkpoints count; released attempts too, and a lost one until its expired lease was found). "
+        "checkpoints count; released attempts too, and a lost one until its job's last heartbeat). "
         "Plan = what `fa plan` estimates for the whole group at its plan-time rates (steps/s per env in "
         "fa_cli/presets.py over the arch's cost at each job's tokens a frame, fa_cli/architectures.py); "
         "steps/s plan is their mean over the group's jobs. "
@@ -352,8 +352,8 @@ def _sitting_lines(result: ReportResult) -> list[str]:
         "attempt ended or right after a stop. A stop (Ctrl-C, SIGTERM) releases each running job with a checkpoint "
         "at its last rollout start, so it loses at most one rollout of steps per released job and the workers' "
         "start-up; the next sitting resumes those jobs from their checkpoints. An attempt whose worker died is "
-        "lost, and counts until its expired lease was found, when the job was claimed again: a restart after such "
-        "a death stays in its sitting. Busy h: wall time with an ended attempt running; worker-h: the ended "
+        "lost: the claim that takes its job over ends it at the job's last heartbeat, so it counts the time its "
+        "worker ran. Busy h: wall time with an ended attempt running; worker-h: the ended "
         "attempts' time summed; pace: the time those attempts would have taken at the whole run's rates (each "
         "one's steps at the steps/s of its env, arch and noise width over all finished attempts) over the time "
         "they took, so 0.50x trained half as fast as the run on the whole (another machine, more load, or slower code).",
