@@ -64,7 +64,8 @@ def test_key_is_stable_and_ignores_phase() -> None:
 
 def test_fields_added_later_keep_every_stored_jobs_key_and_condition() -> None:
     """grad_clip and noise.scale enter the key only when they depart from their defaults, so the
-    jobs stored before they existed (the shipped example, the LunarLander run) keep their keys."""
+    jobs stored before they existed (the shipped example, the LunarLander run) keep their keys; the
+    controls stored since keep theirs, their variant in their condition."""
     import sqlite3
 
     for path in (REPO / "runs.sqlite.example", REPO / "results" / "lunarlander.sqlite"):
@@ -73,7 +74,8 @@ def test_fields_added_later_keep_every_stored_jobs_key_and_condition() -> None:
         assert rows, path
         for key, condition, config in rows:
             job = JobConfig.from_dict(json.loads(config))
-            assert (job.key, job.condition, job.variant) == (key, condition, ""), path
+            variant = condition.split("|", 4)[4] if condition.count("|") >= 4 else ""
+            assert (job.key, job.condition, job.variant) == (key, condition, variant), path
     base = JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention")
     scaled = JobConfig(env_id="LunarLanderContinuous-v3", arch="frame_attention", noise=NoiseConfig("uniform", 20, scale=0.5))
     assert len({base.key, replace(base, grad_clip="per_module").key, scaled.key,
