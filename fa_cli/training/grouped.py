@@ -5,8 +5,9 @@ env, rollout buffer, callbacks, logger, optimizer and RNG streams. :class:`Group
 together, mirroring SB3's ``OnPolicyAlgorithm.learn``, ``collect_rollouts`` and ``PPO.train``
 step for step:
 
-- **Rollouts.** Every seed's vec env steps once per rollout step (``step_async`` for all, then
-  ``step_wait`` for all, so subprocess envs step in parallel); each seed's policy call,
+- **Rollouts.** Each rollout step, the seeds take turns: a seed's vec env steps with its
+  actions and its rollout runs on to its next actions, under its RNG streams (fa's vec envs are
+  in-process, so turns lose nothing to stepping them apart); each seed's policy call,
   callbacks, buffer and bootstrapping are SB3's own code paths.
 - **Updates.** At each update the K policies' parameters and fused-Adam states are stacked
   into tensors with a leading seed dimension (:class:`StackedPolicies`). Each minibatch is one
@@ -107,7 +108,7 @@ def _collect_rollout(model: PPO, callback: BaseCallback) -> Generator[np.ndarray
     """SB3's ``OnPolicyAlgorithm.collect_rollouts`` for one seed, as a generator.
 
     It yields each step's clipped actions and is sent the env's ``(obs, rewards, dones, infos)``
-    back, so that a group steps all seeds' envs together; everything else is SB3's code, in
+    back, so that a group steps its seeds' envs in turns; everything else is SB3's code, in
     SB3's order. Returns False where a callback stopped training, as SB3's does.
     """
     env, rollout_buffer, n_rollout_steps = model.env, model.rollout_buffer, model.n_steps
